@@ -1,0 +1,69 @@
+cmake_minimum_required(VERSION 3.25)
+project(traceflow VERSION 0.1.0 LANGUAGES CXX)
+
+# TraceFlow: training-free success/failure guidance for frozen flow-matching policies.
+# One library target per module; tests and benchmarks are discovered by file name.
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE RelWithDebInfo CACHE STRING "Build type" FORCE)
+endif()
+
+option(TRACEFLOW_WERROR "Treat compiler warnings as errors (CI builds)" OFF)
+option(TRACEFLOW_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
+option(TRACEFLOW_BUILD_TESTS "Build the unit and integration tests" ON)
+option(TRACEFLOW_BUILD_BENCH "Build the benchmarks" ON)
+
+# Warnings apply to project targets only, through this interface target.
+add_library(traceflow_warnings INTERFACE)
+target_compile_options(traceflow_warnings INTERFACE
+  -Wall -Wextra -Wpedantic -Wshadow -Wnon-virtual-dtor -Wold-style-cast -Wcast-align
+  -Woverloaded-virtual -Wimplicit-fallthrough -Wformat=2)
+if(TRACEFLOW_WERROR)
+  target_compile_options(traceflow_warnings INTERFACE -Werror)
+endif()
+# GCC 12 reports false -Wrestrict positives inside libstdc++'s std::string at -O3
+# (GCC bug 105329); they are not about our code.
+if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU" AND CMAKE_CXX_COMPILER_VERSION VERSION_LESS 13)
+  target_compile_options(traceflow_warnings INTERFACE -Wno-restrict)
+endif()
+
+if(TRACEFLOW_SANITIZE)
+  add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=all)
+  add_link_options(-fsanitize=address,undefined)
+endif()
+
+find_package(Threads REQUIRED)
+find_package(Eigen3 3.4 REQUIRED NO_MODULE)
+find_package(spdlog REQUIRED)
+find_package(SQLite3 REQUIRED)
+find_package(nlohmann_json 3 REQUIRED)
+find_package(OpenSSL REQUIRED)
+find_package(cppzmq REQUIRED)
+find_package(Protobuf REQUIRED)
+find_package(CLI11 REQUIRED)
+if(TRACEFLOW_BUILD_TESTS)
+  find_package(GTest REQUIRED)
+endif()
+if(TRACEFLOW_BUILD_BENCH)
+  find_package(benchmark REQUIRED)
+endif()
+
+# Every module's headers are included as "module/file.h" from the repository root.
+set(TRACEFLOW_INCLUDE_ROOT ${CMAKE_CURRENT_SOURCE_DIR})
+
+add_subdirectory(common)
+add_subdirectory(guidance)
+add_subdirectory(bank)
+add_subdirectory(examples)
+
+if(TRACEFLOW_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(tests)
+endif()
+if(TRACEFLOW_BUILD_BENCH)
+  add_subdirectory(bench)
+endif()

@@ -1,0 +1,9 @@
+# Every bench/<name>_bench.cc becomes one benchmark binary (Google Benchmark or a bench
+# that prints its own figures). Benchmarks never run under ctest.
+file(GLOB TRACEFLOW_BENCH_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_bench.cc)
+foreach(src IN LISTS TRACEFLOW_BENCH_SOURCES)
+  get_filename_component(name ${src} NAME_WE)
+  add_executable(${name} ${src})
+  target_link_libraries(${name} PRIVATE traceflow_warnings traceflow_guidance traceflow_bank
+                        benchmark::benchmark)
+endforeach()

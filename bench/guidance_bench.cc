@@ -1,0 +1,138 @@
+// Benchmark of one guided Euler step (GuidanceField::Compute) against the memory-bound
+// limit: a single pass that reads every retrieved window once, measured in the same run.
+//
+//   build/bench/guidance_bench            (prints Google Benchmark's table, then the ratios)
+//
+// Target (issue: guidance field): one step costs at most 3x the single pass.
+#include <cstdio>
+#include <map>
+#include <random>
+#include <string>
+#include <vector>
+
+#include <Eigen/Core>
+#include <benchmark/benchmark.h>
+
+#include "guidance/guidance_field.h"
+
+namespace tg = traceflow::guidance;
+
+namespace {
+
+struct Workload {
+  tg::ChunkShape shape;
+  int k_pos, k_neg;
+  std::vector<float> a, v, pos, sims, neg;
+
+  Workload(tg::ChunkShape s, int kp, int kn) : shape(s), k_pos(kp), k_neg(kn) {
+    std::mt19937 rng(42);
+    std::normal_distribution<float> normal(0.0f, 1.0f);
+    const std::size_t n = shape.size();
+    a.resize(n);
+    v.resize(n);
+    for (float& x : a) x = normal(rng);
+    for (float& x : v) x = normal(rng);
+    pos.resize(static_cast<std::size_t>(kp) * n);
+    neg.resize(static_cast<std::size_t>(kn) * n);
+    for (std::size_t i = 0; i < pos.size(); ++i) pos[i] = a[i % n] + 0.1f * normal(rng);
+    for (std::size_t i = 0; i < neg.size(); ++i) neg[i] = a[i % n] + 0.1f * normal(rng);
+    sims.assign(kp, 0.8f);
+  }
+  double window_bytes() const {
+    return static_cast<double>(k_pos + k_neg) * shape.horizon * shape.robot_dim * sizeof(float);
+  }
+};
+
+Workload& Get(int which) {
+  static Workload large({50, 32, 32}, 16, 8);  // pi0: H=50, d=32, K+=16, K-=8
+  static Workload small({10, 7, 7}, 16, 8);    // pi0.5-LIBERO-like: H=10, d=7
+  return which == 0 ? large : small;
+}
+
+void BM_GuidedStep(benchmark::State& state) {
+  Workload& w = Get(static_cast<int>(state.range(0)));
+  auto field = tg::GuidanceField::Create(tg::GuidanceConfig{}, w.shape,
+                                         {w.pos.data(), w.sims.data(), static_cast<std::size_t>(w.k_pos)},
+                                         {w.neg.data(), nullptr, static_cast<std::size_t>(w.k_neg)});
+  if (!field.ok()) {
+    state.SkipWithError(field.status().ToString().c_str());
+    return;
+  }
+  std::vector<float> g(w.shape.size());
+  tg::StepRecord rec;
+  for (auto _ : state) {
+    traceflow::Status s = field->Compute(w.a.data(), 0.9f, w.v.data(), g.data(), &rec);
+    benchmark::DoNotOptimize(s);
+    benchmark::DoNotOptimize(g.data());
+    benchmark::ClobberMemory();
+  }
+  state.counters["window_bytes"] = w.window_bytes();
+  state.SetBytesProcessed(static_cast<int64_t>(state.iterations() * w.window_bytes()));
+}
+
+// The memory-bound limit: read the active block of every window once (a plain sum), with
+// the fastest layout Eigen has for it (one flat vector when d_robot == d).
+void BM_ReadWindowsOnce(benchmark::State& state) {
+  Workload& w = Get(static_cast<int>(state.range(0)));
+  using RowMatrix = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+  using Block = Eigen::Map<const RowMatrix, Eigen::Unaligned, Eigen::OuterStride<>>;
+  using Flat = Eigen::Map<const Eigen::VectorXf>;
+  const std::size_t n = w.shape.size();
+  const bool flat = w.shape.robot_dim == w.shape.dim;
+  auto sum_all = [&](const std::vector<float>& windows, int count) {
+    if (flat) return Flat(windows.data(), static_cast<Eigen::Index>(count * n)).sum();
+    float total = 0.0f;
+    for (int i = 0; i < count; ++i) {
+      total += Block(windows.data() + i * n, w.shape.horizon, w.shape.robot_dim, Eigen::OuterStride<>(w.shape.dim)).sum();
+    }
+    return total;
+  };
+  for (auto _ : state) {
+    float total = sum_all(w.pos, w.k_pos) + sum_all(w.neg, w.k_neg);
+    benchmark::DoNotOptimize(total);
+  }
+  state.counters["window_bytes"] = w.window_bytes();
+  state.SetBytesProcessed(static_cast<int64_t>(state.iterations() * w.window_bytes()));
+}
+
+BENCHMARK(BM_GuidedStep)->Arg(0)->Arg(1)->ArgName("shape");
+BENCHMARK(BM_ReadWindowsOnce)->Arg(0)->Arg(1)->ArgName("shape");
+
+// Collects per-iteration times so that the ratio is printed from the same run.
+class RatioReporter : public benchmark::ConsoleReporter {
+ public:
+  void ReportRuns(const std::vector<Run>& runs) override {
+    for (const Run& r : runs) {
+      if (r.run_type == Run::RT_Iteration && r.iterations > 0) {
+        times_[r.benchmark_name()] = r.GetAdjustedRealTime();
+      }
+    }
+    ConsoleReporter::ReportRuns(runs);
+  }
+  void PrintRatios() const {
+    const char* names[] = {"H=50 d=32 K+=16 K-=8", "H=10 d=7 K+=16 K-=8"};
+    std::printf("\nguided step / single pass over the windows (target <= 3.0):\n");
+    for (int shape = 0; shape < 2; ++shape) {
+      const std::string suffix = "/shape:" + std::to_string(shape);
+      auto step = times_.find("BM_GuidedStep" + suffix);
+      auto pass = times_.find("BM_ReadWindowsOnce" + suffix);
+      if (step == times_.end() || pass == times_.end()) continue;
+      std::printf("  %-22s step %9.1f ns  pass %9.1f ns  ratio %.2f  (%.0f window bytes)\n", names[shape],
+                  step->second, pass->second, step->second / pass->second, Get(shape).window_bytes());
+    }
+  }
+
+ private:
+  std::map<std::string, double> times_;
+};
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  benchmark::Initialize(&argc, argv);
+  RatioReporter reporter;
+  benchmark::RunSpecifiedBenchmarks(&reporter);
+  reporter.PrintRatios();
+  benchmark::Shutdown();
+  return 0;
+}

@@ -1,0 +1,4 @@
+add_executable(guidance_example guidance_example.cc)
+set_target_properties(guidance_example PROPERTIES OUTPUT_NAME guidance)
+target_link_libraries(guidance_example PRIVATE traceflow_guidance traceflow_warnings)
+target_link_libraries(guidance_example PRIVATE CLI11::CLI11)

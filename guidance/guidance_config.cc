@@ -1,0 +1,76 @@
+#include "guidance/guidance_config.h"
+
+#include <cmath>
+
+namespace traceflow::guidance {
+namespace {
+
+Status RequireFinite(std::string_view name, float value) {
+  if (std::isfinite(value)) return Status::Ok();
+  return Status::InvalidArgument("guidance config: " + std::string(name) + " must be finite, got " +
+                                 std::to_string(value));
+}
+
+Status RequireAtLeast(std::string_view name, float value, float low, bool strict) {
+  TF_RETURN_IF_ERROR(RequireFinite(name, value));
+  const bool ok = strict ? value > low : value >= low;
+  if (ok) return Status::Ok();
+  return Status::InvalidArgument("guidance config: " + std::string(name) + " must be " +
+                                 (strict ? "> " : ">= ") + std::to_string(low) + ", got " +
+                                 std::to_string(value));
+}
+
+}  // namespace
+
+std::string_view GuidanceModeName(GuidanceMode mode) {
+  return mode == GuidanceMode::kBounded ? "bounded" : "direct";
+}
+
+Result<GuidanceMode> ParseGuidanceMode(std::string_view name) {
+  if (name == "bounded") return GuidanceMode::kBounded;
+  if (name == "direct") return GuidanceMode::kDirect;
+  return Status::InvalidArgument("guidance mode must be 'bounded' or 'direct', got '" +
+                                 std::string(name) + "'");
+}
+
+Status GuidanceConfig::Validate() const {
+  if (steps < 1) {
+    return Status::InvalidArgument("guidance config: steps must be >= 1, got " + std::to_string(steps));
+  }
+  if (k_pos < 0 || k_neg < 0) {
+    return Status::InvalidArgument("guidance config: k_pos and k_neg must be >= 0, got " +
+                                   std::to_string(k_pos) + " and " + std::to_string(k_neg));
+  }
+  TF_RETURN_IF_ERROR(RequireAtLeast("sigma_pos", sigma_pos, 0.0f, /*strict=*/true));
+  TF_RETURN_IF_ERROR(RequireAtLeast("sigma_neg", sigma_neg, 0.0f, /*strict=*/true));
+  TF_RETURN_IF_ERROR(RequireAtLeast("lambda_max", lambda_max, 0.0f, false));
+  TF_RETURN_IF_ERROR(RequireAtLeast("beta_neg", beta_neg, 0.0f, false));
+  TF_RETURN_IF_ERROR(RequireAtLeast("t_cut", t_cut, 0.0f, false));
+  if (!(t_cut < 1.0f)) {
+    return Status::InvalidArgument("guidance config: t_cut must be < 1, got " + std::to_string(t_cut));
+  }
+  TF_RETURN_IF_ERROR(RequireAtLeast("c_pos", c_pos, 0.0f, false));
+  TF_RETURN_IF_ERROR(RequireAtLeast("c_neg", c_neg, 0.0f, false));
+  TF_RETURN_IF_ERROR(RequireAtLeast("c_total", c_total, 0.0f, false));
+  TF_RETURN_IF_ERROR(RequireAtLeast("temperature", temperature, 0.0f, false));
+  if (mode != GuidanceMode::kBounded && mode != GuidanceMode::kDirect) {
+    return Status::InvalidArgument("guidance config: unknown mode");
+  }
+  return Status::Ok();
+}
+
+float GuidanceConfig::Lambda(float t) const {
+  if (!(t > t_cut)) return 0.0f;
+  return lambda_max * (t - t_cut) / (1.0f - t_cut);
+}
+
+Status ChunkShape::Validate() const {
+  if (horizon < 1 || dim < 1 || robot_dim < 1 || robot_dim > dim) {
+    return Status::InvalidArgument("chunk shape must have H >= 1, d >= 1 and 1 <= d_robot <= d, got H=" +
+                                   std::to_string(horizon) + " d=" + std::to_string(dim) +
+                                   " d_robot=" + std::to_string(robot_dim));
+  }
+  return Status::Ok();
+}
+
+}  // namespace traceflow::guidance

@@ -1,0 +1,60 @@
+// GuidanceConfig: the TraceFlow guidance parameters (SPEC §2), with the paper's reference
+// bounded configuration as defaults, and ChunkShape: the H×d layout of an action chunk.
+//
+// Plain values; safe to copy and share between threads.
+#pragma once
+
+#include <cstddef>
+#include <string>
+#include <string_view>
+
+#include "common/status.h"
+
+namespace traceflow::guidance {
+
+// `bounded` caps each term and their sum relative to ‖v_base‖; `direct` adds g+ + g−.
+enum class GuidanceMode { kBounded, kDirect };
+
+// Returns "bounded" or "direct".
+std::string_view GuidanceModeName(GuidanceMode mode);
+// Parses "bounded" / "direct"; INVALID_ARGUMENT otherwise.
+Result<GuidanceMode> ParseGuidanceMode(std::string_view name);
+
+struct GuidanceConfig {
+  int steps = 10;              // Euler steps from t = 1 to t = 0; Δt = 1/steps
+  int k_pos = 16;              // K+: success windows asked of the bank
+  int k_neg = 8;               // K−: failure windows asked of the bank
+  float sigma_pos = 0.30f;     // σ+: success kernel width, normalized action units
+  float sigma_neg = 0.30f;     // σ−: failure kernel width, normalized action units
+  float lambda_max = 0.20f;    // λ(1): guidance strength at t = 1
+  float beta_neg = 0.10f;      // β−: weight of the failure (repulsion) term
+  float t_cut = 0.30f;         // λ(t) = 0 for t <= t_cut: late steps run on the base flow alone
+  float c_pos = 0.20f;         // cap of ‖g+‖ relative to ‖v_base‖ (dimensionless)
+  float c_neg = 0.10f;         // cap of ‖g−‖ relative to ‖v_base‖
+  float c_total = 0.20f;       // cap of ‖g+ + g−‖ relative to ‖v_base‖
+  float temperature = 10.0f;   // success prior w_i = softmax_i(temperature · a_i)
+  GuidanceMode mode = GuidanceMode::kBounded;
+
+  // OK when every field is in range: steps >= 1, k >= 0, σ > 0, λ_max >= 0, β− >= 0,
+  // 0 <= t_cut < 1, caps >= 0, temperature >= 0, all finite. INVALID_ARGUMENT otherwise,
+  // naming the field and its value.
+  Status Validate() const;
+
+  // λ(t) = λ_max (t − t_cut)/(1 − t_cut) for t > t_cut, else exactly 0.
+  float Lambda(float t) const;
+};
+
+// The layout of an action chunk A ∈ R^{H×d}, row-major; guidance acts on the first
+// d_robot columns (the "active block"), padded columns get none.
+struct ChunkShape {
+  int horizon = 0;      // H: actions per chunk
+  int dim = 0;          // d: the model's action dimension (openpi pads to 32)
+  int robot_dim = 0;    // d_robot <= d: the robot's own action dimension
+
+  // Floats in one chunk (H·d).
+  std::size_t size() const { return static_cast<std::size_t>(horizon) * static_cast<std::size_t>(dim); }
+  // OK when H >= 1, d >= 1 and 1 <= d_robot <= d.
+  Status Validate() const;
+};
+
+}  // namespace traceflow::guidance

@@ -1,0 +1,107 @@
+#include "guidance/guidance_field.h"
+
+#include <algorithm>
+#include <cmath>
+#include <string>
+
+#include "common/finite.h"
+
+namespace traceflow::guidance {
+namespace {
+
+float ActiveNorm(const ChunkShape& s, const float* chunk) { return ActiveBlockNorm(s, chunk); }
+
+// Scales `x` (whole chunk) so that its norm is at most `limit`; returns true when it had to.
+// A zero norm never divides: a zero term stays zero.
+bool CapNorm(float* x, std::size_t n, float norm, float limit) {
+  if (norm <= limit || norm == 0.0f) return false;
+  const float scale = limit / norm;
+  for (std::size_t i = 0; i < n; ++i) x[i] *= scale;
+  return true;
+}
+
+Status CheckWindows(const char* outcome, const WindowSet& set, const ChunkShape& shape,
+                    bool needs_similarities) {
+  if (set.count == 0) return Status::Ok();
+  if (set.windows == nullptr || (needs_similarities && set.similarities == nullptr)) {
+    return Status::InvalidArgument(std::string(outcome) + " window set has count " +
+                                   std::to_string(set.count) + " but no data");
+  }
+  const std::size_t per = shape.size();
+  for (std::size_t i = 0; i < set.count; ++i) {
+    const std::size_t bad = FirstNonFinite(set.windows + i * per, per);
+    if (bad != per) {
+      return Status::InvalidArgument(std::string(outcome) + " window " + std::to_string(i) +
+                                     " holds a non-finite value at row " + std::to_string(bad / shape.dim) +
+                                     ", column " + std::to_string(bad % shape.dim));
+    }
+  }
+  if (needs_similarities) {
+    TF_RETURN_IF_ERROR(CheckFinite(set.similarities, set.count, std::string(outcome) + " similarities"));
+  }
+  return Status::Ok();
+}
+
+}  // namespace
+
+GuidanceField::GuidanceField(const GuidanceConfig& config, ChunkShape shape, WindowSet success,
+                             WindowSet failure)
+    : config_(config), shape_(shape), g_pos_(shape.size()), g_neg_(shape.size()) {
+  std::vector<float> log_prior(std::max(success.count, failure.count));
+  LogSoftmaxPrior(success.similarities, success.count, config.temperature, log_prior.data());
+  success_ = KernelDensity(shape, success.windows, log_prior.data(), success.count, config.sigma_pos);
+  LogUniformPrior(failure.count, log_prior.data());
+  failure_ = KernelDensity(shape, failure.windows, log_prior.data(), failure.count, config.sigma_neg);
+}
+
+Result<GuidanceField> GuidanceField::Create(const GuidanceConfig& config, ChunkShape shape,
+                                            WindowSet success, WindowSet failure) {
+  TF_RETURN_IF_ERROR(config.Validate());
+  TF_RETURN_IF_ERROR(shape.Validate());
+  TF_RETURN_IF_ERROR(CheckWindows("success", success, shape, /*needs_similarities=*/true));
+  TF_RETURN_IF_ERROR(CheckWindows("failure", failure, shape, /*needs_similarities=*/false));
+  return GuidanceField(config, shape, success, failure);
+}
+
+Status GuidanceField::Compute(const float* a_t, float t, const float* v, float* g, StepRecord* record) {
+  const std::size_t n = shape_.size();
+  if (!std::isfinite(t)) return Status::InvalidArgument("solver time t must be finite");
+  TF_RETURN_IF_ERROR(CheckFinite(a_t, n, "A_t"));
+  TF_RETURN_IF_ERROR(CheckFinite(v, n, "v_base"));
+
+  StepRecord rec;
+  rec.t = t;
+  rec.lambda = config_.Lambda(t);
+  rec.v_norm = ActiveNorm(shape_, v);
+  std::fill(g, g + n, 0.0f);
+  if (rec.lambda == 0.0f || (success_.empty() && failure_.empty())) {
+    if (record != nullptr) *record = rec;
+    return Status::Ok();
+  }
+
+  // g+ = −λ s^+ and g− = λ β− s^−; scores are zero on padded columns and for empty sets.
+  success_.Score(a_t, -rec.lambda, g_pos_.data());
+  failure_.Score(a_t, rec.lambda * config_.beta_neg, g_neg_.data());
+  rec.g_pos_raw_norm = ActiveNorm(shape_, g_pos_.data());
+  rec.g_neg_raw_norm = ActiveNorm(shape_, g_neg_.data());
+  rec.g_pos_norm = rec.g_pos_raw_norm;
+  rec.g_neg_norm = rec.g_neg_raw_norm;
+
+  const bool bounded = config_.mode == GuidanceMode::kBounded;
+  if (bounded) {
+    rec.cap_pos = CapNorm(g_pos_.data(), n, rec.g_pos_raw_norm, config_.c_pos * rec.v_norm);
+    rec.cap_neg = CapNorm(g_neg_.data(), n, rec.g_neg_raw_norm, config_.c_neg * rec.v_norm);
+    if (rec.cap_pos) rec.g_pos_norm = ActiveNorm(shape_, g_pos_.data());
+    if (rec.cap_neg) rec.g_neg_norm = ActiveNorm(shape_, g_neg_.data());
+  }
+  for (std::size_t i = 0; i < n; ++i) g[i] = g_pos_[i] + g_neg_[i];
+  rec.g_norm = ActiveNorm(shape_, g);
+  if (bounded) {
+    rec.cap_total = CapNorm(g, n, rec.g_norm, config_.c_total * rec.v_norm);
+    if (rec.cap_total) rec.g_norm = ActiveNorm(shape_, g);
+  }
+  if (record != nullptr) *record = rec;
+  return Status::Ok();
+}
+
+}  // namespace traceflow::guidance

@@ -1,0 +1,81 @@
+// GuidanceField: the bounded success/failure guidance g(A_t, t, v_base) of one query
+// (paper Eq. 4, SPEC §2). Built once per query from the retrieved windows (in the policy's
+// normalized coordinates), evaluated at every Euler step.
+//
+//   g+ = −λ(t) s^+,   g− = λ(t) β− s^−,
+//   bounded: g+ capped at c_pos‖v‖, g− at c_neg‖v‖, then g = g+ + g− capped at c_total‖v‖;
+//   direct:  g = g+ + g−.
+// Only the first d_robot columns get guidance. Norms are Frobenius over the active block.
+//
+// Thread safety: a field owns scratch buffers, so one field serves one sampler at a time;
+// distinct fields may run concurrently. The field packs its own copy of the windows' active
+// blocks at construction (once per query): the caller's buffers may go away afterwards.
+// NaN or Inf in windows, similarities, A_t or v_base is rejected with INVALID_ARGUMENT,
+// and the output is then left untouched; a non-finite value never reaches g.
+#pragma once
+
+#include <cstddef>
+#include <vector>
+
+#include "common/status.h"
+#include "guidance/guidance_config.h"
+#include "guidance/kernel_density.h"
+
+namespace traceflow::guidance {
+
+// Retrieved windows of one outcome: count windows of H×d floats, contiguous.
+struct WindowSet {
+  const float* windows = nullptr;       // count × H × d, normalized coordinates
+  const float* similarities = nullptr;  // count cosine similarities a_i (unused for failures)
+  std::size_t count = 0;
+};
+
+// Diagnostics of one Euler step. Norms are over the active block; the cap flags say which
+// rescaling actually shortened a term.
+struct StepRecord {
+  float t = 0.0f;            // solver time of this step
+  float lambda = 0.0f;       // λ(t)
+  float v_norm = 0.0f;       // ‖v_base‖
+  float g_pos_norm = 0.0f;   // ‖g+‖ after its cap
+  float g_neg_norm = 0.0f;   // ‖g−‖ after its cap
+  float g_norm = 0.0f;       // ‖g‖ after the total cap: the correction actually applied
+  float g_pos_raw_norm = 0.0f;  // ‖−λ s^+‖ before any cap
+  float g_neg_raw_norm = 0.0f;  // ‖λ β− s^−‖ before any cap
+  bool cap_pos = false;      // g+ was shortened by c_pos
+  bool cap_neg = false;      // g− was shortened by c_neg
+  bool cap_total = false;    // g was shortened by c_total
+};
+
+class GuidanceField {
+ public:
+  // Validates `config` and `shape`, checks every window and similarity for NaN/Inf, and
+  // precomputes the priors (success: softmax(temperature · a); failure: uniform).
+  // Either set may be empty; an empty set contributes zero.
+  static Result<GuidanceField> Create(const GuidanceConfig& config, ChunkShape shape,
+                                      WindowSet success, WindowSet failure);
+
+  // Writes g(A_t, t, v) into `g` (H×d; padded columns 0) and fills `record` if non-null.
+  // For t <= t_cut, or with no windows at all, g is exactly zero and no kernel math runs.
+  // INVALID_ARGUMENT when `a_t` or `v` holds NaN/Inf.
+  Status Compute(const float* a_t, float t, const float* v, float* g, StepRecord* record);
+
+  const GuidanceConfig& config() const { return config_; }
+  const ChunkShape& shape() const { return shape_; }
+  // The success and failure densities, for tests and diagnostics.
+  const KernelDensity& success_density() const { return success_; }
+  const KernelDensity& failure_density() const { return failure_; }
+
+ private:
+  GuidanceField(const GuidanceConfig& config, ChunkShape shape, WindowSet success,
+                WindowSet failure);
+
+  GuidanceConfig config_;
+  ChunkShape shape_;
+  KernelDensity success_;
+  KernelDensity failure_;
+  // Scratch reused at every step: no allocation in the Euler loop.
+  std::vector<float> g_pos_;
+  std::vector<float> g_neg_;
+};
+
+}  // namespace traceflow::guidance

@@ -1,0 +1,82 @@
+// KernelDensity: the trace density p_y of one outcome and its score (paper Eq. 3, SPEC §2.2).
+//
+//   p_y(A) = Σ_i w_i N(A; A_i, σ² I)    over the active H×d_robot block of the chunk
+//   r_i    ∝ w_i exp(−‖A − A_i‖² / (2σ²))     (normalized over i, in log space)
+//   s^y    = (Σ_i r_i A_i − A) / σ²          (the gradient of log p_y at A)
+//
+// Responsibilities use log-sum-exp: with ‖·‖² over 1 600 dimensions in the hundreds, a
+// naive exp underflows to 0/0.
+//
+// Layout for speed: on construction (once per query) the active blocks of the windows are
+// packed contiguously and centred on their mean μ, with ‖A_i − μ‖² precomputed. A step then
+// needs one dot product and one multiply-add per window element:
+//   ‖A − A_i‖² = ‖A'‖² − 2 A'·C_i + ‖C_i‖²,   A' = A − μ,  C_i = A_i − μ,
+// and the centring keeps the float cancellation error at the scale of the windows' spread,
+// not of their distance from the origin.
+//
+// Thread safety: the density owns scratch buffers; one thread uses it at a time.
+// Inputs are not re-checked here for NaN: GuidanceField checks them once per query.
+#pragma once
+
+#include <cstddef>
+#include <vector>
+
+#include <Eigen/Core>
+
+#include "guidance/guidance_config.h"
+
+namespace traceflow::guidance {
+
+class KernelDensity {
+ public:
+  // An empty density (no windows): its score is zero.
+  KernelDensity() = default;
+  // Copies the active blocks of `count` windows (count × H × d floats, each window in the
+  // chunk's layout) and their log-weights log w_i (need not be normalized).
+  KernelDensity(ChunkShape shape, const float* windows, const float* log_prior, std::size_t count,
+                float sigma);
+
+  std::size_t count() const { return count_; }
+  bool empty() const { return count_ == 0; }
+
+  // Writes the count responsibilities r_i at chunk `a` (H×d); they sum to 1 and are finite
+  // for any finite input, however far `a` is from the windows. No-op when empty.
+  void Responsibilities(const float* a, float* r);
+
+  // Writes scale · s^y at `a` into `score` (H×d; padded columns 0). An empty density
+  // writes zeros.
+  void Score(const float* a, float scale, float* score);
+
+  // Returns log p_y(a) up to the additive constant −(H·d_robot/2) log(2πσ²), computed
+  // directly in double (for tests and diagnostics). −inf when empty.
+  double LogDensity(const float* a) const;
+
+ private:
+  // Centres the active block of `a` into a_centred_ and returns ‖A'‖²; fills r_ with logits.
+  void Logits(const float* a);
+  // The packed centred windows as a count × (H·d_robot) row-major matrix.
+  Eigen::Map<const Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>> Packed() const;
+
+  ChunkShape shape_;
+  std::size_t count_ = 0;
+  std::size_t active_ = 0;        // H · d_robot
+  float sigma_ = 1.0f;
+  std::vector<float> log_prior_;  // count
+  std::vector<float> mean_;       // μ, active
+  std::vector<float> centred_;    // C_i = A_i − μ, count × active, packed
+  std::vector<float> sq_norm_;    // ‖C_i‖², count
+  std::vector<float> a_centred_;  // scratch: A − μ, active
+  std::vector<float> acc_;        // scratch: Σ r_i C_i, active
+  std::vector<float> r_;          // scratch: logits, then responsibilities
+};
+
+// Returns the Frobenius norm of a chunk's active H×d_robot block (SPEC §1).
+float ActiveBlockNorm(const ChunkShape& shape, const float* chunk);
+
+// Writes log w_i = log softmax_i(temperature · a_i) for n similarities (stable form).
+void LogSoftmaxPrior(const float* similarities, std::size_t n, float temperature, float* log_w);
+
+// Writes log w_j = log(1/n) for n windows: the failure bank's uniform prior.
+void LogUniformPrior(std::size_t n, float* log_w);
+
+}  // namespace traceflow::guidance
