@@ -1,0 +1,479 @@
+#include "bank/similarity_gate.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <string>
+
+#include "common/finite.h"
+
+// The scan: rows are taken kBlockRows at a time; a cheap metadata pass lists the block's
+// candidate rows (the filter is checked before any key is read, so filtered rows cost no
+// key bandwidth), their scores go into an on-stack buffer, and a selection pass over that
+// buffer feeds one bounded top-K per query. Only a score that beats the current K-th entry
+// touches the top-K, so the selection is a compare per row once the top-K is full.
+
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && \
+    !defined(TRACEFLOW_NO_MULTIVERSION)
+// AVX2 clone chosen at load time on CPUs that have it; SSE2 baseline elsewhere. No FMA in
+// either, so both clones produce bitwise identical scores.
+#define TF_GATE_MULTIVERSION __attribute__((target_clones("avx2", "default")))
+#else
+#define TF_GATE_MULTIVERSION
+#endif
+
+namespace traceflow::bank {
+namespace {
+
+// One candidate in selection order.
+struct Cand {
+  float sim;
+  std::int32_t step;
+  std::int64_t trace;
+  std::int64_t row;
+  float progress;
+};
+
+// The total order of results: higher similarity, lower trace id, lower step, lower row.
+inline bool Better(const Cand& a, const Cand& b) {
+  if (a.sim != b.sim) return a.sim > b.sim;
+  if (a.trace != b.trace) return a.trace < b.trace;
+  if (a.step != b.step) return a.step < b.step;
+  return a.row < b.row;
+}
+
+// The best k candidates seen so far, sorted best first. In per-trace mode at most one entry
+// per trace is kept (the trace's best), which is the success rule.
+class TopK {
+ public:
+  void Reset(std::int32_t k, bool per_trace) {
+    k_ = static_cast<std::size_t>(k);
+    per_trace_ = per_trace;
+    e_.clear();
+    if (e_.capacity() < k_) e_.reserve(k_);
+  }
+  // False when a candidate with this score cannot enter (cheap pre-check).
+  bool MayEnter(float sim) const { return e_.size() < k_ || sim >= e_.back().sim; }
+
+  void Offer(const Cand& c) {
+    const bool full = e_.size() == k_;
+    if (full && !Better(c, e_.back())) return;
+    std::size_t pos = e_.size();  // slot c goes into before re-sorting
+    if (per_trace_) {
+      for (std::size_t i = 0; i < e_.size(); ++i) {
+        if (e_[i].trace == c.trace) {
+          if (!Better(c, e_[i])) return;
+          pos = i;  // replace the trace's entry in place, then move it up
+          break;
+        }
+      }
+    }
+    if (pos == e_.size()) {
+      if (full) {
+        pos = e_.size() - 1;  // evict the worst
+      } else {
+        e_.push_back(c);
+      }
+    }
+    e_[pos] = c;
+    while (pos > 0 && Better(c, e_[pos - 1])) {
+      e_[pos] = e_[pos - 1];
+      --pos;
+    }
+    e_[pos] = c;
+  }
+
+  const std::vector<Cand>& entries() const { return e_; }
+
+ private:
+  std::size_t k_ = 0;
+  bool per_trace_ = false;
+  std::vector<Cand> e_;
+};
+
+constexpr int kLanes = 32;  // four independent 8-lane accumulators per (row, query)
+
+// Eight float lanes; the AVX2 clone keeps one in a ymm register, the SSE2 clone in two xmm.
+typedef float V8 __attribute__((vector_size(32)));
+
+// The per-(row, query) arithmetic, shared by DotRow1 and DotRow2 so that a batched score is
+// bitwise equal to the single-query score (and both clones give the same bits, as neither
+// fuses multiply-add): 32 lane sums in index order, then the d % 32 tail into the low
+// lanes, then a fixed tree reduction.
+[[gnu::always_inline]] inline float FinishLanes(float* lanes, const float* row, const float* q,
+                                                int i, int d) {
+  for (int l = 0; l < d - i; ++l) lanes[l] += row[i + l] * q[i + l];
+  for (int w = kLanes / 2; w >= 1; w /= 2) {
+    for (int l = 0; l < w; ++l) lanes[l] += lanes[l + w];
+  }
+  return lanes[0];
+}
+
+// One row against one query. Four chains hide the add latency, so a scan stays memory-bound.
+[[gnu::always_inline]] inline float DotRow1(const float* __restrict row,
+                                            const float* __restrict q, int d) {
+  V8 a0{}, a1{}, a2{}, a3{};
+  int i = 0;
+  for (; i + kLanes <= d; i += kLanes) {
+    V8 r0, r1, r2, r3, q0, q1, q2, q3;
+    std::memcpy(&r0, row + i, sizeof(V8));
+    std::memcpy(&r1, row + i + 8, sizeof(V8));
+    std::memcpy(&r2, row + i + 16, sizeof(V8));
+    std::memcpy(&r3, row + i + 24, sizeof(V8));
+    std::memcpy(&q0, q + i, sizeof(V8));
+    std::memcpy(&q1, q + i + 8, sizeof(V8));
+    std::memcpy(&q2, q + i + 16, sizeof(V8));
+    std::memcpy(&q3, q + i + 24, sizeof(V8));
+    a0 += r0 * q0;
+    a1 += r1 * q1;
+    a2 += r2 * q2;
+    a3 += r3 * q3;
+  }
+  float lanes[kLanes];
+  std::memcpy(lanes, &a0, sizeof(V8));
+  std::memcpy(lanes + 8, &a1, sizeof(V8));
+  std::memcpy(lanes + 16, &a2, sizeof(V8));
+  std::memcpy(lanes + 24, &a3, sizeof(V8));
+  return FinishLanes(lanes, row, q, i, d);
+}
+
+// One row against two queries: the row is loaded once for both (8 accumulators).
+[[gnu::always_inline]] inline void DotRow2(const float* __restrict row,
+                                           const float* __restrict qa,
+                                           const float* __restrict qb, int d, float* out) {
+  V8 a0{}, a1{}, a2{}, a3{}, b0{}, b1{}, b2{}, b3{};
+  int i = 0;
+  for (; i + kLanes <= d; i += kLanes) {
+    V8 r0, r1, r2, r3, q0, q1, q2, q3;
+    std::memcpy(&r0, row + i, sizeof(V8));
+    std::memcpy(&r1, row + i + 8, sizeof(V8));
+    std::memcpy(&r2, row + i + 16, sizeof(V8));
+    std::memcpy(&r3, row + i + 24, sizeof(V8));
+    std::memcpy(&q0, qa + i, sizeof(V8));
+    std::memcpy(&q1, qa + i + 8, sizeof(V8));
+    std::memcpy(&q2, qa + i + 16, sizeof(V8));
+    std::memcpy(&q3, qa + i + 24, sizeof(V8));
+    a0 += r0 * q0;
+    a1 += r1 * q1;
+    a2 += r2 * q2;
+    a3 += r3 * q3;
+    std::memcpy(&q0, qb + i, sizeof(V8));
+    std::memcpy(&q1, qb + i + 8, sizeof(V8));
+    std::memcpy(&q2, qb + i + 16, sizeof(V8));
+    std::memcpy(&q3, qb + i + 24, sizeof(V8));
+    b0 += r0 * q0;
+    b1 += r1 * q1;
+    b2 += r2 * q2;
+    b3 += r3 * q3;
+  }
+  float lanes[kLanes];
+  std::memcpy(lanes, &a0, sizeof(V8));
+  std::memcpy(lanes + 8, &a1, sizeof(V8));
+  std::memcpy(lanes + 16, &a2, sizeof(V8));
+  std::memcpy(lanes + 24, &a3, sizeof(V8));
+  out[0] = FinishLanes(lanes, row, qa, i, d);
+  std::memcpy(lanes, &b0, sizeof(V8));
+  std::memcpy(lanes + 8, &b1, sizeof(V8));
+  std::memcpy(lanes + 16, &b2, sizeof(V8));
+  std::memcpy(lanes + 24, &b3, sizeof(V8));
+  out[1] = FinishLanes(lanes, row, qb, i, d);
+}
+
+// Scores m rows against nq queries into out (m × nq). Rows are keys + r·d where r is
+// idx[t], or base + t when idx is null (a dense block). Rows go in tiles of kTileRows: each
+// pair of queries (8 KB at D = 1024, L1-resident) runs over the tile while the tile's rows
+// stay in L1/L2, so a batch reads every row from memory once. Pairs, not quads: two
+// queries × four chains already use 8 of the 16 vector registers.
+TF_GATE_MULTIVERSION
+void ScoreBlock(const float* keys, int d, const std::int32_t* idx, std::int64_t base, int m,
+                const float* const* q, int nq, float* out) {
+  constexpr int kTileRows = 16;
+  for (int t0 = 0; t0 < m; t0 += kTileRows) {
+    const int t1 = std::min(m, t0 + kTileRows);
+    auto row_of = [&](int t) {
+      const std::int64_t r = idx != nullptr ? base + idx[t] : base + t;
+      return keys + r * d;
+    };
+    int j = 0;
+    for (; j + 2 <= nq; j += 2) {
+      for (int t = t0; t < t1; ++t) {
+        DotRow2(row_of(t), q[j], q[j + 1], d, out + static_cast<std::ptrdiff_t>(t) * nq + j);
+      }
+    }
+    for (; j < nq; ++j) {
+      for (int t = t0; t < t1; ++t) {
+        out[static_cast<std::ptrdiff_t>(t) * nq + j] = DotRow1(row_of(t), q[j], d);
+      }
+    }
+  }
+}
+
+Status CheckVector(const float* x, std::int32_t d, const std::string& what) {
+  TF_RETURN_IF_ERROR(CheckFinite(x, static_cast<std::size_t>(d), what));
+  double sq = 0.0;
+  for (std::int32_t i = 0; i < d; ++i) sq += static_cast<double>(x[i]) * x[i];
+  if (sq > kMaxSquaredNorm) {
+    return Status::InvalidArgument(what + " has squared norm " + std::to_string(sq) +
+                                   " above the gate's bound (keys and queries are unit vectors)");
+  }
+  return Status::Ok();
+}
+
+bool SortedContains(const std::vector<std::int64_t>& v, std::int64_t x) {
+  return std::binary_search(v.begin(), v.end(), x);
+}
+
+void SortedCopy(std::span<const std::int64_t> in, std::vector<std::int64_t>* out) {
+  out->assign(in.begin(), in.end());
+  std::sort(out->begin(), out->end());
+  out->erase(std::unique(out->begin(), out->end()), out->end());
+}
+
+}  // namespace
+
+struct GateScratch::Impl {
+  std::vector<std::int64_t> tasks;
+  std::vector<std::int64_t> excluded;
+  std::vector<TopK> tops;
+};
+
+GateScratch::GateScratch() : impl_(std::make_unique<Impl>()) {}
+GateScratch::~GateScratch() = default;
+
+SimilarityGate::SimilarityGate(std::int32_t key_dim) : key_dim_(key_dim) {}
+
+void SimilarityGate::Reserve(Outcome outcome, std::int64_t rows) {
+  if (rows <= 0 || key_dim_ <= 0) return;
+  Part& p = part(outcome);
+  p.keys.reserve(static_cast<std::size_t>(rows) * static_cast<std::size_t>(key_dim_));
+  p.refs.reserve(static_cast<std::size_t>(rows));
+}
+
+Status SimilarityGate::CheckRow(const float* key, const AnchorRef& ref) const {
+  if (key == nullptr) return Status::InvalidArgument("gate row: null key");
+  TF_RETURN_IF_ERROR(CheckVector(key, key_dim_, "gate row key"));
+  if (ref.step < 0) {
+    return Status::InvalidArgument("gate row: negative step " + std::to_string(ref.step));
+  }
+  if (!std::isfinite(ref.progress)) {
+    return Status::InvalidArgument("gate row: non-finite progress");
+  }
+  return Status::Ok();
+}
+
+Status SimilarityGate::Append(Outcome outcome, const float* key, std::int32_t dim,
+                              const AnchorRef& ref) {
+  return AppendRows(outcome, key, 1, dim, &ref);
+}
+
+Status SimilarityGate::AppendRows(Outcome outcome, const float* keys, std::int64_t n,
+                                  std::int32_t dim, const AnchorRef* refs) {
+  if (key_dim_ <= 0) return Status::InvalidArgument("gate has a non-positive key_dim");
+  if (dim != key_dim_) {
+    return Status::InvalidArgument("gate row dim " + std::to_string(dim) +
+                                   " != key_dim " + std::to_string(key_dim_));
+  }
+  if (n < 0) return Status::InvalidArgument("gate rows: negative count");
+  if (n == 0) return Status::Ok();
+  if (keys == nullptr || refs == nullptr) return Status::InvalidArgument("gate rows: null input");
+  for (std::int64_t i = 0; i < n; ++i) {
+    Status s = CheckRow(keys + i * dim, refs[i]);
+    if (!s.ok()) return s.WithContext("row " + std::to_string(i));
+  }
+  Part& p = part(outcome);
+  p.keys.insert(p.keys.end(), keys, keys + n * dim);
+  p.refs.insert(p.refs.end(), refs, refs + n);
+  for (std::int64_t i = 0; i < n; ++i) p.max_round = std::max(p.max_round, refs[i].round);
+  return Status::Ok();
+}
+
+void SimilarityGate::Clear() {
+  for (Part* p : {&success_, &failure_}) {
+    p->keys.clear();
+    p->refs.clear();
+    p->max_round = std::numeric_limits<std::int64_t>::min();
+  }
+}
+
+void SimilarityGate::ShrinkToFit() {
+  for (Part* p : {&success_, &failure_}) {
+    p->keys.shrink_to_fit();
+    p->refs.shrink_to_fit();
+  }
+}
+
+std::size_t SimilarityGate::MemoryBytes() const {
+  std::size_t b = sizeof(*this);
+  for (const Part* p : {&success_, &failure_}) {
+    b += p->keys.capacity() * sizeof(float) + p->refs.capacity() * sizeof(AnchorRef);
+  }
+  return b;
+}
+
+Result<std::vector<GateHit>> SimilarityGate::SearchSuccess(const float* z, std::int32_t dim,
+                                                           std::int32_t k,
+                                                           const GateFilter& filter,
+                                                           GateScratch* scratch) const {
+  TF_ASSIGN_OR_RETURN(auto all, Search(Outcome::kSuccess, z, 1, dim, k, filter, {}, scratch));
+  return std::move(all[0]);
+}
+
+Result<std::vector<GateHit>> SimilarityGate::SearchFailure(
+    const float* z, std::int32_t dim, std::int32_t k, const GateFilter& filter,
+    const std::optional<ProgressBand>& band, GateScratch* scratch) const {
+  TF_ASSIGN_OR_RETURN(auto all, Search(Outcome::kFailure, z, 1, dim, k, filter,
+                                       std::span<const std::optional<ProgressBand>>(&band, 1),
+                                       scratch));
+  return std::move(all[0]);
+}
+
+Result<std::vector<std::vector<GateHit>>> SimilarityGate::SearchSuccessBatch(
+    const float* z, std::int32_t nq, std::int32_t dim, std::int32_t k, const GateFilter& filter,
+    GateScratch* scratch) const {
+  return Search(Outcome::kSuccess, z, nq, dim, k, filter, {}, scratch);
+}
+
+Result<std::vector<std::vector<GateHit>>> SimilarityGate::SearchFailureBatch(
+    const float* z, std::int32_t nq, std::int32_t dim, std::int32_t k, const GateFilter& filter,
+    std::span<const std::optional<ProgressBand>> bands, GateScratch* scratch) const {
+  return Search(Outcome::kFailure, z, nq, dim, k, filter, bands, scratch);
+}
+
+Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
+    Outcome outcome, const float* z, std::int32_t nq, std::int32_t dim, std::int32_t k,
+    const GateFilter& filter, std::span<const std::optional<ProgressBand>> bands,
+    GateScratch* scratch) const {
+  // ---- validation: nothing is scanned unless every input is sound
+  if (key_dim_ <= 0) return Status::InvalidArgument("gate has a non-positive key_dim");
+  if (dim != key_dim_) {
+    return Status::InvalidArgument("query dim " + std::to_string(dim) + " != key_dim " +
+                                   std::to_string(key_dim_));
+  }
+  if (nq < 0) return Status::InvalidArgument("negative query count");
+  if (k < 0) return Status::InvalidArgument("negative k " + std::to_string(k));
+  if (nq > 0 && z == nullptr) return Status::InvalidArgument("null query");
+  if (!bands.empty() && bands.size() != static_cast<std::size_t>(nq)) {
+    return Status::InvalidArgument("bands must be empty or one per query");
+  }
+  for (std::int32_t q = 0; q < nq; ++q) {
+    TF_RETURN_IF_ERROR(CheckVector(z + static_cast<std::ptrdiff_t>(q) * dim, dim,
+                                   nq == 1 ? "query" : "query " + std::to_string(q)));
+  }
+  bool any_band = false;
+  for (const auto& b : bands) {
+    if (!b) continue;
+    if (!std::isfinite(b->centre) || !std::isfinite(b->band) || b->band < 0.0f) {
+      return Status::InvalidArgument("progress band needs a finite centre and a finite band >= 0");
+    }
+    any_band = true;
+  }
+
+  std::vector<std::vector<GateHit>> results(static_cast<std::size_t>(nq));
+  const Part& p = part(outcome);
+  const std::int64_t n = static_cast<std::int64_t>(p.refs.size());
+  if (nq == 0 || k == 0 || n == 0) return results;
+
+  thread_local GateScratch tls_scratch;
+  GateScratch::Impl& s = scratch != nullptr ? *scratch->impl_ : *tls_scratch.impl_;
+  SortedCopy(filter.task_ids, &s.tasks);
+  SortedCopy(filter.exclude_trace_ids, &s.excluded);
+  const bool by_task = !s.tasks.empty();
+  const bool by_trace = !s.excluded.empty();
+  const bool by_round = filter.as_of_round < p.max_round;
+  const bool per_trace = outcome == Outcome::kSuccess;
+  // A dense pass (no metadata checks) when no filter can drop a row.
+  const bool dense = !by_task && !by_trace && !by_round && !any_band;
+
+  const float* keys = p.keys.data();
+  const AnchorRef* refs = p.refs.data();
+  if (s.tops.size() < static_cast<std::size_t>(kBatchGroup)) s.tops.resize(kBatchGroup);
+
+  alignas(64) float scores[kBlockRows * kBatchGroup];
+  std::int32_t idx[kBlockRows];
+  std::uint32_t qmask[kBlockRows];
+  static_assert(kBatchGroup <= 32, "qmask holds one bit per query of a group");
+
+  for (std::int32_t g0 = 0; g0 < nq; g0 += kBatchGroup) {
+    const int gn = std::min<std::int32_t>(kBatchGroup, nq - g0);
+    const float* qp[kBatchGroup];
+    float centre[kBatchGroup];
+    float halfw[kBatchGroup];
+    bool banded[kBatchGroup];
+    for (int j = 0; j < gn; ++j) {
+      qp[j] = z + static_cast<std::ptrdiff_t>(g0 + j) * dim;
+      const std::optional<ProgressBand>* b = bands.empty() ? nullptr : &bands[g0 + j];
+      banded[j] = b != nullptr && b->has_value();
+      centre[j] = banded[j] ? (*b)->centre : 0.0f;
+      halfw[j] = banded[j] ? (*b)->band : 0.0f;
+      s.tops[j].Reset(k, per_trace);
+    }
+    const std::uint32_t all_mask = gn == 32 ? ~0u : ((1u << gn) - 1u);
+
+    // Per-trace verdict cache: rows of a trace are contiguous in practice, so the task and
+    // exclusion lookups run once per trace, not once per row.
+    std::int64_t last_trace = 0;
+    std::int64_t last_task = 0;
+    bool last_valid = false;
+    bool last_ok = false;
+
+    for (std::int64_t b0 = 0; b0 < n; b0 += kBlockRows) {
+      const int bn = static_cast<int>(std::min<std::int64_t>(kBlockRows, n - b0));
+      int m = 0;
+      if (dense) {
+        m = bn;
+      } else {
+        for (int t = 0; t < bn; ++t) {
+          const AnchorRef& a = refs[b0 + t];
+          if (a.round > filter.as_of_round) continue;
+          if (by_task || by_trace) {
+            if (!last_valid || a.trace_id != last_trace || a.task_id != last_task) {
+              last_ok = (!by_task || SortedContains(s.tasks, a.task_id)) &&
+                        (!by_trace || !SortedContains(s.excluded, a.trace_id));
+              last_trace = a.trace_id;
+              last_task = a.task_id;
+              last_valid = true;
+            }
+            if (!last_ok) continue;
+          }
+          std::uint32_t mask = all_mask;
+          if (any_band) {
+            for (int j = 0; j < gn; ++j) {
+              if (banded[j] && !(std::fabs(a.progress - centre[j]) <= halfw[j])) {
+                mask &= ~(1u << j);
+              }
+            }
+            if (mask == 0) continue;
+          }
+          idx[m] = t;
+          qmask[m] = mask;
+          ++m;
+        }
+        if (m == 0) continue;
+      }
+      ScoreBlock(keys + b0 * dim, dim, dense ? nullptr : idx, 0, m, qp, gn, scores);
+
+      for (int j = 0; j < gn; ++j) {
+        TopK& top = s.tops[j];
+        const std::uint32_t bit = 1u << j;
+        for (int t = 0; t < m; ++t) {
+          const float sim = scores[t * gn + j];
+          if (!top.MayEnter(sim)) continue;
+          if (!dense && (qmask[t] & bit) == 0) continue;
+          const std::int64_t r = b0 + (dense ? t : idx[t]);
+          const AnchorRef& a = refs[r];
+          top.Offer(Cand{sim, a.step, a.trace_id, r, a.progress});
+        }
+      }
+    }
+
+    for (int j = 0; j < gn; ++j) {
+      std::vector<GateHit>& out = results[static_cast<std::size_t>(g0 + j)];
+      const auto& e = s.tops[j].entries();
+      out.reserve(e.size());
+      for (const Cand& c : e) out.push_back(GateHit{c.trace, c.step, c.sim, c.progress, c.row});
+    }
+  }
+  return results;
+}
+
+}  // namespace traceflow::bank

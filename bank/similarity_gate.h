@@ -1,0 +1,177 @@
+// SimilarityGate: exact retrieval over the anchors of the visible rounds (paper Sec. 3.3,
+// SPEC §4). Anchors live in one contiguous row-major n×D float32 matrix per outcome; a
+// query scores every candidate row by dot product in one blocked pass and selects
+//   success: per trace its best anchor, then the K+ traces with the highest best score;
+//   failure: the K− highest anchors overall (several may share a trace).
+// Results equal a brute-force scan exactly, with the total order
+//   higher similarity, then lower trace id, then lower step, then lower row index.
+//
+// Thread safety: const methods (searches, accessors) may run concurrently with each other;
+// mutation (Reserve, Append*, Clear, ShrinkToFit) needs exclusive access. Searches keep
+// their scratch in a GateScratch: pass one per thread, or pass none and a thread_local one
+// is used.
+//
+// Non-finite input: keys and queries are checked on entry; a NaN or infinite value, or a
+// vector whose squared L2 norm exceeds kMaxSquaredNorm, is INVALID_ARGUMENT, so no score is
+// ever NaN and nothing silently vanishes from results. Unit norm is the caller's contract
+// (the store checks it); the gate ranks raw dot products.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <limits>
+#include <memory>
+#include <new>
+#include <optional>
+#include <span>
+#include <vector>
+
+#include "bank/types.h"
+#include "common/status.h"
+
+namespace traceflow::bank {
+
+// One retrieved anchor.
+struct GateHit {
+  std::int64_t trace_id = 0;
+  std::int32_t step = 0;       // the anchor's step in its trace
+  float similarity = 0.0f;     // dot(z_q, key)
+  float progress = 0.0f;       // the anchor's stored progress p
+  std::int64_t row = 0;        // row index in the outcome's key matrix
+
+  friend bool operator==(const GateHit&, const GateHit&) = default;
+};
+
+// as_of_round value that makes every round visible.
+inline constexpr std::int64_t kAllRounds = std::numeric_limits<std::int64_t>::max();
+
+// Squared-norm bound for keys and queries: with both under it no score can overflow.
+inline constexpr double kMaxSquaredNorm = 1e12;
+
+// Which anchors are candidates. Views only: the caller keeps the arrays alive for the call.
+struct GateFilter {
+  std::span<const std::int64_t> task_ids;           // empty = whole bank, else these tasks
+  std::int64_t as_of_round = kAllRounds;            // visible: anchor round <= as_of_round
+  std::span<const std::int64_t> exclude_trace_ids;  // never returned (e.g. the session's own)
+};
+
+// Failure-only progress filter: keep anchors with |p_anchor − centre| <= band.
+struct ProgressBand {
+  float centre = 0.0f;  // the session's progress estimate, in [0,1] by convention
+  float band = 0.15f;   // half-width, >= 0 (SPEC §5 default)
+};
+
+// Per-thread working memory of the searches; reused across calls so that a search
+// allocates nothing once warm. Not shareable between concurrent calls.
+class GateScratch {
+ public:
+  // Empty scratch; it grows on first use and is kept for the next search.
+  GateScratch();
+  ~GateScratch();
+  GateScratch(const GateScratch&) = delete;
+  GateScratch& operator=(const GateScratch&) = delete;
+
+ private:
+  friend class SimilarityGate;
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+class SimilarityGate {
+ public:
+  // Queries and rows must have exactly key_dim (> 0) floats.
+  explicit SimilarityGate(std::int32_t key_dim);
+
+  // Floats per key and per query.
+  std::int32_t key_dim() const { return key_dim_; }
+  // Rows held for an outcome.
+  std::int64_t size(Outcome outcome) const {
+    return static_cast<std::int64_t>(part(outcome).refs.size());
+  }
+
+  // Pre-allocates room for `rows` rows of an outcome (the facade knows n from the store).
+  void Reserve(Outcome outcome, std::int64_t rows);
+  // Appends one row. INVALID_ARGUMENT on a wrong dim, a non-finite or over-long key, a
+  // negative step or a non-finite progress; nothing is appended then.
+  Status Append(Outcome outcome, const float* key, std::int32_t dim, const AnchorRef& ref);
+  // Appends n rows (keys n×dim row-major, refs n); all rows are checked before any is added.
+  Status AppendRows(Outcome outcome, const float* keys, std::int64_t n, std::int32_t dim,
+                    const AnchorRef* refs);
+  // Drops every row of both outcomes (capacity is kept; ShrinkToFit releases it).
+  void Clear();
+  // Releases spare capacity left by geometric growth.
+  void ShrinkToFit();
+
+  // The outcome's key matrix (size(outcome) × key_dim, row-major, 64-byte aligned).
+  const float* keys(Outcome outcome) const { return part(outcome).keys.data(); }
+  // The AnchorRef of a row; precondition 0 <= row < size(outcome).
+  const AnchorRef& anchor(Outcome outcome, std::int64_t row) const {
+    return part(outcome).refs[static_cast<std::size_t>(row)];
+  }
+  // Bytes the gate holds on the heap (capacity, keys and per-row metadata).
+  std::size_t MemoryBytes() const;
+
+  // Success search: the min(k, #candidate traces) best traces, best first, each with its
+  // best anchor. INVALID_ARGUMENT on a bad query (dim, NaN/Inf, norm) or k < 0.
+  Result<std::vector<GateHit>> SearchSuccess(const float* z, std::int32_t dim, std::int32_t k,
+                                             const GateFilter& filter,
+                                             GateScratch* scratch = nullptr) const;
+  // Failure search: the min(k, #candidates) best anchors, best first; with a band, only
+  // anchors within it are candidates (no band = no progress filter).
+  Result<std::vector<GateHit>> SearchFailure(const float* z, std::int32_t dim, std::int32_t k,
+                                             const GateFilter& filter,
+                                             const std::optional<ProgressBand>& band,
+                                             GateScratch* scratch = nullptr) const;
+
+  // Batched forms: nq queries (z is nq×dim row-major) sharing k and filter, scored together
+  // in one pass over the keys per group of kBatchGroup queries. Result i is bitwise equal to
+  // the single call on query i. `bands` is empty (no band for any query) or has nq entries.
+  Result<std::vector<std::vector<GateHit>>> SearchSuccessBatch(
+      const float* z, std::int32_t nq, std::int32_t dim, std::int32_t k,
+      const GateFilter& filter, GateScratch* scratch = nullptr) const;
+  Result<std::vector<std::vector<GateHit>>> SearchFailureBatch(
+      const float* z, std::int32_t nq, std::int32_t dim, std::int32_t k,
+      const GateFilter& filter, std::span<const std::optional<ProgressBand>> bands,
+      GateScratch* scratch = nullptr) const;
+
+  // Queries scored together per pass of a batched search.
+  static constexpr std::int32_t kBatchGroup = 16;
+  // Rows scored into the on-stack score buffer before selection runs over them.
+  static constexpr std::int32_t kBlockRows = 256;
+
+ private:
+  template <typename T>
+  struct AlignedAllocator {
+    using value_type = T;
+    AlignedAllocator() = default;
+    template <typename U>
+    AlignedAllocator(const AlignedAllocator<U>&) {}  // NOLINT: allocator rebinding
+    T* allocate(std::size_t n) {
+      return static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t{64}));
+    }
+    void deallocate(T* p, std::size_t) { ::operator delete(p, std::align_val_t{64}); }
+    template <typename U>
+    bool operator==(const AlignedAllocator<U>&) const { return true; }
+  };
+
+  struct Part {
+    std::vector<float, AlignedAllocator<float>> keys;  // n × key_dim
+    std::vector<AnchorRef> refs;                       // n
+    std::int64_t max_round = std::numeric_limits<std::int64_t>::min();
+  };
+
+  const Part& part(Outcome o) const { return o == Outcome::kSuccess ? success_ : failure_; }
+  Part& part(Outcome o) { return o == Outcome::kSuccess ? success_ : failure_; }
+
+  Status CheckRow(const float* key, const AnchorRef& ref) const;
+  Result<std::vector<std::vector<GateHit>>> Search(
+      Outcome outcome, const float* z, std::int32_t nq, std::int32_t dim, std::int32_t k,
+      const GateFilter& filter, std::span<const std::optional<ProgressBand>> bands,
+      GateScratch* scratch) const;
+
+  std::int32_t key_dim_;
+  Part success_;
+  Part failure_;
+};
+
+}  // namespace traceflow::bank

@@ -1,0 +1,509 @@
+#include "bank/trace_bank.h"
+
+#include <algorithm>
+#include <cmath>
+#include <map>
+#include <mutex>
+#include <random>
+#include <shared_mutex>
+#include <unordered_map>
+#include <utility>
+
+#include <spdlog/spdlog.h>
+
+#include "bank/trace_cache.h"
+#include "common/finite.h"
+
+namespace traceflow::bank {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+constexpr std::int32_t kMaxK = 1024;        // per outcome and query
+constexpr std::int32_t kMaxHorizon = 4096;  // actions per window
+constexpr double kUnitNormTolerance = 1e-3;
+
+// One bank's in-memory state. The gate is appended to under an exclusive lock and searched
+// under shared locks.
+struct BankState {
+  explicit BankState(BankInfo bank_info) : info(std::move(bank_info)), gate(info.key_dim) {}
+  const BankInfo info;
+  mutable std::shared_mutex mu;
+  SimilarityGate gate;
+  std::int64_t latest_round = 0;
+  std::shared_ptr<const RetrievalHead> head;  // null: tokens only
+};
+
+struct Session {
+  std::mutex mu;  // one request of a session at a time
+  SessionInfo info;
+  ProgressTracker tracker;
+  std::optional<HeadInputHistory> history;  // T-input heads fed one state per query
+  Clock::time_point last_used;
+};
+
+// TraceProvider over the cache that pins what it hands out for the duration of one call.
+class PinningProvider : public TraceProvider {
+ public:
+  explicit PinningProvider(TraceCache* cache) : cache_(cache) {}
+  const TraceSteps* Find(std::int64_t trace_id) const override {
+    auto it = pinned_.find(trace_id);
+    if (it != pinned_.end()) return &it->second->steps;
+    auto trace = cache_->Get(trace_id);
+    if (!trace.ok()) {
+      last_error_ = trace.status();
+      return nullptr;
+    }
+    return &pinned_.emplace(trace_id, *trace).first->second->steps;
+  }
+  // The last load error, for a clearer message than "trace unknown".
+  const Status& last_error() const { return last_error_; }
+
+ private:
+  TraceCache* cache_;
+  mutable std::unordered_map<std::int64_t, std::shared_ptr<const CachedTrace>> pinned_;
+  mutable Status last_error_;
+};
+
+Status CheckToken(const BankInfo& bank, const std::vector<float>& token) {
+  if (token.size() != static_cast<std::size_t>(bank.key_dim)) {
+    return Status::InvalidArgument("token has " + std::to_string(token.size()) + " floats, bank '" + bank.name +
+                                   "' has key_dim " + std::to_string(bank.key_dim));
+  }
+  TF_RETURN_IF_ERROR(CheckFinite(token.data(), token.size(), "token"));
+  double sq = 0.0;
+  for (float x : token) sq += static_cast<double>(x) * x;
+  const double norm = std::sqrt(sq);
+  if (std::fabs(norm - 1.0) > kUnitNormTolerance) {
+    return Status::InvalidArgument("token is not a unit vector (norm " + std::to_string(norm) +
+                                   "); tokens come L2-normalized from the retrieval head");
+  }
+  return Status::Ok();
+}
+
+}  // namespace
+
+const char* TaskScopeName(TaskScope scope) {
+  switch (scope) {
+    case TaskScope::kSameTask: return "same_task";
+    case TaskScope::kTasks: return "tasks";
+    case TaskScope::kWholeBank: return "whole_bank";
+  }
+  return "unknown";
+}
+
+struct TraceBank::Impl {
+  TraceBankOptions options;
+  std::unique_ptr<TraceStore> store;
+  std::unique_ptr<TraceCache> cache;
+
+  mutable std::shared_mutex banks_mu;
+  std::map<std::string, std::shared_ptr<BankState>> banks;
+
+  mutable std::mutex sessions_mu;
+  std::unordered_map<std::uint64_t, std::shared_ptr<Session>> sessions;
+  std::mt19937_64 session_ids{std::random_device{}()};
+  Clock::time_point last_sweep = Clock::now();
+
+  mutable std::mutex tasks_mu;
+  std::unordered_map<std::string, std::int64_t> task_ids;  // names seen; ids never change
+
+  std::shared_ptr<BankState> FindBank(const std::string& name) const {
+    std::shared_lock lock(banks_mu);
+    auto it = banks.find(name);
+    return it == banks.end() ? nullptr : it->second;
+  }
+
+  Result<std::shared_ptr<BankState>> RequireBank(const std::string& name) const {
+    auto bank = FindBank(name);
+    if (bank == nullptr) return Status::NotFound("no bank named '" + name + "'");
+    return bank;
+  }
+
+  // The id of a task, or nullopt when no trace has used it yet.
+  Result<std::optional<std::int64_t>> LookupTask(const std::string& name) {
+    {
+      std::lock_guard lock(tasks_mu);
+      auto it = task_ids.find(name);
+      if (it != task_ids.end()) return std::optional<std::int64_t>(it->second);
+    }
+    auto id = store->TaskId(name);
+    if (!id.ok()) {
+      if (id.status().code() == StatusCode::kNotFound) return std::optional<std::int64_t>();
+      return id.status();
+    }
+    std::lock_guard lock(tasks_mu);
+    task_ids.emplace(name, *id);
+    return std::optional<std::int64_t>(*id);
+  }
+
+  // Loads a bank's head from its registered path; null (and a warning) when unavailable.
+  std::shared_ptr<const RetrievalHead> LoadHead(const BankInfo& info) {
+    if (info.head_fingerprint.empty()) return nullptr;
+    auto record = store->GetHead(info.head_fingerprint);
+    if (!record.ok()) {
+      spdlog::warn("bank '{}': head {} is not registered: {}", info.name, info.head_fingerprint,
+                   record.status().ToString());
+      return nullptr;
+    }
+    auto head = RetrievalHead::Load(record->path);
+    if (!head.ok()) {
+      spdlog::warn("bank '{}': head file '{}' cannot be loaded ({}); the bank takes tokens only", info.name,
+                   record->path, head.status().ToString());
+      return nullptr;
+    }
+    if (head->fingerprint() != info.head_fingerprint) {
+      spdlog::warn("bank '{}': head file '{}' has changed (SHA-256 {} instead of {}); the bank takes tokens only",
+                   info.name, record->path, head->fingerprint(), info.head_fingerprint);
+      return nullptr;
+    }
+    return std::make_shared<const RetrievalHead>(std::move(head).value());
+  }
+
+  // Builds a bank's in-memory state from the store.
+  Result<std::shared_ptr<BankState>> LoadBank(const BankInfo& info) {
+    auto state = std::make_shared<BankState>(info);
+    TF_ASSIGN_OR_RETURN(BankStats stats, store->Stats(info.name));
+    state->gate.Reserve(Outcome::kSuccess, stats.anchors.success);
+    state->gate.Reserve(Outcome::kFailure, stats.anchors.failure);
+    TF_RETURN_IF_ERROR(store->ForEachAnchor(info.name, kLatestRound,
+                                            [&](Outcome outcome, const float* key, const AnchorRef& ref) {
+                                              return state->gate.Append(outcome, key, info.key_dim, ref);
+                                            }));
+    TF_ASSIGN_OR_RETURN(std::vector<RoundInfo> rounds, store->ListRounds(info.name));
+    state->latest_round = rounds.empty() ? 0 : rounds.back().round;
+    state->head = LoadHead(info);
+    return state;
+  }
+
+  // Appends the anchors of freshly written traces to the bank's gate.
+  Status AppendAnchors(BankState& bank, const std::vector<std::int64_t>& trace_ids) {
+    std::unique_lock lock(bank.mu);
+    return store->ForEachAnchorOfTraces(trace_ids, [&](Outcome outcome, const float* key, const AnchorRef& ref) {
+      return bank.gate.Append(outcome, key, bank.info.key_dim, ref);
+    });
+  }
+
+  // Keys traces that came with head inputs only.
+  Status KeyWithHead(const BankState& bank, std::vector<TraceData>& traces) {
+    for (std::size_t i = 0; i < traces.size(); ++i) {
+      TraceData& t = traces[i];
+      if (!t.keys.empty() || t.head_inputs.empty()) continue;
+      if (bank.head == nullptr) {
+        return Status::FailedPrecondition("trace " + std::to_string(i) + " (task '" + t.task +
+                                          "') has head inputs but no keys, and bank '" + bank.info.name +
+                                          "' has no retrieval head loaded");
+      }
+      const auto in = static_cast<std::size_t>(bank.head->input_dim());
+      if (t.length <= 0 || t.head_inputs.size() != static_cast<std::size_t>(t.length) * in) {
+        return Status::InvalidArgument("trace " + std::to_string(i) + " (task '" + t.task + "'): head_inputs hold " +
+                                       std::to_string(t.head_inputs.size()) + " floats, expected length × " +
+                                       std::to_string(in));
+      }
+      t.keys.resize(static_cast<std::size_t>(t.length) * static_cast<std::size_t>(bank.head->output_dim()));
+      TF_RETURN_IF_ERROR(bank.head->ApplyBatch(t.head_inputs.data(), static_cast<std::size_t>(t.length), t.keys.data())
+                             .WithContext("trace " + std::to_string(i) + " (task '" + t.task + "')"));
+    }
+    return Status::Ok();
+  }
+
+  // Drops sessions idle for longer than the TTL; call with sessions_mu held.
+  void SweepLocked(Clock::time_point now) {
+    if (now - last_sweep < std::chrono::seconds(1)) return;
+    last_sweep = now;
+    const auto ttl = std::chrono::milliseconds(options.session_ttl_ms);
+    for (auto it = sessions.begin(); it != sessions.end();) {
+      if (now - it->second->last_used > ttl) {
+        spdlog::debug("session {:016x} expired", it->first);
+        it = sessions.erase(it);
+      } else {
+        ++it;
+      }
+    }
+  }
+
+  Result<std::shared_ptr<Session>> FindSession(std::uint64_t id) {
+    std::lock_guard lock(sessions_mu);
+    const auto now = Clock::now();
+    auto it = sessions.find(id);
+    if (it != sessions.end() && now - it->second->last_used > std::chrono::milliseconds(options.session_ttl_ms)) {
+      sessions.erase(it);
+      it = sessions.end();
+    }
+    if (it == sessions.end()) return Status::NotFound("no session " + std::to_string(id) + " (closed or expired)");
+    it->second->last_used = now;
+    return it->second;
+  }
+
+  // Resolves the query token of a request (SPEC §8); may push one state into the
+  // session's T-input history.
+  Result<std::vector<float>> ResolveToken(const BankState& bank, const RetrieveRequest& r, Session* session) {
+    const bool has_token = !r.token.empty(), has_input = !r.head_input.empty();
+    if (has_token == has_input) {
+      return Status::InvalidArgument("a retrieval carries exactly one of a token or a head input");
+    }
+    if (has_token) {
+      TF_RETURN_IF_ERROR(CheckFingerprint(bank.info.head_fingerprint, r.token_fingerprint));
+      TF_RETURN_IF_ERROR(CheckToken(bank.info, r.token));
+      return r.token;
+    }
+    TF_RETURN_IF_ERROR(CheckRawInputHead(bank.info.head_fingerprint, bank.head.get()));
+    TF_RETURN_IF_ERROR(CheckFinite(r.head_input.data(), r.head_input.size(), "head input"));
+    const RetrievalHead& head = *bank.head;
+    std::vector<float> input;
+    if (r.head_input.size() == static_cast<std::size_t>(head.input_dim())) {
+      input = r.head_input;
+    } else if (head.arch().input == HeadInputKind::kT && session != nullptr &&
+               r.head_input.size() == static_cast<std::size_t>(head.arch().state_dim)) {
+      if (!session->history) {
+        TF_ASSIGN_OR_RETURN(HeadInputHistory h, HeadInputHistory::ForHead(head.arch()));
+        session->history = std::move(h);
+      }
+      TF_RETURN_IF_ERROR(session->history->Push(r.head_input.data()));
+      input.resize(session->history->input_dim());
+      TF_RETURN_IF_ERROR(session->history->BuildInput(input.data()));
+    } else {
+      return Status::InvalidArgument(
+          "head input has " + std::to_string(r.head_input.size()) + " floats; the head takes " +
+          std::to_string(head.input_dim()) +
+          (head.arch().input == HeadInputKind::kT
+               ? " (or, within a session, one state of " + std::to_string(head.arch().state_dim) + ")"
+               : std::string()));
+    }
+    std::vector<float> token(static_cast<std::size_t>(head.output_dim()));
+    TF_RETURN_IF_ERROR(head.Apply(input.data(), token.data()));
+    return token;
+  }
+};
+
+TraceBank::TraceBank(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+TraceBank::~TraceBank() = default;
+
+Result<std::unique_ptr<TraceBank>> TraceBank::Open(const std::string& path, const TraceBankOptions& options) {
+  if (options.session_ttl_ms <= 0) return Status::InvalidArgument("session_ttl_ms must be > 0");
+  if (options.tracker.radius < 0 || !(options.tracker.progress_band >= 0.0f)) {
+    return Status::InvalidArgument("tracker radius and progress_band must be >= 0");
+  }
+  auto impl = std::make_unique<Impl>();
+  impl->options = options;
+  TF_ASSIGN_OR_RETURN(impl->store, TraceStore::Open(path, options.store));
+  impl->cache = std::make_unique<TraceCache>(impl->store.get(), options.trace_cache_bytes);
+  TF_ASSIGN_OR_RETURN(std::vector<BankInfo> banks, impl->store->ListBanks());
+  for (const BankInfo& info : banks) {
+    TF_ASSIGN_OR_RETURN(auto state, impl->LoadBank(info));
+    spdlog::info("bank '{}': {} success and {} failure anchors of {} dims, round {}", info.name,
+                 state->gate.size(Outcome::kSuccess), state->gate.size(Outcome::kFailure), info.key_dim,
+                 state->latest_round);
+    impl->banks.emplace(info.name, std::move(state));
+  }
+  return std::unique_ptr<TraceBank>(new TraceBank(std::move(impl)));
+}
+
+Status TraceBank::CreateBank(BankInfo info, const std::string& head_path) {
+  std::shared_ptr<const RetrievalHead> head;
+  if (!head_path.empty()) {
+    TF_ASSIGN_OR_RETURN(RetrievalHead loaded, RetrievalHead::Load(head_path));
+    head = std::make_shared<const RetrievalHead>(std::move(loaded));
+    if (info.key_dim == 0) info.key_dim = head->output_dim();
+    if (info.head_input_dim == 0) info.head_input_dim = head->input_dim();
+    if (info.key_dim != head->output_dim() || info.head_input_dim != head->input_dim()) {
+      return Status::InvalidArgument("bank '" + info.name + "': key_dim " + std::to_string(info.key_dim) +
+                                     " / head_input_dim " + std::to_string(info.head_input_dim) +
+                                     " disagree with the head's output " + std::to_string(head->output_dim()) +
+                                     " / input " + std::to_string(head->input_dim()));
+    }
+    if (!info.head_fingerprint.empty() && info.head_fingerprint != head->fingerprint()) {
+      return Status::InvalidArgument("bank '" + info.name + "': the given fingerprint is not the head file's");
+    }
+    info.head_fingerprint = head->fingerprint();
+    TF_RETURN_IF_ERROR(impl_->store->RegisterHead({head->fingerprint(), "{}", head_path}));
+  }
+  std::unique_lock lock(impl_->banks_mu);
+  TF_RETURN_IF_ERROR(impl_->store->CreateBank(info));
+  TF_ASSIGN_OR_RETURN(BankInfo stored, impl_->store->GetBank(info.name));
+  auto state = std::make_shared<BankState>(stored);
+  state->head = head;
+  impl_->banks[stored.name] = std::move(state);
+  return Status::Ok();
+}
+
+Result<BankInfo> TraceBank::GetBank(const std::string& bank) const {
+  TF_ASSIGN_OR_RETURN(auto state, impl_->RequireBank(bank));
+  return state->info;
+}
+
+Result<std::vector<BankInfo>> TraceBank::ListBanks() const {
+  std::shared_lock lock(impl_->banks_mu);
+  std::vector<BankInfo> out;
+  for (const auto& [name, state] : impl_->banks) out.push_back(state->info);
+  return out;
+}
+
+Result<std::vector<std::int64_t>> TraceBank::ImportTraces(const std::string& bank, std::vector<TraceData> traces) {
+  TF_ASSIGN_OR_RETURN(auto state, impl_->RequireBank(bank));
+  TF_RETURN_IF_ERROR(impl_->KeyWithHead(*state, traces));
+  TF_ASSIGN_OR_RETURN(std::vector<std::int64_t> ids, impl_->store->ImportTraces(bank, traces));
+  TF_RETURN_IF_ERROR(impl_->AppendAnchors(*state, ids));
+  return ids;
+}
+
+Result<std::int64_t> TraceBank::CommitRound(const std::string& bank, const std::vector<TraceData>& traces) {
+  TF_ASSIGN_OR_RETURN(auto state, impl_->RequireBank(bank));
+  TF_ASSIGN_OR_RETURN(std::int64_t round, impl_->store->CommitRound(bank, traces));
+  TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> summaries, impl_->store->ListTraces(bank, round));
+  std::vector<std::int64_t> ids;
+  for (const TraceSummary& s : summaries) {
+    if (s.round == round) ids.push_back(s.trace_id);
+  }
+  TF_RETURN_IF_ERROR(impl_->AppendAnchors(*state, ids));
+  std::unique_lock lock(state->mu);
+  state->latest_round = std::max(state->latest_round, round);
+  return round;
+}
+
+Result<SessionInfo> TraceBank::OpenSession(const std::string& bank, const std::string& task) {
+  TF_ASSIGN_OR_RETURN(auto state, impl_->RequireBank(bank));
+  if (task.empty()) return Status::InvalidArgument("a session needs a task name");
+  auto session = std::make_shared<Session>();
+  session->tracker = ProgressTracker(impl_->options.tracker);
+  session->info.bank = bank;
+  session->info.task = task;
+  {
+    std::shared_lock lock(state->mu);
+    session->info.as_of_round = state->latest_round;
+  }
+  std::lock_guard lock(impl_->sessions_mu);
+  const auto now = Clock::now();
+  impl_->SweepLocked(now);
+  if (impl_->sessions.size() >= impl_->options.max_sessions) {
+    return Status::ResourceExhausted("too many open sessions (" + std::to_string(impl_->sessions.size()) +
+                                     "); close finished ones or wait for idle ones to expire");
+  }
+  std::uint64_t id = 0;
+  while (id == 0 || impl_->sessions.count(id) != 0) id = impl_->session_ids();
+  session->info.session_id = id;
+  session->last_used = now;
+  impl_->sessions.emplace(id, session);
+  return session->info;
+}
+
+Status TraceBank::CloseSession(std::uint64_t session_id) {
+  std::lock_guard lock(impl_->sessions_mu);
+  if (impl_->sessions.erase(session_id) == 0) {
+    return Status::NotFound("no session " + std::to_string(session_id) + " (closed or expired)");
+  }
+  return Status::Ok();
+}
+
+Result<SessionInfo> TraceBank::GetSession(std::uint64_t session_id) const {
+  std::shared_ptr<Session> session;
+  {
+    std::lock_guard lock(impl_->sessions_mu);
+    auto it = impl_->sessions.find(session_id);
+    if (it == impl_->sessions.end() ||
+        Clock::now() - it->second->last_used > std::chrono::milliseconds(impl_->options.session_ttl_ms)) {
+      return Status::NotFound("no session " + std::to_string(session_id) + " (closed or expired)");
+    }
+    session = it->second;
+  }
+  std::lock_guard lock(session->mu);
+  SessionInfo info = session->info;
+  info.queries = session->tracker.queries();
+  info.tracked_traces = session->tracker.cursors().size();
+  return info;
+}
+
+std::size_t TraceBank::SessionCount() {
+  std::lock_guard lock(impl_->sessions_mu);
+  impl_->last_sweep = Clock::time_point{};  // force a sweep
+  impl_->SweepLocked(Clock::now());
+  return impl_->sessions.size();
+}
+
+Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
+  const auto start = Clock::now();
+  if (request.k_pos < 0 || request.k_neg < 0 || request.k_pos > kMaxK || request.k_neg > kMaxK) {
+    return Status::InvalidArgument("k_pos and k_neg must be in [0, " + std::to_string(kMaxK) + "]");
+  }
+  if (request.horizon < 1 || request.horizon > kMaxHorizon) {
+    return Status::InvalidArgument("horizon must be in [1, " + std::to_string(kMaxHorizon) + "]");
+  }
+  if (request.n_exec < 0) return Status::InvalidArgument("n_exec must be >= 0");
+
+  std::shared_ptr<Session> session;
+  std::unique_lock<std::mutex> session_lock;
+  if (request.session_id != 0) {
+    TF_ASSIGN_OR_RETURN(session, impl_->FindSession(request.session_id));
+    session_lock = std::unique_lock(session->mu);
+    if (!request.bank.empty() && request.bank != session->info.bank) {
+      return Status::FailedPrecondition("session " + std::to_string(request.session_id) + " belongs to bank '" +
+                                        session->info.bank + "', not '" + request.bank + "'");
+    }
+  }
+  const std::string& bank_name = session ? session->info.bank : request.bank;
+  TF_ASSIGN_OR_RETURN(auto bank, impl_->RequireBank(bank_name));
+  TF_ASSIGN_OR_RETURN(std::vector<float> token, impl_->ResolveToken(*bank, request, session.get()));
+
+  // Scope: task ids of the candidates. A named task without traces yet has no candidates.
+  std::vector<std::int64_t> task_ids;
+  bool no_candidates = false;
+  switch (request.scope) {
+    case TaskScope::kSameTask: {
+      if (!session) return Status::InvalidArgument("scope same_task needs a session (or name the tasks)");
+      TF_ASSIGN_OR_RETURN(auto id, impl_->LookupTask(session->info.task));
+      if (id) task_ids.push_back(*id);
+      no_candidates = !id.has_value();
+      break;
+    }
+    case TaskScope::kTasks: {
+      if (request.tasks.empty()) return Status::InvalidArgument("scope tasks needs at least one task name");
+      for (const std::string& name : request.tasks) {
+        TF_ASSIGN_OR_RETURN(auto id, impl_->LookupTask(name));
+        if (id) task_ids.push_back(*id);
+      }
+      no_candidates = task_ids.empty();
+      break;
+    }
+    case TaskScope::kWholeBank: break;
+  }
+
+  RetrieveResult result;
+  result.action_dim = bank->info.action_dim;
+  result.horizon = request.horizon;
+  RetrievalParams params;
+  params.k_pos = no_candidates ? 0 : request.k_pos;
+  params.k_neg = no_candidates ? 0 : request.k_neg;
+  params.horizon = request.horizon;
+  params.filter.task_ids = task_ids;
+  params.filter.as_of_round = session ? session->info.as_of_round : request.as_of_round;
+
+  PinningProvider provider(impl_->cache.get());
+  ProgressTracker stateless(impl_->options.tracker);
+  ProgressTracker* tracker = session ? &session->tracker : &stateless;
+  {
+    std::shared_lock lock(bank->mu);
+    result.round = std::min(params.filter.as_of_round, bank->latest_round);
+    auto retrieved = RetrieveForSession(bank->gate, provider, tracker, token.data(),
+                                        static_cast<std::int32_t>(token.size()), request.n_exec, params);
+    if (!retrieved.ok()) {
+      if (!provider.last_error().ok()) return provider.last_error().WithContext("loading a retrieved trace");
+      return retrieved.status();
+    }
+    result.windows = std::move(retrieved).value();
+  }
+  result.token = std::move(token);
+  result.compute_us =
+      std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - start).count();
+  return result;
+}
+
+std::shared_ptr<const RetrievalHead> TraceBank::Head(const std::string& bank) const {
+  auto state = impl_->FindBank(bank);
+  return state ? state->head : nullptr;
+}
+
+const TraceStore& TraceBank::store() const { return *impl_->store; }
+
+Status TraceBank::Checkpoint() { return impl_->store->Checkpoint(); }
+
+}  // namespace traceflow::bank

@@ -1,0 +1,1173 @@
+#include "bank/trace_store.h"
+
+#include <sqlite3.h>
+
+#include <bit>
+#include <cmath>
+#include <cstring>
+#include <filesystem>
+#include <mutex>
+#include <string_view>
+#include <unordered_map>
+#include <utility>
+
+#include <nlohmann/json.hpp>
+
+#include "common/finite.h"
+
+namespace traceflow::bank {
+namespace {
+
+// ---- Schema -------------------------------------------------------------------------
+//
+// Forward-only migrations: kMigrations[i] brings the file from version i to i + 1, in one
+// transaction that also sets PRAGMA user_version. Never edit a step that has shipped; add
+// a new one. See docs/bank-store.md for the tables and how later features extend them.
+constexpr const char* kMigrations[] = {
+    // v1: banks, rounds, tasks, traces, steps, retrieval heads.
+    R"sql(
+CREATE TABLE retrieval_heads (
+  fingerprint    TEXT PRIMARY KEY NOT NULL,
+  metadata_json  TEXT NOT NULL DEFAULT '{}',
+  path           TEXT NOT NULL DEFAULT '',
+  created_unix_s INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER))
+) WITHOUT ROWID;
+
+CREATE TABLE banks (
+  bank_id          INTEGER PRIMARY KEY,
+  name             TEXT NOT NULL UNIQUE,
+  key_dim          INTEGER NOT NULL CHECK (key_dim > 0),
+  action_dim       INTEGER NOT NULL CHECK (action_dim > 0),
+  anchor_stride    INTEGER NOT NULL CHECK (anchor_stride >= 1),
+  head_input_dim   INTEGER NOT NULL DEFAULT 0 CHECK (head_input_dim >= 0),
+  head_fingerprint TEXT REFERENCES retrieval_heads (fingerprint),
+  created_unix_s   INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER))
+);
+
+CREATE TABLE rounds (
+  bank_id        INTEGER NOT NULL REFERENCES banks (bank_id) ON DELETE CASCADE,
+  round          INTEGER NOT NULL CHECK (round >= 0),
+  created_unix_s INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER)),
+  PRIMARY KEY (bank_id, round)
+) WITHOUT ROWID;
+
+CREATE TABLE tasks (
+  task_id INTEGER PRIMARY KEY,
+  name    TEXT NOT NULL UNIQUE
+);
+
+CREATE TABLE traces (
+  trace_id       INTEGER PRIMARY KEY AUTOINCREMENT,
+  bank_id        INTEGER NOT NULL,
+  round          INTEGER NOT NULL,
+  task_id        INTEGER NOT NULL REFERENCES tasks (task_id),
+  outcome        INTEGER NOT NULL CHECK (outcome IN (0, 1)),
+  source         INTEGER NOT NULL CHECK (source IN (0, 1)),
+  length         INTEGER NOT NULL CHECK (length >= 1),
+  metadata_json  TEXT NOT NULL DEFAULT '{}',
+  created_unix_s INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER)),
+  FOREIGN KEY (bank_id, round) REFERENCES rounds (bank_id, round) ON DELETE CASCADE
+);
+CREATE INDEX traces_by_bank_round ON traces (bank_id, round);
+
+CREATE TABLE steps (
+  trace_id   INTEGER NOT NULL REFERENCES traces (trace_id) ON DELETE CASCADE,
+  step       INTEGER NOT NULL CHECK (step >= 0),
+  progress   REAL NOT NULL,
+  gripper    REAL,
+  key        BLOB NOT NULL,
+  action     BLOB NOT NULL,
+  head_input BLOB,
+  PRIMARY KEY (trace_id, step)
+);
+)sql",
+};
+constexpr int kLatestVersion = static_cast<int>(std::size(kMigrations));
+// PRAGMA application_id of a TraceFlow store: "TFlw" as a big-endian int32.
+constexpr std::int64_t kApplicationId = 0x54466C77;
+
+// ---- RAII over the SQLite C API -----------------------------------------------------
+
+struct DbCloser {
+  void operator()(sqlite3* db) const { sqlite3_close_v2(db); }
+};
+using DbPtr = std::unique_ptr<sqlite3, DbCloser>;
+
+struct StmtFinalizer {
+  void operator()(sqlite3_stmt* s) const { sqlite3_finalize(s); }
+};
+using StmtPtr = std::unique_ptr<sqlite3_stmt, StmtFinalizer>;
+
+// Maps a SQLite result code to a Status with the connection's message.
+Status SqlError(sqlite3* db, int rc, std::string_view what) {
+  std::string msg(what);
+  msg += ": ";
+  msg += db != nullptr ? sqlite3_errmsg(db) : sqlite3_errstr(rc);
+  msg += " (";
+  msg += sqlite3_errstr(rc);
+  msg += ")";
+  switch (rc & 0xff) {
+    case SQLITE_BUSY:
+    case SQLITE_LOCKED:
+      return Status::Unavailable(std::move(msg));
+    case SQLITE_CORRUPT:
+      return Status::DataLoss(std::move(msg));
+    case SQLITE_NOTADB:
+    case SQLITE_READONLY:
+      return Status::FailedPrecondition(std::move(msg));
+    case SQLITE_FULL:
+    case SQLITE_NOMEM:
+      return Status::ResourceExhausted(std::move(msg));
+    case SQLITE_CANTOPEN:
+      return Status::NotFound(std::move(msg));
+    default:
+      return Status::Internal(std::move(msg));
+  }
+}
+
+// Runs SQL that returns no rows (may hold several statements).
+Status Exec(sqlite3* db, const char* sql) {
+  const int rc = sqlite3_exec(db, sql, nullptr, nullptr, nullptr);
+  if (rc != SQLITE_OK) return SqlError(db, rc, "executing '" + std::string(sql).substr(0, 80) + "'");
+  return Status::Ok();
+}
+
+// One use of a prepared statement: binds, steps, reads columns, and on destruction resets
+// the statement and clears its bindings (so no read snapshot or borrowed blob outlives it).
+class Query {
+ public:
+  Query(sqlite3* db, sqlite3_stmt* stmt) : db_(db), stmt_(stmt) {}
+  ~Query() {
+    sqlite3_reset(stmt_);
+    sqlite3_clear_bindings(stmt_);
+  }
+  Query(const Query&) = delete;
+  Query& operator=(const Query&) = delete;
+
+  Query& Bind(int i, std::int64_t v) { return Check(sqlite3_bind_int64(stmt_, i, v)); }
+  Query& Bind(int i, double v) { return Check(sqlite3_bind_double(stmt_, i, v)); }
+  Query& Bind(int i, const std::string& v) {
+    return Check(sqlite3_bind_text(stmt_, i, v.data(), static_cast<int>(v.size()), SQLITE_TRANSIENT));
+  }
+  Query& BindNull(int i) { return Check(sqlite3_bind_null(stmt_, i)); }
+  // Borrows `bytes` until this Query is destroyed or the parameter is rebound.
+  Query& BindBlob(int i, const void* data, std::size_t bytes) {
+    return Check(sqlite3_bind_blob64(stmt_, i, data, bytes, SQLITE_STATIC));
+  }
+
+  // True with a row to read, false when done.
+  Result<bool> Step() {
+    if (bind_rc_ != SQLITE_OK) return SqlError(db_, bind_rc_, "binding a parameter");
+    const int rc = sqlite3_step(stmt_);
+    if (rc == SQLITE_ROW) return true;
+    if (rc == SQLITE_DONE) return false;
+    return SqlError(db_, rc, std::string("running '") + sqlite3_sql(stmt_) + "'");
+  }
+  // Rewinds the statement for another run; bindings stay until rebound.
+  void Reset() { sqlite3_reset(stmt_); }
+  // Runs a statement that returns no row.
+  Status Run() {
+    TF_ASSIGN_OR_RETURN(bool row, Step());
+    if (row) return Status::Internal(std::string("unexpected row from '") + sqlite3_sql(stmt_) + "'");
+    return Status::Ok();
+  }
+
+  std::int64_t Int(int col) const { return sqlite3_column_int64(stmt_, col); }
+  double Double(int col) const { return sqlite3_column_double(stmt_, col); }
+  bool IsNull(int col) const { return sqlite3_column_type(stmt_, col) == SQLITE_NULL; }
+  std::string Text(int col) const {
+    const auto* p = sqlite3_column_text(stmt_, col);
+    const int n = sqlite3_column_bytes(stmt_, col);
+    return p == nullptr ? std::string() : std::string(reinterpret_cast<const char*>(p), static_cast<std::size_t>(n));
+  }
+  // The blob's bytes (valid until the next Step) and its size.
+  const void* Blob(int col) const { return sqlite3_column_blob(stmt_, col); }
+  std::size_t Bytes(int col) const { return static_cast<std::size_t>(sqlite3_column_bytes(stmt_, col)); }
+
+ private:
+  Query& Check(int rc) {
+    if (rc != SQLITE_OK && bind_rc_ == SQLITE_OK) bind_rc_ = rc;
+    return *this;
+  }
+  sqlite3* db_;
+  sqlite3_stmt* stmt_;
+  int bind_rc_ = SQLITE_OK;
+};
+
+// A transaction that rolls back unless committed.
+class Txn {
+ public:
+  enum class Kind { kRead, kWrite };
+  static Result<Txn> Begin(sqlite3* db, Kind kind) {
+    // BEGIN IMMEDIATE takes the write lock now (waiting up to busy_timeout), so a writer
+    // never fails halfway through on a lock upgrade.
+    TF_RETURN_IF_ERROR(Exec(db, kind == Kind::kWrite ? "BEGIN IMMEDIATE" : "BEGIN DEFERRED"));
+    return Txn(db);
+  }
+  Txn(Txn&& other) noexcept : db_(std::exchange(other.db_, nullptr)) {}
+  Txn& operator=(Txn&&) = delete;
+  ~Txn() {
+    if (db_ != nullptr) sqlite3_exec(db_, "ROLLBACK", nullptr, nullptr, nullptr);
+  }
+  Status Commit() {
+    TF_RETURN_IF_ERROR(Exec(db_, "COMMIT"));
+    db_ = nullptr;
+    return Status::Ok();
+  }
+
+ private:
+  explicit Txn(sqlite3* db) : db_(db) {}
+  sqlite3* db_;
+};
+
+// ---- Float blobs: little-endian float32 --------------------------------------------
+
+// Returns little-endian bytes of x[0..n); on a big-endian host they go through `scratch`.
+const void* ToLittleEndian(const float* x, std::size_t n, std::vector<std::uint32_t>& scratch) {
+  if constexpr (std::endian::native == std::endian::little) {
+    return x;
+  } else {
+    scratch.resize(n);
+    std::memcpy(scratch.data(), x, n * sizeof(float));
+    for (auto& w : scratch) w = __builtin_bswap32(w);
+    return scratch.data();
+  }
+}
+
+// Copies n little-endian float32 values from `blob` (any alignment) into dst.
+void FromLittleEndian(const void* blob, std::size_t n, float* dst) {
+  std::memcpy(dst, blob, n * sizeof(float));
+  if constexpr (std::endian::native != std::endian::little) {
+    for (std::size_t i = 0; i < n; ++i) {
+      std::uint32_t w;
+      std::memcpy(&w, dst + i, sizeof(w));
+      w = __builtin_bswap32(w);
+      std::memcpy(dst + i, &w, sizeof(w));
+    }
+  }
+}
+
+// ---- Validation helpers -------------------------------------------------------------
+
+bool IsJsonObject(const std::string& text) {
+  const auto j = nlohmann::json::parse(text, nullptr, /*allow_exceptions=*/false);
+  return !j.is_discarded() && j.is_object();
+}
+
+Status ValidateBankName(const std::string& name) {
+  auto alnum = [](char c) {
+    return (c >= 'a' && c <= 'z') || (c >= 'A' && c <= 'Z') || (c >= '0' && c <= '9');
+  };
+  bool ok = !name.empty() && name.size() <= 128 && alnum(name[0]);
+  for (char c : name) ok = ok && (alnum(c) || c == '_' || c == '.' || c == '-');
+  if (ok) return Status::Ok();
+  return Status::InvalidArgument("bank name '" + name +
+                                 "' must be 1-128 chars of [A-Za-z0-9_.-] starting with a letter or digit");
+}
+
+Status ValidateFingerprint(const std::string& fp) {
+  bool ok = fp.size() == 64;
+  for (char c : fp) ok = ok && ((c >= '0' && c <= '9') || (c >= 'a' && c <= 'f'));
+  if (ok) return Status::Ok();
+  return Status::InvalidArgument("head fingerprint '" + fp + "' must be 64 lowercase hex digits (SHA-256)");
+}
+
+Status ValidateRound(std::int64_t as_of_round) {
+  if (as_of_round >= 0) return Status::Ok();
+  return Status::InvalidArgument("as_of_round " + std::to_string(as_of_round) + " is negative");
+}
+
+// Anchors of a trace of length L with stride D: steps 0, D, 2D, ... < L.
+std::int64_t AnchorCount(std::int64_t length, std::int64_t stride) { return (length - 1) / stride + 1; }
+
+// ---- SQL ----------------------------------------------------------------------------
+
+constexpr char kSqlGetBank[] =
+    "SELECT bank_id, name, key_dim, action_dim, anchor_stride, COALESCE(head_fingerprint, ''), "
+    "head_input_dim FROM banks WHERE name = ?1";
+constexpr char kSqlListBanks[] =
+    "SELECT bank_id, name, key_dim, action_dim, anchor_stride, COALESCE(head_fingerprint, ''), "
+    "head_input_dim FROM banks ORDER BY name";
+constexpr char kSqlInsertBank[] =
+    "INSERT INTO banks (name, key_dim, action_dim, anchor_stride, head_input_dim, head_fingerprint) "
+    "VALUES (?1, ?2, ?3, ?4, ?5, ?6)";
+constexpr char kSqlInsertRound[] = "INSERT INTO rounds (bank_id, round) VALUES (?1, ?2)";
+constexpr char kSqlLastRound[] = "SELECT MAX(round) FROM rounds WHERE bank_id = ?1";
+constexpr char kSqlRoundExists[] = "SELECT 1 FROM rounds WHERE bank_id = ?1 AND round = ?2";
+constexpr char kSqlListRounds[] =
+    "SELECT r.round, r.created_unix_s, COALESCE(SUM(t.outcome = 1), 0), COALESCE(SUM(t.outcome = 0), 0) "
+    "FROM rounds r LEFT JOIN traces t ON t.bank_id = r.bank_id AND t.round = r.round "
+    "WHERE r.bank_id = ?1 GROUP BY r.round ORDER BY r.round";
+constexpr char kSqlStats[] =
+    "SELECT outcome, COUNT(*), SUM(length), SUM((length - 1) / ?2 + 1) FROM traces "
+    "WHERE bank_id = ?1 AND round <= ?3 GROUP BY outcome";
+constexpr char kSqlCountTraces[] = "SELECT COUNT(*) FROM traces WHERE bank_id = ?1";
+constexpr char kSqlGetHead[] =
+    "SELECT fingerprint, metadata_json, path FROM retrieval_heads WHERE fingerprint = ?1";
+constexpr char kSqlInsertHead[] =
+    "INSERT INTO retrieval_heads (fingerprint, metadata_json, path) VALUES (?1, ?2, ?3)";
+constexpr char kSqlSetBankHead[] = "UPDATE banks SET head_fingerprint = ?2 WHERE bank_id = ?1";
+constexpr char kSqlTaskByName[] = "SELECT task_id FROM tasks WHERE name = ?1";
+constexpr char kSqlTaskById[] = "SELECT name FROM tasks WHERE task_id = ?1";
+constexpr char kSqlInsertTask[] = "INSERT INTO tasks (name) VALUES (?1)";
+constexpr char kSqlInsertTrace[] =
+    "INSERT INTO traces (bank_id, round, task_id, outcome, source, length, metadata_json) "
+    "VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)";
+constexpr char kSqlInsertStep[] =
+    "INSERT INTO steps (trace_id, step, progress, gripper, key, action, head_input) "
+    "VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)";
+constexpr char kSqlListTraces[] =
+    "SELECT trace_id, task_id, outcome, source, round, length FROM traces "
+    "WHERE bank_id = ?1 AND round <= ?2 ORDER BY trace_id";
+constexpr char kSqlAnchors[] =
+    "SELECT step, progress, key FROM steps WHERE trace_id = ?1 AND step % ?2 = 0 ORDER BY step";
+constexpr char kSqlTraceAnchorInfo[] =
+    "SELECT t.task_id, t.outcome, t.round, t.length, b.anchor_stride, b.key_dim "
+    "FROM traces t JOIN banks b ON b.bank_id = t.bank_id WHERE t.trace_id = ?1";
+constexpr char kSqlGetTrace[] =
+    "SELECT t.task_id, t.round, t.outcome, t.source, t.length, t.metadata_json, tk.name, "
+    "b.key_dim, b.action_dim, b.head_input_dim "
+    "FROM traces t JOIN tasks tk ON tk.task_id = t.task_id JOIN banks b ON b.bank_id = t.bank_id "
+    "WHERE t.trace_id = ?1";
+constexpr char kSqlGetSteps[] =
+    "SELECT step, progress, gripper, key, action, head_input FROM steps WHERE trace_id = ?1 "
+    "ORDER BY step";
+constexpr char kSqlBrokenTraces[] =
+    "SELECT t.trace_id, t.length, COUNT(s.step), COALESCE(MIN(s.step), -1), COALESCE(MAX(s.step), -1), "
+    "COALESCE(SUM(length(s.key) != 4 * b.key_dim OR length(s.action) != 4 * b.action_dim OR "
+    "(s.head_input IS NOT NULL AND length(s.head_input) != 4 * b.head_input_dim)), 0) AS bad "
+    "FROM traces t JOIN banks b ON b.bank_id = t.bank_id LEFT JOIN steps s ON s.trace_id = t.trace_id "
+    "GROUP BY t.trace_id "
+    "HAVING COUNT(s.step) != t.length OR MIN(s.step) != 0 OR MAX(s.step) != t.length - 1 OR bad > 0 "
+    "LIMIT 5";
+
+// A bank row as the writers and readers need it.
+struct BankRow {
+  std::int64_t bank_id = 0;
+  BankInfo info;
+};
+
+BankRow ReadBankRow(const Query& q) {
+  BankRow row;
+  row.bank_id = q.Int(0);
+  row.info.name = q.Text(1);
+  row.info.key_dim = static_cast<int>(q.Int(2));
+  row.info.action_dim = static_cast<int>(q.Int(3));
+  row.info.anchor_stride = static_cast<int>(q.Int(4));
+  row.info.head_fingerprint = q.Text(5);
+  row.info.head_input_dim = static_cast<int>(q.Int(6));
+  return row;
+}
+
+std::string TraceLabel(std::size_t index, const std::string& task) {
+  return "trace " + std::to_string(index) + " (task '" + task + "')";
+}
+
+}  // namespace
+
+// ---- Impl ---------------------------------------------------------------------------
+
+struct TraceStore::Impl {
+  DbPtr db;
+  TraceStoreOptions options;
+  mutable std::mutex mu;  // serializes every use of db and stmts
+  mutable std::unordered_map<const char*, StmtPtr> stmts;  // keyed by the kSql* constant
+  mutable std::vector<std::uint32_t> le_scratch;  // big-endian hosts only
+
+  // A Query over the cached statement for `sql` (one of the kSql* constants).
+  Result<std::unique_ptr<Query>> Use(const char* sql) const {
+    auto it = stmts.find(sql);
+    if (it == stmts.end()) {
+      sqlite3_stmt* raw = nullptr;
+      const int rc = sqlite3_prepare_v3(db.get(), sql, -1, SQLITE_PREPARE_PERSISTENT, &raw, nullptr);
+      if (rc != SQLITE_OK) return SqlError(db.get(), rc, std::string("preparing '") + sql + "'");
+      it = stmts.emplace(sql, StmtPtr(raw)).first;
+    }
+    return std::make_unique<Query>(db.get(), it->second.get());
+  }
+
+  Result<BankRow> LoadBank(const std::string& name) const {
+    TF_ASSIGN_OR_RETURN(auto q, Use(kSqlGetBank));
+    q->Bind(1, name);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row) return Status::NotFound("no bank named '" + name + "'");
+    return ReadBankRow(*q);
+  }
+
+  Result<std::int64_t> LastRound(std::int64_t bank_id) const {
+    TF_ASSIGN_OR_RETURN(auto q, Use(kSqlLastRound));
+    q->Bind(1, bank_id);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row || q->IsNull(0)) return Status::DataLoss("bank has no round 0");
+    return q->Int(0);
+  }
+
+  // OK for kLatestRound or a committed round of the bank; NOT_FOUND otherwise.
+  Status CheckRound(const BankRow& bank, std::int64_t as_of_round) const {
+    TF_RETURN_IF_ERROR(ValidateRound(as_of_round));
+    if (as_of_round == kLatestRound) return Status::Ok();
+    TF_ASSIGN_OR_RETURN(auto q, Use(kSqlRoundExists));
+    q->Bind(1, bank.bank_id).Bind(2, as_of_round);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row) {
+      return Status::NotFound("bank '" + bank.info.name + "' has no round " + std::to_string(as_of_round));
+    }
+    return Status::Ok();
+  }
+
+  Result<std::int64_t> GetOrCreateTask(const std::string& name) const {
+    {
+      TF_ASSIGN_OR_RETURN(auto q, Use(kSqlTaskByName));
+      q->Bind(1, name);
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (row) return q->Int(0);
+    }
+    TF_ASSIGN_OR_RETURN(auto q, Use(kSqlInsertTask));
+    q->Bind(1, name);
+    TF_RETURN_IF_ERROR(q->Run());
+    return static_cast<std::int64_t>(sqlite3_last_insert_rowid(db.get()));
+  }
+
+  // The bank's traces with round <= as_of_round, ordered by trace id.
+  Result<std::vector<TraceSummary>> ListTraceRows(std::int64_t bank_id, std::int64_t as_of_round) const {
+    TF_ASSIGN_OR_RETURN(auto q, Use(kSqlListTraces));
+    q->Bind(1, bank_id).Bind(2, as_of_round);
+    std::vector<TraceSummary> out;
+    for (;;) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      TraceSummary s;
+      s.trace_id = q->Int(0);
+      s.task_id = q->Int(1);
+      s.outcome = static_cast<Outcome>(q->Int(2));
+      s.source = static_cast<Source>(q->Int(3));
+      s.round = q->Int(4);
+      s.length = q->Int(5);
+      out.push_back(s);
+    }
+    return out;
+  }
+
+  // Calls fn for the anchors of one trace (inside the caller's read transaction); `key`
+  // holds key_dim floats of aligned scratch. DATA_LOSS if an anchor is missing or malformed.
+  Status StreamAnchors(const TraceSummary& t, std::int64_t stride, std::vector<float>& key,
+                       const std::function<Status(Outcome, const float*, const AnchorRef&)>& fn) const {
+    TF_ASSIGN_OR_RETURN(auto q, Use(kSqlAnchors));
+    q->Bind(1, t.trace_id).Bind(2, stride);
+    AnchorRef ref;
+    ref.trace_id = t.trace_id;
+    ref.task_id = t.task_id;
+    ref.round = t.round;
+    std::int64_t expect = 0;
+    for (;;) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      const std::int64_t step = q->Int(0);
+      if (step != expect || q->Bytes(2) != key.size() * sizeof(float)) {
+        return Status::DataLoss("trace " + std::to_string(t.trace_id) + ": anchor step " + std::to_string(step) +
+                                " is missing or malformed (expected step " + std::to_string(expect) + ")");
+      }
+      FromLittleEndian(q->Blob(2), key.size(), key.data());  // blob pointers carry no alignment
+      ref.step = static_cast<std::int32_t>(step);
+      ref.progress = static_cast<float>(q->Double(1));
+      TF_RETURN_IF_ERROR(fn(t.outcome, key.data(), ref));
+      expect += stride;
+    }
+    if (expect != AnchorCount(t.length, stride) * stride) {
+      return Status::DataLoss("trace " + std::to_string(t.trace_id) + " lacks anchors from step " +
+                              std::to_string(expect));
+    }
+    return Status::Ok();
+  }
+
+  // Inserts one validated trace and its steps inside the caller's write transaction.
+  Result<std::int64_t> InsertTrace(const BankRow& bank, std::int64_t round, const TraceData& t) const {
+    TF_ASSIGN_OR_RETURN(std::int64_t task_id, GetOrCreateTask(t.task));
+    std::int64_t trace_id = 0;
+    {
+      TF_ASSIGN_OR_RETURN(auto q, Use(kSqlInsertTrace));
+      q->Bind(1, bank.bank_id)
+          .Bind(2, round)
+          .Bind(3, task_id)
+          .Bind(4, static_cast<std::int64_t>(t.outcome))
+          .Bind(5, static_cast<std::int64_t>(t.source))
+          .Bind(6, t.length)
+          .Bind(7, t.metadata_json);
+      TF_RETURN_IF_ERROR(q->Run());
+      trace_id = sqlite3_last_insert_rowid(db.get());
+    }
+    const auto kd = static_cast<std::size_t>(bank.info.key_dim);
+    const auto ad = static_cast<std::size_t>(bank.info.action_dim);
+    const auto hd = static_cast<std::size_t>(bank.info.head_input_dim);
+    const bool has_head = !t.head_inputs.empty();
+    std::vector<std::uint32_t> key_le, action_le, head_le;  // big-endian hosts only
+    TF_ASSIGN_OR_RETURN(auto q, Use(kSqlInsertStep));
+    for (std::int64_t j = 0; j < t.length; ++j) {
+      const auto sj = static_cast<std::size_t>(j);
+      // Round 0 rule: p = step/(L-1), rounded to float like every stored progress value.
+      const float p = !t.progress.empty() ? t.progress[sj]
+                      : t.length == 1     ? 0.0f
+                                          : static_cast<float>(static_cast<double>(j) / static_cast<double>(t.length - 1));
+      q->Bind(1, trace_id).Bind(2, j).Bind(3, static_cast<double>(p));
+      if (t.gripper.empty()) {
+        q->BindNull(4);
+      } else {
+        q->Bind(4, static_cast<double>(t.gripper[sj]));
+      }
+      q->BindBlob(5, ToLittleEndian(t.keys.data() + sj * kd, kd, key_le), kd * sizeof(float));
+      q->BindBlob(6, ToLittleEndian(t.actions.data() + sj * ad, ad, action_le), ad * sizeof(float));
+      if (has_head) {
+        q->BindBlob(7, ToLittleEndian(t.head_inputs.data() + sj * hd, hd, head_le), hd * sizeof(float));
+      } else {
+        q->BindNull(7);
+      }
+      TF_RETURN_IF_ERROR(q->Run());
+      q->Reset();
+    }
+    return trace_id;
+  }
+};
+
+// ---- Open and schema ----------------------------------------------------------------
+
+namespace {
+
+Result<std::int64_t> PragmaInt(sqlite3* db, const char* sql) {
+  sqlite3_stmt* raw = nullptr;
+  const int rc = sqlite3_prepare_v2(db, sql, -1, &raw, nullptr);
+  if (rc != SQLITE_OK) return SqlError(db, rc, std::string("preparing '") + sql + "'");
+  StmtPtr stmt(raw);
+  Query q(db, stmt.get());
+  TF_ASSIGN_OR_RETURN(bool row, q.Step());
+  if (!row) return Status::Internal(std::string("no result from '") + sql + "'");
+  return q.Int(0);
+}
+
+Result<std::string> PragmaText(sqlite3* db, const char* sql) {
+  sqlite3_stmt* raw = nullptr;
+  const int rc = sqlite3_prepare_v2(db, sql, -1, &raw, nullptr);
+  if (rc != SQLITE_OK) return SqlError(db, rc, std::string("preparing '") + sql + "'");
+  StmtPtr stmt(raw);
+  Query q(db, stmt.get());
+  TF_ASSIGN_OR_RETURN(bool row, q.Step());
+  if (!row) return Status::Internal(std::string("no result from '") + sql + "'");
+  return q.Text(0);
+}
+
+Status CheckVersion(sqlite3* db, std::int64_t version, const std::string& path) {
+  if (version > kLatestVersion) {
+    return Status::FailedPrecondition("store '" + path + "' has schema version " + std::to_string(version) +
+                                      ", newer than this build's " + std::to_string(kLatestVersion) +
+                                      "; open it with a newer TraceFlow");
+  }
+  if (version > 0) {
+    TF_ASSIGN_OR_RETURN(std::int64_t app_id, PragmaInt(db, "PRAGMA application_id"));
+    if (app_id != kApplicationId) {
+      return Status::FailedPrecondition("'" + path + "' is an SQLite file of another application (application_id " +
+                                        std::to_string(app_id) + ")");
+    }
+  } else {
+    TF_ASSIGN_OR_RETURN(std::int64_t objects, PragmaInt(db, "SELECT COUNT(*) FROM sqlite_schema"));
+    if (objects > 0) {
+      return Status::FailedPrecondition("'" + path + "' holds tables but no TraceFlow schema version");
+    }
+  }
+  return Status::Ok();
+}
+
+// Applies the missing migrations, one transaction each. The version is re-read under the
+// write lock, so two processes opening a fresh file at once apply each step once.
+Status Migrate(sqlite3* db, const std::string& path) {
+  for (;;) {
+    TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(db, Txn::Kind::kWrite));
+    TF_ASSIGN_OR_RETURN(std::int64_t version, PragmaInt(db, "PRAGMA user_version"));
+    TF_RETURN_IF_ERROR(CheckVersion(db, version, path));
+    if (version == kLatestVersion) return txn.Commit();
+    TF_RETURN_IF_ERROR(Exec(db, kMigrations[version]).WithContext("migration to v" + std::to_string(version + 1)));
+    if (version == 0) {
+      TF_RETURN_IF_ERROR(Exec(db, ("PRAGMA application_id = " + std::to_string(kApplicationId)).c_str()));
+    }
+    TF_RETURN_IF_ERROR(Exec(db, ("PRAGMA user_version = " + std::to_string(version + 1)).c_str()));
+    TF_RETURN_IF_ERROR(txn.Commit());
+  }
+}
+
+}  // namespace
+
+const char* SynchronousName(Synchronous s) {
+  switch (s) {
+    case Synchronous::kOff: return "off";
+    case Synchronous::kNormal: return "normal";
+    case Synchronous::kFull: return "full";
+  }
+  return "full";
+}
+
+int TraceStore::LatestSchemaVersion() { return kLatestVersion; }
+
+TraceStore::TraceStore(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+TraceStore::~TraceStore() = default;
+
+Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, const TraceStoreOptions& options) {
+  if (options.busy_timeout_ms < 0) {
+    return Status::InvalidArgument("busy_timeout_ms " + std::to_string(options.busy_timeout_ms) + " is negative");
+  }
+  if (sqlite3_threadsafe() == 0) return Status::FailedPrecondition("SQLite was built without thread support");
+  std::error_code ec;
+  const bool exists = std::filesystem::exists(path, ec);
+  if (!exists && (options.read_only || !options.create_if_missing)) {
+    return Status::NotFound("no store at '" + path + "'");
+  }
+  const int flags = (options.read_only ? SQLITE_OPEN_READONLY : SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE) |
+                    SQLITE_OPEN_NOMUTEX;  // our own mutex serializes the connection
+  sqlite3* raw = nullptr;
+  const int rc = sqlite3_open_v2(path.c_str(), &raw, flags, nullptr);
+  DbPtr db(raw);  // sqlite3_open_v2 allocates a handle even on failure
+  if (rc != SQLITE_OK) return SqlError(db.get(), rc, "opening '" + path + "'");
+  sqlite3* d = db.get();
+  sqlite3_extended_result_codes(d, 1);
+  sqlite3_busy_timeout(d, options.busy_timeout_ms);
+
+  // Refuse a newer or foreign file before changing anything in it (even its journal mode).
+  // One read transaction, so that version and tables come from one snapshot even while
+  // another process migrates the file.
+  std::int64_t version = 0;
+  {
+    TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(d, Txn::Kind::kRead));
+    TF_ASSIGN_OR_RETURN(version, PragmaInt(d, "PRAGMA user_version"));
+    TF_RETURN_IF_ERROR(CheckVersion(d, version, path));
+    TF_RETURN_IF_ERROR(txn.Commit());
+  }
+  if (options.read_only && version < kLatestVersion) {
+    return Status::FailedPrecondition("store '" + path + "' has schema version " + std::to_string(version) + " < " +
+                                      std::to_string(kLatestVersion) + "; open it read-write once to migrate");
+  }
+  if (!options.read_only) {
+    // Persistent in the file; set before the first table so that WAL holds from the start.
+    TF_ASSIGN_OR_RETURN(std::string mode, PragmaText(d, "PRAGMA journal_mode = WAL"));
+    if (mode != "wal") return Status::Internal("'" + path + "' refused WAL mode (journal_mode=" + mode + ")");
+  }
+  const std::string sync = std::string("PRAGMA synchronous = ") + SynchronousName(options.synchronous);
+  TF_RETURN_IF_ERROR(Exec(d, sync.c_str()));
+  TF_RETURN_IF_ERROR(Exec(d, "PRAGMA foreign_keys = ON"));
+  if (!options.read_only) TF_RETURN_IF_ERROR(Migrate(d, path));
+
+  auto impl = std::make_unique<Impl>();
+  impl->db = std::move(db);
+  impl->options = options;
+  return std::unique_ptr<TraceStore>(new TraceStore(std::move(impl)));
+}
+
+Result<int> TraceStore::SchemaVersion() const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(std::int64_t v, PragmaInt(impl_->db.get(), "PRAGMA user_version"));
+  return static_cast<int>(v);
+}
+
+// ---- Banks --------------------------------------------------------------------------
+
+Status TraceStore::CreateBank(const BankInfo& info) {
+  TF_RETURN_IF_ERROR(ValidateBankName(info.name));
+  if (info.key_dim <= 0 || info.action_dim <= 0 || info.anchor_stride < 1 || info.head_input_dim < 0) {
+    return Status::InvalidArgument("bank '" + info.name + "': key_dim " + std::to_string(info.key_dim) +
+                                   " and action_dim " + std::to_string(info.action_dim) +
+                                   " must be > 0, anchor_stride " + std::to_string(info.anchor_stride) +
+                                   " >= 1, head_input_dim " + std::to_string(info.head_input_dim) + " >= 0");
+  }
+  if (!info.head_fingerprint.empty()) TF_RETURN_IF_ERROR(ValidateFingerprint(info.head_fingerprint));
+
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  {
+    auto existing = impl_->LoadBank(info.name);
+    if (existing.ok()) return Status::AlreadyExists("bank '" + info.name + "' exists");
+    if (existing.status().code() != StatusCode::kNotFound) return existing.status();
+  }
+  if (!info.head_fingerprint.empty()) {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGetHead));
+    q->Bind(1, info.head_fingerprint);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row) return Status::NotFound("retrieval head " + info.head_fingerprint + " is not registered");
+  }
+  std::int64_t bank_id = 0;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertBank));
+    q->Bind(1, info.name)
+        .Bind(2, std::int64_t{info.key_dim})
+        .Bind(3, std::int64_t{info.action_dim})
+        .Bind(4, std::int64_t{info.anchor_stride})
+        .Bind(5, std::int64_t{info.head_input_dim});
+    if (info.head_fingerprint.empty()) {
+      q->BindNull(6);
+    } else {
+      q->Bind(6, info.head_fingerprint);
+    }
+    TF_RETURN_IF_ERROR(q->Run());
+    bank_id = sqlite3_last_insert_rowid(impl_->db.get());
+  }
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertRound));
+    q->Bind(1, bank_id).Bind(2, std::int64_t{0});
+    TF_RETURN_IF_ERROR(q->Run());
+  }
+  return txn.Commit();
+}
+
+Result<BankInfo> TraceStore::GetBank(const std::string& name) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(BankRow row, impl_->LoadBank(name));
+  return row.info;
+}
+
+Result<std::vector<BankInfo>> TraceStore::ListBanks() const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlListBanks));
+  std::vector<BankInfo> out;
+  for (;;) {
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row) break;
+    out.push_back(ReadBankRow(*q).info);
+  }
+  return out;
+}
+
+Result<std::vector<RoundInfo>> TraceStore::ListRounds(const std::string& bank) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+  std::vector<RoundInfo> out;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlListRounds));
+    q->Bind(1, b.bank_id);
+    for (;;) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      RoundInfo r;
+      r.round = q->Int(0);
+      r.created_unix_s = q->Int(1);
+      r.traces.success = q->Int(2);
+      r.traces.failure = q->Int(3);
+      out.push_back(r);
+    }
+  }
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return out;
+}
+
+Result<BankStats> TraceStore::Stats(const std::string& bank, std::int64_t as_of_round) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+  TF_RETURN_IF_ERROR(impl_->CheckRound(b, as_of_round));
+  BankStats stats;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlStats));
+    q->Bind(1, b.bank_id).Bind(2, std::int64_t{b.info.anchor_stride}).Bind(3, as_of_round);
+    for (;;) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      const bool success = q->Int(0) == static_cast<std::int64_t>(Outcome::kSuccess);
+      (success ? stats.traces.success : stats.traces.failure) = q->Int(1);
+      (success ? stats.steps.success : stats.steps.failure) = q->Int(2);
+      (success ? stats.anchors.success : stats.anchors.failure) = q->Int(3);
+    }
+  }
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return stats;
+}
+
+// ---- Retrieval heads ----------------------------------------------------------------
+
+Status TraceStore::RegisterHead(const HeadRecord& head) {
+  TF_RETURN_IF_ERROR(ValidateFingerprint(head.fingerprint));
+  if (!IsJsonObject(head.metadata_json)) {
+    return Status::InvalidArgument("head " + head.fingerprint + ": metadata is not a JSON object");
+  }
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGetHead));
+    q->Bind(1, head.fingerprint);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (row) {
+      if (q->Text(1) == head.metadata_json && q->Text(2) == head.path) return Status::Ok();
+      return Status::AlreadyExists("head " + head.fingerprint + " is registered with another path or metadata");
+    }
+  }
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertHead));
+    q->Bind(1, head.fingerprint).Bind(2, head.metadata_json).Bind(3, head.path);
+    TF_RETURN_IF_ERROR(q->Run());
+  }
+  return txn.Commit();
+}
+
+Result<HeadRecord> TraceStore::GetHead(const std::string& fingerprint) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGetHead));
+  q->Bind(1, fingerprint);
+  TF_ASSIGN_OR_RETURN(bool row, q->Step());
+  if (!row) return Status::NotFound("retrieval head " + fingerprint + " is not registered");
+  HeadRecord h;
+  h.fingerprint = q->Text(0);
+  h.metadata_json = q->Text(1);
+  h.path = q->Text(2);
+  return h;
+}
+
+Status TraceStore::SetBankHead(const std::string& bank, const std::string& fingerprint) {
+  TF_RETURN_IF_ERROR(ValidateFingerprint(fingerprint));
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+  if (b.info.head_fingerprint == fingerprint) return Status::Ok();
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGetHead));
+    q->Bind(1, fingerprint);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row) return Status::NotFound("retrieval head " + fingerprint + " is not registered");
+  }
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlCountTraces));
+    q->Bind(1, b.bank_id);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (row && q->Int(0) > 0) {
+      return Status::FailedPrecondition("bank '" + bank + "' holds " + std::to_string(q->Int(0)) +
+                                        " traces keyed by another head; re-keying is not supported");
+    }
+  }
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlSetBankHead));
+    q->Bind(1, b.bank_id).Bind(2, fingerprint);
+    TF_RETURN_IF_ERROR(q->Run());
+  }
+  return txn.Commit();
+}
+
+// ---- Writing traces -----------------------------------------------------------------
+
+Status TraceStore::ValidateTrace(const BankInfo& bank, const TraceData& t, std::size_t index) {
+  const std::string label = TraceLabel(index, t.task);
+  auto bad = [&](const std::string& what) { return Status::InvalidArgument(label + ": " + what); };
+  auto bad_step = [&](std::size_t j, const std::string& what) {
+    return Status::InvalidArgument(label + ": step " + std::to_string(j) + ": " + what);
+  };
+  if (t.task.empty()) return bad("task name is empty");
+  if (t.length < 1 || t.length > std::numeric_limits<std::int32_t>::max()) {
+    return bad("length " + std::to_string(t.length) + " is not in [1, 2^31-1]");
+  }
+  if (t.outcome != Outcome::kSuccess && t.outcome != Outcome::kFailure) return bad("outcome is not 0 or 1");
+  if (t.source != Source::kTrain && t.source != Source::kRollout) return bad("source is not train or rollout");
+  const auto L = static_cast<std::size_t>(t.length);
+  const auto kd = static_cast<std::size_t>(bank.key_dim);
+  const auto ad = static_cast<std::size_t>(bank.action_dim);
+  const auto hd = static_cast<std::size_t>(bank.head_input_dim);
+  auto check_size = [&](const std::vector<float>& v, std::size_t per_step, const char* name,
+                        bool optional) -> Status {
+    if (optional && v.empty()) return Status::Ok();
+    if (v.size() == L * per_step) return Status::Ok();
+    return bad(std::string(name) + " holds " + std::to_string(v.size()) + " floats, expected length " +
+               std::to_string(L) + " x " + std::to_string(per_step) + (optional ? " (or none)" : ""));
+  };
+  TF_RETURN_IF_ERROR(check_size(t.keys, kd, "keys", false));
+  TF_RETURN_IF_ERROR(check_size(t.actions, ad, "actions", false));
+  TF_RETURN_IF_ERROR(check_size(t.progress, 1, "progress", true));
+  TF_RETURN_IF_ERROR(check_size(t.gripper, 1, "gripper", true));
+  if (hd == 0 && !t.head_inputs.empty()) {
+    return bad("head_inputs given but bank '" + bank.name + "' stores none (head_input_dim 0)");
+  }
+  if (hd > 0) TF_RETURN_IF_ERROR(check_size(t.head_inputs, hd, "head_inputs", true));
+
+  for (std::size_t j = 0; j < L; ++j) {
+    const float* z = t.keys.data() + j * kd;
+    if (FirstNonFinite(z, kd) != kd) return bad_step(j, CheckFinite(z, kd, "key").message());
+    double sq = 0.0;
+    for (std::size_t i = 0; i < kd; ++i) sq += static_cast<double>(z[i]) * static_cast<double>(z[i]);
+    const double norm = std::sqrt(sq);
+    if (std::abs(norm - 1.0) > 1e-3) {
+      return bad_step(j, "key norm " + std::to_string(norm) + " is not 1 within 1e-3 (keys are not normalized on write)");
+    }
+    const float* a = t.actions.data() + j * ad;
+    if (FirstNonFinite(a, ad) != ad) return bad_step(j, CheckFinite(a, ad, "action").message());
+    if (!t.progress.empty()) {
+      const float p = t.progress[j];
+      if (!(p >= 0.0f && p <= 1.0f)) return bad_step(j, "progress " + std::to_string(p) + " is not in [0,1]");
+    }
+    if (!t.gripper.empty() && !std::isfinite(t.gripper[j])) {
+      return bad_step(j, "gripper value " + std::to_string(t.gripper[j]) + " is not finite");
+    }
+    if (!t.head_inputs.empty()) {
+      const float* h = t.head_inputs.data() + j * hd;
+      if (FirstNonFinite(h, hd) != hd) return bad_step(j, CheckFinite(h, hd, "head input").message());
+    }
+  }
+  if (!IsJsonObject(t.metadata_json)) return bad("metadata is not a JSON object");
+  return Status::Ok();
+}
+
+Result<std::vector<std::int64_t>> TraceStore::ImportTraces(const std::string& bank,
+                                                           const std::vector<TraceData>& traces) {
+  BankRow b;
+  {
+    std::lock_guard lock(impl_->mu);
+    TF_ASSIGN_OR_RETURN(b, impl_->LoadBank(bank));
+  }
+  // The whole batch is checked before the first write: a bad trace anywhere writes nothing.
+  for (std::size_t i = 0; i < traces.size(); ++i) TF_RETURN_IF_ERROR(ValidateTrace(b.info, traces[i], i));
+
+  std::vector<std::int64_t> ids;
+  ids.reserve(traces.size());
+  for (std::size_t i = 0; i < traces.size(); ++i) {
+    // One transaction per trace; the mutex is released between traces so that other
+    // threads (and, through BEGIN IMMEDIATE, other processes) interleave.
+    std::lock_guard lock(impl_->mu);
+    auto one = [&]() -> Result<std::int64_t> {
+      TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+      TF_ASSIGN_OR_RETURN(std::int64_t last, impl_->LastRound(b.bank_id));
+      if (last != 0) {
+        return Status::FailedPrecondition("bank '" + bank + "' has committed round " + std::to_string(last) +
+                                          "; round 0 is closed to imports once later rounds exist");
+      }
+      TF_ASSIGN_OR_RETURN(std::int64_t id, impl_->InsertTrace(b, 0, traces[i]));
+      TF_RETURN_IF_ERROR(txn.Commit());
+      return id;
+    };
+    auto id = one();
+    if (!id.ok()) {
+      return id.status().WithContext("ImportTraces into '" + bank + "': " + std::to_string(i) + " of " +
+                                     std::to_string(traces.size()) + " traces committed; " +
+                                     TraceLabel(i, traces[i].task) + " failed");
+    }
+    ids.push_back(*id);
+  }
+  return ids;
+}
+
+Result<std::int64_t> TraceStore::CommitRound(const std::string& bank, const std::vector<TraceData>& traces) {
+  BankRow b;
+  {
+    std::lock_guard lock(impl_->mu);
+    TF_ASSIGN_OR_RETURN(b, impl_->LoadBank(bank));
+  }
+  for (std::size_t i = 0; i < traces.size(); ++i) {
+    TF_RETURN_IF_ERROR(ValidateTrace(b.info, traces[i], i));
+    if (traces[i].progress.empty()) {
+      return Status::InvalidArgument(TraceLabel(i, traces[i].task) +
+                                     ": progress is required outside round 0 (normalize it first)");
+    }
+  }
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(std::int64_t last, impl_->LastRound(b.bank_id));
+  const std::int64_t round = last + 1;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertRound));
+    q->Bind(1, b.bank_id).Bind(2, round);
+    TF_RETURN_IF_ERROR(q->Run());
+  }
+  for (std::size_t i = 0; i < traces.size(); ++i) {
+    auto id = impl_->InsertTrace(b, round, traces[i]);
+    if (!id.ok()) return id.status().WithContext("CommitRound: " + TraceLabel(i, traces[i].task));
+  }
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return round;
+}
+
+// ---- Reading ------------------------------------------------------------------------
+
+Status TraceStore::ForEachAnchor(const std::string& bank, std::int64_t as_of_round,
+                                 const std::function<Status(Outcome, const float*, const AnchorRef&)>& fn) const {
+  std::lock_guard lock(impl_->mu);
+  // One read transaction: every anchor comes from the same snapshot.
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+  TF_RETURN_IF_ERROR(impl_->CheckRound(b, as_of_round));
+  TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> traces, impl_->ListTraceRows(b.bank_id, as_of_round));
+  std::vector<float> key(static_cast<std::size_t>(b.info.key_dim));
+  for (const TraceSummary& t : traces) TF_RETURN_IF_ERROR(impl_->StreamAnchors(t, b.info.anchor_stride, key, fn));
+  return txn.Commit();
+}
+
+Status TraceStore::ForEachAnchorOfTraces(
+    const std::vector<std::int64_t>& trace_ids,
+    const std::function<Status(Outcome, const float*, const AnchorRef&)>& fn) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  struct Item {
+    TraceSummary trace;
+    std::int64_t stride = 1;
+    std::size_t key_dim = 0;
+  };
+  std::vector<Item> items;  // every id is resolved before fn sees the first anchor
+  items.reserve(trace_ids.size());
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlTraceAnchorInfo));
+    for (std::int64_t id : trace_ids) {
+      q->Bind(1, id);
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) return Status::NotFound("no trace " + std::to_string(id));
+      Item it;
+      it.trace.trace_id = id;
+      it.trace.task_id = q->Int(0);
+      it.trace.outcome = static_cast<Outcome>(q->Int(1));
+      it.trace.round = q->Int(2);
+      it.trace.length = q->Int(3);
+      it.stride = q->Int(4);
+      it.key_dim = static_cast<std::size_t>(q->Int(5));
+      items.push_back(it);
+      q->Reset();
+    }
+  }
+  std::vector<float> key;
+  for (const Item& it : items) {
+    key.resize(it.key_dim);
+    TF_RETURN_IF_ERROR(impl_->StreamAnchors(it.trace, it.stride, key, fn));
+  }
+  return txn.Commit();
+}
+
+Result<StoredTrace> TraceStore::ReadTrace(std::int64_t trace_id) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  StoredTrace out;
+  out.trace_id = trace_id;
+  TraceData& t = out.data;
+  std::size_t kd = 0, ad = 0, hd = 0;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGetTrace));
+    q->Bind(1, trace_id);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row) return Status::NotFound("no trace " + std::to_string(trace_id));
+    out.task_id = q->Int(0);
+    out.round = q->Int(1);
+    t.outcome = static_cast<Outcome>(q->Int(2));
+    t.source = static_cast<Source>(q->Int(3));
+    t.length = q->Int(4);
+    t.metadata_json = q->Text(5);
+    t.task = q->Text(6);
+    kd = static_cast<std::size_t>(q->Int(7));
+    ad = static_cast<std::size_t>(q->Int(8));
+    hd = static_cast<std::size_t>(q->Int(9));
+  }
+  const auto L = static_cast<std::size_t>(t.length);
+  t.keys.resize(L * kd);
+  t.actions.resize(L * ad);
+  t.progress.resize(L);
+  std::size_t n_gripper = 0, n_head = 0, n = 0;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGetSteps));
+    q->Bind(1, trace_id);
+    for (;; ++n) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      auto broken = [&](const std::string& what) {
+        return Status::DataLoss("trace " + std::to_string(trace_id) + ": step " + std::to_string(n) + ": " + what);
+      };
+      if (n >= L || q->Int(0) != static_cast<std::int64_t>(n)) return broken("unexpected step " + std::to_string(q->Int(0)));
+      if (q->Bytes(3) != kd * sizeof(float) || q->Bytes(4) != ad * sizeof(float)) return broken("malformed key or action");
+      t.progress[n] = static_cast<float>(q->Double(1));
+      if (!q->IsNull(2)) {
+        if (t.gripper.empty()) t.gripper.resize(L);
+        t.gripper[n] = static_cast<float>(q->Double(2));
+        ++n_gripper;
+      }
+      FromLittleEndian(q->Blob(3), kd, t.keys.data() + n * kd);
+      FromLittleEndian(q->Blob(4), ad, t.actions.data() + n * ad);
+      if (!q->IsNull(5)) {
+        if (q->Bytes(5) != hd * sizeof(float)) return broken("malformed head input");
+        if (t.head_inputs.empty()) t.head_inputs.resize(L * hd);
+        FromLittleEndian(q->Blob(5), hd, t.head_inputs.data() + n * hd);
+        ++n_head;
+      }
+    }
+  }
+  if (n != L) {
+    return Status::DataLoss("trace " + std::to_string(trace_id) + " has " + std::to_string(n) + " of " +
+                            std::to_string(L) + " steps");
+  }
+  if ((n_gripper != 0 && n_gripper != L) || (n_head != 0 && n_head != L)) {
+    return Status::DataLoss("trace " + std::to_string(trace_id) + " has gripper or head input on some steps only");
+  }
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return out;
+}
+
+Result<std::vector<TraceSummary>> TraceStore::ListTraces(const std::string& bank, std::int64_t as_of_round) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+  TF_RETURN_IF_ERROR(impl_->CheckRound(b, as_of_round));
+  TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> out, impl_->ListTraceRows(b.bank_id, as_of_round));
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return out;
+}
+
+Result<std::int64_t> TraceStore::TaskId(const std::string& name) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlTaskByName));
+  q->Bind(1, name);
+  TF_ASSIGN_OR_RETURN(bool row, q->Step());
+  if (!row) return Status::NotFound("no task named '" + name + "'");
+  return q->Int(0);
+}
+
+Result<std::string> TraceStore::TaskName(std::int64_t task_id) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlTaskById));
+  q->Bind(1, task_id);
+  TF_ASSIGN_OR_RETURN(bool row, q->Step());
+  if (!row) return Status::NotFound("no task " + std::to_string(task_id));
+  return q->Text(0);
+}
+
+// ---- Maintenance --------------------------------------------------------------------
+
+Status TraceStore::IntegrityCheck() const {
+  std::lock_guard lock(impl_->mu);
+  sqlite3* db = impl_->db.get();
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(db, Txn::Kind::kRead));
+  auto collect = [&](const char* sql, int columns) -> Result<std::vector<std::string>> {
+    sqlite3_stmt* raw = nullptr;
+    const int rc = sqlite3_prepare_v2(db, sql, -1, &raw, nullptr);
+    if (rc != SQLITE_OK) return SqlError(db, rc, std::string("preparing '") + sql + "'");
+    StmtPtr stmt(raw);
+    Query q(db, stmt.get());
+    std::vector<std::string> rows;
+    for (;;) {
+      TF_ASSIGN_OR_RETURN(bool row, q.Step());
+      if (!row || rows.size() >= 5) break;
+      std::string line;
+      for (int c = 0; c < columns; ++c) line += (c ? " " : "") + q.Text(c);
+      rows.push_back(std::move(line));
+    }
+    return rows;
+  };
+  auto join = [](const std::vector<std::string>& rows) {
+    std::string s;
+    for (const auto& r : rows) s += (s.empty() ? "" : "; ") + r;
+    return s;
+  };
+  TF_ASSIGN_OR_RETURN(auto integrity, collect("PRAGMA integrity_check", 1));
+  if (integrity.size() != 1 || integrity[0] != "ok") {
+    return Status::DataLoss("integrity_check: " + join(integrity));
+  }
+  TF_ASSIGN_OR_RETURN(auto fk, collect("PRAGMA foreign_key_check", 4));
+  if (!fk.empty()) return Status::DataLoss("foreign_key_check (table rowid parent fkid): " + join(fk));
+  TF_ASSIGN_OR_RETURN(auto broken, collect(kSqlBrokenTraces, 6));
+  if (!broken.empty()) {
+    return Status::DataLoss("traces not whole (trace_id length steps min max bad_blobs): " + join(broken));
+  }
+  return txn.Commit();
+}
+
+Status TraceStore::Checkpoint() {
+  std::lock_guard lock(impl_->mu);
+  if (impl_->options.read_only) return Status::FailedPrecondition("Checkpoint on a read-only store");
+  int log_frames = 0, done_frames = 0;
+  const int rc = sqlite3_wal_checkpoint_v2(impl_->db.get(), nullptr, SQLITE_CHECKPOINT_TRUNCATE, &log_frames,
+                                           &done_frames);
+  if (rc != SQLITE_OK) return SqlError(impl_->db.get(), rc, "WAL checkpoint (TRUNCATE)");
+  return Status::Ok();
+}
+
+}  // namespace traceflow::bank

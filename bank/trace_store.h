@@ -1,0 +1,213 @@
+// TraceStore: the durable SQLite store of the TraceBank engine (SPEC §3): banks, tasks,
+// rounds, traces with their per-step keys/actions/progress, and retrieval-head records.
+//
+// Thread safety: every method may be called from several threads at once; one TraceStore
+// owns one SQLite connection and serializes calls on an internal mutex. For reads that run
+// in parallel with each other and with a writer, open one TraceStore per thread on the same
+// file: the database is in WAL mode, so readers never wait for a writer. Several processes
+// may open the same file; writers take the lock with BEGIN IMMEDIATE and wait up to
+// `busy_timeout_ms`.
+//
+// Input floats: every key, action, progress, gripper and head-input value is checked before
+// anything is written; a NaN or infinite value is INVALID_ARGUMENT, never stored.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <limits>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "bank/types.h"
+#include "common/status.h"
+
+namespace traceflow::bank {
+
+// SQLite's PRAGMA synchronous, for commits in WAL mode.
+enum class Synchronous {
+  kOff,     // no fsync: a power loss may corrupt the file (a process crash cannot)
+  kNormal,  // fsync at checkpoints only: a power loss may lose the last commits, never corrupts
+  kFull,    // fsync the WAL at every commit: a committed trace or round survives power loss
+};
+
+struct TraceStoreOptions {
+  bool create_if_missing = true;  // create the file (and the schema) when absent
+  bool read_only = false;         // open read-only; the file must exist at the latest schema
+  int busy_timeout_ms = 5000;     // ms to wait for another writer's lock before UNAVAILABLE
+  Synchronous synchronous = Synchronous::kFull;  // durability of commits; see the enum
+};
+
+// Traces visible at every committed round: pass as `as_of_round`.
+inline constexpr std::int64_t kLatestRound = std::numeric_limits<std::int64_t>::max();
+
+// A count split by the outcome bit.
+struct OutcomeCounts {
+  std::int64_t success = 0;
+  std::int64_t failure = 0;
+};
+
+// One committed round of a bank and the traces admitted in it (not cumulative).
+struct RoundInfo {
+  std::int64_t round = 0;
+  std::int64_t created_unix_s = 0;  // commit time, seconds since the Unix epoch (UTC)
+  OutcomeCounts traces;
+};
+
+// Size of a bank as seen at one round (cumulative over rounds <= as_of).
+struct BankStats {
+  OutcomeCounts traces;
+  OutcomeCounts steps;
+  OutcomeCounts anchors;  // every anchor_stride-th step: ceil(L / D) per trace
+};
+
+// One row of the cheap trace listing: identity and size, no per-step data.
+struct TraceSummary {
+  std::int64_t trace_id = 0;
+  std::int64_t task_id = 0;
+  Outcome outcome = Outcome::kSuccess;
+  Source source = Source::kTrain;
+  std::int64_t round = 0;
+  std::int64_t length = 0;
+};
+
+// A registered retrieval head (SPEC §8).
+struct HeadRecord {
+  std::string fingerprint;           // SHA-256 of the weights file, 64 lowercase hex digits
+  std::string metadata_json = "{}";  // architecture and training notes; a JSON object
+  std::string path;                  // where the weights file lives; informational
+};
+
+class TraceStore {
+ public:
+  // Opens (or creates) the store at `path` and brings its schema up to date, one migration
+  // per transaction. FAILED_PRECONDITION if the file's schema is newer than this code's;
+  // NOT_FOUND if the file is absent and create_if_missing is false or read_only is true.
+  static Result<std::unique_ptr<TraceStore>> Open(const std::string& path,
+                                                  const TraceStoreOptions& options = {});
+
+  // The schema version this code writes (PRAGMA user_version after Open).
+  static int LatestSchemaVersion();
+
+  ~TraceStore();
+  TraceStore(const TraceStore&) = delete;
+  TraceStore& operator=(const TraceStore&) = delete;
+
+  // The file's schema version (== LatestSchemaVersion() once opened).
+  Result<int> SchemaVersion() const;
+
+  // ---- Banks -------------------------------------------------------------------------
+
+  // Creates a bank and its round 0. ALREADY_EXISTS on a taken name; INVALID_ARGUMENT on a
+  // bad name (1-128 chars of [A-Za-z0-9_.-], starting with a letter or digit), key_dim or
+  // action_dim <= 0, anchor_stride < 1, head_input_dim < 0; NOT_FOUND if head_fingerprint
+  // is set but not registered.
+  Status CreateBank(const BankInfo& info);
+
+  // The bank named `name`; NOT_FOUND if none.
+  Result<BankInfo> GetBank(const std::string& name) const;
+
+  // Every bank, ordered by name.
+  Result<std::vector<BankInfo>> ListBanks() const;
+
+  // Committed rounds of a bank in increasing order, with per-outcome trace counts.
+  Result<std::vector<RoundInfo>> ListRounds(const std::string& bank) const;
+
+  // Trace, step and anchor counts per outcome over rounds <= as_of_round.
+  Result<BankStats> Stats(const std::string& bank, std::int64_t as_of_round = kLatestRound) const;
+
+  // ---- Retrieval heads ---------------------------------------------------------------
+
+  // Records a head. OK if the same record exists already; ALREADY_EXISTS if the fingerprint
+  // is registered with another path or metadata; INVALID_ARGUMENT on a malformed
+  // fingerprint or metadata that is not a JSON object.
+  Status RegisterHead(const HeadRecord& head);
+
+  // The head with this fingerprint; NOT_FOUND if none.
+  Result<HeadRecord> GetHead(const std::string& fingerprint) const;
+
+  // Binds a bank to a registered head. NOT_FOUND for an unknown bank or head;
+  // FAILED_PRECONDITION if the bank holds traces under another head (re-keying is not
+  // supported yet: keys of two heads must never mix).
+  Status SetBankHead(const std::string& bank, const std::string& fingerprint);
+
+  // ---- Writing traces ----------------------------------------------------------------
+
+  // Imports training traces into round 0; returns their trace ids in input order.
+  // Every trace of the batch is validated first (see ValidateTrace); if one is bad, nothing
+  // is written. Then each trace commits in its own transaction, so a crash leaves every
+  // trace fully present or absent and other writers can interleave between traces. Empty
+  // progress becomes step/(L-1) (L = 1 gives 0). If a commit fails mid-batch, the error
+  // says how many traces of the batch were committed (a prefix, in input order).
+  // FAILED_PRECONDITION once round 1 exists: round 0 is the base of every snapshot.
+  Result<std::vector<std::int64_t>> ImportTraces(const std::string& bank,
+                                                 const std::vector<TraceData>& traces);
+
+  // Commits round r+1 (r = the bank's last round) holding `traces`, in one transaction:
+  // after a crash the round is entirely present or absent. Returns the new round. Traces
+  // are validated as for ImportTraces, and must carry their progress (already normalized).
+  // An empty list commits an empty round.
+  Result<std::int64_t> CommitRound(const std::string& bank, const std::vector<TraceData>& traces);
+
+  // OK when `trace` may be stored in `bank`: length >= 1; keys L x key_dim, finite, each of
+  // unit L2 norm within 1e-3 (never normalized on write); actions L x action_dim, finite;
+  // progress empty or L finite values in [0,1]; gripper empty or L finite values; head
+  // inputs empty or L x head_input_dim finite values; task a non-empty name; metadata a
+  // JSON object. INVALID_ARGUMENT otherwise, naming `index`, the task and the step.
+  static Status ValidateTrace(const BankInfo& bank, const TraceData& trace, std::size_t index);
+
+  // ---- Reading -----------------------------------------------------------------------
+
+  // Calls fn once per anchor (steps 0, D, 2D, ... of each trace) of the traces with
+  // round <= as_of_round, in increasing (trace_id, step) order, from one consistent
+  // snapshot. `key` points at key_dim floats, aligned, valid only during the call. Stops at
+  // the first non-OK Status of fn and returns it. fn must not call back into this
+  // TraceStore (its mutex is held). NOT_FOUND if the bank or the round (other than
+  // kLatestRound) does not exist; DATA_LOSS if a trace's anchors are not whole.
+  Status ForEachAnchor(const std::string& bank, std::int64_t as_of_round,
+                       const std::function<Status(Outcome, const float* key, const AnchorRef&)>& fn)
+      const;
+
+  // As ForEachAnchor, for the listed traces in the given order (e.g. those just imported),
+  // from one snapshot. NOT_FOUND for an unknown id, before fn is called at all.
+  Status ForEachAnchorOfTraces(
+      const std::vector<std::int64_t>& trace_ids,
+      const std::function<Status(Outcome, const float* key, const AnchorRef&)>& fn) const;
+
+  // One trace with every step's key, action, progress, gripper and head input; NOT_FOUND
+  // if absent; DATA_LOSS if its stored steps are not whole.
+  Result<StoredTrace> ReadTrace(std::int64_t trace_id) const;
+
+  // Traces with round <= as_of_round, ordered by trace id; no per-step data is read.
+  Result<std::vector<TraceSummary>> ListTraces(const std::string& bank,
+                                               std::int64_t as_of_round = kLatestRound) const;
+
+  // The id of task `name`; NOT_FOUND if no trace ever used it. Task ids are global to the
+  // file (shared by every bank), so forks and banks of one robot agree on them.
+  Result<std::int64_t> TaskId(const std::string& name) const;
+
+  // The name of task `task_id`; NOT_FOUND if none.
+  Result<std::string> TaskName(std::int64_t task_id) const;
+
+  // ---- Maintenance -------------------------------------------------------------------
+
+  // OK when PRAGMA integrity_check says "ok", no foreign key is dangling, and every trace
+  // holds exactly steps 0..L-1 with blobs of the bank's sizes; DATA_LOSS naming the first
+  // problems otherwise.
+  Status IntegrityCheck() const;
+
+  // Copies the WAL into the database file and truncates the WAL to zero bytes.
+  // UNAVAILABLE if a reader kept the checkpoint from completing.
+  Status Checkpoint();
+
+ private:
+  struct Impl;
+  explicit TraceStore(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+// Returns "off", "normal" or "full".
+const char* SynchronousName(Synchronous s);
+
+}  // namespace traceflow::bank

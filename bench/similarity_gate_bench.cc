@@ -1,0 +1,307 @@
+// Similarity Gate bench: latency of the exact success/failure searches against the time to
+// stream the key matrix once (the lower bound of any exact scan) and against a naive
+// brute-force scan (plain loop + full sort), at N = 10k, 100k, 300k anchors per outcome,
+// D = 1024. Prints one table; the whole run takes about a minute.
+//
+//   similarity_gate_bench [--quick]     (--quick: N = 10k, 30k only, fewer repetitions)
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "bank/similarity_gate.h"
+
+namespace tb = traceflow::bank;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+
+constexpr int kDim = 1024;
+constexpr int kTraces = 300;
+constexpr int kTasks = 4;
+constexpr int kPos = 16;
+constexpr int kNeg = 8;
+
+struct Rng {
+  std::uint64_t s;
+  std::uint64_t Next() {
+    s ^= s << 13;
+    s ^= s >> 7;
+    s ^= s << 17;
+    return s;
+  }
+  float Uniform() { return static_cast<float>(Next() >> 40) * (1.0f / 16777216.0f) * 2.0f - 1.0f; }
+};
+
+void RandomUnit(Rng& rng, float* x, int d) {
+  double sq = 0.0;
+  for (int i = 0; i < d; ++i) {
+    x[i] = rng.Uniform();
+    sq += static_cast<double>(x[i]) * x[i];
+  }
+  const float inv = static_cast<float>(1.0 / std::sqrt(sq));
+  for (int i = 0; i < d; ++i) x[i] *= inv;
+}
+
+long VmRssKb() {
+  std::ifstream f("/proc/self/status");
+  std::string line;
+  while (std::getline(f, line)) {
+    if (line.rfind("VmRSS:", 0) == 0) return std::stol(line.substr(6));
+  }
+  return -1;
+}
+
+std::string CpuModel() {
+  std::ifstream f("/proc/cpuinfo");
+  std::string line;
+  while (std::getline(f, line)) {
+    if (line.rfind("model name", 0) == 0) return line.substr(line.find(':') + 2);
+  }
+  return "unknown";
+}
+
+std::string LoadAvg() {
+  std::ifstream f("/proc/loadavg");
+  std::string a, b, c;
+  f >> a >> b >> c;
+  return a + " " + b + " " + c;
+}
+
+double Seconds(Clock::time_point a, Clock::time_point b) {
+  return std::chrono::duration<double>(b - a).count();
+}
+
+struct Stats {
+  double median = 0;
+  double p99 = 0;
+};
+
+Stats Summarize(std::vector<double> t) {
+  std::sort(t.begin(), t.end());
+  Stats s;
+  s.median = t[t.size() / 2];
+  s.p99 = t[std::min(t.size() - 1, static_cast<std::size_t>(std::ceil(0.99 * t.size())) - 1)];
+  return s;
+}
+
+// The memory read bound: a multi-accumulator sum over the same bytes, built like the gate's
+// kernel (AVX2 clone where the CPU has it, SSE2 otherwise) so that the ratio compares
+// like with like.
+typedef float V8 __attribute__((vector_size(32)));
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+__attribute__((target_clones("avx2", "default")))
+#endif
+float StreamSum(const float* x, std::size_t n) {
+  V8 acc[4] = {};
+  std::size_t i = 0;
+  for (; i + 32 <= n; i += 32) {
+    for (int j = 0; j < 4; ++j) {
+      V8 v;
+      std::memcpy(&v, x + i + 8 * j, sizeof(V8));
+      acc[j] += v;
+    }
+  }
+  float s = 0;
+  for (; i < n; ++i) s += x[i];
+  for (int j = 0; j < 4; ++j) {
+    for (int l = 0; l < 8; ++l) s += acc[j][l];
+  }
+  return s;
+}
+
+struct NaiveHit {
+  float sim;
+  std::int64_t trace;
+  std::int32_t step;
+};
+
+// Naive brute force: score every row with a plain loop, sort everything, group by trace.
+std::vector<NaiveHit> NaiveSuccess(const tb::SimilarityGate& gate, const float* q, int k) {
+  const std::int64_t n = gate.size(tb::Outcome::kSuccess);
+  const float* keys = gate.keys(tb::Outcome::kSuccess);
+  std::vector<NaiveHit> all;
+  all.reserve(static_cast<std::size_t>(n));
+  for (std::int64_t r = 0; r < n; ++r) {
+    float s = 0.0f;
+    for (int d = 0; d < kDim; ++d) s += keys[r * kDim + d] * q[d];
+    const auto& a = gate.anchor(tb::Outcome::kSuccess, r);
+    all.push_back({s, a.trace_id, a.step});
+  }
+  std::sort(all.begin(), all.end(), [](const NaiveHit& a, const NaiveHit& b) {
+    if (a.sim != b.sim) return a.sim > b.sim;
+    if (a.trace != b.trace) return a.trace < b.trace;
+    return a.step < b.step;
+  });
+  std::vector<NaiveHit> out;
+  for (const NaiveHit& h : all) {
+    if (static_cast<int>(out.size()) == k) break;
+    bool seen = false;
+    for (const NaiveHit& o : out) seen = seen || o.trace == h.trace;
+    if (!seen) out.push_back(h);
+  }
+  return out;
+}
+
+volatile float g_sink = 0.0f;
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  const bool quick = argc > 1 && std::strcmp(argv[1], "--quick") == 0;
+  const std::vector<std::int64_t> sizes =
+      quick ? std::vector<std::int64_t>{10000, 30000} : std::vector<std::int64_t>{10000, 100000, 300000};
+
+  std::printf("similarity_gate_bench: D=%d, K+=%d, K-=%d, %d traces, %d tasks per outcome\n",
+              kDim, kPos, kNeg, kTraces, kTasks);
+  std::printf("machine: nproc=%u, cpu=\"%s\", loadavg %s; single thread\n",
+              std::thread::hardware_concurrency(), CpuModel().c_str(), LoadAvg().c_str());
+
+  Rng rng{0x9E3779B97F4A7C15ull};
+  std::vector<float> queries(static_cast<std::size_t>(64) * kDim);
+  for (int q = 0; q < 64; ++q) RandomUnit(rng, queries.data() + q * kDim, kDim);
+
+  double base_ns_per_row = 0.0;
+  for (const std::int64_t n : sizes) {
+    const long rss0 = VmRssKb();
+    tb::SimilarityGate gate(kDim);
+    std::vector<float> row(kDim);
+    const std::int64_t per_trace = std::max<std::int64_t>(1, n / kTraces);
+    for (tb::Outcome o : {tb::Outcome::kSuccess, tb::Outcome::kFailure}) {
+      gate.Reserve(o, n);
+      for (std::int64_t r = 0; r < n; ++r) {
+        RandomUnit(rng, row.data(), kDim);
+        tb::AnchorRef a;
+        a.trace_id = (o == tb::Outcome::kSuccess ? 0 : 1000000) + r / per_trace;
+        a.step = static_cast<std::int32_t>((r % per_trace) * 5);
+        a.progress = static_cast<float>(r % per_trace) / static_cast<float>(std::max<std::int64_t>(1, per_trace - 1));
+        a.task_id = (r / per_trace) % kTasks;
+        a.round = (r / per_trace) % 3;
+        if (!gate.Append(o, row.data(), kDim, a).ok()) return 1;
+      }
+    }
+    const long rss1 = VmRssKb();
+    const double raw = 2.0 * static_cast<double>(n) * kDim * sizeof(float);
+    const int reps = quick ? 20 : (n <= 10000 ? 200 : n <= 100000 ? 60 : 30);
+    const double bytes = static_cast<double>(n) * kDim * sizeof(float);
+
+    // Stream bound and searches, interleaved per repetition so that every variant sees the
+    // same machine state (the box is shared); ratios are medians of per-repetition ratios.
+    tb::GateScratch scratch;
+    tb::GateFilter all;
+    const std::optional<tb::ProgressBand> band = tb::ProgressBand{0.5f, 0.15f};
+    const std::int64_t one_task[] = {1};
+    tb::GateFilter task_filter;
+    task_filter.task_ids = one_task;
+    task_filter.as_of_round = 1;
+    // Each search is paired with a stream over the matrix it reads, run just before it.
+    enum { kStream, kSucc, kSuccTask, kStreamFail, kFail, kFailBand, kVariants };
+    std::vector<double> t[kVariants];
+    std::vector<double> ratio[kVariants];
+    const std::size_t floats = static_cast<std::size_t>(n) * kDim;
+    for (int i = 0; i < reps; ++i) {
+      const float* q = queries.data() + (i % 64) * kDim;
+      double ti[kVariants];
+      auto t0 = Clock::now();
+      g_sink = g_sink + StreamSum(gate.keys(tb::Outcome::kSuccess), floats);
+      auto t1 = Clock::now();
+      ti[kStream] = Seconds(t0, t1);
+      g_sink = g_sink + gate.SearchSuccess(q, kDim, kPos, all, &scratch)->front().similarity;
+      t0 = Clock::now();
+      ti[kSucc] = Seconds(t1, t0);
+      g_sink = g_sink + gate.SearchSuccess(q, kDim, kPos, task_filter, &scratch)->front().similarity;
+      t1 = Clock::now();
+      ti[kSuccTask] = Seconds(t0, t1);
+      g_sink = g_sink + StreamSum(gate.keys(tb::Outcome::kFailure), floats);
+      t0 = Clock::now();
+      ti[kStreamFail] = Seconds(t1, t0);
+      g_sink = g_sink + gate.SearchFailure(q, kDim, kNeg, all, std::nullopt, &scratch)->front().similarity;
+      t1 = Clock::now();
+      ti[kFail] = Seconds(t0, t1);
+      g_sink = g_sink + gate.SearchFailure(q, kDim, kNeg, all, band, &scratch)->front().similarity;
+      t0 = Clock::now();
+      ti[kFailBand] = Seconds(t1, t0);
+      for (int v = 0; v < kVariants; ++v) {
+        t[v].push_back(ti[v]);
+        ratio[v].push_back(ti[v] / ti[v < kStreamFail ? kStream : kStreamFail]);
+      }
+    }
+    const Stats stream = Summarize(t[kStream]);
+    const Stats stream_fail = Summarize(t[kStreamFail]);
+    const Stats succ = Summarize(t[kSucc]);
+    const Stats fail = Summarize(t[kFail]);
+    const Stats fail_band = Summarize(t[kFailBand]);
+    const Stats succ_task = Summarize(t[kSuccTask]);
+
+    // Naive scan (fewer repetitions: it is slow) and a correctness spot check.
+    std::vector<double> tn;
+    bool agree = true;
+    for (int i = 0; i < std::max(3, reps / 10); ++i) {
+      const float* q = queries.data() + (i % 64) * kDim;
+      const auto t0 = Clock::now();
+      const auto naive = NaiveSuccess(gate, q, kPos);
+      tn.push_back(Seconds(t0, Clock::now()));
+      auto r = gate.SearchSuccess(q, kDim, kPos, all, &scratch);
+      agree = agree && r->size() == naive.size();
+      for (std::size_t j = 0; agree && j < naive.size(); ++j) {
+        agree = (*r)[j].trace_id == naive[j].trace && (*r)[j].step == naive[j].step &&
+                std::fabs((*r)[j].similarity - naive[j].sim) < 1e-5f;
+      }
+    }
+    const Stats naive = Summarize(tn);
+
+    std::printf("\nN = %lld anchors per outcome (%.1f MB keys each)\n", static_cast<long long>(n),
+                bytes / 1e6);
+    std::printf("  memory: gate holds %.1f MB for %.1f MB raw keys (x%.3f); VmRSS %+.1f MB (x%.3f)\n",
+                static_cast<double>(gate.MemoryBytes()) / 1e6, raw / 1e6,
+                static_cast<double>(gate.MemoryBytes()) / raw,
+                static_cast<double>(rss1 - rss0) * 1024.0 / 1e6,
+                static_cast<double>(rss1 - rss0) * 1024.0 / raw);
+    auto line = [&](const char* name, const Stats& st, int v) {
+      std::printf("  %-32s median %8.3f ms  p99 %8.3f ms  %6.2f GB/s  x%.2f stream  x%.3f naive\n",
+                  name, st.median * 1e3, st.p99 * 1e3, bytes / st.median / 1e9,
+                  v >= 0 ? Summarize(ratio[v]).median : st.median / stream.median,
+                  st.median / naive.median);
+    };
+    std::printf("  (GB/s = key bytes of the matrix / time; x stream = median per-repetition ratio to the\n"
+                "   stream over the same matrix, run just before)\n");
+    line("stream sum, success keys", stream, kStream);
+    line("gate success K+=16", succ, kSucc);
+    line("gate success, 1 of 4 tasks, r<=1", succ_task, kSuccTask);
+    line("stream sum, failure keys", stream_fail, kStreamFail);
+    line("gate failure K-=8", fail, kFail);
+    line("gate failure, band 0.5+-0.15", fail_band, kFailBand);
+    line("naive loop + full sort", naive, -1);
+    std::printf("  naive == gate on %zu queries: %s\n", tn.size(), agree ? "yes" : "NO");
+    const double ns_per_row = succ.median / static_cast<double>(n) * 1e9;
+    const double stream_ns_per_row = stream.median / static_cast<double>(n) * 1e9;
+    if (base_ns_per_row == 0.0) base_ns_per_row = ns_per_row;
+    std::printf("  linearity: success %.1f ns/anchor (x%.2f of N=%lld's); stream %.1f ns/anchor\n",
+                ns_per_row, ns_per_row / base_ns_per_row, static_cast<long long>(sizes.front()),
+                stream_ns_per_row);
+
+    for (int nq : {1, 4, 16}) {
+      std::vector<double> tq;
+      for (int i = 0; i < std::max(5, reps / 4); ++i) {
+        const float* q = queries.data() + (i % 4) * kDim;
+        const auto t0 = Clock::now();
+        auto r = gate.SearchSuccessBatch(q, nq, kDim, kPos, all, &scratch);
+        tq.push_back(Seconds(t0, Clock::now()));
+        g_sink = g_sink + (*r)[0].front().similarity;
+      }
+      const Stats sq = Summarize(tq);
+      std::printf("  batched success Q=%-2d  per query median %8.3f ms (x%.2f of one single search)\n",
+                  nq, sq.median * 1e3 / nq, sq.median / nq / succ.median);
+    }
+    gate.Clear();
+    gate.ShrinkToFit();
+  }
+  return g_sink == 12345.0f ? 2 : 0;
+}

@@ -1,0 +1,565 @@
+// SimilarityGate against a brute-force reference written here with plain loops (score every
+// row, filter, sort everything, group by trace): the gate must return exactly what the
+// reference returns, in the same order.
+
+#include "bank/similarity_gate.h"
+
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <optional>
+#include <random>
+#include <set>
+#include <thread>
+#include <vector>
+
+namespace traceflow::bank {
+namespace {
+
+// ---------------------------------------------------------------- reference implementation
+
+struct RefRow {
+  std::vector<float> key;
+  AnchorRef ref;
+};
+
+struct RefFilter {
+  std::set<std::int64_t> tasks;  // empty = all
+  std::int64_t as_of = kAllRounds;
+  std::set<std::int64_t> excluded;
+  bool has_band = false;
+  float centre = 0;
+  float band = 0;
+};
+
+struct RefHit {
+  double sim;
+  std::int64_t trace;
+  std::int32_t step;
+  std::int64_t row;
+  float progress;
+};
+
+std::vector<RefHit> Reference(const std::vector<RefRow>& rows, const float* q, int d, int k,
+                              const RefFilter& f, bool per_trace) {
+  std::vector<RefHit> all;
+  for (std::size_t r = 0; r < rows.size(); ++r) {
+    const AnchorRef& a = rows[r].ref;
+    if (a.round > f.as_of) continue;
+    if (!f.tasks.empty() && f.tasks.count(a.task_id) == 0) continue;
+    if (f.excluded.count(a.trace_id) != 0) continue;
+    if (f.has_band && !(std::fabs(a.progress - f.centre) <= f.band)) continue;
+    double s = 0;
+    for (int i = 0; i < d; ++i) s += static_cast<double>(rows[r].key[i]) * q[i];
+    all.push_back({s, a.trace_id, a.step, static_cast<std::int64_t>(r), a.progress});
+  }
+  std::sort(all.begin(), all.end(), [](const RefHit& a, const RefHit& b) {
+    if (a.sim != b.sim) return a.sim > b.sim;
+    if (a.trace != b.trace) return a.trace < b.trace;
+    if (a.step != b.step) return a.step < b.step;
+    return a.row < b.row;
+  });
+  std::vector<RefHit> out;
+  std::set<std::int64_t> seen;
+  for (const RefHit& h : all) {
+    if (static_cast<int>(out.size()) >= k) break;
+    if (per_trace) {
+      if (seen.count(h.trace) != 0) continue;
+      seen.insert(h.trace);
+    }
+    out.push_back(h);
+  }
+  return out;
+}
+
+// ---------------------------------------------------------------- data
+
+// Unit vectors with m nonzeros of ±1/sqrt(m) (m = 4 or 16): every product and partial sum
+// is exact in float, so the gate's scores equal the reference's bit for bit whatever the
+// summation order, and ties are frequent.
+std::vector<float> GridUnit(std::mt19937_64& rng, int d) {
+  const int m = d >= 16 && (rng() % 2 == 0) ? 16 : 4;
+  const float v = m == 16 ? 0.25f : 0.5f;
+  std::vector<float> x(d, 0.0f);
+  std::vector<int> idx(d);
+  for (int i = 0; i < d; ++i) idx[i] = i;
+  std::shuffle(idx.begin(), idx.end(), rng);
+  for (int i = 0; i < m; ++i) x[idx[i]] = (rng() % 2 == 0) ? v : -v;
+  return x;
+}
+
+std::vector<float> GaussianUnit(std::mt19937_64& rng, int d) {
+  std::normal_distribution<float> g;
+  std::vector<float> x(d);
+  double sq = 0;
+  for (float& v : x) {
+    v = g(rng);
+    sq += static_cast<double>(v) * v;
+  }
+  for (float& v : x) v = static_cast<float>(v / std::sqrt(sq));
+  return x;
+}
+
+struct Bank {
+  int d = 0;
+  std::vector<RefRow> rows[2];  // by outcome
+};
+
+// Builds random anchors: traces of random length with random (possibly negative) ids, most
+// rows contiguous per trace, some shuffled; keys drawn from a small pool to force ties.
+Bank MakeBank(std::mt19937_64& rng, int n_per_outcome, int d, bool grid) {
+  Bank b;
+  b.d = d;
+  const int pool_size = 1 + static_cast<int>(rng() % 40);
+  std::vector<std::vector<float>> pool;
+  for (int i = 0; i < pool_size; ++i) pool.push_back(grid ? GridUnit(rng, d) : GaussianUnit(rng, d));
+  for (int o = 0; o < 2; ++o) {
+    auto& rows = b.rows[o];
+    std::int64_t trace = static_cast<std::int64_t>(rng() % 1000) - 500;
+    while (static_cast<int>(rows.size()) < n_per_outcome) {
+      trace += 1 + static_cast<std::int64_t>(rng() % 7);
+      const int len = 1 + static_cast<int>(rng() % 30);
+      const std::int64_t task = static_cast<std::int64_t>(rng() % 5);
+      const std::int64_t round = static_cast<std::int64_t>(rng() % 4);
+      for (int s = 0; s < len && static_cast<int>(rows.size()) < n_per_outcome; ++s) {
+        RefRow r;
+        const bool from_pool = rng() % 3 != 0;
+        r.key = from_pool ? pool[rng() % pool.size()] : (grid ? GridUnit(rng, d) : GaussianUnit(rng, d));
+        r.ref.trace_id = trace;
+        r.ref.step = 5 * s + (rng() % 10 == 0 ? -5 * std::min(s, 1) : 0);  // some repeated steps
+        r.ref.progress = static_cast<float>(rng() % 21) / 20.0f;
+        r.ref.task_id = rng() % 20 == 0 ? (task + 1) % 5 : task;  // rarely, a row of another task
+        r.ref.round = rng() % 10 == 0 ? (round + 1) % 4 : round;
+        rows.push_back(r);
+      }
+    }
+    // Shuffle a few rows so that some traces are not contiguous.
+    for (int i = 0; i < n_per_outcome / 20; ++i) {
+      std::swap(rows[rng() % rows.size()], rows[rng() % rows.size()]);
+    }
+  }
+  return b;
+}
+
+Outcome OutcomeOf(int o) { return o == 1 ? Outcome::kSuccess : Outcome::kFailure; }
+
+SimilarityGate BuildGate(const Bank& b) {
+  SimilarityGate gate(b.d);
+  for (int o = 0; o < 2; ++o) {
+    gate.Reserve(OutcomeOf(o), static_cast<std::int64_t>(b.rows[o].size()));
+    for (const RefRow& r : b.rows[o]) {
+      EXPECT_TRUE(gate.Append(OutcomeOf(o), r.key.data(), b.d, r.ref).ok());
+    }
+  }
+  return gate;
+}
+
+struct FilterPair {
+  RefFilter ref;
+  std::vector<std::int64_t> tasks;
+  std::vector<std::int64_t> excluded;
+  GateFilter gate;
+  std::optional<ProgressBand> band;
+};
+
+FilterPair RandomFilter(std::mt19937_64& rng, const Bank& b) {
+  FilterPair f;
+  const int nt = static_cast<int>(rng() % 4);  // 0 = whole bank
+  for (int i = 0; i < nt; ++i) f.tasks.push_back(static_cast<std::int64_t>(rng() % 6));  // 5 absent
+  const int as_of_choice = static_cast<int>(rng() % 6);
+  f.ref.as_of = as_of_choice == 5 ? kAllRounds : as_of_choice - 1;
+  const int ne = static_cast<int>(rng() % 4);
+  for (int i = 0; i < ne; ++i) {
+    const auto& rows = b.rows[rng() % 2];
+    if (!rows.empty() && rng() % 4 != 0) {
+      f.excluded.push_back(rows[rng() % rows.size()].ref.trace_id);
+    } else {
+      f.excluded.push_back(123456789);  // not in the bank
+    }
+  }
+  if (rng() % 2 == 0) {
+    const float bands[] = {0.0f, 0.05f, 0.15f, 0.3f, 2.0f};
+    f.band = ProgressBand{static_cast<float>(rng() % 21) / 20.0f, bands[rng() % 5]};
+    f.ref.has_band = true;
+    f.ref.centre = f.band->centre;
+    f.ref.band = f.band->band;
+  }
+  f.ref.tasks.insert(f.tasks.begin(), f.tasks.end());
+  f.ref.excluded.insert(f.excluded.begin(), f.excluded.end());
+  f.gate.task_ids = f.tasks;
+  f.gate.as_of_round = f.ref.as_of;
+  f.gate.exclude_trace_ids = f.excluded;
+  return f;
+}
+
+void ExpectSameExact(const std::vector<GateHit>& got, const std::vector<RefHit>& want,
+                     const char* what) {
+  ASSERT_EQ(got.size(), want.size()) << what;
+  for (std::size_t i = 0; i < got.size(); ++i) {
+    SCOPED_TRACE(::testing::Message() << what << " hit " << i);
+    EXPECT_EQ(got[i].trace_id, want[i].trace);
+    EXPECT_EQ(got[i].step, want[i].step);
+    EXPECT_EQ(got[i].row, want[i].row);
+    EXPECT_EQ(got[i].progress, want[i].progress);
+    EXPECT_NEAR(got[i].similarity, want[i].sim, 1e-5);
+    EXPECT_EQ(static_cast<double>(got[i].similarity), want[i].sim);  // grid keys: exact
+  }
+}
+
+// ---------------------------------------------------------------- randomized equivalence
+
+TEST(SimilarityGateTest, RandomizedEqualsBruteForceExactly) {
+  std::mt19937_64 rng(20240601);
+  const int sizes[] = {0, 1, 2, 7, 40, 255, 256, 257, 600, 2000};
+  const int dims[] = {4, 5, 16, 17, 31, 64, 100};
+  int searches = 0;
+  for (int cfg = 0; cfg < 120; ++cfg) {
+    const int n = sizes[rng() % std::size(sizes)];
+    const int d = dims[rng() % std::size(dims)];
+    SCOPED_TRACE(::testing::Message() << "cfg " << cfg << " n " << n << " d " << d);
+    const Bank b = MakeBank(rng, n, d, /*grid=*/true);
+    const SimilarityGate gate = BuildGate(b);
+    for (int qi = 0; qi < 25; ++qi) {
+      // Queries: half from the bank's own keys (similarity 1 ties), half fresh.
+      std::vector<float> q = GridUnit(rng, d);
+      if (qi % 2 == 0 && n > 0) q = b.rows[rng() % 2][rng() % n].key;
+      const FilterPair f = RandomFilter(rng, b);
+      const int ks[] = {0, 1, 2, 3, 8, 16, 50, 100000};
+      const int k = ks[rng() % std::size(ks)];
+
+      RefFilter no_band = f.ref;
+      no_band.has_band = false;
+      auto s = gate.SearchSuccess(q.data(), d, k, f.gate);
+      ASSERT_TRUE(s.ok()) << s.status().ToString();
+      ExpectSameExact(*s, Reference(b.rows[1], q.data(), d, k, no_band, true), "success");
+
+      auto fl = gate.SearchFailure(q.data(), d, k, f.gate, f.band);
+      ASSERT_TRUE(fl.ok()) << fl.status().ToString();
+      ExpectSameExact(*fl, Reference(b.rows[0], q.data(), d, k, f.ref, false), "failure");
+      searches += 2;
+      if (::testing::Test::HasFailure()) return;
+    }
+  }
+  EXPECT_GE(searches, 6000);
+}
+
+TEST(SimilarityGateTest, RandomFloatKeysMatchBruteForce) {
+  // Generic float keys: summation order differs from the reference, so near-ties (within
+  // 1e-5) may swap; everything else must be identical.
+  std::mt19937_64 rng(77);
+  int identical = 0;
+  int total = 0;
+  for (int cfg = 0; cfg < 12; ++cfg) {
+    const int d = cfg % 2 == 0 ? 1024 : 33;
+    const int n = 300 + static_cast<int>(rng() % 1500);
+    const Bank b = MakeBank(rng, n, d, /*grid=*/false);
+    const SimilarityGate gate = BuildGate(b);
+    for (int qi = 0; qi < 20; ++qi) {
+      const std::vector<float> q = GaussianUnit(rng, d);
+      const FilterPair f = RandomFilter(rng, b);
+      for (int o = 0; o < 2; ++o) {
+        const bool success = o == 1;
+        RefFilter rf = f.ref;
+        if (success) rf.has_band = false;
+        const int k = success ? 16 : 8;
+        auto got = success ? gate.SearchSuccess(q.data(), d, k, f.gate)
+                           : gate.SearchFailure(q.data(), d, k, f.gate, f.band);
+        ASSERT_TRUE(got.ok());
+        const auto want = Reference(b.rows[o], q.data(), d, k, rf, success);
+        ASSERT_EQ(got->size(), want.size());
+        bool same = true;
+        for (std::size_t i = 0; i < want.size(); ++i) {
+          const GateHit& g = (*got)[i];
+          // The k-th best values agree even when identities of near-ties swap.
+          EXPECT_NEAR(g.similarity, want[i].sim, 1e-5);
+          // The reported similarity is the row's true similarity.
+          double true_sim = 0;
+          for (int j = 0; j < d; ++j) true_sim += static_cast<double>(b.rows[o][g.row].key[j]) * q[j];
+          EXPECT_NEAR(g.similarity, true_sim, 1e-5);
+          EXPECT_EQ(b.rows[o][g.row].ref.trace_id, g.trace_id);
+          EXPECT_EQ(b.rows[o][g.row].ref.step, g.step);
+          if (g.trace_id != want[i].trace || g.step != want[i].step) {
+            same = false;
+            EXPECT_LT(std::fabs(g.similarity - want[i].sim), 1e-5) << "swap without a near-tie";
+          }
+        }
+        identical += same ? 1 : 0;
+        ++total;
+      }
+    }
+  }
+  EXPECT_GE(identical, total * 95 / 100);
+}
+
+TEST(SimilarityGateTest, BatchedEqualsSingleCalls) {
+  std::mt19937_64 rng(5);
+  for (int cfg = 0; cfg < 30; ++cfg) {
+    const int d = cfg % 3 == 0 ? 1024 : static_cast<int>(4 + rng() % 90);
+    const int n = static_cast<int>(rng() % 900);
+    const Bank b = MakeBank(rng, n, d, /*grid=*/cfg % 2 == 0);
+    const SimilarityGate gate = BuildGate(b);
+    const int nq = 1 + static_cast<int>(rng() % 40);  // crosses kBatchGroup
+    std::vector<float> z;
+    std::vector<std::optional<ProgressBand>> bands;
+    for (int i = 0; i < nq; ++i) {
+      const auto q = cfg % 2 == 0 ? GridUnit(rng, d) : GaussianUnit(rng, d);
+      z.insert(z.end(), q.begin(), q.end());
+      if (rng() % 2 == 0) {
+        bands.push_back(ProgressBand{static_cast<float>(rng() % 21) / 20.0f, 0.15f});
+      } else {
+        bands.push_back(std::nullopt);
+      }
+    }
+    FilterPair f = RandomFilter(rng, b);
+    const int k = 1 + static_cast<int>(rng() % 20);
+    GateScratch scratch;
+    auto sb = gate.SearchSuccessBatch(z.data(), nq, d, k, f.gate, &scratch);
+    auto fb = gate.SearchFailureBatch(z.data(), nq, d, k, f.gate, bands, &scratch);
+    auto fb_noband = gate.SearchFailureBatch(z.data(), nq, d, k, f.gate, {}, &scratch);
+    ASSERT_TRUE(sb.ok() && fb.ok() && fb_noband.ok());
+    ASSERT_EQ(sb->size(), static_cast<std::size_t>(nq));
+    for (int i = 0; i < nq; ++i) {
+      const float* q = z.data() + static_cast<std::ptrdiff_t>(i) * d;
+      auto s = gate.SearchSuccess(q, d, k, f.gate);
+      auto fl = gate.SearchFailure(q, d, k, f.gate, bands[i]);
+      auto fl0 = gate.SearchFailure(q, d, k, f.gate, std::nullopt);
+      ASSERT_TRUE(s.ok() && fl.ok() && fl0.ok());
+      EXPECT_EQ((*sb)[i], *s) << "query " << i;  // bitwise: GateHit == compares floats exactly
+      EXPECT_EQ((*fb)[i], *fl) << "query " << i;
+      EXPECT_EQ((*fb_noband)[i], *fl0) << "query " << i;
+    }
+  }
+}
+
+// ---------------------------------------------------------------- handcrafted cases
+
+AnchorRef Ref(std::int64_t trace, std::int32_t step, float p = 0.0f, std::int64_t task = 0,
+              std::int64_t round = 0) {
+  AnchorRef a;
+  a.trace_id = trace;
+  a.step = step;
+  a.progress = p;
+  a.task_id = task;
+  a.round = round;
+  return a;
+}
+
+TEST(SimilarityGateTest, TieBreaking) {
+  SimilarityGate gate(2);
+  const float e0[] = {1, 0};
+  const float e1[] = {0, 1};
+  const float mid[] = {0.6f, 0.8f};
+  // Success: traces 7 and 3 tie at similarity 1; trace 7 holds two tying anchors.
+  ASSERT_TRUE(gate.Append(Outcome::kSuccess, e0, 2, Ref(7, 10)).ok());
+  ASSERT_TRUE(gate.Append(Outcome::kSuccess, e0, 2, Ref(7, 5)).ok());
+  ASSERT_TRUE(gate.Append(Outcome::kSuccess, mid, 2, Ref(1, 0)).ok());
+  ASSERT_TRUE(gate.Append(Outcome::kSuccess, e0, 2, Ref(3, 20)).ok());
+  ASSERT_TRUE(gate.Append(Outcome::kSuccess, e1, 2, Ref(2, 0)).ok());
+  auto s = gate.SearchSuccess(e0, 2, 10, {});
+  ASSERT_TRUE(s.ok());
+  ASSERT_EQ(s->size(), 4u);
+  EXPECT_EQ((*s)[0].trace_id, 3);
+  EXPECT_EQ((*s)[0].step, 20);
+  EXPECT_EQ((*s)[1].trace_id, 7);
+  EXPECT_EQ((*s)[1].step, 5);  // within a trace, tying anchors → lower step
+  EXPECT_EQ((*s)[1].row, 1);
+  EXPECT_EQ((*s)[2].trace_id, 1);
+  EXPECT_FLOAT_EQ((*s)[2].similarity, 0.6f);
+  EXPECT_EQ((*s)[3].trace_id, 2);
+  EXPECT_EQ((*s)[3].similarity, 0.0f);
+
+  // Failure: several anchors of one trace; duplicated (trace, step) rows → lower row.
+  ASSERT_TRUE(gate.Append(Outcome::kFailure, e0, 2, Ref(9, 5)).ok());
+  ASSERT_TRUE(gate.Append(Outcome::kFailure, e0, 2, Ref(9, 0)).ok());
+  ASSERT_TRUE(gate.Append(Outcome::kFailure, e0, 2, Ref(4, 5)).ok());
+  ASSERT_TRUE(gate.Append(Outcome::kFailure, e0, 2, Ref(4, 5)).ok());
+  auto f = gate.SearchFailure(e0, 2, 3, {}, std::nullopt);
+  ASSERT_TRUE(f.ok());
+  ASSERT_EQ(f->size(), 3u);
+  EXPECT_EQ((*f)[0].trace_id, 4);
+  EXPECT_EQ((*f)[0].row, 2);
+  EXPECT_EQ((*f)[1].trace_id, 4);
+  EXPECT_EQ((*f)[1].row, 3);
+  EXPECT_EQ((*f)[2].trace_id, 9);
+  EXPECT_EQ((*f)[2].step, 0);
+}
+
+TEST(SimilarityGateTest, SuccessKeepsOneAnchorPerTraceFailureDoesNot) {
+  SimilarityGate gate(2);
+  const float a[] = {1, 0};
+  const float b[] = {0.8f, 0.6f};
+  for (int s = 0; s < 5; ++s) {
+    ASSERT_TRUE(gate.Append(Outcome::kSuccess, a, 2, Ref(1, 5 * s)).ok());
+    ASSERT_TRUE(gate.Append(Outcome::kFailure, a, 2, Ref(1, 5 * s)).ok());
+  }
+  ASSERT_TRUE(gate.Append(Outcome::kSuccess, b, 2, Ref(2, 0)).ok());
+  ASSERT_TRUE(gate.Append(Outcome::kFailure, b, 2, Ref(2, 0)).ok());
+  auto s = gate.SearchSuccess(a, 2, 3, {});
+  ASSERT_TRUE(s.ok());
+  ASSERT_EQ(s->size(), 2u);  // two traces, fewer than K
+  EXPECT_EQ((*s)[0].trace_id, 1);
+  EXPECT_EQ((*s)[1].trace_id, 2);
+  auto f = gate.SearchFailure(a, 2, 3, {}, std::nullopt);
+  ASSERT_TRUE(f.ok());
+  ASSERT_EQ(f->size(), 3u);
+  for (const GateHit& h : *f) EXPECT_EQ(h.trace_id, 1);
+  EXPECT_EQ((*f)[2].step, 10);
+}
+
+TEST(SimilarityGateTest, FiltersScopeRoundExclusionAndBand) {
+  SimilarityGate gate(2);
+  const float a[] = {1, 0};
+  ASSERT_TRUE(gate.Append(Outcome::kFailure, a, 2, Ref(1, 0, 0.10f, /*task=*/1, /*round=*/0)).ok());
+  ASSERT_TRUE(gate.Append(Outcome::kFailure, a, 2, Ref(2, 0, 0.50f, 2, 1)).ok());
+  ASSERT_TRUE(gate.Append(Outcome::kFailure, a, 2, Ref(3, 0, 0.60f, 1, 2)).ok());
+  ASSERT_TRUE(gate.Append(Outcome::kFailure, a, 2, Ref(4, 0, 0.65f, 3, 0)).ok());
+  auto ids = [&](const GateFilter& f, std::optional<ProgressBand> band) {
+    std::vector<std::int64_t> out;
+    auto r = gate.SearchFailure(a, 2, 10, f, band);
+    EXPECT_TRUE(r.ok());
+    for (const GateHit& h : *r) out.push_back(h.trace_id);
+    return out;
+  };
+  using V = std::vector<std::int64_t>;
+  EXPECT_EQ(ids({}, std::nullopt), (V{1, 2, 3, 4}));
+  const std::int64_t t1[] = {1};
+  const std::int64_t t13[] = {3, 1, 3};
+  GateFilter f;
+  f.task_ids = t1;
+  EXPECT_EQ(ids(f, std::nullopt), (V{1, 3}));
+  f.task_ids = t13;
+  EXPECT_EQ(ids(f, std::nullopt), (V{1, 3, 4}));
+  f.as_of_round = 1;
+  EXPECT_EQ(ids(f, std::nullopt), (V{1, 4}));
+  f = {};
+  f.as_of_round = -1;
+  EXPECT_TRUE(ids(f, std::nullopt).empty());
+  f = {};
+  const std::int64_t ex[] = {2, 99};
+  f.exclude_trace_ids = ex;
+  EXPECT_EQ(ids(f, std::nullopt), (V{1, 3, 4}));
+  // |p − 0.55| <= 0.1 keeps 0.50, 0.60, 0.65 (0.65 − 0.55 rounds to just under 0.1 in float).
+  EXPECT_EQ(ids({}, ProgressBand{0.55f, 0.1f}), (V{2, 3, 4}));
+  EXPECT_EQ(ids({}, ProgressBand{0.5f, 0.0f}), (V{2}));
+  EXPECT_EQ(ids({}, ProgressBand{0.9f, 0.15f}), V{});
+}
+
+TEST(SimilarityGateTest, KZeroEmptyGateAndFewCandidates) {
+  SimilarityGate gate(3);
+  const float q[] = {1, 0, 0};
+  auto e = gate.SearchSuccess(q, 3, 16, {});
+  ASSERT_TRUE(e.ok());
+  EXPECT_TRUE(e->empty());
+  ASSERT_TRUE(gate.Append(Outcome::kSuccess, q, 3, Ref(1, 0)).ok());
+  auto k0 = gate.SearchSuccess(q, 3, 0, {});
+  ASSERT_TRUE(k0.ok());
+  EXPECT_TRUE(k0->empty());
+  auto k9 = gate.SearchSuccess(q, 3, 9, {});
+  ASSERT_TRUE(k9.ok());
+  EXPECT_EQ(k9->size(), 1u);
+  auto nf = gate.SearchFailure(q, 3, 9, {}, std::nullopt);
+  ASSERT_TRUE(nf.ok());
+  EXPECT_TRUE(nf->empty());  // outcomes are separate matrices
+  auto b0 = gate.SearchSuccessBatch(q, 0, 3, 4, {});
+  ASSERT_TRUE(b0.ok());
+  EXPECT_TRUE(b0->empty());
+}
+
+TEST(SimilarityGateTest, RejectsBadInput) {
+  SimilarityGate gate(3);
+  const float ok[] = {1, 0, 0};
+  const float nan[] = {std::numeric_limits<float>::quiet_NaN(), 0, 0};
+  const float inf[] = {0, std::numeric_limits<float>::infinity(), 0};
+  const float huge[] = {2e6f, 0, 0};
+  auto code = [](const Status& s) { return s.code(); };
+  const auto kInv = StatusCode::kInvalidArgument;
+  EXPECT_EQ(code(gate.Append(Outcome::kSuccess, ok, 2, Ref(1, 0))), kInv);
+  EXPECT_EQ(code(gate.Append(Outcome::kSuccess, nan, 3, Ref(1, 0))), kInv);
+  EXPECT_EQ(code(gate.Append(Outcome::kSuccess, inf, 3, Ref(1, 0))), kInv);
+  EXPECT_EQ(code(gate.Append(Outcome::kSuccess, huge, 3, Ref(1, 0))), kInv);
+  EXPECT_EQ(code(gate.Append(Outcome::kSuccess, ok, 3, Ref(1, -1))), kInv);
+  EXPECT_EQ(code(gate.Append(Outcome::kSuccess, nullptr, 3, Ref(1, 0))), kInv);
+  AnchorRef bad_p = Ref(1, 0);
+  bad_p.progress = std::numeric_limits<float>::quiet_NaN();
+  EXPECT_EQ(code(gate.Append(Outcome::kSuccess, ok, 3, bad_p)), kInv);
+  // A batch with one bad row appends nothing.
+  const float rows[] = {1, 0, 0, 0, 1, 0, 0, 0, std::numeric_limits<float>::infinity()};
+  const AnchorRef refs[] = {Ref(1, 0), Ref(1, 5), Ref(1, 10)};
+  EXPECT_EQ(code(gate.AppendRows(Outcome::kSuccess, rows, 3, 3, refs)), kInv);
+  EXPECT_EQ(gate.size(Outcome::kSuccess), 0);
+  ASSERT_TRUE(gate.AppendRows(Outcome::kSuccess, rows, 2, 3, refs).ok());
+  EXPECT_EQ(gate.size(Outcome::kSuccess), 2);
+
+  EXPECT_EQ(code(gate.SearchSuccess(ok, 2, 1, {}).status()), kInv);
+  EXPECT_EQ(code(gate.SearchSuccess(ok, 4, 1, {}).status()), kInv);
+  EXPECT_EQ(code(gate.SearchSuccess(nan, 3, 1, {}).status()), kInv);
+  EXPECT_EQ(code(gate.SearchFailure(inf, 3, 1, {}, std::nullopt).status()), kInv);
+  EXPECT_EQ(code(gate.SearchSuccess(huge, 3, 1, {}).status()), kInv);
+  EXPECT_EQ(code(gate.SearchSuccess(nullptr, 3, 1, {}).status()), kInv);
+  EXPECT_EQ(code(gate.SearchSuccess(ok, 3, -1, {}).status()), kInv);
+  EXPECT_EQ(code(gate.SearchFailure(ok, 3, 1, {}, ProgressBand{0.5f, -0.1f}).status()), kInv);
+  EXPECT_EQ(code(gate.SearchFailure(ok, 3, 1, {}, ProgressBand{std::nanf(""), 0.1f}).status()), kInv);
+  // A NaN in the second query of a batch rejects the whole batch.
+  const float two[] = {1, 0, 0, 0, std::numeric_limits<float>::quiet_NaN(), 0};
+  EXPECT_EQ(code(gate.SearchSuccessBatch(two, 2, 3, 1, {}).status()), kInv);
+  const std::optional<ProgressBand> one_band[] = {std::nullopt};
+  const float two_ok[] = {1, 0, 0, 0, 1, 0};
+  EXPECT_EQ(code(gate.SearchFailureBatch(two_ok, 2, 3, 1, {}, one_band).status()), kInv);
+  SimilarityGate zero(0);
+  EXPECT_EQ(code(zero.Append(Outcome::kSuccess, ok, 0, Ref(1, 0))), kInv);
+  EXPECT_EQ(code(zero.SearchSuccess(ok, 0, 1, {}).status()), kInv);
+}
+
+TEST(SimilarityGateTest, LayoutMemoryAndClear) {
+  constexpr int d = 1024;
+  SimilarityGate gate(d);
+  gate.Reserve(Outcome::kSuccess, 500);
+  std::vector<float> key(d, 0.0f);
+  key[0] = 1.0f;
+  for (int i = 0; i < 500; ++i) ASSERT_TRUE(gate.Append(Outcome::kSuccess, key.data(), d, Ref(i, 0)).ok());
+  EXPECT_EQ(reinterpret_cast<std::uintptr_t>(gate.keys(Outcome::kSuccess)) % 64, 0u);
+  const double raw = 500.0 * d * sizeof(float);
+  EXPECT_LE(static_cast<double>(gate.MemoryBytes()), 1.2 * raw);
+  EXPECT_GE(static_cast<double>(gate.MemoryBytes()), raw);
+  EXPECT_EQ(gate.anchor(Outcome::kSuccess, 42).trace_id, 42);
+  EXPECT_EQ(gate.keys(Outcome::kSuccess)[42 * d], 1.0f);
+  gate.Clear();
+  EXPECT_EQ(gate.size(Outcome::kSuccess), 0);
+  auto r = gate.SearchSuccess(key.data(), d, 4, {});
+  ASSERT_TRUE(r.ok());
+  EXPECT_TRUE(r->empty());
+  gate.ShrinkToFit();
+  EXPECT_LT(gate.MemoryBytes(), 4096u);
+}
+
+TEST(SimilarityGateTest, ConcurrentConstSearchesAgree) {
+  std::mt19937_64 rng(9);
+  const Bank b = MakeBank(rng, 3000, 64, /*grid=*/true);
+  const SimilarityGate gate = BuildGate(b);
+  std::vector<std::vector<float>> qs;
+  std::vector<std::vector<GateHit>> want;
+  for (int i = 0; i < 32; ++i) {
+    qs.push_back(GridUnit(rng, 64));
+    want.push_back(*gate.SearchSuccess(qs.back().data(), 64, 16, {}));
+  }
+  std::vector<int> mismatches(4, 0);
+  std::vector<std::thread> threads;
+  for (int t = 0; t < 4; ++t) {
+    threads.emplace_back([&, t] {
+      for (int rep = 0; rep < 20; ++rep) {
+        for (std::size_t i = 0; i < qs.size(); ++i) {
+          auto r = gate.SearchSuccess(qs[i].data(), 64, 16, {});
+          if (!r.ok() || *r != want[i]) ++mismatches[t];
+        }
+      }
+    });
+  }
+  for (auto& th : threads) th.join();
+  for (int m : mismatches) EXPECT_EQ(m, 0);
+}
+
+}  // namespace
+}  // namespace traceflow::bank
