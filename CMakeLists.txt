@@ -56,6 +56,7 @@ endif()
 set(TRACEFLOW_INCLUDE_ROOT ${CMAKE_CURRENT_SOURCE_DIR})
 
 add_subdirectory(common)
+add_subdirectory(proto)
 add_subdirectory(guidance)
 add_subdirectory(bank)
 add_subdirectory(examples)
