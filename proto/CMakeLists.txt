@@ -14,3 +14,8 @@ protobuf_generate(TARGET traceflow_proto LANGUAGE cpp
 target_include_directories(traceflow_proto SYSTEM PUBLIC ${TRACEFLOW_PROTO_OUT})
 target_link_libraries(traceflow_proto PUBLIC protobuf::libprotobuf)
 set_target_properties(traceflow_proto PROPERTIES POSITION_INDEPENDENT_CODE ON)
+
+# Tensor <-> float array conversions shared by the server and the client (our code:
+# built with the project's warnings).
+add_library(traceflow_proto_codec tensor_codec.cc)
+target_link_libraries(traceflow_proto_codec PUBLIC traceflow_proto traceflow_common PRIVATE traceflow_warnings)
