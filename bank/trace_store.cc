@@ -532,7 +532,9 @@ struct TraceStore::Impl {
 
 namespace {
 
-Result<std::int64_t> PragmaInt(sqlite3* db, const char* sql) {
+// Runs a one-row statement (a PRAGMA or a COUNT) and returns column 0 read by `read`.
+template <typename Read>
+auto QueryOne(sqlite3* db, const char* sql, Read read) -> Result<decltype(read(std::declval<const Query&>()))> {
   sqlite3_stmt* raw = nullptr;
   const int rc = sqlite3_prepare_v2(db, sql, -1, &raw, nullptr);
   if (rc != SQLITE_OK) return SqlError(db, rc, std::string("preparing '") + sql + "'");
@@ -540,18 +542,15 @@ Result<std::int64_t> PragmaInt(sqlite3* db, const char* sql) {
   Query q(db, stmt.get());
   TF_ASSIGN_OR_RETURN(bool row, q.Step());
   if (!row) return Status::Internal(std::string("no result from '") + sql + "'");
-  return q.Int(0);
+  return read(q);
+}
+
+Result<std::int64_t> PragmaInt(sqlite3* db, const char* sql) {
+  return QueryOne(db, sql, [](const Query& q) { return q.Int(0); });
 }
 
 Result<std::string> PragmaText(sqlite3* db, const char* sql) {
-  sqlite3_stmt* raw = nullptr;
-  const int rc = sqlite3_prepare_v2(db, sql, -1, &raw, nullptr);
-  if (rc != SQLITE_OK) return SqlError(db, rc, std::string("preparing '") + sql + "'");
-  StmtPtr stmt(raw);
-  Query q(db, stmt.get());
-  TF_ASSIGN_OR_RETURN(bool row, q.Step());
-  if (!row) return Status::Internal(std::string("no result from '") + sql + "'");
-  return q.Text(0);
+  return QueryOne(db, sql, [](const Query& q) { return q.Text(0); });
 }
 
 Status CheckVersion(sqlite3* db, std::int64_t version, const std::string& path) {
