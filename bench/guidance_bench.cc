@@ -5,12 +5,12 @@
 //
 // Target (issue: guidance field): one step costs at most 3x the single pass.
 #include <cstdio>
+#include <cstring>
 #include <map>
 #include <random>
 #include <string>
 #include <vector>
 
-#include <Eigen/Core>
 #include <benchmark/benchmark.h>
 
 #include "guidance/guidance_field.h"
@@ -70,20 +70,53 @@ void BM_GuidedStep(benchmark::State& state) {
   state.SetBytesProcessed(static_cast<int64_t>(state.iterations() * w.window_bytes()));
 }
 
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+#define TF_BENCH_MULTIVERSION __attribute__((target_clones("avx2", "default")))
+#else
+#define TF_BENCH_MULTIVERSION
+#endif
+
+using V8 = float __attribute__((vector_size(32)));
+
+// A plain streaming sum of n floats with four independent 8-lane chains, compiled with the
+// same ISA dispatch (AVX2 or SSE2) as the guidance kernels.
+TF_BENCH_MULTIVERSION float StreamSum(const float* x, std::size_t n) {
+  V8 s0{}, s1{}, s2{}, s3{};
+  std::size_t i = 0;
+  for (; i + 32 <= n; i += 32) {
+    V8 v0, v1, v2, v3;
+    std::memcpy(&v0, x + i, 32);
+    std::memcpy(&v1, x + i + 8, 32);
+    std::memcpy(&v2, x + i + 16, 32);
+    std::memcpy(&v3, x + i + 24, 32);
+    s0 += v0;
+    s1 += v1;
+    s2 += v2;
+    s3 += v3;
+  }
+  V8 s = (s0 + s1) + (s2 + s3);
+  float lanes[8];
+  std::memcpy(lanes, &s, 32);
+  float total = 0.0f;
+  for (float l : lanes) total += l;
+  for (; i < n; ++i) total += x[i];
+  return total;
+}
+
 // The memory-bound limit: read the active block of every window once (a plain sum), with
-// the fastest layout Eigen has for it (one flat vector when d_robot == d).
+// the same ISA as the step (one flat pass when d_robot == d, row by row otherwise).
 void BM_ReadWindowsOnce(benchmark::State& state) {
   Workload& w = Get(static_cast<int>(state.range(0)));
-  using RowMatrix = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
-  using Block = Eigen::Map<const RowMatrix, Eigen::Unaligned, Eigen::OuterStride<>>;
-  using Flat = Eigen::Map<const Eigen::VectorXf>;
   const std::size_t n = w.shape.size();
   const bool flat = w.shape.robot_dim == w.shape.dim;
   auto sum_all = [&](const std::vector<float>& windows, int count) {
-    if (flat) return Flat(windows.data(), static_cast<Eigen::Index>(count * n)).sum();
+    if (flat) return StreamSum(windows.data(), static_cast<std::size_t>(count) * n);
     float total = 0.0f;
     for (int i = 0; i < count; ++i) {
-      total += Block(windows.data() + i * n, w.shape.horizon, w.shape.robot_dim, Eigen::OuterStride<>(w.shape.dim)).sum();
+      for (int h = 0; h < w.shape.horizon; ++h) {
+        total += StreamSum(windows.data() + i * n + static_cast<std::size_t>(h) * w.shape.dim,
+                           static_cast<std::size_t>(w.shape.robot_dim));
+      }
     }
     return total;
   };

@@ -11,12 +11,13 @@ namespace {
 
 float ActiveNorm(const ChunkShape& s, const float* chunk) { return ActiveBlockNorm(s, chunk); }
 
-// Scales `x` (whole chunk) so that its norm is at most `limit`; returns true when it had to.
-// A zero norm never divides: a zero term stays zero.
-bool CapNorm(float* x, std::size_t n, float norm, float limit) {
-  if (norm <= limit || norm == 0.0f) return false;
-  const float scale = limit / norm;
+// Scales `x` (whole chunk) so that its norm is at most `limit`, updates *norm, and returns
+// true when it had to. A zero norm never divides: a zero term stays zero.
+bool CapNorm(float* x, std::size_t n, float* norm, float limit) {
+  if (*norm <= limit || *norm == 0.0f) return false;
+  const float scale = limit / *norm;
   for (std::size_t i = 0; i < n; ++i) x[i] *= scale;
+  *norm = limit;
   return true;
 }
 
@@ -66,40 +67,34 @@ Result<GuidanceField> GuidanceField::Create(const GuidanceConfig& config, ChunkS
 Status GuidanceField::Compute(const float* a_t, float t, const float* v, float* g, StepRecord* record) {
   const std::size_t n = shape_.size();
   if (!std::isfinite(t)) return Status::InvalidArgument("solver time t must be finite");
-  TF_RETURN_IF_ERROR(CheckFinite(a_t, n, "A_t"));
-  TF_RETURN_IF_ERROR(CheckFinite(v, n, "v_base"));
+  // The fast check runs every step; the exact search only names the culprit.
+  if (!AllFinite(a_t, n)) TF_RETURN_IF_ERROR(CheckFinite(a_t, n, "A_t"));
+  if (!AllFinite(v, n)) TF_RETURN_IF_ERROR(CheckFinite(v, n, "v_base"));
 
   StepRecord rec;
   rec.t = t;
   rec.lambda = config_.Lambda(t);
   rec.v_norm = ActiveNorm(shape_, v);
-  std::fill(g, g + n, 0.0f);
   if (rec.lambda == 0.0f || (success_.empty() && failure_.empty())) {
+    std::fill(g, g + n, 0.0f);
     if (record != nullptr) *record = rec;
     return Status::Ok();
   }
 
-  // g+ = −λ s^+ and g− = λ β− s^−; scores are zero on padded columns and for empty sets.
-  success_.Score(a_t, -rec.lambda, g_pos_.data());
-  failure_.Score(a_t, rec.lambda * config_.beta_neg, g_neg_.data());
-  rec.g_pos_raw_norm = ActiveNorm(shape_, g_pos_.data());
-  rec.g_neg_raw_norm = ActiveNorm(shape_, g_neg_.data());
+  // g+ = −λ s^+ and g− = λ β− s^−; scores are zero on padded columns and for empty sets,
+  // so norms over the whole chunk equal norms over the active block.
+  rec.g_pos_raw_norm = success_.Score(a_t, -rec.lambda, g_pos_.data());
+  rec.g_neg_raw_norm = failure_.Score(a_t, rec.lambda * config_.beta_neg, g_neg_.data());
   rec.g_pos_norm = rec.g_pos_raw_norm;
   rec.g_neg_norm = rec.g_neg_raw_norm;
 
   const bool bounded = config_.mode == GuidanceMode::kBounded;
   if (bounded) {
-    rec.cap_pos = CapNorm(g_pos_.data(), n, rec.g_pos_raw_norm, config_.c_pos * rec.v_norm);
-    rec.cap_neg = CapNorm(g_neg_.data(), n, rec.g_neg_raw_norm, config_.c_neg * rec.v_norm);
-    if (rec.cap_pos) rec.g_pos_norm = ActiveNorm(shape_, g_pos_.data());
-    if (rec.cap_neg) rec.g_neg_norm = ActiveNorm(shape_, g_neg_.data());
+    rec.cap_pos = CapNorm(g_pos_.data(), n, &rec.g_pos_norm, config_.c_pos * rec.v_norm);
+    rec.cap_neg = CapNorm(g_neg_.data(), n, &rec.g_neg_norm, config_.c_neg * rec.v_norm);
   }
-  for (std::size_t i = 0; i < n; ++i) g[i] = g_pos_[i] + g_neg_[i];
-  rec.g_norm = ActiveNorm(shape_, g);
-  if (bounded) {
-    rec.cap_total = CapNorm(g, n, rec.g_norm, config_.c_total * rec.v_norm);
-    if (rec.cap_total) rec.g_norm = ActiveNorm(shape_, g);
-  }
+  rec.g_norm = std::sqrt(AddSquaredNorm(g_pos_.data(), g_neg_.data(), g, n));
+  if (bounded) rec.cap_total = CapNorm(g, n, &rec.g_norm, config_.c_total * rec.v_norm);
   if (record != nullptr) *record = rec;
   return Status::Ok();
 }

@@ -1,13 +1,182 @@
 #include "guidance/kernel_density.h"
 
 #include <algorithm>
+#include <cstring>
 #include <cmath>
 #include <limits>
 
 #include <Eigen/Core>
 
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && !defined(TRACEFLOW_NO_MULTIVERSION)
+// AVX2 clone chosen at load time on CPUs that have it; SSE2 baseline elsewhere.
+#define TF_GUIDANCE_MULTIVERSION __attribute__((target_clones("avx2", "default")))
+#else
+#define TF_GUIDANCE_MULTIVERSION
+#endif
+
 namespace traceflow::guidance {
 namespace {
+
+// Eight float lanes (GCC vector extension): one AVX register, or two SSE registers in the
+// baseline clone. Loads go through memcpy, so no alignment is assumed.
+using V8 = float __attribute__((vector_size(32)));
+
+// (Vectors pass by pointer and reference: a 32-byte vector by value would change the
+// calling convention between the AVX2 and the baseline clone.)
+[[gnu::always_inline]] inline void Load8(V8* v, const float* p) { std::memcpy(v, p, sizeof *v); }
+
+[[gnu::always_inline]] inline float Sum8(const V8& v) {
+  float lanes[8];
+  std::memcpy(lanes, &v, sizeof v);
+  return ((lanes[0] + lanes[4]) + (lanes[1] + lanes[5])) + ((lanes[2] + lanes[6]) + (lanes[3] + lanes[7]));
+}
+
+// out[i] = C_i · a for the `count` packed rows C_i of n floats: one pass over the rows,
+// four independent 8-lane chains (the add latency, not the loads, bounds one chain).
+TF_GUIDANCE_MULTIVERSION void PackedDots(const float* c, std::size_t count, std::size_t n, const float* a,
+                                         float* out) {
+  for (std::size_t i = 0; i < count; ++i) {
+    const float* row = c + i * n;
+    V8 s0{}, s1{}, s2{}, s3{}, r, x;
+    std::size_t j = 0;
+    for (; j + 32 <= n; j += 32) {
+      Load8(&r, row + j), Load8(&x, a + j), s0 += r * x;
+      Load8(&r, row + j + 8), Load8(&x, a + j + 8), s1 += r * x;
+      Load8(&r, row + j + 16), Load8(&x, a + j + 16), s2 += r * x;
+      Load8(&r, row + j + 24), Load8(&x, a + j + 24), s3 += r * x;
+    }
+    for (; j + 8 <= n; j += 8) Load8(&r, row + j), Load8(&x, a + j), s0 += r * x;
+    s0 += s1;
+    s2 += s3;
+    s0 += s2;
+    float sum = Sum8(s0);
+    for (; j < n; ++j) sum += row[j] * a[j];
+    out[i] = sum;
+  }
+}
+
+// acc = Σ_i r_i C_i over the `count` packed rows C_i of n floats, 32 columns at a time.
+TF_GUIDANCE_MULTIVERSION void PackedWeightedSum(const float* c, std::size_t count, std::size_t n,
+                                                const float* r, float* acc) {
+  std::size_t j = 0;
+  for (; j + 32 <= n; j += 32) {
+    V8 s0{}, s1{}, s2{}, s3{}, v;
+    for (std::size_t i = 0; i < count; ++i) {
+      const float* row = c + i * n + j;
+      const float w = r[i];
+      Load8(&v, row), s0 += w * v;
+      Load8(&v, row + 8), s1 += w * v;
+      Load8(&v, row + 16), s2 += w * v;
+      Load8(&v, row + 24), s3 += w * v;
+    }
+    std::memcpy(acc + j, &s0, sizeof s0);
+    std::memcpy(acc + j + 8, &s1, sizeof s1);
+    std::memcpy(acc + j + 16, &s2, sizeof s2);
+    std::memcpy(acc + j + 24, &s3, sizeof s3);
+  }
+  for (; j + 8 <= n; j += 8) {
+    V8 s{}, v;
+    for (std::size_t i = 0; i < count; ++i) Load8(&v, c + i * n + j), s += r[i] * v;
+    std::memcpy(acc + j, &s, sizeof s);
+  }
+  for (; j < n; ++j) {
+    float s = 0.0f;
+    for (std::size_t i = 0; i < count; ++i) s += r[i] * c[i * n + j];
+    acc[j] = s;
+  }
+}
+
+// out = x − mu over n floats; returns Σ out².
+TF_GUIDANCE_MULTIVERSION float SubtractSquaredNorm(const float* x, const float* mu, float* out, std::size_t n) {
+  V8 s0{}, s1{}, v, m;
+  std::size_t j = 0;
+  for (; j + 16 <= n; j += 16) {
+    Load8(&v, x + j), Load8(&m, mu + j), v -= m, std::memcpy(out + j, &v, sizeof v), s0 += v * v;
+    Load8(&v, x + j + 8), Load8(&m, mu + j + 8), v -= m, std::memcpy(out + j + 8, &v, sizeof v), s1 += v * v;
+  }
+  for (; j + 8 <= n; j += 8) Load8(&v, x + j), Load8(&m, mu + j), v -= m, std::memcpy(out + j, &v, sizeof v), s0 += v * v;
+  s0 += s1;
+  float sum = Sum8(s0);
+  for (; j < n; ++j) {
+    out[j] = x[j] - mu[j];
+    sum += out[j] * out[j];
+  }
+  return sum;
+}
+
+// out = factor · (acc − x) over n floats; returns Σ out².
+TF_GUIDANCE_MULTIVERSION float ScaledDifferenceSquaredNorm(const float* acc, const float* x, float factor, float* out,
+                                                           std::size_t n) {
+  V8 s0{}, s1{}, v, w;
+  std::size_t j = 0;
+  for (; j + 16 <= n; j += 16) {
+    Load8(&v, acc + j), Load8(&w, x + j), v = factor * (v - w), std::memcpy(out + j, &v, sizeof v), s0 += v * v;
+    Load8(&v, acc + j + 8), Load8(&w, x + j + 8), v = factor * (v - w), std::memcpy(out + j + 8, &v, sizeof v), s1 += v * v;
+  }
+  for (; j + 8 <= n; j += 8) {
+    Load8(&v, acc + j), Load8(&w, x + j), v = factor * (v - w), std::memcpy(out + j, &v, sizeof v), s0 += v * v;
+  }
+  s0 += s1;
+  float sum = Sum8(s0);
+  for (; j < n; ++j) {
+    out[j] = factor * (acc[j] - x[j]);
+    sum += out[j] * out[j];
+  }
+  return sum;
+}
+
+// Σ x² over n floats.
+TF_GUIDANCE_MULTIVERSION float SquaredNormKernel(const float* x, std::size_t n) {
+  V8 s0{}, s1{}, s2{}, s3{}, v;
+  std::size_t j = 0;
+  for (; j + 32 <= n; j += 32) {
+    Load8(&v, x + j), s0 += v * v;
+    Load8(&v, x + j + 8), s1 += v * v;
+    Load8(&v, x + j + 16), s2 += v * v;
+    Load8(&v, x + j + 24), s3 += v * v;
+  }
+  for (; j + 8 <= n; j += 8) Load8(&v, x + j), s0 += v * v;
+  s0 += s1;
+  s2 += s3;
+  s0 += s2;
+  float sum = Sum8(s0);
+  for (; j < n; ++j) sum += x[j] * x[j];
+  return sum;
+}
+
+// out = a + b over n floats; returns Σ out².
+TF_GUIDANCE_MULTIVERSION float AddSquaredNormKernel(const float* a, const float* b, float* out, std::size_t n) {
+  V8 s0{}, s1{}, v, w;
+  std::size_t j = 0;
+  for (; j + 16 <= n; j += 16) {
+    Load8(&v, a + j), Load8(&w, b + j), v += w, std::memcpy(out + j, &v, sizeof v), s0 += v * v;
+    Load8(&v, a + j + 8), Load8(&w, b + j + 8), v += w, std::memcpy(out + j + 8, &v, sizeof v), s1 += v * v;
+  }
+  for (; j + 8 <= n; j += 8) Load8(&v, a + j), Load8(&w, b + j), v += w, std::memcpy(out + j, &v, sizeof v), s0 += v * v;
+  s0 += s1;
+  float sum = Sum8(s0);
+  for (; j < n; ++j) {
+    out[j] = a[j] + b[j];
+    sum += out[j] * out[j];
+  }
+  return sum;
+}
+
+// True when no value is NaN or infinite: x − x is 0 for finite x and NaN otherwise, and a
+// sum of zeros is exactly zero.
+TF_GUIDANCE_MULTIVERSION bool AllFiniteKernel(const float* x, std::size_t n) {
+  V8 z0{}, z1{}, v;
+  std::size_t j = 0;
+  for (; j + 16 <= n; j += 16) {
+    Load8(&v, x + j), z0 += v - v;
+    Load8(&v, x + j + 8), z1 += v - v;
+  }
+  for (; j + 8 <= n; j += 8) Load8(&v, x + j), z0 += v - v;
+  z0 += z1;
+  float z = Sum8(z0);
+  for (; j < n; ++j) z += x[j] - x[j];
+  return z == 0.0f;
+}
 
 using RowMatrix = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 using ConstBlock = Eigen::Map<const RowMatrix, Eigen::Unaligned, Eigen::OuterStride<>>;
@@ -26,23 +195,7 @@ void PackActive(const ChunkShape& s, const float* chunk, float* packed) {
   }
 }
 
-// Writes packed active values back into the active block of a chunk (H×d).
-void UnpackActive(const ChunkShape& s, const float* packed, float* chunk) {
-  if (s.robot_dim == s.dim) {
-    std::copy_n(packed, s.size(), chunk);
-    return;
-  }
-  for (int h = 0; h < s.horizon; ++h) {
-    std::copy_n(packed + static_cast<std::size_t>(h) * s.robot_dim, s.robot_dim,
-                chunk + static_cast<std::size_t>(h) * s.dim);
-  }
-}
-
 }  // namespace
-
-Eigen::Map<const Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>> KernelDensity::Packed() const {
-  return {centred_.data(), static_cast<Eigen::Index>(count_), static_cast<Eigen::Index>(active_)};
-}
 
 KernelDensity::KernelDensity(ChunkShape shape, const float* windows, const float* log_prior,
                              std::size_t count, float sigma)
@@ -74,13 +227,19 @@ KernelDensity::KernelDensity(ChunkShape shape, const float* windows, const float
 }
 
 void KernelDensity::Logits(const float* a) {
-  PackActive(shape_, a, a_centred_.data());
-  Flat ac(a_centred_.data(), static_cast<Eigen::Index>(active_));
-  ac -= ConstFlat(mean_.data(), static_cast<Eigen::Index>(active_));
-  const float a_sq = ac.squaredNorm();
-  // All K dot products A'·C_i in one matrix-vector pass over the packed windows.
-  Flat dots(r_.data(), static_cast<Eigen::Index>(count_));
-  dots.noalias() = Packed() * ac;
+  // A' = A − μ, packed, and ‖A'‖², in one pass.
+  float a_sq = 0.0f;
+  if (shape_.robot_dim == shape_.dim) {
+    a_sq = SubtractSquaredNorm(a, mean_.data(), a_centred_.data(), active_);
+  } else {
+    const auto dr = static_cast<std::size_t>(shape_.robot_dim);
+    for (int h = 0; h < shape_.horizon; ++h) {
+      const std::size_t row = static_cast<std::size_t>(h) * dr;
+      a_sq += SubtractSquaredNorm(a + static_cast<std::size_t>(h) * shape_.dim, &mean_[row], &a_centred_[row], dr);
+    }
+  }
+  // All K dot products A'·C_i in one pass over the packed windows.
+  PackedDots(centred_.data(), count_, active_, a_centred_.data(), r_.data());
   const float inv_two_var = 1.0f / (2.0f * sigma_ * sigma_);
   for (std::size_t i = 0; i < count_; ++i) {
     const float sq = std::max(0.0f, a_sq - 2.0f * r_[i] + sq_norm_[i]);  // ≥ 0 despite rounding
@@ -88,27 +247,42 @@ void KernelDensity::Logits(const float* a) {
   }
 }
 
-void KernelDensity::Responsibilities(const float* a, float* r) {
-  if (count_ == 0) return;
+void KernelDensity::ComputeResponsibilities(const float* a) {
   Logits(a);
   Eigen::Map<Eigen::ArrayXf> resp(r_.data(), static_cast<Eigen::Index>(count_));
   // The largest term is exp(0) = 1, so the sum is >= 1 and never 0/0.
   resp = (resp - resp.maxCoeff()).exp();
   resp /= resp.sum();
+}
+
+void KernelDensity::Responsibilities(const float* a, float* r) {
+  if (count_ == 0) return;
+  ComputeResponsibilities(a);
   std::copy(r_.begin(), r_.end(), r);
 }
 
-void KernelDensity::Score(const float* a, float scale, float* score) {
-  std::fill(score, score + shape_.size(), 0.0f);
-  if (count_ == 0) return;
-  Responsibilities(a, r_.data());
+float KernelDensity::Score(const float* a, float scale, float* score) {
+  if (count_ == 0) {
+    std::fill(score, score + shape_.size(), 0.0f);
+    return 0.0f;
+  }
+  ComputeResponsibilities(a);
   // Σ_i r_i A_i − A = Σ_i r_i C_i − A' since Σ_i r_i = 1.
-  const Eigen::Index active = static_cast<Eigen::Index>(active_);
-  Flat acc(acc_.data(), active);
-  acc.noalias() = Packed().transpose() * ConstFlat(r_.data(), static_cast<Eigen::Index>(count_));
+  PackedWeightedSum(centred_.data(), count_, active_, r_.data(), acc_.data());
   const float factor = scale / (sigma_ * sigma_);
-  acc = factor * (acc - ConstFlat(a_centred_.data(), active));
-  UnpackActive(shape_, acc_.data(), score);
+  float sq = 0.0f;
+  if (shape_.robot_dim == shape_.dim) {
+    sq = ScaledDifferenceSquaredNorm(acc_.data(), a_centred_.data(), factor, score, active_);
+  } else {
+    const auto dr = static_cast<std::size_t>(shape_.robot_dim);
+    for (int h = 0; h < shape_.horizon; ++h) {
+      const std::size_t row = static_cast<std::size_t>(h) * dr;
+      float* out = score + static_cast<std::size_t>(h) * shape_.dim;
+      sq += ScaledDifferenceSquaredNorm(&acc_[row], &a_centred_[row], factor, out, dr);
+      std::fill(out + dr, out + shape_.dim, 0.0f);  // padded columns get no guidance
+    }
+  }
+  return std::sqrt(sq);
 }
 
 double KernelDensity::LogDensity(const float* a) const {
@@ -135,9 +309,17 @@ double KernelDensity::LogDensity(const float* a) const {
 }
 
 float ActiveBlockNorm(const ChunkShape& shape, const float* chunk) {
-  if (shape.robot_dim == shape.dim) return ConstFlat(chunk, static_cast<Eigen::Index>(shape.size())).norm();
+  if (shape.robot_dim == shape.dim) return std::sqrt(SquaredNorm(chunk, shape.size()));
   return ConstBlock(chunk, shape.horizon, shape.robot_dim, Eigen::OuterStride<>(shape.dim)).norm();
 }
+
+float SquaredNorm(const float* x, std::size_t n) { return SquaredNormKernel(x, n); }
+
+float AddSquaredNorm(const float* a, const float* b, float* out, std::size_t n) {
+  return AddSquaredNormKernel(a, b, out, n);
+}
+
+bool AllFinite(const float* x, std::size_t n) { return AllFiniteKernel(x, n); }
 
 void LogSoftmaxPrior(const float* similarities, std::size_t n, float temperature, float* log_w) {
   if (n == 0) return;

@@ -21,8 +21,6 @@
 #include <cstddef>
 #include <vector>
 
-#include <Eigen/Core>
-
 #include "guidance/guidance_config.h"
 
 namespace traceflow::guidance {
@@ -43,19 +41,19 @@ class KernelDensity {
   // for any finite input, however far `a` is from the windows. No-op when empty.
   void Responsibilities(const float* a, float* r);
 
-  // Writes scale · s^y at `a` into `score` (H×d; padded columns 0). An empty density
-  // writes zeros.
-  void Score(const float* a, float scale, float* score);
+  // Writes scale · s^y at `a` into `score` (H×d; padded columns 0) and returns its norm
+  // over the active block. An empty density writes zeros and returns 0.
+  float Score(const float* a, float scale, float* score);
 
   // Returns log p_y(a) up to the additive constant −(H·d_robot/2) log(2πσ²), computed
   // directly in double (for tests and diagnostics). −inf when empty.
   double LogDensity(const float* a) const;
 
  private:
-  // Centres the active block of `a` into a_centred_ and returns ‖A'‖²; fills r_ with logits.
+  // Centres the active block of `a` into a_centred_ and fills r_ with the logits.
   void Logits(const float* a);
-  // The packed centred windows as a count × (H·d_robot) row-major matrix.
-  Eigen::Map<const Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>> Packed() const;
+  // Fills r_ with the responsibilities at `a` (count_ > 0).
+  void ComputeResponsibilities(const float* a);
 
   ChunkShape shape_;
   std::size_t count_ = 0;
@@ -72,6 +70,14 @@ class KernelDensity {
 
 // Returns the Frobenius norm of a chunk's active H×d_robot block (SPEC §1).
 float ActiveBlockNorm(const ChunkShape& shape, const float* chunk);
+
+// Hot-path helpers over n contiguous floats (vectorized, AVX2 where the CPU has it).
+// Σ x².
+float SquaredNorm(const float* x, std::size_t n);
+// out = a + b; returns Σ out².
+float AddSquaredNorm(const float* a, const float* b, float* out, std::size_t n);
+// True when every value is finite.
+bool AllFinite(const float* x, std::size_t n);
 
 // Writes log w_i = log softmax_i(temperature · a_i) for n similarities (stable form).
 void LogSoftmaxPrior(const float* similarities, std::size_t n, float temperature, float* log_w);
