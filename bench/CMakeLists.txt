@@ -7,3 +7,8 @@ foreach(src IN LISTS TRACEFLOW_BENCH_SOURCES)
   target_link_libraries(${name} PRIVATE traceflow_warnings traceflow_guidance traceflow_bank
                         benchmark::benchmark)
 endforeach()
+
+# The load generator speaks the wire protocol itself (raw DEALER + protobuf envelopes).
+if(TARGET tracebank_loadgen_bench)
+  target_link_libraries(tracebank_loadgen_bench PRIVATE traceflow_proto cppzmq Threads::Threads)
+endif()

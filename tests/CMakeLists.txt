@@ -40,3 +40,19 @@ foreach(src IN LISTS TRACEFLOW_TEST_SOURCES)
     PROPERTIES LABELS "${kind};${module}" TIMEOUT 300
     DISCOVERY_TIMEOUT 60)
 endforeach()
+
+# The Python interop test (tests/python/interop_test.py): a client written from the .proto
+# files alone (protoc --python_out at test time, pyzmq, numpy) against the real server.
+# Debian's python3-* packages belong to /usr/bin/python3, so that interpreter is preferred
+# over another python3 first on PATH (pyenv, a venv).
+if(TARGET tracebank-server)
+  find_program(TRACEFLOW_PYTHON3 NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+  if(NOT TRACEFLOW_PYTHON3)
+    find_program(TRACEFLOW_PYTHON3 NAMES python3 REQUIRED)
+  endif()
+  add_test(NAME python_interop
+    COMMAND ${TRACEFLOW_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/python/interop_test.py
+            --server $<TARGET_FILE:tracebank-server> --proto-dir ${PROJECT_SOURCE_DIR}/proto
+            --protoc ${Protobuf_PROTOC_EXECUTABLE})
+  set_tests_properties(python_interop PROPERTIES LABELS "integration;python" TIMEOUT 120)
+endif()

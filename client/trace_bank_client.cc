@@ -1,0 +1,451 @@
+#include "client/trace_bank_client.h"
+
+#include <algorithm>
+#include <array>
+#include <atomic>
+#include <cerrno>
+#include <cstring>
+#include <fstream>
+#include <limits>
+#include <random>
+#include <sstream>
+#include <utility>
+#include <vector>
+
+#include <zmq.hpp>
+
+#include "proto/status_codec.h"
+
+namespace traceflow::client {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+constexpr std::uint32_t kProtocolVersion = 1;
+constexpr int kMonitorEvents = ZMQ_EVENT_HANDSHAKE_SUCCEEDED | ZMQ_EVENT_DISCONNECTED |
+                               ZMQ_EVENT_HANDSHAKE_FAILED_AUTH | ZMQ_EVENT_HANDSHAKE_FAILED_PROTOCOL |
+                               ZMQ_EVENT_HANDSHAKE_FAILED_NO_DETAIL;
+
+// Milliseconds in `d`, rounded up, at least 1: poll timeouts and envelope deadlines never
+// undercut the budget they stand for.
+long CeilMillis(Clock::duration d) {
+  const auto us = std::chrono::duration_cast<std::chrono::microseconds>(d).count();
+  if (us <= 0) return 1;
+  return static_cast<long>((us + 999) / 1000);
+}
+
+std::string Trim(const std::string& s) {
+  const auto b = s.find_first_not_of(" \t\r\n");
+  if (b == std::string::npos) return "";
+  const auto e = s.find_last_not_of(" \t\r\n");
+  return s.substr(b, e - b + 1);
+}
+
+Status CheckZ85Key(const std::string& key, std::string_view what) {
+  std::array<std::uint8_t, 32> raw{};
+  if (key.size() != 40 || zmq_z85_decode(raw.data(), key.c_str()) == nullptr) {
+    return Status::InvalidArgument(std::string(what) + " is not a 40-character Z85 CurveZMQ key");
+  }
+  return Status::Ok();
+}
+
+// A process-wide counter makes every monitor's inproc address unique.
+std::atomic<std::uint64_t> g_monitor_serial{0};
+
+}  // namespace
+
+std::string FullMethodName(std::string_view method) {
+  std::string out = "traceflow.v1.TraceBank/";
+  out += method;
+  return out;
+}
+
+Result<std::string> ReadZ85Key(const std::string& path, std::string_view field) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return Status::NotFound("cannot read Curve key file " + path);
+  std::stringstream buf;
+  buf << in.rdbuf();
+  const std::string text = buf.str();
+  const std::string bare = Trim(text);
+  if (bare.size() == 40 && bare.find('\n') == std::string::npos) {
+    TF_RETURN_IF_ERROR(CheckZ85Key(bare, "key in " + path));
+    return bare;
+  }
+  // zcert format: `    public-key = "..."` (ZPL; the value may be quoted with ' or ").
+  std::istringstream lines(text);
+  std::string line;
+  while (std::getline(lines, line)) {
+    const std::string t = Trim(line);
+    if (t.rfind(field, 0) != 0) continue;
+    std::string rest = Trim(t.substr(field.size()));
+    if (rest.empty() || rest[0] != '=') continue;
+    rest = Trim(rest.substr(1));
+    if (rest.size() >= 2 && (rest.front() == '"' || rest.front() == '\'') && rest.back() == rest.front()) {
+      rest = rest.substr(1, rest.size() - 2);
+    }
+    TF_RETURN_IF_ERROR(CheckZ85Key(rest, std::string(field) + " in " + path));
+    return rest;
+  }
+  return Status::NotFound("Curve key file " + path + " holds neither a bare Z85 key nor a `" +
+                          std::string(field) + " = \"...\"` line");
+}
+
+Result<CurveClientKeys> LoadCurveClientKeys(const std::string& server_public_path,
+                                            const std::string& client_secret_path,
+                                            const std::string& client_public_path) {
+  CurveClientKeys keys;
+  TF_ASSIGN_OR_RETURN(keys.server_public_key, ReadZ85Key(server_public_path, "public-key"));
+  TF_ASSIGN_OR_RETURN(keys.client_secret_key, ReadZ85Key(client_secret_path, "secret-key"));
+  if (!client_public_path.empty()) {
+    TF_ASSIGN_OR_RETURN(keys.client_public_key, ReadZ85Key(client_public_path, "public-key"));
+  } else {
+    std::array<char, 41> pub{};
+    if (zmq_curve_public(pub.data(), keys.client_secret_key.c_str()) != 0) {
+      return Status::FailedPrecondition("cannot derive the client public key (libzmq without CURVE?): " +
+                                        std::string(zmq_strerror(zmq_errno())));
+    }
+    keys.client_public_key.assign(pub.data(), 40);
+  }
+  return keys;
+}
+
+struct TraceBankClient::Impl {
+  ClientOptions options;
+  zmq::context_t context{1};
+  std::unique_ptr<zmq::socket_t> socket;   // null after a timeout until the next attempt
+  std::unique_ptr<zmq::socket_t> monitor;  // PAIR receiving the socket's connection events
+  std::uint64_t next_request_id = 1;
+  CallInfo last;
+  // Connection state of the current socket, kept up to date from its monitor.
+  bool connected = false;      // a ZMTP handshake completed and no disconnect since
+  // The socket of a timed-out attempt is closed at the start of the next call, inside that
+  // call's deadline: closing it (and its monitor) can take milliseconds, which must never
+  // be added to the call that just ran out of time.
+  bool close_pending = false;
+  bool auth_rejected = false;  // the server refused our Curve credentials
+  int handshake_failures = 0;  // protocol-level handshake failures (e.g. a wrong server key)
+
+  Status BuildSocket();
+  void CloseSocket();
+  void DrainMonitor();
+  Result<std::string> CallOnce(const std::string& method, const std::string& payload, bool idempotent,
+                               const CallOptions& call);
+};
+
+Status TraceBankClient::Impl::BuildSocket() {
+  auto s = std::make_unique<zmq::socket_t>(context, zmq::socket_type::dealer);
+  s->set(zmq::sockopt::linger, 0);
+  s->set(zmq::sockopt::reconnect_ivl,
+         static_cast<int>(std::max<std::int64_t>(1, options.reconnect_interval.count())));
+  if (options.curve) {
+    s->set(zmq::sockopt::curve_serverkey, options.curve->server_public_key);
+    s->set(zmq::sockopt::curve_publickey, options.curve->client_public_key);
+    s->set(zmq::sockopt::curve_secretkey, options.curve->client_secret_key);
+  }
+  const std::string addr =
+      "inproc://traceflow-client-monitor-" + std::to_string(g_monitor_serial.fetch_add(1));
+  if (zmq_socket_monitor(s->handle(), addr.c_str(), kMonitorEvents) != 0) {
+    return Status::Internal("cannot monitor the client socket: " + std::string(zmq_strerror(zmq_errno())));
+  }
+  auto m = std::make_unique<zmq::socket_t>(context, zmq::socket_type::pair);
+  m->set(zmq::sockopt::linger, 0);
+  m->connect(addr);
+  try {
+    s->connect(options.endpoint);
+  } catch (const zmq::error_t& e) {
+    zmq_socket_monitor(s->handle(), nullptr, 0);
+    return Status::InvalidArgument("cannot connect to endpoint '" + options.endpoint + "': " + e.what());
+  }
+  socket = std::move(s);
+  monitor = std::move(m);
+  connected = false;
+  auth_rejected = false;
+  handshake_failures = 0;
+  return Status::Ok();
+}
+
+void TraceBankClient::Impl::CloseSocket() {
+  if (socket) zmq_socket_monitor(socket->handle(), nullptr, 0);
+  monitor.reset();  // linger 0: pending events are discarded
+  socket.reset();   // linger 0: queued requests are discarded, late replies have nowhere to go
+  connected = false;
+}
+
+void TraceBankClient::Impl::DrainMonitor() {
+  if (!monitor) return;
+  while (true) {
+    zmq::message_t event;
+    if (!monitor->recv(event, zmq::recv_flags::dontwait)) return;
+    std::uint16_t id = 0;
+    if (event.size() >= sizeof id) std::memcpy(&id, event.data(), sizeof id);
+    while (event.more()) {  // the second frame names the endpoint
+      zmq::message_t rest;
+      if (!monitor->recv(rest, zmq::recv_flags::dontwait)) break;
+      event = std::move(rest);
+    }
+    switch (id) {
+      case ZMQ_EVENT_HANDSHAKE_SUCCEEDED:
+        connected = true;
+        break;
+      case ZMQ_EVENT_DISCONNECTED:
+        connected = false;
+        break;
+      case ZMQ_EVENT_HANDSHAKE_FAILED_AUTH:
+        auth_rejected = true;
+        break;
+      case ZMQ_EVENT_HANDSHAKE_FAILED_PROTOCOL:
+      case ZMQ_EVENT_HANDSHAKE_FAILED_NO_DETAIL:
+        ++handshake_failures;
+        break;
+      default:
+        break;
+    }
+  }
+}
+
+Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, const std::string& payload,
+                                                    bool idempotent, const CallOptions& call) {
+  const auto start = Clock::now();
+  const std::chrono::milliseconds deadline = call.deadline.value_or(options.deadline);
+  const int retries = idempotent ? std::max(0, call.retries.value_or(options.retries)) : 0;
+  last = CallInfo{};
+  last.method = method;
+  auto finish = [&](Result<std::string> r) {
+    last.elapsed = std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - start);
+    return r;
+  };
+  if (deadline.count() <= 0) {
+    return finish(Status::InvalidArgument(method + ": deadline must be positive, got " +
+                                          std::to_string(deadline.count()) + " ms"));
+  }
+  const auto end = start + deadline;
+  const int attempts = 1 + retries;
+  if (close_pending) {
+    CloseSocket();
+    close_pending = false;
+  }
+  bool had_connection = false;
+
+  v1::RequestEnvelope request;
+  request.set_method(method);
+  request.set_payload(payload);
+  request.set_protocol_version(kProtocolVersion);
+  std::string wire;
+
+  for (int attempt = 0; attempt < attempts; ++attempt) {
+    const auto now = Clock::now();
+    if (now >= end) break;
+    // Split what is left evenly over the attempts still to come.
+    const auto budget = (end - now) / (attempts - attempt);
+    const auto attempt_end = now + budget;
+    if (!socket) {
+      Status built = BuildSocket();
+      if (!built.ok()) return finish(built);
+    }
+    DrainMonitor();
+    had_connection = connected;
+
+    const std::uint64_t id = next_request_id++;
+    if (next_request_id == 0) next_request_id = 1;
+    request.set_request_id(id);
+    request.set_deadline_ms(static_cast<std::uint32_t>(
+        std::min<long>(CeilMillis(budget), std::numeric_limits<std::uint32_t>::max())));
+    request.SerializeToString(&wire);
+    last.request_id = id;
+    ++last.attempts;
+    const bool sent = socket->send(zmq::buffer(wire), zmq::send_flags::dontwait).has_value();
+
+    while (sent) {
+      const auto t = Clock::now();
+      if (t >= attempt_end) break;
+      std::array<zmq::pollitem_t, 2> items{
+          {{socket->handle(), 0, ZMQ_POLLIN, 0}, {monitor->handle(), 0, ZMQ_POLLIN, 0}}};
+      zmq::poll(items.data(), items.size(), std::chrono::milliseconds(CeilMillis(attempt_end - t)));
+      if (items[1].revents & ZMQ_POLLIN) {
+        DrainMonitor();
+        had_connection = had_connection || connected;
+        if (auth_rejected) {
+          CloseSocket();
+          ++last.sockets_rebuilt;
+          return finish(Status::Unauthenticated(method + " to " + options.endpoint +
+                                                ": the server rejected this client's CurveZMQ credentials"));
+        }
+      }
+      if (!(items[0].revents & ZMQ_POLLIN)) continue;
+      while (true) {
+        std::vector<zmq::message_t> frames;
+        zmq::message_t frame;
+        if (!socket->recv(frame, zmq::recv_flags::dontwait)) break;
+        frames.push_back(std::move(frame));
+        while (frames.back().more()) {
+          zmq::message_t next;
+          if (!socket->recv(next, zmq::recv_flags::dontwait)) break;
+          frames.push_back(std::move(next));
+        }
+        // One frame is the contract; tolerate a leading empty delimiter from a REQ-style peer.
+        const zmq::message_t& body = frames.back();
+        v1::ReplyEnvelope reply;
+        if (!reply.ParseFromArray(body.data(), static_cast<int>(body.size()))) {
+          CloseSocket();
+          ++last.sockets_rebuilt;
+          return finish(Status::Internal(method + " to " + options.endpoint +
+                                         ": unparseable reply envelope (" + std::to_string(body.size()) +
+                                         " bytes)"));
+        }
+        if (reply.request_id() != id) {
+          ++last.stale_replies;  // a late answer to an earlier request: never this call's
+          continue;
+        }
+        last.server_time_us = reply.server_time_us();
+        if (reply.code() != v1::OK) {
+          return finish(Status(proto::FromWire(reply.code()), method + ": " + reply.message()));
+        }
+        return finish(std::move(*reply.mutable_payload()));
+      }
+    }
+    // No reply in this attempt: drop the socket so that nothing of this attempt survives.
+    DrainMonitor();
+    had_connection = had_connection || connected;
+    const bool still_connected = connected;
+    ++last.sockets_rebuilt;
+    if (attempt + 1 == attempts || Clock::now() >= end) {
+      close_pending = true;  // nothing of this attempt survives: closed before the next send
+      const std::string what = method + " to " + options.endpoint + ": no reply within " +
+                               std::to_string(deadline.count()) + " ms (" + std::to_string(last.attempts) +
+                               (last.attempts == 1 ? " attempt" : " attempts") + ")";
+      if (!sent) return finish(Status::Unavailable(what + "; the send queue was full"));
+      if (still_connected)
+        return finish(Status::DeadlineExceeded(what + "; the server is connected but slow"));
+      if (handshake_failures > 0) {
+        return finish(Status::Unavailable(what + "; the handshake failed (check the CurveZMQ server key)"));
+      }
+      if (had_connection)
+        return finish(Status::Unavailable(what + "; the connection to the server was lost"));
+      return finish(Status::Unavailable(what + "; no connection to the server"));
+    }
+    CloseSocket();  // a retry follows, with budget left for the rebuild
+  }
+  return finish(Status::DeadlineExceeded(method + " to " + options.endpoint + ": deadline of " +
+                                         std::to_string(deadline.count()) + " ms spent"));
+}
+
+TraceBankClient::TraceBankClient(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+TraceBankClient::TraceBankClient(TraceBankClient&&) noexcept = default;
+TraceBankClient& TraceBankClient::operator=(TraceBankClient&&) noexcept = default;
+TraceBankClient::~TraceBankClient() {
+  if (impl_) impl_->CloseSocket();
+}
+
+Result<TraceBankClient> TraceBankClient::Create(ClientOptions options) {
+  if (options.endpoint.empty()) return Status::InvalidArgument("client endpoint is empty");
+  if (options.deadline.count() <= 0) {
+    return Status::InvalidArgument("client deadline must be positive, got " +
+                                   std::to_string(options.deadline.count()) + " ms");
+  }
+  if (options.retries < 0) return Status::InvalidArgument("client retries must be >= 0");
+  if (options.curve) {
+    if (!zmq_has("curve")) return Status::FailedPrecondition("this libzmq is built without CURVE support");
+    TF_RETURN_IF_ERROR(CheckZ85Key(options.curve->server_public_key, "server public key"));
+    TF_RETURN_IF_ERROR(CheckZ85Key(options.curve->client_public_key, "client public key"));
+    TF_RETURN_IF_ERROR(CheckZ85Key(options.curve->client_secret_key, "client secret key"));
+  }
+  try {
+    auto impl = std::make_unique<Impl>();
+    impl->options = std::move(options);
+    std::random_device rd;
+    impl->next_request_id = ((static_cast<std::uint64_t>(rd()) << 32) | rd()) >> 1;  // room before wrap
+    if (impl->next_request_id == 0) impl->next_request_id = 1;
+    TF_RETURN_IF_ERROR(impl->BuildSocket());
+    return TraceBankClient(std::move(impl));
+  } catch (const zmq::error_t& e) {
+    return Status::Internal(std::string("cannot create the ZeroMQ client: ") + e.what());
+  }
+}
+
+Result<std::string> TraceBankClient::Call(std::string_view method, const std::string& payload,
+                                          bool idempotent, const CallOptions& call) {
+  if (!impl_) return Status::FailedPrecondition("client was moved from");
+  try {
+    return impl_->CallOnce(std::string(method), payload, idempotent, call);
+  } catch (const zmq::error_t& e) {
+    impl_->CloseSocket();
+    return Status::Internal(std::string(method) + " to " + impl_->options.endpoint +
+                            ": ZeroMQ error: " + e.what());
+  }
+}
+
+const CallInfo& TraceBankClient::last_call() const {
+  static const CallInfo kNone;
+  return impl_ ? impl_->last : kNone;
+}
+
+const ClientOptions& TraceBankClient::options() const {
+  static const ClientOptions kNone;
+  return impl_ ? impl_->options : kNone;
+}
+
+namespace {
+
+// Serializes `request`, calls `method` and parses the reply as `Reply`.
+template <typename Reply, typename Request>
+Result<Reply> TypedCall(TraceBankClient& client, std::string_view method, const Request& request,
+                        bool idempotent, const CallOptions& call) {
+  std::string payload;
+  if (!request.SerializeToString(&payload)) {
+    return Status::InvalidArgument(std::string(method) + ": request cannot be serialized (missing field?)");
+  }
+  const std::string full = FullMethodName(method);
+  TF_ASSIGN_OR_RETURN(std::string bytes, client.Call(full, payload, idempotent, call));
+  Reply reply;
+  if (!reply.ParseFromString(bytes)) {
+    return Status::Internal(full + ": unparseable " + Reply::descriptor()->full_name() + " from " +
+                            client.options().endpoint);
+  }
+  return reply;
+}
+
+}  // namespace
+
+Result<v1::HealthReply> TraceBankClient::Health(const CallOptions& call) {
+  return TypedCall<v1::HealthReply>(*this, "Health", v1::HealthRequest(), true, call);
+}
+
+Result<v1::GetInfoReply> TraceBankClient::GetInfo(const v1::GetInfoRequest& request,
+                                                  const CallOptions& call) {
+  return TypedCall<v1::GetInfoReply>(*this, "GetInfo", request, true, call);
+}
+
+Result<v1::GetStatsReply> TraceBankClient::GetStats(const CallOptions& call) {
+  return TypedCall<v1::GetStatsReply>(*this, "GetStats", v1::GetStatsRequest(), true, call);
+}
+
+Result<v1::CreateBankReply> TraceBankClient::CreateBank(const v1::CreateBankRequest& request,
+                                                        const CallOptions& call) {
+  return TypedCall<v1::CreateBankReply>(*this, "CreateBank", request, false, call);
+}
+
+Result<v1::ImportTracesReply> TraceBankClient::ImportTraces(const v1::ImportTracesRequest& request,
+                                                            const CallOptions& call) {
+  return TypedCall<v1::ImportTracesReply>(*this, "ImportTraces", request, false, call);
+}
+
+Result<v1::OpenSessionReply> TraceBankClient::OpenSession(const v1::OpenSessionRequest& request,
+                                                          const CallOptions& call) {
+  return TypedCall<v1::OpenSessionReply>(*this, "OpenSession", request, false, call);
+}
+
+Status TraceBankClient::CloseSession(std::uint64_t session_id, const CallOptions& call) {
+  v1::CloseSessionRequest request;
+  request.set_session_id(session_id);
+  auto reply = TypedCall<v1::CloseSessionReply>(*this, "CloseSession", request, true, call);
+  if (reply.ok()) return Status::Ok();
+  if (reply.status().code() == StatusCode::kNotFound && last_call().attempts > 1) return Status::Ok();
+  return reply.status();
+}
+
+Result<v1::RetrieveReply> TraceBankClient::Retrieve(const v1::RetrieveRequest& request,
+                                                    const CallOptions& call) {
+  return TypedCall<v1::RetrieveReply>(*this, "Retrieve", request, request.session_id() == 0, call);
+}
+
+}  // namespace traceflow::client

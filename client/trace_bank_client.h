@@ -1,0 +1,129 @@
+// TraceBankClient: typed calls to a tracebank-server over ZeroMQ (SPEC §9,
+// docs/client.md). One DEALER socket sends each request as one frame, a serialized
+// traceflow.v1.RequestEnvelope; replies are matched by request id and stale ones dropped.
+//
+// Every call has a deadline: it is sent in the envelope and enforced here with zmq_poll,
+// so a call returns within its deadline (plus the poll's 1 ms granularity) whatever the
+// server does. After a timeout the socket is closed with linger 0 and rebuilt, which drops
+// anything queued to or arriving from the lost attempt. Idempotent calls are retried inside
+// the same deadline (Lazy Pirate); calls with side effects are never retried.
+//
+// Thread safety: a client owns one ZeroMQ socket and is NOT thread-safe. Use one client per
+// thread (each is cheap: one socket and one I/O thread), or guard a shared one with a mutex.
+// No method throws; errors are Status values with gRPC's codes.
+#pragma once
+
+#include <chrono>
+#include <cstdint>
+#include <memory>
+#include <optional>
+#include <string>
+#include <string_view>
+
+#include "common/status.h"
+#include "traceflow/v1/envelope.pb.h"
+#include "traceflow/v1/tracebank.pb.h"
+
+namespace traceflow::client {
+
+// CurveZMQ keys of a client, each a 40-character Z85 string.
+struct CurveClientKeys {
+  std::string server_public_key;  // the server's long-term public key
+  std::string client_public_key;  // this client's public key
+  std::string client_secret_key;  // this client's secret key (keep the file mode 0600)
+};
+
+// Reads one Z85 key from `path`. The file holds either the bare 40-character key
+// (surrounding whitespace ignored) or a ZeroMQ certificate (zcert format) with a line
+// `public-key = "..."` or `secret-key = "..."`; `field` names the line to use there
+// ("public-key" or "secret-key"). INVALID_ARGUMENT if the key is not valid Z85 of 32 bytes,
+// NOT_FOUND if the file cannot be read or lacks the field.
+Result<std::string> ReadZ85Key(const std::string& path, std::string_view field);
+
+// Loads a client's Curve keys. `client_public_path` may be empty: the public key is then
+// derived from the secret key (zmq_curve_public). A zcert secret file holds both keys and
+// may be passed as `client_secret_path` alone.
+Result<CurveClientKeys> LoadCurveClientKeys(const std::string& server_public_path,
+                                            const std::string& client_secret_path,
+                                            const std::string& client_public_path = "");
+
+struct ClientOptions {
+  std::string endpoint = "tcp://127.0.0.1:5555";     // the server's address (ZeroMQ syntax)
+  std::chrono::milliseconds deadline{1000};          // default budget of a call, all attempts included
+  int retries = 2;                                   // extra attempts after a timeout (idempotent calls only)
+  std::optional<CurveClientKeys> curve;              // none: no encryption (loopback default of the server)
+  std::chrono::milliseconds reconnect_interval{10};  // libzmq's reconnect interval while the server is down
+};
+
+// Per-call overrides of ClientOptions.
+struct CallOptions {
+  std::optional<std::chrono::milliseconds> deadline;  // budget of this call, all attempts included
+  std::optional<int> retries;                         // ignored by calls that are never retried
+};
+
+// What happened during the last call, for diagnostics and tests.
+struct CallInfo {
+  std::string method;                    // full method name
+  std::uint64_t request_id = 0;          // id of the last attempt
+  int attempts = 0;                      // requests sent (1 + retries used)
+  int stale_replies = 0;                 // replies dropped because their id belonged to an older request
+  int sockets_rebuilt = 0;               // sockets closed after a timeout during this call
+  std::chrono::microseconds elapsed{0};  // wall time of the whole call
+  std::uint64_t server_time_us = 0;      // the server's own time for the answered attempt
+};
+
+class TraceBankClient {
+ public:
+  // Validates the options (non-empty endpoint, deadline > 0, retries >= 0, Curve keys of
+  // 40 Z85 characters) and connects (in the background: an absent server is not an error
+  // here). INVALID_ARGUMENT for a malformed endpoint or option.
+  static Result<TraceBankClient> Create(ClientOptions options);
+
+  TraceBankClient(TraceBankClient&&) noexcept;
+  TraceBankClient& operator=(TraceBankClient&&) noexcept;
+  ~TraceBankClient();
+
+  // Liveness. Idempotent: retried.
+  Result<v1::HealthReply> Health(const CallOptions& call = {});
+  // Banks and counts. Idempotent: retried.
+  Result<v1::GetInfoReply> GetInfo(const v1::GetInfoRequest& request, const CallOptions& call = {});
+  // Request counters and latency percentiles. Idempotent: retried.
+  Result<v1::GetStatsReply> GetStats(const CallOptions& call = {});
+  // Creates a bank (admin). Not retried: a lost reply may hide a created bank.
+  Result<v1::CreateBankReply> CreateBank(const v1::CreateBankRequest& request, const CallOptions& call = {});
+  // Imports traces (admin). Not retried: a retry could import the traces twice.
+  Result<v1::ImportTracesReply> ImportTraces(const v1::ImportTracesRequest& request,
+                                             const CallOptions& call = {});
+  // Opens a session. Not retried: a retry would open a second session.
+  Result<v1::OpenSessionReply> OpenSession(const v1::OpenSessionRequest& request,
+                                           const CallOptions& call = {});
+  // Closes a session. Retried; NOT_FOUND on a retry counts as success (the lost attempt
+  // most likely closed it; an unknown session ends in the same state).
+  Status CloseSession(std::uint64_t session_id, const CallOptions& call = {});
+  // One query. Retried only when stateless (session_id == 0): a session's Retrieve
+  // advances its cursors by n_exec, so repeating it is not idempotent.
+  Result<v1::RetrieveReply> Retrieve(const v1::RetrieveRequest& request, const CallOptions& call = {});
+
+  // Sends `payload` as method `method` ("traceflow.v1.TraceBank/Health") and returns the
+  // reply payload. `idempotent` enables retries. Errors: the server's status (code and
+  // message) when it answered with one; DEADLINE_EXCEEDED when connected but no reply
+  // came in time; UNAVAILABLE when no connection to the server stood during the call;
+  // UNAUTHENTICATED when the Curve handshake was rejected; INTERNAL on an unparseable reply.
+  // Messages name the method, the endpoint and the deadline.
+  Result<std::string> Call(std::string_view method, const std::string& payload, bool idempotent,
+                           const CallOptions& call = {});
+
+  // Diagnostics of the last call (valid after any call, failed or not).
+  const CallInfo& last_call() const;
+  const ClientOptions& options() const;
+
+ private:
+  struct Impl;
+  explicit TraceBankClient(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+// "traceflow.v1.TraceBank/<method>".
+std::string FullMethodName(std::string_view method);
+
+}  // namespace traceflow::client

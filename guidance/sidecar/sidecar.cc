@@ -1,0 +1,551 @@
+#include "guidance/sidecar/sidecar.h"
+
+#include <algorithm>
+#include <filesystem>
+#include <fstream>
+#include <limits>
+#include <set>
+#include <sstream>
+#include <utility>
+
+#include <nlohmann/json.hpp>
+
+#include "common/finite.h"
+#include "proto/tensor_codec.h"
+
+namespace traceflow::sidecar {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+using nlohmann::json;
+using std::chrono::milliseconds;
+
+// ---- config file helpers ------------------------------------------------------------------
+
+Status CheckKeys(const json& obj, const std::string& where, std::initializer_list<const char*> allowed) {
+  const std::set<std::string> ok(allowed.begin(), allowed.end());
+  for (const auto& [k, v] : obj.items()) {
+    if (!k.empty() && k[0] == '_') continue;  // "_comment" and friends
+    if (ok.count(k) == 0) {
+      std::string list;
+      for (const auto& a : ok) list += (list.empty() ? "" : ", ") + a;
+      return Status::InvalidArgument("sidecar config: unknown key '" + where + k + "' (known: " + list + ")");
+    }
+  }
+  return Status::Ok();
+}
+
+Status GetString(const json& obj, const char* key, const std::string& where, std::string* out) {
+  const auto it = obj.find(key);
+  if (it == obj.end()) return Status::Ok();
+  if (!it->is_string())
+    return Status::InvalidArgument("sidecar config: " + where + key + " must be a string");
+  *out = it->get<std::string>();
+  return Status::Ok();
+}
+
+Status GetBool(const json& obj, const char* key, const std::string& where, bool* out) {
+  const auto it = obj.find(key);
+  if (it == obj.end()) return Status::Ok();
+  if (!it->is_boolean())
+    return Status::InvalidArgument("sidecar config: " + where + key + " must be true or false");
+  *out = it->get<bool>();
+  return Status::Ok();
+}
+
+Status GetInt(const json& obj, const char* key, const std::string& where, int* out) {
+  const auto it = obj.find(key);
+  if (it == obj.end()) return Status::Ok();
+  if (!it->is_number_integer())
+    return Status::InvalidArgument("sidecar config: " + where + key + " must be an integer");
+  const auto v = it->get<std::int64_t>();
+  if (v < std::numeric_limits<int>::min() || v > std::numeric_limits<int>::max()) {
+    return Status::InvalidArgument("sidecar config: " + where + key + " is out of range");
+  }
+  *out = static_cast<int>(v);
+  return Status::Ok();
+}
+
+Status GetFloat(const json& obj, const char* key, const std::string& where, float* out) {
+  const auto it = obj.find(key);
+  if (it == obj.end()) return Status::Ok();
+  if (!it->is_number())
+    return Status::InvalidArgument("sidecar config: " + where + key + " must be a number");
+  *out = static_cast<float>(it->get<double>());
+  return Status::Ok();
+}
+
+Status GetMillis(const json& obj, const char* key, const std::string& where, milliseconds* out) {
+  int v = static_cast<int>(out->count());
+  TF_RETURN_IF_ERROR(GetInt(obj, key, where, &v));
+  *out = milliseconds(v);
+  return Status::Ok();
+}
+
+Result<std::string> ReadFile(const std::string& path, const std::string& what) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return Status::NotFound("cannot read " + what + " " + path);
+  std::stringstream buf;
+  buf << in.rdbuf();
+  return buf.str();
+}
+
+std::string Resolve(const std::string& base_dir, const std::string& path) {
+  if (path.empty() || std::filesystem::path(path).is_absolute()) return path;
+  return (std::filesystem::path(base_dir) / path).string();
+}
+
+Status ParseGuidance(const json& g, guidance::GuidanceConfig* c) {
+  if (!g.is_object()) return Status::InvalidArgument("sidecar config: guidance must be an object");
+  TF_RETURN_IF_ERROR(CheckKeys(g, "guidance.",
+                               {"steps", "k_pos", "k_neg", "sigma_pos", "sigma_neg", "lambda_max", "beta_neg",
+                                "t_cut", "c_pos", "c_neg", "c_total", "temperature", "mode"}));
+  const std::string w = "guidance.";
+  TF_RETURN_IF_ERROR(GetInt(g, "steps", w, &c->steps));
+  TF_RETURN_IF_ERROR(GetInt(g, "k_pos", w, &c->k_pos));
+  TF_RETURN_IF_ERROR(GetInt(g, "k_neg", w, &c->k_neg));
+  TF_RETURN_IF_ERROR(GetFloat(g, "sigma_pos", w, &c->sigma_pos));
+  TF_RETURN_IF_ERROR(GetFloat(g, "sigma_neg", w, &c->sigma_neg));
+  TF_RETURN_IF_ERROR(GetFloat(g, "lambda_max", w, &c->lambda_max));
+  TF_RETURN_IF_ERROR(GetFloat(g, "beta_neg", w, &c->beta_neg));
+  TF_RETURN_IF_ERROR(GetFloat(g, "t_cut", w, &c->t_cut));
+  TF_RETURN_IF_ERROR(GetFloat(g, "c_pos", w, &c->c_pos));
+  TF_RETURN_IF_ERROR(GetFloat(g, "c_neg", w, &c->c_neg));
+  TF_RETURN_IF_ERROR(GetFloat(g, "c_total", w, &c->c_total));
+  TF_RETURN_IF_ERROR(GetFloat(g, "temperature", w, &c->temperature));
+  std::string mode(guidance::GuidanceModeName(c->mode));
+  TF_RETURN_IF_ERROR(GetString(g, "mode", w, &mode));
+  TF_ASSIGN_OR_RETURN(c->mode, guidance::ParseGuidanceMode(mode));
+  return Status::Ok();
+}
+
+v1::Scope ToWire(RetrievalScope scope) {
+  switch (scope) {
+    case RetrievalScope::kSameTask:
+      return v1::SCOPE_SAME_TASK;
+    case RetrievalScope::kTasks:
+      return v1::SCOPE_TASKS;
+    case RetrievalScope::kWholeBank:
+      return v1::SCOPE_WHOLE_BANK;
+  }
+  return v1::SCOPE_SAME_TASK;
+}
+
+// The unguided reason of a failed bank call.
+UnguidedReason Classify(const Status& s) {
+  switch (s.code()) {
+    case StatusCode::kDeadlineExceeded:
+      return UnguidedReason::kDeadline;
+    case StatusCode::kUnavailable:
+    case StatusCode::kUnauthenticated:
+      return UnguidedReason::kUnavailable;
+    default:
+      return UnguidedReason::kBankError;
+  }
+}
+
+// What is left of the budget, in whole milliseconds (rounded down: never past `end`).
+milliseconds Remaining(Clock::time_point end) {
+  return std::chrono::duration_cast<milliseconds>(end - Clock::now());
+}
+
+}  // namespace
+
+std::string_view UnguidedReasonName(UnguidedReason reason) {
+  switch (reason) {
+    case UnguidedReason::kNone:
+      return "none";
+    case UnguidedReason::kDisabled:
+      return "disabled";
+    case UnguidedReason::kNoWindows:
+      return "no_windows";
+    case UnguidedReason::kDeadline:
+      return "deadline";
+    case UnguidedReason::kUnavailable:
+      return "unavailable";
+    case UnguidedReason::kBankError:
+      return "bank_error";
+    case UnguidedReason::kSessionLost:
+      return "session_lost";
+    case UnguidedReason::kBadReply:
+      return "bad_reply";
+    case UnguidedReason::kInvalidInput:
+      return "invalid_input";
+  }
+  return "none";
+}
+
+bool IsMiss(UnguidedReason reason) {
+  switch (reason) {
+    case UnguidedReason::kDeadline:
+    case UnguidedReason::kUnavailable:
+    case UnguidedReason::kBankError:
+    case UnguidedReason::kSessionLost:
+    case UnguidedReason::kBadReply:
+      return true;
+    default:
+      return false;
+  }
+}
+
+std::uint64_t SidecarCounters::misses() const {
+  std::uint64_t n = 0;
+  for (int r = 0; r < kUnguidedReasonCount; ++r) {
+    if (IsMiss(static_cast<UnguidedReason>(r))) n += unguided[r];
+  }
+  return n;
+}
+
+Status SidecarConfig::Validate() const {
+  if (bank.empty()) return Status::InvalidArgument("sidecar config: bank is empty");
+  TF_RETURN_IF_ERROR(shape.Validate().WithContext("sidecar config"));
+  TF_RETURN_IF_ERROR(guidance.Validate());
+  if (deadline.count() <= 0) return Status::InvalidArgument("sidecar config: deadline_ms must be > 0");
+  if (session_deadline.count() <= 0)
+    return Status::InvalidArgument("sidecar config: session_deadline_ms must be > 0");
+  if (scope == RetrievalScope::kSameTask && !use_session) {
+    return Status::InvalidArgument("sidecar config: scope same_task needs a session (use_session = true)");
+  }
+  if (scope == RetrievalScope::kTasks && tasks.empty()) {
+    return Status::InvalidArgument("sidecar config: scope tasks needs a non-empty tasks list");
+  }
+  TF_RETURN_IF_ERROR(guidance::Normalizer::FromStats(normalization, norm_stats, shape.robot_dim)
+                         .status()
+                         .WithContext("sidecar config: normalizer"));
+  return Status::Ok();
+}
+
+Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::string& base_dir) {
+  const json doc = json::parse(json_text, nullptr, /*allow_exceptions=*/false);
+  if (doc.is_discarded()) return Status::InvalidArgument("sidecar config: not valid JSON");
+  if (!doc.is_object()) return Status::InvalidArgument("sidecar config: the top level must be an object");
+  TF_RETURN_IF_ERROR(CheckKeys(
+      doc, "",
+      {"endpoint", "bank", "task", "deadline_ms", "session_deadline_ms", "use_session", "scope", "tasks",
+       "token_fingerprint", "retries", "reconnect_interval_ms", "chunk", "guidance", "normalizer", "curve"}));
+  SidecarConfig c;
+  TF_RETURN_IF_ERROR(GetString(doc, "endpoint", "", &c.client.endpoint));
+  TF_RETURN_IF_ERROR(GetString(doc, "bank", "", &c.bank));
+  TF_RETURN_IF_ERROR(GetString(doc, "task", "", &c.task));
+  TF_RETURN_IF_ERROR(GetMillis(doc, "deadline_ms", "", &c.deadline));
+  TF_RETURN_IF_ERROR(GetMillis(doc, "session_deadline_ms", "", &c.session_deadline));
+  TF_RETURN_IF_ERROR(GetBool(doc, "use_session", "", &c.use_session));
+  TF_RETURN_IF_ERROR(GetString(doc, "token_fingerprint", "", &c.token_fingerprint));
+  TF_RETURN_IF_ERROR(GetInt(doc, "retries", "", &c.client.retries));
+  TF_RETURN_IF_ERROR(GetMillis(doc, "reconnect_interval_ms", "", &c.client.reconnect_interval));
+  c.client.deadline = c.session_deadline;
+  std::string scope = "same_task";
+  TF_RETURN_IF_ERROR(GetString(doc, "scope", "", &scope));
+  if (scope == "same_task") {
+    c.scope = RetrievalScope::kSameTask;
+  } else if (scope == "tasks") {
+    c.scope = RetrievalScope::kTasks;
+  } else if (scope == "whole_bank") {
+    c.scope = RetrievalScope::kWholeBank;
+  } else {
+    return Status::InvalidArgument("sidecar config: scope must be same_task, tasks or whole_bank, got '" +
+                                   scope + "'");
+  }
+  if (const auto it = doc.find("tasks"); it != doc.end()) {
+    if (!it->is_array()) return Status::InvalidArgument("sidecar config: tasks must be an array of strings");
+    for (const auto& t : *it) {
+      if (!t.is_string()) return Status::InvalidArgument("sidecar config: tasks must be an array of strings");
+      c.tasks.push_back(t.get<std::string>());
+    }
+  }
+  if (const auto it = doc.find("chunk"); it != doc.end()) {
+    if (!it->is_object()) return Status::InvalidArgument("sidecar config: chunk must be an object");
+    TF_RETURN_IF_ERROR(CheckKeys(*it, "chunk.", {"horizon", "dim", "robot_dim"}));
+    TF_RETURN_IF_ERROR(GetInt(*it, "horizon", "chunk.", &c.shape.horizon));
+    TF_RETURN_IF_ERROR(GetInt(*it, "dim", "chunk.", &c.shape.dim));
+    TF_RETURN_IF_ERROR(GetInt(*it, "robot_dim", "chunk.", &c.shape.robot_dim));
+  }
+  if (const auto it = doc.find("guidance"); it != doc.end())
+    TF_RETURN_IF_ERROR(ParseGuidance(*it, &c.guidance));
+  if (const auto it = doc.find("normalizer"); it != doc.end()) {
+    if (!it->is_object()) return Status::InvalidArgument("sidecar config: normalizer must be an object");
+    TF_RETURN_IF_ERROR(CheckKeys(*it, "normalizer.", {"kind", "norm_stats", "key"}));
+    std::string kind = "identity", path, key = "actions";
+    TF_RETURN_IF_ERROR(GetString(*it, "kind", "normalizer.", &kind));
+    TF_RETURN_IF_ERROR(GetString(*it, "norm_stats", "normalizer.", &path));
+    TF_RETURN_IF_ERROR(GetString(*it, "key", "normalizer.", &key));
+    TF_ASSIGN_OR_RETURN(c.normalization, guidance::ParseNormalizationKind(kind));
+    if (c.normalization != guidance::NormalizationKind::kIdentity) {
+      if (path.empty()) {
+        return Status::InvalidArgument("sidecar config: normalizer." + kind +
+                                       " needs normalizer.norm_stats (a file)");
+      }
+      const std::string file = Resolve(base_dir, path);
+      TF_ASSIGN_OR_RETURN(std::string text, ReadFile(file, "norm stats file"));
+      auto stats = guidance::ParseOpenpiNormStats(text, key);
+      if (!stats.ok()) return stats.status().WithContext(file);
+      c.norm_stats = std::move(stats).value();
+    }
+  }
+  if (const auto it = doc.find("curve"); it != doc.end()) {
+    if (!it->is_object()) return Status::InvalidArgument("sidecar config: curve must be an object");
+    TF_RETURN_IF_ERROR(CheckKeys(
+        *it, "curve.", {"server_public_key_file", "client_secret_key_file", "client_public_key_file"}));
+    std::string server_pub, client_sec, client_pub;
+    TF_RETURN_IF_ERROR(GetString(*it, "server_public_key_file", "curve.", &server_pub));
+    TF_RETURN_IF_ERROR(GetString(*it, "client_secret_key_file", "curve.", &client_sec));
+    TF_RETURN_IF_ERROR(GetString(*it, "client_public_key_file", "curve.", &client_pub));
+    if (server_pub.empty() || client_sec.empty()) {
+      return Status::InvalidArgument(
+          "sidecar config: curve needs server_public_key_file and client_secret_key_file");
+    }
+    TF_ASSIGN_OR_RETURN(c.client.curve, client::LoadCurveClientKeys(Resolve(base_dir, server_pub),
+                                                                    Resolve(base_dir, client_sec),
+                                                                    Resolve(base_dir, client_pub)));
+  }
+  TF_RETURN_IF_ERROR(c.Validate());
+  return c;
+}
+
+Result<SidecarConfig> LoadSidecarConfig(const std::string& path) {
+  TF_ASSIGN_OR_RETURN(std::string text, ReadFile(path, "sidecar config"));
+  const std::string dir = std::filesystem::path(path).parent_path().string();
+  auto c = ParseSidecarConfig(text, dir.empty() ? "." : dir);
+  if (!c.ok()) return c.status().WithContext(path);
+  return c;
+}
+
+// ---- Sidecar ------------------------------------------------------------------------------
+
+Sidecar::Sidecar(SidecarConfig config, client::TraceBankClient client, guidance::Normalizer normalizer,
+                 guidance::EulerSampler sampler)
+    : config_(std::move(config)),
+      client_(std::move(client)),
+      normalizer_(std::move(normalizer)),
+      sampler_(std::move(sampler)),
+      episode_task_(config_.task) {}
+
+Result<Sidecar> Sidecar::Create(SidecarConfig config) {
+  TF_RETURN_IF_ERROR(config.Validate());
+  TF_ASSIGN_OR_RETURN(
+      guidance::Normalizer normalizer,
+      guidance::Normalizer::FromStats(config.normalization, config.norm_stats, config.shape.robot_dim));
+  TF_ASSIGN_OR_RETURN(guidance::EulerSampler sampler,
+                      guidance::EulerSampler::Create(config.guidance, config.shape));
+  TF_ASSIGN_OR_RETURN(client::TraceBankClient client, client::TraceBankClient::Create(config.client));
+  return Sidecar(std::move(config), std::move(client), std::move(normalizer), std::move(sampler));
+}
+
+Status Sidecar::OpenSession(milliseconds deadline) {
+  v1::OpenSessionRequest req;
+  req.set_bank(config_.bank);
+  req.set_task(episode_task_);
+  auto reply = client_.OpenSession(req, client::CallOptions{deadline, 0});
+  if (!reply.ok()) return reply.status();
+  if (reply->session_id() == 0) return Status::Internal("OpenSession: the bank returned session id 0");
+  session_id_ = reply->session_id();
+  ++counters_.sessions_opened;
+  return Status::Ok();
+}
+
+Status Sidecar::BeginEpisode(std::string_view task) {
+  if (session_id_ != 0) (void)EndEpisode();  // the old session expires on its own if this fails
+  episode_task_ = task.empty() ? config_.task : std::string(task);
+  pending_n_exec_ = 0;
+  if (!config_.use_session) return Status::Ok();
+  return OpenSession(config_.session_deadline);
+}
+
+Status Sidecar::EndEpisode() {
+  pending_n_exec_ = 0;
+  if (session_id_ == 0) return Status::Ok();
+  const std::uint64_t id = session_id_;
+  session_id_ = 0;
+  return client_.CloseSession(id, client::CallOptions{config_.session_deadline, std::nullopt});
+}
+
+Status Sidecar::DecodeWindows(const v1::WindowSet& set, bool success, std::vector<float>* out,
+                              std::vector<float>* similarities, int* count) {
+  *count = 0;
+  out->clear();
+  const v1::Tensor& t = set.windows();
+  if (t.shape_size() == 0 && t.data().empty()) return Status::Ok();  // an absent tensor: no windows
+  const auto h = static_cast<std::int64_t>(config_.shape.horizon);
+  const auto dr = static_cast<std::int64_t>(config_.shape.robot_dim);
+  const char* what = success ? "success windows" : "failure windows";
+  TF_ASSIGN_OR_RETURN(proto::DecodedTensor decoded, proto::DecodeTensorShaped(t, what, {-1, h, dr}));
+  const std::int64_t k = decoded.shape[0];
+  const int k_max = success ? config_.guidance.k_pos : config_.guidance.k_neg;
+  if (k > k_max) {
+    return Status::InvalidArgument(std::string(what) + ": " + std::to_string(k) + " windows, more than the " +
+                                   std::to_string(k_max) + " asked for");
+  }
+  if (success) {
+    if (set.similarity_size() != k) {
+      return Status::InvalidArgument("success windows: " + std::to_string(k) + " windows but " +
+                                     std::to_string(set.similarity_size()) + " similarities");
+    }
+    similarities->assign(set.similarity().begin(), set.similarity().end());
+    TF_RETURN_IF_ERROR(CheckFinite(similarities->data(), similarities->size(), "success similarities"));
+  }
+  const auto d = static_cast<std::size_t>(config_.shape.dim);
+  out->assign(static_cast<std::size_t>(k) * config_.shape.size(), 0.0f);  // padded columns stay 0
+  TF_RETURN_IF_ERROR(normalizer_
+                         .Normalize(decoded.values.data(), static_cast<std::size_t>(k * h), out->data(),
+                                    static_cast<std::size_t>(dr), d)
+                         .WithContext(what));
+  *count = static_cast<int>(k);
+  return Status::Ok();
+}
+
+UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end, QueryDiagnostics* diag) {
+  // The caller's input.
+  const bool has_token = input.token != nullptr && input.token_size > 0;
+  const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
+  if (has_token == has_head) {
+    diag->retrieval_status = Status::InvalidArgument("query needs exactly one of a token and a head input");
+    return UnguidedReason::kInvalidInput;
+  }
+  const Status finite = has_token ? CheckFinite(input.token, input.token_size, "query token")
+                                  : CheckFinite(input.head_input, input.head_input_size, "query head input");
+  if (!finite.ok()) {
+    diag->retrieval_status = finite;
+    return UnguidedReason::kInvalidInput;
+  }
+  const auto t0 = Clock::now();
+  auto account = [&]() {
+    diag->retrieval_latency = std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - t0);
+    counters_.max_retrieval_latency = std::max(counters_.max_retrieval_latency, diag->retrieval_latency);
+  };
+
+  if (config_.use_session && session_id_ == 0) {
+    const milliseconds left = Remaining(end);
+    if (left.count() < 1) {
+      diag->retrieval_status = Status::DeadlineExceeded("no time left to open a session");
+      return UnguidedReason::kDeadline;
+    }
+    const Status opened = OpenSession(left);
+    if (!opened.ok()) {
+      account();
+      diag->retrieval_status = opened;
+      return Classify(opened);
+    }
+  }
+
+  v1::RetrieveRequest& req = request_;
+  req.Clear();
+  req.set_bank(config_.bank);
+  req.set_session_id(config_.use_session ? session_id_ : 0);
+  if (has_token) {
+    proto::EncodeTensor(input.token, input.token_size, {static_cast<std::int64_t>(input.token_size)},
+                        req.mutable_token());
+    req.set_token_fingerprint(config_.token_fingerprint);
+  } else {
+    proto::EncodeTensor(input.head_input, input.head_input_size,
+                        {static_cast<std::int64_t>(input.head_input_size)}, req.mutable_head_input());
+  }
+  req.set_n_exec(static_cast<std::uint32_t>(pending_n_exec_));
+  req.set_k_pos(static_cast<std::uint32_t>(config_.guidance.k_pos));
+  req.set_k_neg(static_cast<std::uint32_t>(config_.guidance.k_neg));
+  req.set_horizon(static_cast<std::uint32_t>(config_.shape.horizon));
+  req.set_scope(ToWire(config_.scope));
+  for (const auto& task : config_.tasks) req.add_tasks(task);
+  diag->n_exec_sent = pending_n_exec_;
+
+  const milliseconds left = Remaining(end);
+  if (left.count() < 1) {
+    account();
+    diag->retrieval_status = Status::DeadlineExceeded("no time left to retrieve");
+    return UnguidedReason::kDeadline;
+  }
+  auto reply = client_.Retrieve(req, client::CallOptions{left, 0});
+  account();
+  if (!reply.ok()) {
+    diag->retrieval_status = reply.status();
+    if (reply.status().code() == StatusCode::kNotFound && config_.use_session) {
+      session_id_ = 0;  // reopened at the next query; its n_exec still accumulates
+      return UnguidedReason::kSessionLost;
+    }
+    return Classify(reply.status());
+  }
+  pending_n_exec_ = 0;  // the bank has advanced its cursors by what we reported
+  diag->server_compute_us = reply->compute_us();
+  diag->round = reply->round();
+  if (reply->has_progress_estimate()) diag->progress_estimate = reply->progress_estimate();
+  if (auto token = proto::DecodeTensor(reply->token(), "reply token"); token.ok()) {
+    diag->token = std::move(token->values);
+  }
+  Status s =
+      DecodeWindows(reply->success(), true, &success_windows_, &success_similarities_, &diag->success_count);
+  if (s.ok()) s = DecodeWindows(reply->failure(), false, &failure_windows_, nullptr, &diag->failure_count);
+  if (!s.ok()) {
+    success_windows_.clear();
+    failure_windows_.clear();
+    diag->success_count = diag->failure_count = 0;
+    diag->retrieval_status = s.WithContext("Retrieve reply");
+    return UnguidedReason::kBadReply;
+  }
+  if (diag->success_count == 0 && diag->failure_count == 0) return UnguidedReason::kNoWindows;
+  return UnguidedReason::kNone;
+}
+
+Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& velocity, const float* noise,
+                      float* chunk, QueryDiagnostics* diagnostics) {
+  const auto t0 = Clock::now();
+  const auto end = t0 + config_.deadline;
+  QueryDiagnostics local;
+  QueryDiagnostics& diag = diagnostics != nullptr ? *diagnostics : local;
+  diag.guided = false;
+  diag.reason = UnguidedReason::kNone;
+  diag.retrieval_status = Status::Ok();
+  diag.retrieval_latency = diag.total_latency = std::chrono::microseconds(0);
+  diag.server_compute_us = 0;
+  diag.success_count = diag.failure_count = 0;
+  diag.progress_estimate.reset();
+  diag.round = -1;
+  diag.n_exec_sent = 0;
+  diag.token.clear();
+  success_windows_.clear();
+  failure_windows_.clear();
+  ++counters_.queries;
+
+  UnguidedReason reason;
+  if (input.n_exec < 0) {
+    diag.retrieval_status =
+        Status::InvalidArgument("n_exec must be >= 0, got " + std::to_string(input.n_exec));
+    reason = UnguidedReason::kInvalidInput;
+  } else {
+    pending_n_exec_ = static_cast<int>(std::min<std::int64_t>(std::int64_t{pending_n_exec_} + input.n_exec,
+                                                              std::numeric_limits<std::int32_t>::max()));
+    if (config_.guidance.k_pos == 0 && config_.guidance.k_neg == 0) {
+      reason = UnguidedReason::kDisabled;
+    } else {
+      reason = Retrieve(input, end, &diag);
+    }
+  }
+
+  std::optional<guidance::GuidanceField> field;
+  if (reason == UnguidedReason::kNone) {
+    auto built = guidance::GuidanceField::Create(
+        config_.guidance, config_.shape,
+        {success_windows_.data(), success_similarities_.data(), static_cast<std::size_t>(diag.success_count)},
+        {failure_windows_.data(), nullptr, static_cast<std::size_t>(diag.failure_count)});
+    if (built.ok()) {
+      field.emplace(std::move(built).value());
+    } else {
+      diag.retrieval_status = built.status();
+      reason = UnguidedReason::kBadReply;
+    }
+  }
+  diag.reason = reason;
+  diag.guided = reason == UnguidedReason::kNone;
+  if (diag.guided) {
+    ++counters_.guided;
+  } else {
+    ++counters_.unguided[static_cast<int>(reason)];
+  }
+
+  const Status sampled = sampler_.Sample(velocity, noise, field ? &*field : nullptr, chunk, &diag.steps);
+  // Extension point (SPEC §10, a later issue): record the step (diag.token and the actions
+  // the robot executes from this chunk, reported as n_exec at the next query) into the
+  // session's pending episode here.
+  diag.total_latency = std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - t0);
+  return sampled;
+}
+
+}  // namespace traceflow::sidecar

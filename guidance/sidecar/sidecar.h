@@ -1,0 +1,189 @@
+// Sidecar: the experience path inside the policy process (SPEC §10, docs/sidecar.md). It
+// owns a TraceBank client and one retrieval session per episode. Once per policy query it
+// retrieves success and failure windows (one call, deadline 20 ms by default), maps them
+// into the policy's normalized action coordinates with the policy's own Normalizer, pads
+// them to the model's d, builds a GuidanceField and runs the EulerSampler around the
+// policy's velocity function.
+//
+// Degradation: if the bank is slow, down, or answers with an error, the query runs
+// unguided (the base policy alone), the miss is counted by reason, and the retrieval part
+// returns within its deadline (plus the poll's 1 ms granularity): the control loop is never
+// blocked by the bank. Only a failure of the sampler itself (NaN noise, a failing velocity
+// function) makes Query return an error.
+//
+// Thread safety: a Sidecar serves one policy thread (it owns one socket and scratch
+// buffers); run one Sidecar per thread.
+#pragma once
+
+#include <array>
+#include <chrono>
+#include <cstddef>
+#include <cstdint>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "client/trace_bank_client.h"
+#include "common/status.h"
+#include "guidance/euler_sampler.h"
+#include "guidance/guidance_config.h"
+#include "guidance/guidance_field.h"
+#include "guidance/normalizer.h"
+
+namespace traceflow::sidecar {
+
+// Which anchors a query may retrieve (SPEC §4).
+enum class RetrievalScope { kSameTask, kTasks, kWholeBank };
+
+struct SidecarConfig {
+  client::ClientOptions client;                     // endpoint, Curve keys; its deadline is unused here
+  std::string bank;                                 // the bank to retrieve from (required)
+  std::string task;                                 // the task of the episodes (the session's scope)
+  std::chrono::milliseconds deadline{20};           // budget of one query's retrieval (SPEC §10)
+  std::chrono::milliseconds session_deadline{200};  // OpenSession/CloseSession at episode boundaries
+  bool use_session = true;                          // false: stateless queries (windows start at anchors)
+  RetrievalScope scope = RetrievalScope::kSameTask;
+  std::vector<std::string> tasks;     // for kTasks
+  std::string token_fingerprint;      // the head that made the tokens passed to Query
+  guidance::ChunkShape shape;         // H, d, d_robot of the policy's chunks (required)
+  guidance::GuidanceConfig guidance;  // paper defaults; k_pos = k_neg = 0 disables retrieval
+  guidance::NormalizationKind normalization = guidance::NormalizationKind::kIdentity;
+  guidance::NormStats norm_stats;  // for z-score / quantile (openpi's norm_stats.json entry)
+
+  // OK when the fields are usable together (bank named, shape and guidance valid, deadlines
+  // > 0, scope same_task needs use_session, scope tasks needs tasks, the normalizer builds
+  // over d_robot columns). INVALID_ARGUMENT otherwise.
+  Status Validate() const;
+};
+
+// Parses a sidecar config file's JSON (format in docs/sidecar.md). Relative paths in it
+// (the norm stats and Curve key files) are resolved against `base_dir`. Unknown keys are
+// INVALID_ARGUMENT (a typo must not silently fall back to a default).
+Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::string& base_dir = ".");
+// Reads and parses the config file at `path` (relative paths resolve against its folder).
+Result<SidecarConfig> LoadSidecarConfig(const std::string& path);
+
+// Why a query ran unguided. The first two are not misses: nothing was wrong with the bank.
+enum class UnguidedReason : int {
+  kNone = 0,      // guided
+  kDisabled,      // k_pos = k_neg = 0: no retrieval asked for
+  kNoWindows,     // the bank answered with no window at all
+  kDeadline,      // no reply within the deadline (the server is connected but slow)
+  kUnavailable,   // no connection to the bank (down, unreachable, handshake failing)
+  kBankError,     // the bank answered with an error status
+  kSessionLost,   // the bank no longer knows the session (expired, server restarted): reopened next query
+  kBadReply,      // the reply did not fit the chunk shape (action_dim, H, counts)
+  kInvalidInput,  // the caller's token / head input was unusable (empty, both set, non-finite)
+};
+inline constexpr int kUnguidedReasonCount = 9;
+
+// "none", "disabled", "no_windows", "deadline", "unavailable", "bank_error", "session_lost",
+// "bad_reply", "invalid_input".
+std::string_view UnguidedReasonName(UnguidedReason reason);
+// True for the reasons that count as a miss of the bank: deadline, unavailable, bank_error,
+// session_lost, bad_reply. (Disabled, no_windows and invalid_input are not the bank's fault.)
+bool IsMiss(UnguidedReason reason);
+
+// What the robot side knows at one query.
+struct QueryInput {
+  const float* token = nullptr;  // a unit retrieval key made by the bank's head, or
+  std::size_t token_size = 0;
+  const float* head_input = nullptr;  // the head's raw input (the bank applies the head)
+  std::size_t head_input_size = 0;
+  int n_exec = 0;  // actions executed since the previous query (>= 0)
+};
+
+// Diagnostics of one query.
+struct QueryDiagnostics {
+  bool guided = false;
+  UnguidedReason reason = UnguidedReason::kNone;
+  Status retrieval_status;                         // OK, or why retrieval failed
+  std::chrono::microseconds retrieval_latency{0};  // wall time of the bank calls of this query
+  std::chrono::microseconds total_latency{0};      // wall time of the whole query (sampler included)
+  std::uint64_t server_compute_us = 0;             // the engine's own time, as reported
+  int success_count = 0;                           // windows used, per outcome
+  int failure_count = 0;
+  std::optional<float> progress_estimate;   // p_session from the bank
+  std::int64_t round = -1;                  // newest round the bank saw, -1 if no reply
+  int n_exec_sent = 0;                      // n_exec in the request (misses accumulate)
+  std::vector<float> token;                 // the query token the bank used (for recording)
+  std::vector<guidance::StepRecord> steps;  // one record per Euler step
+};
+
+// Counters since the sidecar was created.
+struct SidecarCounters {
+  std::uint64_t queries = 0;
+  std::uint64_t guided = 0;
+  std::array<std::uint64_t, kUnguidedReasonCount> unguided{};  // by UnguidedReason (index 0 unused)
+  std::uint64_t sessions_opened = 0;
+  std::chrono::microseconds max_retrieval_latency{0};
+
+  // Queries that ran unguided because of the bank (IsMiss reasons).
+  std::uint64_t misses() const;
+  std::uint64_t count(UnguidedReason reason) const { return unguided[static_cast<int>(reason)]; }
+};
+
+class Sidecar {
+ public:
+  // Validates `config`, builds the normalizer over d_robot columns and the sampler, and
+  // creates the client (connecting in the background: an absent bank is not an error).
+  static Result<Sidecar> Create(SidecarConfig config);
+
+  // Starts an episode: closes a session still open, then opens one for `task` (empty: the
+  // config's task) within session_deadline. On failure the error is returned and the
+  // sidecar stays usable: the next query tries to open the session inside its own budget.
+  Status BeginEpisode(std::string_view task = {});
+  // Ends the episode: closes the session (within session_deadline). The session is
+  // forgotten whatever the answer; it would expire on the server after its idle TTL anyway.
+  Status EndEpisode();
+
+  // One policy query: retrieve, normalize, guide, sample. Writes the chunk A_0 (H×d, the
+  // policy's normalized coordinates, as the sampler produces it) to `chunk` and fills
+  // `diagnostics` if non-null. `noise` is A_1 (H×d). Retrieval failures never make this
+  // fail: the chunk is then the base policy's. Errors: INVALID_ARGUMENT for NaN/Inf noise
+  // or velocity, or the velocity function's own error.
+  Status Query(const QueryInput& input, const guidance::VelocityFn& velocity, const float* noise,
+               float* chunk, QueryDiagnostics* diagnostics = nullptr);
+
+  const SidecarCounters& counters() const { return counters_; }
+  // The open session's id, 0 when none.
+  std::uint64_t session_id() const { return session_id_; }
+  // The windows of the last query, normalized and padded (count × H × d); empty when the
+  // last query did not get windows.
+  const std::vector<float>& last_success_windows() const { return success_windows_; }
+  const std::vector<float>& last_failure_windows() const { return failure_windows_; }
+  const SidecarConfig& config() const { return config_; }
+  const guidance::Normalizer& normalizer() const { return normalizer_; }
+
+ private:
+  Sidecar(SidecarConfig config, client::TraceBankClient client, guidance::Normalizer normalizer,
+          guidance::EulerSampler sampler);
+
+  // Opens a session within `deadline`.
+  Status OpenSession(std::chrono::milliseconds deadline);
+  // Retrieves and fills the window buffers; returns the reason when it cannot guide.
+  UnguidedReason Retrieve(const QueryInput& input, std::chrono::steady_clock::time_point end,
+                          QueryDiagnostics* diag);
+  // Decodes one outcome's windows into `out` (count × H × d, normalized, padded).
+  Status DecodeWindows(const traceflow::v1::WindowSet& set, bool success, std::vector<float>* out,
+                       std::vector<float>* similarities, int* count);
+
+  SidecarConfig config_;
+  client::TraceBankClient client_;
+  guidance::Normalizer normalizer_;
+  guidance::EulerSampler sampler_;
+  std::string episode_task_;
+  std::uint64_t session_id_ = 0;
+  int pending_n_exec_ = 0;  // executed actions not yet reported to the bank (misses accumulate)
+  SidecarCounters counters_;
+  // Per-query buffers, reused.
+  std::vector<float> success_windows_;
+  std::vector<float> success_similarities_;
+  std::vector<float> failure_windows_;
+  traceflow::v1::RetrieveRequest request_;
+  // Extension point (SPEC §10, a later issue): recording the step (diagnostics.token and the
+  // executed actions) into the session's pending episode hooks in at the end of Query().
+};
+
+}  // namespace traceflow::sidecar

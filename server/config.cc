@@ -1,0 +1,154 @@
+#include "server/config.h"
+
+#include <arpa/inet.h>
+
+#include <ostream>
+
+#include <CLI/CLI.hpp>
+
+#include "server/version.h"
+
+namespace traceflow::server {
+namespace {
+
+const std::vector<std::string> kLogLevels = {"trace", "debug", "info", "warn", "error", "critical", "off"};
+const std::vector<std::string> kSynchronous = {"off", "normal", "full"};
+
+bool Contains(const std::vector<std::string>& set, const std::string& v) {
+  for (const std::string& s : set) {
+    if (s == v) return true;
+  }
+  return false;
+}
+
+}  // namespace
+
+bank::TraceBankOptions ServerConfig::bank_options() const {
+  bank::TraceBankOptions o;
+  o.session_ttl_ms = session_ttl_s * 1000;
+  o.max_sessions = max_sessions;
+  o.trace_cache_bytes = trace_cache_mib << 20;
+  o.store.synchronous = synchronous == "off"      ? bank::Synchronous::kOff
+                        : synchronous == "normal" ? bank::Synchronous::kNormal
+                                                  : bank::Synchronous::kFull;
+  return o;
+}
+
+bool IsLoopbackEndpoint(std::string_view endpoint) {
+  constexpr std::string_view kTcp = "tcp://";
+  if (endpoint.substr(0, kTcp.size()) != kTcp) return false;
+  std::string_view rest = endpoint.substr(kTcp.size());
+  const auto colon = rest.rfind(':');
+  if (colon == std::string_view::npos) return false;
+  const std::string host(rest.substr(0, colon));
+  if (host.size() > 2 && host.front() == '[' && host.back() == ']') {
+    in6_addr a6{};
+    return inet_pton(AF_INET6, host.substr(1, host.size() - 2).c_str(), &a6) == 1 && IN6_IS_ADDR_LOOPBACK(&a6);
+  }
+  in_addr a4{};
+  if (inet_pton(AF_INET, host.c_str(), &a4) != 1) return false;
+  return (ntohl(a4.s_addr) >> 24) == 127;
+}
+
+Status ValidateConfig(const ServerConfig& c) {
+  if (c.db_path.empty()) return Status::InvalidArgument("--db is required (the TraceBank SQLite file)");
+  if (c.bind.empty()) return Status::InvalidArgument("--bind is empty");
+  if (c.threads < 1 || c.threads > 256) return Status::InvalidArgument("--threads must be in [1, 256]");
+  if (c.max_request_bytes < 1024 || c.max_request_bytes > (std::size_t{1} << 30)) {
+    return Status::InvalidArgument("--max-request-bytes must be in [1 KiB, 1 GiB]");
+  }
+  if (c.max_queued_requests < 1 || c.max_queued_requests > 1000000) {
+    return Status::InvalidArgument("--max-queued-requests must be in [1, 1000000]");
+  }
+  if (c.max_queued_bytes < c.max_request_bytes) {
+    return Status::InvalidArgument("--max-queued-bytes must be at least --max-request-bytes");
+  }
+  if (c.default_deadline_ms < 1) return Status::InvalidArgument("--default-deadline-ms must be >= 1");
+  if (c.session_ttl_s < 1) return Status::InvalidArgument("--session-ttl-s must be >= 1");
+  if (c.max_sessions < 1) return Status::InvalidArgument("--max-sessions must be >= 1");
+  if (c.trace_cache_mib > (std::size_t{1} << 24)) return Status::InvalidArgument("--trace-cache-mib is too large");
+  if (!Contains(kLogLevels, c.log_level)) return Status::InvalidArgument("unknown --log-level '" + c.log_level + "'");
+  if (!Contains(kSynchronous, c.synchronous)) {
+    return Status::InvalidArgument("unknown --synchronous '" + c.synchronous + "' (off, normal, full)");
+  }
+  if (c.curve_secret_key_file.empty() != c.curve_authorized_keys_file.empty()) {
+    return Status::InvalidArgument(
+        "Curve needs both --curve-secret-key (the server's secret key) and --curve-authorized-keys");
+  }
+  if (!IsLoopbackEndpoint(c.bind) && !c.curve_enabled() && !c.insecure) {
+    return Status::InvalidArgument("refusing to bind " + c.bind +
+                                   " without authentication: a bind other than numeric loopback "
+                                   "(127.0.0.0/8, [::1]) needs --curve-secret-key and --curve-authorized-keys, "
+                                   "or --insecure to accept every client as admin");
+  }
+  return Status::Ok();
+}
+
+Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, std::ostream& err) {
+  Command cmd;
+  ServerConfig& c = cmd.config;
+  CLI::App app("tracebank-server: the TraceBank engine behind a ZeroMQ ROUTER (docs/protocol.md)",
+               "tracebank-server");
+  app.set_config("--config", "", "Read options from a TOML or INI file (keys are the long option names)");
+  app.set_version_flag("--version", kServerVersion);
+  app.add_option("--db", c.db_path, "TraceBank SQLite file (created if missing)");
+  app.add_option("--bind", c.bind, "ZeroMQ endpoint to bind, e.g. tcp://127.0.0.1:5555 (port * = any free port)")
+      ->capture_default_str();
+  app.add_option("--threads", c.threads, "Worker threads")->capture_default_str();
+  app.add_option("--max-request-bytes", c.max_request_bytes,
+                 "Largest request answered (bigger: RESOURCE_EXHAUSTED; over twice this the connection is dropped); "
+                 "accepts suffixes such as 64MiB")
+      ->transform(CLI::AsSizeValue(false))
+      ->capture_default_str();
+  app.add_option("--max-queued-requests", c.max_queued_requests, "Requests waiting for a worker before new ones get "
+                                                                 "RESOURCE_EXHAUSTED")
+      ->capture_default_str();
+  app.add_option("--max-queued-bytes", c.max_queued_bytes,
+                 "Total size of the requests waiting for a worker before new ones get RESOURCE_EXHAUSTED")
+      ->transform(CLI::AsSizeValue(false))
+      ->capture_default_str();
+  app.add_option("--default-deadline-ms", c.default_deadline_ms, "Deadline of a request whose deadline_ms is 0")
+      ->capture_default_str();
+  app.add_option("--log-level", c.log_level, "trace, debug (one line per request), info, warn, error, critical, off")
+      ->check(CLI::IsMember(kLogLevels))
+      ->capture_default_str();
+  app.add_option("--endpoint-file", c.endpoint_file, "Write the bound endpoint (with the real port) to this file");
+  app.add_flag("--insecure", c.insecure, "Allow a non-loopback bind without Curve (every client is admin)");
+  app.add_option("--curve-secret-key", c.curve_secret_key_file, "File with the server's Curve secret key (Z85)");
+  app.add_option("--curve-authorized-keys", c.curve_authorized_keys_file,
+                 "File of authorized client keys: `<reader|admin> <z85-public-key> [name]` per line");
+  app.add_option("--session-ttl-s", c.session_ttl_s, "Idle sessions expire after this many seconds")
+      ->capture_default_str();
+  app.add_option("--max-sessions", c.max_sessions, "Open sessions at once")->capture_default_str();
+  app.add_option("--trace-cache-mib", c.trace_cache_mib, "Per-step trace data kept in memory")->capture_default_str();
+  app.add_option("--synchronous", c.synchronous, "SQLite durability of commits: off, normal, full")
+      ->check(CLI::IsMember(kSynchronous))
+      ->capture_default_str();
+
+  CLI::App* keygen = app.add_subcommand("keygen", "Write a new Curve key pair: PREFIX.key (secret, 0600), PREFIX.pub");
+  keygen->add_option("--out", cmd.keygen_prefix, "Path prefix of the two files")->required();
+  keygen->add_flag("--force", cmd.keygen_force, "Overwrite existing files");
+
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    const int rc = app.exit(e, out, err);
+    cmd.kind = Command::Kind::kExit;
+    cmd.exit_code = rc == 0 ? 0 : 2;
+    return cmd;
+  }
+  if (keygen->parsed()) {
+    cmd.kind = Command::Kind::kKeygen;
+    return cmd;
+  }
+  if (Status s = ValidateConfig(c); !s.ok()) {
+    err << "tracebank-server: " << s.message() << "\nRun with --help for more information.\n";
+    cmd.kind = Command::Kind::kExit;
+    cmd.exit_code = 2;
+    return cmd;
+  }
+  cmd.kind = Command::Kind::kServe;
+  return cmd;
+}
+
+}  // namespace traceflow::server

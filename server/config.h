@@ -1,0 +1,69 @@
+// The configuration of tracebank-server: one struct with every default written once,
+// filled from the command line and an optional TOML/INI file (--config; CLI11 reads it, a
+// key is an option's long name, e.g. `threads = 8`). Flags override the file.
+// Pure functions: safe to call from several threads at once.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <iosfwd>
+#include <string>
+#include <string_view>
+
+#include "bank/trace_bank.h"
+#include "common/status.h"
+
+namespace traceflow::server {
+
+struct ServerConfig {
+  std::string db_path;                          // the SQLite file of the TraceBank (required)
+  std::string bind = "tcp://127.0.0.1:5555";    // ZeroMQ endpoint of the ROUTER; port * = any free port
+  int threads = 4;                              // worker threads calling the engine
+  std::size_t max_request_bytes = 64u << 20;    // larger requests get RESOURCE_EXHAUSTED
+  std::size_t max_queued_requests = 1024;       // received, not yet started; beyond: RESOURCE_EXHAUSTED
+  std::size_t max_queued_bytes = 1u << 30;      // their total size; beyond: RESOURCE_EXHAUSTED
+  std::uint32_t default_deadline_ms = 30000;    // used when a request's deadline_ms is 0
+  std::string log_level = "info";               // trace, debug, info, warn, error, critical, off
+  std::string endpoint_file;                    // if set, the bound endpoint is written there
+  bool insecure = false;                        // allow a non-loopback bind without Curve keys
+  std::string curve_secret_key_file;            // the server's Curve secret key (Z85 or zcert)
+  std::string curve_authorized_keys_file;       // `<role> <public-key> [name]` per line
+  // Engine options (bank::TraceBankOptions).
+  std::int64_t session_ttl_s = 600;             // idle sessions expire
+  std::size_t max_sessions = 10000;             // open sessions at once
+  std::size_t trace_cache_mib = 512;            // per-step trace data kept in memory
+  std::string synchronous = "full";             // SQLite durability of commits: off, normal, full
+
+  // libzmq's ZMQ_MAXMSGSIZE on the ROUTER: twice the request limit, so that a request
+  // between the two limits is still read and answered RESOURCE_EXHAUSTED (a larger one
+  // makes libzmq drop the connection).
+  std::size_t socket_max_message_bytes() const { return 2 * max_request_bytes; }
+  bool curve_enabled() const { return !curve_secret_key_file.empty(); }
+  // The engine options these settings describe.
+  bank::TraceBankOptions bank_options() const;
+};
+
+// What the command line asked for.
+struct Command {
+  enum class Kind { kServe, kKeygen, kExit };
+  Kind kind = Kind::kExit;
+  ServerConfig config;         // kServe
+  std::string keygen_prefix;   // kKeygen: writes PREFIX.key and PREFIX.pub
+  bool keygen_force = false;   // kKeygen: overwrite existing files
+  int exit_code = 0;           // kExit: 0 after --help / --version, 2 on a usage error
+};
+
+// Parses argv (flags, --config FILE, the `keygen` subcommand) and validates the result
+// with ValidateConfig. Help, version and errors are written to `out` / `err`; a usage
+// error gives kExit with exit_code 2.
+Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, std::ostream& err);
+
+// OK when the settings are usable: a db path, limits in range, a known log level, and the
+// security rule of SPEC §9: a bind that is not loopback needs Curve keys unless `insecure`;
+// Curve needs both the secret key and the authorized-keys file. INVALID_ARGUMENT otherwise.
+Status ValidateConfig(const ServerConfig& config);
+
+// True for a tcp:// endpoint on a numeric loopback address (127.0.0.0/8 or [::1]).
+bool IsLoopbackEndpoint(std::string_view endpoint);
+
+}  // namespace traceflow::server

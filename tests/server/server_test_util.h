@@ -1,0 +1,195 @@
+// Helpers shared by the server tests: deterministic traces, proto conversions and
+// envelope building. Header-only; every test binary includes it once.
+#pragma once
+
+#include <unistd.h>
+
+#include <cmath>
+#include <cstdint>
+#include <filesystem>
+#include <map>
+#include <random>
+#include <string>
+#include <vector>
+
+#include <gtest/gtest.h>
+
+#include "bank/safetensors.h"
+#include "bank/trace_bank.h"
+#include "proto/tensor_codec.h"
+#include "traceflow/v1/envelope.pb.h"
+#include "traceflow/v1/tracebank.pb.h"
+
+namespace traceflow::server::testing {
+
+namespace v1 = traceflow::v1;
+namespace fs = std::filesystem;
+
+inline constexpr int kKeyDim = 16;
+inline constexpr int kActionDim = 3;
+inline const std::string kPrefix = "traceflow.v1.TraceBank/";
+
+inline std::vector<float> UnitVector(std::mt19937& rng, int dim) {
+  std::normal_distribution<float> n(0.0f, 1.0f);
+  std::vector<float> v(static_cast<std::size_t>(dim));
+  double sq = 0.0;
+  for (float& x : v) {
+    x = n(rng);
+    sq += static_cast<double>(x) * x;
+  }
+  for (float& x : v) x = static_cast<float>(x / std::sqrt(sq));
+  return v;
+}
+
+inline bank::TraceData RandomTrace(std::mt19937& rng, const std::string& task, bool success, int length) {
+  bank::TraceData t;
+  t.task = task;
+  t.outcome = success ? bank::Outcome::kSuccess : bank::Outcome::kFailure;
+  t.length = length;
+  std::uniform_real_distribution<float> u(-1.0f, 1.0f);
+  for (int s = 0; s < length; ++s) {
+    const std::vector<float> key = UnitVector(rng, kKeyDim);
+    t.keys.insert(t.keys.end(), key.begin(), key.end());
+    for (int c = 0; c < kActionDim; ++c) t.actions.push_back(u(rng));
+  }
+  return t;
+}
+
+// `n` traces over two tasks, both outcomes; the same seed gives the same traces.
+inline std::vector<bank::TraceData> MixedTraces(unsigned seed, int n) {
+  std::mt19937 rng(seed);
+  std::uniform_int_distribution<int> len(8, 40);
+  std::vector<bank::TraceData> out;
+  for (int i = 0; i < n; ++i) out.push_back(RandomTrace(rng, i % 3 == 0 ? "place" : "pick", i % 4 != 1, len(rng)));
+  return out;
+}
+
+inline v1::Trace ToProto(const bank::TraceData& t) {
+  v1::Trace p;
+  p.set_task(t.task);
+  p.set_success(t.outcome == bank::Outcome::kSuccess);
+  p.set_rollout(t.source == bank::Source::kRollout);
+  const std::int64_t L = t.length;
+  if (!t.keys.empty()) proto::EncodeTensor(t.keys, {L, static_cast<std::int64_t>(t.keys.size()) / L}, p.mutable_keys());
+  proto::EncodeTensor(t.actions, {L, static_cast<std::int64_t>(t.actions.size()) / L}, p.mutable_actions());
+  if (!t.progress.empty()) proto::EncodeTensor(t.progress, {L}, p.mutable_progress());
+  if (!t.head_inputs.empty()) {
+    proto::EncodeTensor(t.head_inputs, {L, static_cast<std::int64_t>(t.head_inputs.size()) / L},
+                        p.mutable_head_inputs());
+  }
+  return p;
+}
+
+inline v1::RequestEnvelope Envelope(const std::string& method, const google::protobuf::MessageLite& payload,
+                                    std::uint64_t request_id = 1, std::uint32_t deadline_ms = 0) {
+  v1::RequestEnvelope e;
+  e.set_method(kPrefix + method);
+  e.set_request_id(request_id);
+  e.set_deadline_ms(deadline_ms);
+  e.set_payload(payload.SerializeAsString());
+  e.set_protocol_version(1);
+  return e;
+}
+
+inline v1::CreateBankRequest CreateBankRequest(const std::string& name = "b") {
+  v1::CreateBankRequest r;
+  r.set_name(name);
+  r.set_key_dim(kKeyDim);
+  r.set_action_dim(kActionDim);
+  return r;
+}
+
+inline v1::ImportTracesRequest ImportRequest(const std::vector<bank::TraceData>& traces,
+                                             const std::string& bank = "b") {
+  v1::ImportTracesRequest r;
+  r.set_bank(bank);
+  for (const bank::TraceData& t : traces) *r.add_traces() = ToProto(t);
+  return r;
+}
+
+inline v1::RetrieveRequest RetrieveRequest(const std::vector<float>& token, std::uint64_t session = 0,
+                                           std::uint32_t n_exec = 0) {
+  v1::RetrieveRequest r;
+  r.set_bank("b");
+  r.set_session_id(session);
+  proto::EncodeTensor(token, {static_cast<std::int64_t>(token.size())}, r.mutable_token());
+  r.set_n_exec(n_exec);
+  r.set_k_pos(4);
+  r.set_k_neg(3);
+  r.set_horizon(6);
+  r.set_scope(session == 0 ? v1::SCOPE_WHOLE_BANK : v1::SCOPE_SAME_TASK);
+  return r;
+}
+
+// The windows of a reply equal those of the engine's result, field by field, bit for bit.
+inline void ExpectSameWindows(const v1::WindowSet& got, const std::vector<bank::RetrievedWindow>& want,
+                              int horizon, const std::string& what) {
+  SCOPED_TRACE(what);
+  ASSERT_EQ(got.trace_id_size(), static_cast<int>(want.size()));
+  auto windows = proto::DecodeTensorShaped(got.windows(), "windows",
+                                           {static_cast<std::int64_t>(want.size()), horizon, kActionDim});
+  ASSERT_TRUE(windows.ok()) << windows.status().ToString();
+  std::size_t offset = 0;
+  for (std::size_t i = 0; i < want.size(); ++i) {
+    const int k = static_cast<int>(i);
+    EXPECT_EQ(got.trace_id(k), want[i].trace_id) << i;
+    EXPECT_EQ(got.anchor_step(k), want[i].anchor_step) << i;
+    EXPECT_EQ(got.start_step(k), want[i].start_step) << i;
+    EXPECT_EQ(got.similarity(k), want[i].similarity) << i;
+    EXPECT_EQ(got.progress(k), want[i].progress) << i;
+    ASSERT_EQ(want[i].window.size(), static_cast<std::size_t>(horizon * kActionDim));
+    for (float v : want[i].window) EXPECT_EQ(windows->values[offset++], v) << i;
+  }
+}
+
+// A small S-input retrieval head written with the project's safetensors writer.
+inline std::string WriteHead(const fs::path& path, int in, int hidden, int out, unsigned seed) {
+  std::mt19937 rng(seed);
+  std::normal_distribution<float> n(0.0f, 0.5f);
+  auto tensor = [&](std::vector<std::int64_t> shape) {
+    bank::FloatTensor t;
+    t.shape = shape;
+    std::size_t count = 1;
+    for (auto s : shape) count *= static_cast<std::size_t>(s);
+    t.values.resize(count);
+    for (float& v : t.values) v = n(rng);
+    return t;
+  };
+  std::map<std::string, bank::FloatTensor> tensors = {
+      {"fc1.weight", tensor({hidden, in})},     {"fc1.bias", tensor({hidden})},
+      {"fc2.weight", tensor({hidden, hidden})}, {"fc2.bias", tensor({hidden})},
+      {"fc3.weight", tensor({out, hidden})},    {"fc3.bias", tensor({out})}};
+  bank::HeadArch arch;
+  arch.input = bank::HeadInputKind::kS;
+  arch.state_dim = in;
+  arch.in_dim = in;
+  arch.hidden_dim = hidden;
+  arch.out_dim = out;
+  EXPECT_TRUE(bank::WriteSafetensors(path.string(), tensors, bank::HeadMetadata(arch)).ok());
+  return path.string();
+}
+
+// A fresh directory under the temp dir, named after the running test; removed by ~TempDir.
+class TempDir {
+ public:
+  TempDir() {
+    const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
+    path_ = fs::temp_directory_path() /
+            ("tf_server_" + std::to_string(::getpid()) + "_" + info->test_suite_name() + "_" + info->name());
+    fs::remove_all(path_);
+    fs::create_directories(path_);
+  }
+  ~TempDir() {
+    std::error_code ec;
+    fs::remove_all(path_, ec);
+  }
+  TempDir(const TempDir&) = delete;
+  TempDir& operator=(const TempDir&) = delete;
+  const fs::path& path() const { return path_; }
+  std::string File(const std::string& name) const { return (path_ / name).string(); }
+
+ private:
+  fs::path path_;
+};
+
+}  // namespace traceflow::server::testing

@@ -1,0 +1,318 @@
+// The sidecar against the real tracebank-server, killed and restarted: the server runs as a
+// child process on a loopback port with a temporary database; a bank is created and a few
+// traces imported through the client; the sidecar queries guided; the server is SIGKILLed
+// while the sidecar retrieves in a loop (every query still returns within deadline + 5 ms,
+// unguided, misses counted); the server restarts on the same database and port, and
+// retrieval is guided again (the lost session is reopened).
+#include <atomic>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <random>
+#include <sstream>
+#include <thread>
+
+#include <fcntl.h>
+#include <gtest/gtest.h>
+#include <signal.h>
+#include <sys/prctl.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include "guidance/sidecar/sidecar.h"
+#include "proto/tensor_codec.h"
+#include "tests/client/timing.h"
+
+namespace traceflow::sidecar {
+namespace {
+
+using std::chrono::milliseconds;
+using Clock = std::chrono::steady_clock;
+
+constexpr guidance::ChunkShape kShape{10, 8, 4};
+constexpr int kKeyDim = 4;
+constexpr milliseconds kDeadline{20};
+constexpr milliseconds kSlack{5};
+
+#ifdef TRACEFLOW_SERVER_BINARY
+constexpr const char* kServerBinary = TRACEFLOW_SERVER_BINARY;
+#else
+constexpr const char* kServerBinary = nullptr;
+#endif
+
+class TempDir {
+ public:
+  TempDir() {
+    char tmpl[] = "/tmp/traceflow-kill-test-XXXXXX";
+    path_ = mkdtemp(tmpl);
+  }
+  ~TempDir() { std::filesystem::remove_all(path_); }
+  std::string File(const std::string& name) const { return path_ + "/" + name; }
+
+ private:
+  std::string path_;
+};
+
+std::string ReadAll(const std::string& path) {
+  std::ifstream in(path);
+  std::stringstream s;
+  s << in.rdbuf();
+  return s.str();
+}
+
+// A tracebank-server child process; SIGKILLed in the destructor if still running, and by the
+// kernel if the test process dies first.
+class ServerProcess {
+ public:
+  // Starts the server on `bind` with database `db`; waits (<= 10 s) for the endpoint file.
+  bool Start(const std::string& db, const std::string& bind, const std::string& endpoint_file,
+             const std::string& log_file) {
+    std::filesystem::remove(endpoint_file);
+    std::vector<std::string> args = {kServerBinary, "--db",      db,  "--bind",      bind,  "--endpoint-file",
+                                     endpoint_file, "--threads", "2", "--log-level", "warn"};
+    std::vector<char*> argv;
+    for (auto& a : args) argv.push_back(a.data());
+    argv.push_back(nullptr);
+    const int log_fd = open(log_file.c_str(), O_WRONLY | O_CREAT | O_APPEND | O_CLOEXEC, 0644);
+    if (log_fd < 0) return false;
+    const pid_t parent = getpid();
+    pid_ = fork();
+    if (pid_ == 0) {
+      // The child dies with the test process, even if the test crashes before ~ServerProcess.
+      prctl(PR_SET_PDEATHSIG, SIGKILL);
+      if (getppid() != parent) _exit(127);
+      dup2(log_fd, 1);
+      dup2(log_fd, 2);
+      execv(kServerBinary, argv.data());
+      _exit(127);
+    }
+    close(log_fd);
+    if (pid_ < 0) return false;
+    const auto until = Clock::now() + std::chrono::seconds(10);
+    while (Clock::now() < until) {
+      // The server writes the file atomically (rename), one line.
+      const std::string ep = ReadAll(endpoint_file);
+      if (!ep.empty() && ep.back() == '\n') {
+        endpoint_ = ep.substr(0, ep.size() - 1);
+        return true;
+      }
+      int status = 0;
+      if (waitpid(pid_, &status, WNOHANG) == pid_) {
+        pid_ = -1;
+        return false;
+      }
+      std::this_thread::sleep_for(milliseconds(10));
+    }
+    return false;
+  }
+
+  void Kill(int sig) {
+    if (pid_ <= 0) return;
+    kill(pid_, sig);
+    int status = 0;
+    waitpid(pid_, &status, 0);
+    pid_ = -1;
+  }
+
+  ~ServerProcess() { Kill(SIGKILL); }
+  pid_t pid() const { return pid_; }
+  const std::string& endpoint() const { return endpoint_; }
+
+ private:
+  pid_t pid_ = -1;
+  std::string endpoint_;
+};
+
+// A unit key that drifts slowly with the step, so that anchors and cursors are distinct.
+std::vector<float> Key(int step, float phase) {
+  std::vector<float> k = {1.0f, 0.02f * static_cast<float>(step) + phase, 0.1f, 0.0f};
+  float n = 0.0f;
+  for (float x : k) n += x * x;
+  for (float& x : k) x /= std::sqrt(n);
+  return k;
+}
+
+v1::Trace MakeTrace(bool success, float action_level, float phase, int length) {
+  v1::Trace t;
+  t.set_task("pick");
+  t.set_success(success);
+  std::vector<float> keys, actions;
+  for (int s = 0; s < length; ++s) {
+    const auto k = Key(s, phase);
+    keys.insert(keys.end(), k.begin(), k.end());
+    for (int j = 0; j < kShape.robot_dim; ++j)
+      actions.push_back(action_level + 0.01f * static_cast<float>(s - j));
+  }
+  proto::EncodeTensor(keys, {length, kKeyDim}, t.mutable_keys());
+  proto::EncodeTensor(actions, {length, kShape.robot_dim}, t.mutable_actions());
+  return t;
+}
+
+std::vector<float> Noise(unsigned seed) {
+  std::mt19937 rng(seed);
+  std::normal_distribution<float> n(0.0f, 1.0f);
+  std::vector<float> x(kShape.size());
+  for (float& v : x) v = n(rng);
+  return x;
+}
+
+guidance::VelocityFn PointMass(float value) {
+  return [value](const float* a, float t, float* v) {
+    for (std::size_t i = 0; i < kShape.size(); ++i) v[i] = (a[i] - value) / t;
+    return Status::Ok();
+  };
+}
+
+struct LoopStats {
+  int queries = 0;
+  int guided = 0;
+  testing::WorstOver worst{kDeadline};
+};
+
+// One query; checks the return time. Returns the diagnostics.
+QueryDiagnostics QueryOnce(Sidecar& sidecar, int step, LoopStats* stats) {
+  const std::vector<float> token = Key(step, 0.0f);
+  QueryInput in;
+  in.token = token.data();
+  in.token_size = token.size();
+  in.n_exec = 5;
+  const std::vector<float> noise = Noise(static_cast<unsigned>(step));
+  std::vector<float> chunk(kShape.size());
+  QueryDiagnostics diag;
+  Status s;
+  const auto t =
+      testing::TimeCall([&] { s = sidecar.Query(in, PointMass(0.0f), noise.data(), chunk.data(), &diag); });
+  EXPECT_TRUE(s.ok()) << s.ToString();
+  EXPECT_LE(t.charged(), kDeadline + kSlack)
+      << "query " << step << " (" << UnguidedReasonName(diag.reason) << "): " << t.ToString();
+  for (float x : chunk) EXPECT_TRUE(std::isfinite(x));
+  ++stats->queries;
+  stats->guided += diag.guided;
+  stats->worst.Add(t);
+  return diag;
+}
+
+TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
+  if (kServerBinary == nullptr) GTEST_SKIP() << "tracebank-server is not built";
+  TempDir dir;
+  const std::string db = dir.File("bank.db"), ep_file = dir.File("endpoint"), log = dir.File("server.log");
+  auto server = std::make_unique<ServerProcess>();
+  ASSERT_TRUE(server->Start(db, "tcp://127.0.0.1:*", ep_file, log)) << ReadAll(log);
+  const std::string endpoint = server->endpoint();
+  ASSERT_EQ(endpoint.rfind("tcp://127.0.0.1:", 0), 0u) << endpoint;
+
+  // Admin: a bank of tokens (no head) and a few traces.
+  client::ClientOptions admin_options;
+  admin_options.endpoint = endpoint;
+  admin_options.deadline = milliseconds(5000);
+  auto admin = client::TraceBankClient::Create(admin_options);
+  ASSERT_TRUE(admin.ok());
+  ASSERT_TRUE(admin->Health().ok()) << ReadAll(log);
+  v1::CreateBankRequest create;
+  create.set_name("killbank");
+  create.set_key_dim(kKeyDim);
+  create.set_action_dim(static_cast<std::uint32_t>(kShape.robot_dim));
+  create.set_anchor_stride(5);
+  auto created = admin->CreateBank(create);
+  ASSERT_TRUE(created.ok()) << created.status().ToString();
+  v1::ImportTracesRequest import;
+  import.set_bank("killbank");
+  *import.add_traces() = MakeTrace(true, 1.2f, 0.0f, 40);
+  *import.add_traces() = MakeTrace(true, 1.1f, 0.01f, 40);
+  *import.add_traces() = MakeTrace(false, -1.2f, 0.005f, 40);
+  auto imported = admin->ImportTraces(import);
+  ASSERT_TRUE(imported.ok()) << imported.status().ToString();
+  ASSERT_EQ(imported->trace_ids_size(), 3);
+
+  SidecarConfig config;
+  config.client.endpoint = endpoint;
+  config.bank = "killbank";
+  config.task = "pick";
+  config.deadline = kDeadline;
+  config.shape = kShape;
+  config.normalization = guidance::NormalizationKind::kQuantile;
+  config.norm_stats.q01.assign(4, -2.0f);
+  config.norm_stats.q99.assign(4, 2.0f);
+  auto made = Sidecar::Create(config);
+  ASSERT_TRUE(made.ok()) << made.status().ToString();
+  Sidecar sidecar = std::move(made).value();
+  ASSERT_TRUE(sidecar.BeginEpisode().ok());
+
+  // 1. Guided while the server lives.
+  LoopStats alive;
+  int step = 0;
+  for (int i = 0; i < 10; ++i) {
+    const QueryDiagnostics d = QueryOnce(sidecar, step++, &alive);
+    if (d.guided) {
+      EXPECT_GT(d.success_count, 0);
+    }
+    std::this_thread::sleep_for(milliseconds(2));
+  }
+  // A live bank on loopback answers well within 20 ms; a loaded test machine may miss a few.
+  EXPECT_GE(alive.guided, 6) << "misses while alive: " << sidecar.counters().misses();
+
+  // 2. SIGKILL from another thread while the sidecar retrieves in a loop.
+  const auto misses_before = sidecar.counters().misses();
+  std::atomic<bool> killed{false};
+  std::thread killer([&] {
+    std::this_thread::sleep_for(milliseconds(37));  // lands inside some query
+    kill(server->pid(), SIGKILL);
+    killed = true;
+  });
+  LoopStats dying;
+  int after_kill = 0;
+  while (after_kill < 20) {
+    const QueryDiagnostics d = QueryOnce(sidecar, step++, &dying);
+    if (killed) {
+      ++after_kill;
+      if (after_kill > 1) {  // the query in flight when the kill landed may still have been answered
+        EXPECT_FALSE(d.guided);
+        EXPECT_TRUE(IsMiss(d.reason)) << UnguidedReasonName(d.reason);
+      }
+    }
+    if (dying.queries >= 2000) break;              // the killer thread never ran: reported below
+    std::this_thread::sleep_for(milliseconds(2));  // a control loop's pace, shortened
+  }
+  killer.join();
+  ASSERT_EQ(after_kill, 20) << "the killer thread never ran";
+  server->Kill(SIGKILL);  // reap
+  const auto misses_dead = sidecar.counters().misses() - misses_before;
+  EXPECT_GE(misses_dead, 19u);
+  // Mostly "unavailable"; a query whose disconnect event a starved I/O thread delivers
+  // late counts as "deadline".
+  EXPECT_GE(sidecar.counters().count(UnguidedReason::kUnavailable), 10u);
+  EXPECT_GE(sidecar.counters().count(UnguidedReason::kUnavailable) +
+                sidecar.counters().count(UnguidedReason::kDeadline),
+            19u);
+
+  // 3. Restart on the same database and port: guided again, with a reopened session.
+  server = std::make_unique<ServerProcess>();
+  ASSERT_TRUE(server->Start(db, endpoint, ep_file, log)) << ReadAll(log);
+  EXPECT_EQ(server->endpoint(), endpoint);
+  LoopStats back;
+  int guided_again = 0;
+  const auto until = Clock::now() + std::chrono::seconds(5);
+  while (guided_again < 5 && Clock::now() < until) {
+    const QueryDiagnostics d = QueryOnce(sidecar, step++, &back);
+    guided_again += d.guided;
+    std::this_thread::sleep_for(milliseconds(2));
+  }
+  EXPECT_EQ(guided_again, 5) << "retrieval never came back after the restart";
+  EXPECT_GE(sidecar.counters().count(UnguidedReason::kSessionLost), 1u)
+      << "the new server knows no old session";
+  EXPECT_EQ(sidecar.counters().sessions_opened, 2u);
+  EXPECT_TRUE(sidecar.EndEpisode().ok());
+
+  std::printf("alive: %d/%d guided\n", alive.guided, alive.queries);
+  alive.worst.Print("alive");
+  std::printf("killed: %d queries, %llu misses\n", dying.queries,
+              static_cast<unsigned long long>(misses_dead));
+  dying.worst.Print("killed");
+  std::printf("restarted: %d queries until 5 guided\n", back.queries);
+  back.worst.Print("restarted");
+  server->Kill(SIGTERM);
+}
+
+}  // namespace
+}  // namespace traceflow::sidecar
