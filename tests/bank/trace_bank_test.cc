@@ -16,6 +16,7 @@
 #include <gtest/gtest.h>
 
 #include "bank/safetensors.h"
+#include "tests/support/random_traces.h"
 
 namespace traceflow::bank {
 namespace {
@@ -25,30 +26,10 @@ namespace fs = std::filesystem;
 constexpr int kKeyDim = 16;
 constexpr int kActionDim = 3;
 
-std::vector<float> UnitVector(std::mt19937& rng, int dim) {
-  std::normal_distribution<float> n(0.0f, 1.0f);
-  std::vector<float> v(dim);
-  double sq = 0.0;
-  for (float& x : v) {
-    x = n(rng);
-    sq += static_cast<double>(x) * x;
-  }
-  for (float& x : v) x = static_cast<float>(x / std::sqrt(sq));
-  return v;
-}
+using testing_support::UnitVector;
 
 TraceData RandomTrace(std::mt19937& rng, const std::string& task, Outcome outcome, int length) {
-  TraceData t;
-  t.task = task;
-  t.outcome = outcome;
-  t.length = length;
-  std::uniform_real_distribution<float> u(-1.0f, 1.0f);
-  for (int s = 0; s < length; ++s) {
-    const std::vector<float> key = UnitVector(rng, kKeyDim);
-    t.keys.insert(t.keys.end(), key.begin(), key.end());
-    for (int c = 0; c < kActionDim; ++c) t.actions.push_back(u(rng));
-  }
-  return t;
+  return testing_support::RandomTrace(rng, task, outcome, length, kKeyDim, kActionDim);
 }
 
 class TraceBankTest : public ::testing::Test {

@@ -17,6 +17,7 @@
 #include "bank/safetensors.h"
 #include "bank/trace_bank.h"
 #include "proto/tensor_codec.h"
+#include "tests/support/random_traces.h"
 #include "traceflow/v1/envelope.pb.h"
 #include "traceflow/v1/tracebank.pb.h"
 
@@ -29,30 +30,11 @@ inline constexpr int kKeyDim = 16;
 inline constexpr int kActionDim = 3;
 inline const std::string kPrefix = "traceflow.v1.TraceBank/";
 
-inline std::vector<float> UnitVector(std::mt19937& rng, int dim) {
-  std::normal_distribution<float> n(0.0f, 1.0f);
-  std::vector<float> v(static_cast<std::size_t>(dim));
-  double sq = 0.0;
-  for (float& x : v) {
-    x = n(rng);
-    sq += static_cast<double>(x) * x;
-  }
-  for (float& x : v) x = static_cast<float>(x / std::sqrt(sq));
-  return v;
-}
+using testing_support::UnitVector;
 
 inline bank::TraceData RandomTrace(std::mt19937& rng, const std::string& task, bool success, int length) {
-  bank::TraceData t;
-  t.task = task;
-  t.outcome = success ? bank::Outcome::kSuccess : bank::Outcome::kFailure;
-  t.length = length;
-  std::uniform_real_distribution<float> u(-1.0f, 1.0f);
-  for (int s = 0; s < length; ++s) {
-    const std::vector<float> key = UnitVector(rng, kKeyDim);
-    t.keys.insert(t.keys.end(), key.begin(), key.end());
-    for (int c = 0; c < kActionDim; ++c) t.actions.push_back(u(rng));
-  }
-  return t;
+  return testing_support::RandomTrace(rng, task, success ? bank::Outcome::kSuccess : bank::Outcome::kFailure,
+                                      length, kKeyDim, kActionDim);
 }
 
 // `n` traces over two tasks, both outcomes; the same seed gives the same traces.
