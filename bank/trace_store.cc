@@ -3,11 +3,13 @@
 #include <sqlite3.h>
 
 #include <bit>
+#include <chrono>
 #include <cmath>
 #include <cstring>
 #include <filesystem>
 #include <mutex>
 #include <string_view>
+#include <thread>
 #include <unordered_map>
 #include <utility>
 
@@ -643,7 +645,17 @@ Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, co
   }
   if (!options.read_only) {
     // Persistent in the file; set before the first table so that WAL holds from the start.
-    TF_ASSIGN_OR_RETURN(std::string mode, PragmaText(d, "PRAGMA journal_mode = WAL"));
+    // Switching a fresh file to WAL needs a moment of exclusive access, and SQLite answers
+    // SQLITE_BUSY at once (without its busy handler) while another connection is opening
+    // the same file: retry until busy_timeout_ms has passed.
+    const auto give_up = std::chrono::steady_clock::now() + std::chrono::milliseconds(options.busy_timeout_ms);
+    Result<std::string> switched = PragmaText(d, "PRAGMA journal_mode = WAL");
+    while (!switched.ok() && switched.status().code() == StatusCode::kUnavailable &&
+           std::chrono::steady_clock::now() < give_up) {
+      std::this_thread::sleep_for(std::chrono::milliseconds(2));
+      switched = PragmaText(d, "PRAGMA journal_mode = WAL");
+    }
+    TF_ASSIGN_OR_RETURN(std::string mode, std::move(switched));
     if (mode != "wal") return Status::Internal("'" + path + "' refused WAL mode (journal_mode=" + mode + ")");
   }
   const std::string sync = std::string("PRAGMA synchronous = ") + SynchronousName(options.synchronous);

@@ -35,9 +35,16 @@ foreach(src IN LISTS TRACEFLOW_TEST_SOURCES)
   else()
     set(kind unit)
   endif()
+  # The client and sidecar tests check that calls return within their deadline (+5 ms);
+  # they run alone so that another test binary never takes their CPU.
+  if(module MATCHES "^(client|sidecar)$")
+    set(serial TRUE)
+  else()
+    set(serial FALSE)
+  endif()
   gtest_discover_tests(${name}
     WORKING_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}
-    PROPERTIES LABELS "${kind};${module}" TIMEOUT 300
+    PROPERTIES LABELS "${kind};${module}" TIMEOUT 300 RUN_SERIAL ${serial}
     DISCOVERY_TIMEOUT 60)
 endforeach()
 
