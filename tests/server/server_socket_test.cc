@@ -60,14 +60,8 @@ TEST_F(ServerSocketTest, RoundTripsMatchTheEngineInProcess) {
   EXPECT_EQ(r.request_id(), 3u);
   EXPECT_GT(r.server_time_us(), 0u);
 
-  auto direct = bank::TraceBank::Open(dir_.File("direct.db"));
-  ASSERT_TRUE(direct.ok());
-  bank::BankInfo info;
-  info.name = "b";
-  info.key_dim = kKeyDim;
-  info.action_dim = kActionDim;
-  ASSERT_TRUE((*direct)->CreateBank(info).ok());
-  ASSERT_TRUE((*direct)->ImportTraces("b", traces).ok());
+  auto direct = OpenDirectEngine(dir_.File("direct.db"), traces);
+  ASSERT_NE(direct, nullptr);
 
   v1::OpenSessionRequest open;
   open.set_bank("b");
@@ -76,7 +70,7 @@ TEST_F(ServerSocketTest, RoundTripsMatchTheEngineInProcess) {
   ASSERT_EQ(r.code(), v1::OK);
   v1::OpenSessionReply session;
   ASSERT_TRUE(session.ParseFromString(r.payload()));
-  auto direct_session = (*direct)->OpenSession("b", "pick");
+  auto direct_session = direct->OpenSession("b", "pick");
   ASSERT_TRUE(direct_session.ok());
 
   std::mt19937 rng(5);
@@ -97,7 +91,7 @@ TEST_F(ServerSocketTest, RoundTripsMatchTheEngineInProcess) {
       want_req.k_neg = 3;
       want_req.horizon = 6;
       want_req.scope = stateless ? bank::TaskScope::kWholeBank : bank::TaskScope::kSameTask;
-      auto want = (*direct)->Retrieve(want_req);
+      auto want = direct->Retrieve(want_req);
       ASSERT_TRUE(want.ok()) << want.status().ToString();
       ExpectSameWindows(got.success(), want->windows.success, 6, "success");
       ExpectSameWindows(got.failure(), want->windows.failure, 6, "failure");

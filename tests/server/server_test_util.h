@@ -8,6 +8,7 @@
 #include <cstdint>
 #include <filesystem>
 #include <map>
+#include <memory>
 #include <random>
 #include <string>
 #include <vector>
@@ -35,6 +36,21 @@ using testing_support::UnitVector;
 inline bank::TraceData RandomTrace(std::mt19937& rng, const std::string& task, bool success, int length) {
   return testing_support::RandomTrace(rng, task, success ? bank::Outcome::kSuccess : bank::Outcome::kFailure,
                                       length, kKeyDim, kActionDim);
+}
+
+// An in-process engine at `path` holding bank "b" with `traces`: what the server must match.
+inline std::unique_ptr<bank::TraceBank> OpenDirectEngine(const std::string& path,
+                                                         const std::vector<bank::TraceData>& traces) {
+  auto direct = bank::TraceBank::Open(path);
+  EXPECT_TRUE(direct.ok()) << direct.status().ToString();
+  if (!direct.ok()) return nullptr;
+  bank::BankInfo info;
+  info.name = "b";
+  info.key_dim = kKeyDim;
+  info.action_dim = kActionDim;
+  EXPECT_TRUE((*direct)->CreateBank(info).ok());
+  EXPECT_TRUE((*direct)->ImportTraces("b", traces).ok());
+  return std::move(direct).value();
 }
 
 // `n` traces over two tasks, both outcomes; the same seed gives the same traces.

@@ -108,14 +108,8 @@ TEST_F(ServiceTest, RetrieveMatchesTheEngineCalledDirectly) {
   const std::vector<bank::TraceData> traces = MixedTraces(7, 30);
   CreateAndImport(traces);
   // The same data in a second, in-process engine.
-  auto direct = bank::TraceBank::Open(dir_.File("direct.db"));
-  ASSERT_TRUE(direct.ok());
-  bank::BankInfo info;
-  info.name = "b";
-  info.key_dim = kKeyDim;
-  info.action_dim = kActionDim;
-  ASSERT_TRUE((*direct)->CreateBank(info).ok());
-  ASSERT_TRUE((*direct)->ImportTraces("b", traces).ok());
+  auto direct = OpenDirectEngine(dir_.File("direct.db"), traces);
+  ASSERT_NE(direct, nullptr);
 
   std::mt19937 rng(99);
   // Stateless.
@@ -130,7 +124,7 @@ TEST_F(ServiceTest, RetrieveMatchesTheEngineCalledDirectly) {
     want_req.k_neg = 3;
     want_req.horizon = 6;
     want_req.scope = bank::TaskScope::kWholeBank;
-    auto want = (*direct)->Retrieve(want_req);
+    auto want = direct->Retrieve(want_req);
     ASSERT_TRUE(want.ok()) << want.status().ToString();
     ExpectSameWindows(got.success(), want->windows.success, 6, "stateless success");
     ExpectSameWindows(got.failure(), want->windows.failure, 6, "stateless failure");
@@ -148,7 +142,7 @@ TEST_F(ServiceTest, RetrieveMatchesTheEngineCalledDirectly) {
   CallOk("OpenSession", open, &session, Role::kReader);
   EXPECT_NE(session.session_id(), 0u);
   EXPECT_EQ(session.as_of_round(), 0);
-  auto direct_session = (*direct)->OpenSession("b", "pick");
+  auto direct_session = direct->OpenSession("b", "pick");
   ASSERT_TRUE(direct_session.ok());
   for (int q = 0; q < 4; ++q) {
     const std::vector<float> token = UnitVector(rng, kKeyDim);
@@ -162,7 +156,7 @@ TEST_F(ServiceTest, RetrieveMatchesTheEngineCalledDirectly) {
     want_req.k_pos = 4;
     want_req.k_neg = 3;
     want_req.horizon = 6;
-    auto want = (*direct)->Retrieve(want_req);
+    auto want = direct->Retrieve(want_req);
     ASSERT_TRUE(want.ok()) << want.status().ToString();
     ExpectSameWindows(got.success(), want->windows.success, 6, "session success");
     ExpectSameWindows(got.failure(), want->windows.failure, 6, "session failure");
