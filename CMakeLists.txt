@@ -1,5 +1,5 @@
 cmake_minimum_required(VERSION 3.25)
-project(traceflow VERSION 0.1.0 LANGUAGES CXX)
+project(traceflow VERSION 0.1.0 LANGUAGES C CXX)  # C: FindHDF5 test-compiles in C
 
 # TraceFlow: training-free success/failure guidance for frozen flow-matching policies.
 # One library target per module; tests and benchmarks are discovered by file name.
@@ -45,6 +45,10 @@ find_package(OpenSSL REQUIRED)
 find_package(cppzmq REQUIRED)
 find_package(Protobuf REQUIRED)
 find_package(CLI11 REQUIRED)
+# HDF5 (C API) and libzip read and write trace files in the admin CLI (client/admin/).
+find_package(HDF5 REQUIRED COMPONENTS C)
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(LIBZIP REQUIRED IMPORTED_TARGET libzip)
 if(TRACEFLOW_BUILD_TESTS)
   find_package(GTest REQUIRED)
 endif()
@@ -62,6 +66,15 @@ add_subdirectory(bank)
 add_subdirectory(client)
 add_subdirectory(server)
 add_subdirectory(guidance/sidecar)
+if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/tests/support/mock/CMakeLists.txt)
+  add_subdirectory(tests/support/mock)
+endif()
+if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/client/admin/CMakeLists.txt)
+  add_subdirectory(client/admin)
+endif()
+if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/client/eval/CMakeLists.txt)
+  add_subdirectory(client/eval)
+endif()
 add_subdirectory(examples)
 
 if(TRACEFLOW_BUILD_TESTS)

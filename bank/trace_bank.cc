@@ -9,6 +9,7 @@
 #include <unordered_map>
 #include <utility>
 
+#include <nlohmann/json.hpp>
 #include <spdlog/spdlog.h>
 
 #include "bank/trace_cache.h"
@@ -27,11 +28,19 @@ constexpr double kUnitNormTolerance = 1e-3;
 // under shared locks.
 struct BankState {
   explicit BankState(BankInfo bank_info) : info(std::move(bank_info)), gate(info.key_dim) {}
-  const BankInfo info;
+  const BankInfo info;  // as loaded; pinned_round lives in `pinned_round` below
   mutable std::shared_mutex mu;
   SimilarityGate gate;
   std::int64_t latest_round = 0;
+  std::optional<std::int64_t> pinned_round;   // guarded by mu
   std::shared_ptr<const RetrievalHead> head;  // null: tokens only
+  std::mutex stack_mu;                        // one StackRound of this bank at a time
+
+  // The round a new session or a stateless request without a round sees.
+  std::int64_t ServingRound() const {
+    std::shared_lock lock(mu);
+    return pinned_round.value_or(latest_round);
+  }
 };
 
 struct Session {
@@ -172,6 +181,7 @@ struct TraceBank::Impl {
                                             }));
     TF_ASSIGN_OR_RETURN(std::vector<RoundInfo> rounds, store->ListRounds(info.name));
     state->latest_round = rounds.empty() ? 0 : rounds.back().round;
+    state->pinned_round = info.pinned_round;
     state->head = LoadHead(info);
     return state;
   }
@@ -327,15 +337,24 @@ Status TraceBank::CreateBank(BankInfo info, const std::string& head_path) {
   return Status::Ok();
 }
 
+namespace {
+BankInfo CurrentInfo(const BankState& state) {
+  BankInfo info = state.info;
+  std::shared_lock lock(state.mu);
+  info.pinned_round = state.pinned_round;
+  return info;
+}
+}  // namespace
+
 Result<BankInfo> TraceBank::GetBank(const std::string& bank) const {
   TF_ASSIGN_OR_RETURN(auto state, impl_->RequireBank(bank));
-  return state->info;
+  return CurrentInfo(*state);
 }
 
 Result<std::vector<BankInfo>> TraceBank::ListBanks() const {
   std::shared_lock lock(impl_->banks_mu);
   std::vector<BankInfo> out;
-  for (const auto& [name, state] : impl_->banks) out.push_back(state->info);
+  for (const auto& [name, state] : impl_->banks) out.push_back(CurrentInfo(*state));
   return out;
 }
 
@@ -361,16 +380,31 @@ Result<std::int64_t> TraceBank::CommitRound(const std::string& bank, const std::
   return round;
 }
 
-Result<SessionInfo> TraceBank::OpenSession(const std::string& bank, const std::string& task) {
+Result<SessionInfo> TraceBank::OpenSession(const std::string& bank, const std::string& task,
+                                           const SessionOptions& options) {
   TF_ASSIGN_OR_RETURN(auto state, impl_->RequireBank(bank));
   if (task.empty()) return Status::InvalidArgument("a session needs a task name");
   auto session = std::make_shared<Session>();
   session->tracker = ProgressTracker(impl_->options.tracker);
   session->info.bank = bank;
   session->info.task = task;
-  {
+  session->info.as_of_round = state->ServingRound();
+  if (options.as_of_round.has_value()) {
     std::shared_lock lock(state->mu);
-    session->info.as_of_round = state->latest_round;
+    if (*options.as_of_round < 0 || *options.as_of_round > state->latest_round) {
+      return Status::NotFound("bank '" + bank + "' has no round " + std::to_string(*options.as_of_round));
+    }
+    session->info.as_of_round = *options.as_of_round;
+  }
+  std::uint64_t id = 0;
+  {
+    std::lock_guard lock(impl_->sessions_mu);
+    while (id == 0 || impl_->sessions.count(id) != 0) id = impl_->session_ids();
+  }
+  if (options.record) {
+    // Durable before the session exists: the episode outlives a crash of either side.
+    TF_ASSIGN_OR_RETURN(session->info.episode_id,
+                        impl_->store->CreateEpisode(bank, task, session->info.as_of_round, id));
   }
   std::lock_guard lock(impl_->sessions_mu);
   const auto now = Clock::now();
@@ -379,8 +413,7 @@ Result<SessionInfo> TraceBank::OpenSession(const std::string& bank, const std::s
     return Status::ResourceExhausted("too many open sessions (" + std::to_string(impl_->sessions.size()) +
                                      "); close finished ones or wait for idle ones to expire");
   }
-  std::uint64_t id = 0;
-  while (id == 0 || impl_->sessions.count(id) != 0) id = impl_->session_ids();
+  if (impl_->sessions.count(id) != 0) return Status::Internal("session id collision; retry");
   session->info.session_id = id;
   session->last_used = now;
   impl_->sessions.emplace(id, session);
@@ -475,7 +508,9 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
   params.k_neg = no_candidates ? 0 : request.k_neg;
   params.horizon = request.horizon;
   params.filter.task_ids = task_ids;
-  params.filter.as_of_round = session ? session->info.as_of_round : request.as_of_round;
+  params.filter.as_of_round = session ? session->info.as_of_round
+                              : request.as_of_round == kLatestRound ? bank->ServingRound()
+                                                                    : request.as_of_round;
 
   PinningProvider provider(impl_->cache.get());
   ProgressTracker stateless(impl_->options.tracker);
@@ -496,6 +531,348 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
       std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - start).count();
   return result;
 }
+
+// ---- Recording and stacking ----------------------------------------------------------
+
+Result<std::int64_t> TraceBank::RecordSteps(const RecordRequest& r) {
+  TF_ASSIGN_OR_RETURN(EpisodeInfo episode, impl_->store->GetEpisode(r.episode_id));
+  TF_ASSIGN_OR_RETURN(auto bank, impl_->RequireBank(episode.bank));
+  const BankInfo& info = bank->info;
+  const std::string label = "episode " + std::to_string(r.episode_id);
+  const auto ad = static_cast<std::size_t>(info.action_dim);
+  if (r.actions.empty() || r.actions.size() % ad != 0) {
+    return Status::InvalidArgument(label + ": actions hold " + std::to_string(r.actions.size()) +
+                                   " floats, not a positive multiple of action_dim " + std::to_string(ad));
+  }
+  const std::size_t n = r.actions.size() / ad;
+  // n rows, or one row repeated over the n steps.
+  auto expand = [&](const std::vector<float>& rows, std::size_t width, const char* what) -> Result<std::vector<float>> {
+    if (rows.size() == n * width) return rows;
+    if (rows.size() == width) {
+      std::vector<float> out(n * width);
+      for (std::size_t i = 0; i < n; ++i) std::copy(rows.begin(), rows.end(), out.begin() + static_cast<std::ptrdiff_t>(i * width));
+      return out;
+    }
+    return Status::InvalidArgument(label + ": " + what + " hold " + std::to_string(rows.size()) + " floats; expected " +
+                                   std::to_string(n) + " or 1 rows of " + std::to_string(width));
+  };
+  EpisodeSteps steps;
+  steps.first_step = r.first_step;
+  steps.count = static_cast<std::int64_t>(n);
+  steps.actions = r.actions;
+  steps.gripper = r.gripper;
+  if (!r.gripper.empty() && r.gripper.size() != n) {
+    return Status::InvalidArgument(label + ": " + std::to_string(r.gripper.size()) + " gripper values for " +
+                                   std::to_string(n) + " steps");
+  }
+  const auto kd = static_cast<std::size_t>(info.key_dim);
+  if (!r.keys.empty() && !r.head_inputs.empty()) {
+    return Status::InvalidArgument(label + ": send keys or head inputs, not both");
+  }
+  if (!r.keys.empty()) {
+    TF_RETURN_IF_ERROR(CheckFingerprint(info.head_fingerprint, r.token_fingerprint));
+    TF_ASSIGN_OR_RETURN(steps.keys, expand(r.keys, kd, "keys"));
+  } else if (!r.head_inputs.empty()) {
+    TF_RETURN_IF_ERROR(CheckRawInputHead(info.head_fingerprint, bank->head.get()));
+    const auto hd = static_cast<std::size_t>(bank->head->input_dim());
+    TF_ASSIGN_OR_RETURN(std::vector<float> inputs, expand(r.head_inputs, hd, "head inputs"));
+    TF_RETURN_IF_ERROR(CheckFinite(inputs.data(), inputs.size(), "head inputs"));
+    steps.keys.resize(n * kd);
+    TF_RETURN_IF_ERROR(bank->head->ApplyBatch(inputs.data(), n, steps.keys.data()).WithContext(label));
+    if (info.head_input_dim == bank->head->input_dim()) steps.head_inputs = std::move(inputs);
+  } else {
+    return Status::InvalidArgument(label + ": steps need keys (a token) or head inputs");
+  }
+  return impl_->store->AppendEpisodeSteps(r.episode_id, steps);
+}
+
+Result<EpisodeInfo> TraceBank::FinishEpisode(std::int64_t episode_id, Outcome outcome,
+                                             const std::string& metadata_json, bool relabel) {
+  return impl_->store->FinishEpisode(episode_id, outcome, metadata_json, relabel);
+}
+
+Result<std::vector<EpisodeInfo>> TraceBank::ListEpisodes(const std::string& bank, const EpisodeFilter& filter,
+                                                         std::vector<std::int64_t>* unfinished) {
+  TF_ASSIGN_OR_RETURN(std::vector<EpisodeInfo> episodes, impl_->store->ListEpisodes(bank, filter));
+  if (unfinished != nullptr) {
+    unfinished->clear();
+    std::unordered_map<std::int64_t, bool> open;  // episode ids of live sessions
+    {
+      std::lock_guard lock(impl_->sessions_mu);
+      impl_->last_sweep = Clock::time_point{};
+      impl_->SweepLocked(Clock::now());
+      for (const auto& [id, session] : impl_->sessions) {
+        if (session->info.episode_id != 0) open[session->info.episode_id] = true;
+      }
+    }
+    for (const EpisodeInfo& e : episodes) {
+      if (e.state == EpisodeState::kRecording && !open.count(e.episode_id)) unfinished->push_back(e.episode_id);
+    }
+  }
+  return episodes;
+}
+
+namespace {
+
+// Metadata of an admitted trace: the episode's own, plus where it came from.
+std::string AdmittedMetadata(const EpisodeInfo& e) {
+  auto j = nlohmann::json::parse(e.metadata_json, nullptr, /*allow_exceptions=*/false);
+  if (j.is_discarded() || !j.is_object()) j = nlohmann::json::object();
+  j["episode_id"] = e.episode_id;
+  j["collected_round"] = e.collected_round;
+  return j.dump();
+}
+
+}  // namespace
+
+Result<StackReport> TraceBank::StackRound(const std::string& bank_name, const StackOptions& options) {
+  TF_ASSIGN_OR_RETURN(auto bank, impl_->RequireBank(bank_name));
+  TF_ASSIGN_OR_RETURN(ProgressAligner aligner, ProgressAligner::Create(options.aligner));
+  std::lock_guard stack_lock(bank->stack_mu);
+  const BankInfo& info = bank->info;
+  StackReport report;
+  {
+    std::shared_lock lock(bank->mu);
+    report.from_round = bank->latest_round;
+  }
+  if (options.expected_round.has_value() && *options.expected_round != report.from_round) {
+    return Status::FailedPrecondition("bank '" + bank_name + "' is at round " + std::to_string(report.from_round) +
+                                      ", not the expected " + std::to_string(*options.expected_round));
+  }
+  report.round = report.from_round + 1;
+  TF_ASSIGN_OR_RETURN(std::vector<EpisodeInfo> episodes,
+                      impl_->store->ListEpisodes(bank_name, {{EpisodeState::kRecording, EpisodeState::kLabeled}, {}}));
+
+  // Round-0 references, built once per task on first use.
+  std::map<std::string, Result<AlignmentReference>> references;
+  auto reference_of = [&](const std::string& task) -> const Result<AlignmentReference>& {
+    auto it = references.find(task);
+    if (it != references.end()) return it->second;
+    auto build = [&]() -> Result<AlignmentReference> {
+      TF_ASSIGN_OR_RETURN(auto id, impl_->LookupTask(task));
+      if (!id) return Status::FailedPrecondition("task '" + task + "' has no round-0 traces to align against");
+      TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> round0, impl_->store->ListTraces(bank_name, 0));
+      std::vector<StoredTrace> stored;
+      for (const TraceSummary& t : round0) {
+        if (t.task_id != *id) continue;
+        TF_ASSIGN_OR_RETURN(StoredTrace trace, impl_->store->ReadTrace(t.trace_id));
+        stored.push_back(std::move(trace));
+      }
+      if (stored.empty()) return Status::FailedPrecondition("task '" + task + "' has no round-0 traces to align against");
+      std::vector<ReferenceTrace> refs;
+      for (const StoredTrace& t : stored) {
+        refs.push_back({t.data.length, t.data.keys.data(), t.data.progress.data(),
+                        t.data.gripper.empty() ? nullptr : t.data.gripper.data()});
+      }
+      return BuildAlignmentReference(info.key_dim, info.anchor_stride, refs, options.aligner.gripper_threshold);
+    };
+    return references.emplace(task, build()).first->second;
+  };
+
+  std::vector<TraceData> traces;
+  std::vector<EpisodeDecision> decisions;
+  for (const EpisodeInfo& e : episodes) {
+    if (e.collected_round != report.from_round) {
+      if (e.state == EpisodeState::kLabeled) ++report.stale_labeled;
+      continue;
+    }
+    if (e.state == EpisodeState::kRecording) {
+      ++report.still_recording;
+      continue;
+    }
+    StackedEpisode out;
+    out.episode_id = e.episode_id;
+    out.task = e.task;
+    out.outcome = e.outcome.value_or(Outcome::kFailure);
+    out.length = e.length;
+    EpisodeDecision decision;
+    decision.episode_id = e.episode_id;
+    auto reject = [&](std::string why) {
+      out.reason = std::move(why);
+      decision.reason = out.reason;
+    };
+    if (!Admits(options.rule, out.outcome)) {
+      reject(std::string("rule '") + AdmissionRuleName(options.rule) + "' does not admit " +
+             (out.outcome == Outcome::kSuccess ? "successes" : "failures"));
+    } else if (e.length == 0) {
+      reject("no steps were recorded");
+    } else if (const auto& ref = reference_of(e.task); !ref.ok()) {
+      reject(ref.status().message());
+    } else {
+      TF_ASSIGN_OR_RETURN(EpisodeData data, impl_->store->ReadEpisode(e.episode_id));
+      EpisodeArrays arrays;
+      arrays.length = data.info.length;
+      arrays.key_dim = info.key_dim;
+      arrays.action_dim = info.action_dim;
+      arrays.head_input_dim = data.head_inputs.empty() ? 0 : info.head_input_dim;
+      arrays.keys = data.keys.data();
+      arrays.actions = data.actions.data();
+      arrays.gripper = data.gripper.empty() ? nullptr : data.gripper.data();
+      arrays.head_inputs = data.head_inputs.empty() ? nullptr : data.head_inputs.data();
+      auto aligned = aligner.Align(*ref, out.outcome, arrays);
+      if (!aligned.ok()) {
+        reject("alignment failed: " + aligned.status().message());
+      } else {
+        TraceData t;
+        t.task = e.task;
+        t.outcome = out.outcome;
+        t.source = Source::kRollout;
+        t.metadata_json = AdmittedMetadata(e);
+        t.length = aligned->length;
+        t.keys = std::move(aligned->keys);
+        t.actions = std::move(aligned->actions);
+        t.progress = std::move(aligned->progress);
+        t.gripper = std::move(aligned->gripper);
+        t.head_inputs = std::move(aligned->head_inputs);
+        out.admitted = true;
+        out.normalized_length = t.length;
+        out.holds_removed = aligned->holds_removed;
+        out.final_progress = t.progress.empty() ? 0.0f : t.progress.back();
+        decision.trace_index = static_cast<int>(traces.size());
+        traces.push_back(std::move(t));
+      }
+    }
+    decisions.push_back(decision);
+    report.episodes.push_back(std::move(out));
+  }
+  if (options.dry_run) return report;
+
+  TF_ASSIGN_OR_RETURN(CommittedRound committed,
+                      impl_->store->CommitStackedRound(bank_name, report.from_round, traces, decisions));
+  TF_RETURN_IF_ERROR(impl_->AppendAnchors(*bank, committed.trace_ids));
+  {
+    std::unique_lock lock(bank->mu);
+    bank->latest_round = std::max(bank->latest_round, committed.round);
+  }
+  report.round = committed.round;
+  report.committed = true;
+  for (StackedEpisode& e : report.episodes) {
+    for (std::size_t i = 0; i < decisions.size(); ++i) {
+      if (decisions[i].episode_id == e.episode_id && decisions[i].trace_index >= 0) {
+        e.trace_id = committed.trace_ids[static_cast<std::size_t>(decisions[i].trace_index)];
+      }
+    }
+  }
+  spdlog::info("bank '{}': stacked round {} ({} rule): {} of {} labeled episodes admitted", bank_name,
+               committed.round, AdmissionRuleName(options.rule), committed.trace_ids.size(), report.episodes.size());
+  return report;
+}
+
+Status TraceBank::PinRound(const std::string& bank_name, std::optional<std::int64_t> round) {
+  TF_ASSIGN_OR_RETURN(auto bank, impl_->RequireBank(bank_name));
+  TF_RETURN_IF_ERROR(impl_->store->PinRound(bank_name, round));
+  std::unique_lock lock(bank->mu);
+  bank->pinned_round = round;
+  return Status::Ok();
+}
+
+Status TraceBank::ForkBank(const std::string& bank_name, std::int64_t round, const std::string& new_name) {
+  TF_ASSIGN_OR_RETURN(auto parent, impl_->RequireBank(bank_name));
+  std::unique_lock lock(impl_->banks_mu);
+  TF_RETURN_IF_ERROR(impl_->store->ForkBank(bank_name, round, new_name));
+  TF_ASSIGN_OR_RETURN(BankInfo info, impl_->store->GetBank(new_name));
+  TF_ASSIGN_OR_RETURN(auto state, impl_->LoadBank(info));
+  state->head = parent->head;
+  impl_->banks[new_name] = std::move(state);
+  return Status::Ok();
+}
+
+Result<VerifyReport> TraceBank::Verify() {
+  VerifyReport report;
+  auto problem = [&](std::string what) {
+    if (report.problems.size() < 200) report.problems.push_back(std::move(what));
+  };
+  if (Status s = impl_->store->IntegrityCheck(); !s.ok()) problem(s.ToString());
+  TF_ASSIGN_OR_RETURN(std::vector<BankInfo> banks, impl_->store->ListBanks());
+  for (const BankInfo& info : banks) {
+    ++report.banks;
+    const std::string b = "bank '" + info.name + "': ";
+    TF_ASSIGN_OR_RETURN(std::vector<RoundInfo> rounds, impl_->store->ListRounds(info.name));
+    for (std::size_t i = 0; i < rounds.size(); ++i) {
+      if (rounds[i].round != static_cast<std::int64_t>(i)) {
+        problem(b + "rounds are not contiguous from 0 (found " + std::to_string(rounds[i].round) + " at position " +
+                std::to_string(i) + ")");
+        break;
+      }
+    }
+    const std::int64_t latest = rounds.empty() ? -1 : rounds.back().round;
+    if (info.pinned_round && (*info.pinned_round < 0 || *info.pinned_round > latest)) {
+      problem(b + "pinned to round " + std::to_string(*info.pinned_round) + ", which is not committed");
+    }
+    if (!info.parent.empty()) {
+      auto parent = impl_->store->ListRounds(info.parent);
+      if (!parent.ok() || parent->empty() || parent->back().round < info.fork_round) {
+        problem(b + "forked at round " + std::to_string(info.fork_round) + " of '" + info.parent +
+                "', which does not have it");
+      }
+    }
+    // In-memory anchors against the store.
+    TF_ASSIGN_OR_RETURN(BankStats stats, impl_->store->Stats(info.name));
+    if (auto state = impl_->FindBank(info.name)) {
+      std::shared_lock lock(state->mu);
+      if (static_cast<std::int64_t>(state->gate.size(Outcome::kSuccess)) != stats.anchors.success ||
+          static_cast<std::int64_t>(state->gate.size(Outcome::kFailure)) != stats.anchors.failure) {
+        problem(b + "in-memory anchors (" + std::to_string(state->gate.size(Outcome::kSuccess)) + " / " +
+                std::to_string(state->gate.size(Outcome::kFailure)) + ") differ from the store's (" +
+                std::to_string(stats.anchors.success) + " / " + std::to_string(stats.anchors.failure) + ")");
+      }
+      if (state->latest_round != latest) {
+        problem(b + "served latest round " + std::to_string(state->latest_round) + " is not the stored " +
+                std::to_string(latest));
+      }
+    } else {
+      problem(b + "is in the store but not loaded");
+    }
+    // Every trace this bank owns or sees: progress in range, admitted successes monotone 0 -> 1.
+    TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> traces, impl_->store->ListTraces(info.name));
+    for (const TraceSummary& t : traces) {
+      ++report.traces;
+      auto trace = impl_->store->ReadTrace(t.trace_id);
+      const std::string tl = b + "trace " + std::to_string(t.trace_id) + ": ";
+      if (!trace.ok()) {
+        problem(tl + trace.status().ToString());
+        continue;
+      }
+      const std::vector<float>& p = trace->data.progress;
+      bool in_range = true, monotone = true;
+      for (std::size_t j = 0; j < p.size(); ++j) {
+        in_range = in_range && p[j] >= 0.0f && p[j] <= 1.0f;
+        monotone = monotone && (j == 0 || p[j] >= p[j - 1]);
+      }
+      if (!in_range) problem(tl + "progress outside [0,1]");
+      if (t.round > 0 && t.outcome == Outcome::kSuccess &&
+          (!monotone || p.empty() || p.front() != 0.0f || (p.size() > 1 && p.back() != 1.0f))) {
+        problem(tl + "an admitted success whose progress is not monotone from 0 to 1");
+      }
+    }
+    // Episodes against the traces they became.
+    TF_ASSIGN_OR_RETURN(std::vector<EpisodeInfo> episodes, impl_->store->ListEpisodes(info.name));
+    for (const EpisodeInfo& e : episodes) {
+      ++report.episodes;
+      const std::string el = b + "episode " + std::to_string(e.episode_id) + ": ";
+      const bool decided = e.state == EpisodeState::kAdmitted || e.state == EpisodeState::kRejected;
+      if (e.state == EpisodeState::kRecording && e.outcome.has_value()) problem(el + "recording but labeled");
+      if (e.state != EpisodeState::kRecording && !e.outcome.has_value()) problem(el + "has no terminal bit");
+      if (decided != e.decided_round.has_value()) problem(el + "decision round inconsistent with its state");
+      if (e.decided_round && *e.decided_round != e.collected_round + 1) {
+        problem(el + "collected under round " + std::to_string(e.collected_round) + " but decided in round " +
+                std::to_string(*e.decided_round));
+      }
+      if (e.state == EpisodeState::kAdmitted) {
+        auto trace = std::find_if(traces.begin(), traces.end(),
+                                  [&](const TraceSummary& t) { return t.trace_id == e.trace_id; });
+        if (trace == traces.end() || trace->round != e.decided_round.value_or(-1) ||
+            trace->outcome != e.outcome.value_or(Outcome::kFailure)) {
+          problem(el + "admitted, but its trace " + std::to_string(e.trace_id) +
+                  " is missing or has another round or outcome");
+        }
+      }
+    }
+  }
+  return report;
+}
+
+Result<std::int64_t> TraceBank::Backup(const std::string& path) { return impl_->store->Backup(path); }
 
 std::shared_ptr<const RetrievalHead> TraceBank::Head(const std::string& bank) const {
   auto state = impl_->FindBank(bank);

@@ -18,6 +18,8 @@
 #include <string>
 #include <vector>
 
+#include "bank/admission_rule.h"
+#include "bank/progress_aligner.h"
 #include "bank/progress_tracker.h"
 #include "bank/retrieval_head.h"
 #include "bank/similarity_gate.h"
@@ -75,6 +77,64 @@ struct SessionInfo {
   std::int64_t as_of_round = 0;  // the rounds this rollout sees: those committed before it began
   std::int64_t queries = 0;
   std::size_t tracked_traces = 0;
+  std::int64_t episode_id = 0;   // the pending episode it records into; 0 = not recording
+};
+
+// How a session is opened.
+struct SessionOptions {
+  bool record = false;  // start a pending episode (collected under as_of_round) for RecordSteps
+  // The round the rollout sees: default the bank's pinned round, else its latest.
+  std::optional<std::int64_t> as_of_round;
+};
+
+// Steps of a rollout to record (SPEC §6). Row counts: n = actions / action_dim. Keys come
+// from `keys` (n rows, or 1 row shared by all n steps: one query's token over the actions
+// it executed) or, when empty, from `head_inputs` through the bank's head (n rows or 1).
+struct RecordRequest {
+  std::int64_t episode_id = 0;
+  std::int64_t first_step = 0;     // the episode's length before this call (retries repeat it)
+  std::vector<float> actions;      // n x action_dim, executed, robot units
+  std::vector<float> keys;         // n or 1 rows of key_dim unit floats, or empty
+  std::string token_fingerprint;   // the head that made `keys`; must equal the bank's
+  std::vector<float> head_inputs;  // n or 1 rows of head_input_dim floats, or empty
+  std::vector<float> gripper;      // empty, or n values
+};
+
+// What a stack did, or would do (dry run), with each candidate episode.
+struct StackedEpisode {
+  std::int64_t episode_id = 0;
+  std::string task;
+  Outcome outcome = Outcome::kSuccess;
+  bool admitted = false;
+  std::string reason;                  // why not admitted
+  std::int64_t length = 0;             // recorded steps
+  std::int64_t normalized_length = 0;  // steps after Align_[0,1] (admitted only)
+  std::int64_t holds_removed = 0;
+  float final_progress = 0.0f;         // progress at the last normalized step
+  std::int64_t trace_id = 0;           // the new trace (committed stacks only)
+};
+
+struct StackOptions {
+  AdmissionRule rule = AdmissionRule::kJoint;
+  AlignerConfig aligner;       // Align_[0,1] parameters (SPEC §7 defaults)
+  bool dry_run = false;        // report what would be admitted; write nothing
+  // Refuse unless the bank's latest round is this one (guards against two operators).
+  std::optional<std::int64_t> expected_round;
+};
+
+struct StackReport {
+  std::int64_t from_round = 0;  // r: the episodes collected under it were considered
+  std::int64_t round = 0;       // r+1: committed, or what a dry run would commit
+  bool committed = false;
+  std::vector<StackedEpisode> episodes;  // every labeled episode of round r, by id
+  std::int64_t still_recording = 0;      // episodes of round r without a terminal bit (left pending)
+  std::int64_t stale_labeled = 0;        // labeled episodes of older rounds (never stacked)
+};
+
+// The result of Verify: every problem found; empty = the bank file is sound.
+struct VerifyReport {
+  std::vector<std::string> problems;
+  std::int64_t banks = 0, traces = 0, episodes = 0;
 };
 
 class TraceBank {
@@ -107,8 +167,11 @@ class TraceBank {
   // and makes it retrievable. Returns the new round.
   Result<std::int64_t> CommitRound(const std::string& bank, const std::vector<TraceData>& traces);
 
-  // Opens a session for one rollout of `task` in `bank`; it sees the rounds committed now.
-  Result<SessionInfo> OpenSession(const std::string& bank, const std::string& task);
+  // Opens a session for one rollout of `task` in `bank`; it sees the rounds committed now
+  // (up to the pinned round, if the bank is pinned) or options.as_of_round. With
+  // options.record, a pending episode is created for it (durable before this returns).
+  Result<SessionInfo> OpenSession(const std::string& bank, const std::string& task,
+                                  const SessionOptions& options = {});
   // Closes a session (its cursors are dropped); NOT_FOUND if unknown or expired.
   Status CloseSession(std::uint64_t session_id);
   // The session's state; NOT_FOUND if unknown or expired.
@@ -121,6 +184,46 @@ class TraceBank {
   // NOT_FOUND for an unknown bank or session; FAILED_PRECONDITION on a fingerprint
   // mismatch, a raw input without a loaded head, or a session of another bank.
   Result<RetrieveResult> Retrieve(const RetrieveRequest& request);
+
+  // ---- Recording and stacking (SPEC §6-7) ---------------------------------------------
+
+  // Appends steps to a pending episode (durable when this returns) and returns its length.
+  // Idempotent for a repeated first_step. Errors as TraceStore::AppendEpisodeSteps, plus
+  // FAILED_PRECONDITION for raw head inputs without a loaded head or a fingerprint mismatch.
+  Result<std::int64_t> RecordSteps(const RecordRequest& request);
+
+  // Sets an episode's terminal bit (see TraceStore::FinishEpisode). Any process may label
+  // an episode by its id; the episode stays pending until the next stack.
+  Result<EpisodeInfo> FinishEpisode(std::int64_t episode_id, Outcome outcome, const std::string& metadata_json = "",
+                                    bool relabel = false);
+
+  // The bank's episodes (see TraceStore::ListEpisodes). `unfinished` lists those still
+  // recording whose session is no longer open (expired, closed, client gone).
+  Result<std::vector<EpisodeInfo>> ListEpisodes(const std::string& bank, const EpisodeFilter& filter = {},
+                                                std::vector<std::int64_t>* unfinished = nullptr);
+
+  // Stacks round r+1 from the labeled episodes collected under round r (the latest): the
+  // rule admits, Align_[0,1] normalizes the admitted ones against the task's round-0 traces,
+  // and the round with every admission decision commits in one transaction. Episodes of a
+  // task without round-0 traces, or empty ones, are rejected with a reason. One stack per
+  // bank at a time; retrievals continue meanwhile and see the new round's traces only in
+  // sessions opened afterwards.
+  Result<StackReport> StackRound(const std::string& bank, const StackOptions& options);
+
+  // Pins the bank to a committed round (nullopt: unpins). Sessions opened afterwards and
+  // stateless retrievals without a round see the pinned round.
+  Status PinRound(const std::string& bank, std::optional<std::int64_t> round);
+
+  // Forks `bank` at `round` into `new_name` (shares the traces, stacks its own rounds).
+  Status ForkBank(const std::string& bank, std::int64_t round, const std::string& new_name);
+
+  // Checks the store's integrity and every invariant of every bank: contiguous rounds,
+  // progress within [0,1] and monotone 0→1 for admitted successes, in-memory anchors equal
+  // to the stored ones, episode states consistent with their traces, pins and forks valid.
+  Result<VerifyReport> Verify();
+
+  // Writes an online backup of the database to `path` (see TraceStore::Backup).
+  Result<std::int64_t> Backup(const std::string& path);
 
   // The retrieval head of a bank, or nullptr when it has none loaded.
   std::shared_ptr<const RetrievalHead> Head(const std::string& bank) const;

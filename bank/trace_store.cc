@@ -2,6 +2,7 @@
 
 #include <sqlite3.h>
 
+#include <algorithm>
 #include <bit>
 #include <chrono>
 #include <cmath>
@@ -81,6 +82,40 @@ CREATE TABLE steps (
   action     BLOB NOT NULL,
   head_input BLOB,
   PRIMARY KEY (trace_id, step)
+);
+)sql",
+    // v2: pinning and forking of banks; recorded episodes (pending rollouts) and their steps.
+    R"sql(
+ALTER TABLE banks ADD COLUMN parent_bank_id INTEGER REFERENCES banks (bank_id);
+ALTER TABLE banks ADD COLUMN fork_round INTEGER;
+ALTER TABLE banks ADD COLUMN pinned_round INTEGER;
+
+CREATE TABLE episodes (
+  episode_id      INTEGER PRIMARY KEY AUTOINCREMENT,
+  bank_id         INTEGER NOT NULL REFERENCES banks (bank_id) ON DELETE CASCADE,
+  task_id         INTEGER NOT NULL REFERENCES tasks (task_id),
+  collected_round INTEGER NOT NULL CHECK (collected_round >= 0),
+  session_id      INTEGER NOT NULL DEFAULT 0,
+  state           INTEGER NOT NULL DEFAULT 0 CHECK (state IN (0, 1, 2, 3)),
+  outcome         INTEGER CHECK (outcome IN (0, 1)),
+  length          INTEGER NOT NULL DEFAULT 0 CHECK (length >= 0),
+  metadata_json   TEXT NOT NULL DEFAULT '{}',
+  decided_round   INTEGER,
+  trace_id        INTEGER REFERENCES traces (trace_id) ON DELETE SET NULL,
+  reason          TEXT NOT NULL DEFAULT '',
+  created_unix_s  INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER)),
+  updated_unix_s  INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER))
+);
+CREATE INDEX episodes_by_bank_state ON episodes (bank_id, state, collected_round);
+
+CREATE TABLE episode_steps (
+  episode_id INTEGER NOT NULL REFERENCES episodes (episode_id) ON DELETE CASCADE,
+  step       INTEGER NOT NULL CHECK (step >= 0),
+  gripper    REAL,
+  key        BLOB NOT NULL,
+  action     BLOB NOT NULL,
+  head_input BLOB,
+  PRIMARY KEY (episode_id, step)
 );
 )sql",
 };
@@ -284,12 +319,14 @@ std::int64_t AnchorCount(std::int64_t length, std::int64_t stride) { return (len
 
 // ---- SQL ----------------------------------------------------------------------------
 
-constexpr char kSqlGetBank[] =
-    "SELECT bank_id, name, key_dim, action_dim, anchor_stride, COALESCE(head_fingerprint, ''), "
-    "head_input_dim FROM banks WHERE name = ?1";
-constexpr char kSqlListBanks[] =
-    "SELECT bank_id, name, key_dim, action_dim, anchor_stride, COALESCE(head_fingerprint, ''), "
-    "head_input_dim FROM banks ORDER BY name";
+#define TRACEFLOW_BANK_COLUMNS                                                                  \
+  "SELECT b.bank_id, b.name, b.key_dim, b.action_dim, b.anchor_stride, COALESCE(b.head_fingerprint, ''), " \
+  "b.head_input_dim, COALESCE(b.parent_bank_id, 0), COALESCE(b.fork_round, -1), b.pinned_round, "          \
+  "COALESCE(p.name, '') FROM banks b LEFT JOIN banks p ON p.bank_id = b.parent_bank_id "
+constexpr char kSqlGetBank[] = TRACEFLOW_BANK_COLUMNS "WHERE b.name = ?1";
+constexpr char kSqlGetBankById[] = TRACEFLOW_BANK_COLUMNS "WHERE b.bank_id = ?1";
+constexpr char kSqlListBanks[] = TRACEFLOW_BANK_COLUMNS "ORDER BY b.name";
+#undef TRACEFLOW_BANK_COLUMNS
 constexpr char kSqlInsertBank[] =
     "INSERT INTO banks (name, key_dim, action_dim, anchor_stride, head_input_dim, head_fingerprint) "
     "VALUES (?1, ?2, ?3, ?4, ?5, ?6)";
@@ -303,7 +340,42 @@ constexpr char kSqlListRounds[] =
 constexpr char kSqlStats[] =
     "SELECT outcome, COUNT(*), SUM(length), SUM((length - 1) / ?2 + 1) FROM traces "
     "WHERE bank_id = ?1 AND round <= ?3 GROUP BY outcome";
-constexpr char kSqlCountTraces[] = "SELECT COUNT(*) FROM traces WHERE bank_id = ?1";
+constexpr char kSqlCountTraces[] = "SELECT COUNT(*) FROM traces WHERE bank_id = ?1 AND round <= ?2";
+constexpr char kSqlRoundCounts[] =
+    "SELECT round, COALESCE(SUM(outcome = 1), 0), COALESCE(SUM(outcome = 0), 0) FROM traces "
+    "WHERE bank_id = ?1 AND round <= ?2 GROUP BY round";
+constexpr char kSqlRoundsOf[] = "SELECT round, created_unix_s FROM rounds WHERE bank_id = ?1 ORDER BY round";
+constexpr char kSqlInsertRoundAt[] = "INSERT INTO rounds (bank_id, round, created_unix_s) VALUES (?1, ?2, ?3)";
+constexpr char kSqlInsertFork[] =
+    "INSERT INTO banks (name, key_dim, action_dim, anchor_stride, head_input_dim, head_fingerprint, "
+    "parent_bank_id, fork_round) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)";
+constexpr char kSqlCountForks[] = "SELECT COUNT(*) FROM banks WHERE parent_bank_id = ?1";
+constexpr char kSqlSetPin[] = "UPDATE banks SET pinned_round = ?2 WHERE bank_id = ?1";
+constexpr char kSqlInsertEpisode[] =
+    "INSERT INTO episodes (bank_id, task_id, collected_round, session_id) VALUES (?1, ?2, ?3, ?4)";
+#define TRACEFLOW_EPISODE_COLUMNS                                                                        \
+  "SELECT e.episode_id, b.name, tk.name, e.collected_round, e.session_id, e.state, e.outcome, e.length, " \
+  "e.metadata_json, e.decided_round, COALESCE(e.trace_id, 0), e.reason, e.created_unix_s, "               \
+  "e.updated_unix_s, e.bank_id, b.key_dim, b.action_dim, b.head_input_dim "                               \
+  "FROM episodes e JOIN banks b ON b.bank_id = e.bank_id JOIN tasks tk ON tk.task_id = e.task_id "
+constexpr char kSqlGetEpisode[] = TRACEFLOW_EPISODE_COLUMNS "WHERE e.episode_id = ?1";
+constexpr char kSqlListEpisodes[] = TRACEFLOW_EPISODE_COLUMNS "WHERE e.bank_id = ?1 ORDER BY e.episode_id";
+#undef TRACEFLOW_EPISODE_COLUMNS
+constexpr char kSqlInsertEpisodeStep[] =
+    "INSERT INTO episode_steps (episode_id, step, gripper, key, action, head_input) VALUES (?1, ?2, ?3, ?4, ?5, ?6)";
+constexpr char kSqlEpisodeFirstStep[] =
+    "SELECT gripper IS NOT NULL, head_input IS NOT NULL FROM episode_steps WHERE episode_id = ?1 AND step = 0";
+constexpr char kSqlSetEpisodeLength[] =
+    "UPDATE episodes SET length = ?2, updated_unix_s = CAST(strftime('%s', 'now') AS INTEGER) "
+    "WHERE episode_id = ?1";
+constexpr char kSqlLabelEpisode[] =
+    "UPDATE episodes SET state = 1, outcome = ?2, metadata_json = ?3, "
+    "updated_unix_s = CAST(strftime('%s', 'now') AS INTEGER) WHERE episode_id = ?1";
+constexpr char kSqlDecideEpisode[] =
+    "UPDATE episodes SET state = ?2, decided_round = ?3, trace_id = ?4, reason = ?5, "
+    "updated_unix_s = CAST(strftime('%s', 'now') AS INTEGER) WHERE episode_id = ?1";
+constexpr char kSqlGetEpisodeSteps[] =
+    "SELECT step, gripper, key, action, head_input FROM episode_steps WHERE episode_id = ?1 ORDER BY step";
 constexpr char kSqlGetHead[] =
     "SELECT fingerprint, metadata_json, path FROM retrieval_heads WHERE fingerprint = ?1";
 constexpr char kSqlInsertHead[] =
@@ -346,11 +418,22 @@ constexpr char kSqlBrokenTraces[] =
 // A bank row as the writers and readers need it.
 struct BankRow {
   std::int64_t bank_id = 0;
+  std::int64_t parent_bank_id = 0;  // 0 = not a fork
   BankInfo info;
+};
+
+// Traces of one bank of a fork's lineage that the fork sees: round <= max_round.
+struct LineageLink {
+  std::int64_t bank_id = 0;
+  std::int64_t max_round = 0;
 };
 
 BankRow ReadBankRow(const Query& q) {
   BankRow row;
+  row.parent_bank_id = q.Int(7);
+  row.info.fork_round = q.Int(8);
+  if (!q.IsNull(9)) row.info.pinned_round = q.Int(9);
+  row.info.parent = q.Text(10);
   row.bank_id = q.Int(0);
   row.info.name = q.Text(1);
   row.info.key_dim = static_cast<int>(q.Int(2));
@@ -359,6 +442,26 @@ BankRow ReadBankRow(const Query& q) {
   row.info.head_fingerprint = q.Text(5);
   row.info.head_input_dim = static_cast<int>(q.Int(6));
   return row;
+}
+
+EpisodeInfo ReadEpisodeRow(const Query& q) {
+  EpisodeInfo e;
+  e.episode_id = q.Int(0);
+  e.bank = q.Text(1);
+  e.task = q.Text(2);
+  e.collected_round = q.Int(3);
+  e.session_id = std::bit_cast<std::uint64_t>(q.Int(4));
+  e.state = static_cast<EpisodeState>(q.Int(5));
+  if (!q.IsNull(6)) e.outcome = static_cast<Outcome>(q.Int(6));
+  e.length = q.Int(7);
+  e.metadata_json = q.Text(8);
+  if (!q.IsNull(9)) e.decided_round = q.Int(9);
+  e.trace_id = q.Int(10);
+  e.reason = q.Text(11);
+  e.created_unix_s = q.Int(12);
+  e.updated_unix_s = q.Int(13);
+  e.bank_row_id = q.Int(14);
+  return e;
 }
 
 std::string TraceLabel(std::size_t index, const std::string& task) {
@@ -396,6 +499,50 @@ struct TraceStore::Impl {
     return ReadBankRow(*q);
   }
 
+  Result<BankRow> LoadBankById(std::int64_t bank_id) const {
+    TF_ASSIGN_OR_RETURN(auto q, Use(kSqlGetBankById));
+    q->Bind(1, bank_id);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row) return Status::DataLoss("bank id " + std::to_string(bank_id) + " is missing");
+    return ReadBankRow(*q);
+  }
+
+  // The banks whose traces `bank` sees: itself (every round), then its parent up to the fork
+  // round, the grandparent up to the smaller of the two fork rounds, and so on.
+  Result<std::vector<LineageLink>> Lineage(const BankRow& bank) const {
+    std::vector<LineageLink> out{{bank.bank_id, kLatestRound}};
+    std::int64_t parent = bank.parent_bank_id;
+    std::int64_t cap = bank.info.fork_round;
+    while (parent != 0) {
+      if (out.size() > 10000) return Status::DataLoss("bank '" + bank.info.name + "': fork lineage has a cycle");
+      TF_ASSIGN_OR_RETURN(BankRow p, LoadBankById(parent));
+      out.push_back({p.bank_id, cap});
+      if (p.parent_bank_id != 0) cap = std::min(cap, p.info.fork_round);
+      parent = p.parent_bank_id;
+    }
+    return out;
+  }
+
+  Result<std::int64_t> CountVisibleTraces(const BankRow& bank) const {
+    TF_ASSIGN_OR_RETURN(std::vector<LineageLink> links, Lineage(bank));
+    std::int64_t n = 0;
+    for (const LineageLink& l : links) {
+      TF_ASSIGN_OR_RETURN(auto q, Use(kSqlCountTraces));
+      q->Bind(1, l.bank_id).Bind(2, l.max_round);
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (row) n += q->Int(0);
+    }
+    return n;
+  }
+
+  Result<EpisodeInfo> LoadEpisode(std::int64_t episode_id) const {
+    TF_ASSIGN_OR_RETURN(auto q, Use(kSqlGetEpisode));
+    q->Bind(1, episode_id);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row) return Status::NotFound("no episode " + std::to_string(episode_id));
+    return ReadEpisodeRow(*q);
+  }
+
   Result<std::int64_t> LastRound(std::int64_t bank_id) const {
     TF_ASSIGN_OR_RETURN(auto q, Use(kSqlLastRound));
     q->Bind(1, bank_id);
@@ -430,11 +577,25 @@ struct TraceStore::Impl {
     return static_cast<std::int64_t>(sqlite3_last_insert_rowid(db.get()));
   }
 
-  // The bank's traces with round <= as_of_round, ordered by trace id.
-  Result<std::vector<TraceSummary>> ListTraceRows(std::int64_t bank_id, std::int64_t as_of_round) const {
+  // The traces `bank` sees with round <= as_of_round (its own and, for a fork, its
+  // lineage's), ordered by trace id.
+  Result<std::vector<TraceSummary>> ListVisibleTraces(const BankRow& bank, std::int64_t as_of_round) const {
+    TF_ASSIGN_OR_RETURN(std::vector<LineageLink> links, Lineage(bank));
+    std::vector<TraceSummary> out;
+    for (const LineageLink& l : links) {
+      TF_RETURN_IF_ERROR(AppendTraceRows(l.bank_id, std::min(l.max_round, as_of_round), out));
+    }
+    if (links.size() > 1) {
+      std::sort(out.begin(), out.end(),
+                [](const TraceSummary& a, const TraceSummary& b) { return a.trace_id < b.trace_id; });
+    }
+    return out;
+  }
+
+  // Appends one bank's own traces with round <= as_of_round, ordered by trace id.
+  Status AppendTraceRows(std::int64_t bank_id, std::int64_t as_of_round, std::vector<TraceSummary>& out) const {
     TF_ASSIGN_OR_RETURN(auto q, Use(kSqlListTraces));
     q->Bind(1, bank_id).Bind(2, as_of_round);
-    std::vector<TraceSummary> out;
     for (;;) {
       TF_ASSIGN_OR_RETURN(bool row, q->Step());
       if (!row) break;
@@ -447,7 +608,7 @@ struct TraceStore::Impl {
       s.length = q->Int(5);
       out.push_back(s);
     }
-    return out;
+    return Status::Ok();
   }
 
   // Calls fn for the anchors of one trace (inside the caller's read transaction); `key`
@@ -748,7 +909,7 @@ Result<std::vector<RoundInfo>> TraceStore::ListRounds(const std::string& bank) c
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   std::vector<RoundInfo> out;
   {
-    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlListRounds));
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlRoundsOf));
     q->Bind(1, b.bank_id);
     for (;;) {
       TF_ASSIGN_OR_RETURN(bool row, q->Step());
@@ -756,9 +917,22 @@ Result<std::vector<RoundInfo>> TraceStore::ListRounds(const std::string& bank) c
       RoundInfo r;
       r.round = q->Int(0);
       r.created_unix_s = q->Int(1);
-      r.traces.success = q->Int(2);
-      r.traces.failure = q->Int(3);
       out.push_back(r);
+    }
+  }
+  // A fork's rounds <= fork_round hold its parent's traces: count over the lineage.
+  TF_ASSIGN_OR_RETURN(std::vector<LineageLink> links, impl_->Lineage(b));
+  for (const LineageLink& l : links) {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlRoundCounts));
+    q->Bind(1, l.bank_id).Bind(2, l.max_round);
+    for (;;) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      const std::int64_t round = q->Int(0);
+      auto it = std::find_if(out.begin(), out.end(), [&](const RoundInfo& r) { return r.round == round; });
+      if (it == out.end()) continue;
+      it->traces.success += q->Int(1);
+      it->traces.failure += q->Int(2);
     }
   }
   TF_RETURN_IF_ERROR(txn.Commit());
@@ -770,17 +944,20 @@ Result<BankStats> TraceStore::Stats(const std::string& bank, std::int64_t as_of_
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   TF_RETURN_IF_ERROR(impl_->CheckRound(b, as_of_round));
+  TF_ASSIGN_OR_RETURN(std::vector<LineageLink> links, impl_->Lineage(b));
   BankStats stats;
-  {
+  for (const LineageLink& l : links) {
     TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlStats));
-    q->Bind(1, b.bank_id).Bind(2, std::int64_t{b.info.anchor_stride}).Bind(3, as_of_round);
+    q->Bind(1, l.bank_id)
+        .Bind(2, std::int64_t{b.info.anchor_stride})
+        .Bind(3, std::min(l.max_round, as_of_round));
     for (;;) {
       TF_ASSIGN_OR_RETURN(bool row, q->Step());
       if (!row) break;
       const bool success = q->Int(0) == static_cast<std::int64_t>(Outcome::kSuccess);
-      (success ? stats.traces.success : stats.traces.failure) = q->Int(1);
-      (success ? stats.steps.success : stats.steps.failure) = q->Int(2);
-      (success ? stats.anchors.success : stats.anchors.failure) = q->Int(3);
+      (success ? stats.traces.success : stats.traces.failure) += q->Int(1);
+      (success ? stats.steps.success : stats.steps.failure) += q->Int(2);
+      (success ? stats.anchors.success : stats.anchors.failure) += q->Int(3);
     }
   }
   TF_RETURN_IF_ERROR(txn.Commit());
@@ -839,11 +1016,9 @@ Status TraceStore::SetBankHead(const std::string& bank, const std::string& finge
     if (!row) return Status::NotFound("retrieval head " + fingerprint + " is not registered");
   }
   {
-    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlCountTraces));
-    q->Bind(1, b.bank_id);
-    TF_ASSIGN_OR_RETURN(bool row, q->Step());
-    if (row && q->Int(0) > 0) {
-      return Status::FailedPrecondition("bank '" + bank + "' holds " + std::to_string(q->Int(0)) +
+    TF_ASSIGN_OR_RETURN(std::int64_t n, impl_->CountVisibleTraces(b));
+    if (n > 0) {
+      return Status::FailedPrecondition("bank '" + bank + "' holds " + std::to_string(n) +
                                         " traces keyed by another head; re-keying is not supported");
     }
   }
@@ -939,6 +1114,16 @@ Result<std::vector<std::int64_t>> TraceStore::ImportTraces(const std::string& ba
         return Status::FailedPrecondition("bank '" + bank + "' has committed round " + std::to_string(last) +
                                           "; round 0 is closed to imports once later rounds exist");
       }
+      if (b.parent_bank_id != 0) {
+        return Status::FailedPrecondition("bank '" + bank + "' is a fork of '" + b.info.parent +
+                                          "': its round 0 is the parent's");
+      }
+      TF_ASSIGN_OR_RETURN(auto forks, impl_->Use(kSqlCountForks));
+      forks->Bind(1, b.bank_id);
+      TF_ASSIGN_OR_RETURN(bool has_row, forks->Step());
+      if (has_row && forks->Int(0) > 0) {
+        return Status::FailedPrecondition("bank '" + bank + "' has forks that share its round 0; import before forking");
+      }
       TF_ASSIGN_OR_RETURN(std::int64_t id, impl_->InsertTrace(b, 0, traces[i]));
       TF_RETURN_IF_ERROR(txn.Commit());
       return id;
@@ -955,6 +1140,19 @@ Result<std::vector<std::int64_t>> TraceStore::ImportTraces(const std::string& ba
 }
 
 Result<std::int64_t> TraceStore::CommitRound(const std::string& bank, const std::vector<TraceData>& traces) {
+  std::int64_t last = 0;
+  {
+    std::lock_guard lock(impl_->mu);
+    TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+    TF_ASSIGN_OR_RETURN(last, impl_->LastRound(b.bank_id));
+  }
+  TF_ASSIGN_OR_RETURN(CommittedRound committed, CommitStackedRound(bank, last, traces, {}));
+  return committed.round;
+}
+
+Result<CommittedRound> TraceStore::CommitStackedRound(const std::string& bank, std::int64_t expected_last_round,
+                                                      const std::vector<TraceData>& traces,
+                                                      const std::vector<EpisodeDecision>& decisions) {
   BankRow b;
   {
     std::lock_guard lock(impl_->mu);
@@ -967,21 +1165,333 @@ Result<std::int64_t> TraceStore::CommitRound(const std::string& bank, const std:
                                      ": progress is required outside round 0 (normalize it first)");
     }
   }
+  for (const EpisodeDecision& d : decisions) {
+    if (d.trace_index >= static_cast<int>(traces.size())) {
+      return Status::InvalidArgument("episode " + std::to_string(d.episode_id) + ": trace index " +
+                                     std::to_string(d.trace_index) + " out of range");
+    }
+  }
   std::lock_guard lock(impl_->mu);
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(std::int64_t last, impl_->LastRound(b.bank_id));
-  const std::int64_t round = last + 1;
+  if (last != expected_last_round) {
+    return Status::FailedPrecondition("bank '" + bank + "' is at round " + std::to_string(last) + ", not " +
+                                      std::to_string(expected_last_round) + " (another stack committed first)");
+  }
+  CommittedRound out;
+  out.round = last + 1;
   {
     TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertRound));
-    q->Bind(1, b.bank_id).Bind(2, round);
+    q->Bind(1, b.bank_id).Bind(2, out.round);
     TF_RETURN_IF_ERROR(q->Run());
   }
   for (std::size_t i = 0; i < traces.size(); ++i) {
-    auto id = impl_->InsertTrace(b, round, traces[i]);
+    auto id = impl_->InsertTrace(b, out.round, traces[i]);
     if (!id.ok()) return id.status().WithContext("CommitRound: " + TraceLabel(i, traces[i].task));
+    out.trace_ids.push_back(*id);
+  }
+  for (const EpisodeDecision& d : decisions) {
+    TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(d.episode_id));
+    if (e.bank != bank || e.state != EpisodeState::kLabeled || e.collected_round != expected_last_round) {
+      return Status::FailedPrecondition("episode " + std::to_string(d.episode_id) + " (bank '" + e.bank + "', " +
+                                        EpisodeStateName(e.state) + ", collected under round " +
+                                        std::to_string(e.collected_round) + ") cannot be stacked into round " +
+                                        std::to_string(out.round) + " of '" + bank + "'");
+    }
+    const bool admitted = d.trace_index >= 0;
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlDecideEpisode));
+    q->Bind(1, d.episode_id)
+        .Bind(2, static_cast<std::int64_t>(admitted ? EpisodeState::kAdmitted : EpisodeState::kRejected))
+        .Bind(3, out.round);
+    if (admitted) {
+      q->Bind(4, out.trace_ids[static_cast<std::size_t>(d.trace_index)]);
+    } else {
+      q->BindNull(4);
+    }
+    q->Bind(5, d.reason);
+    TF_RETURN_IF_ERROR(q->Run());
   }
   TF_RETURN_IF_ERROR(txn.Commit());
-  return round;
+  return out;
+}
+
+// ---- Pinning and forking ------------------------------------------------------------
+
+Status TraceStore::PinRound(const std::string& bank, std::optional<std::int64_t> round) {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+  if (round.has_value()) {
+    if (*round == kLatestRound) return Status::InvalidArgument("pin a committed round, not 'latest'");
+    TF_RETURN_IF_ERROR(impl_->CheckRound(b, *round));
+  }
+  TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlSetPin));
+  q->Bind(1, b.bank_id);
+  if (round.has_value()) {
+    q->Bind(2, *round);
+  } else {
+    q->BindNull(2);
+  }
+  TF_RETURN_IF_ERROR(q->Run());
+  return txn.Commit();
+}
+
+Status TraceStore::ForkBank(const std::string& bank, std::int64_t round, const std::string& new_name) {
+  TF_RETURN_IF_ERROR(ValidateBankName(new_name));
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+  if (round == kLatestRound) {
+    TF_ASSIGN_OR_RETURN(round, impl_->LastRound(b.bank_id));
+  }
+  TF_RETURN_IF_ERROR(impl_->CheckRound(b, round));
+  {
+    auto existing = impl_->LoadBank(new_name);
+    if (existing.ok()) return Status::AlreadyExists("bank '" + new_name + "' exists");
+    if (existing.status().code() != StatusCode::kNotFound) return existing.status();
+  }
+  std::int64_t fork_id = 0;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertFork));
+    q->Bind(1, new_name)
+        .Bind(2, std::int64_t{b.info.key_dim})
+        .Bind(3, std::int64_t{b.info.action_dim})
+        .Bind(4, std::int64_t{b.info.anchor_stride})
+        .Bind(5, std::int64_t{b.info.head_input_dim});
+    if (b.info.head_fingerprint.empty()) {
+      q->BindNull(6);
+    } else {
+      q->Bind(6, b.info.head_fingerprint);
+    }
+    q->Bind(7, b.bank_id).Bind(8, round);
+    TF_RETURN_IF_ERROR(q->Run());
+    fork_id = sqlite3_last_insert_rowid(impl_->db.get());
+  }
+  // The fork's rounds 0..round are the parent's: same numbers and commit times.
+  std::vector<std::pair<std::int64_t, std::int64_t>> rounds;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlRoundsOf));
+    q->Bind(1, b.bank_id);
+    for (;;) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      if (q->Int(0) <= round) rounds.emplace_back(q->Int(0), q->Int(1));
+    }
+  }
+  for (const auto& [r, created] : rounds) {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertRoundAt));
+    q->Bind(1, fork_id).Bind(2, r).Bind(3, created);
+    TF_RETURN_IF_ERROR(q->Run());
+  }
+  return txn.Commit();
+}
+
+// ---- Episodes -----------------------------------------------------------------------
+
+const char* EpisodeStateName(EpisodeState state) {
+  switch (state) {
+    case EpisodeState::kRecording: return "recording";
+    case EpisodeState::kLabeled: return "labeled";
+    case EpisodeState::kAdmitted: return "admitted";
+    case EpisodeState::kRejected: return "rejected";
+  }
+  return "recording";
+}
+
+Result<std::int64_t> TraceStore::CreateEpisode(const std::string& bank, const std::string& task,
+                                               std::int64_t collected_round, std::uint64_t session_id) {
+  if (task.empty()) return Status::InvalidArgument("an episode needs a task name");
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+  TF_RETURN_IF_ERROR(impl_->CheckRound(b, collected_round));
+  if (collected_round == kLatestRound) {
+    TF_ASSIGN_OR_RETURN(collected_round, impl_->LastRound(b.bank_id));
+  }
+  TF_ASSIGN_OR_RETURN(std::int64_t task_id, impl_->GetOrCreateTask(task));
+  TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertEpisode));
+  // Session ids are random 64-bit values; SQLite stores their bits as a signed integer.
+  q->Bind(1, b.bank_id).Bind(2, task_id).Bind(3, collected_round).Bind(4, std::bit_cast<std::int64_t>(session_id));
+  TF_RETURN_IF_ERROR(q->Run());
+  const std::int64_t id = sqlite3_last_insert_rowid(impl_->db.get());
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return id;
+}
+
+Result<std::int64_t> TraceStore::AppendEpisodeSteps(std::int64_t episode_id, const EpisodeSteps& steps) {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(episode_id));
+  const std::string label = "episode " + std::to_string(episode_id);
+  if (e.state != EpisodeState::kRecording) {
+    return Status::FailedPrecondition(label + " is " + EpisodeStateName(e.state) + ": no more steps may be recorded");
+  }
+  if (steps.count < 1) return Status::InvalidArgument(label + ": a RecordSteps call needs at least one step");
+  if (steps.first_step < 0) return Status::InvalidArgument(label + ": first_step is negative");
+  if (steps.first_step < e.length) {
+    if (steps.first_step + steps.count <= e.length) return e.length;  // a retried call: already stored
+    return Status::FailedPrecondition(label + " has " + std::to_string(e.length) + " steps; steps " +
+                                      std::to_string(steps.first_step) + ".." +
+                                      std::to_string(steps.first_step + steps.count - 1) + " overlap its end");
+  }
+  if (steps.first_step > e.length) {
+    return Status::FailedPrecondition(label + " has " + std::to_string(e.length) + " steps; step " +
+                                      std::to_string(steps.first_step) + " would leave a gap");
+  }
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBankById(e.bank_row_id));
+  TraceData check;  // the same rules as a trace's steps
+  check.task = e.task;
+  check.length = steps.count;
+  check.keys = steps.keys;
+  check.actions = steps.actions;
+  check.gripper = steps.gripper;
+  check.head_inputs = steps.head_inputs;
+  TF_RETURN_IF_ERROR(ValidateTrace(b.info, check, 0).WithContext(label));
+  if (e.length > 0) {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlEpisodeFirstStep));
+    q->Bind(1, episode_id);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (row && ((q->Int(0) != 0) != !steps.gripper.empty() || (q->Int(1) != 0) != !steps.head_inputs.empty())) {
+      return Status::InvalidArgument(label + ": gripper values and head inputs must be recorded on every step or none");
+    }
+  }
+  const auto kd = static_cast<std::size_t>(b.info.key_dim);
+  const auto ad = static_cast<std::size_t>(b.info.action_dim);
+  const auto hd = static_cast<std::size_t>(b.info.head_input_dim);
+  std::vector<std::uint32_t> key_le, action_le, head_le;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertEpisodeStep));
+    for (std::int64_t j = 0; j < steps.count; ++j) {
+      const auto sj = static_cast<std::size_t>(j);
+      q->Bind(1, episode_id).Bind(2, steps.first_step + j);
+      if (steps.gripper.empty()) {
+        q->BindNull(3);
+      } else {
+        q->Bind(3, static_cast<double>(steps.gripper[sj]));
+      }
+      q->BindBlob(4, ToLittleEndian(steps.keys.data() + sj * kd, kd, key_le), kd * sizeof(float));
+      q->BindBlob(5, ToLittleEndian(steps.actions.data() + sj * ad, ad, action_le), ad * sizeof(float));
+      if (steps.head_inputs.empty()) {
+        q->BindNull(6);
+      } else {
+        q->BindBlob(6, ToLittleEndian(steps.head_inputs.data() + sj * hd, hd, head_le), hd * sizeof(float));
+      }
+      TF_RETURN_IF_ERROR(q->Run());
+      q->Reset();
+    }
+  }
+  const std::int64_t length = e.length + steps.count;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlSetEpisodeLength));
+    q->Bind(1, episode_id).Bind(2, length);
+    TF_RETURN_IF_ERROR(q->Run());
+  }
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return length;
+}
+
+Result<EpisodeInfo> TraceStore::FinishEpisode(std::int64_t episode_id, Outcome outcome,
+                                              const std::string& metadata_json, bool relabel) {
+  if (!metadata_json.empty() && !IsJsonObject(metadata_json)) {
+    return Status::InvalidArgument("episode " + std::to_string(episode_id) + ": metadata is not a JSON object");
+  }
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(episode_id));
+  const std::string label = "episode " + std::to_string(episode_id);
+  if (e.state == EpisodeState::kAdmitted || e.state == EpisodeState::kRejected) {
+    return Status::FailedPrecondition(label + " was already stacked (" + EpisodeStateName(e.state) +
+                                      " in round " + std::to_string(e.decided_round.value_or(-1)) + ")");
+  }
+  if (e.state == EpisodeState::kLabeled && e.outcome != outcome && !relabel) {
+    return Status::FailedPrecondition(label + " is labeled " +
+                                      (e.outcome == Outcome::kSuccess ? "success" : "failure") +
+                                      "; pass relabel to change it");
+  }
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlLabelEpisode));
+    q->Bind(1, episode_id)
+        .Bind(2, static_cast<std::int64_t>(outcome))
+        .Bind(3, metadata_json.empty() ? e.metadata_json : metadata_json);
+    TF_RETURN_IF_ERROR(q->Run());
+  }
+  TF_ASSIGN_OR_RETURN(EpisodeInfo out, impl_->LoadEpisode(episode_id));
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return out;
+}
+
+Result<EpisodeInfo> TraceStore::GetEpisode(std::int64_t episode_id) const {
+  std::lock_guard lock(impl_->mu);
+  return impl_->LoadEpisode(episode_id);
+}
+
+Result<EpisodeData> TraceStore::ReadEpisode(std::int64_t episode_id) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  EpisodeData out;
+  TF_ASSIGN_OR_RETURN(out.info, impl_->LoadEpisode(episode_id));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBankById(out.info.bank_row_id));
+  const auto kd = static_cast<std::size_t>(b.info.key_dim);
+  const auto ad = static_cast<std::size_t>(b.info.action_dim);
+  const auto hd = static_cast<std::size_t>(b.info.head_input_dim);
+  const auto L = static_cast<std::size_t>(out.info.length);
+  out.keys.resize(L * kd);
+  out.actions.resize(L * ad);
+  std::size_t n = 0, n_gripper = 0, n_head = 0;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGetEpisodeSteps));
+    q->Bind(1, episode_id);
+    for (;; ++n) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      if (n >= L || q->Int(0) != static_cast<std::int64_t>(n) || q->Bytes(2) != kd * sizeof(float) ||
+          q->Bytes(3) != ad * sizeof(float) || (!q->IsNull(4) && q->Bytes(4) != hd * sizeof(float))) {
+        return Status::DataLoss("episode " + std::to_string(episode_id) + ": step " + std::to_string(n) +
+                                " is missing or malformed");
+      }
+      if (!q->IsNull(1)) {
+        if (out.gripper.empty()) out.gripper.resize(L);
+        out.gripper[n] = static_cast<float>(q->Double(1));
+        ++n_gripper;
+      }
+      FromLittleEndian(q->Blob(2), kd, out.keys.data() + n * kd);
+      FromLittleEndian(q->Blob(3), ad, out.actions.data() + n * ad);
+      if (!q->IsNull(4)) {
+        if (out.head_inputs.empty()) out.head_inputs.resize(L * hd);
+        FromLittleEndian(q->Blob(4), hd, out.head_inputs.data() + n * hd);
+        ++n_head;
+      }
+    }
+  }
+  if (n != L || (n_gripper != 0 && n_gripper != L) || (n_head != 0 && n_head != L)) {
+    return Status::DataLoss("episode " + std::to_string(episode_id) + " has " + std::to_string(n) + " of " +
+                            std::to_string(L) + " steps whole");
+  }
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return out;
+}
+
+Result<std::vector<EpisodeInfo>> TraceStore::ListEpisodes(const std::string& bank, const EpisodeFilter& filter) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+  std::vector<EpisodeInfo> out;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlListEpisodes));
+    q->Bind(1, b.bank_id);
+    for (;;) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      EpisodeInfo e = ReadEpisodeRow(*q);
+      if (!filter.states.empty() && std::find(filter.states.begin(), filter.states.end(), e.state) == filter.states.end()) {
+        continue;
+      }
+      if (filter.collected_round.has_value() && e.collected_round != *filter.collected_round) continue;
+      out.push_back(std::move(e));
+    }
+  }
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return out;
 }
 
 // ---- Reading ------------------------------------------------------------------------
@@ -993,7 +1503,7 @@ Status TraceStore::ForEachAnchor(const std::string& bank, std::int64_t as_of_rou
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   TF_RETURN_IF_ERROR(impl_->CheckRound(b, as_of_round));
-  TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> traces, impl_->ListTraceRows(b.bank_id, as_of_round));
+  TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> traces, impl_->ListVisibleTraces(b, as_of_round));
   std::vector<float> key(static_cast<std::size_t>(b.info.key_dim));
   for (const TraceSummary& t : traces) TF_RETURN_IF_ERROR(impl_->StreamAnchors(t, b.info.anchor_stride, key, fn));
   return txn.Commit();
@@ -1108,7 +1618,7 @@ Result<std::vector<TraceSummary>> TraceStore::ListTraces(const std::string& bank
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   TF_RETURN_IF_ERROR(impl_->CheckRound(b, as_of_round));
-  TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> out, impl_->ListTraceRows(b.bank_id, as_of_round));
+  TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> out, impl_->ListVisibleTraces(b, as_of_round));
   TF_RETURN_IF_ERROR(txn.Commit());
   return out;
 }
@@ -1169,6 +1679,49 @@ Status TraceStore::IntegrityCheck() const {
     return Status::DataLoss("traces not whole (trace_id length steps min max bad_blobs): " + join(broken));
   }
   return txn.Commit();
+}
+
+Result<std::int64_t> TraceStore::Backup(const std::string& path) const {
+  namespace fs = std::filesystem;
+  std::error_code ec;
+  if (fs::exists(path, ec)) return Status::AlreadyExists("backup target '" + path + "' exists");
+  const std::string tmp = path + ".partial";
+  fs::remove(tmp, ec);
+  sqlite3* raw = nullptr;
+  const int rc = sqlite3_open_v2(tmp.c_str(), &raw, SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE, nullptr);
+  DbPtr dest(raw);
+  if (rc != SQLITE_OK) return SqlError(dest.get(), rc, "opening backup file '" + tmp + "'");
+  Status status = Status::Ok();
+  {
+    std::lock_guard lock(impl_->mu);
+    sqlite3_backup* backup = sqlite3_backup_init(dest.get(), "main", impl_->db.get(), "main");
+    if (backup == nullptr) {
+      status = SqlError(dest.get(), sqlite3_errcode(dest.get()), "starting the backup");
+    } else {
+      // One step copies every page from one read snapshot of the source.
+      const int step = sqlite3_backup_step(backup, -1);
+      const int finish = sqlite3_backup_finish(backup);
+      if (step != SQLITE_DONE) {
+        status = SqlError(dest.get(), step, "copying pages");
+      } else if (finish != SQLITE_OK) {
+        status = SqlError(dest.get(), finish, "finishing the backup");
+      }
+    }
+  }
+  // The copy keeps WAL mode; fold everything into the one file before it is handed out.
+  if (status.ok()) status = Exec(dest.get(), "PRAGMA journal_mode = DELETE");
+  dest.reset();
+  if (status.ok()) {
+    fs::rename(tmp, path, ec);
+    if (ec) status = Status::Unavailable("renaming '" + tmp + "' to '" + path + "': " + ec.message());
+  }
+  if (!status.ok()) {
+    fs::remove(tmp, ec);
+    return status;
+  }
+  const auto bytes = fs::file_size(path, ec);
+  if (ec) return Status::Unavailable("backup '" + path + "': " + ec.message());
+  return static_cast<std::int64_t>(bytes);
 }
 
 Status TraceStore::Checkpoint() {

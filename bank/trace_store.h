@@ -17,6 +17,7 @@
 #include <functional>
 #include <limits>
 #include <memory>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -70,6 +71,75 @@ struct TraceSummary {
   Source source = Source::kTrain;
   std::int64_t round = 0;
   std::int64_t length = 0;
+};
+
+// Life cycle of a recorded rollout (SPEC §6). Only kAdmitted episodes ever become traces.
+enum class EpisodeState : std::uint8_t {
+  kRecording = 0,  // steps are streaming in; no terminal bit yet
+  kLabeled = 1,    // the terminal bit is set; waiting for the next stack
+  kAdmitted = 2,   // stacked into a round as a trace (trace_id)
+  kRejected = 3,   // stacked under a rule that did not admit it; kept, never retrievable
+};
+
+// Returns "recording", "labeled", "admitted" or "rejected".
+const char* EpisodeStateName(EpisodeState state);
+
+// One recorded rollout, without its per-step data.
+struct EpisodeInfo {
+  std::int64_t episode_id = 0;
+  std::string bank;
+  std::string task;
+  std::int64_t collected_round = 0;  // the round its session saw: it may enter round collected+1
+  std::uint64_t session_id = 0;      // the session that recorded it (informational)
+  EpisodeState state = EpisodeState::kRecording;
+  std::optional<Outcome> outcome;    // set once labeled
+  std::int64_t length = 0;           // steps recorded so far
+  std::string metadata_json = "{}";
+  std::optional<std::int64_t> decided_round;  // the round whose stack admitted or rejected it
+  std::int64_t trace_id = 0;         // the admitted trace; 0 = none
+  std::string reason;                // why it was rejected (rule, empty episode, ...)
+  std::int64_t created_unix_s = 0;
+  std::int64_t updated_unix_s = 0;   // last step or label: an old kRecording one is unfinished
+  std::int64_t bank_row_id = 0;      // the store's internal id of the bank
+};
+
+// An episode's steps (robot units), as recorded.
+struct EpisodeData {
+  EpisodeInfo info;
+  std::vector<float> keys;         // length x key_dim
+  std::vector<float> actions;      // length x action_dim
+  std::vector<float> gripper;      // empty, or length values
+  std::vector<float> head_inputs;  // empty, or length x head_input_dim
+};
+
+// Steps to append to an episode: n rows, arrays as in TraceData.
+struct EpisodeSteps {
+  std::int64_t first_step = 0;     // index of the first row; must equal the episode's length
+                                   // (or repeat an already stored range: then nothing is written)
+  std::int64_t count = 0;          // n >= 1
+  std::vector<float> keys;         // n x key_dim unit vectors
+  std::vector<float> actions;      // n x action_dim
+  std::vector<float> gripper;      // empty, or n values (all-or-none over the episode)
+  std::vector<float> head_inputs;  // empty, or n x head_input_dim
+};
+
+// Which episodes ListEpisodes returns.
+struct EpisodeFilter {
+  std::vector<EpisodeState> states;           // empty = every state
+  std::optional<std::int64_t> collected_round;  // only those collected under this round
+};
+
+// The decision of a stack about one episode.
+struct EpisodeDecision {
+  std::int64_t episode_id = 0;
+  int trace_index = -1;  // index into the round's traces when admitted; -1 = rejected
+  std::string reason;    // for rejections
+};
+
+// A committed round: its number and the new traces' ids in input order.
+struct CommittedRound {
+  std::int64_t round = 0;
+  std::vector<std::int64_t> trace_ids;
 };
 
 // A registered retrieval head (SPEC §8).
@@ -140,7 +210,8 @@ class TraceStore {
   // trace fully present or absent and other writers can interleave between traces. Empty
   // progress becomes step/(L-1) (L = 1 gives 0). If a commit fails mid-batch, the error
   // says how many traces of the batch were committed (a prefix, in input order).
-  // FAILED_PRECONDITION once round 1 exists: round 0 is the base of every snapshot.
+  // FAILED_PRECONDITION once round 1 exists (round 0 is the base of every snapshot), into a
+  // fork (its round 0 is the parent's) and into a bank that has forks (they share round 0).
   Result<std::vector<std::int64_t>> ImportTraces(const std::string& bank,
                                                  const std::vector<TraceData>& traces);
 
@@ -150,12 +221,58 @@ class TraceStore {
   // An empty list commits an empty round.
   Result<std::int64_t> CommitRound(const std::string& bank, const std::vector<TraceData>& traces);
 
+  // As CommitRound, and in the same transaction marks every decided episode admitted (with
+  // its new trace id) or rejected: after a crash the bank is at round r or r+1 with every
+  // decision, never between. FAILED_PRECONDITION if the bank's last round is not
+  // `expected_last_round` (another stack won), or a decided episode is not labeled,
+  // belongs to another bank, or was not collected under expected_last_round.
+  Result<CommittedRound> CommitStackedRound(const std::string& bank, std::int64_t expected_last_round,
+                                            const std::vector<TraceData>& traces,
+                                            const std::vector<EpisodeDecision>& decisions);
+
   // OK when `trace` may be stored in `bank`: length >= 1; keys L x key_dim, finite, each of
   // unit L2 norm within 1e-3 (never normalized on write); actions L x action_dim, finite;
   // progress empty or L finite values in [0,1]; gripper empty or L finite values; head
   // inputs empty or L x head_input_dim finite values; task a non-empty name; metadata a
   // JSON object. INVALID_ARGUMENT otherwise, naming `index`, the task and the step.
   static Status ValidateTrace(const BankInfo& bank, const TraceData& trace, std::size_t index);
+
+  // ---- Pinning and forking ------------------------------------------------------------
+
+  // Pins the bank to a committed round (new sessions and stateless retrievals without a
+  // round see it), or unpins it with nullopt. NOT_FOUND for an unknown bank or round.
+  Status PinRound(const std::string& bank, std::optional<std::int64_t> round);
+
+  // Creates bank `new_name` that shares the traces of `bank`'s rounds <= round (no copy)
+  // and stacks its own rounds from round+1 on. The parent's later rounds stay invisible to
+  // it. Same errors as CreateBank for the name; NOT_FOUND for an unknown bank or round.
+  Status ForkBank(const std::string& bank, std::int64_t round, const std::string& new_name);
+
+  // ---- Episodes (recorded rollouts) ---------------------------------------------------
+
+  // Starts a pending episode of `task` collected under `collected_round` (a committed round
+  // of the bank). Returns its id. Pending episodes are never retrievable.
+  Result<std::int64_t> CreateEpisode(const std::string& bank, const std::string& task,
+                                     std::int64_t collected_round, std::uint64_t session_id);
+
+  // Appends steps in one transaction and returns the episode's new length. Idempotent: a
+  // range that is already stored (a retried call) writes nothing. FAILED_PRECONDITION if the
+  // episode is no longer recording, on a gap or a partial overlap; INVALID_ARGUMENT on bad
+  // shapes, non-unit keys, NaN/Inf, or gripper/head inputs present on some steps only.
+  Result<std::int64_t> AppendEpisodeSteps(std::int64_t episode_id, const EpisodeSteps& steps);
+
+  // Sets the terminal bit (and replaces the metadata when metadata_json is not empty).
+  // Idempotent for the same bit. FAILED_PRECONDITION for an episode already stacked, or
+  // labeled with the other bit unless `relabel`.
+  Result<EpisodeInfo> FinishEpisode(std::int64_t episode_id, Outcome outcome, const std::string& metadata_json,
+                                    bool relabel);
+
+  // One episode's record; NOT_FOUND if absent.
+  Result<EpisodeInfo> GetEpisode(std::int64_t episode_id) const;
+  // An episode with its steps; DATA_LOSS if its stored steps are not whole.
+  Result<EpisodeData> ReadEpisode(std::int64_t episode_id) const;
+  // The bank's episodes matching `filter`, by id.
+  Result<std::vector<EpisodeInfo>> ListEpisodes(const std::string& bank, const EpisodeFilter& filter = {}) const;
 
   // ---- Reading -----------------------------------------------------------------------
 
@@ -196,6 +313,12 @@ class TraceStore {
   // holds exactly steps 0..L-1 with blobs of the bank's sizes; DATA_LOSS naming the first
   // problems otherwise.
   Status IntegrityCheck() const;
+
+  // Writes a consistent copy of the whole database to `path` with SQLite's online backup
+  // (readers and writers of this store wait only for the copy's steps). The copy is
+  // written next to `path` and renamed over it once complete. ALREADY_EXISTS if `path`
+  // exists; UNAVAILABLE on I/O errors. Returns the bytes written.
+  Result<std::int64_t> Backup(const std::string& path) const;
 
   // Copies the WAL into the database file and truncates the WAL to zero bytes.
   // UNAVAILABLE if a reader kept the checkpoint from completing.

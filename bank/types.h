@@ -5,6 +5,7 @@
 #pragma once
 
 #include <cstdint>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -24,6 +25,10 @@ struct BankInfo {
   int anchor_stride = 5;       // D: every D-th step is an anchor ("D5")
   std::string head_fingerprint;  // SHA-256 hex of the retrieval-head file; "" = none
   int head_input_dim = 0;      // raw head input floats per step; 0 = not stored
+  // Read-only state, set by PinRound / ForkBank and ignored by CreateBank:
+  std::optional<std::int64_t> pinned_round;  // new sessions see this round, not the latest
+  std::string parent;          // the bank this one was forked from; "" = none
+  std::int64_t fork_round = -1;  // rounds <= fork_round are the parent's (shared traces)
 };
 
 // One whole trace (episode, rollout) as imported: L steps in time order.

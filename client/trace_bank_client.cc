@@ -448,4 +448,45 @@ Result<v1::RetrieveReply> TraceBankClient::Retrieve(const v1::RetrieveRequest& r
   return TypedCall<v1::RetrieveReply>(*this, "Retrieve", request, request.session_id() == 0, call);
 }
 
+Result<v1::RecordStepsReply> TraceBankClient::RecordSteps(const v1::RecordStepsRequest& request,
+                                                          const CallOptions& call) {
+  return TypedCall<v1::RecordStepsReply>(*this, "RecordSteps", request, true, call);
+}
+
+Result<v1::FinishEpisodeReply> TraceBankClient::FinishEpisode(const v1::FinishEpisodeRequest& request,
+                                                              const CallOptions& call) {
+  return TypedCall<v1::FinishEpisodeReply>(*this, "FinishEpisode", request, true, call);
+}
+
+Result<v1::ListEpisodesReply> TraceBankClient::ListEpisodes(const v1::ListEpisodesRequest& request,
+                                                            const CallOptions& call) {
+  return TypedCall<v1::ListEpisodesReply>(*this, "ListEpisodes", request, true, call);
+}
+
+Result<v1::StackRoundReply> TraceBankClient::StackRound(const v1::StackRoundRequest& request,
+                                                        const CallOptions& call) {
+  return TypedCall<v1::StackRoundReply>(*this, "StackRound", request, request.dry_run(), call);
+}
+
+Result<v1::PinRoundReply> TraceBankClient::PinRound(const v1::PinRoundRequest& request, const CallOptions& call) {
+  return TypedCall<v1::PinRoundReply>(*this, "PinRound", request, true, call);
+}
+
+Result<v1::ForkBankReply> TraceBankClient::ForkBank(const v1::ForkBankRequest& request, const CallOptions& call) {
+  return TypedCall<v1::ForkBankReply>(*this, "ForkBank", request, false, call);
+}
+
+Result<v1::ExportTracesReply> TraceBankClient::ExportTraces(const v1::ExportTracesRequest& request,
+                                                            const CallOptions& call) {
+  return TypedCall<v1::ExportTracesReply>(*this, "ExportTraces", request, true, call);
+}
+
+Result<v1::BackupReply> TraceBankClient::Backup(const v1::BackupRequest& request, const CallOptions& call) {
+  return TypedCall<v1::BackupReply>(*this, "Backup", request, false, call);
+}
+
+Result<v1::VerifyReply> TraceBankClient::Verify(const CallOptions& call) {
+  return TypedCall<v1::VerifyReply>(*this, "Verify", v1::VerifyRequest(), true, call);
+}
+
 }  // namespace traceflow::client

@@ -104,6 +104,27 @@ class TraceBankClient {
   // advances its cursors by n_exec, so repeating it is not idempotent.
   Result<v1::RetrieveReply> Retrieve(const v1::RetrieveRequest& request, const CallOptions& call = {});
 
+  // Appends steps to a pending episode. Retried: the server ignores a repeated first_step.
+  Result<v1::RecordStepsReply> RecordSteps(const v1::RecordStepsRequest& request, const CallOptions& call = {});
+  // Labels an episode. Retried: labeling twice with the same bit is a no-op.
+  Result<v1::FinishEpisodeReply> FinishEpisode(const v1::FinishEpisodeRequest& request,
+                                               const CallOptions& call = {});
+  // Lists episodes. Idempotent: retried.
+  Result<v1::ListEpisodesReply> ListEpisodes(const v1::ListEpisodesRequest& request, const CallOptions& call = {});
+  // Stacks a round (admin). Retried only as a dry run; pass expected_round to make a real
+  // stack safe to repeat by hand.
+  Result<v1::StackRoundReply> StackRound(const v1::StackRoundRequest& request, const CallOptions& call = {});
+  // Pins or unpins a round (admin). Idempotent: retried.
+  Result<v1::PinRoundReply> PinRound(const v1::PinRoundRequest& request, const CallOptions& call = {});
+  // Forks a bank (admin). Not retried: a lost reply may hide a created fork.
+  Result<v1::ForkBankReply> ForkBank(const v1::ForkBankRequest& request, const CallOptions& call = {});
+  // Reads whole traces. Idempotent: retried.
+  Result<v1::ExportTracesReply> ExportTraces(const v1::ExportTracesRequest& request, const CallOptions& call = {});
+  // Online backup to a file on the server (admin). Not retried (the file then exists).
+  Result<v1::BackupReply> Backup(const v1::BackupRequest& request, const CallOptions& call = {});
+  // Integrity and invariants (admin). Idempotent: retried.
+  Result<v1::VerifyReply> Verify(const CallOptions& call = {});
+
   // Sends `payload` as method `method` ("traceflow.v1.TraceBank/Health") and returns the
   // reply payload. `idempotent` enables retries. Errors: the server's status (code and
   // message) when it answered with one; DEADLINE_EXCEEDED when connected but no reply

@@ -11,8 +11,8 @@ packages=(
   libeigen3-dev libspdlog-dev libfmt-dev
   libsqlite3-dev sqlite3
   libgtest-dev libgmock-dev libbenchmark-dev
-  nlohmann-json3-dev libcli11-dev libssl-dev libhdf5-dev
-  python3 python3-zmq python3-protobuf python3-numpy
+  nlohmann-json3-dev libcli11-dev libssl-dev libhdf5-dev libzip-dev gnuplot-nox
+  python3 python3-zmq python3-protobuf python3-numpy python3-h5py
 )
 
 missing=()

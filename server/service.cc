@@ -66,7 +66,54 @@ Status FillBankInfo(const bank::TraceBank& engine, const bank::BankInfo& info, v
   TF_ASSIGN_OR_RETURN(const bank::BankStats stats, engine.store().Stats(info.name));
   FillOutcomeCounts(stats.traces, out->mutable_traces());
   FillOutcomeCounts(stats.anchors, out->mutable_anchors());
+  if (info.pinned_round.has_value()) out->set_pinned_round(*info.pinned_round);
+  out->set_parent(info.parent);
+  out->set_fork_round(info.fork_round);
   return Status::Ok();
+}
+
+v1::EpisodeState EpisodeStateToProto(bank::EpisodeState s) {
+  switch (s) {
+    case bank::EpisodeState::kRecording: return v1::EPISODE_STATE_RECORDING;
+    case bank::EpisodeState::kLabeled: return v1::EPISODE_STATE_LABELED;
+    case bank::EpisodeState::kAdmitted: return v1::EPISODE_STATE_ADMITTED;
+    case bank::EpisodeState::kRejected: return v1::EPISODE_STATE_REJECTED;
+  }
+  return v1::EPISODE_STATE_UNSPECIFIED;
+}
+
+void FillEpisode(const bank::EpisodeInfo& e, bool unfinished, v1::Episode* out) {
+  out->set_episode_id(e.episode_id);
+  out->set_bank(e.bank);
+  out->set_task(e.task);
+  out->set_collected_round(e.collected_round);
+  out->set_session_id(e.session_id);
+  out->set_state(EpisodeStateToProto(e.state));
+  if (e.outcome.has_value()) out->set_success(*e.outcome == bank::Outcome::kSuccess);
+  out->set_length(e.length);
+  out->set_metadata_json(e.metadata_json);
+  if (e.decided_round.has_value()) out->set_decided_round(*e.decided_round);
+  out->set_trace_id(e.trace_id);
+  out->set_reason(e.reason);
+  out->set_created_unix_s(e.created_unix_s);
+  out->set_updated_unix_s(e.updated_unix_s);
+  out->set_unfinished(unfinished);
+}
+
+void EncodeStoredTrace(const bank::StoredTrace& st, const bank::BankInfo& info, v1::StoredTrace* out) {
+  out->set_trace_id(st.trace_id);
+  out->set_round(st.round);
+  const bank::TraceData& d = st.data;
+  v1::Trace* t = out->mutable_trace();
+  t->set_task(d.task);
+  t->set_success(d.outcome == bank::Outcome::kSuccess);
+  t->set_rollout(d.source == bank::Source::kRollout);
+  t->set_metadata_json(d.metadata_json);
+  proto::EncodeTensor(d.keys, {d.length, info.key_dim}, t->mutable_keys());
+  proto::EncodeTensor(d.actions, {d.length, info.action_dim}, t->mutable_actions());
+  proto::EncodeTensor(d.progress, {d.length}, t->mutable_progress());
+  if (!d.gripper.empty()) proto::EncodeTensor(d.gripper, {d.length}, t->mutable_gripper());
+  if (!d.head_inputs.empty()) proto::EncodeTensor(d.head_inputs, {d.length, info.head_input_dim}, t->mutable_head_inputs());
 }
 
 // One proto Trace into the engine's TraceData, with every tensor's shape checked against
@@ -179,9 +226,175 @@ Status DoImportTraces(Env& env, const v1::ImportTracesRequest& req, v1::ImportTr
 }
 
 Status DoOpenSession(Env& env, const v1::OpenSessionRequest& req, v1::OpenSessionReply* reply) {
-  TF_ASSIGN_OR_RETURN(const bank::SessionInfo s, env.bank.OpenSession(req.bank(), req.task()));
+  bank::SessionOptions options;
+  options.record = req.record();
+  if (req.has_as_of_round()) options.as_of_round = req.as_of_round();
+  TF_ASSIGN_OR_RETURN(const bank::SessionInfo s, env.bank.OpenSession(req.bank(), req.task(), options));
   reply->set_session_id(s.session_id);
   reply->set_as_of_round(s.as_of_round);
+  reply->set_episode_id(s.episode_id);
+  return Status::Ok();
+}
+
+Status DoRecordSteps(Env& env, const v1::RecordStepsRequest& req, v1::RecordStepsReply* reply) {
+  TF_ASSIGN_OR_RETURN(const bank::EpisodeInfo episode, env.bank.store().GetEpisode(req.episode_id()));
+  TF_ASSIGN_OR_RETURN(const bank::BankInfo info, env.bank.GetBank(episode.bank));
+  bank::RecordRequest r;
+  r.episode_id = req.episode_id();
+  r.first_step = req.first_step();
+  if (!req.has_actions()) return Status::InvalidArgument("actions are required ([n, action_dim])");
+  TF_ASSIGN_OR_RETURN(proto::DecodedTensor actions,
+                      proto::DecodeTensorShaped(req.actions(), "actions", {-1, info.action_dim}));
+  const std::int64_t n = actions.shape[0];
+  r.actions = std::move(actions.values);
+  if (req.has_keys()) {
+    TF_ASSIGN_OR_RETURN(proto::DecodedTensor keys, proto::DecodeTensorShaped(req.keys(), "keys", {-1, info.key_dim}));
+    r.keys = std::move(keys.values);
+  }
+  r.token_fingerprint = req.token_fingerprint();
+  if (req.has_head_inputs()) {
+    TF_ASSIGN_OR_RETURN(proto::DecodedTensor h, proto::DecodeTensorShaped(req.head_inputs(), "head_inputs", {-1, -1}));
+    r.head_inputs = std::move(h.values);
+  }
+  if (req.has_gripper()) {
+    TF_ASSIGN_OR_RETURN(proto::DecodedTensor g, proto::DecodeTensorShaped(req.gripper(), "gripper", {n}));
+    r.gripper = std::move(g.values);
+  }
+  TF_ASSIGN_OR_RETURN(const std::int64_t length, env.bank.RecordSteps(r));
+  reply->set_length(length);
+  return Status::Ok();
+}
+
+Status DoFinishEpisode(Env& env, const v1::FinishEpisodeRequest& req, v1::FinishEpisodeReply* reply) {
+  TF_ASSIGN_OR_RETURN(const bank::EpisodeInfo e,
+                      env.bank.FinishEpisode(req.episode_id(),
+                                             req.success() ? bank::Outcome::kSuccess : bank::Outcome::kFailure,
+                                             req.metadata_json(), req.relabel()));
+  FillEpisode(e, false, reply->mutable_episode());
+  return Status::Ok();
+}
+
+Status DoListEpisodes(Env& env, const v1::ListEpisodesRequest& req, v1::ListEpisodesReply* reply) {
+  bank::EpisodeFilter filter;
+  bool every_state = false;  // UNSPECIFIED in the list means every state
+  for (int s : req.states()) {
+    switch (s) {
+      case v1::EPISODE_STATE_RECORDING: filter.states.push_back(bank::EpisodeState::kRecording); break;
+      case v1::EPISODE_STATE_LABELED: filter.states.push_back(bank::EpisodeState::kLabeled); break;
+      case v1::EPISODE_STATE_ADMITTED: filter.states.push_back(bank::EpisodeState::kAdmitted); break;
+      case v1::EPISODE_STATE_REJECTED: filter.states.push_back(bank::EpisodeState::kRejected); break;
+      case v1::EPISODE_STATE_UNSPECIFIED: every_state = true; break;
+      default: return Status::InvalidArgument("unknown episode state " + std::to_string(s));
+    }
+  }
+  if (every_state) filter.states.clear();
+  if (req.has_collected_round()) filter.collected_round = req.collected_round();
+  std::vector<std::int64_t> unfinished;
+  TF_ASSIGN_OR_RETURN(const std::vector<bank::EpisodeInfo> episodes,
+                      env.bank.ListEpisodes(req.bank(), filter, &unfinished));
+  for (const bank::EpisodeInfo& e : episodes) {
+    const bool gone = std::find(unfinished.begin(), unfinished.end(), e.episode_id) != unfinished.end();
+    FillEpisode(e, gone, reply->add_episodes());
+  }
+  return Status::Ok();
+}
+
+Status DoStackRound(Env& env, const v1::StackRoundRequest& req, v1::StackRoundReply* reply) {
+  bank::StackOptions o;
+  switch (req.rule()) {
+    case v1::ADMISSION_RULE_SUCCESS: o.rule = bank::AdmissionRule::kSuccess; break;
+    case v1::ADMISSION_RULE_FAILURE: o.rule = bank::AdmissionRule::kFailure; break;
+    case v1::ADMISSION_RULE_JOINT: o.rule = bank::AdmissionRule::kJoint; break;
+    default: return Status::InvalidArgument("name an admission rule: success, failure or joint");
+  }
+  o.dry_run = req.dry_run();
+  if (req.has_expected_round()) o.expected_round = req.expected_round();
+  const v1::AlignmentOptions& a = req.alignment();
+  if (a.has_vote_neighbors()) o.aligner.vote_neighbors = SaturateInt32(a.vote_neighbors());
+  if (a.has_runtime_blend()) o.aligner.runtime_blend = a.runtime_blend();
+  if (a.has_runtime_clip()) o.aligner.runtime_clip = a.runtime_clip();
+  if (a.has_max_forward_factor()) o.aligner.max_forward_factor = a.max_forward_factor();
+  if (a.has_gripper_landmarks()) o.aligner.gripper_landmarks = a.gripper_landmarks();
+  if (a.has_gripper_threshold()) o.aligner.gripper_threshold = a.gripper_threshold();
+  TF_ASSIGN_OR_RETURN(const bank::StackReport r, env.bank.StackRound(req.bank(), o));
+  reply->set_from_round(r.from_round);
+  reply->set_round(r.round);
+  reply->set_committed(r.committed);
+  reply->set_still_recording(r.still_recording);
+  reply->set_stale_labeled(r.stale_labeled);
+  for (const bank::StackedEpisode& e : r.episodes) {
+    v1::StackedEpisode* out = reply->add_episodes();
+    out->set_episode_id(e.episode_id);
+    out->set_task(e.task);
+    out->set_success(e.outcome == bank::Outcome::kSuccess);
+    out->set_admitted(e.admitted);
+    out->set_reason(e.reason);
+    out->set_length(e.length);
+    out->set_normalized_length(e.normalized_length);
+    out->set_holds_removed(e.holds_removed);
+    out->set_final_progress(e.final_progress);
+    out->set_trace_id(e.trace_id);
+  }
+  return Status::Ok();
+}
+
+Status DoPinRound(Env& env, const v1::PinRoundRequest& req, v1::PinRoundReply* reply) {
+  std::optional<std::int64_t> round;
+  if (req.has_round()) round = req.round();
+  TF_RETURN_IF_ERROR(env.bank.PinRound(req.bank(), round));
+  TF_ASSIGN_OR_RETURN(const bank::BankInfo info, env.bank.GetBank(req.bank()));
+  return FillBankInfo(env.bank, info, reply->mutable_bank());
+}
+
+Status DoForkBank(Env& env, const v1::ForkBankRequest& req, v1::ForkBankReply* reply) {
+  TF_RETURN_IF_ERROR(env.bank.ForkBank(req.bank(), req.has_round() ? req.round() : bank::kLatestRound, req.new_name()));
+  TF_ASSIGN_OR_RETURN(const bank::BankInfo info, env.bank.GetBank(req.new_name()));
+  return FillBankInfo(env.bank, info, reply->mutable_bank());
+}
+
+Status DoExportTraces(Env& env, const v1::ExportTracesRequest& req, v1::ExportTracesReply* reply) {
+  TF_ASSIGN_OR_RETURN(const bank::BankInfo info, env.bank.GetBank(req.bank()));
+  TF_ASSIGN_OR_RETURN(const std::vector<bank::TraceSummary> visible, env.bank.store().ListTraces(req.bank()));
+  const std::size_t max = req.max_traces() == 0 ? 1000 : req.max_traces();
+  std::vector<std::int64_t> ids;
+  if (req.trace_ids_size() > 0) {
+    for (std::int64_t id : req.trace_ids()) {
+      const bool seen = std::any_of(visible.begin(), visible.end(), [&](const bank::TraceSummary& t) { return t.trace_id == id; });
+      if (!seen) return Status::NotFound("bank '" + req.bank() + "' has no trace " + std::to_string(id));
+      ids.push_back(id);
+    }
+  } else if (req.has_round()) {
+    for (const bank::TraceSummary& t : visible) {
+      if (t.round == req.round()) ids.push_back(t.trace_id);
+    }
+  } else {
+    return Status::InvalidArgument("name the traces (trace_ids) or a round to export");
+  }
+  if (ids.size() > max) {
+    return Status::ResourceExhausted(std::to_string(ids.size()) + " traces exceed max_traces " + std::to_string(max) +
+                                     "; export them in pages by trace id");
+  }
+  for (std::int64_t id : ids) {
+    TF_ASSIGN_OR_RETURN(const bank::StoredTrace t, env.bank.store().ReadTrace(id));
+    EncodeStoredTrace(t, info, reply->add_traces());
+  }
+  return Status::Ok();
+}
+
+Status DoBackup(Env& env, const v1::BackupRequest& req, v1::BackupReply* reply) {
+  if (req.path().empty()) return Status::InvalidArgument("name the backup file");
+  TF_ASSIGN_OR_RETURN(const std::int64_t bytes, env.bank.Backup(req.path()));
+  reply->set_bytes(bytes);
+  return Status::Ok();
+}
+
+Status DoVerify(Env& env, const v1::VerifyRequest&, v1::VerifyReply* reply) {
+  TF_ASSIGN_OR_RETURN(const bank::VerifyReport r, env.bank.Verify());
+  reply->set_ok(r.problems.empty());
+  for (const std::string& p : r.problems) reply->add_problems(p);
+  reply->set_banks(r.banks);
+  reply->set_traces(r.traces);
+  reply->set_episodes(r.episodes);
   return Status::Ok();
 }
 
@@ -277,6 +490,16 @@ const std::vector<Method>& Methods() {
         {p + "CloseSession", Role::kReader, &Call<v1::CloseSessionRequest, v1::CloseSessionReply, &DoCloseSession>},
         {p + "Retrieve", Role::kReader, &Call<v1::RetrieveRequest, v1::RetrieveReply, &DoRetrieve>},
         {p + "GetStats", Role::kReader, &Call<v1::GetStatsRequest, v1::GetStatsReply, &DoGetStats>},
+        {p + "RecordSteps", Role::kReader, &Call<v1::RecordStepsRequest, v1::RecordStepsReply, &DoRecordSteps>},
+        {p + "FinishEpisode", Role::kReader,
+         &Call<v1::FinishEpisodeRequest, v1::FinishEpisodeReply, &DoFinishEpisode>},
+        {p + "ListEpisodes", Role::kReader, &Call<v1::ListEpisodesRequest, v1::ListEpisodesReply, &DoListEpisodes>},
+        {p + "StackRound", Role::kAdmin, &Call<v1::StackRoundRequest, v1::StackRoundReply, &DoStackRound>},
+        {p + "PinRound", Role::kAdmin, &Call<v1::PinRoundRequest, v1::PinRoundReply, &DoPinRound>},
+        {p + "ForkBank", Role::kAdmin, &Call<v1::ForkBankRequest, v1::ForkBankReply, &DoForkBank>},
+        {p + "ExportTraces", Role::kReader, &Call<v1::ExportTracesRequest, v1::ExportTracesReply, &DoExportTraces>},
+        {p + "Backup", Role::kAdmin, &Call<v1::BackupRequest, v1::BackupReply, &DoBackup>},
+        {p + "Verify", Role::kAdmin, &Call<v1::VerifyRequest, v1::VerifyReply, &DoVerify>},
     };
   }();
   return kMethods;

@@ -335,28 +335,136 @@ Status Sidecar::OpenSession(milliseconds deadline) {
   v1::OpenSessionRequest req;
   req.set_bank(config_.bank);
   req.set_task(episode_task_);
+  // A session reopened mid-episode (expired, server restarted) keeps recording into the
+  // episode it already has.
+  req.set_record(Recording() && episode_id_ == 0 && !recording_abandoned_);
   auto reply = client_.OpenSession(req, client::CallOptions{deadline, 0});
   if (!reply.ok()) return reply.status();
   if (reply->session_id() == 0) return Status::Internal("OpenSession: the bank returned session id 0");
   session_id_ = reply->session_id();
+  if (req.record()) episode_id_ = reply->episode_id();
   ++counters_.sessions_opened;
   return Status::Ok();
 }
 
+void Sidecar::ResetRecording() {
+  episode_id_ = 0;
+  recorded_steps_ = 0;
+  recording_abandoned_ = false;
+  last_chunk_.clear();
+  last_key_.clear();
+  buffered_steps_ = 0;
+  buffer_actions_.clear();
+  buffer_keys_.clear();
+}
+
+void Sidecar::BufferExecuted(int n, const float* executed_actions) {
+  if (!Recording() || recording_abandoned_ || n <= 0 || last_chunk_.empty()) return;
+  const auto h = static_cast<std::size_t>(config_.shape.horizon);
+  const auto d = static_cast<std::size_t>(config_.shape.dim);
+  const auto dr = static_cast<std::size_t>(config_.shape.robot_dim);
+  // Without the robot's own record, at most the chunk's H rows were executed.
+  const std::size_t rows = executed_actions != nullptr ? static_cast<std::size_t>(n) : std::min(h, static_cast<std::size_t>(n));
+  if (buffered_steps_ == 0) buffer_is_token_ = last_key_is_token_;
+  if (buffered_steps_ + rows > config_.max_buffered_steps || buffer_is_token_ != last_key_is_token_ ||
+      (executed_actions != nullptr && !CheckFinite(executed_actions, rows * dr, "executed actions").ok())) {
+    recording_abandoned_ = true;  // the episode stays unfinished on the bank
+    ++counters_.episodes_abandoned;
+    buffered_steps_ = 0;
+    buffer_actions_.clear();
+    buffer_keys_.clear();
+    return;
+  }
+  const std::size_t at = buffer_actions_.size();
+  buffer_actions_.resize(at + rows * dr);
+  if (executed_actions != nullptr) {
+    std::copy(executed_actions, executed_actions + rows * dr, buffer_actions_.begin() + static_cast<std::ptrdiff_t>(at));
+  } else if (!normalizer_.Unnormalize(last_chunk_.data(), rows, buffer_actions_.data() + at, d, dr).ok()) {
+    recording_abandoned_ = true;
+    ++counters_.episodes_abandoned;
+    return;
+  }
+  for (std::size_t i = 0; i < rows; ++i) buffer_keys_.insert(buffer_keys_.end(), last_key_.begin(), last_key_.end());
+  buffered_steps_ += rows;
+}
+
+Status Sidecar::FlushRecording(Clock::time_point end) {
+  if (buffered_steps_ == 0 || episode_id_ == 0 || recording_abandoned_) return Status::Ok();
+  const auto left = std::chrono::duration_cast<milliseconds>(end - Clock::now());
+  if (left.count() < 1) return Status::DeadlineExceeded("no time left to record steps");
+  v1::RecordStepsRequest req;
+  req.set_episode_id(episode_id_);
+  req.set_first_step(recorded_steps_);
+  const auto n = static_cast<std::int64_t>(buffered_steps_);
+  const auto dr = static_cast<std::int64_t>(config_.shape.robot_dim);
+  proto::EncodeTensor(buffer_actions_.data(), buffer_actions_.size(), {n, dr}, req.mutable_actions());
+  const auto width = static_cast<std::int64_t>(buffer_keys_.size()) / n;
+  if (buffer_is_token_) {
+    proto::EncodeTensor(buffer_keys_.data(), buffer_keys_.size(), {n, width}, req.mutable_keys());
+    req.set_token_fingerprint(config_.token_fingerprint);
+  } else {
+    proto::EncodeTensor(buffer_keys_.data(), buffer_keys_.size(), {n, width}, req.mutable_head_inputs());
+  }
+  auto reply = client_.RecordSteps(req, client::CallOptions{left, std::nullopt});
+  if (!reply.ok()) {
+    ++counters_.record_failures;
+    const StatusCode code = reply.status().code();
+    if (code == StatusCode::kInvalidArgument || code == StatusCode::kFailedPrecondition ||
+        code == StatusCode::kNotFound) {
+      // The bank refuses these steps for good: retrying would fail the same way.
+      recording_abandoned_ = true;
+      ++counters_.episodes_abandoned;
+      buffered_steps_ = 0;
+      buffer_actions_.clear();
+      buffer_keys_.clear();
+    }
+    return reply.status();
+  }
+  counters_.steps_recorded += static_cast<std::uint64_t>(reply->length() - recorded_steps_);
+  recorded_steps_ = reply->length();
+  buffered_steps_ = 0;
+  buffer_actions_.clear();
+  buffer_keys_.clear();
+  return Status::Ok();
+}
+
 Status Sidecar::BeginEpisode(std::string_view task) {
-  if (session_id_ != 0) (void)EndEpisode();  // the old session expires on its own if this fails
+  if (session_id_ != 0 || buffered_steps_ != 0) (void)EndEpisode();  // the old session expires on its own
+  ResetRecording();
   episode_task_ = task.empty() ? config_.task : std::string(task);
   pending_n_exec_ = 0;
   if (!config_.use_session) return Status::Ok();
   return OpenSession(config_.session_deadline);
 }
 
-Status Sidecar::EndEpisode() {
+Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
   pending_n_exec_ = 0;
-  if (session_id_ == 0) return Status::Ok();
-  const std::uint64_t id = session_id_;
-  session_id_ = 0;
-  return client_.CloseSession(id, client::CallOptions{config_.session_deadline, std::nullopt});
+  Status first = Status::Ok();
+  BufferExecuted(final_n_exec, executed_actions);
+  last_chunk_.clear();
+  if (Recording() && buffered_steps_ != 0) {
+    // A bank that was down all episode long gets its episode now, if it came back.
+    if (episode_id_ == 0 && !recording_abandoned_ && session_id_ == 0) {
+      first = OpenSession(config_.session_deadline);
+    }
+    if (first.ok()) first = FlushRecording(Clock::now() + config_.session_deadline);
+  }
+  if (session_id_ != 0) {
+    const std::uint64_t id = session_id_;
+    session_id_ = 0;
+    Status closed = client_.CloseSession(id, client::CallOptions{config_.session_deadline, std::nullopt});
+    if (first.ok()) first = closed;
+  }
+  return first;
+}
+
+Status Sidecar::LabelEpisode(bool success, std::string_view metadata_json) {
+  if (episode_id_ == 0) return Status::FailedPrecondition("no episode was recorded to label");
+  v1::FinishEpisodeRequest req;
+  req.set_episode_id(episode_id_);
+  req.set_success(success);
+  req.set_metadata_json(std::string(metadata_json));
+  return client_.FinishEpisode(req, client::CallOptions{config_.session_deadline, std::nullopt}).status();
 }
 
 Status Sidecar::DecodeWindows(const v1::WindowSet& set, bool success, std::vector<float>* out,
@@ -512,6 +620,7 @@ Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& veloc
   } else {
     pending_n_exec_ = static_cast<int>(std::min<std::int64_t>(std::int64_t{pending_n_exec_} + input.n_exec,
                                                               std::numeric_limits<std::int32_t>::max()));
+    BufferExecuted(input.n_exec, input.executed_actions);
     if (config_.guidance.k_pos == 0 && config_.guidance.k_neg == 0) {
       reason = UnguidedReason::kDisabled;
     } else {
@@ -540,10 +649,27 @@ Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& veloc
     ++counters_.unguided[static_cast<int>(reason)];
   }
 
+  // Recording rides on what is left of this query's budget; what does not fit stays
+  // buffered for the next query (RecordSteps is idempotent per first step).
+  if (Recording() && reason != UnguidedReason::kInvalidInput) (void)FlushRecording(end);
+
   const Status sampled = sampler_.Sample(velocity, noise, field ? &*field : nullptr, chunk, &diag.steps);
-  // Extension point (SPEC §10, a later issue): record the step (diag.token and the actions
-  // the robot executes from this chunk, reported as n_exec at the next query) into the
-  // session's pending episode here.
+  if (Recording() && sampled.ok()) {
+    // This query's key and chunk: their first n_exec rows are the next query's steps.
+    const bool has_token = input.token != nullptr && input.token_size > 0;
+    const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
+    if (has_token != has_head && reason != UnguidedReason::kInvalidInput) {
+      last_chunk_.assign(chunk, chunk + config_.shape.size());
+      last_key_is_token_ = has_token;
+      if (has_token) {
+        last_key_.assign(input.token, input.token + input.token_size);
+      } else {
+        last_key_.assign(input.head_input, input.head_input + input.head_input_size);
+      }
+    } else {
+      last_chunk_.clear();  // nothing to key the steps with
+    }
+  }
   diag.total_latency = std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - t0);
   return sampled;
 }

@@ -43,6 +43,11 @@ struct SidecarConfig {
   std::chrono::milliseconds deadline{20};           // budget of one query's retrieval (SPEC §10)
   std::chrono::milliseconds session_deadline{200};  // OpenSession/CloseSession at episode boundaries
   bool use_session = true;                          // false: stateless queries (windows start at anchors)
+  // Record every query's executed steps into the session's pending episode (SPEC §6, §10).
+  // Needs use_session; steps travel inside the query's own deadline (or at EndEpisode).
+  bool record = true;
+  std::size_t max_buffered_steps = 10000;  // steps kept while the bank is unreachable; then
+                                           // the episode's recording is abandoned (counted)
   RetrievalScope scope = RetrievalScope::kSameTask;
   std::vector<std::string> tasks;     // for kTasks
   std::string token_fingerprint;      // the head that made the tokens passed to Query
@@ -92,6 +97,9 @@ struct QueryInput {
   const float* head_input = nullptr;  // the head's raw input (the bank applies the head)
   std::size_t head_input_size = 0;
   int n_exec = 0;  // actions executed since the previous query (>= 0)
+  // What the robot really executed of the previous chunk (n_exec × d_robot, robot units),
+  // e.g. after safety clipping; nullptr = the previous chunk's first n_exec rows.
+  const float* executed_actions = nullptr;
 };
 
 // Diagnostics of one query.
@@ -118,6 +126,9 @@ struct SidecarCounters {
   std::array<std::uint64_t, kUnguidedReasonCount> unguided{};  // by UnguidedReason (index 0 unused)
   std::uint64_t sessions_opened = 0;
   std::chrono::microseconds max_retrieval_latency{0};
+  std::uint64_t steps_recorded = 0;        // steps the bank has confirmed
+  std::uint64_t record_failures = 0;       // RecordSteps calls that failed (steps kept for the next)
+  std::uint64_t episodes_abandoned = 0;    // recordings given up (buffer full, input kind changed)
 
   // Queries that ran unguided because of the bank (IsMiss reasons).
   std::uint64_t misses() const;
@@ -134,9 +145,22 @@ class Sidecar {
   // config's task) within session_deadline. On failure the error is returned and the
   // sidecar stays usable: the next query tries to open the session inside its own budget.
   Status BeginEpisode(std::string_view task = {});
-  // Ends the episode: closes the session (within session_deadline). The session is
-  // forgotten whatever the answer; it would expire on the server after its idle TTL anyway.
-  Status EndEpisode();
+  // Ends the episode: records the last chunk's executed steps (`final_n_exec` rows of it, or
+  // `executed_actions`), flushes what is still buffered and closes the session, each within
+  // session_deadline. The session is forgotten whatever the answer (it would expire on the
+  // server after its idle TTL anyway); the episode stays pending on the bank until labeled.
+  // Returns the first error (a flush that failed means steps are missing from the episode).
+  Status EndEpisode(int final_n_exec = 0, const float* executed_actions = nullptr);
+
+  // Labels the last episode with its terminal bit (FinishEpisode, within session_deadline).
+  // Any other process may do the same by episode id. FAILED_PRECONDITION if none was recorded.
+  Status LabelEpisode(bool success, std::string_view metadata_json = {});
+
+  // The pending episode being (or last) recorded; 0 when none.
+  std::int64_t episode_id() const { return episode_id_; }
+  // Steps of the current episode confirmed by the bank, and buffered ones not yet sent.
+  std::int64_t recorded_steps() const { return recorded_steps_; }
+  std::size_t buffered_steps() const { return buffered_steps_; }
 
   // One policy query: retrieve, normalize, guide, sample. Writes the chunk A_0 (H×d, the
   // policy's normalized coordinates, as the sampler produces it) to `chunk` and fills
@@ -182,8 +206,25 @@ class Sidecar {
   std::vector<float> success_similarities_;
   std::vector<float> failure_windows_;
   traceflow::v1::RetrieveRequest request_;
-  // Extension point (SPEC §10, a later issue): recording the step (diagnostics.token and the
-  // executed actions) into the session's pending episode hooks in at the end of Query().
+
+  // Recording (SPEC §10). The previous query's chunk and key; its first n_exec rows are the
+  // steps reported at the next query.
+  bool Recording() const { return config_.record && config_.use_session; }
+  // Appends n executed steps of the previous chunk to the buffer.
+  void BufferExecuted(int n, const float* executed_actions);
+  // Sends the buffered steps if an episode exists and time remains before `end`.
+  Status FlushRecording(std::chrono::steady_clock::time_point end);
+  void ResetRecording();
+  std::int64_t episode_id_ = 0;
+  std::int64_t recorded_steps_ = 0;
+  bool recording_abandoned_ = false;
+  std::vector<float> last_chunk_;         // H × d, normalized; empty before the first query
+  std::vector<float> last_key_;           // the previous query's token or head input
+  bool last_key_is_token_ = true;
+  std::size_t buffered_steps_ = 0;
+  bool buffer_is_token_ = true;
+  std::vector<float> buffer_actions_;     // buffered_steps_ × d_robot, robot units
+  std::vector<float> buffer_keys_;        // buffered_steps_ × (key or head-input size)
 };
 
 }  // namespace traceflow::sidecar
