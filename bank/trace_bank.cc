@@ -396,12 +396,22 @@ Result<SessionInfo> TraceBank::OpenSession(const std::string& bank, const std::s
     }
     session->info.as_of_round = *options.as_of_round;
   }
+  if (options.resume_episode_id != 0) {
+    TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->store->GetEpisode(options.resume_episode_id));
+    if (e.bank != bank || e.task != task || e.state != EpisodeState::kRecording) {
+      return Status::FailedPrecondition("episode " + std::to_string(e.episode_id) + " (bank '" + e.bank +
+                                        "', task '" + e.task + "', " + EpisodeStateName(e.state) +
+                                        ") cannot be resumed by a session of bank '" + bank + "', task '" + task + "'");
+    }
+    session->info.as_of_round = e.collected_round;  // the rollout keeps the rounds it began with
+    session->info.episode_id = e.episode_id;
+  }
   std::uint64_t id = 0;
   {
     std::lock_guard lock(impl_->sessions_mu);
     while (id == 0 || impl_->sessions.count(id) != 0) id = impl_->session_ids();
   }
-  if (options.record) {
+  if (options.record && options.resume_episode_id == 0) {
     // Durable before the session exists: the episode outlives a crash of either side.
     TF_ASSIGN_OR_RETURN(session->info.episode_id,
                         impl_->store->CreateEpisode(bank, task, session->info.as_of_round, id));
@@ -475,6 +485,13 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
   }
   const std::string& bank_name = session ? session->info.bank : request.bank;
   TF_ASSIGN_OR_RETURN(auto bank, impl_->RequireBank(bank_name));
+  if (!session && request.as_of_round != kLatestRound) {
+    if (request.as_of_round < 0) return Status::InvalidArgument("as_of_round must be >= 0");
+    std::shared_lock lock(bank->mu);
+    if (request.as_of_round > bank->latest_round) {
+      return Status::NotFound("bank '" + bank_name + "' has no round " + std::to_string(request.as_of_round));
+    }
+  }
   TF_ASSIGN_OR_RETURN(std::vector<float> token, impl_->ResolveToken(*bank, request, session.get()));
 
   // Scope: task ids of the candidates. A named task without traces yet has no candidates.
@@ -784,6 +801,7 @@ Result<VerifyReport> TraceBank::Verify() {
   };
   if (Status s = impl_->store->IntegrityCheck(); !s.ok()) problem(s.ToString());
   TF_ASSIGN_OR_RETURN(std::vector<BankInfo> banks, impl_->store->ListBanks());
+  std::unordered_map<std::int64_t, bool> checked;  // forks share traces: check each once
   for (const BankInfo& info : banks) {
     ++report.banks;
     const std::string b = "bank '" + info.name + "': ";
@@ -826,6 +844,7 @@ Result<VerifyReport> TraceBank::Verify() {
     // Every trace this bank owns or sees: progress in range, admitted successes monotone 0 -> 1.
     TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> traces, impl_->store->ListTraces(info.name));
     for (const TraceSummary& t : traces) {
+      if (!checked.emplace(t.trace_id, true).second) continue;
       ++report.traces;
       auto trace = impl_->store->ReadTrace(t.trace_id);
       const std::string tl = b + "trace " + std::to_string(t.trace_id) + ": ";

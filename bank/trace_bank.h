@@ -85,6 +85,9 @@ struct SessionOptions {
   bool record = false;  // start a pending episode (collected under as_of_round) for RecordSteps
   // The round the rollout sees: default the bank's pinned round, else its latest.
   std::optional<std::int64_t> as_of_round;
+  // Continue this pending episode (same bank and task, still recording): the session sees
+  // its collected round and records into it. 0 = none.
+  std::int64_t resume_episode_id = 0;
 };
 
 // Steps of a rollout to record (SPEC §6). Row counts: n = actions / action_dim. Keys come

@@ -25,7 +25,7 @@ namespace {
 //
 // Forward-only migrations: kMigrations[i] brings the file from version i to i + 1, in one
 // transaction that also sets PRAGMA user_version. Never edit a step that has shipped; add
-// a new one. See docs/bank-store.md for the tables and how later features extend them.
+// a new one. See docs/bank.md ("Schema") for the tables and how later features extend them.
 constexpr const char* kMigrations[] = {
     // v1: banks, rounds, tasks, traces, steps, retrieval heads.
     R"sql(
@@ -1323,17 +1323,16 @@ Result<std::int64_t> TraceStore::AppendEpisodeSteps(std::int64_t episode_id, con
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(episode_id));
   const std::string label = "episode " + std::to_string(episode_id);
+  if (steps.count < 1) return Status::InvalidArgument(label + ": a RecordSteps call needs at least one step");
+  if (steps.first_step < 0) return Status::InvalidArgument(label + ": first_step is negative");
+  // A retried call whose steps are stored already succeeds, even after the episode was labeled.
+  if (steps.first_step + steps.count <= e.length) return e.length;
   if (e.state != EpisodeState::kRecording) {
     return Status::FailedPrecondition(label + " is " + EpisodeStateName(e.state) + ": no more steps may be recorded");
   }
-  if (steps.count < 1) return Status::InvalidArgument(label + ": a RecordSteps call needs at least one step");
-  if (steps.first_step < 0) return Status::InvalidArgument(label + ": first_step is negative");
-  if (steps.first_step < e.length) {
-    if (steps.first_step + steps.count <= e.length) return e.length;  // a retried call: already stored
-    return Status::FailedPrecondition(label + " has " + std::to_string(e.length) + " steps; steps " +
-                                      std::to_string(steps.first_step) + ".." +
-                                      std::to_string(steps.first_step + steps.count - 1) + " overlap its end");
-  }
+  // A retry whose earlier attempt was stored, extended by newer steps: the stored prefix
+  // is skipped and the rest appended.
+  const std::int64_t skip = std::max<std::int64_t>(0, e.length - steps.first_step);
   if (steps.first_step > e.length) {
     return Status::FailedPrecondition(label + " has " + std::to_string(e.length) + " steps; step " +
                                       std::to_string(steps.first_step) + " would leave a gap");
@@ -1361,7 +1360,7 @@ Result<std::int64_t> TraceStore::AppendEpisodeSteps(std::int64_t episode_id, con
   std::vector<std::uint32_t> key_le, action_le, head_le;
   {
     TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertEpisodeStep));
-    for (std::int64_t j = 0; j < steps.count; ++j) {
+    for (std::int64_t j = skip; j < steps.count; ++j) {
       const auto sj = static_cast<std::size_t>(j);
       q->Bind(1, episode_id).Bind(2, steps.first_step + j);
       if (steps.gripper.empty()) {
@@ -1380,7 +1379,7 @@ Result<std::int64_t> TraceStore::AppendEpisodeSteps(std::int64_t episode_id, con
       q->Reset();
     }
   }
-  const std::int64_t length = e.length + steps.count;
+  const std::int64_t length = steps.first_step + steps.count;
   {
     TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlSetEpisodeLength));
     q->Bind(1, episode_id).Bind(2, length);

@@ -114,8 +114,8 @@ struct EpisodeData {
 
 // Steps to append to an episode: n rows, arrays as in TraceData.
 struct EpisodeSteps {
-  std::int64_t first_step = 0;     // index of the first row; must equal the episode's length
-                                   // (or repeat an already stored range: then nothing is written)
+  std::int64_t first_step = 0;     // index of the first row; at most the episode's length (rows
+                                   // already stored are skipped, never compared)
   std::int64_t count = 0;          // n >= 1
   std::vector<float> keys;         // n x key_dim unit vectors
   std::vector<float> actions;      // n x action_dim
@@ -256,8 +256,9 @@ class TraceStore {
                                      std::int64_t collected_round, std::uint64_t session_id);
 
   // Appends steps in one transaction and returns the episode's new length. Idempotent: a
-  // range that is already stored (a retried call) writes nothing. FAILED_PRECONDITION if the
-  // episode is no longer recording, on a gap or a partial overlap; INVALID_ARGUMENT on bad
+  // range that is already stored (a retried call) writes nothing, and a range that overlaps
+  // the stored end (a retry extended by newer steps) appends only its new rows.
+  // FAILED_PRECONDITION if the episode is no longer recording or on a gap; INVALID_ARGUMENT on bad
   // shapes, non-unit keys, NaN/Inf, or gripper/head inputs present on some steps only.
   Result<std::int64_t> AppendEpisodeSteps(std::int64_t episode_id, const EpisodeSteps& steps);
 

@@ -229,10 +229,13 @@ Status DoOpenSession(Env& env, const v1::OpenSessionRequest& req, v1::OpenSessio
   bank::SessionOptions options;
   options.record = req.record();
   if (req.has_as_of_round()) options.as_of_round = req.as_of_round();
+  options.resume_episode_id = req.resume_episode_id();
   TF_ASSIGN_OR_RETURN(const bank::SessionInfo s, env.bank.OpenSession(req.bank(), req.task(), options));
   reply->set_session_id(s.session_id);
   reply->set_as_of_round(s.as_of_round);
   reply->set_episode_id(s.episode_id);
+  TF_ASSIGN_OR_RETURN(const bank::BankInfo info, env.bank.GetBank(s.bank));
+  reply->set_head_fingerprint(info.head_fingerprint);
   return Status::Ok();
 }
 
@@ -583,7 +586,7 @@ v1::ReplyEnvelope Service::Handle(const v1::RequestEnvelope& request, const Call
       status = Status::DeadlineExceeded(
           "deadline of " + std::to_string(deadline_ms) + " ms passed while the request ran (" +
           std::to_string(MicrosSince(context.received, finished) / 1000) + " ms since receipt); the reply was dropped" +
-          (method->role == Role::kAdmin ? ", but a change it made stands" : ""));
+          (status.ok() ? "; a change it made stands (read it back before retrying a write)" : ""));
     }
   }
 

@@ -1,6 +1,7 @@
 # Every tests/<module>/<name>_test.cc becomes one GoogleTest binary, registered with ctest
-# under the label of its module. Unit tests carry the label "unit" (the sanitizer run
-# selects them); integration tests live in tests/integration and carry "integration".
+# with the label "unit" (the sanitizer run selects them) or, for tests/integration,
+# "integration". One label only: gtest_discover_tests flattens a list value into the
+# property list, which silently dropped TIMEOUT and RUN_SERIAL. Select a module with -R.
 include(GoogleTest)
 
 add_library(traceflow_test_main INTERFACE)
@@ -17,7 +18,7 @@ foreach(src IN LISTS TRACEFLOW_TEST_SOURCES)
     set(libs traceflow_${module})
   else()
     set(libs traceflow_guidance traceflow_bank)
-    foreach(optional traceflow_client traceflow_server traceflow_sidecar)
+    foreach(optional traceflow_client traceflow_server traceflow_sidecar traceflow_admin traceflow_mock traceflow_eval)
       if(TARGET ${optional})
         list(APPEND libs ${optional})
       endif()
@@ -26,9 +27,13 @@ foreach(src IN LISTS TRACEFLOW_TEST_SOURCES)
   target_link_libraries(${name} PRIVATE traceflow_test_main traceflow_warnings ${libs})
   target_compile_definitions(${name} PRIVATE TRACEFLOW_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
   # Tests that start the real server as a child process find it here.
-  if(TARGET tracebank-server AND module MATCHES "^(integration|server|client|sidecar)$")
+  if(TARGET tracebank-server AND module MATCHES "^(integration|server|client|sidecar|admin)$")
     target_compile_definitions(${name} PRIVATE TRACEFLOW_SERVER_BINARY="$<TARGET_FILE:tracebank-server>")
     add_dependencies(${name} tracebank-server)
+  endif()
+  if(TARGET tracebank-admin AND module MATCHES "^(integration|admin)$")
+    target_compile_definitions(${name} PRIVATE TRACEFLOW_ADMIN_BINARY="$<TARGET_FILE:tracebank-admin>")
+    add_dependencies(${name} tracebank-admin)
   endif()
   if(module STREQUAL "integration")
     set(kind integration)
@@ -44,7 +49,7 @@ foreach(src IN LISTS TRACEFLOW_TEST_SOURCES)
   endif()
   gtest_discover_tests(${name}
     WORKING_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}
-    PROPERTIES LABELS "${kind};${module}" TIMEOUT 300 RUN_SERIAL ${serial}
+    PROPERTIES LABELS ${kind} TIMEOUT 300 RUN_SERIAL ${serial}
     DISCOVERY_TIMEOUT 60)
 endforeach()
 

@@ -221,8 +221,8 @@ Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::
   if (!doc.is_object()) return Status::InvalidArgument("sidecar config: the top level must be an object");
   TF_RETURN_IF_ERROR(CheckKeys(
       doc, "",
-      {"endpoint", "bank", "task", "deadline_ms", "session_deadline_ms", "use_session", "scope", "tasks",
-       "token_fingerprint", "retries", "reconnect_interval_ms", "chunk", "guidance", "normalizer", "curve"}));
+      {"endpoint", "bank", "task", "deadline_ms", "session_deadline_ms", "use_session", "record", "scope",
+       "tasks", "token_fingerprint", "retries", "reconnect_interval_ms", "chunk", "guidance", "normalizer", "curve"}));
   SidecarConfig c;
   TF_RETURN_IF_ERROR(GetString(doc, "endpoint", "", &c.client.endpoint));
   TF_RETURN_IF_ERROR(GetString(doc, "bank", "", &c.bank));
@@ -230,6 +230,7 @@ Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::
   TF_RETURN_IF_ERROR(GetMillis(doc, "deadline_ms", "", &c.deadline));
   TF_RETURN_IF_ERROR(GetMillis(doc, "session_deadline_ms", "", &c.session_deadline));
   TF_RETURN_IF_ERROR(GetBool(doc, "use_session", "", &c.use_session));
+  TF_RETURN_IF_ERROR(GetBool(doc, "record", "", &c.record));
   TF_RETURN_IF_ERROR(GetString(doc, "token_fingerprint", "", &c.token_fingerprint));
   TF_RETURN_IF_ERROR(GetInt(doc, "retries", "", &c.client.retries));
   TF_RETURN_IF_ERROR(GetMillis(doc, "reconnect_interval_ms", "", &c.client.reconnect_interval));
@@ -335,13 +336,27 @@ Status Sidecar::OpenSession(milliseconds deadline) {
   v1::OpenSessionRequest req;
   req.set_bank(config_.bank);
   req.set_task(episode_task_);
-  // A session reopened mid-episode (expired, server restarted) keeps recording into the
-  // episode it already has.
-  req.set_record(Recording() && episode_id_ == 0 && !recording_abandoned_);
+  if (Recording() && episode_id_ != 0 && !recording_abandoned_) {
+    // A session reopened mid-episode (expired, server restarted) resumes the episode and
+    // keeps the rounds the rollout began with (SPEC §6).
+    req.set_resume_episode_id(episode_id_);
+  } else if (episode_round_ >= 0) {
+    req.set_as_of_round(episode_round_);
+  } else {
+    req.set_record(Recording() && !recording_abandoned_);
+    if (config_.as_of_round.has_value()) req.set_as_of_round(*config_.as_of_round);
+  }
   auto reply = client_.OpenSession(req, client::CallOptions{deadline, 0});
-  if (!reply.ok()) return reply.status();
+  if (!reply.ok()) {
+    if (req.resume_episode_id() != 0 && reply.status().code() == StatusCode::kFailedPrecondition) {
+      AbandonRecording();  // the episode was labeled or stacked meanwhile
+    }
+    return reply.status();
+  }
   if (reply->session_id() == 0) return Status::Internal("OpenSession: the bank returned session id 0");
   session_id_ = reply->session_id();
+  bank_fingerprint_ = reply->head_fingerprint();
+  if (episode_round_ < 0) episode_round_ = reply->as_of_round();
   if (req.record()) episode_id_ = reply->episode_id();
   ++counters_.sessions_opened;
   return Status::Ok();
@@ -349,82 +364,95 @@ Status Sidecar::OpenSession(milliseconds deadline) {
 
 void Sidecar::ResetRecording() {
   episode_id_ = 0;
+  episode_round_ = -1;
   recorded_steps_ = 0;
   recording_abandoned_ = false;
   last_chunk_.clear();
   last_key_.clear();
+  last_query_unusable_ = false;
   buffered_steps_ = 0;
-  buffer_actions_.clear();
-  buffer_keys_.clear();
+  segments_.clear();
+}
+
+void Sidecar::AbandonRecording() {
+  if (!recording_abandoned_) ++counters_.episodes_abandoned;
+  recording_abandoned_ = true;  // the episode stays unfinished on the bank
+  buffered_steps_ = 0;
+  segments_.clear();
+  last_chunk_.clear();
 }
 
 void Sidecar::BufferExecuted(int n, const float* executed_actions) {
-  if (!Recording() || recording_abandoned_ || n <= 0 || last_chunk_.empty()) return;
+  if (!Recording() || recording_abandoned_ || n <= 0) return;
+  if (last_chunk_.empty()) {
+    // Steps were executed that no usable query produced (bad input, failed sampler): the
+    // episode would have a hole, so it is not recorded further. (Before the episode's first
+    // query there is no chunk, and nothing of ours was executed.)
+    if (last_query_unusable_) AbandonRecording();
+    return;
+  }
   const auto h = static_cast<std::size_t>(config_.shape.horizon);
   const auto d = static_cast<std::size_t>(config_.shape.dim);
   const auto dr = static_cast<std::size_t>(config_.shape.robot_dim);
   // Without the robot's own record, at most the chunk's H rows were executed.
-  const std::size_t rows = executed_actions != nullptr ? static_cast<std::size_t>(n) : std::min(h, static_cast<std::size_t>(n));
-  if (buffered_steps_ == 0) buffer_is_token_ = last_key_is_token_;
-  if (buffered_steps_ + rows > config_.max_buffered_steps || buffer_is_token_ != last_key_is_token_ ||
+  const std::size_t rows =
+      executed_actions != nullptr ? static_cast<std::size_t>(n) : std::min(h, static_cast<std::size_t>(n));
+  if (buffered_steps_ + rows > config_.max_buffered_steps ||
       (executed_actions != nullptr && !CheckFinite(executed_actions, rows * dr, "executed actions").ok())) {
-    recording_abandoned_ = true;  // the episode stays unfinished on the bank
-    ++counters_.episodes_abandoned;
-    buffered_steps_ = 0;
-    buffer_actions_.clear();
-    buffer_keys_.clear();
+    AbandonRecording();
     return;
   }
-  const std::size_t at = buffer_actions_.size();
-  buffer_actions_.resize(at + rows * dr);
+  if (segments_.empty() || segments_.back().is_token != last_key_is_token_ ||
+      segments_.back().fingerprint != last_key_fingerprint_) {
+    segments_.push_back(RecordSegment{last_key_is_token_, last_key_fingerprint_, 0, {}, {}});
+  }
+  RecordSegment& seg = segments_.back();
+  const std::size_t at = seg.actions.size();
+  seg.actions.resize(at + rows * dr);
   if (executed_actions != nullptr) {
-    std::copy(executed_actions, executed_actions + rows * dr, buffer_actions_.begin() + static_cast<std::ptrdiff_t>(at));
-  } else if (!normalizer_.Unnormalize(last_chunk_.data(), rows, buffer_actions_.data() + at, d, dr).ok()) {
-    recording_abandoned_ = true;
-    ++counters_.episodes_abandoned;
+    std::copy(executed_actions, executed_actions + rows * dr, seg.actions.begin() + static_cast<std::ptrdiff_t>(at));
+  } else if (!normalizer_.Unnormalize(last_chunk_.data(), rows, seg.actions.data() + at, d, dr).ok()) {
+    AbandonRecording();
     return;
   }
-  for (std::size_t i = 0; i < rows; ++i) buffer_keys_.insert(buffer_keys_.end(), last_key_.begin(), last_key_.end());
+  for (std::size_t i = 0; i < rows; ++i) seg.keys.insert(seg.keys.end(), last_key_.begin(), last_key_.end());
+  seg.steps += rows;
   buffered_steps_ += rows;
 }
 
 Status Sidecar::FlushRecording(Clock::time_point end) {
-  if (buffered_steps_ == 0 || episode_id_ == 0 || recording_abandoned_) return Status::Ok();
-  const auto left = std::chrono::duration_cast<milliseconds>(end - Clock::now());
-  if (left.count() < 1) return Status::DeadlineExceeded("no time left to record steps");
-  v1::RecordStepsRequest req;
-  req.set_episode_id(episode_id_);
-  req.set_first_step(recorded_steps_);
-  const auto n = static_cast<std::int64_t>(buffered_steps_);
-  const auto dr = static_cast<std::int64_t>(config_.shape.robot_dim);
-  proto::EncodeTensor(buffer_actions_.data(), buffer_actions_.size(), {n, dr}, req.mutable_actions());
-  const auto width = static_cast<std::int64_t>(buffer_keys_.size()) / n;
-  if (buffer_is_token_) {
-    proto::EncodeTensor(buffer_keys_.data(), buffer_keys_.size(), {n, width}, req.mutable_keys());
-    req.set_token_fingerprint(config_.token_fingerprint);
-  } else {
-    proto::EncodeTensor(buffer_keys_.data(), buffer_keys_.size(), {n, width}, req.mutable_head_inputs());
-  }
-  auto reply = client_.RecordSteps(req, client::CallOptions{left, std::nullopt});
-  if (!reply.ok()) {
-    ++counters_.record_failures;
-    const StatusCode code = reply.status().code();
-    if (code == StatusCode::kInvalidArgument || code == StatusCode::kFailedPrecondition ||
-        code == StatusCode::kNotFound) {
-      // The bank refuses these steps for good: retrying would fail the same way.
-      recording_abandoned_ = true;
-      ++counters_.episodes_abandoned;
-      buffered_steps_ = 0;
-      buffer_actions_.clear();
-      buffer_keys_.clear();
+  while (!segments_.empty() && episode_id_ != 0 && !recording_abandoned_) {
+    const auto left = std::chrono::duration_cast<milliseconds>(end - Clock::now());
+    if (left.count() < 1) return Status::DeadlineExceeded("no time left to record steps");
+    const RecordSegment& seg = segments_.front();
+    v1::RecordStepsRequest req;
+    req.set_episode_id(episode_id_);
+    req.set_first_step(recorded_steps_);
+    const auto n = static_cast<std::int64_t>(seg.steps);
+    const auto dr = static_cast<std::int64_t>(config_.shape.robot_dim);
+    proto::EncodeTensor(seg.actions.data(), seg.actions.size(), {n, dr}, req.mutable_actions());
+    const auto width = static_cast<std::int64_t>(seg.keys.size()) / n;
+    if (seg.is_token) {
+      proto::EncodeTensor(seg.keys.data(), seg.keys.size(), {n, width}, req.mutable_keys());
+      req.set_token_fingerprint(seg.fingerprint);
+    } else {
+      proto::EncodeTensor(seg.keys.data(), seg.keys.size(), {n, width}, req.mutable_head_inputs());
     }
-    return reply.status();
+    auto reply = client_.RecordSteps(req, client::CallOptions{left, std::nullopt});
+    if (!reply.ok()) {
+      ++counters_.record_failures;
+      const StatusCode code = reply.status().code();
+      if (code == StatusCode::kInvalidArgument || code == StatusCode::kFailedPrecondition ||
+          code == StatusCode::kNotFound) {
+        AbandonRecording();  // the bank refuses these steps for good: a retry fails the same way
+      }
+      return reply.status();
+    }
+    counters_.steps_recorded += static_cast<std::uint64_t>(std::max<std::int64_t>(reply->length() - recorded_steps_, 0));
+    recorded_steps_ = reply->length();
+    buffered_steps_ -= seg.steps;
+    segments_.erase(segments_.begin());
   }
-  counters_.steps_recorded += static_cast<std::uint64_t>(reply->length() - recorded_steps_);
-  recorded_steps_ = reply->length();
-  buffered_steps_ = 0;
-  buffer_actions_.clear();
-  buffer_keys_.clear();
   return Status::Ok();
 }
 
@@ -442,12 +470,15 @@ Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
   Status first = Status::Ok();
   BufferExecuted(final_n_exec, executed_actions);
   last_chunk_.clear();
+  last_key_.clear();
   if (Recording() && buffered_steps_ != 0) {
     // A bank that was down all episode long gets its episode now, if it came back.
-    if (episode_id_ == 0 && !recording_abandoned_ && session_id_ == 0) {
-      first = OpenSession(config_.session_deadline);
-    }
+    if (session_id_ == 0 && !recording_abandoned_) first = OpenSession(config_.session_deadline);
     if (first.ok()) first = FlushRecording(Clock::now() + config_.session_deadline);
+  }
+  if (first.ok() && Recording() && recording_abandoned_) {
+    first = Status::FailedPrecondition("the recording of episode " + std::to_string(episode_id_) +
+                                       " was abandoned (see the sidecar's counters); it is incomplete");
   }
   if (session_id_ != 0) {
     const std::uint64_t id = session_id_;
@@ -460,6 +491,10 @@ Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
 
 Status Sidecar::LabelEpisode(bool success, std::string_view metadata_json) {
   if (episode_id_ == 0) return Status::FailedPrecondition("no episode was recorded to label");
+  if (recording_abandoned_) {
+    return Status::FailedPrecondition("the recording of episode " + std::to_string(episode_id_) +
+                                      " was abandoned; an incomplete episode is not labeled");
+  }
   v1::FinishEpisodeRequest req;
   req.set_episode_id(episode_id_);
   req.set_success(success);
@@ -654,20 +689,32 @@ Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& veloc
   if (Recording() && reason != UnguidedReason::kInvalidInput) (void)FlushRecording(end);
 
   const Status sampled = sampler_.Sample(velocity, noise, field ? &*field : nullptr, chunk, &diag.steps);
-  if (Recording() && sampled.ok()) {
+  if (Recording()) {
     // This query's key and chunk: their first n_exec rows are the next query's steps.
+    // Keys: the caller's token; or, for a head input, the token the bank made from it (a
+    // T-input head takes one state per query, which the bank cannot key again alone), or
+    // the raw head input when the bank did not answer.
     const bool has_token = input.token != nullptr && input.token_size > 0;
     const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
-    if (has_token != has_head && reason != UnguidedReason::kInvalidInput) {
+    last_chunk_.clear();
+    last_key_.clear();
+    last_query_unusable_ = true;
+    if (sampled.ok() && has_token != has_head && reason != UnguidedReason::kInvalidInput) {
+      last_query_unusable_ = false;
       last_chunk_.assign(chunk, chunk + config_.shape.size());
-      last_key_is_token_ = has_token;
       if (has_token) {
+        last_key_is_token_ = true;
+        last_key_fingerprint_ = config_.token_fingerprint;
         last_key_.assign(input.token, input.token + input.token_size);
+      } else if (!diag.token.empty() && !bank_fingerprint_.empty()) {
+        last_key_is_token_ = true;
+        last_key_fingerprint_ = bank_fingerprint_;
+        last_key_ = diag.token;
       } else {
+        last_key_is_token_ = false;
+        last_key_fingerprint_.clear();
         last_key_.assign(input.head_input, input.head_input + input.head_input_size);
       }
-    } else {
-      last_chunk_.clear();  // nothing to key the steps with
     }
   }
   diag.total_latency = std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - t0);

@@ -48,6 +48,9 @@ struct SidecarConfig {
   bool record = true;
   std::size_t max_buffered_steps = 10000;  // steps kept while the bank is unreachable; then
                                            // the episode's recording is abandoned (counted)
+  // The round every episode's session sees (e.g. to evaluate round k); default: the bank's
+  // pinned round, else its latest.
+  std::optional<std::int64_t> as_of_round;
   RetrievalScope scope = RetrievalScope::kSameTask;
   std::vector<std::string> tasks;     // for kTasks
   std::string token_fingerprint;      // the head that made the tokens passed to Query
@@ -153,7 +156,8 @@ class Sidecar {
   Status EndEpisode(int final_n_exec = 0, const float* executed_actions = nullptr);
 
   // Labels the last episode with its terminal bit (FinishEpisode, within session_deadline).
-  // Any other process may do the same by episode id. FAILED_PRECONDITION if none was recorded.
+  // Any other process may do the same by episode id. FAILED_PRECONDITION if none was
+  // recorded or its recording was abandoned (the episode is incomplete: never stack it).
   Status LabelEpisode(bool success, std::string_view metadata_json = {});
 
   // The pending episode being (or last) recorded; 0 when none.
@@ -215,16 +219,27 @@ class Sidecar {
   // Sends the buffered steps if an episode exists and time remains before `end`.
   Status FlushRecording(std::chrono::steady_clock::time_point end);
   void ResetRecording();
+  void AbandonRecording();
+  // Steps keyed the same way (tokens with one fingerprint, or raw head inputs), in order.
+  struct RecordSegment {
+    bool is_token = true;
+    std::string fingerprint;    // tokens only
+    std::size_t steps = 0;
+    std::vector<float> actions;  // steps × d_robot, robot units
+    std::vector<float> keys;     // steps × (token or head-input size)
+  };
   std::int64_t episode_id_ = 0;
+  std::int64_t episode_round_ = -1;     // the round the episode's first session saw
+  std::string bank_fingerprint_;        // the bank's head, from OpenSession
   std::int64_t recorded_steps_ = 0;
   bool recording_abandoned_ = false;
-  std::vector<float> last_chunk_;         // H × d, normalized; empty before the first query
-  std::vector<float> last_key_;           // the previous query's token or head input
+  std::vector<float> last_chunk_;       // H × d, normalized; empty: the next steps cannot be keyed
+  std::vector<float> last_key_;         // the previous query's token or head input
+  bool last_query_unusable_ = false;    // the previous query left no chunk to record from
   bool last_key_is_token_ = true;
+  std::string last_key_fingerprint_;
   std::size_t buffered_steps_ = 0;
-  bool buffer_is_token_ = true;
-  std::vector<float> buffer_actions_;     // buffered_steps_ × d_robot, robot units
-  std::vector<float> buffer_keys_;        // buffered_steps_ × (key or head-input size)
+  std::vector<RecordSegment> segments_;
 };
 
 }  // namespace traceflow::sidecar

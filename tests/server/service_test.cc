@@ -259,7 +259,10 @@ TEST_F(ServiceTest, ReadersCannotCallAdminMethods) {
   CallOk("GetInfo", v1::GetInfoRequest(), &info, Role::kReader);
   EXPECT_EQ(info.banks(0).traces().success() + info.banks(0).traces().failure(), 4);  // nothing imported
   for (const std::string& m : Service::MethodNames()) {
-    const bool admin = m.ends_with("/CreateBank") || m.ends_with("/ImportTraces");
+    // Readers retrieve and record; admins also import, stack, fork, pin and maintain (SPEC §9).
+    const bool admin = m.ends_with("/CreateBank") || m.ends_with("/ImportTraces") || m.ends_with("/StackRound") ||
+                       m.ends_with("/PinRound") || m.ends_with("/ForkBank") || m.ends_with("/Backup") ||
+                       m.ends_with("/Verify");
     EXPECT_EQ(Service::RequiredRole(m), admin ? Role::kAdmin : Role::kReader) << m;
   }
   EXPECT_FALSE(Service::RequiredRole("traceflow.v1.TraceBank/Nope").has_value());

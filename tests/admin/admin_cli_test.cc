@@ -1,0 +1,220 @@
+// tracebank-admin end to end: the binary is run as an operator would, on a database file
+// (direct mode) and against a real tracebank-server, and its effects are read back from
+// the store.
+#include <unistd.h>
+
+#include <filesystem>
+#include <random>
+#include <string>
+#include <vector>
+
+#include <gtest/gtest.h>
+
+#include "bank/trace_bank.h"
+#include "client/admin/trace_files.h"
+#include "tests/server/server_process.h"
+#include "tests/support/random_traces.h"
+
+namespace traceflow {
+namespace {
+
+namespace fs = std::filesystem;
+using server::testing::ReadFile;
+using server::testing::RunToExit;
+using server::testing::ServerProcess;
+
+constexpr int kKeyDim = 8;
+constexpr int kActionDim = 3;
+
+class AdminCli : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = fs::temp_directory_path() / ("tf_admin_cli_" + std::to_string(getpid()) + "_" +
+                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
+    fs::remove_all(dir_);
+    fs::create_directories(dir_);
+    db_ = (dir_ / "bank.db").string();
+  }
+  void TearDown() override { fs::remove_all(dir_); }
+
+  // Runs tracebank-admin with `args`; returns its exit code and leaves its output in out_.
+  int Admin(std::vector<std::string> args) {
+    const std::string log = (dir_ / "admin.log").string();
+    fs::remove(log);
+    args.insert(args.begin(), TRACEFLOW_ADMIN_BINARY);
+    const int rc = RunToExit(args, log, std::chrono::seconds(60));
+    out_ = ReadFile(log);
+    return rc;
+  }
+  int AdminDb(std::vector<std::string> args) {
+    args.insert(args.end(), {"--db", db_});
+    return Admin(std::move(args));
+  }
+
+  // Writes `n` round-0 traces of task "pack" to an HDF5 file in the import layout.
+  std::string WriteDemos(int n, std::vector<bank::TraceData>* traces) {
+    std::mt19937 rng(7);
+    std::vector<bank::StoredTrace> stored;
+    for (int i = 0; i < n; ++i) {
+      bank::StoredTrace t;
+      t.trace_id = i + 1;
+      t.data = testing_support::RandomTrace(rng, "pack", bank::Outcome::kSuccess, 30 + i, kKeyDim, kActionDim);
+      traces->push_back(t.data);
+      stored.push_back(std::move(t));
+    }
+    const std::string path = (dir_ / "demos.h5").string();
+    EXPECT_TRUE(admin::WriteHdf5Traces(path, stored, {}).ok());
+    return path;
+  }
+
+  fs::path dir_;
+  std::string db_;
+  std::string out_;
+};
+
+TEST_F(AdminCli, EverySubcommandHasHelp) {
+  for (const char* sub : {"create", "import", "episodes", "label", "stack", "rounds", "pin", "unpin", "fork", "stats",
+                          "export", "backup", "verify"}) {
+    EXPECT_EQ(Admin({sub, "--help"}), 0) << sub;
+    EXPECT_NE(out_.find("Usage"), std::string::npos) << sub << ": " << out_;
+  }
+}
+
+TEST_F(AdminCli, BadInputGivesAClearErrorAndNonZeroExit) {
+  EXPECT_NE(Admin({"rounds", "--bank", "x", "--db", (dir_ / "missing.db").string()}), 0);
+  EXPECT_NE(out_.find("no store at"), std::string::npos) << out_;
+  ASSERT_EQ(AdminDb({"create", "--bank", "b", "--action-dim", "3", "--key-dim", "8"}), 0) << out_;
+  EXPECT_NE(AdminDb({"stack", "--bank", "b", "--rule", "both"}), 0);
+  EXPECT_NE(out_.find("unknown admission rule 'both'"), std::string::npos) << out_;
+  EXPECT_NE(AdminDb({"import", "--bank", "b", (dir_ / "none.h5").string()}), 0);
+  EXPECT_NE(AdminDb({"pin", "--bank", "b", "--round", "3"}), 0);
+  EXPECT_NE(out_.find("NOT_FOUND"), std::string::npos) << out_;
+  EXPECT_NE(AdminDb({"label", "--episode", "1"}), 0);
+  EXPECT_NE(out_.find("--success or --failure"), std::string::npos) << out_;
+}
+
+// The round life cycle on a database file: import, recorded episodes, label, dry run,
+// stack, rounds, fork, pin, verify, export.
+TEST_F(AdminCli, RoundLifeCycleInDirectMode) {
+  std::vector<bank::TraceData> demos;
+  const std::string h5 = WriteDemos(4, &demos);
+  ASSERT_EQ(AdminDb({"create", "--bank", "b", "--action-dim", "3", "--key-dim", "8"}), 0) << out_;
+  ASSERT_EQ(AdminDb({"import", "--bank", "b", h5, "--progress", "progress"}), 0) << out_;
+  EXPECT_NE(out_.find("imported 4 traces"), std::string::npos) << out_;
+
+  // Three rollouts recorded through the engine (as the server does for the sidecar): two
+  // follow demos (one labeled success, one failure), one is left unlabeled.
+  std::vector<std::int64_t> episode_ids;
+  {
+    auto engine = bank::TraceBank::Open(db_);
+    ASSERT_TRUE(engine.ok()) << engine.status().ToString();
+    for (int e = 0; e < 3; ++e) {
+      bank::SessionOptions record;
+      record.record = true;
+      auto s = (*engine)->OpenSession("b", "pack", record);
+      ASSERT_TRUE(s.ok()) << s.status().ToString();
+      bank::RecordRequest r;
+      r.episode_id = s->episode_id;
+      r.actions = demos[e].actions;
+      r.keys = demos[e].keys;
+      ASSERT_TRUE((*engine)->RecordSteps(r).ok());
+      episode_ids.push_back(s->episode_id);
+      ASSERT_TRUE((*engine)->CloseSession(s->session_id).ok());
+    }
+  }
+  ASSERT_EQ(AdminDb({"episodes", "--bank", "b"}), 0) << out_;
+  EXPECT_NE(out_.find("3 episodes: 3 unfinished"), std::string::npos) << out_;
+  ASSERT_EQ(AdminDb({"label", "--episode", std::to_string(episode_ids[0]), "--success"}), 0) << out_;
+  ASSERT_EQ(AdminDb({"label", "--episode", std::to_string(episode_ids[1]), "--failure"}), 0) << out_;
+  EXPECT_NE(AdminDb({"label", "--episode", std::to_string(episode_ids[1]), "--success"}), 0);  // needs --relabel
+
+  ASSERT_EQ(AdminDb({"stack", "--bank", "b", "--rule", "success", "--dry-run"}), 0) << out_;
+  EXPECT_NE(out_.find("1 of 2 labeled episodes would be admitted; 1 still recording (not stacked"), std::string::npos) << out_;
+  {
+    bank::TraceStoreOptions ro;
+    ro.read_only = true;
+    auto store = bank::TraceStore::Open(db_, ro);
+    ASSERT_TRUE(store.ok());
+    auto rounds = (*store)->ListRounds("b");
+    ASSERT_TRUE(rounds.ok());
+    EXPECT_EQ(rounds->size(), 1u) << "a dry run must not commit";
+  }
+  ASSERT_EQ(AdminDb({"stack", "--bank", "b", "--rule", "joint", "--expected-round", "0"}), 0) << out_;
+  EXPECT_NE(out_.find("2 of 2 labeled episodes admitted"), std::string::npos) << out_;
+  EXPECT_NE(AdminDb({"stack", "--bank", "b", "--rule", "joint", "--expected-round", "0"}), 0);
+
+  ASSERT_EQ(AdminDb({"fork", "--bank", "b", "--round", "0", "--name", "b0"}), 0) << out_;
+  ASSERT_EQ(AdminDb({"pin", "--bank", "b", "--round", "0"}), 0) << out_;
+  ASSERT_EQ(AdminDb({"verify"}), 0) << out_;
+  EXPECT_NE(out_.find("verified 2 banks"), std::string::npos) << out_;
+  const std::string exported = (dir_ / "round1.h5").string();
+  ASSERT_EQ(AdminDb({"export", "--bank", "b", "--round", "1", "--out", exported}), 0) << out_;
+
+  // Read back what the commands did.
+  bank::TraceStoreOptions ro;
+  ro.read_only = true;
+  auto store = bank::TraceStore::Open(db_, ro);
+  ASSERT_TRUE(store.ok());
+  auto info = (*store)->GetBank("b");
+  ASSERT_TRUE(info.ok());
+  EXPECT_EQ(info->pinned_round, std::optional<std::int64_t>(0));
+  auto rounds = (*store)->ListRounds("b");
+  ASSERT_TRUE(rounds.ok());
+  ASSERT_EQ(rounds->size(), 2u);
+  EXPECT_EQ((*rounds)[1].traces.success, 1);
+  EXPECT_EQ((*rounds)[1].traces.failure, 1);
+  auto fork_traces = (*store)->ListTraces("b0");
+  ASSERT_TRUE(fork_traces.ok());
+  EXPECT_EQ(fork_traces->size(), 4u) << "the fork at round 0 sees the four demos only";
+  auto pending = (*store)->GetEpisode(episode_ids[2]);
+  ASSERT_TRUE(pending.ok());
+  EXPECT_EQ(pending->state, bank::EpisodeState::kRecording);
+
+  admin::TraceFileOptions opts;
+  opts.hdf5.progress = "progress";
+  auto back = admin::ReadTraceFile(exported, opts);
+  ASSERT_TRUE(back.ok()) << back.status().ToString();
+  ASSERT_EQ(back->size(), 2u);
+  for (const bank::TraceData& t : *back) {
+    EXPECT_EQ(t.source, bank::Source::kTrain);  // an import reads the layout as training data
+    ASSERT_FALSE(t.progress.empty());
+    if (t.outcome == bank::Outcome::kSuccess) {
+      EXPECT_FLOAT_EQ(t.progress.front(), 0.0f);
+      EXPECT_FLOAT_EQ(t.progress.back(), 1.0f);
+    }
+  }
+}
+
+// Against a running server: create, import, stats, backup (written by the server).
+TEST_F(AdminCli, TalksToARunningServer) {
+  ServerProcess server(dir_.string());
+  ASSERT_TRUE(server.Start({}));
+  const std::vector<std::string> at = {"--server", server.endpoint(), "--deadline-ms", "20000"};
+  auto admin = [&](std::vector<std::string> args) {
+    args.insert(args.end(), at.begin(), at.end());
+    return Admin(std::move(args));
+  };
+  std::vector<bank::TraceData> demos;
+  const std::string h5 = WriteDemos(3, &demos);
+  ASSERT_EQ(admin({"create", "--bank", "live", "--action-dim", "3", "--key-dim", "8"}), 0) << out_;
+  ASSERT_EQ(admin({"import", "--bank", "live", h5, "--batch", "2"}), 0) << out_;
+  ASSERT_EQ(admin({"stats", "--bank", "live"}), 0) << out_;
+  EXPECT_NE(out_.find("traces: 3 success, 0 failure"), std::string::npos) << out_;
+  EXPECT_NE(out_.find("traceflow.v1.TraceBank/ImportTraces"), std::string::npos) << out_;
+  const std::string backup = (dir_ / "backup.db").string();
+  ASSERT_EQ(admin({"backup", "--out", backup}), 0) << out_;
+  EXPECT_NE(admin({"backup", "--out", backup}), 0) << "an existing backup must not be overwritten";
+  EXPECT_EQ(server.Stop(), 0);
+
+  bank::TraceStoreOptions ro;
+  ro.read_only = true;
+  auto copy = bank::TraceStore::Open(backup, ro);
+  ASSERT_TRUE(copy.ok()) << copy.status().ToString();
+  EXPECT_TRUE((*copy)->IntegrityCheck().ok());
+  auto traces = (*copy)->ListTraces("live");
+  ASSERT_TRUE(traces.ok());
+  EXPECT_EQ(traces->size(), 3u);
+}
+
+}  // namespace
+}  // namespace traceflow
