@@ -18,6 +18,8 @@
 #include <vector>
 
 #include <gtest/gtest.h>
+#include <signal.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include "bank/retrieval_head.h"
@@ -948,6 +950,61 @@ TEST_F(StackingTest, BackupOfTheEngineOpensAsTheSameBank) {
   EXPECT_EQ((*copy)->GetBank("f0")->parent, "b");
   EXPECT_EQ(TraceIdsOfRound(**copy, "b", 1), TraceIdsOfRound(*bank_, "b", 1));
   ExpectVerified(**copy);
+}
+
+
+// SPEC §6 / issue: after a crash in the middle of stacking, the bank is at round r or r+1
+// with every admission decision, never between. A child process stacks a round of 48
+// episodes and is killed with SIGKILL after a delay; whatever the delay, the reopened
+// bank is whole.
+TEST_F(StackingTest, AStackKilledMidwayLeavesRoundROrRPlusOneNeverBetween) {
+  MakeBank("b");
+  std::vector<std::int64_t> episodes;
+  for (int i = 0; i < 48; ++i) {
+    episodes.push_back(Recorded("b", Linspace(0.0, i % 2 == 0 ? 1.0 : 0.5, 60 + i), 100 + static_cast<unsigned>(i),
+                                i % 2 == 0 ? Outcome::kSuccess : Outcome::kFailure));
+  }
+  bank_.reset();
+  int committed_runs = 0, untouched_runs = 0;
+  for (int delay_ms : {0, 2, 5, 10, 20, 40, 80, 160}) {
+    const std::string copy = (dir_ / ("crash_" + std::to_string(delay_ms) + ".db")).string();
+    fs::copy_file(db_, copy, fs::copy_options::overwrite_existing);
+    const pid_t pid = fork();
+    ASSERT_GE(pid, 0);
+    if (pid == 0) {
+      auto bank = TraceBank::Open(copy);
+      if (!bank.ok()) _exit(2);
+      StackOptions o;
+      o.rule = AdmissionRule::kJoint;
+      _exit((*bank)->StackRound("b", o).ok() ? 0 : 3);
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(delay_ms));
+    kill(pid, SIGKILL);
+    int status = 0;
+    ASSERT_EQ(waitpid(pid, &status, 0), pid);
+    ASSERT_FALSE(WIFEXITED(status) && WEXITSTATUS(status) != 0) << "the child's stack failed: " << WEXITSTATUS(status);
+
+    auto reopened = TraceBank::Open(copy);
+    ASSERT_TRUE(reopened.ok()) << reopened.status().ToString();
+    TraceBank& bank = **reopened;
+    auto rounds = bank.store().ListRounds("b");
+    ASSERT_TRUE(rounds.ok());
+    const std::map<std::int64_t, EpisodeState> states = States(bank, "b");
+    ASSERT_EQ(states.size(), episodes.size());
+    if (rounds->size() == 1) {
+      ++untouched_runs;
+      for (const auto& [id, state] : states) EXPECT_EQ(state, EpisodeState::kLabeled) << "episode " << id;
+      EXPECT_TRUE(TraceIdsOfRound(bank, "b", 1).empty());
+    } else {
+      ++committed_runs;
+      ASSERT_EQ(rounds->size(), 2u) << "delay " << delay_ms;
+      for (const auto& [id, state] : states) EXPECT_EQ(state, EpisodeState::kAdmitted) << "episode " << id;
+      EXPECT_EQ(TraceIdsOfRound(bank, "b", 1).size(), episodes.size());
+    }
+    ExpectVerified(bank);
+  }
+  std::printf("killed stacks: %d left the bank at round 0, %d at round 1\n", untouched_runs, committed_runs);
+  EXPECT_GT(untouched_runs + committed_runs, 0);
 }
 
 }  // namespace
