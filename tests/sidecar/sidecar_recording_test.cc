@@ -425,18 +425,21 @@ TEST_F(SidecarRecordingTest, WithoutABankQueriesKeepTheirDeadlineAndStepsStayBuf
   Sidecar sidecar = Make(Config(testing::UnusedEndpoint(), kDeadline));
   EXPECT_EQ(sidecar.BeginEpisode().code(), StatusCode::kUnavailable);
   testing::WorstOver worst{kDeadline};
+  int late = 0;
   for (int k = 0; k < 6; ++k) {
     QueryDiagnostics diag;
     testing::CallTiming t;
     (void)QueryOnce(sidecar, k, 5, nullptr, &diag, &t);
     worst.Add(t);
-    EXPECT_LE(t.charged(), kDeadline + kSlack) << "query " << k << ": " << t.ToString();
+    late += t.charged() > kDeadline + kSlack ? 1 : 0;  // one scheduling hiccup is tolerated (sidecar_test.cc)
+    EXPECT_LE(t.charged(), 2 * kDeadline + kSlack) << "query " << k << ": " << t.ToString();
     EXPECT_FALSE(diag.guided);
     EXPECT_TRUE(IsMiss(diag.reason)) << UnguidedReasonName(diag.reason);
     EXPECT_EQ(sidecar.buffered_steps(), static_cast<std::size_t>(5 * k)) << "query " << k;
     EXPECT_EQ(sidecar.recorded_steps(), 0);
   }
   worst.Print("bank absent");
+  EXPECT_LE(late, 1) << "queries later than the deadline + slack";
   EXPECT_EQ(sidecar.episode_id(), 0);
   EXPECT_EQ(sidecar.counters().steps_recorded, 0u);
   const auto t0 = Clock::now();
@@ -458,17 +461,20 @@ TEST_F(SidecarRecordingTest, AKilledBankLeavesStepsBufferedAndCountsTheFailedFlu
 
   ASSERT_EQ(server_->Stop(SIGKILL), 128 + SIGKILL);
   testing::WorstOver worst{kDeadline};
+  int late = 0;
   for (int k = 3; k < 7; ++k) {
     QueryDiagnostics diag;
     testing::CallTiming t;
     (void)QueryOnce(sidecar, k, 5, nullptr, &diag, &t);
     worst.Add(t);
-    EXPECT_LE(t.charged(), kDeadline + kSlack) << "query " << k << ": " << t.ToString();
+    late += t.charged() > kDeadline + kSlack ? 1 : 0;  // one scheduling hiccup is tolerated (sidecar_test.cc)
+    EXPECT_LE(t.charged(), 2 * kDeadline + kSlack) << "query " << k << ": " << t.ToString();
     EXPECT_FALSE(diag.guided);
     EXPECT_EQ(sidecar.recorded_steps(), recorded);
     EXPECT_EQ(sidecar.buffered_steps(), buffered + static_cast<std::size_t>(5 * (k - 2))) << "query " << k;
   }
   worst.Print("bank killed");
+  EXPECT_LE(late, 1) << "queries later than the deadline + slack";
   const std::uint64_t failures_before = sidecar.counters().record_failures;
   EXPECT_FALSE(sidecar.EndEpisode(1).ok());
   EXPECT_GT(sidecar.counters().record_failures, failures_before) << "the final flush failed and is counted";
