@@ -116,6 +116,7 @@ Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool reco
   config.normalization = guidance::NormalizationKind::kZScore;
   config.norm_stats = mock::PackingNormStats(o.task);
   config.record = record;  // only the stacking arm's collection rollouts are recorded
+  config.gripper_column = 2;  // the task's actions are (dx, dy, gripper)
   TF_ASSIGN_OR_RETURN(sidecar::Sidecar sc, sidecar::Sidecar::Create(std::move(config)));
   w.sidecar.emplace(std::move(sc));
   return w;

@@ -206,6 +206,11 @@ Status SidecarConfig::Validate() const {
   if (scope == RetrievalScope::kSameTask && !use_session) {
     return Status::InvalidArgument("sidecar config: scope same_task needs a session (use_session = true)");
   }
+  if (gripper_column < -1 || gripper_column >= shape.robot_dim) {
+    return Status::InvalidArgument("sidecar config: gripper_column " + std::to_string(gripper_column) +
+                                   " must be -1 or a robot action column in [0, " + std::to_string(shape.robot_dim) +
+                                   ")");
+  }
   if (scope == RetrievalScope::kTasks && tasks.empty()) {
     return Status::InvalidArgument("sidecar config: scope tasks needs a non-empty tasks list");
   }
@@ -221,8 +226,8 @@ Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::
   if (!doc.is_object()) return Status::InvalidArgument("sidecar config: the top level must be an object");
   TF_RETURN_IF_ERROR(CheckKeys(
       doc, "",
-      {"endpoint", "bank", "task", "deadline_ms", "session_deadline_ms", "use_session", "record", "scope",
-       "tasks", "token_fingerprint", "retries", "reconnect_interval_ms", "chunk", "guidance", "normalizer", "curve"}));
+      {"endpoint", "bank", "task", "deadline_ms", "session_deadline_ms", "use_session", "record",
+       "gripper_column", "scope", "tasks", "token_fingerprint", "retries", "reconnect_interval_ms", "chunk", "guidance", "normalizer", "curve"}));
   SidecarConfig c;
   TF_RETURN_IF_ERROR(GetString(doc, "endpoint", "", &c.client.endpoint));
   TF_RETURN_IF_ERROR(GetString(doc, "bank", "", &c.bank));
@@ -231,6 +236,7 @@ Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::
   TF_RETURN_IF_ERROR(GetMillis(doc, "session_deadline_ms", "", &c.session_deadline));
   TF_RETURN_IF_ERROR(GetBool(doc, "use_session", "", &c.use_session));
   TF_RETURN_IF_ERROR(GetBool(doc, "record", "", &c.record));
+  TF_RETURN_IF_ERROR(GetInt(doc, "gripper_column", "", &c.gripper_column));
   TF_RETURN_IF_ERROR(GetString(doc, "token_fingerprint", "", &c.token_fingerprint));
   TF_RETURN_IF_ERROR(GetInt(doc, "retries", "", &c.client.retries));
   TF_RETURN_IF_ERROR(GetMillis(doc, "reconnect_interval_ms", "", &c.client.reconnect_interval));
@@ -404,7 +410,7 @@ void Sidecar::BufferExecuted(int n, const float* executed_actions) {
   }
   if (segments_.empty() || segments_.back().is_token != last_key_is_token_ ||
       segments_.back().fingerprint != last_key_fingerprint_) {
-    segments_.push_back(RecordSegment{last_key_is_token_, last_key_fingerprint_, 0, {}, {}});
+    segments_.push_back(RecordSegment{last_key_is_token_, last_key_fingerprint_, 0, {}, {}, {}});
   }
   RecordSegment& seg = segments_.back();
   const std::size_t at = seg.actions.size();
@@ -415,7 +421,12 @@ void Sidecar::BufferExecuted(int n, const float* executed_actions) {
     AbandonRecording();
     return;
   }
-  for (std::size_t i = 0; i < rows; ++i) seg.keys.insert(seg.keys.end(), last_key_.begin(), last_key_.end());
+  for (std::size_t i = 0; i < rows; ++i) {
+    seg.keys.insert(seg.keys.end(), last_key_.begin(), last_key_.end());
+    if (config_.gripper_column >= 0) {
+      seg.gripper.push_back(seg.actions[at + i * dr + static_cast<std::size_t>(config_.gripper_column)]);
+    }
+  }
   seg.steps += rows;
   buffered_steps_ += rows;
 }
@@ -438,6 +449,7 @@ Status Sidecar::FlushRecording(Clock::time_point end) {
     } else {
       proto::EncodeTensor(seg.keys.data(), seg.keys.size(), {n, width}, req.mutable_head_inputs());
     }
+    if (!seg.gripper.empty()) proto::EncodeTensor(seg.gripper.data(), seg.gripper.size(), {n}, req.mutable_gripper());
     auto reply = client_.RecordSteps(req, client::CallOptions{left, std::nullopt});
     if (!reply.ok()) {
       ++counters_.record_failures;

@@ -48,6 +48,10 @@ struct SidecarConfig {
   bool record = true;
   std::size_t max_buffered_steps = 10000;  // steps kept while the bank is unreachable; then
                                            // the episode's recording is abandoned (counted)
+  // The robot action column that holds the gripper command (e.g. 6 of a 7-dof arm), or -1.
+  // When set, every recorded step carries that column as its gripper value, so that
+  // stacking can use gripper landmarks (SPEC §7 step 5).
+  int gripper_column = -1;
   // The round every episode's session sees (e.g. to evaluate round k); default: the bank's
   // pinned round, else its latest.
   std::optional<std::int64_t> as_of_round;
@@ -227,6 +231,7 @@ class Sidecar {
     std::size_t steps = 0;
     std::vector<float> actions;  // steps × d_robot, robot units
     std::vector<float> keys;     // steps × (token or head-input size)
+    std::vector<float> gripper;  // steps values when gripper_column >= 0, else empty
   };
   std::int64_t episode_id_ = 0;
   std::int64_t episode_round_ = -1;     // the round the episode's first session saw

@@ -12,6 +12,7 @@
 #include <filesystem>
 #include <memory>
 #include <random>
+#include <optional>
 #include <string>
 #include <thread>
 #include <vector>
@@ -110,6 +111,7 @@ guidance::VelocityFn PointMass(float value) {
 struct StoredSteps {
   std::vector<std::int64_t> steps;
   std::vector<std::vector<float>> keys, actions;
+  std::vector<std::optional<double>> gripper;
   std::string error;  // empty when the read worked
 };
 
@@ -127,6 +129,8 @@ class DlSqlite {
     column_int64_ = Sym<decltype(&sqlite3_column_int64)>("sqlite3_column_int64");
     column_blob_ = Sym<decltype(&sqlite3_column_blob)>("sqlite3_column_blob");
     column_bytes_ = Sym<decltype(&sqlite3_column_bytes)>("sqlite3_column_bytes");
+    column_type_ = Sym<decltype(&sqlite3_column_type)>("sqlite3_column_type");
+    column_double_ = Sym<decltype(&sqlite3_column_double)>("sqlite3_column_double");
   }
   ~DlSqlite() {
     if (lib_ != nullptr) dlclose(lib_);
@@ -136,7 +140,7 @@ class DlSqlite {
 
   bool ok() const {
     return lib_ != nullptr && open_ && close_ && prepare_ && step_ && finalize_ && bind_int64_ &&
-           column_int64_ && column_blob_ && column_bytes_;
+           column_int64_ && column_blob_ && column_bytes_ && column_type_ && column_double_;
   }
 
   StoredSteps ReadEpisode(const std::string& db_path, std::int64_t episode_id) const {
@@ -152,7 +156,7 @@ class DlSqlite {
       return out;
     }
     sqlite3_stmt* st = nullptr;
-    if (prepare_(db, "SELECT step, key, action FROM episode_steps WHERE episode_id = ?1 ORDER BY step", -1,
+    if (prepare_(db, "SELECT step, key, action, gripper FROM episode_steps WHERE episode_id = ?1 ORDER BY step", -1,
                  &st, nullptr) != SQLITE_OK) {
       out.error = "cannot prepare the query";
       close_(db);
@@ -167,6 +171,11 @@ class DlSqlite {
         std::vector<float> v(n);
         if (n > 0) std::memcpy(v.data(), column_blob_(st, col), n * sizeof(float));
         (col == 1 ? out.keys : out.actions).push_back(std::move(v));
+      }
+      if (column_type_(st, 3) == SQLITE_NULL) {
+        out.gripper.emplace_back();
+      } else {
+        out.gripper.emplace_back(column_double_(st, 3));
       }
     }
     if (rc != SQLITE_DONE) out.error = "step failed with " + std::to_string(rc);
@@ -183,6 +192,8 @@ class DlSqlite {
   void* lib_;
   decltype(&sqlite3_open_v2) open_ = nullptr;
   decltype(&sqlite3_close) close_ = nullptr;
+  decltype(&sqlite3_column_type) column_type_ = nullptr;
+  decltype(&sqlite3_column_double) column_double_ = nullptr;
   decltype(&sqlite3_prepare_v2) prepare_ = nullptr;
   decltype(&sqlite3_step) step_ = nullptr;
   decltype(&sqlite3_finalize) finalize_ = nullptr;
@@ -419,6 +430,27 @@ TEST_F(SidecarRecordingTest, ExecutedActionsAreRecordedExactlyAsTheRobotReportsT
     EXPECT_EQ(stored.keys[j], Key(j < 5 ? 0 : j < 17 ? 1 : 2)) << "step " << j;
   }
   EXPECT_EQ(EpisodeById(sidecar.episode_id())->length(), 19);
+  for (const auto& g : stored.gripper) EXPECT_FALSE(g.has_value()) << "no gripper_column: no gripper values";
+}
+
+TEST_F(SidecarRecordingTest, AGripperColumnIsRecordedAsEachStepsGripperValue) {
+  ASSERT_TRUE(sqlite_.ok());
+  SidecarConfig config = Config(server_->endpoint());
+  config.gripper_column = kShape.robot_dim - 1;
+  Sidecar sidecar = Make(config);
+  ASSERT_TRUE(sidecar.BeginEpisode().ok());
+  for (int k = 0; k < 4; ++k) (void)QueryOnce(sidecar, k, k == 0 ? 0 : 5);
+  ASSERT_TRUE(sidecar.EndEpisode(3).ok());
+  const StoredSteps stored = sqlite_.ReadEpisode(server_->db(), sidecar.episode_id());
+  ASSERT_TRUE(stored.error.empty()) << stored.error;
+  ASSERT_EQ(stored.actions.size(), 18u);
+  for (std::size_t j = 0; j < stored.actions.size(); ++j) {
+    ASSERT_TRUE(stored.gripper[j].has_value()) << "step " << j;
+    EXPECT_EQ(static_cast<float>(*stored.gripper[j]), stored.actions[j][static_cast<std::size_t>(config.gripper_column)])
+        << "step " << j;
+  }
+  config.gripper_column = kShape.robot_dim;
+  EXPECT_EQ(config.Validate().code(), StatusCode::kInvalidArgument);
 }
 
 TEST_F(SidecarRecordingTest, WithoutABankQueriesKeepTheirDeadlineAndStepsStayBuffered) {
