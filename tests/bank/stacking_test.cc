@@ -22,6 +22,7 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include "tests/support/random_head.h"
 #include "bank/retrieval_head.h"
 #include "bank/safetensors.h"
 #include "bank/trace_bank.h"
@@ -98,32 +99,7 @@ std::vector<TraceData> RoundZero(std::mt19937& rng) {
   return out;
 }
 
-// A small S-input head written with the project's safetensors writer.
-std::string WriteHead(const fs::path& path, int in, int hidden, int out, unsigned seed) {
-  std::mt19937 rng(seed);
-  std::normal_distribution<float> n(0.0f, 0.5f);
-  auto tensor = [&](std::vector<std::int64_t> shape) {
-    FloatTensor t;
-    t.shape = shape;
-    std::size_t count = 1;
-    for (auto s : shape) count *= static_cast<std::size_t>(s);
-    t.values.resize(count);
-    for (float& v : t.values) v = n(rng);
-    return t;
-  };
-  std::map<std::string, FloatTensor> tensors = {
-      {"fc1.weight", tensor({hidden, in})},     {"fc1.bias", tensor({hidden})},
-      {"fc2.weight", tensor({hidden, hidden})}, {"fc2.bias", tensor({hidden})},
-      {"fc3.weight", tensor({out, hidden})},    {"fc3.bias", tensor({out})}};
-  HeadArch arch;
-  arch.input = HeadInputKind::kS;
-  arch.state_dim = in;
-  arch.in_dim = in;
-  arch.hidden_dim = hidden;
-  arch.out_dim = out;
-  EXPECT_TRUE(WriteSafetensors(path.string(), tensors, HeadMetadata(arch)).ok());
-  return path.string();
-}
+using testing_support::WriteHead;
 
 // Every trace id a retrieval returned, success and failure.
 std::set<std::int64_t> RetrievedIds(const RetrieveResult& r) {

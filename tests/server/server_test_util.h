@@ -15,6 +15,7 @@
 
 #include <gtest/gtest.h>
 
+#include "tests/support/random_head.h"
 #include "bank/safetensors.h"
 #include "bank/trace_bank.h"
 #include "proto/tensor_codec.h"
@@ -140,32 +141,7 @@ inline void ExpectSameWindows(const v1::WindowSet& got, const std::vector<bank::
   }
 }
 
-// A small S-input retrieval head written with the project's safetensors writer.
-inline std::string WriteHead(const fs::path& path, int in, int hidden, int out, unsigned seed) {
-  std::mt19937 rng(seed);
-  std::normal_distribution<float> n(0.0f, 0.5f);
-  auto tensor = [&](std::vector<std::int64_t> shape) {
-    bank::FloatTensor t;
-    t.shape = shape;
-    std::size_t count = 1;
-    for (auto s : shape) count *= static_cast<std::size_t>(s);
-    t.values.resize(count);
-    for (float& v : t.values) v = n(rng);
-    return t;
-  };
-  std::map<std::string, bank::FloatTensor> tensors = {
-      {"fc1.weight", tensor({hidden, in})},     {"fc1.bias", tensor({hidden})},
-      {"fc2.weight", tensor({hidden, hidden})}, {"fc2.bias", tensor({hidden})},
-      {"fc3.weight", tensor({out, hidden})},    {"fc3.bias", tensor({out})}};
-  bank::HeadArch arch;
-  arch.input = bank::HeadInputKind::kS;
-  arch.state_dim = in;
-  arch.in_dim = in;
-  arch.hidden_dim = hidden;
-  arch.out_dim = out;
-  EXPECT_TRUE(bank::WriteSafetensors(path.string(), tensors, bank::HeadMetadata(arch)).ok());
-  return path.string();
-}
+using testing_support::WriteHead;
 
 // A fresh directory under the temp dir, named after the running test; removed by ~TempDir.
 class TempDir {
