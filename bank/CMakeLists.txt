@@ -6,3 +6,6 @@ target_link_libraries(traceflow_bank
   PUBLIC traceflow_common Eigen3::Eigen
   PRIVATE traceflow_warnings SQLite::SQLite3 nlohmann_json::nlohmann_json OpenSSL::Crypto
           spdlog::spdlog Threads::Threads)
+# The bf16 screen's kernel may fuse multiply-add (its error bound allows any rounding order);
+# the exact kernel in similarity_gate.cc must not, so the flag is set on this file alone.
+set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/gate_screen.cc PROPERTIES COMPILE_OPTIONS -ffp-contract=fast)

@@ -3,8 +3,10 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <limits>
 #include <string>
 
+#include "bank/gate_screen.h"
 #include "common/finite.h"
 
 // The scan: rows are taken kBlockRows at a time; a cheap metadata pass lists the block's
@@ -208,6 +210,11 @@ void ScoreBlock(const float* keys, int d, const std::int32_t* idx, std::int64_t 
   }
 }
 
+// One row against one query, exact: the score every result carries (bitwise equal to the
+// score ScoreBlock gives the same pair). Used to confirm the rows the screen lets through.
+TF_GATE_MULTIVERSION
+float ExactScore(const float* row, const float* q, int d) { return DotRow1(row, q, d); }
+
 Status CheckVector(const float* x, std::int32_t d, const std::string& what) {
   TF_RETURN_IF_ERROR(CheckFinite(x, static_cast<std::size_t>(d), what));
   double sq = 0.0;
@@ -235,6 +242,11 @@ struct GateScratch::Impl {
   std::vector<std::int64_t> tasks;
   std::vector<std::int64_t> excluded;
   std::vector<TopK> tops;
+  // Screened searches: the candidates of the current group of queries, in scan order.
+  std::vector<std::int64_t> cand_rows;
+  std::vector<std::uint32_t> cand_masks;
+  std::vector<float> cand_scores;  // candidates × group size, screened
+  TopK floor_top;                  // K-th best lower bound, per query in turn
 };
 
 GateScratch::GateScratch() : impl_(std::make_unique<Impl>()) {}
@@ -247,6 +259,50 @@ void SimilarityGate::Reserve(Outcome outcome, std::int64_t rows) {
   Part& p = part(outcome);
   p.keys.reserve(static_cast<std::size_t>(rows) * static_cast<std::size_t>(key_dim_));
   p.refs.reserve(static_cast<std::size_t>(rows));
+  if (screening_) {
+    p.keys16.reserve(static_cast<std::size_t>(rows) * static_cast<std::size_t>(key_dim_));
+    p.norms.reserve(static_cast<std::size_t>(rows));
+  }
+}
+
+void SimilarityGate::SetScreening(bool on) {
+  screening_ = on;
+  for (Part* p : {&success_, &failure_}) {
+    p->keys16.clear();
+    p->norms.clear();
+    if (on) {
+      ExtendScreen(p, 0);
+    } else {
+      p->keys16.shrink_to_fit();
+      p->norms.shrink_to_fit();
+    }
+  }
+}
+
+void SimilarityGate::ExtendScreen(Part* p, std::size_t from) const {
+  const std::size_t d = static_cast<std::size_t>(key_dim_);
+  const std::size_t n = p->refs.size();
+  p->keys16.resize(n * d);
+  p->norms.resize(n);
+  for (std::size_t r = from; r < n; ++r) {
+    const float* k = p->keys.data() + r * d;
+    std::uint16_t* h = p->keys16.data() + r * d;
+    screen::ToBf16Row(k, d, h);
+    p->norms[r] = screen::NormUp(k, key_dim_);
+  }
+}
+
+float SimilarityGate::ScreenErrorFactor(std::int32_t key_dim) {
+  // |exact − screened| <= (2^-8 + γ_d·(2 + 2^-8))·Σ|k_i||q_i| <= that·‖k‖‖q‖, with
+  // γ_d = d·u/(1 − d·u), u = 2^-24: the bf16 rounding of the key, then the float rounding
+  // of the exact and of the screened dot product (any summation order). 4u more covers
+  // rounding the sum screened + bound, and ×1.001 the float products forming the bound.
+  constexpr double u = 1.0 / 16777216.0;
+  const double du = static_cast<double>(key_dim) * u;
+  if (key_dim <= 0 || du >= 0.01) return std::numeric_limits<float>::infinity();
+  const double gamma = du / (1.0 - du);
+  const double c = (1.0 / 256.0 + gamma * (2.0 + 1.0 / 256.0) + 4.0 * u) * 1.001;
+  return static_cast<float>(c) * (1.0f + 1e-6f);
 }
 
 Status SimilarityGate::CheckRow(const float* key, const AnchorRef& ref) const {
@@ -281,8 +337,10 @@ Status SimilarityGate::AppendRows(Outcome outcome, const float* keys, std::int64
     if (!s.ok()) return s.WithContext("row " + std::to_string(i));
   }
   Part& p = part(outcome);
+  const std::size_t old_n = p.refs.size();
   p.keys.insert(p.keys.end(), keys, keys + n * dim);
   p.refs.insert(p.refs.end(), refs, refs + n);
+  if (screening_) ExtendScreen(&p, old_n);
   for (std::int64_t i = 0; i < n; ++i) p.max_round = std::max(p.max_round, refs[i].round);
   return Status::Ok();
 }
@@ -291,6 +349,8 @@ void SimilarityGate::Clear() {
   for (Part* p : {&success_, &failure_}) {
     p->keys.clear();
     p->refs.clear();
+    p->keys16.clear();
+    p->norms.clear();
     p->max_round = std::numeric_limits<std::int64_t>::min();
   }
 }
@@ -299,13 +359,16 @@ void SimilarityGate::ShrinkToFit() {
   for (Part* p : {&success_, &failure_}) {
     p->keys.shrink_to_fit();
     p->refs.shrink_to_fit();
+    p->keys16.shrink_to_fit();
+    p->norms.shrink_to_fit();
   }
 }
 
 std::size_t SimilarityGate::MemoryBytes() const {
   std::size_t b = sizeof(*this);
   for (const Part* p : {&success_, &failure_}) {
-    b += p->keys.capacity() * sizeof(float) + p->refs.capacity() * sizeof(AnchorRef);
+    b += p->keys.capacity() * sizeof(float) + p->refs.capacity() * sizeof(AnchorRef) +
+         p->keys16.capacity() * sizeof(std::uint16_t) + p->norms.capacity() * sizeof(float);
   }
   return b;
 }
@@ -386,6 +449,12 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
 
   const float* keys = p.keys.data();
   const AnchorRef* refs = p.refs.data();
+  // Screened when the copy is there and the bound is finite (it is for any real dim).
+  const float screen_factor = ScreenErrorFactor(dim);
+  const bool screened = screening_ && p.keys16.size() == p.keys.size() &&
+                        std::isfinite(screen_factor);
+  const std::uint16_t* keys16 = p.keys16.data();
+  const float* norms = p.norms.data();
   if (s.tops.size() < static_cast<std::size_t>(kBatchGroup)) s.tops.resize(kBatchGroup);
 
   alignas(64) float scores[kBlockRows * kBatchGroup];
@@ -399,6 +468,7 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
     float centre[kBatchGroup];
     float halfw[kBatchGroup];
     bool banded[kBatchGroup];
+    float qbound[kBatchGroup];
     for (int j = 0; j < gn; ++j) {
       qp[j] = z + static_cast<std::ptrdiff_t>(g0 + j) * dim;
       const std::optional<ProgressBand>* b = bands.empty() ? nullptr : &bands[g0 + j];
@@ -406,6 +476,8 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
       centre[j] = banded[j] ? (*b)->centre : 0.0f;
       halfw[j] = banded[j] ? (*b)->band : 0.0f;
       s.tops[j].Reset(k, per_trace);
+      // bound of query j's screened scores = qbound[j]·‖k_row‖ (+ slack)
+      qbound[j] = screened ? screen_factor * screen::NormUp(qp[j], dim) : 0.0f;
     }
     const std::uint32_t all_mask = gn == 32 ? ~0u : ((1u << gn) - 1u);
 
@@ -415,6 +487,11 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
     std::int64_t last_task = 0;
     bool last_valid = false;
     bool last_ok = false;
+    if (screened) {
+      s.cand_rows.clear();
+      s.cand_masks.clear();
+      s.cand_scores.clear();
+    }
 
     for (std::int64_t b0 = 0; b0 < n; b0 += kBlockRows) {
       const int bn = static_cast<int>(std::min<std::int64_t>(kBlockRows, n - b0));
@@ -450,16 +527,60 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
         }
         if (m == 0) continue;
       }
-      ScoreBlock(keys + b0 * dim, dim, dense ? nullptr : idx, 0, m, qp, gn, scores);
+      if (!screened) {
+        ScoreBlock(keys + b0 * dim, dim, dense ? nullptr : idx, 0, m, qp, gn, scores);
+        for (int j = 0; j < gn; ++j) {
+          TopK& top = s.tops[j];
+          const std::uint32_t bit = 1u << j;
+          for (int t = 0; t < m; ++t) {
+            const float sim = scores[t * gn + j];
+            if (!top.MayEnter(sim)) continue;
+            if (!dense && (qmask[t] & bit) == 0) continue;
+            const std::int64_t r = b0 + (dense ? t : idx[t]);
+            const AnchorRef& a = refs[r];
+            top.Offer(Cand{sim, a.step, a.trace_id, r, a.progress});
+          }
+        }
+        continue;
+      }
+      // Screened, pass 1: screened scores of every candidate (half the bytes of the keys).
+      screen::ScreenBlock(keys16 + b0 * dim, dim, dense ? nullptr : idx, m, qp, gn, scores);
+      for (int t = 0; t < m; ++t) {
+        s.cand_rows.push_back(b0 + (dense ? t : idx[t]));
+        s.cand_masks.push_back(dense ? all_mask : qmask[t]);
+      }
+      s.cand_scores.insert(s.cand_scores.end(), scores, scores + static_cast<std::ptrdiff_t>(m) * gn);
+    }
 
+    if (screened) {
+      // Pass 2: a lower bound of each query's final K-th score, from the screened scores
+      // minus their bounds (every row's exact score is at least that, so the K-th best of
+      // these floors, per trace for success, is at most the final K-th). Pass 3: only rows
+      // whose screened score plus bound reaches it, and can still enter the top-K as it
+      // fills, are scored exactly; no other row could be in the result.
+      const std::size_t nc = s.cand_rows.size();
       for (int j = 0; j < gn; ++j) {
-        TopK& top = s.tops[j];
         const std::uint32_t bit = 1u << j;
-        for (int t = 0; t < m; ++t) {
-          const float sim = scores[t * gn + j];
-          if (!top.MayEnter(sim)) continue;
-          if (!dense && (qmask[t] & bit) == 0) continue;
-          const std::int64_t r = b0 + (dense ? t : idx[t]);
+        TopK& floors = s.floor_top;
+        floors.Reset(k, per_trace);
+        for (std::size_t c = 0; c < nc; ++c) {
+          if ((s.cand_masks[c] & bit) == 0) continue;
+          const std::int64_t r = s.cand_rows[c];
+          const float floor = s.cand_scores[c * gn + j] - (qbound[j] * norms[r] + kScreenAbsSlack);
+          if (!floors.MayEnter(floor)) continue;
+          const AnchorRef& a = refs[r];
+          floors.Offer(Cand{floor, a.step, a.trace_id, r, a.progress});
+        }
+        const float lower = floors.entries().size() == static_cast<std::size_t>(k)
+                                ? floors.entries().back().sim
+                                : -std::numeric_limits<float>::infinity();
+        TopK& top = s.tops[j];
+        for (std::size_t c = 0; c < nc; ++c) {
+          if ((s.cand_masks[c] & bit) == 0) continue;
+          const std::int64_t r = s.cand_rows[c];
+          const float ceiling = s.cand_scores[c * gn + j] + (qbound[j] * norms[r] + kScreenAbsSlack);
+          if (ceiling < lower || !top.MayEnter(ceiling)) continue;
+          const float sim = ExactScore(keys + r * dim, qp[j], dim);
           const AnchorRef& a = refs[r];
           top.Offer(Cand{sim, a.step, a.trace_id, r, a.progress});
         }

@@ -6,6 +6,15 @@
 // Results equal a brute-force scan exactly, with the total order
 //   higher similarity, then lower trace id, then lower step, then lower row index.
 //
+// Screening (on by default): beside the float32 matrix the gate keeps a bfloat16 copy of
+// every key. A search first scores a block of rows from the copy (half the bytes), and
+// computes the exact float32 score only of rows whose screened score, plus a proven bound
+// on its error, can still enter the query's top-K. The bound covers the bf16 rounding of
+// the key and the float rounding of both dot products, so a skipped row could never have
+// entered: results stay bitwise equal to the unscreened scan (docs/bank.md derives it).
+// Cost: 2 bytes per key value more memory; in the worst case (every score within the
+// bound of the K-th) a row is read twice, 1.5x the bytes of the unscreened scan.
+//
 // Thread safety: const methods (searches, accessors) may run concurrently with each other;
 // mutation (Reserve, Append*, Clear, ShrinkToFit) needs exclusive access. Searches keep
 // their scratch in a GateScratch: pass one per thread, or pass none and a thread_local one
@@ -79,8 +88,18 @@ class GateScratch {
 
 class SimilarityGate {
  public:
-  // Queries and rows must have exactly key_dim (> 0) floats.
+  // Queries and rows must have exactly key_dim (> 0) floats. Screening starts on.
   explicit SimilarityGate(std::int32_t key_dim);
+
+  // Turns the bf16 screen on (building the copy of every row held) or off (releasing it).
+  // Results are the same either way; only speed and memory differ. Mutation.
+  void SetScreening(bool on);
+  bool screening() const { return screening_; }
+
+  // Relative error bound of a screened score: |exact − screened| <= factor·‖k‖·‖q‖
+  // (plus kScreenAbsSlack), for key_dim terms. Exposed for the tests.
+  static float ScreenErrorFactor(std::int32_t key_dim);
+  static constexpr float kScreenAbsSlack = 1e-30f;
 
   // Floats per key and per query.
   std::int32_t key_dim() const { return key_dim_; }
@@ -157,6 +176,10 @@ class SimilarityGate {
   struct Part {
     std::vector<float, AlignedAllocator<float>> keys;  // n × key_dim
     std::vector<AnchorRef> refs;                       // n
+    // Screen (empty when screening is off): bf16 keys (n × key_dim, round to nearest even)
+    // and each row's L2 norm, rounded up.
+    std::vector<std::uint16_t, AlignedAllocator<std::uint16_t>> keys16;
+    std::vector<float> norms;
     std::int64_t max_round = std::numeric_limits<std::int64_t>::min();
   };
 
@@ -164,12 +187,15 @@ class SimilarityGate {
   Part& part(Outcome o) { return o == Outcome::kSuccess ? success_ : failure_; }
 
   Status CheckRow(const float* key, const AnchorRef& ref) const;
+  // Appends rows [from, size) of a part to its screen.
+  void ExtendScreen(Part* p, std::size_t from) const;
   Result<std::vector<std::vector<GateHit>>> Search(
       Outcome outcome, const float* z, std::int32_t nq, std::int32_t dim, std::int32_t k,
       const GateFilter& filter, std::span<const std::optional<ProgressBand>> bands,
       GateScratch* scratch) const;
 
   std::int32_t key_dim_;
+  bool screening_ = true;
   Part success_;
   Part failure_;
 };

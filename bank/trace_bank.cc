@@ -27,7 +27,9 @@ constexpr double kUnitNormTolerance = 1e-3;
 // One bank's in-memory state. The gate is appended to under an exclusive lock and searched
 // under shared locks.
 struct BankState {
-  explicit BankState(BankInfo bank_info) : info(std::move(bank_info)), gate(info.key_dim) {}
+  BankState(BankInfo bank_info, bool screening) : info(std::move(bank_info)), gate(info.key_dim) {
+    gate.SetScreening(screening);
+  }
   const BankInfo info;  // as loaded; pinned_round lives in `pinned_round` below
   mutable std::shared_mutex mu;
   SimilarityGate gate;
@@ -171,7 +173,7 @@ struct TraceBank::Impl {
 
   // Builds a bank's in-memory state from the store.
   Result<std::shared_ptr<BankState>> LoadBank(const BankInfo& info) {
-    auto state = std::make_shared<BankState>(info);
+    auto state = std::make_shared<BankState>(info, options.gate_screening);
     TF_ASSIGN_OR_RETURN(BankStats stats, store->Stats(info.name));
     state->gate.Reserve(Outcome::kSuccess, stats.anchors.success);
     state->gate.Reserve(Outcome::kFailure, stats.anchors.failure);
@@ -331,7 +333,7 @@ Status TraceBank::CreateBank(BankInfo info, const std::string& head_path) {
   std::unique_lock lock(impl_->banks_mu);
   TF_RETURN_IF_ERROR(impl_->store->CreateBank(info));
   TF_ASSIGN_OR_RETURN(BankInfo stored, impl_->store->GetBank(info.name));
-  auto state = std::make_shared<BankState>(stored);
+  auto state = std::make_shared<BankState>(stored, impl_->options.gate_screening);
   state->head = head;
   impl_->banks[stored.name] = std::move(state);
   return Status::Ok();

@@ -35,6 +35,7 @@ struct TraceBankOptions {
   std::int64_t session_ttl_ms = 10 * 60 * 1000;    // idle sessions expire (SPEC §5: 10 min)
   std::size_t trace_cache_bytes = 512u << 20;       // per-step trace data kept in memory
   std::size_t max_sessions = 10000;                 // open sessions at once; then RESOURCE_EXHAUSTED
+  bool gate_screening = true;  // bf16 screen in the gate: same results, ~half the bytes read
 };
 
 // Which anchors a query may retrieve (SPEC §4).

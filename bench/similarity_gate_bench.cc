@@ -1,7 +1,10 @@
 // Similarity Gate bench: latency of the exact success/failure searches against the time to
 // stream the key matrix once (the lower bound of any exact scan) and against a naive
 // brute-force scan (plain loop + full sort), at N = 10k, 100k, 300k anchors per outcome,
-// D = 1024. Prints one table; the whole run takes about a minute.
+// D = 1024, with the bf16 screen on (the default) and off, side by side. The keys are
+// random directions, where the screen skips nearly every row (the best case);
+// tracebank_loadgen_bench measures it on demonstration-like keys. Prints one table; the
+// whole run takes about two minutes.
 //
 //   similarity_gate_bench [--quick]     (--quick: N = 10k, 30k only, fewer repetitions)
 
@@ -203,36 +206,44 @@ int main(int argc, char** argv) {
     task_filter.as_of_round = 1;
     // Each search is paired with a stream over the matrix it reads, run just before it.
     enum { kStream, kSucc, kSuccTask, kStreamFail, kFail, kFailBand, kVariants };
+    const std::size_t floats = static_cast<std::size_t>(n) * kDim;
     std::vector<double> t[kVariants];
     std::vector<double> ratio[kVariants];
-    const std::size_t floats = static_cast<std::size_t>(n) * kDim;
-    for (int i = 0; i < reps; ++i) {
-      const float* q = queries.data() + (i % 64) * kDim;
-      double ti[kVariants];
-      auto t0 = Clock::now();
-      g_sink = g_sink + StreamSum(gate.keys(tb::Outcome::kSuccess), floats);
-      auto t1 = Clock::now();
-      ti[kStream] = Seconds(t0, t1);
-      g_sink = g_sink + gate.SearchSuccess(q, kDim, kPos, all, &scratch)->front().similarity;
-      t0 = Clock::now();
-      ti[kSucc] = Seconds(t1, t0);
-      g_sink = g_sink + gate.SearchSuccess(q, kDim, kPos, task_filter, &scratch)->front().similarity;
-      t1 = Clock::now();
-      ti[kSuccTask] = Seconds(t0, t1);
-      g_sink = g_sink + StreamSum(gate.keys(tb::Outcome::kFailure), floats);
-      t0 = Clock::now();
-      ti[kStreamFail] = Seconds(t1, t0);
-      g_sink = g_sink + gate.SearchFailure(q, kDim, kNeg, all, std::nullopt, &scratch)->front().similarity;
-      t1 = Clock::now();
-      ti[kFail] = Seconds(t0, t1);
-      g_sink = g_sink + gate.SearchFailure(q, kDim, kNeg, all, band, &scratch)->front().similarity;
-      t0 = Clock::now();
-      ti[kFailBand] = Seconds(t1, t0);
-      for (int v = 0; v < kVariants; ++v) {
-        t[v].push_back(ti[v]);
-        ratio[v].push_back(ti[v] / ti[v < kStreamFail ? kStream : kStreamFail]);
+    std::vector<double> plain_t[kVariants];
+    std::vector<double> plain_ratio[kVariants];
+    auto interleaved = [&](std::vector<double>* times, std::vector<double>* ratios) {
+      for (int i = 0; i < reps; ++i) {
+        const float* q = queries.data() + (i % 64) * kDim;
+        double ti[kVariants];
+        auto t0 = Clock::now();
+        g_sink = g_sink + StreamSum(gate.keys(tb::Outcome::kSuccess), floats);
+        auto t1 = Clock::now();
+        ti[kStream] = Seconds(t0, t1);
+        g_sink = g_sink + gate.SearchSuccess(q, kDim, kPos, all, &scratch)->front().similarity;
+        t0 = Clock::now();
+        ti[kSucc] = Seconds(t1, t0);
+        g_sink = g_sink + gate.SearchSuccess(q, kDim, kPos, task_filter, &scratch)->front().similarity;
+        t1 = Clock::now();
+        ti[kSuccTask] = Seconds(t0, t1);
+        g_sink = g_sink + StreamSum(gate.keys(tb::Outcome::kFailure), floats);
+        t0 = Clock::now();
+        ti[kStreamFail] = Seconds(t1, t0);
+        g_sink = g_sink + gate.SearchFailure(q, kDim, kNeg, all, std::nullopt, &scratch)->front().similarity;
+        t1 = Clock::now();
+        ti[kFail] = Seconds(t0, t1);
+        g_sink = g_sink + gate.SearchFailure(q, kDim, kNeg, all, band, &scratch)->front().similarity;
+        t0 = Clock::now();
+        ti[kFailBand] = Seconds(t1, t0);
+        for (int v = 0; v < kVariants; ++v) {
+          times[v].push_back(ti[v]);
+          ratios[v].push_back(ti[v] / ti[v < kStreamFail ? kStream : kStreamFail]);
+        }
       }
-    }
+    };
+    interleaved(t, ratio);  // screened (the default)
+    gate.SetScreening(false);
+    interleaved(plain_t, plain_ratio);
+    gate.SetScreening(true);
     const Stats stream = Summarize(t[kStream]);
     const Stats stream_fail = Summarize(t[kStreamFail]);
     const Stats succ = Summarize(t[kSucc]);
@@ -279,6 +290,20 @@ int main(int argc, char** argv) {
     line("gate failure K-=8", fail, kFail);
     line("gate failure, band 0.5+-0.15", fail_band, kFailBand);
     line("naive loop + full sort", naive, -1);
+    auto plain_line = [&](const char* name, int v) {
+      const Stats st = Summarize(plain_t[v]);
+      const double screened_ratio = Summarize(ratio[v]).median;
+      const double plain_ratio_v = Summarize(plain_ratio[v]).median;
+      std::printf("  %-32s median %8.3f ms  p99 %8.3f ms  %6.2f GB/s  x%.2f stream  "
+                  "screened/unscreened x%.3f\n",
+                  name, st.median * 1e3, st.p99 * 1e3, bytes / st.median / 1e9, plain_ratio_v,
+                  screened_ratio / plain_ratio_v);
+    };
+    std::printf("  unscreened (SetScreening(false)), each again against its own stream run:\n");
+    plain_line("gate success K+=16, unscreened", kSucc);
+    plain_line("success 1 of 4 tasks, unscreened", kSuccTask);
+    plain_line("gate failure K-=8, unscreened", kFail);
+    plain_line("failure band, unscreened", kFailBand);
     std::printf("  naive == gate on %zu queries: %s\n", tn.size(), agree ? "yes" : "NO");
     const double ns_per_row = succ.median / static_cast<double>(n) * 1e9;
     const double stream_ns_per_row = stream.median / static_cast<double>(n) * 1e9;
@@ -287,18 +312,23 @@ int main(int argc, char** argv) {
                 ns_per_row, ns_per_row / base_ns_per_row, static_cast<long long>(sizes.front()),
                 stream_ns_per_row);
 
-    for (int nq : {1, 4, 16}) {
-      std::vector<double> tq;
-      for (int i = 0; i < std::max(5, reps / 4); ++i) {
-        const float* q = queries.data() + (i % 4) * kDim;
-        const auto t0 = Clock::now();
-        auto r = gate.SearchSuccessBatch(q, nq, kDim, kPos, all, &scratch);
-        tq.push_back(Seconds(t0, Clock::now()));
-        g_sink = g_sink + (*r)[0].front().similarity;
+    for (int screen = 1; screen >= 0; --screen) {
+      gate.SetScreening(screen == 1);
+      for (int nq : {1, 4, 16}) {
+        std::vector<double> tq;
+        for (int i = 0; i < std::max(5, reps / 4); ++i) {
+          const float* q = queries.data() + (i % 4) * kDim;
+          const auto t0 = Clock::now();
+          auto r = gate.SearchSuccessBatch(q, nq, kDim, kPos, all, &scratch);
+          tq.push_back(Seconds(t0, Clock::now()));
+          g_sink = g_sink + (*r)[0].front().similarity;
+        }
+        const Stats sq = Summarize(tq);
+        std::printf("  batched success Q=%-2d %-10s per query median %8.3f ms (x%.2f of one screened "
+                    "single search)\n",
+                    nq, screen == 1 ? "screened" : "unscreened", sq.median * 1e3 / nq,
+                    sq.median / nq / succ.median);
       }
-      const Stats sq = Summarize(tq);
-      std::printf("  batched success Q=%-2d  per query median %8.3f ms (x%.2f of one single search)\n",
-                  nq, sq.median * 1e3 / nq, sq.median / nq / succ.median);
     }
     gate.Clear();
     gate.ShrinkToFit();

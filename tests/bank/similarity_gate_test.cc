@@ -9,6 +9,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <optional>
 #include <random>
@@ -522,8 +523,13 @@ TEST(SimilarityGateTest, LayoutMemoryAndClear) {
   for (int i = 0; i < 500; ++i) ASSERT_TRUE(gate.Append(Outcome::kSuccess, key.data(), d, Ref(i, 0)).ok());
   EXPECT_EQ(reinterpret_cast<std::uintptr_t>(gate.keys(Outcome::kSuccess)) % 64, 0u);
   const double raw = 500.0 * d * sizeof(float);
+  // Float keys + the bf16 screen (half as much again) + per-row metadata.
+  EXPECT_LE(static_cast<double>(gate.MemoryBytes()), 1.7 * raw);
+  EXPECT_GE(static_cast<double>(gate.MemoryBytes()), 1.5 * raw);
+  gate.SetScreening(false);
   EXPECT_LE(static_cast<double>(gate.MemoryBytes()), 1.2 * raw);
   EXPECT_GE(static_cast<double>(gate.MemoryBytes()), raw);
+  gate.SetScreening(true);
   EXPECT_EQ(gate.anchor(Outcome::kSuccess, 42).trace_id, 42);
   EXPECT_EQ(gate.keys(Outcome::kSuccess)[42 * d], 1.0f);
   gate.Clear();
@@ -559,6 +565,141 @@ TEST(SimilarityGateTest, ConcurrentConstSearchesAgree) {
   }
   for (auto& th : threads) th.join();
   for (int m : mismatches) EXPECT_EQ(m, 0);
+}
+
+// ---------------------------------------------------------------- the bf16 screen
+
+// A float whose bf16 rounding errs by almost half a bf16 ulp: the low 16 bits set to 0x7FFF
+// (rounds toward zero) or 0x8001 (rounds away from zero), the screen's worst case.
+float WorstForBf16(float x, bool away) {
+  std::uint32_t u;
+  std::memcpy(&u, &x, sizeof u);
+  u = (u & 0xFFFF0000u) | (away ? 0x8001u : 0x7FFFu);
+  std::memcpy(&x, &u, sizeof x);
+  return x;
+}
+
+// Near-duplicate keys around one direction (every score lands within a few bf16 errors of
+// the K-th), each with worst-case bf16 rounding, random norms (some far from 1, one zero),
+// so that a bound even slightly too tight would drop or reorder a true hit.
+Bank AdversarialBank(std::mt19937_64& rng, int n, int d) {
+  Bank b;
+  b.d = d;
+  const std::vector<float> base = GaussianUnit(rng, d);
+  std::normal_distribution<float> g;
+  std::uniform_real_distribution<float> scale(0.25f, 4.0f);
+  for (int o = 0; o < 2; ++o) {
+    std::int64_t trace = 0;
+    for (int r = 0; r < n; ++r) {
+      if (r % 7 == 0) ++trace;
+      RefRow row;
+      row.key.resize(d);
+      const float spread = (r % 3 == 0) ? 0.0005f : 0.003f;
+      const float norm = r % 11 == 0 ? 1.0f : scale(rng);
+      const bool away = rng() % 2 == 0;  // all components of a key err the same way
+      for (int i = 0; i < d; ++i) {
+        const float v = (base[i] + spread * g(rng)) * norm;
+        row.key[i] = r == n / 2 ? 0.0f : WorstForBf16(v, away);
+      }
+      row.ref.trace_id = trace;
+      row.ref.step = 5 * (r % 7);
+      row.ref.progress = static_cast<float>(r % 7) / 6.0f;
+      row.ref.task_id = trace % 2;
+      row.ref.round = 0;
+      b.rows[o].push_back(row);
+    }
+  }
+  return b;
+}
+
+TEST(SimilarityGateTest, ScreenedEqualsUnscreenedBitwise) {
+  std::mt19937_64 rng(424242);
+  int compared = 0;
+  for (int cfg = 0; cfg < 24; ++cfg) {
+    const int d = cfg % 3 == 0 ? 1024 : cfg % 3 == 1 ? 33 : 7;
+    const int n = 200 + static_cast<int>(rng() % 1200);
+    const Bank b = cfg % 2 == 0 ? AdversarialBank(rng, n, d) : MakeBank(rng, n, d, /*grid=*/false);
+    SimilarityGate gate = BuildGate(b);
+    ASSERT_TRUE(gate.screening());
+    std::vector<float> z;
+    std::vector<std::optional<ProgressBand>> bands;
+    const int nq = 1 + static_cast<int>(rng() % 20);
+    for (int i = 0; i < nq; ++i) {
+      // Queries: a stored key (its own score is the top), or a fresh direction.
+      std::vector<float> q = rng() % 2 == 0 ? b.rows[rng() % 2][rng() % b.rows[0].size()].key
+                                            : GaussianUnit(rng, d);
+      if (rng() % 4 == 0) {
+        for (float& v : q) v = WorstForBf16(v * 3.0f, rng() % 2 == 0);  // not unit either
+      }
+      z.insert(z.end(), q.begin(), q.end());
+      bands.push_back(rng() % 2 == 0 ? std::optional<ProgressBand>(ProgressBand{0.5f, 0.3f})
+                                     : std::nullopt);
+    }
+    const FilterPair f = RandomFilter(rng, b);
+    const int ks[] = {1, 3, 8, 16, 64};
+    const int k = ks[rng() % std::size(ks)];
+    GateScratch scratch;
+    auto sb = gate.SearchSuccessBatch(z.data(), nq, d, k, f.gate, &scratch);
+    auto fb = gate.SearchFailureBatch(z.data(), nq, d, k, f.gate, bands, &scratch);
+    ASSERT_TRUE(sb.ok() && fb.ok());
+    std::vector<std::vector<GateHit>> s1, f1;
+    for (int i = 0; i < nq; ++i) {
+      const float* q = z.data() + static_cast<std::ptrdiff_t>(i) * d;
+      s1.push_back(*gate.SearchSuccess(q, d, k, f.gate));
+      f1.push_back(*gate.SearchFailure(q, d, k, f.gate, bands[i]));
+    }
+    gate.SetScreening(false);
+    ASSERT_FALSE(gate.screening());
+    auto sb0 = gate.SearchSuccessBatch(z.data(), nq, d, k, f.gate, &scratch);
+    auto fb0 = gate.SearchFailureBatch(z.data(), nq, d, k, f.gate, bands, &scratch);
+    ASSERT_TRUE(sb0.ok() && fb0.ok());
+    for (int i = 0; i < nq; ++i) {
+      SCOPED_TRACE(::testing::Message() << "cfg " << cfg << " d " << d << " query " << i);
+      EXPECT_EQ((*sb)[i], (*sb0)[i]);  // GateHit == compares the float scores bit for bit
+      EXPECT_EQ((*fb)[i], (*fb0)[i]);
+      EXPECT_EQ(s1[i], (*sb0)[i]);
+      EXPECT_EQ(f1[i], (*fb0)[i]);
+      ++compared;
+    }
+    gate.SetScreening(true);  // rebuilt from the float keys: same results again
+    auto again = gate.SearchSuccessBatch(z.data(), nq, d, k, f.gate, &scratch);
+    ASSERT_TRUE(again.ok());
+    EXPECT_EQ(*again, *sb0);
+    if (::testing::Test::HasFailure()) return;
+  }
+  EXPECT_GE(compared, 100);
+}
+
+TEST(SimilarityGateTest, ScreenBoundCoversWorstCaseRounding) {
+  // The bound in closed form at D = 1024 is about 2^-8 + 3·γ_1024 ≈ 0.00409, and the
+  // measured worst gap of a bf16 dot product (all errors aligned) stays under it.
+  const float c = SimilarityGate::ScreenErrorFactor(1024);
+  EXPECT_GT(c, 1.0f / 256.0f);
+  EXPECT_LT(c, 0.0042f);
+  EXPECT_TRUE(std::isinf(SimilarityGate::ScreenErrorFactor(0)));
+  std::mt19937_64 rng(3);
+  for (int rep = 0; rep < 50; ++rep) {
+    const int d = 1024;
+    std::vector<float> k = GaussianUnit(rng, d);
+    for (float& v : k) v = WorstForBf16(v, false);  // every component rounds toward zero
+    std::vector<float> q = k;                       // errors all of one sign in the sum
+    double exact = 0, screened = 0, nk = 0, nq = 0;
+    for (int i = 0; i < d; ++i) {
+      std::uint32_t u;
+      std::memcpy(&u, &k[i], sizeof u);
+      u += 0x7FFFu + ((u >> 16) & 1u);
+      u &= 0xFFFF0000u;
+      float kb;
+      std::memcpy(&kb, &u, sizeof kb);
+      exact += static_cast<double>(k[i]) * q[i];
+      screened += static_cast<double>(kb) * q[i];
+      nk += static_cast<double>(k[i]) * k[i];
+      nq += static_cast<double>(q[i]) * q[i];
+    }
+    const double gap = exact - screened;
+    EXPECT_GT(gap, 0.0);
+    EXPECT_LE(gap, c * std::sqrt(nk) * std::sqrt(nq));
+  }
 }
 
 }  // namespace
