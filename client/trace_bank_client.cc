@@ -22,7 +22,7 @@ namespace {
 using Clock = std::chrono::steady_clock;
 
 constexpr std::uint32_t kProtocolVersion = 1;
-constexpr int kMonitorEvents = ZMQ_EVENT_HANDSHAKE_SUCCEEDED | ZMQ_EVENT_DISCONNECTED |
+constexpr int kMonitorEvents = ZMQ_EVENT_CONNECTED | ZMQ_EVENT_HANDSHAKE_SUCCEEDED | ZMQ_EVENT_DISCONNECTED |
                                ZMQ_EVENT_HANDSHAKE_FAILED_AUTH | ZMQ_EVENT_HANDSHAKE_FAILED_PROTOCOL |
                                ZMQ_EVENT_HANDSHAKE_FAILED_NO_DETAIL;
 
@@ -124,6 +124,10 @@ struct TraceBankClient::Impl {
   bool close_pending = false;
   bool auth_rejected = false;  // the server refused our Curve credentials
   int handshake_failures = 0;  // protocol-level handshake failures (e.g. a wrong server key)
+  // A TCP connection is up but its ZMTP handshake has not completed. With Curve, a server
+  // that cannot open our HELLO (we hold the wrong server key) drops the connection here
+  // without telling us why, so a disconnect in this state counts as a handshake failure.
+  bool awaiting_handshake = false;
 
   Status BuildSocket();
   void CloseSocket();
@@ -161,6 +165,7 @@ Status TraceBankClient::Impl::BuildSocket() {
   connected = false;
   auth_rejected = false;
   handshake_failures = 0;
+  awaiting_handshake = false;
   return Status::Ok();
 }
 
@@ -184,11 +189,17 @@ void TraceBankClient::Impl::DrainMonitor() {
       event = std::move(rest);
     }
     switch (id) {
+      case ZMQ_EVENT_CONNECTED:
+        awaiting_handshake = true;
+        break;
       case ZMQ_EVENT_HANDSHAKE_SUCCEEDED:
         connected = true;
+        awaiting_handshake = false;
         break;
       case ZMQ_EVENT_DISCONNECTED:
+        if (awaiting_handshake && options.curve) ++handshake_failures;
         connected = false;
+        awaiting_handshake = false;
         break;
       case ZMQ_EVENT_HANDSHAKE_FAILED_AUTH:
         auth_rejected = true;
@@ -316,8 +327,12 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
       if (!sent) return finish(Status::Unavailable(what + "; the send queue was full"));
       if (still_connected)
         return finish(Status::DeadlineExceeded(what + "; the server is connected but slow"));
-      if (handshake_failures > 0) {
-        return finish(Status::Unavailable(what + "; the handshake failed (check the CurveZMQ server key)"));
+      if (handshake_failures > 0 && !had_connection) {
+        // The server took the TCP connection and dropped it during the Curve handshake:
+        // it is up, and it does not accept these credentials.
+        return finish(Status::Unauthenticated(
+            what + "; the server closed every connection during the CurveZMQ handshake: check the server's "
+                   "public key, and that this client's key is in its authorized keys"));
       }
       if (had_connection)
         return finish(Status::Unavailable(what + "; the connection to the server was lost"));

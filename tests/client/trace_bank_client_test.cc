@@ -493,9 +493,10 @@ TEST(TraceBankClient, WrongServerKeyFailsWithinTheDeadline) {
   Result<v1::HealthReply> r = Status::Internal("not run");
   const auto t = TimeCall([&] { r = client->Health(); });
   EXPECT_FALSE(r.ok());
-  EXPECT_TRUE(r.status().code() == StatusCode::kUnavailable ||
-              r.status().code() == StatusCode::kUnauthenticated)
-      << r.status().ToString();
+  // The server is up and drops the connection during the handshake: not UNAVAILABLE (which
+  // a caller would retry forever) but UNAUTHENTICATED, naming the key to check.
+  EXPECT_EQ(r.status().code(), StatusCode::kUnauthenticated) << r.status().ToString();
+  EXPECT_NE(r.status().message().find("server's public key"), std::string::npos) << r.status().ToString();
   EXPECT_LE(t.charged(), milliseconds(80) + kSlack) << t.ToString();
   EXPECT_EQ(server.requests().size(), 0u);
 }
