@@ -147,7 +147,9 @@ Result<SessionRetrieval> RetrieveForSession(const SimilarityGate& gate,
   ProgressTracker next = *session;
   TF_RETURN_IF_ERROR(next.AdvanceAll(z, dim, n_exec, provider));  // (1)
   TF_ASSIGN_OR_RETURN(std::vector<GateHit> pos,
-                      gate.SearchSuccess(z, dim, params.k_pos, params.filter, scratch));  // (2)
+                      params.combiner != nullptr
+                          ? params.combiner->SearchSuccess(gate, z, dim, params.k_pos, params.filter)
+                          : gate.SearchSuccess(z, dim, params.k_pos, params.filter, scratch));  // (2)
 
   std::int32_t action_dim = -1;
   auto lookup = [&](const GateHit& h) -> Result<const TraceSteps*> {
@@ -192,7 +194,9 @@ Result<SessionRetrieval> RetrieveForSession(const SimilarityGate& gate,
   std::optional<ProgressBand> band;
   if (out.progress) band = ProgressBand{*out.progress, next.config().progress_band};
   TF_ASSIGN_OR_RETURN(std::vector<GateHit> neg,
-                      gate.SearchFailure(z, dim, params.k_neg, params.filter, band, scratch));  // (6)
+                      params.combiner != nullptr
+                          ? params.combiner->SearchFailure(gate, z, dim, params.k_neg, params.filter, band)
+                          : gate.SearchFailure(z, dim, params.k_neg, params.filter, band, scratch));  // (6)
   for (const GateHit& h : neg) {
     TF_ASSIGN_OR_RETURN(const TraceSteps* t, lookup(h));
     out.failure.push_back(window(*t, h, h.step));

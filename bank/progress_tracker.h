@@ -18,6 +18,7 @@
 #include <span>
 #include <vector>
 
+#include "bank/gate_combiner.h"
 #include "bank/similarity_gate.h"
 #include "bank/types.h"
 #include "common/status.h"
@@ -120,6 +121,7 @@ struct RetrievalParams {
   std::int32_t k_neg = 8;      // K−: failure anchors
   std::int32_t horizon = 10;   // H: actions per window (the policy's chunk length)
   GateFilter filter;           // task scope, visible round, excluded traces
+  GateCombiner* combiner = nullptr;  // set: searches may be batched with concurrent ones
 };
 
 // One retrieved window.

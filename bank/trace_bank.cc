@@ -107,6 +107,7 @@ struct TraceBank::Impl {
   TraceBankOptions options;
   std::unique_ptr<TraceStore> store;
   std::unique_ptr<TraceCache> cache;
+  std::unique_ptr<GateCombiner> combiner;  // null: searches run one by one
 
   mutable std::shared_mutex banks_mu;
   std::map<std::string, std::shared_ptr<BankState>> banks;
@@ -300,6 +301,14 @@ Result<std::unique_ptr<TraceBank>> TraceBank::Open(const std::string& path, cons
   impl->options = options;
   TF_ASSIGN_OR_RETURN(impl->store, TraceStore::Open(path, options.store));
   impl->cache = std::make_unique<TraceCache>(impl->store.get(), options.trace_cache_bytes);
+  if (options.search_slots < 0 || options.search_batch < 1 ||
+      options.search_batch > SimilarityGate::kBatchGroup) {
+    return Status::InvalidArgument("search_slots must be >= 0 and search_batch in [1, " +
+                                   std::to_string(SimilarityGate::kBatchGroup) + "]");
+  }
+  if (options.search_slots > 0 && options.search_batch > 1) {
+    impl->combiner = std::make_unique<GateCombiner>(options.search_slots, options.search_batch);
+  }
   TF_ASSIGN_OR_RETURN(std::vector<BankInfo> banks, impl->store->ListBanks());
   for (const BankInfo& info : banks) {
     TF_ASSIGN_OR_RETURN(auto state, impl->LoadBank(info));
@@ -458,6 +467,11 @@ Result<SessionInfo> TraceBank::GetSession(std::uint64_t session_id) const {
   return info;
 }
 
+std::optional<CombinerStats> TraceBank::SearchCombinerStats() const {
+  if (!impl_->combiner) return std::nullopt;
+  return impl_->combiner->stats();
+}
+
 std::size_t TraceBank::SessionCount() {
   std::lock_guard lock(impl_->sessions_mu);
   impl_->last_sweep = Clock::time_point{};  // force a sweep
@@ -527,6 +541,7 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
   params.k_neg = no_candidates ? 0 : request.k_neg;
   params.horizon = request.horizon;
   params.filter.task_ids = task_ids;
+  params.combiner = impl_->combiner.get();
   params.filter.as_of_round = session ? session->info.as_of_round
                               : request.as_of_round == kLatestRound ? bank->ServingRound()
                                                                     : request.as_of_round;

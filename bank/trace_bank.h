@@ -36,6 +36,11 @@ struct TraceBankOptions {
   std::size_t trace_cache_bytes = 512u << 20;       // per-step trace data kept in memory
   std::size_t max_sessions = 10000;                 // open sessions at once; then RESOURCE_EXHAUSTED
   bool gate_screening = true;  // bf16 screen in the gate: same results, ~half the bytes read
+  // Combining (GateCombiner): concurrent Retrieves of a bank share one batched pass over
+  // the keys. search_slots = batched passes that may run at once (the cores given to
+  // retrieval; 0 = no combining), search_batch = most searches per pass (1..16).
+  int search_slots = 0;
+  int search_batch = 4;
 };
 
 // Which anchors a query may retrieve (SPEC §4).
@@ -182,6 +187,8 @@ class TraceBank {
   Result<SessionInfo> GetSession(std::uint64_t session_id) const;
   // Sessions open now (expired ones are swept first).
   std::size_t SessionCount();
+  // The search combiner's counters; nullopt when combining is off.
+  std::optional<CombinerStats> SearchCombinerStats() const;
 
   // One query: resolves the token, advances the session's cursors, runs the Similarity
   // Gate and returns the windows (SPEC §4–5). INVALID_ARGUMENT on a bad token or input;

@@ -70,7 +70,7 @@ struct Options {
   std::string server;                    // tracebank-server binary; "" = next to this build tree
   std::string connect;                   // use a running server at this endpoint instead
   std::vector<std::string> server_args;  // extra flags for the server
-  int server_threads = 0;                // --threads for the server; 0 = hardware threads
+  int server_threads = 0;                // --threads for the server; 0 = the server's default
   std::string tmp_dir = "/tmp";
   double scale = 1.0;                    // × the paper scale (800 traces)
   int traces = 800;                      // before scale
@@ -110,7 +110,7 @@ struct Options {
       "  --connect ENDPOINT     use a running server (no child process, loopback or a CurveZMQ-\n"
       "                         free test endpoint); a bank 'loadgen-<pid>' is created in it\n"
       "  --server-arg ARG       extra server flag (repeatable)\n"
-      "  --server-threads N     server worker threads (default: hardware threads)\n"
+      "  --server-threads N     server worker threads (default: the server's own default)\n"
       "  --tmp-dir DIR          where the temporary database goes (default /tmp)\n"
       "  --scale X              × 800 traces (default 1: ~50k anchors, ~1 GB of keys)\n"
       "  --traces N --steps L --key-dim D --action-dim A --stride S --tasks T\n"
@@ -932,10 +932,11 @@ int Run(const Options& o, const char* argv0) {
     const int port = FreeLoopbackPort();
     endpoint = "tcp://127.0.0.1:" + std::to_string(port);
     log_path = tmp + "/server.log";
-    const unsigned threads = o.server_threads > 0 ? static_cast<unsigned>(o.server_threads)
-                                                  : std::max(1u, std::thread::hardware_concurrency());
-    std::vector<std::string> args = {server, "--db", tmp + "/loadgen.db", "--bind", endpoint, "--threads",
-                                     std::to_string(threads), "--log-level", "warn"};
+    std::vector<std::string> args = {server, "--db", tmp + "/loadgen.db", "--bind", endpoint, "--log-level", "warn"};
+    if (o.server_threads > 0) {  // else the server's default
+      args.push_back("--threads");
+      args.push_back(std::to_string(o.server_threads));
+    }
     args.insert(args.end(), o.server_args.begin(), o.server_args.end());
     std::string cmdline;
     for (const auto& a : args) cmdline += (cmdline.empty() ? "" : " ") + a;
@@ -1081,6 +1082,12 @@ int Run(const Options& o, const char* argv0) {
                     static_cast<unsigned long long>(m.requests()), static_cast<unsigned long long>(errors),
                     by_code.empty() ? "none" : by_code.c_str(), m.p50_ms(), m.p99_ms(), m.max_ms());
       }
+      std::printf("server search combining: %llu searches in %llu passes over the keys, %llu answered by a "
+                  "shared pass, largest batch %llu\n",
+                  static_cast<unsigned long long>(stats.searches()),
+                  static_cast<unsigned long long>(stats.search_passes()),
+                  static_cast<unsigned long long>(stats.batched_searches()),
+                  static_cast<unsigned long long>(stats.largest_batch()));
     }
 
     if (!log_path.empty()) {

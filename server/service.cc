@@ -454,6 +454,12 @@ Status DoGetStats(Env& env, const v1::GetStatsRequest&, v1::GetStatsReply* reply
   }
   reply->set_open_sessions(static_cast<std::int64_t>(env.bank.SessionCount()));
   reply->set_malformed_requests(env.stats.malformed());
+  if (const auto c = env.bank.SearchCombinerStats()) {
+    reply->set_searches(c->searches);
+    reply->set_search_passes(c->batches);
+    reply->set_batched_searches(c->batched_searches);
+    reply->set_largest_batch(c->largest_batch);
+  }
   return Status::Ok();
 }
 

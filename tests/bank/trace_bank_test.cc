@@ -201,6 +201,77 @@ TEST_F(TraceBankTest, SessionRetrievalEqualsTheEngineDrivenDirectlyAndSurvivesRe
   }
 }
 
+TEST_F(TraceBankTest, CombinedConcurrentRetrievesEqualSequentialOnes) {
+  // Eight robots follow eight stored traces; run one by one without combining, then all at
+  // once through a combiner with one slot (so their searches queue and share passes): every
+  // reply must be the same.
+  constexpr int kRobots = 8;
+  constexpr int kQueries = 6;
+  std::mt19937 rng(3);
+  std::map<std::int64_t, TraceData> traces;
+  {
+    auto bank = OpenBank();
+    ASSERT_TRUE(bank->CreateBank(Info()).ok());
+    traces = ImportMix(*bank, rng, 40);
+  }
+  std::vector<std::vector<std::vector<float>>> queries(kRobots);
+  auto guide = traces.begin();
+  for (int r = 0; r < kRobots; ++r, ++guide) {
+    for (int q = 0; q < kQueries; ++q) {
+      const int step = std::min<int>(q * 5, guide->second.length - 1);
+      queries[r].emplace_back(guide->second.keys.begin() + step * kKeyDim,
+                              guide->second.keys.begin() + (step + 1) * kKeyDim);
+    }
+  }
+  auto run_robot = [&](TraceBank& bank, int r, std::vector<RetrieveResult>* out) {
+    auto session = bank.OpenSession("b", "pick");
+    ASSERT_TRUE(session.ok());
+    for (int q = 0; q < kQueries; ++q) {
+      RetrieveRequest req;
+      req.session_id = session->session_id;
+      req.token = queries[r][q];
+      req.n_exec = q == 0 ? 0 : 5;
+      req.k_pos = 4;
+      req.k_neg = 3;
+      req.horizon = 6;
+      auto got = bank.Retrieve(req);
+      ASSERT_TRUE(got.ok()) << got.status().ToString();
+      out->push_back(std::move(got).value());
+    }
+  };
+  std::vector<std::vector<RetrieveResult>> want(kRobots);
+  {
+    auto bank = OpenBank();
+    EXPECT_FALSE(bank->SearchCombinerStats().has_value());  // combining is off by default
+    for (int r = 0; r < kRobots; ++r) run_robot(*bank, r, &want[r]);
+  }
+  TraceBankOptions combined;
+  combined.search_slots = 1;
+  combined.search_batch = 4;
+  auto bank = OpenBank(combined);
+  std::vector<std::vector<RetrieveResult>> got(kRobots);
+  std::vector<std::thread> threads;
+  for (int r = 0; r < kRobots; ++r) threads.emplace_back([&, r] { run_robot(*bank, r, &got[r]); });
+  for (auto& t : threads) t.join();
+  for (int r = 0; r < kRobots; ++r) {
+    ASSERT_EQ(got[r].size(), want[r].size());
+    for (int q = 0; q < kQueries; ++q) {
+      SCOPED_TRACE(::testing::Message() << "robot " << r << " query " << q);
+      ExpectSameWindows(got[r][q].windows.success, want[r][q].windows.success);
+      ExpectSameWindows(got[r][q].windows.failure, want[r][q].windows.failure);
+      EXPECT_EQ(got[r][q].windows.progress, want[r][q].windows.progress);
+    }
+  }
+  const auto stats = bank->SearchCombinerStats();
+  ASSERT_TRUE(stats.has_value());
+  EXPECT_EQ(stats->searches, static_cast<std::uint64_t>(kRobots * kQueries * 2));  // success + failure
+  EXPECT_LE(stats->largest_batch, 4u);
+
+  TraceBankOptions bad;
+  bad.search_batch = 17;
+  EXPECT_EQ(TraceBank::Open(db_, bad).status().code(), StatusCode::kInvalidArgument);
+}
+
 TEST_F(TraceBankTest, ScopesFilterByTask) {
   std::mt19937 rng(2);
   auto bank = OpenBank();
