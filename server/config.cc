@@ -2,7 +2,9 @@
 
 #include <arpa/inet.h>
 
+#include <algorithm>
 #include <ostream>
+#include <thread>
 
 #include <CLI/CLI.hpp>
 
@@ -28,6 +30,9 @@ bank::TraceBankOptions ServerConfig::bank_options() const {
   o.session_ttl_ms = session_ttl_s * 1000;
   o.max_sessions = max_sessions;
   o.trace_cache_bytes = trace_cache_mib << 20;
+  o.gate_screening = gate_screening;
+  o.search_slots = search_slots > 0 ? search_slots : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+  o.search_batch = search_batch;
   o.store.synchronous = synchronous == "off"      ? bank::Synchronous::kOff
                         : synchronous == "normal" ? bank::Synchronous::kNormal
                                                   : bank::Synchronous::kFull;
@@ -66,6 +71,8 @@ Status ValidateConfig(const ServerConfig& c) {
   if (c.default_deadline_ms < 1) return Status::InvalidArgument("--default-deadline-ms must be >= 1");
   if (c.session_ttl_s < 1) return Status::InvalidArgument("--session-ttl-s must be >= 1");
   if (c.max_sessions < 1) return Status::InvalidArgument("--max-sessions must be >= 1");
+  if (c.search_slots < 0 || c.search_slots > 256) return Status::InvalidArgument("--search-slots must be in [0, 256]");
+  if (c.search_batch < 1 || c.search_batch > 16) return Status::InvalidArgument("--search-batch must be in [1, 16]");
   if (c.trace_cache_mib > (std::size_t{1} << 24)) return Status::InvalidArgument("--trace-cache-mib is too large");
   if (!Contains(kLogLevels, c.log_level)) return Status::InvalidArgument("unknown --log-level '" + c.log_level + "'");
   if (!Contains(kSynchronous, c.synchronous)) {
@@ -124,10 +131,32 @@ Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, s
   app.add_option("--synchronous", c.synchronous, "SQLite durability of commits: off, normal, full")
       ->check(CLI::IsMember(kSynchronous))
       ->capture_default_str();
+  app.add_option("--gate-screening", c.gate_screening,
+                 "Screen rows with a bf16 copy of the keys before scoring them exactly: the same results, "
+                 "about half the bytes read per search, 1.5x the key memory (true or false)")
+      ->capture_default_str();
+  app.add_option("--search-slots", c.search_slots,
+                 "Search passes over the keys that may run at once (0 = the machine's cores)")
+      ->capture_default_str();
+  app.add_option("--search-batch", c.search_batch,
+                 "Concurrent searches combined into one pass when every slot is busy (1 = never combine; "
+                 "needs --threads above --search-slots)")
+      ->capture_default_str();
 
   CLI::App* keygen = app.add_subcommand("keygen", "Write a new Curve key pair: PREFIX.key (secret, 0600), PREFIX.pub");
   keygen->add_option("--out", cmd.keygen_prefix, "Path prefix of the two files")->required();
   keygen->add_flag("--force", cmd.keygen_force, "Overwrite existing files");
+
+  HealthProbeOptions& h = cmd.health;
+  CLI::App* health = app.add_subcommand(
+      "health", "One Health call to a running server: exit 0 and print it when SERVING, 1 with the reason otherwise");
+  health->add_option("--endpoint", h.endpoint, "The server's ZeroMQ endpoint")->capture_default_str();
+  health->add_option("--timeout-ms", h.timeout_ms, "Budget of the call, retries included")->capture_default_str();
+  health->add_option("--curve-server-key", h.curve_server_key_file, "File with the server's Curve public key");
+  health->add_option("--curve-public-key", h.curve_public_key_file,
+                     "File with this probe's Curve public key (default: derived from the secret key)");
+  health->add_option("--curve-secret-key", h.curve_secret_key_file,
+                     "File with this probe's Curve secret key (a reader key is enough)");
 
   try {
     app.parse(argc, argv);
@@ -139,6 +168,16 @@ Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, s
   }
   if (keygen->parsed()) {
     cmd.kind = Command::Kind::kKeygen;
+    return cmd;
+  }
+  if (health->parsed()) {
+    if (Status s = ValidateHealthProbeOptions(h); !s.ok()) {
+      err << "tracebank-server health: " << s.message() << "\nRun with --help for more information.\n";
+      cmd.kind = Command::Kind::kExit;
+      cmd.exit_code = 2;
+      return cmd;
+    }
+    cmd.kind = Command::Kind::kHealth;
     return cmd;
   }
   if (Status s = ValidateConfig(c); !s.ok()) {

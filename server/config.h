@@ -12,13 +12,14 @@
 
 #include "bank/trace_bank.h"
 #include "common/status.h"
+#include "server/health_probe.h"
 
 namespace traceflow::server {
 
 struct ServerConfig {
   std::string db_path;                          // the SQLite file of the TraceBank (required)
   std::string bind = "tcp://127.0.0.1:5555";    // ZeroMQ endpoint of the ROUTER; port * = any free port
-  int threads = 4;                              // worker threads calling the engine
+  int threads = 16;                             // worker threads calling the engine (idle ones cost nothing)
   std::size_t max_request_bytes = 64u << 20;    // larger requests get RESOURCE_EXHAUSTED
   std::size_t max_queued_requests = 1024;       // received, not yet started; beyond: RESOURCE_EXHAUSTED
   std::size_t max_queued_bytes = 1u << 30;      // their total size; beyond: RESOURCE_EXHAUSTED
@@ -33,6 +34,9 @@ struct ServerConfig {
   std::size_t max_sessions = 10000;             // open sessions at once
   std::size_t trace_cache_mib = 512;            // per-step trace data kept in memory
   std::string synchronous = "full";             // SQLite durability of commits: off, normal, full
+  bool gate_screening = true;                   // bf16 screen in the gate (same results, faster)
+  int search_slots = 0;                         // batched search passes at once; 0 = the machine's cores
+  int search_batch = 4;                         // searches per combined pass; 1 = never combine
 
   // libzmq's ZMQ_MAXMSGSIZE on the ROUTER: twice the request limit, so that a request
   // between the two limits is still read and answered RESOURCE_EXHAUSTED (a larger one
@@ -45,17 +49,18 @@ struct ServerConfig {
 
 // What the command line asked for.
 struct Command {
-  enum class Kind { kServe, kKeygen, kExit };
+  enum class Kind { kServe, kKeygen, kHealth, kExit };
   Kind kind = Kind::kExit;
   ServerConfig config;         // kServe
   std::string keygen_prefix;   // kKeygen: writes PREFIX.key and PREFIX.pub
   bool keygen_force = false;   // kKeygen: overwrite existing files
+  HealthProbeOptions health;   // kHealth: one Health call to a running server
   int exit_code = 0;           // kExit: 0 after --help / --version, 2 on a usage error
 };
 
-// Parses argv (flags, --config FILE, the `keygen` subcommand) and validates the result
-// with ValidateConfig. Help, version and errors are written to `out` / `err`; a usage
-// error gives kExit with exit_code 2.
+// Parses argv (flags, --config FILE, the `keygen` and `health` subcommands) and validates
+// the result with ValidateConfig (serving) or ValidateHealthProbeOptions (health). Help,
+// version and errors are written to `out` / `err`; a usage error gives kExit with exit_code 2.
 Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, std::ostream& err);
 
 // OK when the settings are usable: a db path, limits in range, a known log level, and the

@@ -1,8 +1,10 @@
 // tracebank-server: the TraceBank engine behind a ZeroMQ ROUTER (docs/protocol.md).
 //   tracebank-server --db bank.db [--bind tcp://127.0.0.1:5555] [--config server.toml] ...
 //   tracebank-server keygen --out PREFIX
+//   tracebank-server health [--endpoint tcp://127.0.0.1:5555] [--timeout-ms 2000] [--curve-...]
 // Exit codes: 0 after a clean shutdown (SIGTERM/SIGINT: in-flight requests finish, the WAL
 // is checkpointed), 1 when the server cannot start or checkpoint, 2 on a usage error.
+// `health` exits 0 when the server answered SERVING, 1 otherwise (server/health_probe.h).
 #include <pthread.h>
 #include <signal.h>
 
@@ -17,6 +19,7 @@
 #include "bank/trace_bank.h"
 #include "server/auth.h"
 #include "server/config.h"
+#include "server/health_probe.h"
 #include "server/server.h"
 #include "server/service.h"
 #include "server/version.h"
@@ -132,6 +135,15 @@ int main(int argc, char** argv) {
       }
       std::cout << "wrote " << cmd.keygen_prefix << ".key (secret, mode 0600) and " << cmd.keygen_prefix
                 << ".pub\n";
+      return 0;
+    }
+    case Command::Kind::kHealth: {
+      const traceflow::Result<std::string> line = traceflow::server::ProbeHealth(cmd.health);
+      if (!line.ok()) {
+        std::cerr << "tracebank-server health: unhealthy: " << line.status().ToString() << "\n";
+        return 1;
+      }
+      std::cout << *line << "\n";
       return 0;
     }
     case Command::Kind::kServe:

@@ -70,6 +70,27 @@ TEST(ConfigTest, FlagsDefaultsAndErrors) {
   EXPECT_EQ(Parse({"--help"}).kind, Command::Kind::kExit);
 }
 
+TEST(ConfigTest, SearchOptionsReachTheEngine) {
+  Command c = Parse({"--db", "x.db"});
+  ASSERT_EQ(c.kind, Command::Kind::kServe);
+  bank::TraceBankOptions o = c.config.bank_options();
+  EXPECT_TRUE(o.gate_screening);
+  EXPECT_EQ(o.search_batch, 4);
+  EXPECT_GE(o.search_slots, 1);  // 0 on the command line = the machine's cores
+  EXPECT_GT(c.config.threads, o.search_slots);  // room for searches to queue and combine
+
+  c = Parse({"--db", "x.db", "--gate-screening", "false", "--search-slots", "3", "--search-batch", "8"});
+  ASSERT_EQ(c.kind, Command::Kind::kServe);
+  o = c.config.bank_options();
+  EXPECT_FALSE(o.gate_screening);
+  EXPECT_EQ(o.search_slots, 3);
+  EXPECT_EQ(o.search_batch, 8);
+
+  EXPECT_EQ(Parse({"--db", "x.db", "--search-batch", "0"}).exit_code, 2);
+  EXPECT_EQ(Parse({"--db", "x.db", "--search-batch", "17"}).exit_code, 2);
+  EXPECT_EQ(Parse({"--db", "x.db", "--search-slots", "-1"}).exit_code, 2);
+}
+
 TEST(ConfigTest, NonLoopbackBindNeedsKeysOrInsecure) {
   std::string err;
   Command c = Parse({"--db", "x.db", "--bind", "tcp://0.0.0.0:5555"}, &err);
@@ -83,6 +104,34 @@ TEST(ConfigTest, NonLoopbackBindNeedsKeysOrInsecure) {
             Command::Kind::kServe);
   // Half a Curve configuration is an error even on loopback.
   EXPECT_EQ(Parse({"--db", "x.db", "--curve-secret-key", "s.key"}).exit_code, 2);
+}
+
+TEST(ConfigTest, HealthSubcommandNeedsNoDbAndTakesClientKeys) {
+  Command c = Parse({"health"});
+  ASSERT_EQ(c.kind, Command::Kind::kHealth);
+  EXPECT_EQ(c.health.endpoint, "tcp://127.0.0.1:5555");
+  EXPECT_EQ(c.health.timeout_ms, 2000);
+  EXPECT_TRUE(c.health.curve_server_key_file.empty());
+
+  // --curve-secret-key after `health` is the probe's key, not the server's.
+  c = Parse({"health", "--endpoint", "tcp://10.0.0.5:7000", "--timeout-ms", "250", "--curve-server-key", "s.pub",
+             "--curve-secret-key", "p.key"});
+  ASSERT_EQ(c.kind, Command::Kind::kHealth);
+  EXPECT_EQ(c.health.endpoint, "tcp://10.0.0.5:7000");
+  EXPECT_EQ(c.health.timeout_ms, 250);
+  EXPECT_EQ(c.health.curve_server_key_file, "s.pub");
+  EXPECT_EQ(c.health.curve_secret_key_file, "p.key");
+  EXPECT_TRUE(c.health.curve_public_key_file.empty());
+  EXPECT_TRUE(c.config.curve_secret_key_file.empty());
+
+  std::string err;
+  c = Parse({"health", "--curve-secret-key", "p.key"}, &err);
+  EXPECT_EQ(c.kind, Command::Kind::kExit);
+  EXPECT_EQ(c.exit_code, 2);
+  EXPECT_NE(err.find("--curve-server-key"), std::string::npos) << err;
+  EXPECT_EQ(Parse({"health", "--timeout-ms", "-1"}).exit_code, 2);
+  EXPECT_EQ(Parse({"health", "--db", "x.db"}).exit_code, 2);  // a server flag is not a probe flag
+  EXPECT_EQ(Parse({"health", "--help"}).exit_code, 0);
 }
 
 TEST(ConfigTest, ConfigFileAndFlagsOverrideIt) {
