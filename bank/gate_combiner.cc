@@ -13,6 +13,7 @@ struct GateCombiner::Ticket {
   std::int32_t k = 0;
   const GateFilter* filter = nullptr;
   std::optional<ProgressBand> band;
+  GateCombiner::Deadline deadline;
   // Set under mu_ by the leader that answers it, or when the ticket is made a leader.
   bool leader = false;
   bool done = false;
@@ -33,8 +34,9 @@ GateCombiner::GateCombiner(int max_parallel, int max_batch)
 
 Result<std::vector<GateHit>> GateCombiner::SearchSuccess(const SimilarityGate& gate, const float* z,
                                                          std::int32_t dim, std::int32_t k,
-                                                         const GateFilter& filter) {
+                                                         const GateFilter& filter, Deadline deadline) {
   Ticket t;
+  t.deadline = deadline;
   t.gate = &gate;
   t.outcome = Outcome::kSuccess;
   t.z = z;
@@ -47,8 +49,10 @@ Result<std::vector<GateHit>> GateCombiner::SearchSuccess(const SimilarityGate& g
 Result<std::vector<GateHit>> GateCombiner::SearchFailure(const SimilarityGate& gate, const float* z,
                                                          std::int32_t dim, std::int32_t k,
                                                          const GateFilter& filter,
-                                                         const std::optional<ProgressBand>& band) {
+                                                         const std::optional<ProgressBand>& band,
+                                                         Deadline deadline) {
   Ticket t;
+  t.deadline = deadline;
   t.gate = &gate;
   t.outcome = Outcome::kFailure;
   t.z = z;
@@ -61,9 +65,14 @@ Result<std::vector<GateHit>> GateCombiner::SearchFailure(const SimilarityGate& g
 
 Result<std::vector<GateHit>> GateCombiner::Search(Ticket* t) {
   std::vector<Ticket*> batch;
+  bool dropped = false;  // expired tickets were answered: wake them
   {
     std::unique_lock lock(mu_);
     ++stats_.searches;
+    if (t->deadline && std::chrono::steady_clock::now() > *t->deadline) {
+      ++stats_.expired;
+      return Status::DeadlineExceeded("the deadline passed before the search started");
+    }
     // After every hand-over either all slots are taken or no ticket waits for one (only
     // promoted leaders that have not woken yet), so a free slot is this search's to take.
     if (running_ < max_parallel_) {
@@ -73,7 +82,30 @@ Result<std::vector<GateHit>> GateCombiner::Search(Ticket* t) {
       queue_.push_back(t);
       cv_.wait(lock, [t] { return t->done || t->leader; });
       if (t->done) return std::move(t->result);
-      // Leader (its slot is already counted): take every compatible queued ticket.
+      // Leader (its slot is already counted): answer the queued tickets whose deadline has
+      // passed, then take every compatible one.
+      const auto now = std::chrono::steady_clock::now();
+      for (auto it = queue_.begin(); it != queue_.end();) {
+        Ticket* o = *it;
+        if (!o->leader && o->deadline && now > *o->deadline) {
+          o->result = Status::DeadlineExceeded("the deadline passed while the search waited for a free slot");
+          o->done = true;
+          ++stats_.expired;
+          dropped = true;
+          it = queue_.erase(it);
+        } else {
+          ++it;
+        }
+      }
+      if (t->deadline && now > *t->deadline) {
+        ++stats_.expired;
+        queue_.erase(std::find(queue_.begin(), queue_.end(), t));
+        --running_;
+        PromoteLocked();
+        lock.unlock();
+        cv_.notify_all();
+        return Status::DeadlineExceeded("the deadline passed while the search waited for a free slot");
+      }
       auto compatible = [t](const Ticket* o) {
         return o->gate == t->gate && o->outcome == t->outcome && o->dim == t->dim && o->k == t->k &&
                o->filter->as_of_round == t->filter->as_of_round &&
@@ -96,6 +128,7 @@ Result<std::vector<GateHit>> GateCombiner::Search(Ticket* t) {
     stats_.largest_batch = std::max<std::uint64_t>(stats_.largest_batch, batch.size());
   }
 
+  if (dropped) cv_.notify_all();
   RunBatch(batch);  // outside the lock: other batches run beside this one
 
   {

@@ -14,6 +14,7 @@
 // unmodified while any search on it is in flight (callers hold the bank's shared lock).
 #pragma once
 
+#include <chrono>
 #include <condition_variable>
 #include <cstdint>
 #include <deque>
@@ -31,6 +32,7 @@ struct CombinerStats {
   std::uint64_t batches = 0;         // passes run (a lone search is a batch of one)
   std::uint64_t batched_searches = 0;  // searches answered by a batch of two or more
   std::uint64_t largest_batch = 0;
+  std::uint64_t expired = 0;         // dropped unrun: their deadline passed while queued
 };
 
 class GateCombiner {
@@ -42,12 +44,17 @@ class GateCombiner {
   GateCombiner(const GateCombiner&) = delete;
   GateCombiner& operator=(const GateCombiner&) = delete;
 
-  // As SimilarityGate::SearchSuccess / SearchFailure.
+  // As SimilarityGate::SearchSuccess / SearchFailure. A search still queued when its
+  // deadline passes is answered DEADLINE_EXCEEDED without being run, so that an overloaded
+  // server spends no scan on answers nobody waits for.
+  using Deadline = std::optional<std::chrono::steady_clock::time_point>;
   Result<std::vector<GateHit>> SearchSuccess(const SimilarityGate& gate, const float* z, std::int32_t dim,
-                                             std::int32_t k, const GateFilter& filter);
+                                             std::int32_t k, const GateFilter& filter,
+                                             Deadline deadline = std::nullopt);
   Result<std::vector<GateHit>> SearchFailure(const SimilarityGate& gate, const float* z, std::int32_t dim,
                                              std::int32_t k, const GateFilter& filter,
-                                             const std::optional<ProgressBand>& band);
+                                             const std::optional<ProgressBand>& band,
+                                             Deadline deadline = std::nullopt);
 
   CombinerStats stats() const;
   int max_parallel() const { return max_parallel_; }

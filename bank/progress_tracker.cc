@@ -148,7 +148,7 @@ Result<SessionRetrieval> RetrieveForSession(const SimilarityGate& gate,
   TF_RETURN_IF_ERROR(next.AdvanceAll(z, dim, n_exec, provider));  // (1)
   TF_ASSIGN_OR_RETURN(std::vector<GateHit> pos,
                       params.combiner != nullptr
-                          ? params.combiner->SearchSuccess(gate, z, dim, params.k_pos, params.filter)
+                          ? params.combiner->SearchSuccess(gate, z, dim, params.k_pos, params.filter, params.deadline)
                           : gate.SearchSuccess(z, dim, params.k_pos, params.filter, scratch));  // (2)
 
   std::int32_t action_dim = -1;
@@ -195,7 +195,7 @@ Result<SessionRetrieval> RetrieveForSession(const SimilarityGate& gate,
   if (out.progress) band = ProgressBand{*out.progress, next.config().progress_band};
   TF_ASSIGN_OR_RETURN(std::vector<GateHit> neg,
                       params.combiner != nullptr
-                          ? params.combiner->SearchFailure(gate, z, dim, params.k_neg, params.filter, band)
+                          ? params.combiner->SearchFailure(gate, z, dim, params.k_neg, params.filter, band, params.deadline)
                           : gate.SearchFailure(z, dim, params.k_neg, params.filter, band, scratch));  // (6)
   for (const GateHit& h : neg) {
     TF_ASSIGN_OR_RETURN(const TraceSteps* t, lookup(h));

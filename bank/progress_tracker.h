@@ -14,6 +14,7 @@
 #pragma once
 
 #include <cstdint>
+#include <chrono>
 #include <optional>
 #include <span>
 #include <vector>
@@ -122,6 +123,7 @@ struct RetrievalParams {
   std::int32_t horizon = 10;   // H: actions per window (the policy's chunk length)
   GateFilter filter;           // task scope, visible round, excluded traces
   GateCombiner* combiner = nullptr;  // set: searches may be batched with concurrent ones
+  std::optional<std::chrono::steady_clock::time_point> deadline;  // combined searches: skip past it
 };
 
 // One retrieved window.

@@ -493,7 +493,10 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
   std::unique_lock<std::mutex> session_lock;
   if (request.session_id != 0) {
     TF_ASSIGN_OR_RETURN(session, impl_->FindSession(request.session_id));
-    session_lock = std::unique_lock(session->mu);
+    session_lock = std::unique_lock(session->mu);  // waits while the session's previous query runs
+    if (request.deadline && Clock::now() > *request.deadline) {
+      return Status::DeadlineExceeded("the deadline passed while the session's previous query was still running");
+    }
     if (!request.bank.empty() && request.bank != session->info.bank) {
       return Status::FailedPrecondition("session " + std::to_string(request.session_id) + " belongs to bank '" +
                                         session->info.bank + "', not '" + request.bank + "'");
@@ -542,17 +545,19 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
   params.horizon = request.horizon;
   params.filter.task_ids = task_ids;
   params.combiner = impl_->combiner.get();
+  params.deadline = request.deadline;
   params.filter.as_of_round = session ? session->info.as_of_round
                               : request.as_of_round == kLatestRound ? bank->ServingRound()
                                                                     : request.as_of_round;
 
   PinningProvider provider(impl_->cache.get());
-  ProgressTracker stateless(impl_->options.tracker);
-  ProgressTracker* tracker = session ? &session->tracker : &stateless;
+  // The query works on a copy of the session's cursors, committed only when it finishes in
+  // time: a late answer is dropped by the server, and its caller reports this n_exec again.
+  ProgressTracker tracker = session ? session->tracker : ProgressTracker(impl_->options.tracker);
   {
     std::shared_lock lock(bank->mu);
     result.round = std::min(params.filter.as_of_round, bank->latest_round);
-    auto retrieved = RetrieveForSession(bank->gate, provider, tracker, token.data(),
+    auto retrieved = RetrieveForSession(bank->gate, provider, &tracker, token.data(),
                                         static_cast<std::int32_t>(token.size()), request.n_exec, params);
     if (!retrieved.ok()) {
       if (!provider.last_error().ok()) return provider.last_error().WithContext("loading a retrieved trace");
@@ -560,6 +565,10 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
     }
     result.windows = std::move(retrieved).value();
   }
+  if (request.deadline && Clock::now() > *request.deadline) {
+    return Status::DeadlineExceeded("the deadline passed while the retrieval ran; the session's cursors are unchanged");
+  }
+  if (session) session->tracker = std::move(tracker);
   result.token = std::move(token);
   result.compute_us =
       std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - start).count();

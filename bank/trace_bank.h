@@ -64,6 +64,10 @@ struct RetrieveRequest {
   TaskScope scope = TaskScope::kSameTask;
   std::vector<std::string> tasks;  // for kTasks
   std::int64_t as_of_round = kLatestRound;  // stateless only; a session keeps its own round
+  // Past this instant the retrieval is abandoned with DEADLINE_EXCEEDED and the session is
+  // left exactly as it was (its cursors did not see this n_exec, so the caller reports it
+  // again with the next query, as the sidecar does). nullopt: no deadline.
+  std::optional<std::chrono::steady_clock::time_point> deadline;
 };
 
 struct RetrieveResult {

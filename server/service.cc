@@ -173,6 +173,7 @@ void FillWindowSet(const std::vector<bank::RetrievedWindow>& in, std::int32_t ho
 struct Env {
   bank::TraceBank& bank;
   ServerStats& stats;
+  std::chrono::steady_clock::time_point deadline;  // the request's
 };
 
 Status DoHealth(Env& env, const v1::HealthRequest&, v1::HealthReply* reply) {
@@ -430,6 +431,7 @@ Status DoRetrieve(Env& env, const v1::RetrieveRequest& req, v1::RetrieveReply* r
   }
   r.tasks.assign(req.tasks().begin(), req.tasks().end());
   if (req.has_as_of_round()) r.as_of_round = req.as_of_round();
+  r.deadline = env.deadline;
   TF_ASSIGN_OR_RETURN(const bank::RetrieveResult result, env.bank.Retrieve(r));
   FillWindowSet(result.windows.success, result.horizon, result.action_dim, reply->mutable_success());
   FillWindowSet(result.windows.failure, result.horizon, result.action_dim, reply->mutable_failure());
@@ -581,7 +583,7 @@ v1::ReplyEnvelope Service::Handle(const v1::RequestEnvelope& request, const Call
     status = Status::PermissionDenied(method->name + " needs the admin role; this client is a " +
                                       RoleName(context.role));
   } else {
-    Env env{*bank_, stats_};
+    Env env{*bank_, stats_, deadline};
     try {
       status = method->call(env, request.payload(), &payload);
     } catch (const std::exception& e) {

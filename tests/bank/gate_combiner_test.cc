@@ -160,5 +160,34 @@ TEST(GateCombinerTest, ABadQueryFailsAloneInsideABatch) {
   EXPECT_GE(combiner.stats().largest_batch, 2u);  // the queued searches did share passes
 }
 
+TEST(GateCombinerTest, ASearchPastItsDeadlineIsNeverRun) {
+  constexpr int kDim = 256;
+  std::mt19937_64 rng(13);
+  const SimilarityGate gate = MakeGate(rng, 30000, kDim);
+  GateCombiner combiner(1, 4);
+  const std::vector<float> q = Unit(rng, kDim);
+  for (int round = 0; round < 3; ++round) {
+    // One search holds the only slot; a second comes with a deadline already past, a third
+    // with none.
+    Result<std::vector<GateHit>> first = Status::Internal("not run"), late = first, patient = first;
+    std::thread holder([&] { first = combiner.SearchSuccess(gate, q.data(), kDim, 16, {}); });
+    std::this_thread::sleep_for(std::chrono::microseconds(300));
+    // Already past: refused whether it finds the slot taken (queued, then dropped by the
+    // next leader or on promotion) or free.
+    const auto past = std::chrono::steady_clock::now() - std::chrono::microseconds(1);
+    std::thread hurried([&] { late = combiner.SearchSuccess(gate, q.data(), kDim, 16, {}, past); });
+    std::thread waiting([&] { patient = combiner.SearchSuccess(gate, q.data(), kDim, 16, {}); });
+    holder.join();
+    hurried.join();
+    waiting.join();
+    const auto want = gate.SearchSuccess(q.data(), kDim, 16, {});
+    ASSERT_TRUE(first.ok() && patient.ok());
+    EXPECT_EQ(*first, *want);
+    EXPECT_EQ(*patient, *want);
+    EXPECT_EQ(late.status().code(), StatusCode::kDeadlineExceeded) << late.status().ToString();
+  }
+  EXPECT_EQ(combiner.stats().expired, 3u);
+}
+
 }  // namespace
 }  // namespace traceflow::bank

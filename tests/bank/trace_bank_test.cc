@@ -267,6 +267,31 @@ TEST_F(TraceBankTest, CombinedConcurrentRetrievesEqualSequentialOnes) {
   EXPECT_EQ(stats->searches, static_cast<std::uint64_t>(kRobots * kQueries * 2));  // success + failure
   EXPECT_LE(stats->largest_batch, 4u);
 
+  // A query whose deadline has passed is refused and leaves the session as it was: the
+  // same query after it, with no deadline, gets exactly the first reply.
+  {
+    auto session = bank->OpenSession("b", "pick");
+    ASSERT_TRUE(session.ok());
+    RetrieveRequest req;
+    req.session_id = session->session_id;
+    req.token = queries[0][0];
+    req.k_pos = 4;
+    req.k_neg = 3;
+    req.horizon = 6;
+    req.deadline = std::chrono::steady_clock::now() - std::chrono::milliseconds(1);
+    auto late = bank->Retrieve(req);
+    EXPECT_EQ(late.status().code(), StatusCode::kDeadlineExceeded) << late.status().ToString();
+    auto info = bank->GetSession(session->session_id);
+    ASSERT_TRUE(info.ok());
+    EXPECT_EQ(info->queries, 0);
+    EXPECT_EQ(info->tracked_traces, 0u);
+    req.deadline.reset();
+    auto fresh = bank->Retrieve(req);
+    ASSERT_TRUE(fresh.ok());
+    ExpectSameWindows(fresh->windows.success, want[0][0].windows.success);
+    ExpectSameWindows(fresh->windows.failure, want[0][0].windows.failure);
+  }
+
   TraceBankOptions bad;
   bad.search_batch = 17;
   EXPECT_EQ(TraceBank::Open(db_, bad).status().code(), StatusCode::kInvalidArgument);
