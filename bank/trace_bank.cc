@@ -1,7 +1,13 @@
 #include "bank/trace_bank.h"
 
+#include <sys/resource.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+
 #include <algorithm>
 #include <cmath>
+#include <condition_variable>
+#include <thread>
 #include <map>
 #include <mutex>
 #include <random>
@@ -190,7 +196,86 @@ struct TraceBank::Impl {
   }
 
   // Appends the anchors of freshly written traces to the bank's gate.
+  // ---- cache warming (options.warm_trace_cache): a low-priority thread loads traces
+  // while the cache has room, after Open and after anchors are appended, so that the first
+  // queries that meet a trace do not wait for its read (reads share one SQLite connection).
+  std::mutex warm_mu;
+  std::condition_variable warm_cv;
+  bool warm_pending = false;  // guarded by warm_mu
+  bool warm_stop = false;     // guarded by warm_mu
+  std::thread warmer;         // joined in ~Impl, before the cache and store go
+
+  ~Impl() {
+    if (!warmer.joinable()) return;
+    {
+      std::lock_guard lock(warm_mu);
+      warm_stop = true;
+    }
+    warm_cv.notify_one();
+    warmer.join();
+  }
+
+  void RequestWarm() {
+    if (!warmer.joinable()) return;
+    {
+      std::lock_guard lock(warm_mu);
+      warm_pending = true;
+    }
+    warm_cv.notify_one();
+  }
+
+  std::vector<std::int64_t> AllTraceIds() const {
+    std::vector<std::int64_t> ids;
+    std::shared_lock lock(banks_mu);
+    for (const auto& [name, state] : banks) {
+      std::shared_lock bank_lock(state->mu);
+      for (Outcome o : {Outcome::kSuccess, Outcome::kFailure}) {
+        for (std::int64_t r = 0; r < state->gate.size(o); ++r) {
+          const std::int64_t id = state->gate.anchor(o, r).trace_id;
+          if (ids.empty() || ids.back() != id) ids.push_back(id);
+        }
+      }
+    }
+    std::sort(ids.begin(), ids.end());
+    ids.erase(std::unique(ids.begin(), ids.end()), ids.end());
+    return ids;
+  }
+
+  void WarmLoop() {
+    // Queries come first: this thread yields the CPU to them (nice +10, this thread only).
+    setpriority(PRIO_PROCESS, static_cast<id_t>(::syscall(SYS_gettid)), 10);
+    while (true) {
+      {
+        std::unique_lock lock(warm_mu);
+        warm_cv.wait(lock, [this] { return warm_pending || warm_stop; });
+        if (warm_stop) return;
+        warm_pending = false;
+      }
+      std::size_t loaded = 0;
+      for (const std::int64_t id : AllTraceIds()) {
+        {
+          std::lock_guard lock(warm_mu);
+          if (warm_stop) return;
+        }
+        auto fits = cache->Prefetch(id);
+        if (!fits.ok()) {
+          spdlog::warn("trace cache warming stopped at trace {}: {}", id, fits.status().ToString());
+          break;
+        }
+        if (!*fits) break;  // full: the rest is loaded on demand
+        ++loaded;
+      }
+      spdlog::info("trace cache warm: {} traces, {} MiB", loaded, cache->bytes() >> 20);
+    }
+  }
+
   Status AppendAnchors(BankState& bank, const std::vector<std::int64_t>& trace_ids) {
+    const Status s = AppendAnchorsLocked(bank, trace_ids);
+    RequestWarm();
+    return s;
+  }
+
+  Status AppendAnchorsLocked(BankState& bank, const std::vector<std::int64_t>& trace_ids) {
     std::unique_lock lock(bank.mu);
     return store->ForEachAnchorOfTraces(trace_ids, [&](Outcome outcome, const float* key, const AnchorRef& ref) {
       return bank.gate.Append(outcome, key, bank.info.key_dim, ref);
@@ -316,6 +401,11 @@ Result<std::unique_ptr<TraceBank>> TraceBank::Open(const std::string& path, cons
                  state->gate.size(Outcome::kSuccess), state->gate.size(Outcome::kFailure), info.key_dim,
                  state->latest_round);
     impl->banks.emplace(info.name, std::move(state));
+  }
+  if (options.warm_trace_cache) {
+    Impl* raw = impl.get();
+    impl->warmer = std::thread([raw] { raw->WarmLoop(); });
+    impl->RequestWarm();
   }
   return std::unique_ptr<TraceBank>(new TraceBank(std::move(impl)));
 }

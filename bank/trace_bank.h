@@ -41,6 +41,9 @@ struct TraceBankOptions {
   // retrieval; 0 = no combining), search_batch = most searches per pass (1..16).
   int search_slots = 0;
   int search_batch = 4;
+  // A background thread (low priority) fills the trace cache while it has room, at open
+  // and after every import or stacked round; it never evicts a trace in use.
+  bool warm_trace_cache = true;
 };
 
 // Which anchors a query may retrieve (SPEC §4).

@@ -39,6 +39,11 @@ class TraceCache {
   // trace, DATA_LOSS if its steps are not whole.
   Result<std::shared_ptr<const CachedTrace>> Get(std::int64_t trace_id);
 
+  // Warming: loads the trace if it is not cached and fits in the budget without evicting
+  // anything (it then enters as the least recently used entry, so traces in real use keep
+  // priority). True when the trace is cached afterwards, false when the cache is full.
+  Result<bool> Prefetch(std::int64_t trace_id);
+
   // Drops every entry (e.g. after the store changed under the cache).
   void Clear();
 
@@ -48,6 +53,8 @@ class TraceCache {
 
  private:
   using Lru = std::list<std::int64_t>;
+  // Reads a trace from the store (no lock held).
+  Result<std::shared_ptr<CachedTrace>> Load(std::int64_t trace_id) const;
   struct Entry {
     std::shared_ptr<const CachedTrace> trace;
     Lru::iterator position;

@@ -33,6 +33,7 @@ bank::TraceBankOptions ServerConfig::bank_options() const {
   o.gate_screening = gate_screening;
   o.search_slots = search_slots > 0 ? search_slots : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
   o.search_batch = search_batch;
+  o.warm_trace_cache = warm_trace_cache;
   o.store.synchronous = synchronous == "off"      ? bank::Synchronous::kOff
                         : synchronous == "normal" ? bank::Synchronous::kNormal
                                                   : bank::Synchronous::kFull;
@@ -134,6 +135,10 @@ Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, s
   app.add_option("--gate-screening", c.gate_screening,
                  "Screen rows with a bf16 copy of the keys before scoring them exactly: the same results, "
                  "about half the bytes read per search, 1.5x the key memory (true or false)")
+      ->capture_default_str();
+  app.add_option("--warm-trace-cache", c.warm_trace_cache,
+                 "Load traces into the trace cache in the background (low priority) while it has room, at start "
+                 "and after imports and stacks (true or false)")
       ->capture_default_str();
   app.add_option("--search-slots", c.search_slots,
                  "Search passes over the keys that may run at once (0 = the machine's cores)")
