@@ -95,7 +95,7 @@ struct Options {
   double sat_factor = 1.25;
   double sat_duration_s = 5.0;
   int sat_max_steps = 24;
-  double sat_stop_misses = 0.05;         // stop stepping once a step misses more than this share
+  double sat_stop_misses = 0.05;         // stop stepping once two steps in a row miss more than this share
   double settle_s = 2.0;                 // pause after each level
   double max_seconds = 1800;             // watchdog for the whole run
   bool keep = false;
@@ -123,7 +123,7 @@ struct Options {
       "  --health-calls N       sequential Health calls for the transport floor (default 2000)\n"
       "  --no-saturation        skip the saturation search\n"
       "  --sat-sessions N --sat-start HZ --sat-factor X --sat-duration S --sat-max-steps N\n"
-      "  --sat-stop-misses F    stop the saturation steps once a step misses more than F (0.05)\n"
+      "  --sat-stop-misses F    stop the saturation steps once two steps in a row miss more than F (0.05)\n"
       "  --settle S             pause after each level (default 2)\n"
       "  --max-seconds S        watchdog for the whole run (default 1800)\n"
       "  --quick                --scale 0.1 --duration 3 --sat-duration 2 --health-calls 500\n"
@@ -1034,7 +1034,7 @@ int Run(const Options& o, const char* argv0) {
     }
 
     // Saturation: the first step with a miss ends the zero-miss search; stepping goes on
-    // (for the knee) until more than --sat-stop-misses of a step's ticks are missed.
+    // (for the knee) until two steps in a row miss more than --sat-stop-misses of their ticks.
     std::vector<Level> sat;
     double best_rate = 0;        // highest achieved rate with zero misses, below the first miss
     double best_rate_1pct = 0;   // highest achieved rate with at most 1% misses
@@ -1044,6 +1044,7 @@ int Run(const Options& o, const char* argv0) {
                   o.sat_duration_s);
       PrintLevelHeader();
       double total = o.sat_start_hz;
+      int over_in_a_row = 0;  // one bad 5 s window on a shared VM is not the knee
       for (int i = 0; i < o.sat_max_steps; ++i, total *= o.sat_factor) {
         sat.push_back(RunLevel(lc, o.sat_sessions, total / o.sat_sessions, o.sat_duration_s));
         const Samples& s = sat.back().s;
@@ -1062,7 +1063,8 @@ int Run(const Options& o, const char* argv0) {
             best_rate = achieved;
           }
         }
-        if (miss_fraction > o.sat_stop_misses || s.ok == 0) break;
+        over_in_a_row = miss_fraction > o.sat_stop_misses ? over_in_a_row + 1 : 0;
+        if (over_in_a_row >= 2 || s.ok == 0) break;
       }
     }
 
