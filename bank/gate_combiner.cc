@@ -35,14 +35,7 @@ GateCombiner::GateCombiner(int max_parallel, int max_batch)
 Result<std::vector<GateHit>> GateCombiner::SearchSuccess(const SimilarityGate& gate, const float* z,
                                                          std::int32_t dim, std::int32_t k,
                                                          const GateFilter& filter, Deadline deadline) {
-  Ticket t;
-  t.deadline = deadline;
-  t.gate = &gate;
-  t.outcome = Outcome::kSuccess;
-  t.z = z;
-  t.dim = dim;
-  t.k = k;
-  t.filter = &filter;
+  Ticket t{&gate, Outcome::kSuccess, z, dim, k, &filter, std::nullopt, deadline};
   return Search(&t);
 }
 
@@ -51,15 +44,7 @@ Result<std::vector<GateHit>> GateCombiner::SearchFailure(const SimilarityGate& g
                                                          const GateFilter& filter,
                                                          const std::optional<ProgressBand>& band,
                                                          Deadline deadline) {
-  Ticket t;
-  t.deadline = deadline;
-  t.gate = &gate;
-  t.outcome = Outcome::kFailure;
-  t.z = z;
-  t.dim = dim;
-  t.k = k;
-  t.filter = &filter;
-  t.band = band;
+  Ticket t{&gate, Outcome::kFailure, z, dim, k, &filter, band, deadline};
   return Search(&t);
 }
 
@@ -141,13 +126,16 @@ Result<std::vector<GateHit>> GateCombiner::Search(Ticket* t) {
   return std::move(t->result);
 }
 
+void GateCombiner::RunOne(Ticket* t) {
+  t->result = t->outcome == Outcome::kSuccess ? t->gate->SearchSuccess(t->z, t->dim, t->k, *t->filter)
+                                              : t->gate->SearchFailure(t->z, t->dim, t->k, *t->filter, t->band);
+}
+
 void GateCombiner::RunBatch(std::vector<Ticket*>& batch) {
   Ticket& first = *batch.front();
   const SimilarityGate& gate = *first.gate;
   if (batch.size() == 1) {
-    first.result = first.outcome == Outcome::kSuccess
-                       ? gate.SearchSuccess(first.z, first.dim, first.k, *first.filter)
-                       : gate.SearchFailure(first.z, first.dim, first.k, *first.filter, first.band);
+    RunOne(&first);
     return;
   }
   const std::size_t n = batch.size();
@@ -168,10 +156,7 @@ void GateCombiner::RunBatch(std::vector<Ticket*>& batch) {
     return;
   }
   // One bad query fails a whole batch: answer each on its own, so only it gets the error.
-  for (Ticket* o : batch) {
-    o->result = o->outcome == Outcome::kSuccess ? gate.SearchSuccess(o->z, o->dim, o->k, *o->filter)
-                                                : gate.SearchFailure(o->z, o->dim, o->k, *o->filter, o->band);
-  }
+  for (Ticket* o : batch) RunOne(o);
 }
 
 void GateCombiner::PromoteLocked() {

@@ -63,8 +63,9 @@ class GateCombiner {
  private:
   struct Ticket;
   Result<std::vector<GateHit>> Search(Ticket* t);
-  // Runs tickets [0, n) of `batch` (all compatible) and stores each one's result.
+  // Runs the tickets of `batch` (all compatible) and stores each one's result.
   static void RunBatch(std::vector<Ticket*>& batch);
+  static void RunOne(Ticket* t);
   // With mu_ held: hands a free slot to the oldest queued ticket, if any.
   void PromoteLocked();
 

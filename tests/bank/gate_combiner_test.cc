@@ -6,26 +6,17 @@
 #include <gtest/gtest.h>
 
 #include <atomic>
-#include <cmath>
 #include <limits>
 #include <random>
 #include <thread>
 #include <vector>
 
+#include "tests/support/random_traces.h"
+
 namespace traceflow::bank {
 namespace {
 
-std::vector<float> Unit(std::mt19937_64& rng, int d) {
-  std::normal_distribution<float> g;
-  std::vector<float> x(static_cast<std::size_t>(d));
-  double sq = 0;
-  for (float& v : x) {
-    v = g(rng);
-    sq += static_cast<double>(v) * v;
-  }
-  for (float& v : x) v = static_cast<float>(v / std::sqrt(sq));
-  return x;
-}
+using testing_support::UnitVector;
 
 // n rows per outcome in traces of 10, 4 tasks, progress cycling over the trace.
 SimilarityGate MakeGate(std::mt19937_64& rng, int n, int d) {
@@ -39,7 +30,7 @@ SimilarityGate MakeGate(std::mt19937_64& rng, int n, int d) {
       a.progress = static_cast<float>(r % 10) / 9.0f;
       a.task_id = (r / 10) % 4;
       a.round = (r / 10) % 2;
-      const std::vector<float> k = Unit(rng, d);
+      const std::vector<float> k = UnitVector(rng, d);
       EXPECT_TRUE(gate.Append(o, k.data(), d, a).ok());
     }
   }
@@ -51,7 +42,7 @@ TEST(GateCombinerTest, LoneSearchesRunAloneAndEqualDirectCalls) {
   const SimilarityGate gate = MakeGate(rng, 500, 32);
   GateCombiner combiner(2, 4);
   for (int i = 0; i < 20; ++i) {
-    const std::vector<float> q = Unit(rng, 32);
+    const std::vector<float> q = UnitVector(rng, 32);
     auto got = combiner.SearchSuccess(gate, q.data(), 32, 8, {});
     ASSERT_TRUE(got.ok());
     EXPECT_EQ(*got, *gate.SearchSuccess(q.data(), 32, 8, {}));
@@ -93,7 +84,7 @@ TEST(GateCombinerTest, ConcurrentMixedSearchesEqualDirectCallsAndDoBatch) {
   std::vector<std::vector<Query>> work(kThreads);
   for (auto& w : work) {
     for (int i = 0; i < kPerThread; ++i) {
-      Query q{Unit(rng, kDim), rng() % 3 != 0, rng() % 2 == 0 ? 16 : 8, static_cast<int>(rng() % 4), std::nullopt};
+      Query q{UnitVector(rng, kDim), rng() % 3 != 0, rng() % 2 == 0 ? 16 : 8, static_cast<int>(rng() % 4), std::nullopt};
       if (!q.success && rng() % 2 == 0) q.band = ProgressBand{static_cast<float>(rng() % 10) / 9.0f, 0.15f};
       w.push_back(std::move(q));
     }
@@ -135,8 +126,8 @@ TEST(GateCombinerTest, ABadQueryFailsAloneInsideABatch) {
   const SimilarityGate gate = MakeGate(rng, 20000, kDim);
   GateCombiner combiner(1, 16);
   std::vector<std::vector<float>> good;
-  for (int i = 0; i < 6; ++i) good.push_back(Unit(rng, kDim));
-  std::vector<float> bad = Unit(rng, kDim);
+  for (int i = 0; i < 6; ++i) good.push_back(UnitVector(rng, kDim));
+  std::vector<float> bad = UnitVector(rng, kDim);
   bad[3] = std::numeric_limits<float>::quiet_NaN();
   // Rounds of: one search holding the only slot, then several queued behind it that the
   // next leader runs together (bad one included).
@@ -165,7 +156,7 @@ TEST(GateCombinerTest, ASearchPastItsDeadlineIsNeverRun) {
   std::mt19937_64 rng(13);
   const SimilarityGate gate = MakeGate(rng, 30000, kDim);
   GateCombiner combiner(1, 4);
-  const std::vector<float> q = Unit(rng, kDim);
+  const std::vector<float> q = UnitVector(rng, kDim);
   for (int round = 0; round < 3; ++round) {
     // One search holds the only slot; a second comes with a deadline already past, a third
     // with none.
