@@ -2,7 +2,7 @@
 // child process on a loopback port with a temporary database; a bank is created and a few
 // traces imported through the client; the sidecar queries guided; the server is SIGKILLed
 // while the sidecar retrieves in a loop (every query still returns within deadline + 5 ms,
-// unguided, misses counted); the server restarts on the same database and port, and
+// bar one scheduling hiccup per phase, unguided, misses counted); the server restarts on the same database and port, and
 // retrieval is guided again (the lost session is reopened).
 #include <atomic>
 #include <cmath>
@@ -167,8 +167,16 @@ guidance::VelocityFn PointMass(float value) {
 struct LoopStats {
   int queries = 0;
   int guided = 0;
+  int late = 0;  // queries back later than deadline + slack
   testing::WorstOver worst{kDeadline};
 };
+
+// The deadline rule of the sidecar tests (sidecar_test.cc): every query is back within the
+// deadline + 5 ms of charged time, except that one query per phase may be late by a hiccup
+// the starvation measurement cannot see (a hypervisor's steal time; seen once in CI under
+// the sanitizers: +8 ms with 0.6 ms of starvation on a shared 2-core VM), and never by more
+// than another deadline. A sidecar that blocks on a dead bank is late at every query.
+constexpr int kLatePerPhase = 1;
 
 // One query; checks the return time. Returns the diagnostics.
 QueryDiagnostics QueryOnce(Sidecar& sidecar, int step, LoopStats* stats) {
@@ -184,7 +192,12 @@ QueryDiagnostics QueryOnce(Sidecar& sidecar, int step, LoopStats* stats) {
   const auto t =
       testing::TimeCall([&] { s = sidecar.Query(in, PointMass(0.0f), noise.data(), chunk.data(), &diag); });
   EXPECT_TRUE(s.ok()) << s.ToString();
-  EXPECT_LE(t.charged(), kDeadline + kSlack)
+  if (t.charged() > kDeadline + kSlack) {
+    ++stats->late;
+    std::printf("late query %d (%s): %s\n", step, std::string(UnguidedReasonName(diag.reason)).c_str(),
+                t.ToString().c_str());
+  }
+  EXPECT_LE(t.charged(), 2 * kDeadline + kSlack)
       << "query " << step << " (" << UnguidedReasonName(diag.reason) << "): " << t.ToString();
   for (float x : chunk) EXPECT_TRUE(std::isfinite(x));
   ++stats->queries;
@@ -250,6 +263,7 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
     std::this_thread::sleep_for(milliseconds(2));
   }
   // A live bank on loopback answers well within 20 ms; a loaded test machine may miss a few.
+  EXPECT_LE(alive.late, kLatePerPhase);
   EXPECT_GE(alive.guided, 6) << "misses while alive: " << sidecar.counters().misses();
 
   // 2. SIGKILL from another thread while the sidecar retrieves in a loop.
@@ -276,6 +290,7 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
   }
   killer.join();
   ASSERT_EQ(after_kill, 20) << "the killer thread never ran";
+  EXPECT_LE(dying.late, kLatePerPhase) << "queries later than deadline + " << kSlack.count() << " ms";
   server->Kill(SIGKILL);  // reap
   const auto misses_dead = sidecar.counters().misses() - misses_before;
   EXPECT_GE(misses_dead, 19u);
@@ -299,6 +314,7 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
     std::this_thread::sleep_for(milliseconds(2));
   }
   EXPECT_EQ(guided_again, 5) << "retrieval never came back after the restart";
+  EXPECT_LE(back.late, kLatePerPhase) << "queries later than deadline + " << kSlack.count() << " ms";
   EXPECT_GE(sidecar.counters().count(UnguidedReason::kSessionLost), 1u)
       << "the new server knows no old session";
   EXPECT_EQ(sidecar.counters().sessions_opened, 2u);
