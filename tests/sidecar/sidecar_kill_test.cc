@@ -2,8 +2,8 @@
 // child process on a loopback port with a temporary database; a bank is created and a few
 // traces imported through the client; the sidecar queries guided; the server is SIGKILLed
 // while the sidecar retrieves in a loop (every query still returns within deadline + 5 ms,
-// bar one scheduling hiccup per phase, unguided, misses counted); the server restarts on the same database and port, and
-// retrieval is guided again (the lost session is reopened).
+// bar one scheduling hiccup per phase, unguided, misses counted); the server restarts on
+// the same database and port, and retrieval is guided again (the lost session is reopened).
 #include <atomic>
 #include <cmath>
 #include <cstdio>
