@@ -569,6 +569,16 @@ struct Samples {
   std::uint64_t reopens = 0;     // sessions reopened at a trace's end (not timed)
   std::map<std::string, std::uint64_t> errors;  // code name -> count
   std::vector<double> rtt_us, compute_us, server_us, overhead_us, wire_us;
+  // compute_us by the query's place in its rollout, in buckets of kRolloutBucket queries:
+  // the tracker advances every cursor a session holds, so the work may grow along a rollout.
+  std::vector<std::vector<double>> compute_by_place;
+  static constexpr std::uint64_t kRolloutBucket = 8;
+
+  void AddComputeAt(std::uint64_t place, double compute) {
+    const std::size_t b = static_cast<std::size_t>(place / kRolloutBucket);
+    if (compute_by_place.size() <= b) compute_by_place.resize(b + 1);
+    compute_by_place[b].push_back(compute);
+  }
 
   void Merge(const Samples& o) {
     sent += o.sent;
@@ -581,6 +591,11 @@ struct Samples {
                             std::pair{&server_us, &o.server_us}, std::pair{&overhead_us, &o.overhead_us},
                             std::pair{&wire_us, &o.wire_us}}) {
       dst->insert(dst->end(), src->begin(), src->end());
+    }
+    if (compute_by_place.size() < o.compute_by_place.size()) compute_by_place.resize(o.compute_by_place.size());
+    for (std::size_t b = 0; b < o.compute_by_place.size(); ++b) {
+      compute_by_place[b].insert(compute_by_place[b].end(), o.compute_by_place[b].begin(),
+                                 o.compute_by_place[b].end());
     }
   }
   std::uint64_t ErrorCount() const {
@@ -737,6 +752,7 @@ void RunSession(const LoadContext& lc, int index, double rate_hz, Clock::time_po
       const double compute = static_cast<double>(rep.compute_us());
       out->rtt_us.push_back(r.rtt_us);
       out->compute_us.push_back(compute);
+      out->AddComputeAt(queries - 1, compute);
       out->server_us.push_back(static_cast<double>(r.server_time_us));
       out->overhead_us.push_back(r.rtt_us - compute);
       out->wire_us.push_back(r.rtt_us - static_cast<double>(r.server_time_us));
@@ -841,6 +857,20 @@ void PrintLevelHeader() {
   std::printf("%8s %7s %8s %8s %6s %6s %5s %4s %7s %7s %7s %7s %9s %9s %8s %5s  %s\n", "sessions", "rate/s",
               "total/s", "achieved", "sent", "ok", "t/o", "late", "p50 ms", "p90 ms", "p99 ms", "max ms", "compute50",
               "compute99", "overhd50", "load", "errors");
+}
+
+// Engine compute by the query's place in its rollout (1-based query numbers).
+void PrintComputeByPlace(const Level& l) {
+  std::printf("compute by place in the rollout, %d session%s (query: p50/p99 ms):", l.sessions,
+              l.sessions == 1 ? "" : "s");
+  const auto& by = l.s.compute_by_place;
+  for (std::size_t b = 0; b < by.size(); ++b) {
+    if (by[b].empty()) continue;
+    const std::uint64_t first = b * Samples::kRolloutBucket + 1, last = first + Samples::kRolloutBucket - 1;
+    std::printf(" %llu-%llu: %.2f/%.2f", static_cast<unsigned long long>(first), static_cast<unsigned long long>(last),
+                Percentile(by[b], 0.5) / 1e3, Percentile(by[b], 0.99) / 1e3);
+  }
+  std::printf("\n");
 }
 
 void PrintLevel(const Level& l) {
@@ -1031,6 +1061,9 @@ int Run(const Options& o, const char* argv0) {
     for (int c : o.levels) {
       levels.push_back(RunLevel(lc, c, o.rate_hz, o.duration_s));
       PrintLevel(levels.back());
+    }
+    for (const Level& l : levels) {
+      if (l.sessions == 1 || l.sessions == 16) PrintComputeByPlace(l);
     }
 
     // Saturation: the first step with a miss ends the zero-miss search; stepping goes on
