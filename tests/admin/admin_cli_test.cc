@@ -14,6 +14,7 @@
 #include "client/admin/trace_files.h"
 #include "tests/server/server_process.h"
 #include "tests/support/random_traces.h"
+#include "tests/support/temp_dir.h"
 
 namespace traceflow {
 namespace {
@@ -29,13 +30,8 @@ constexpr int kActionDim = 3;
 class AdminCli : public ::testing::Test {
  protected:
   void SetUp() override {
-    dir_ = fs::temp_directory_path() / ("tf_admin_cli_" + std::to_string(getpid()) + "_" +
-                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::remove_all(dir_);
-    fs::create_directories(dir_);
     db_ = (dir_ / "bank.db").string();
   }
-  void TearDown() override { fs::remove_all(dir_); }
 
   // Runs tracebank-admin with `args`; returns its exit code and leaves its output in out_.
   int Admin(std::vector<std::string> args) {
@@ -67,7 +63,8 @@ class AdminCli : public ::testing::Test {
     return path;
   }
 
-  fs::path dir_;
+  traceflow::testing::TempDir tmp_;  // first: removed after everything below is gone
+  fs::path dir_ = tmp_.path();
   std::string db_;
   std::string out_;
 };

@@ -24,6 +24,7 @@
 #include <unistd.h>
 
 #include "bank/trace_store.h"
+#include "tests/support/temp_dir.h"
 
 namespace traceflow::bank {
 namespace {
@@ -34,23 +35,7 @@ constexpr int kKeyDim = 8;
 constexpr int kActionDim = 3;
 constexpr int kHeadDim = 4;
 
-class TempDir {
- public:
-  TempDir() {
-    std::string tmpl = (fs::temp_directory_path() / "episode_store_test.XXXXXX").string();
-    char* made = mkdtemp(tmpl.data());
-    EXPECT_NE(made, nullptr);
-    path_ = tmpl;
-  }
-  ~TempDir() {
-    std::error_code ec;
-    fs::remove_all(path_, ec);
-  }
-  std::string File(const std::string& name) const { return (path_ / name).string(); }
-
- private:
-  fs::path path_;
-};
+using ::traceflow::testing::TempDir;
 
 BankInfo Bank(const std::string& name, int head_input_dim = 0) {
   BankInfo b;

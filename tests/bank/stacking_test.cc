@@ -26,6 +26,7 @@
 #include "bank/retrieval_head.h"
 #include "bank/safetensors.h"
 #include "bank/trace_bank.h"
+#include "tests/support/temp_dir.h"
 
 namespace traceflow::bank {
 namespace {
@@ -141,17 +142,9 @@ std::set<std::int64_t> TraceIdsOfRound(const TraceBank& bank, const std::string&
 class StackingTest : public ::testing::Test {
  protected:
   void SetUp() override {
-    dir_ = fs::temp_directory_path() / ("stacking_test_" + std::to_string(::getpid()) + "_" +
-                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::remove_all(dir_);
-    fs::create_directories(dir_);
     db_ = (dir_ / "bank.db").string();
     bank_ = OpenBank();
     ASSERT_NE(bank_, nullptr);
-  }
-  void TearDown() override {
-    bank_.reset();
-    fs::remove_all(dir_);
   }
 
   std::unique_ptr<TraceBank> OpenBank(TraceBankOptions options = {}) {
@@ -238,7 +231,8 @@ class StackingTest : public ::testing::Test {
     EXPECT_TRUE(v->problems.empty()) << all;
   }
 
-  fs::path dir_;
+  traceflow::testing::TempDir tmp_;  // first: removed after the bank is closed
+  fs::path dir_ = tmp_.path();
   std::string db_;
   std::unique_ptr<TraceBank> bank_;
 };

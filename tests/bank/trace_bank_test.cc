@@ -18,6 +18,7 @@
 
 #include "bank/safetensors.h"
 #include "tests/support/random_traces.h"
+#include "tests/support/temp_dir.h"
 
 namespace traceflow::bank {
 namespace {
@@ -36,13 +37,8 @@ TraceData RandomTrace(std::mt19937& rng, const std::string& task, Outcome outcom
 class TraceBankTest : public ::testing::Test {
  protected:
   void SetUp() override {
-    dir_ = fs::temp_directory_path() / ("trace_bank_test_" + std::to_string(::getpid()) + "_" +
-                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::remove_all(dir_);
-    fs::create_directories(dir_);
     db_ = (dir_ / "bank.db").string();
   }
-  void TearDown() override { fs::remove_all(dir_); }
 
   std::unique_ptr<TraceBank> OpenBank(TraceBankOptions options = {}) {
     auto bank = TraceBank::Open(db_, options);
@@ -74,7 +70,8 @@ class TraceBankTest : public ::testing::Test {
     return out;
   }
 
-  fs::path dir_;
+  traceflow::testing::TempDir tmp_;
+  fs::path dir_ = tmp_.path();
   std::string db_;
 };
 

@@ -3,20 +3,16 @@
 
 #include "bank/trace_cache.h"
 
-#include <unistd.h>
-
-#include <filesystem>
 #include <random>
 
 #include <gtest/gtest.h>
 
 #include "bank/trace_store.h"
 #include "tests/support/random_traces.h"
+#include "tests/support/temp_dir.h"
 
 namespace traceflow::bank {
 namespace {
-
-namespace fs = std::filesystem;
 
 constexpr int kKeyDim = 8;
 constexpr int kActionDim = 2;
@@ -27,11 +23,7 @@ constexpr std::size_t kTraceBytes = kLength * (kKeyDim + 1 + kActionDim) * sizeo
 class TraceCacheTest : public ::testing::Test {
  protected:
   void SetUp() override {
-    dir_ = fs::temp_directory_path() / ("trace_cache_test_" + std::to_string(::getpid()) + "_" +
-                                        ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::remove_all(dir_);
-    fs::create_directories(dir_);
-    auto store = TraceStore::Open((dir_ / "bank.db").string(), {});
+    auto store = TraceStore::Open(dir_.File("bank.db"), {});
     ASSERT_TRUE(store.ok()) << store.status().ToString();
     store_ = std::move(store).value();
     BankInfo info;
@@ -48,12 +40,7 @@ class TraceCacheTest : public ::testing::Test {
     ASSERT_TRUE(ids.ok()) << ids.status().ToString();
     ids_ = *ids;
   }
-  void TearDown() override {
-    store_.reset();
-    fs::remove_all(dir_);
-  }
-
-  fs::path dir_;
+  traceflow::testing::TempDir dir_;  // declared first: removed after the store is closed
   std::unique_ptr<TraceStore> store_;
   std::vector<std::int64_t> ids_;
 };

@@ -13,6 +13,7 @@
 
 #include "tests/client/fake_server.h"
 #include "tests/client/timing.h"
+#include "tests/support/temp_dir.h"
 
 namespace traceflow::client {
 namespace {
@@ -400,22 +401,7 @@ KeyPair NewKeyPair() {
   return {pub, sec};
 }
 
-class TempDir {
- public:
-  TempDir() {
-    char tmpl[] = "/tmp/traceflow-client-test-XXXXXX";
-    path_ = mkdtemp(tmpl);
-  }
-  ~TempDir() { std::filesystem::remove_all(path_); }
-  std::string Write(const std::string& name, const std::string& text) const {
-    const std::string p = path_ + "/" + name;
-    std::ofstream(p) << text;
-    return p;
-  }
-
- private:
-  std::string path_;
-};
+using ::traceflow::testing::TempDir;
 
 TEST(TraceBankClient, CurveKeysLoadFromBareAndZcertFiles) {
   const KeyPair server = NewKeyPair(), client = NewKeyPair();

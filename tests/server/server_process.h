@@ -83,11 +83,13 @@ class ServerProcess {
   ServerProcess(const ServerProcess&) = delete;
   ServerProcess& operator=(const ServerProcess&) = delete;
 
-  // Starts the server on a free loopback port with `extra` flags; waits until it has bound.
-  ::testing::AssertionResult Start(const std::vector<std::string>& extra) {
+  // Starts the server with `extra` flags on `bind` (default: a free loopback port; a restart
+  // passes the endpoint() of the server before it); waits until it has bound.
+  ::testing::AssertionResult Start(const std::vector<std::string>& extra,
+                                   const std::string& bind = "tcp://127.0.0.1:*") {
     const std::string endpoint_file = dir_ + "/endpoint";
     unlink(endpoint_file.c_str());
-    std::vector<std::string> args = {TRACEFLOW_SERVER_BINARY, "--db", db(), "--bind", "tcp://127.0.0.1:*",
+    std::vector<std::string> args = {TRACEFLOW_SERVER_BINARY, "--db", db(), "--bind", bind,
                                      "--endpoint-file", endpoint_file, "--log-level", "debug"};
     args.insert(args.end(), extra.begin(), extra.end());
     pid_ = Spawn(args, log());

@@ -22,6 +22,7 @@
 #include "tests/support/random_traces.h"
 #include "traceflow/v1/envelope.pb.h"
 #include "traceflow/v1/tracebank.pb.h"
+#include "tests/support/temp_dir.h"
 
 namespace traceflow::server::testing {
 
@@ -143,27 +144,6 @@ inline void ExpectSameWindows(const v1::WindowSet& got, const std::vector<bank::
 
 using testing_support::WriteHead;
 
-// A fresh directory under the temp dir, named after the running test; removed by ~TempDir.
-class TempDir {
- public:
-  TempDir() {
-    const auto* info = ::testing::UnitTest::GetInstance()->current_test_info();
-    path_ = fs::temp_directory_path() /
-            ("tf_server_" + std::to_string(::getpid()) + "_" + info->test_suite_name() + "_" + info->name());
-    fs::remove_all(path_);
-    fs::create_directories(path_);
-  }
-  ~TempDir() {
-    std::error_code ec;
-    fs::remove_all(path_, ec);
-  }
-  TempDir(const TempDir&) = delete;
-  TempDir& operator=(const TempDir&) = delete;
-  const fs::path& path() const { return path_; }
-  std::string File(const std::string& name) const { return (path_ / name).string(); }
-
- private:
-  fs::path path_;
-};
+using ::traceflow::testing::TempDir;
 
 }  // namespace traceflow::server::testing

@@ -7,25 +7,26 @@
 #include <atomic>
 #include <cmath>
 #include <cstdio>
-#include <filesystem>
-#include <fstream>
+#include <memory>
 #include <random>
-#include <sstream>
 #include <thread>
 
-#include <fcntl.h>
 #include <gtest/gtest.h>
 #include <signal.h>
-#include <sys/prctl.h>
-#include <sys/wait.h>
-#include <unistd.h>
 
 #include "guidance/sidecar/sidecar.h"
 #include "proto/tensor_codec.h"
 #include "tests/client/timing.h"
+#include "tests/support/temp_dir.h"
+
+#ifdef TRACEFLOW_SERVER_BINARY
+#include "tests/server/server_process.h"
+#endif
 
 namespace traceflow::sidecar {
 namespace {
+
+#ifdef TRACEFLOW_SERVER_BINARY
 
 using std::chrono::milliseconds;
 using Clock = std::chrono::steady_clock;
@@ -35,94 +36,9 @@ constexpr int kKeyDim = 4;
 constexpr milliseconds kDeadline{20};
 constexpr milliseconds kSlack{5};
 
-#ifdef TRACEFLOW_SERVER_BINARY
-constexpr const char* kServerBinary = TRACEFLOW_SERVER_BINARY;
-#else
-constexpr const char* kServerBinary = nullptr;
-#endif
-
-class TempDir {
- public:
-  TempDir() {
-    char tmpl[] = "/tmp/traceflow-kill-test-XXXXXX";
-    path_ = mkdtemp(tmpl);
-  }
-  ~TempDir() { std::filesystem::remove_all(path_); }
-  std::string File(const std::string& name) const { return path_ + "/" + name; }
-
- private:
-  std::string path_;
-};
-
-std::string ReadAll(const std::string& path) {
-  std::ifstream in(path);
-  std::stringstream s;
-  s << in.rdbuf();
-  return s.str();
-}
-
-// A tracebank-server child process; SIGKILLed in the destructor if still running, and by the
-// kernel if the test process dies first.
-class ServerProcess {
- public:
-  // Starts the server on `bind` with database `db`; waits (<= 10 s) for the endpoint file.
-  bool Start(const std::string& db, const std::string& bind, const std::string& endpoint_file,
-             const std::string& log_file) {
-    std::filesystem::remove(endpoint_file);
-    std::vector<std::string> args = {kServerBinary, "--db",      db,  "--bind",      bind,  "--endpoint-file",
-                                     endpoint_file, "--threads", "2", "--log-level", "warn"};
-    std::vector<char*> argv;
-    for (auto& a : args) argv.push_back(a.data());
-    argv.push_back(nullptr);
-    const int log_fd = open(log_file.c_str(), O_WRONLY | O_CREAT | O_APPEND | O_CLOEXEC, 0644);
-    if (log_fd < 0) return false;
-    const pid_t parent = getpid();
-    pid_ = fork();
-    if (pid_ == 0) {
-      // The child dies with the test process, even if the test crashes before ~ServerProcess.
-      prctl(PR_SET_PDEATHSIG, SIGKILL);
-      if (getppid() != parent) _exit(127);
-      dup2(log_fd, 1);
-      dup2(log_fd, 2);
-      execv(kServerBinary, argv.data());
-      _exit(127);
-    }
-    close(log_fd);
-    if (pid_ < 0) return false;
-    const auto until = Clock::now() + std::chrono::seconds(10);
-    while (Clock::now() < until) {
-      // The server writes the file atomically (rename), one line.
-      const std::string ep = ReadAll(endpoint_file);
-      if (!ep.empty() && ep.back() == '\n') {
-        endpoint_ = ep.substr(0, ep.size() - 1);
-        return true;
-      }
-      int status = 0;
-      if (waitpid(pid_, &status, WNOHANG) == pid_) {
-        pid_ = -1;
-        return false;
-      }
-      std::this_thread::sleep_for(milliseconds(10));
-    }
-    return false;
-  }
-
-  void Kill(int sig) {
-    if (pid_ <= 0) return;
-    kill(pid_, sig);
-    int status = 0;
-    waitpid(pid_, &status, 0);
-    pid_ = -1;
-  }
-
-  ~ServerProcess() { Kill(SIGKILL); }
-  pid_t pid() const { return pid_; }
-  const std::string& endpoint() const { return endpoint_; }
-
- private:
-  pid_t pid_ = -1;
-  std::string endpoint_;
-};
+using ::traceflow::testing::TempDir;
+using server::testing::ReadFile;
+using server::testing::ServerProcess;
 
 // A unit key that drifts slowly with the step, so that anchors and cursors are distinct.
 std::vector<float> Key(int step, float phase) {
@@ -207,12 +123,13 @@ QueryDiagnostics QueryOnce(Sidecar& sidecar, int step, LoopStats* stats) {
 }
 
 TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
-  if (kServerBinary == nullptr) GTEST_SKIP() << "tracebank-server is not built";
   TempDir dir;
-  const std::string db = dir.File("bank.db"), ep_file = dir.File("endpoint"), log = dir.File("server.log");
-  auto server = std::make_unique<ServerProcess>();
-  ASSERT_TRUE(server->Start(db, "tcp://127.0.0.1:*", ep_file, log)) << ReadAll(log);
+  // The database, the endpoint file and the log are in `dir`, for both server processes.
+  const std::vector<std::string> flags = {"--threads", "2"};
+  auto server = std::make_unique<ServerProcess>(dir.path().string());
+  ASSERT_TRUE(server->Start(flags));
   const std::string endpoint = server->endpoint();
+  const std::string log = server->log();
   ASSERT_EQ(endpoint.rfind("tcp://127.0.0.1:", 0), 0u) << endpoint;
 
   // Admin: a bank of tokens (no head) and a few traces.
@@ -221,7 +138,7 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
   admin_options.deadline = milliseconds(5000);
   auto admin = client::TraceBankClient::Create(admin_options);
   ASSERT_TRUE(admin.ok());
-  ASSERT_TRUE(admin->Health().ok()) << ReadAll(log);
+  ASSERT_TRUE(admin->Health().ok()) << ReadFile(log);
   v1::CreateBankRequest create;
   create.set_name("killbank");
   create.set_key_dim(kKeyDim);
@@ -291,7 +208,7 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
   killer.join();
   ASSERT_EQ(after_kill, 20) << "the killer thread never ran";
   EXPECT_LE(dying.late, kLatePerPhase) << "queries later than deadline + " << kSlack.count() << " ms";
-  server->Kill(SIGKILL);  // reap
+  server->Kill();  // reap
   const auto misses_dead = sidecar.counters().misses() - misses_before;
   EXPECT_GE(misses_dead, 19u);
   // Mostly "unavailable"; a query whose disconnect event a starved I/O thread delivers
@@ -302,8 +219,8 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
             19u);
 
   // 3. Restart on the same database and port: guided again, with a reopened session.
-  server = std::make_unique<ServerProcess>();
-  ASSERT_TRUE(server->Start(db, endpoint, ep_file, log)) << ReadAll(log);
+  server = std::make_unique<ServerProcess>(dir.path().string());
+  ASSERT_TRUE(server->Start(flags, endpoint));
   EXPECT_EQ(server->endpoint(), endpoint);
   LoopStats back;
   int guided_again = 0;
@@ -327,8 +244,10 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
   dying.worst.Print("killed");
   std::printf("restarted: %d queries until 5 guided\n", back.queries);
   back.worst.Print("restarted");
-  server->Kill(SIGTERM);
+  EXPECT_EQ(server->Stop(SIGTERM), 0) << ReadFile(log);
 }
+
+#endif  // TRACEFLOW_SERVER_BINARY
 
 }  // namespace
 }  // namespace traceflow::sidecar

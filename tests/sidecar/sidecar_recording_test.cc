@@ -26,6 +26,7 @@
 #include "proto/tensor_codec.h"
 #include "tests/client/fake_server.h"
 #include "tests/client/timing.h"
+#include "tests/support/temp_dir.h"
 
 #ifdef TRACEFLOW_SERVER_BINARY
 #include "tests/server/server_process.h"
@@ -48,23 +49,7 @@ constexpr milliseconds kSlack{5};      // back within deadline + 5 ms (charged t
 const std::vector<float> kMean = {0.5f, -1.0f, 2.0f, 0.0f};
 const std::vector<float> kStd = {2.0f, 0.5f, 1.0f, 3.0f};
 
-class TempDir {
- public:
-  TempDir() {
-    std::string tmpl = (fs::temp_directory_path() / "sidecar_recording_test.XXXXXX").string();
-    char* made = mkdtemp(tmpl.data());
-    EXPECT_NE(made, nullptr);
-    path_ = tmpl;
-  }
-  ~TempDir() {
-    std::error_code ec;
-    fs::remove_all(path_, ec);
-  }
-  const std::string& path() const { return path_; }
-
- private:
-  std::string path_;
-};
+using ::traceflow::testing::TempDir;
 
 // A unit key that drifts with the step.
 std::vector<float> Key(int step, float phase = 0.0f) {
@@ -230,7 +215,7 @@ class SidecarRecordingTest : public ::testing::Test {
   void SetUp() override { StartServer({}); }
 
   void StartServer(const std::vector<std::string>& extra, const std::string& subdir = "") {
-    std::string dir = dir_.path();
+    std::string dir = dir_.path().string();
     if (!subdir.empty()) {
       dir += "/" + subdir;
       fs::create_directories(dir);
@@ -679,7 +664,7 @@ std::string WriteTHead(const std::string& path, int state_dim, int hidden, int o
 // history); the sidecar records those queries' steps like any others.
 TEST_F(SidecarRecordingTest, QueriesWithOneStateOfATInputHeadAreRecorded) {
   constexpr int kState = 2;
-  const std::string head = WriteTHead(dir_.path() + "/t_head.safetensors", kState, 5, kKeyDim);
+  const std::string head = WriteTHead(dir_.File("t_head.safetensors"), kState, 5, kKeyDim);
   v1::CreateBankRequest create;
   create.set_name("thead");
   create.set_action_dim(static_cast<std::uint32_t>(kShape.robot_dim));

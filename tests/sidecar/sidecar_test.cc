@@ -17,6 +17,7 @@
 #include "proto/tensor_codec.h"
 #include "tests/client/fake_server.h"
 #include "tests/client/timing.h"
+#include "tests/support/temp_dir.h"
 
 namespace traceflow::sidecar {
 namespace {
@@ -556,24 +557,7 @@ TEST(Sidecar, StatelessQueriesSendNoSession) {
 
 // ---- config file ----------------------------------------------------------------------
 
-class TempDir {
- public:
-  TempDir() {
-    char tmpl[] = "/tmp/traceflow-sidecar-test-XXXXXX";
-    path_ = mkdtemp(tmpl);
-  }
-  ~TempDir() { std::filesystem::remove_all(path_); }
-  std::string Write(const std::string& name, const std::string& text) const {
-    const std::string p = path_ + "/" + name;
-    std::filesystem::create_directories(std::filesystem::path(p).parent_path());
-    std::ofstream(p) << text;
-    return p;
-  }
-  const std::string& path() const { return path_; }
-
- private:
-  std::string path_;
-};
+using ::traceflow::testing::TempDir;
 
 TEST(SidecarConfig, LoadsAFullFileWithRelativePaths) {
   TempDir dir;
