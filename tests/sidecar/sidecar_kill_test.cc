@@ -17,6 +17,7 @@
 #include "guidance/sidecar/sidecar.h"
 #include "proto/tensor_codec.h"
 #include "tests/client/timing.h"
+#include "tests/sidecar/sidecar_test_util.h"
 #include "tests/support/temp_dir.h"
 
 #ifdef TRACEFLOW_SERVER_BINARY
@@ -31,47 +32,15 @@ namespace {
 using std::chrono::milliseconds;
 using Clock = std::chrono::steady_clock;
 
-constexpr guidance::ChunkShape kShape{10, 8, 4};
-constexpr int kKeyDim = 4;
 constexpr milliseconds kDeadline{20};
 constexpr milliseconds kSlack{5};
 
 using ::traceflow::testing::TempDir;
+using sidecar_test::Key;
+using sidecar_test::kShape;
+using sidecar_test::Noise;
 using server::testing::ReadFile;
 using server::testing::ServerProcess;
-
-// A unit key that drifts slowly with the step, so that anchors and cursors are distinct.
-std::vector<float> Key(int step, float phase) {
-  std::vector<float> k = {1.0f, 0.02f * static_cast<float>(step) + phase, 0.1f, 0.0f};
-  float n = 0.0f;
-  for (float x : k) n += x * x;
-  for (float& x : k) x /= std::sqrt(n);
-  return k;
-}
-
-v1::Trace MakeTrace(bool success, float action_level, float phase, int length) {
-  v1::Trace t;
-  t.set_task("pick");
-  t.set_success(success);
-  std::vector<float> keys, actions;
-  for (int s = 0; s < length; ++s) {
-    const auto k = Key(s, phase);
-    keys.insert(keys.end(), k.begin(), k.end());
-    for (int j = 0; j < kShape.robot_dim; ++j)
-      actions.push_back(action_level + 0.01f * static_cast<float>(s - j));
-  }
-  proto::EncodeTensor(keys, {length, kKeyDim}, t.mutable_keys());
-  proto::EncodeTensor(actions, {length, kShape.robot_dim}, t.mutable_actions());
-  return t;
-}
-
-std::vector<float> Noise(unsigned seed) {
-  std::mt19937 rng(seed);
-  std::normal_distribution<float> n(0.0f, 1.0f);
-  std::vector<float> x(kShape.size());
-  for (float& v : x) v = n(rng);
-  return x;
-}
 
 guidance::VelocityFn PointMass(float value) {
   return [value](const float* a, float t, float* v) {
@@ -139,21 +108,7 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
   auto admin = client::TraceBankClient::Create(admin_options);
   ASSERT_TRUE(admin.ok());
   ASSERT_TRUE(admin->Health().ok()) << ReadFile(log);
-  v1::CreateBankRequest create;
-  create.set_name("killbank");
-  create.set_key_dim(kKeyDim);
-  create.set_action_dim(static_cast<std::uint32_t>(kShape.robot_dim));
-  create.set_anchor_stride(5);
-  auto created = admin->CreateBank(create);
-  ASSERT_TRUE(created.ok()) << created.status().ToString();
-  v1::ImportTracesRequest import;
-  import.set_bank("killbank");
-  *import.add_traces() = MakeTrace(true, 1.2f, 0.0f, 40);
-  *import.add_traces() = MakeTrace(true, 1.1f, 0.01f, 40);
-  *import.add_traces() = MakeTrace(false, -1.2f, 0.005f, 40);
-  auto imported = admin->ImportTraces(import);
-  ASSERT_TRUE(imported.ok()) << imported.status().ToString();
-  ASSERT_EQ(imported->trace_ids_size(), 3);
+  ASSERT_TRUE(sidecar_test::CreateBankOfThreeTraces(*admin, "killbank"));
 
   SidecarConfig config;
   config.client.endpoint = endpoint;

@@ -26,6 +26,7 @@
 #include "proto/tensor_codec.h"
 #include "tests/client/fake_server.h"
 #include "tests/client/timing.h"
+#include "tests/sidecar/sidecar_test_util.h"
 #include "tests/support/temp_dir.h"
 
 #ifdef TRACEFLOW_SERVER_BINARY
@@ -41,8 +42,6 @@ namespace fs = std::filesystem;
 using std::chrono::milliseconds;
 using Clock = std::chrono::steady_clock;
 
-constexpr guidance::ChunkShape kShape{10, 8, 4};  // H, d, d_robot
-constexpr int kKeyDim = 4;
 constexpr milliseconds kDeadline{20};  // SPEC §10's default, for the timing checks
 constexpr milliseconds kRelaxed{400};  // behaviour tests: no load makes them miss
 constexpr milliseconds kSlack{5};      // back within deadline + 5 ms (charged time)
@@ -50,38 +49,10 @@ const std::vector<float> kMean = {0.5f, -1.0f, 2.0f, 0.0f};
 const std::vector<float> kStd = {2.0f, 0.5f, 1.0f, 3.0f};
 
 using ::traceflow::testing::TempDir;
-
-// A unit key that drifts with the step.
-std::vector<float> Key(int step, float phase = 0.0f) {
-  std::vector<float> k = {1.0f, 0.05f * static_cast<float>(step) + phase, 0.1f, -0.2f};
-  float n = 0.0f;
-  for (float x : k) n += x * x;
-  for (float& x : k) x /= std::sqrt(n);
-  return k;
-}
-
-v1::Trace MakeTrace(bool success, float level, float phase, int length) {
-  v1::Trace t;
-  t.set_task("pick");
-  t.set_success(success);
-  std::vector<float> keys, actions;
-  for (int s = 0; s < length; ++s) {
-    const auto k = Key(s, phase);
-    keys.insert(keys.end(), k.begin(), k.end());
-    for (int j = 0; j < kShape.robot_dim; ++j) actions.push_back(level + 0.01f * static_cast<float>(s - j));
-  }
-  proto::EncodeTensor(keys, {length, kKeyDim}, t.mutable_keys());
-  proto::EncodeTensor(actions, {length, kShape.robot_dim}, t.mutable_actions());
-  return t;
-}
-
-std::vector<float> Noise(unsigned seed) {
-  std::mt19937 rng(seed);
-  std::normal_distribution<float> n(0.0f, 1.0f);
-  std::vector<float> x(kShape.size());
-  for (float& v : x) v = n(rng);
-  return x;
-}
+using sidecar_test::Key;
+using sidecar_test::kKeyDim;
+using sidecar_test::kShape;
+using sidecar_test::Noise;
 
 // The velocity of a point mass at a per-query target: every query's chunk is different.
 guidance::VelocityFn PointMass(float value) {
@@ -229,20 +200,7 @@ class SidecarRecordingTest : public ::testing::Test {
     ASSERT_TRUE(admin.ok()) << admin.status().ToString();
     admin_ = std::make_unique<client::TraceBankClient>(std::move(admin).value());
     ASSERT_TRUE(admin_->Health().ok()) << server::testing::ReadFile(server_->log());
-    v1::CreateBankRequest create;
-    create.set_name("rec");
-    create.set_key_dim(kKeyDim);
-    create.set_action_dim(static_cast<std::uint32_t>(kShape.robot_dim));
-    create.set_anchor_stride(5);
-    auto created = admin_->CreateBank(create);
-    ASSERT_TRUE(created.ok()) << created.status().ToString();
-    v1::ImportTracesRequest import;
-    import.set_bank("rec");
-    *import.add_traces() = MakeTrace(true, 1.2f, 0.0f, 40);
-    *import.add_traces() = MakeTrace(true, 1.1f, 0.01f, 40);
-    *import.add_traces() = MakeTrace(false, -1.2f, 0.005f, 40);
-    auto imported = admin_->ImportTraces(import);
-    ASSERT_TRUE(imported.ok()) << imported.status().ToString();
+    ASSERT_TRUE(sidecar_test::CreateBankOfThreeTraces(*admin_, "rec"));
   }
 
   SidecarConfig Config(const std::string& endpoint, milliseconds deadline = kRelaxed) const {

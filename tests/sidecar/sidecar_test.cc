@@ -17,6 +17,7 @@
 #include "proto/tensor_codec.h"
 #include "tests/client/fake_server.h"
 #include "tests/client/timing.h"
+#include "tests/sidecar/sidecar_test_util.h"
 #include "tests/support/temp_dir.h"
 
 namespace traceflow::sidecar {
@@ -29,9 +30,10 @@ using testing::Drop;
 using testing::ErrorReply;
 using testing::FakeAction;
 using testing::FakeServer;
+using sidecar_test::kShape;  // H, d, d_robot: 4 padded columns
+using sidecar_test::Noise;
 
-constexpr guidance::ChunkShape kShape{10, 8, 4};  // H, d, d_robot: 4 padded columns
-constexpr milliseconds kDeadline{20};             // SPEC §10's default: the timing tests use it
+constexpr milliseconds kDeadline{20};  // SPEC §10's default: the timing tests use it
 constexpr milliseconds kRelaxed{500};  // tests of behaviour, not timing: no load can make them miss
 constexpr milliseconds kSlack{5};      // back within deadline + 5 ms (charged time, tests/client/timing.h)
 
@@ -162,14 +164,6 @@ std::vector<float> ActiveConstant(float value) {
     for (int j = 0; j < kShape.robot_dim; ++j) c[h * kShape.dim + j] = value;
   }
   return c;
-}
-
-std::vector<float> Noise(unsigned seed) {
-  std::mt19937 rng(seed);
-  std::normal_distribution<float> n(0.0f, 1.0f);
-  std::vector<float> x(kShape.size());
-  for (float& v : x) v = n(rng);
-  return x;
 }
 
 // Frobenius distance over the active block between a chunk and a constant `value`.
