@@ -6,6 +6,7 @@
 #include <bit>
 #include <chrono>
 #include <cmath>
+#include <condition_variable>
 #include <cstring>
 #include <filesystem>
 #include <mutex>
@@ -472,24 +473,66 @@ std::string TraceLabel(std::size_t index, const std::string& task) {
 
 // ---- Impl ---------------------------------------------------------------------------
 
+// Prepared statements of one connection, keyed by the kSql* constant.
+using StmtCache = std::unordered_map<const char*, StmtPtr>;
+
+// A Query over `db`'s cached statement for `sql` (one of the kSql* constants).
+Result<std::unique_ptr<Query>> UseOn(sqlite3* db, StmtCache& stmts, const char* sql) {
+  auto it = stmts.find(sql);
+  if (it == stmts.end()) {
+    sqlite3_stmt* raw = nullptr;
+    const int rc = sqlite3_prepare_v3(db, sql, -1, SQLITE_PREPARE_PERSISTENT, &raw, nullptr);
+    if (rc != SQLITE_OK) return SqlError(db, rc, std::string("preparing '") + sql + "'");
+    it = stmts.emplace(sql, StmtPtr(raw)).first;
+  }
+  return std::make_unique<Query>(db, it->second.get());
+}
+
+// One extra connection that only reads traces (TraceStoreOptions::read_connections).
+struct ReadConnection {
+  DbPtr db;
+  StmtCache stmts;  // declared after db: finalized before it closes
+};
+
 struct TraceStore::Impl {
   DbPtr db;
   TraceStoreOptions options;
   mutable std::mutex mu;  // serializes every use of db and stmts
-  mutable std::unordered_map<const char*, StmtPtr> stmts;  // keyed by the kSql* constant
+  mutable StmtCache stmts;
   mutable std::vector<std::uint32_t> le_scratch;  // big-endian hosts only
+  // The read connections not in use (all of them when idle); declared after db, so they
+  // close before it and the last connection to close is the one that checkpoints.
+  mutable std::mutex readers_mu;
+  mutable std::condition_variable readers_cv;
+  mutable std::vector<std::unique_ptr<ReadConnection>> idle_readers;
+  int reader_count = 0;
 
-  // A Query over the cached statement for `sql` (one of the kSql* constants).
-  Result<std::unique_ptr<Query>> Use(const char* sql) const {
-    auto it = stmts.find(sql);
-    if (it == stmts.end()) {
-      sqlite3_stmt* raw = nullptr;
-      const int rc = sqlite3_prepare_v3(db.get(), sql, -1, SQLITE_PREPARE_PERSISTENT, &raw, nullptr);
-      if (rc != SQLITE_OK) return SqlError(db.get(), rc, std::string("preparing '") + sql + "'");
-      it = stmts.emplace(sql, StmtPtr(raw)).first;
+  Result<std::unique_ptr<Query>> Use(const char* sql) const { return UseOn(db.get(), stmts, sql); }
+
+  // A read connection for the caller's exclusive use, returned to the pool on destruction.
+  class ReaderLease {
+   public:
+    explicit ReaderLease(const Impl& impl) : impl_(impl) {
+      std::unique_lock lock(impl_.readers_mu);
+      impl_.readers_cv.wait(lock, [&] { return !impl_.idle_readers.empty(); });
+      conn_ = std::move(impl_.idle_readers.back());
+      impl_.idle_readers.pop_back();
     }
-    return std::make_unique<Query>(db.get(), it->second.get());
-  }
+    ~ReaderLease() {
+      {
+        std::lock_guard lock(impl_.readers_mu);
+        impl_.idle_readers.push_back(std::move(conn_));
+      }
+      impl_.readers_cv.notify_one();
+    }
+    ReaderLease(const ReaderLease&) = delete;
+    ReaderLease& operator=(const ReaderLease&) = delete;
+    ReadConnection& operator*() const { return *conn_; }
+
+   private:
+    const Impl& impl_;
+    std::unique_ptr<ReadConnection> conn_;
+  };
 
   Result<BankRow> LoadBank(const std::string& name) const {
     TF_ASSIGN_OR_RETURN(auto q, Use(kSqlGetBank));
@@ -770,9 +813,30 @@ int TraceStore::LatestSchemaVersion() { return kLatestVersion; }
 TraceStore::TraceStore(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 TraceStore::~TraceStore() = default;
 
+namespace {
+
+// A connection of the store that only reads (TraceStoreOptions::read_connections).
+Result<DbPtr> OpenReadConnection(const std::string& path, const TraceStoreOptions& options) {
+  const int flags = (options.read_only ? SQLITE_OPEN_READONLY : SQLITE_OPEN_READWRITE) | SQLITE_OPEN_NOMUTEX;
+  sqlite3* raw = nullptr;
+  const int rc = sqlite3_open_v2(path.c_str(), &raw, flags, nullptr);
+  DbPtr db(raw);  // sqlite3_open_v2 allocates a handle even on failure
+  if (rc != SQLITE_OK) return SqlError(db.get(), rc, "opening a read connection to '" + path + "'");
+  sqlite3_extended_result_codes(db.get(), 1);
+  sqlite3_busy_timeout(db.get(), options.busy_timeout_ms);
+  TF_RETURN_IF_ERROR(Exec(db.get(), "PRAGMA query_only = ON"));
+  return db;
+}
+
+}  // namespace
+
 Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, const TraceStoreOptions& options) {
   if (options.busy_timeout_ms < 0) {
     return Status::InvalidArgument("busy_timeout_ms " + std::to_string(options.busy_timeout_ms) + " is negative");
+  }
+  if (options.read_connections < 0 || options.read_connections > kMaxReadConnections) {
+    return Status::InvalidArgument("read_connections " + std::to_string(options.read_connections) +
+                                   " is outside [0, " + std::to_string(kMaxReadConnections) + "]");
   }
   if (sqlite3_threadsafe() == 0) return Status::FailedPrecondition("SQLite was built without thread support");
   std::error_code ec;
@@ -827,6 +891,13 @@ Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, co
   auto impl = std::make_unique<Impl>();
   impl->db = std::move(db);
   impl->options = options;
+  // Read connections see the file as committed (WAL: each read is one snapshot).
+  for (int i = 0; i < options.read_connections; ++i) {
+    auto reader = std::make_unique<ReadConnection>();
+    TF_ASSIGN_OR_RETURN(reader->db, OpenReadConnection(path, options));
+    impl->idle_readers.push_back(std::move(reader));
+  }
+  impl->reader_count = options.read_connections;
   return std::unique_ptr<TraceStore>(new TraceStore(std::move(impl)));
 }
 
@@ -1546,15 +1617,17 @@ Status TraceStore::ForEachAnchorOfTraces(
   return txn.Commit();
 }
 
-Result<StoredTrace> TraceStore::ReadTrace(std::int64_t trace_id) const {
-  std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+namespace {
+
+// ReadTrace on one connection; the caller has it to itself.
+Result<StoredTrace> ReadTraceOn(sqlite3* db, StmtCache& stmts, std::int64_t trace_id) {
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(db, Txn::Kind::kRead));
   StoredTrace out;
   out.trace_id = trace_id;
   TraceData& t = out.data;
   std::size_t kd = 0, ad = 0, hd = 0;
   {
-    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGetTrace));
+    TF_ASSIGN_OR_RETURN(auto q, UseOn(db, stmts, kSqlGetTrace));
     q->Bind(1, trace_id);
     TF_ASSIGN_OR_RETURN(bool row, q->Step());
     if (!row) return Status::NotFound("no trace " + std::to_string(trace_id));
@@ -1575,7 +1648,7 @@ Result<StoredTrace> TraceStore::ReadTrace(std::int64_t trace_id) const {
   t.progress.resize(L);
   std::size_t n_gripper = 0, n_head = 0, n = 0;
   {
-    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGetSteps));
+    TF_ASSIGN_OR_RETURN(auto q, UseOn(db, stmts, kSqlGetSteps));
     q->Bind(1, trace_id);
     for (;; ++n) {
       TF_ASSIGN_OR_RETURN(bool row, q->Step());
@@ -1610,6 +1683,17 @@ Result<StoredTrace> TraceStore::ReadTrace(std::int64_t trace_id) const {
   }
   TF_RETURN_IF_ERROR(txn.Commit());
   return out;
+}
+
+}  // namespace
+
+Result<StoredTrace> TraceStore::ReadTrace(std::int64_t trace_id) const {
+  if (impl_->reader_count > 0) {
+    const Impl::ReaderLease lease(*impl_);
+    return ReadTraceOn((*lease).db.get(), (*lease).stmts, trace_id);
+  }
+  std::lock_guard lock(impl_->mu);
+  return ReadTraceOn(impl_->db.get(), impl_->stmts, trace_id);
 }
 
 Result<std::vector<TraceSummary>> TraceStore::ListTraces(const std::string& bank, std::int64_t as_of_round) const {

@@ -2,9 +2,10 @@
 // rounds, traces with their per-step keys/actions/progress, and retrieval-head records.
 //
 // Thread safety: every method may be called from several threads at once; one TraceStore
-// owns one SQLite connection and serializes calls on an internal mutex. For reads that run
-// in parallel with each other and with a writer, open one TraceStore per thread on the same
-// file: the database is in WAL mode, so readers never wait for a writer. Several processes
+// owns one SQLite connection and serializes calls on an internal mutex, except ReadTrace,
+// which runs on one of `read_connections` extra connections when there are any: the
+// database is in WAL mode, so those reads run in parallel with each other and with a writer,
+// and never wait for it. Several processes
 // may open the same file; writers take the lock with BEGIN IMMEDIATE and wait up to
 // `busy_timeout_ms`.
 //
@@ -38,7 +39,13 @@ struct TraceStoreOptions {
   bool read_only = false;         // open read-only; the file must exist at the latest schema
   int busy_timeout_ms = 5000;     // ms to wait for another writer's lock before UNAVAILABLE
   Synchronous synchronous = Synchronous::kFull;  // durability of commits; see the enum
+  // Extra connections that serve ReadTrace, in [0, kMaxReadConnections]. WAL lets them read
+  // in parallel with each other and with the writer, so that loading traces into the cache
+  // does not queue behind one connection. 0: ReadTrace shares the store's one connection.
+  int read_connections = 0;
 };
+
+inline constexpr int kMaxReadConnections = 64;
 
 // Traces visible at every committed round: pass as `as_of_round`.
 inline constexpr std::int64_t kLatestRound = std::numeric_limits<std::int64_t>::max();
@@ -294,7 +301,8 @@ class TraceStore {
       const std::function<Status(Outcome, const float* key, const AnchorRef&)>& fn) const;
 
   // One trace with every step's key, action, progress, gripper and head input; NOT_FOUND
-  // if absent; DATA_LOSS if its stored steps are not whole.
+  // if absent; DATA_LOSS if its stored steps are not whole. With read_connections > 0 it
+  // waits only for a free read connection, never for the store's mutex.
   Result<StoredTrace> ReadTrace(std::int64_t trace_id) const;
 
   // Traces with round <= as_of_round, ordered by trace id; no per-step data is read.

@@ -34,6 +34,8 @@ bank::TraceBankOptions ServerConfig::bank_options() const {
   o.search_slots = search_slots > 0 ? search_slots : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
   o.search_batch = search_batch;
   o.warm_trace_cache = warm_trace_cache;
+  o.store.read_connections =
+      store_readers > 0 ? store_readers : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
   o.store.synchronous = synchronous == "off"      ? bank::Synchronous::kOff
                         : synchronous == "normal" ? bank::Synchronous::kNormal
                                                   : bank::Synchronous::kFull;
@@ -74,6 +76,9 @@ Status ValidateConfig(const ServerConfig& c) {
   if (c.max_sessions < 1) return Status::InvalidArgument("--max-sessions must be >= 1");
   if (c.search_slots < 0 || c.search_slots > 256) return Status::InvalidArgument("--search-slots must be in [0, 256]");
   if (c.search_batch < 1 || c.search_batch > 16) return Status::InvalidArgument("--search-batch must be in [1, 16]");
+  if (c.store_readers < 0 || c.store_readers > bank::kMaxReadConnections) {
+    return Status::InvalidArgument("--store-readers must be in [0, " + std::to_string(bank::kMaxReadConnections) + "]");
+  }
   if (c.trace_cache_mib > (std::size_t{1} << 24)) return Status::InvalidArgument("--trace-cache-mib is too large");
   if (!Contains(kLogLevels, c.log_level)) return Status::InvalidArgument("unknown --log-level '" + c.log_level + "'");
   if (!Contains(kSynchronous, c.synchronous)) {
@@ -146,6 +151,11 @@ Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, s
   app.add_option("--search-batch", c.search_batch,
                  "Concurrent searches combined into one pass when every slot is busy (1 = never combine; "
                  "needs --threads above --search-slots)")
+      ->capture_default_str();
+
+  app.add_option("--store-readers", c.store_readers,
+                 "SQLite connections that load traces into the trace cache in parallel with each other and with "
+                 "writes (0 = the machine's cores)")
       ->capture_default_str();
 
   CLI::App* keygen = app.add_subcommand("keygen", "Write a new Curve key pair: PREFIX.key (secret, 0600), PREFIX.pub");

@@ -38,6 +38,7 @@ struct ServerConfig {
   int search_slots = 0;                         // batched search passes at once; 0 = the machine's cores
   int search_batch = 4;                         // searches per combined pass; 1 = never combine
   bool warm_trace_cache = true;                 // fill the trace cache in the background while it has room
+  int store_readers = 0;                        // SQLite read connections for trace loads; 0 = the machine's cores
 
   // libzmq's ZMQ_MAXMSGSIZE on the ROUTER: twice the request limit, so that a request
   // between the two limits is still read and answered RESOURCE_EXHAUSTED (a larger one

@@ -786,6 +786,86 @@ TEST_F(TraceStoreTest, ReadersSeeWholeTracesWhileAWriterImports) {
   EXPECT_TRUE(store_->IntegrityCheck().ok());
 }
 
+// Read connections (TraceStoreOptions::read_connections): more reading threads than
+// connections, all through one store, while its main connection imports.
+TEST_F(TraceStoreTest, ReadConnectionsServeConcurrentReadsOfWholeTracesDuringImports) {
+  TraceStoreOptions options;
+  options.read_connections = 2;
+  Reopen(options);
+  const BankInfo b = SmallBank();
+  ASSERT_TRUE(store_->CreateBank(b).ok());
+  constexpr std::uint32_t kTraces = 60;
+  std::atomic<bool> done{false};
+  std::atomic<int> bad{0};
+  std::atomic<std::int64_t> reads{0};
+  std::atomic<int> started{0};
+  std::thread writer([&] {
+    while (started.load() < 3) std::this_thread::yield();
+    for (std::uint32_t seed = 1; seed <= kTraces; ++seed) {
+      if (!store_->ImportTraces("bank", {MakeTrace(b, 1 + seed % 40, seed)}).ok()) ++bad;
+    }
+    done = true;
+  });
+  auto reader = [&] {
+    ++started;
+    do {
+      auto listed = store_->ListTraces("bank");
+      if (!listed.ok()) {
+        ++bad;
+        return;
+      }
+      for (const TraceSummary& ts : *listed) {
+        auto t = store_->ReadTrace(ts.trace_id);  // committed before it was listed: a reader sees it
+        if (!t.ok() || !MatchesGenerator(b, *t)) ++bad;
+        ++reads;
+      }
+    } while (!done.load());
+  };
+  std::thread r1(reader), r2(reader), r3(reader);
+  writer.join();
+  r1.join();
+  r2.join();
+  r3.join();
+  EXPECT_EQ(bad.load(), 0);
+  EXPECT_GT(reads.load(), 0);
+  // After the last import, every trace reads back whole through the pool.
+  const auto listed = store_->ListTraces("bank");
+  ASSERT_TRUE(listed.ok());
+  ASSERT_EQ(listed->size(), kTraces);
+  for (const TraceSummary& ts : *listed) {
+    auto t = store_->ReadTrace(ts.trace_id);
+    ASSERT_TRUE(t.ok()) << t.status().ToString();
+    EXPECT_TRUE(MatchesGenerator(b, *t));
+  }
+  EXPECT_EQ(store_->ReadTrace(999999).status().code(), StatusCode::kNotFound);
+  // The WAL still checkpoints: no read connection holds a read transaction when idle.
+  ASSERT_TRUE(store_->Checkpoint().ok());
+  EXPECT_EQ(fs::file_size(path_ + "-wal"), 0u);
+}
+
+TEST_F(TraceStoreTest, ReadConnectionsAreValidatedAndWorkReadOnly) {
+  for (int bad : {-1, kMaxReadConnections + 1}) {
+    TraceStoreOptions options;
+    options.read_connections = bad;
+    auto s = TraceStore::Open(path_, options);
+    ASSERT_FALSE(s.ok()) << bad;
+    EXPECT_EQ(s.status().code(), StatusCode::kInvalidArgument);
+    EXPECT_NE(s.status().message().find("read_connections"), std::string::npos) << s.status().message();
+  }
+  const BankInfo b = SmallBank();
+  ASSERT_TRUE(store_->CreateBank(b).ok());
+  const std::int64_t id = Import("bank", MakeTrace(b, 1 + 17 % 40, 17));
+  // A read-only store reads through read-only connections.
+  TraceStoreOptions ro;
+  ro.read_only = true;
+  ro.read_connections = 3;
+  auto readonly = TraceStore::Open(path_, ro);
+  ASSERT_TRUE(readonly.ok()) << readonly.status().ToString();
+  auto t = (*readonly)->ReadTrace(id);
+  ASSERT_TRUE(t.ok()) << t.status().ToString();
+  EXPECT_TRUE(MatchesGenerator(b, *t));
+}
+
 // ---- Crash safety ------------------------------------------------------------------
 
 // A child process bulk-imports in a loop and is killed with SIGKILL at a random moment;

@@ -91,6 +91,19 @@ TEST(ConfigTest, SearchOptionsReachTheEngine) {
   EXPECT_EQ(Parse({"--db", "x.db", "--search-slots", "-1"}).exit_code, 2);
 }
 
+TEST(ConfigTest, StoreReadersReachTheStore) {
+  Command c = Parse({"--db", "x.db"});
+  ASSERT_EQ(c.kind, Command::Kind::kServe);
+  EXPECT_GE(c.config.bank_options().store.read_connections, 1);  // 0 = the machine's cores
+  c = Parse({"--db", "x.db", "--store-readers", "5"});
+  ASSERT_EQ(c.kind, Command::Kind::kServe);
+  EXPECT_EQ(c.config.bank_options().store.read_connections, 5);
+  std::string err;
+  EXPECT_EQ(Parse({"--db", "x.db", "--store-readers", "-1"}, &err).exit_code, 2);
+  EXPECT_NE(err.find("--store-readers"), std::string::npos) << err;
+  EXPECT_EQ(Parse({"--db", "x.db", "--store-readers", "65"}).exit_code, 2);
+}
+
 TEST(ConfigTest, NonLoopbackBindNeedsKeysOrInsecure) {
   std::string err;
   Command c = Parse({"--db", "x.db", "--bind", "tcp://0.0.0.0:5555"}, &err);
