@@ -8,9 +8,16 @@
 #include <pthread.h>
 #include <signal.h>
 
+#include <algorithm>
 #include <cstdio>
+#include <cstdlib>
 #include <iostream>
 #include <memory>
+#include <thread>
+
+#if defined(__GLIBC__)
+#include <malloc.h>  // mallopt
+#endif
 
 #include <google/protobuf/stubs/logging.h>
 #include <spdlog/sinks/stdout_sinks.h>
@@ -47,8 +54,22 @@ void SetUpLogging(const std::string& level) {
   });
 }
 
+// glibc gives each thread that allocates under contention an arena of its own, up to 8 per
+// core, and an arena keeps what was freed in it. With more workers than cores (the default:
+// 16), the decoded copies of import batches stay spread over up to 16 arenas: RSS after
+// importing the paper-scale bank was 1.15 GB instead of 0.50 GB with one arena per core
+// (docs/operations.md, "Memory"). MALLOC_ARENA_MAX in the environment still decides.
+void LimitMallocArenas() {
+#if defined(__GLIBC__)
+  if (std::getenv("MALLOC_ARENA_MAX") != nullptr) return;
+  const int arenas = static_cast<int>(std::max(2u, std::thread::hardware_concurrency()));
+  if (mallopt(M_ARENA_MAX, arenas) == 1) spdlog::debug("malloc arenas: at most {}", arenas);
+#endif
+}
+
 int Serve(const ServerConfig& config) {
   SetUpLogging(config.log_level);
+  LimitMallocArenas();
   // Signals are taken by sigwait below; every thread started from here on blocks them.
   sigset_t signals;
   sigemptyset(&signals);
