@@ -2,8 +2,13 @@
 
 #include <arpa/inet.h>
 
+#include <unistd.h>
+
 #include <algorithm>
+#include <charconv>
+#include <fstream>
 #include <ostream>
+#include <sstream>
 #include <thread>
 
 #include <CLI/CLI.hpp>
@@ -25,11 +30,58 @@ bool Contains(const std::vector<std::string>& set, const std::string& v) {
 
 }  // namespace
 
+std::optional<std::uint64_t> ParseCgroupMemoryLimit(std::string_view text) {
+  while (!text.empty() && (text.back() == '\n' || text.back() == ' ')) text.remove_suffix(1);
+  std::uint64_t v = 0;
+  const auto [end, ec] = std::from_chars(text.data(), text.data() + text.size(), v);
+  if (text.empty() || ec != std::errc() || end != text.data() + text.size()) return std::nullopt;  // "max", junk
+  if (v >= (std::uint64_t{1} << 62)) return std::nullopt;  // v1 writes ~2^63 (rounded to pages) for none
+  return v;
+}
+
+std::uint64_t MemoryLimitBytes() {
+  const long pages = ::sysconf(_SC_PHYS_PAGES), page = ::sysconf(_SC_PAGE_SIZE);
+  std::uint64_t limit = pages > 0 && page > 0 ? static_cast<std::uint64_t>(pages) * static_cast<std::uint64_t>(page)
+                                              : std::uint64_t{4} << 30;  // unknown: assume 4 GiB
+  auto read_limit = [](const std::string& file) -> std::optional<std::uint64_t> {
+    std::ifstream in(file);
+    if (!in) return std::nullopt;
+    std::stringstream text;
+    text << in.rdbuf();
+    return ParseCgroupMemoryLimit(text.str());
+  };
+  // Every group this process is in, and every group above it, may set a limit: cgroup v2
+  // ("0::/system.slice/x.service" in /proc/self/cgroup) in memory.max, v1 ("4:memory:/x")
+  // in memory/.../memory.limit_in_bytes. In a container the groups are "/".
+  auto walk = [&](std::string g, const std::string& root, const char* file) {
+    while (!g.empty() && g.front() == '/') {
+      if (const auto cg = read_limit(root + (g == "/" ? "" : g) + "/" + file)) limit = std::min(limit, *cg);
+      if (g == "/") break;
+      const auto slash = g.find_last_of('/');
+      g = slash == 0 ? "/" : g.substr(0, slash);
+    }
+  };
+  std::ifstream groups("/proc/self/cgroup");
+  std::string line;
+  while (std::getline(groups, line)) {
+    if (line.rfind("0::", 0) == 0) {
+      walk(line.substr(3), "/sys/fs/cgroup", "memory.max");
+    } else if (const auto at = line.find(":memory:"); at != std::string::npos) {
+      walk(line.substr(at + 8), "/sys/fs/cgroup/memory", "memory.limit_in_bytes");
+    }
+  }
+  return limit;
+}
+
+std::size_t AutoTraceCacheBytes() {
+  return static_cast<std::size_t>(std::max<std::uint64_t>(MemoryLimitBytes() / 4, std::uint64_t{64} << 20));
+}
+
 bank::TraceBankOptions ServerConfig::bank_options() const {
   bank::TraceBankOptions o;
   o.session_ttl_ms = session_ttl_s * 1000;
   o.max_sessions = max_sessions;
-  o.trace_cache_bytes = trace_cache_mib << 20;
+  o.trace_cache_bytes = trace_cache_mib > 0 ? trace_cache_mib << 20 : AutoTraceCacheBytes();
   o.gate_screening = gate_screening;
   o.search_slots = search_slots > 0 ? search_slots : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
   o.search_batch = search_batch;
@@ -133,7 +185,10 @@ Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, s
   app.add_option("--session-ttl-s", c.session_ttl_s, "Idle sessions expire after this many seconds")
       ->capture_default_str();
   app.add_option("--max-sessions", c.max_sessions, "Open sessions at once")->capture_default_str();
-  app.add_option("--trace-cache-mib", c.trace_cache_mib, "Per-step trace data kept in memory")->capture_default_str();
+  app.add_option("--trace-cache-mib", c.trace_cache_mib,
+                 "Per-step trace data kept in memory, MiB (0 = a quarter of the memory this server may use: "
+                 "physical RAM or its cgroup's limit)")
+      ->capture_default_str();
   app.add_option("--synchronous", c.synchronous, "SQLite durability of commits: off, normal, full")
       ->check(CLI::IsMember(kSynchronous))
       ->capture_default_str();

@@ -7,6 +7,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <iosfwd>
+#include <optional>
 #include <string>
 #include <string_view>
 
@@ -32,7 +33,7 @@ struct ServerConfig {
   // Engine options (bank::TraceBankOptions).
   std::int64_t session_ttl_s = 600;             // idle sessions expire
   std::size_t max_sessions = 10000;             // open sessions at once
-  std::size_t trace_cache_mib = 512;            // per-step trace data kept in memory
+  std::size_t trace_cache_mib = 0;              // per-step trace data kept in memory; 0 = AutoTraceCacheBytes()
   std::string synchronous = "full";             // SQLite durability of commits: off, normal, full
   bool gate_screening = true;                   // bf16 screen in the gate (same results, faster)
   int search_slots = 0;                         // batched search passes at once; 0 = the machine's cores
@@ -48,6 +49,20 @@ struct ServerConfig {
   // The engine options these settings describe.
   bank::TraceBankOptions bank_options() const;
 };
+
+// The memory limit in a cgroup file: cgroup v2 `memory.max` ("max" = none) or v1
+// `memory.limit_in_bytes` (a value near 2^63 = none). nullopt when there is no limit or the
+// text is not a number.
+std::optional<std::uint64_t> ParseCgroupMemoryLimit(std::string_view text);
+
+// The memory this process may use: the smaller of physical RAM and its cgroup's limit
+// (v2 /sys/fs/cgroup/memory.max, else v1 /sys/fs/cgroup/memory/memory.limit_in_bytes).
+std::uint64_t MemoryLimitBytes();
+
+// `--trace-cache-mib 0`: a quarter of MemoryLimitBytes(), at least 64 MiB. The cache only
+// holds traces that exist, so on a big machine this keeps every bank's per-step data in
+// memory (the paper-scale bank needs 1.03 GB) without taking memory from anything else.
+std::size_t AutoTraceCacheBytes();
 
 // What the command line asked for.
 struct Command {

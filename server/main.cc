@@ -100,11 +100,15 @@ int Serve(const ServerConfig& config) {
     options.authorized_keys = *keys;
   }
 
-  auto bank = traceflow::bank::TraceBank::Open(config.db_path, config.bank_options());
+  const traceflow::bank::TraceBankOptions bank_options = config.bank_options();
+  auto bank = traceflow::bank::TraceBank::Open(config.db_path, bank_options);
   if (!bank.ok()) {
     spdlog::critical("cannot open the TraceBank {}: {}", config.db_path, bank.status().ToString());
     return 1;
   }
+  spdlog::info("trace cache {} MiB{}, {} store readers, {} search slots", bank_options.trace_cache_bytes >> 20,
+               config.trace_cache_mib == 0 ? " (a quarter of the memory this server may use)" : "",
+               bank_options.store.read_connections, bank_options.search_slots);
   traceflow::server::ServiceOptions service_options;
   service_options.default_deadline_ms = config.default_deadline_ms;
   service_options.max_request_bytes = config.max_request_bytes;

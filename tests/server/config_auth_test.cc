@@ -91,6 +91,27 @@ TEST(ConfigTest, SearchOptionsReachTheEngine) {
   EXPECT_EQ(Parse({"--db", "x.db", "--search-slots", "-1"}).exit_code, 2);
 }
 
+TEST(ConfigTest, TraceCacheIsAQuarterOfTheMemoryUnlessSet) {
+  Command c = Parse({"--db", "x.db"});
+  ASSERT_EQ(c.kind, Command::Kind::kServe);
+  EXPECT_EQ(c.config.trace_cache_mib, 0u);
+  const std::uint64_t limit = MemoryLimitBytes();
+  EXPECT_GE(limit, std::uint64_t{64} << 20);
+  EXPECT_EQ(c.config.bank_options().trace_cache_bytes, std::max<std::uint64_t>(limit / 4, std::uint64_t{64} << 20));
+  c = Parse({"--db", "x.db", "--trace-cache-mib", "1536"});
+  ASSERT_EQ(c.kind, Command::Kind::kServe);
+  EXPECT_EQ(c.config.bank_options().trace_cache_bytes, std::size_t{1536} << 20);
+
+  // The cgroup files: v2 "max" and v1's page-rounded 2^63 mean no limit.
+  EXPECT_EQ(ParseCgroupMemoryLimit("max\n"), std::nullopt);
+  EXPECT_EQ(ParseCgroupMemoryLimit("9223372036854771712\n"), std::nullopt);
+  EXPECT_EQ(ParseCgroupMemoryLimit("2147483648\n"), std::uint64_t{2147483648});
+  EXPECT_EQ(ParseCgroupMemoryLimit("536870912"), std::uint64_t{536870912});
+  EXPECT_EQ(ParseCgroupMemoryLimit(""), std::nullopt);
+  EXPECT_EQ(ParseCgroupMemoryLimit("12 MB"), std::nullopt);
+  EXPECT_EQ(ParseCgroupMemoryLimit("-1"), std::nullopt);
+}
+
 TEST(ConfigTest, StoreReadersReachTheStore) {
   Command c = Parse({"--db", "x.db"});
   ASSERT_EQ(c.kind, Command::Kind::kServe);
