@@ -505,7 +505,6 @@ struct TraceStore::Impl {
   mutable std::mutex readers_mu;
   mutable std::condition_variable readers_cv;
   mutable std::vector<std::unique_ptr<ReadConnection>> idle_readers;
-  int reader_count = 0;
 
   Result<std::unique_ptr<Query>> Use(const char* sql) const { return UseOn(db.get(), stmts, sql); }
 
@@ -897,7 +896,6 @@ Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, co
     TF_ASSIGN_OR_RETURN(reader->db, OpenReadConnection(path, options));
     impl->idle_readers.push_back(std::move(reader));
   }
-  impl->reader_count = options.read_connections;
   return std::unique_ptr<TraceStore>(new TraceStore(std::move(impl)));
 }
 
@@ -1688,7 +1686,7 @@ Result<StoredTrace> ReadTraceOn(sqlite3* db, StmtCache& stmts, std::int64_t trac
 }  // namespace
 
 Result<StoredTrace> TraceStore::ReadTrace(std::int64_t trace_id) const {
-  if (impl_->reader_count > 0) {
+  if (impl_->options.read_connections > 0) {
     const Impl::ReaderLease lease(*impl_);
     return ReadTraceOn((*lease).db.get(), (*lease).stmts, trace_id);
   }

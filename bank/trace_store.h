@@ -4,10 +4,9 @@
 // Thread safety: every method may be called from several threads at once; one TraceStore
 // owns one SQLite connection and serializes calls on an internal mutex, except ReadTrace,
 // which runs on one of `read_connections` extra connections when there are any: the
-// database is in WAL mode, so those reads run in parallel with each other and with a writer,
-// and never wait for it. Several processes
-// may open the same file; writers take the lock with BEGIN IMMEDIATE and wait up to
-// `busy_timeout_ms`.
+// database is in WAL mode, so those reads run in parallel with each other and with a
+// writer, and never wait for it. Several processes may open the same file; writers take
+// the lock with BEGIN IMMEDIATE and wait up to `busy_timeout_ms`.
 //
 // Input floats: every key, action, progress, gripper and head-input value is checked before
 // anything is written; a NaN or infinite value is INVALID_ARGUMENT, never stored.

@@ -1,7 +1,6 @@
 #include "server/config.h"
 
 #include <arpa/inet.h>
-
 #include <unistd.h>
 
 #include <algorithm>

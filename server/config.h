@@ -55,8 +55,8 @@ struct ServerConfig {
 // text is not a number.
 std::optional<std::uint64_t> ParseCgroupMemoryLimit(std::string_view text);
 
-// The memory this process may use: the smaller of physical RAM and its cgroup's limit
-// (v2 /sys/fs/cgroup/memory.max, else v1 /sys/fs/cgroup/memory/memory.limit_in_bytes).
+// The memory this process may use: the smallest of physical RAM and the limits of its
+// cgroups and their parents (/proc/self/cgroup; v2 memory.max, v1 memory.limit_in_bytes).
 std::uint64_t MemoryLimitBytes();
 
 // `--trace-cache-mib 0`: a quarter of MemoryLimitBytes(), at least 64 MiB. The cache only
