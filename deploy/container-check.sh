@@ -8,7 +8,9 @@
 #      names an image of your own instead);
 #   3. `docker build -f deploy/Dockerfile`;
 #   4. `docker run` with Curve (the image's default; --insecure: TRACEBANK_INSECURE=1), the port
-#      published on 127.0.0.1:$PORT, and a wait (bounded) until `docker inspect` says healthy;
+#      published on 127.0.0.1:$PORT and a memory limit of $MEMORY_MIB, and a wait (bounded)
+#      until `docker inspect` says healthy; the server must have sized its trace cache to a
+#      quarter of that limit (its start-up log line);
 #   5. a Health call from the host with `tracebank-server health` and the container's keys
 #      (the binary given with --server-binary, else the image's own binary copied out), and a
 #      call without keys that must fail (Curve is on); plus the image's probe via `docker exec`;
@@ -17,13 +19,14 @@
 # Every step has a time limit. Exit status 0 when every check passed, 1 otherwise (2: usage).
 #
 #   deploy/container-check.sh [--insecure] [--server-binary PATH]
-# Environment: IMAGE (traceflow/tracebank-server:check), PORT (15555), BASE_IMAGE,
+# Environment: IMAGE (traceflow/tracebank-server:check), PORT (15555), MEMORY_MIB (1024), BASE_IMAGE,
 #   DOCKERD_FLAGS (extra dockerd flags), BUILD_TIMEOUT_S (3600), HEALTHY_TIMEOUT_S (180).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 IMAGE=${IMAGE:-traceflow/tracebank-server:check}
 PORT=${PORT:-15555}
+MEMORY_MIB=${MEMORY_MIB:-1024}
 BASE_IMAGE=${BASE_IMAGE:-}
 BUILD_TIMEOUT_S=${BUILD_TIMEOUT_S:-3600}
 HEALTHY_TIMEOUT_S=${HEALTHY_TIMEOUT_S:-180}
@@ -139,7 +142,7 @@ say "built $IMAGE ($(docker image inspect -f '{{.Size}}' "$IMAGE" | awk '{printf
 env_flags=()
 [ $INSECURE -eq 1 ] && env_flags=(-e TRACEBANK_INSECURE=1)
 # The image's HEALTHCHECK command, run every 2 s instead of 30 s so that the check is quick.
-timeout 60 docker run -d --name "$NAME" -p "127.0.0.1:$PORT:5555" "${env_flags[@]}" \
+timeout 60 docker run -d --name "$NAME" -p "127.0.0.1:$PORT:5555" "${env_flags[@]}" --memory "${MEMORY_MIB}m" \
   --health-interval 2s --health-timeout 5s --health-retries 3 --health-start-period 60s \
   "$IMAGE" --threads 2 > /dev/null || fail "docker run failed (is 127.0.0.1:$PORT free?)"
 say "started container $NAME ($([ $INSECURE -eq 1 ] && echo TRACEBANK_INSECURE=1 || echo Curve)), port 127.0.0.1:$PORT; waiting for healthy (${HEALTHY_TIMEOUT_S} s at most)"
@@ -156,6 +159,12 @@ while true; do
   sleep 1
 done
 say "docker inspect: healthy; last probe: $(docker inspect -f '{{range .State.Health.Log}}{{.Output}}{{end}}' "$NAME" | grep -v '^$' | tail -n 1)"
+want_cache=$(( MEMORY_MIB / 4 > 64 ? MEMORY_MIB / 4 : 64 ))
+cache_line=$(timeout 10 docker logs "$NAME" 2>&1 | grep -m1 "trace cache" || true)
+case "$cache_line" in
+  *"trace cache $want_cache MiB"*) say "memory limit ${MEMORY_MIB} MiB: ${cache_line#* info }" ;;
+  *) fail "with --memory ${MEMORY_MIB}m the trace cache should be $want_cache MiB; the log says: ${cache_line:-nothing}" ;;
+esac
 
 # ---- 5. Health calls ----------------------------------------------------------------------
 out=$(timeout 15 docker exec "$NAME" /usr/local/bin/tracebank-healthcheck 2>&1) || fail "docker exec tracebank-healthcheck: $out"
