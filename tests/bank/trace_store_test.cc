@@ -734,34 +734,45 @@ TEST_F(TraceStoreTest, CheckpointTruncatesTheWal) {
   return SameBits(s.data.actions, want.actions) << " (actions of trace " << s.trace_id << ")";
 }
 
+// A writer thread that imports traces seeded 1..n (MatchesGenerator's), one per commit,
+// once `readers` reader threads have counted themselves in `started`; `done` when it ends.
+struct BackgroundImport {
+  std::atomic<bool> done{false};
+  std::atomic<int> started{0};
+  std::atomic<int> bad{0};  // failed imports, and whatever the readers count as wrong
+  std::thread thread;
+
+  void Start(TraceStore* store, const BankInfo& b, int readers, std::uint32_t n) {
+    thread = std::thread([this, store, b, readers, n] {
+      while (started.load() < readers) std::this_thread::yield();  // every reader is running
+      for (std::uint32_t seed = 1; seed <= n; ++seed) {
+        if (!store->ImportTraces("bank", {MakeTrace(b, 1 + seed % 40, seed)}).ok()) ++bad;
+      }
+      done = true;
+    });
+  }
+};
+
 TEST_F(TraceStoreTest, ReadersSeeWholeTracesWhileAWriterImports) {
   const BankInfo b = SmallBank();
   ASSERT_TRUE(store_->CreateBank(b).ok());
   constexpr std::uint32_t kTraces = 60;
-  std::atomic<bool> done{false};
-  std::atomic<int> bad{0};
   std::atomic<std::int64_t> reads{0};
-  std::atomic<int> started{0};
-  std::thread writer([&] {
-    while (started.load() < 2) std::this_thread::yield();  // both readers are running
-    for (std::uint32_t seed = 1; seed <= kTraces; ++seed) {
-      if (!store_->ImportTraces("bank", {MakeTrace(b, 1 + seed % 40, seed)}).ok()) ++bad;
-    }
-    done = true;
-  });
+  BackgroundImport writer;
+  writer.Start(store_.get(), b, 2, kTraces);
   auto reader = [&](TraceStore* s) {
     std::size_t last_seen = 0;
-    ++started;
+    ++writer.started;
     do {
       auto listed = s->ListTraces("bank");
       if (!listed.ok() || listed->size() < last_seen) {
-        ++bad;
+        ++writer.bad;
         return;
       }
       last_seen = listed->size();
       for (const TraceSummary& ts : *listed) {
         auto t = s->ReadTrace(ts.trace_id);
-        if (!t.ok() || !MatchesGenerator(b, *t)) ++bad;
+        if (!t.ok() || !MatchesGenerator(b, *t)) ++writer.bad;
         ++reads;
       }
       std::int64_t anchors = 0;
@@ -770,17 +781,17 @@ TEST_F(TraceStoreTest, ReadersSeeWholeTracesWhileAWriterImports) {
                                            anchors += r.step % 5 == 0;
                                            return Status::Ok();
                                          });
-      if (!st.ok() || anchors < static_cast<std::int64_t>(last_seen)) ++bad;
-    } while (!done.load());
+      if (!st.ok() || anchors < static_cast<std::int64_t>(last_seen)) ++writer.bad;
+    } while (!writer.done.load());
   };
   auto own = TraceStore::Open(path_);  // a second connection: WAL lets it read during writes
   ASSERT_TRUE(own.ok());
   std::thread r1(reader, own->get());
   std::thread r2(reader, store_.get());  // shares the writer's connection through its mutex
-  writer.join();
+  writer.thread.join();
   r1.join();
   r2.join();
-  EXPECT_EQ(bad.load(), 0);
+  EXPECT_EQ(writer.bad.load(), 0);
   EXPECT_GT(reads.load(), 0);
   EXPECT_EQ(store_->ListTraces("bank")->size(), kTraces);
   EXPECT_TRUE(store_->IntegrityCheck().ok());
@@ -795,38 +806,30 @@ TEST_F(TraceStoreTest, ReadConnectionsServeConcurrentReadsOfWholeTracesDuringImp
   const BankInfo b = SmallBank();
   ASSERT_TRUE(store_->CreateBank(b).ok());
   constexpr std::uint32_t kTraces = 60;
-  std::atomic<bool> done{false};
-  std::atomic<int> bad{0};
   std::atomic<std::int64_t> reads{0};
-  std::atomic<int> started{0};
-  std::thread writer([&] {
-    while (started.load() < 3) std::this_thread::yield();
-    for (std::uint32_t seed = 1; seed <= kTraces; ++seed) {
-      if (!store_->ImportTraces("bank", {MakeTrace(b, 1 + seed % 40, seed)}).ok()) ++bad;
-    }
-    done = true;
-  });
+  BackgroundImport writer;
+  writer.Start(store_.get(), b, 3, kTraces);
   auto reader = [&] {
-    ++started;
+    ++writer.started;
     do {
       auto listed = store_->ListTraces("bank");
       if (!listed.ok()) {
-        ++bad;
+        ++writer.bad;
         return;
       }
       for (const TraceSummary& ts : *listed) {
         auto t = store_->ReadTrace(ts.trace_id);  // committed before it was listed: a reader sees it
-        if (!t.ok() || !MatchesGenerator(b, *t)) ++bad;
+        if (!t.ok() || !MatchesGenerator(b, *t)) ++writer.bad;
         ++reads;
       }
-    } while (!done.load());
+    } while (!writer.done.load());
   };
   std::thread r1(reader), r2(reader), r3(reader);
-  writer.join();
+  writer.thread.join();
   r1.join();
   r2.join();
   r3.join();
-  EXPECT_EQ(bad.load(), 0);
+  EXPECT_EQ(writer.bad.load(), 0);
   EXPECT_GT(reads.load(), 0);
   // After the last import, every trace reads back whole through the pool.
   const auto listed = store_->ListTraces("bank");
