@@ -128,7 +128,8 @@ Status ValidateConfig(const ServerConfig& c) {
   if (c.search_slots < 0 || c.search_slots > 256) return Status::InvalidArgument("--search-slots must be in [0, 256]");
   if (c.search_batch < 1 || c.search_batch > 16) return Status::InvalidArgument("--search-batch must be in [1, 16]");
   if (c.store_readers < 0 || c.store_readers > bank::kMaxReadConnections) {
-    return Status::InvalidArgument("--store-readers must be in [0, " + std::to_string(bank::kMaxReadConnections) + "]");
+    return Status::InvalidArgument("--store-readers must be in [0, " + std::to_string(bank::kMaxReadConnections) +
+                                   "]");
   }
   if (c.trace_cache_mib > (std::size_t{1} << 24)) return Status::InvalidArgument("--trace-cache-mib is too large");
   if (!Contains(kLogLevels, c.log_level)) return Status::InvalidArgument("unknown --log-level '" + c.log_level + "'");
@@ -239,24 +240,21 @@ Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, s
     cmd.kind = Command::Kind::kKeygen;
     return cmd;
   }
-  if (health->parsed()) {
-    if (Status s = ValidateHealthProbeOptions(h); !s.ok()) {
-      err << "tracebank-server health: " << s.message() << "\nRun with --help for more information.\n";
+  // A command whose options do not validate ends with exit status 2 and the reason.
+  auto checked = [&](Command::Kind kind, const char* who, const Status& valid) {
+    if (valid.ok()) {
+      cmd.kind = kind;
+    } else {
+      err << who << ": " << valid.message() << "\nRun with --help for more information.\n";
       cmd.kind = Command::Kind::kExit;
       cmd.exit_code = 2;
-      return cmd;
     }
-    cmd.kind = Command::Kind::kHealth;
     return cmd;
+  };
+  if (health->parsed()) {
+    return checked(Command::Kind::kHealth, "tracebank-server health", ValidateHealthProbeOptions(h));
   }
-  if (Status s = ValidateConfig(c); !s.ok()) {
-    err << "tracebank-server: " << s.message() << "\nRun with --help for more information.\n";
-    cmd.kind = Command::Kind::kExit;
-    cmd.exit_code = 2;
-    return cmd;
-  }
-  cmd.kind = Command::Kind::kServe;
-  return cmd;
+  return checked(Command::Kind::kServe, "tracebank-server", ValidateConfig(c));
 }
 
 }  // namespace traceflow::server
