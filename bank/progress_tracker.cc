@@ -201,6 +201,10 @@ Result<SessionRetrieval> RetrieveForSession(const SimilarityGate& gate,
     TF_ASSIGN_OR_RETURN(const TraceSteps* t, lookup(h));
     out.failure.push_back(window(*t, h, h.step));
   }
+  if (params.deadline && std::chrono::steady_clock::now() > *params.deadline) {
+    return Status::DeadlineExceeded(
+        "the deadline passed while the retrieval ran; the session's cursors are unchanged");
+  }
   *session = std::move(next);
   return out;
 }

@@ -7,7 +7,8 @@
 // local state matching against the step keys, never crossing the episode boundary.
 //
 // Pure math: trace data come from the caller through TraceProvider (the facade loads and
-// caches traces from the store). No I/O, no clock: the facade keeps a session's last-use
+// caches traces from the store). No I/O, and no clock except a caller's deadline, which
+// RetrieveForSession checks before it commits a query. The facade keeps a session's last-use
 // time next to its tracker and expires it by dropping the object (expiry loses only
 // cursors). Thread safety: a ProgressTracker is a plain value, used by one thread at a
 // time; the free functions are reentrant.
@@ -123,7 +124,9 @@ struct RetrievalParams {
   std::int32_t horizon = 10;   // H: actions per window (the policy's chunk length)
   GateFilter filter;           // task scope, visible round, excluded traces
   GateCombiner* combiner = nullptr;  // set: searches may be batched with concurrent ones
-  std::optional<std::chrono::steady_clock::time_point> deadline;  // combined searches: skip past it
+  // Set: a combined search past it is not run, and a query that finishes past it fails
+  // DEADLINE_EXCEEDED (its late answer would be dropped) without moving the session.
+  std::optional<std::chrono::steady_clock::time_point> deadline;
 };
 
 // One retrieved window.
@@ -152,7 +155,8 @@ struct SessionRetrieval {
 //       band when there is no estimate; failure windows start at their anchors.
 // Every trace returned by the gate must be known to the provider with actions of one
 // action_dim (FAILED_PRECONDITION otherwise). INVALID_ARGUMENT on a bad query, n_exec < 0,
-// k < 0 or horizon < 0. On any error the session is left exactly as it was.
+// k < 0 or horizon < 0; DEADLINE_EXCEEDED when it finishes past params.deadline. On any
+// error the session is left exactly as it was.
 Result<SessionRetrieval> RetrieveForSession(const SimilarityGate& gate,
                                             const TraceProvider& provider,
                                             ProgressTracker* session, const float* z,

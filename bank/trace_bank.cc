@@ -7,11 +7,11 @@
 #include <algorithm>
 #include <cmath>
 #include <condition_variable>
-#include <thread>
 #include <map>
 #include <mutex>
 #include <random>
 #include <shared_mutex>
+#include <thread>
 #include <unordered_map>
 #include <utility>
 
@@ -195,10 +195,9 @@ struct TraceBank::Impl {
     return state;
   }
 
-  // Appends the anchors of freshly written traces to the bank's gate.
   // ---- cache warming (options.warm_trace_cache): a low-priority thread loads traces
   // while the cache has room, after Open and after anchors are appended, so that the first
-  // queries that meet a trace do not wait for its read (reads share one SQLite connection).
+  // queries that meet a trace do not wait for its read.
   std::mutex warm_mu;
   std::condition_variable warm_cv;
   bool warm_pending = false;  // guarded by warm_mu
@@ -269,13 +268,14 @@ struct TraceBank::Impl {
     }
   }
 
+  // Appends the anchors of freshly written traces to the bank's gate, then wakes the warmer.
   Status AppendAnchors(BankState& bank, const std::vector<std::int64_t>& trace_ids) {
-    const Status s = AppendAnchorsLocked(bank, trace_ids);
+    const Status s = AppendToGate(bank, trace_ids);
     RequestWarm();
     return s;
   }
 
-  Status AppendAnchorsLocked(BankState& bank, const std::vector<std::int64_t>& trace_ids) {
+  Status AppendToGate(BankState& bank, const std::vector<std::int64_t>& trace_ids) {
     std::unique_lock lock(bank.mu);
     return store->ForEachAnchorOfTraces(trace_ids, [&](Outcome outcome, const float* key, const AnchorRef& ref) {
       return bank.gate.Append(outcome, key, bank.info.key_dim, ref);
@@ -641,13 +641,14 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
                                                                     : request.as_of_round;
 
   PinningProvider provider(impl_->cache.get());
-  // The query works on a copy of the session's cursors, committed only when it finishes in
-  // time: a late answer is dropped by the server, and its caller reports this n_exec again.
-  ProgressTracker tracker = session ? session->tracker : ProgressTracker(impl_->options.tracker);
+  // RetrieveForSession moves the session's cursors only when the query finishes in time: a
+  // late answer is dropped by the server, and its caller reports this n_exec again.
+  ProgressTracker stateless(impl_->options.tracker);
+  ProgressTracker* tracker = session ? &session->tracker : &stateless;
   {
     std::shared_lock lock(bank->mu);
     result.round = std::min(params.filter.as_of_round, bank->latest_round);
-    auto retrieved = RetrieveForSession(bank->gate, provider, &tracker, token.data(),
+    auto retrieved = RetrieveForSession(bank->gate, provider, tracker, token.data(),
                                         static_cast<std::int32_t>(token.size()), request.n_exec, params);
     if (!retrieved.ok()) {
       if (!provider.last_error().ok()) return provider.last_error().WithContext("loading a retrieved trace");
@@ -655,10 +656,6 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
     }
     result.windows = std::move(retrieved).value();
   }
-  if (request.deadline && Clock::now() > *request.deadline) {
-    return Status::DeadlineExceeded("the deadline passed while the retrieval ran; the session's cursors are unchanged");
-  }
-  if (session) session->tracker = std::move(tracker);
   result.token = std::move(token);
   result.compute_us =
       std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - start).count();

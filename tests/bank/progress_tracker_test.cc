@@ -326,6 +326,31 @@ TEST(ProgressTrackerTest, UntrackedTracesStillAdvanceAndNewOnesStartAtTheirAncho
   EXPECT_NEAR(*r->progress, 20.0f / 39.0f, 1e-6);
 }
 
+// A query that finishes past its deadline fails and leaves the session as it was; the same
+// query within its deadline moves it.
+TEST(ProgressTrackerTest, AQueryPastItsDeadlineLeavesTheSessionUntouched) {
+  constexpr int d = 64;
+  const OwnedTrace t1 = MakeTrace(1, 40, d, [](int s) { return Basis(d, 1 + s); });
+  SimilarityGate gate(d);
+  AddAnchors(&gate, t1);
+  MapProvider provider;
+  provider.Add(t1);
+  RetrievalParams params;
+  params.k_pos = 1;
+  params.horizon = 2;
+  ProgressTracker session;
+  ASSERT_TRUE(RetrieveForSession(gate, provider, &session, Basis(d, 11).data(), d, 0, params).ok());
+  ASSERT_EQ(session.cursor(1), 10);
+  params.deadline = std::chrono::steady_clock::now() - std::chrono::milliseconds(1);
+  auto late = RetrieveForSession(gate, provider, &session, Basis(d, 26).data(), d, 5, params);
+  EXPECT_EQ(late.status().code(), StatusCode::kDeadlineExceeded);
+  EXPECT_EQ(session.cursor(1), 10);
+  EXPECT_EQ(session.queries(), 1);
+  params.deadline = std::chrono::steady_clock::now() + std::chrono::seconds(60);
+  ASSERT_TRUE(RetrieveForSession(gate, provider, &session, Basis(d, 26).data(), d, 5, params).ok());
+  EXPECT_EQ(session.cursor(1), 25);
+}
+
 TEST(ProgressTrackerTest, FailureBandFollowsTheSessionEstimate) {
   constexpr int d = 8;
   const std::vector<float> e0 = Basis(d, 0);
