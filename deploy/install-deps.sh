@@ -13,6 +13,13 @@ packages=(
   libgtest-dev libgmock-dev libbenchmark-dev
   nlohmann-json3-dev libcli11-dev libssl-dev libhdf5-dev libzip-dev gnuplot-nox
   python3 python3-zmq python3-protobuf python3-numpy python3-h5py
+  # Policy serving and the robot bridge (SPEC section 11): WebSocket + msgpack in C++.
+  libwebsocketpp-dev libasio-dev libmsgpack-cxx-dev
+  # The Python package (python/): bindings, torch guidance, the openpi-compatible server.
+  pybind11-dev python3-pybind11 python3-dev python3-torch python3-pytest
+  python3-websockets python3-msgpack python3-pip python3-setuptools python3-wheel
+  # The MuJoCo benchmark (sim/).
+  libmujoco-dev
 )
 
 missing=()
