@@ -251,8 +251,9 @@ void Bracket(const std::vector<double>& pos, double s, std::size_t& cursor, std:
 }  // namespace
 
 Status AlignerConfig::Validate() const {
-  if (vote_neighbors < 1) {
-    return Status::InvalidArgument("aligner config: vote_neighbors must be >= 1, got " +
+  if (vote_neighbors < 1 || vote_neighbors > kMaxVoteNeighbors) {
+    return Status::InvalidArgument("aligner config: vote_neighbors must be in [1, " +
+                                   std::to_string(kMaxVoteNeighbors) + "], got " +
                                    std::to_string(vote_neighbors));
   }
   TF_RETURN_IF_ERROR(RequireFinite("runtime_blend", runtime_blend));

@@ -20,9 +20,12 @@
 
 namespace traceflow::bank {
 
+// The most round-0 anchors that may vote per step.
+inline constexpr int kMaxVoteNeighbors = 1024;
+
 // Align_[0,1] settings (SPEC §7 defaults).
 struct AlignerConfig {
-  int vote_neighbors = 16;          // M: round-0 anchors voting per step (>= 1)
+  int vote_neighbors = 16;          // M: round-0 anchors voting per step, 1 … kMaxVoteNeighbors
   float runtime_blend = 0.0f;       // α in [0,1]: weight of the clipped runtime estimate j/(L−1)
   float runtime_clip = 0.1f;        // δ >= 0: the runtime estimate is clipped to vote ± δ (progress units)
   float max_forward_factor = 3.0f;  // F_max > 0: success increment limit F_max / max(L_ref−1, 1)

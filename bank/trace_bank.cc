@@ -484,7 +484,7 @@ Result<std::int64_t> TraceBank::CommitRound(const std::string& bank, const std::
 Result<SessionInfo> TraceBank::OpenSession(const std::string& bank, const std::string& task,
                                            const SessionOptions& options) {
   TF_ASSIGN_OR_RETURN(auto state, impl_->RequireBank(bank));
-  if (task.empty()) return Status::InvalidArgument("a session needs a task name");
+  TF_RETURN_IF_ERROR(ValidateTaskName(task).WithContext("a session"));
   auto session = std::make_shared<Session>();
   session->tracker = ProgressTracker(impl_->options.tracker);
   session->info.bank = bank;
@@ -492,7 +492,8 @@ Result<SessionInfo> TraceBank::OpenSession(const std::string& bank, const std::s
   session->info.as_of_round = state->ServingRound();
   if (options.as_of_round.has_value()) {
     std::shared_lock lock(state->mu);
-    if (*options.as_of_round < 0 || *options.as_of_round > state->latest_round) {
+    if (*options.as_of_round < 0) return Status::InvalidArgument("as_of_round must be >= 0");
+    if (*options.as_of_round > state->latest_round) {
       return Status::NotFound("bank '" + bank + "' has no round " + std::to_string(*options.as_of_round));
     }
     session->info.as_of_round = *options.as_of_round;
@@ -616,6 +617,7 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
     }
     case TaskScope::kTasks: {
       if (request.tasks.empty()) return Status::InvalidArgument("scope tasks needs at least one task name");
+      for (const std::string& name : request.tasks) TF_RETURN_IF_ERROR(ValidateTaskName(name).WithContext("tasks"));
       for (const std::string& name : request.tasks) {
         TF_ASSIGN_OR_RETURN(auto id, impl_->LookupTask(name));
         if (id) task_ids.push_back(*id);

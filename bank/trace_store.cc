@@ -1107,7 +1107,8 @@ Status TraceStore::ValidateTrace(const BankInfo& bank, const TraceData& t, std::
   auto bad_step = [&](std::size_t j, const std::string& what) {
     return Status::InvalidArgument(label + ": step " + std::to_string(j) + ": " + what);
   };
-  if (t.task.empty()) return bad("task name is empty");
+  if (Status s = ValidateTaskName(t.task); !s.ok()) return bad(s.message());
+  if (Status s = ValidateMetadataSize(t.metadata_json); !s.ok()) return bad(s.message());
   if (t.length < 1 || t.length > std::numeric_limits<std::int32_t>::max()) {
     return bad("length " + std::to_string(t.length) + " is not in [1, 2^31-1]");
   }
@@ -1369,7 +1370,7 @@ const char* EpisodeStateName(EpisodeState state) {
 
 Result<std::int64_t> TraceStore::CreateEpisode(const std::string& bank, const std::string& task,
                                                std::int64_t collected_round, std::uint64_t session_id) {
-  if (task.empty()) return Status::InvalidArgument("an episode needs a task name");
+  TF_RETURN_IF_ERROR(ValidateTaskName(task).WithContext("an episode"));
   std::lock_guard lock(impl_->mu);
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
@@ -1463,6 +1464,7 @@ Result<EpisodeInfo> TraceStore::FinishEpisode(std::int64_t episode_id, Outcome o
   if (!metadata_json.empty() && !IsJsonObject(metadata_json)) {
     return Status::InvalidArgument("episode " + std::to_string(episode_id) + ": metadata is not a JSON object");
   }
+  TF_RETURN_IF_ERROR(ValidateMetadataSize(metadata_json).WithContext("episode " + std::to_string(episode_id)));
   std::lock_guard lock(impl_->mu);
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(episode_id));

@@ -4,12 +4,26 @@
 // All arrays are row-major float32. Values only: no handles, no I/O, safe to copy.
 #pragma once
 
+#include <cstddef>
 #include <cstdint>
 #include <optional>
 #include <string>
+#include <string_view>
 #include <vector>
 
+#include "common/status.h"
+
 namespace traceflow::bank {
+
+// Limits on free text (docs/protocol.md §3): task names and a trace's or episode's metadata.
+inline constexpr std::size_t kMaxTaskNameBytes = 256;
+inline constexpr std::size_t kMaxMetadataBytes = 64 * 1024;
+
+// OK for a task name of 1 to kMaxTaskNameBytes bytes without control characters;
+// INVALID_ARGUMENT naming the problem otherwise.
+Status ValidateTaskName(std::string_view task);
+// OK when `metadata_json` is at most kMaxMetadataBytes bytes (the JSON check is the store's).
+Status ValidateMetadataSize(std::string_view metadata_json);
 
 // Terminal bit y of a trace.
 enum class Outcome : std::uint8_t { kFailure = 0, kSuccess = 1 };

@@ -145,6 +145,10 @@ Result<bank::TraceData> DecodeTrace(const v1::Trace& t, const bank::BankInfo& in
     d.gripper = std::move(g.values);
   }
   if (t.has_head_inputs()) {
+    if (info.head_input_dim == 0) {
+      return Status::FailedPrecondition(where + ".head_inputs given, but bank '" + info.name +
+                                        "' has no retrieval head (head_input_dim 0)");
+    }
     TF_ASSIGN_OR_RETURN(proto::DecodedTensor h, proto::DecodeTensorShaped(t.head_inputs(), where + ".head_inputs",
                                                                            {length, info.head_input_dim}));
     d.head_inputs = std::move(h.values);
@@ -314,7 +318,7 @@ Status DoStackRound(Env& env, const v1::StackRoundRequest& req, v1::StackRoundRe
   o.dry_run = req.dry_run();
   if (req.has_expected_round()) o.expected_round = req.expected_round();
   const v1::AlignmentOptions& a = req.alignment();
-  if (a.has_vote_neighbors()) o.aligner.vote_neighbors = SaturateInt32(a.vote_neighbors());
+  if (a.has_vote_neighbors()) o.aligner.vote_neighbors = SaturateInt32(a.vote_neighbors());  // > 1024: refused
   if (a.has_runtime_blend()) o.aligner.runtime_blend = a.runtime_blend();
   if (a.has_runtime_clip()) o.aligner.runtime_clip = a.runtime_clip();
   if (a.has_max_forward_factor()) o.aligner.max_forward_factor = a.max_forward_factor();
@@ -365,6 +369,9 @@ Status DoExportTraces(Env& env, const v1::ExportTracesRequest& req, v1::ExportTr
     for (std::int64_t id : req.trace_ids()) {
       const bool seen = std::any_of(visible.begin(), visible.end(), [&](const bank::TraceSummary& t) { return t.trace_id == id; });
       if (!seen) return Status::NotFound("bank '" + req.bank() + "' has no trace " + std::to_string(id));
+      if (std::find(ids.begin(), ids.end(), id) != ids.end()) {
+        return Status::InvalidArgument("trace_ids names trace " + std::to_string(id) + " twice");
+      }
       ids.push_back(id);
     }
   } else if (req.has_round()) {
@@ -419,7 +426,10 @@ Status DoRetrieve(Env& env, const v1::RetrieveRequest& req, v1::RetrieveReply* r
     TF_ASSIGN_OR_RETURN(proto::DecodedTensor input, proto::DecodeTensorShaped(req.head_input(), "head_input", {-1}));
     r.head_input = std::move(input.values);
   }
-  r.n_exec = SaturateInt32(req.n_exec());
+  if (req.n_exec() > static_cast<std::uint32_t>(INT32_MAX)) {
+    return Status::InvalidArgument("n_exec " + std::to_string(req.n_exec()) + " is above 2^31-1");
+  }
+  r.n_exec = static_cast<std::int32_t>(req.n_exec());
   if (req.has_k_pos()) r.k_pos = SaturateInt32(req.k_pos());
   if (req.has_k_neg()) r.k_neg = SaturateInt32(req.k_neg());
   if (req.has_horizon()) r.horizon = SaturateInt32(req.horizon());
