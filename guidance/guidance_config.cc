@@ -11,6 +11,12 @@ Status RequireFinite(std::string_view name, float value) {
                                  std::to_string(value));
 }
 
+Status RequireAtMost(std::string_view name, float value, float high) {
+  if (value <= high) return Status::Ok();
+  return Status::InvalidArgument("guidance config: " + std::string(name) + " must be <= " + std::to_string(high) +
+                                 ", got " + std::to_string(value));
+}
+
 Status RequireAtLeast(std::string_view name, float value, float low, bool strict) {
   TF_RETURN_IF_ERROR(RequireFinite(name, value));
   const bool ok = strict ? value > low : value >= low;
@@ -41,10 +47,16 @@ Status GuidanceConfig::Validate() const {
     return Status::InvalidArgument("guidance config: k_pos and k_neg must be >= 0, got " +
                                    std::to_string(k_pos) + " and " + std::to_string(k_neg));
   }
-  TF_RETURN_IF_ERROR(RequireAtLeast("sigma_pos", sigma_pos, 0.0f, /*strict=*/true));
-  TF_RETURN_IF_ERROR(RequireAtLeast("sigma_neg", sigma_neg, 0.0f, /*strict=*/true));
+  // σ in [1e-6, 1e6] keeps 1/(2σ²) a finite float; λ, β and the temperature at most 1e6
+  // keep every product of the field finite for inputs within kMaxGuidanceMagnitude.
+  TF_RETURN_IF_ERROR(RequireAtLeast("sigma_pos", sigma_pos, kMinSigma, false));
+  TF_RETURN_IF_ERROR(RequireAtMost("sigma_pos", sigma_pos, kMaxSigma));
+  TF_RETURN_IF_ERROR(RequireAtLeast("sigma_neg", sigma_neg, kMinSigma, false));
+  TF_RETURN_IF_ERROR(RequireAtMost("sigma_neg", sigma_neg, kMaxSigma));
   TF_RETURN_IF_ERROR(RequireAtLeast("lambda_max", lambda_max, 0.0f, false));
+  TF_RETURN_IF_ERROR(RequireAtMost("lambda_max", lambda_max, kMaxGain));
   TF_RETURN_IF_ERROR(RequireAtLeast("beta_neg", beta_neg, 0.0f, false));
+  TF_RETURN_IF_ERROR(RequireAtMost("beta_neg", beta_neg, kMaxGain));
   TF_RETURN_IF_ERROR(RequireAtLeast("t_cut", t_cut, 0.0f, false));
   if (!(t_cut < 1.0f)) {
     return Status::InvalidArgument("guidance config: t_cut must be < 1, got " + std::to_string(t_cut));
@@ -53,6 +65,7 @@ Status GuidanceConfig::Validate() const {
   TF_RETURN_IF_ERROR(RequireAtLeast("c_neg", c_neg, 0.0f, false));
   TF_RETURN_IF_ERROR(RequireAtLeast("c_total", c_total, 0.0f, false));
   TF_RETURN_IF_ERROR(RequireAtLeast("temperature", temperature, 0.0f, false));
+  TF_RETURN_IF_ERROR(RequireAtMost("temperature", temperature, kMaxGain));
   if (mode != GuidanceMode::kBounded && mode != GuidanceMode::kDirect) {
     return Status::InvalidArgument("guidance config: unknown mode");
   }

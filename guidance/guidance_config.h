@@ -20,6 +20,14 @@ std::string_view GuidanceModeName(GuidanceMode mode);
 // Parses "bounded" / "direct"; INVALID_ARGUMENT otherwise.
 Result<GuidanceMode> ParseGuidanceMode(std::string_view name);
 
+// Numeric ranges that keep every quantity of the field a finite float (docs/guidance.md,
+// "Numeric range"). Chunks, velocities and windows are in the policy's normalized action
+// coordinates, where values are O(1): a value beyond ±1e9 means something upstream broke.
+inline constexpr float kMaxGuidanceMagnitude = 1e9f;  // |A_t|, |v|, |window| entries
+inline constexpr float kMinSigma = 1e-6f;             // σ± range
+inline constexpr float kMaxSigma = 1e6f;
+inline constexpr float kMaxGain = 1e6f;               // λ_max, β−, temperature at most
+
 struct GuidanceConfig {
   int steps = 10;              // Euler steps from t = 1 to t = 0; Δt = 1/steps
   int k_pos = 16;              // K+: success windows asked of the bank
@@ -35,8 +43,8 @@ struct GuidanceConfig {
   float temperature = 10.0f;   // success prior w_i = softmax_i(temperature · a_i)
   GuidanceMode mode = GuidanceMode::kBounded;
 
-  // OK when every field is in range: steps >= 1, k >= 0, σ > 0, λ_max >= 0, β− >= 0,
-  // 0 <= t_cut < 1, caps >= 0, temperature >= 0, all finite. INVALID_ARGUMENT otherwise,
+  // OK when every field is in range: steps >= 1, k >= 0, σ in [1e-6, 1e6],
+  // 0 <= λ_max, β−, temperature <= 1e6, 0 <= t_cut < 1, caps >= 0, all finite. INVALID_ARGUMENT otherwise,
   // naming the field and its value.
   Status Validate() const;
 

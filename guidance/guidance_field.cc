@@ -21,6 +21,16 @@ bool CapNorm(float* x, std::size_t n, float* norm, float limit) {
   return true;
 }
 
+// INVALID_ARGUMENT naming the first entry of x (finite, checked before) beyond ±kMaxGuidanceMagnitude.
+Status OutOfRange(const char* what, const float* x, std::size_t n, int dim) {
+  std::size_t i = 0;
+  while (i < n && std::fabs(x[i]) <= kMaxGuidanceMagnitude) ++i;
+  const auto d = static_cast<std::size_t>(dim);
+  return Status::InvalidArgument(std::string(what) + " holds " + std::to_string(i < n ? x[i] : 0.0f) + " at row " +
+                                 std::to_string(i / d) + ", column " + std::to_string(i % d) +
+                                 ", beyond the guidance range ±1e9");
+}
+
 Status CheckWindows(const char* outcome, const WindowSet& set, const ChunkShape& shape,
                     bool needs_similarities) {
   if (set.count == 0) return Status::Ok();
@@ -30,12 +40,15 @@ Status CheckWindows(const char* outcome, const WindowSet& set, const ChunkShape&
   }
   const std::size_t per = shape.size();
   for (std::size_t i = 0; i < set.count; ++i) {
-    const std::size_t bad = FirstNonFinite(set.windows + i * per, per);
+    const float* w = set.windows + i * per;
+    if (AllWithin(w, per, kMaxGuidanceMagnitude)) continue;
+    const std::size_t bad = FirstNonFinite(w, per);
     if (bad != per) {
       return Status::InvalidArgument(std::string(outcome) + " window " + std::to_string(i) +
                                      " holds a non-finite value at row " + std::to_string(bad / shape.dim) +
                                      ", column " + std::to_string(bad % shape.dim));
     }
+    return OutOfRange((std::string(outcome) + " window " + std::to_string(i)).c_str(), w, per, shape.dim);
   }
   if (needs_similarities) {
     TF_RETURN_IF_ERROR(CheckFinite(set.similarities, set.count, std::string(outcome) + " similarities"));
@@ -68,8 +81,14 @@ Status GuidanceField::Compute(const float* a_t, float t, const float* v, float* 
   const std::size_t n = shape_.size();
   if (!std::isfinite(t)) return Status::InvalidArgument("solver time t must be finite");
   // The fast check runs every step; the exact search only names the culprit.
-  if (!AllFinite(a_t, n)) TF_RETURN_IF_ERROR(CheckFinite(a_t, n, "A_t"));
-  if (!AllFinite(v, n)) TF_RETURN_IF_ERROR(CheckFinite(v, n, "v_base"));
+  if (!AllWithin(a_t, n, kMaxGuidanceMagnitude)) {
+    TF_RETURN_IF_ERROR(CheckFinite(a_t, n, "A_t"));
+    return OutOfRange("A_t", a_t, n, shape_.dim);
+  }
+  if (!AllWithin(v, n, kMaxGuidanceMagnitude)) {
+    TF_RETURN_IF_ERROR(CheckFinite(v, n, "v_base"));
+    return OutOfRange("v_base", v, n, shape_.dim);
+  }
 
   StepRecord rec;
   rec.t = t;

@@ -10,8 +10,10 @@
 // Thread safety: a field owns scratch buffers, so one field serves one sampler at a time;
 // distinct fields may run concurrently. The field packs its own copy of the windows' active
 // blocks at construction (once per query): the caller's buffers may go away afterwards.
-// NaN or Inf in windows, similarities, A_t or v_base is rejected with INVALID_ARGUMENT,
-// and the output is then left untouched; a non-finite value never reaches g.
+// NaN or Inf in windows, similarities, A_t or v_base, or an entry of a window, A_t or v_base
+// beyond ±kMaxGuidanceMagnitude (1e9), is rejected with INVALID_ARGUMENT, and the output is
+// then left untouched; within that range every quantity of the field (responsibilities,
+// scores, norms, the step record) is finite: g is finite or an error.
 #pragma once
 
 #include <cstddef>
@@ -56,7 +58,7 @@ class GuidanceField {
 
   // Writes g(A_t, t, v) into `g` (H×d; padded columns 0) and fills `record` if non-null.
   // For t <= t_cut, or with no windows at all, g is exactly zero and no kernel math runs.
-  // INVALID_ARGUMENT when `a_t` or `v` holds NaN/Inf.
+  // INVALID_ARGUMENT when `a_t` or `v` holds NaN/Inf or a value beyond ±1e9.
   Status Compute(const float* a_t, float t, const float* v, float* g, StepRecord* record);
 
   const GuidanceConfig& config() const { return config_; }

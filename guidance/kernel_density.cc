@@ -178,6 +178,36 @@ TF_GUIDANCE_MULTIVERSION bool AllFiniteKernel(const float* x, std::size_t n) {
   return z == 0.0f;
 }
 
+// True when every value is finite and |x| <= bound: the finiteness test above plus a
+// running maximum of |x| (a NaN never wins a comparison, so the first test catches it).
+TF_GUIDANCE_MULTIVERSION bool AllWithinKernel(const float* x, std::size_t n, float bound) {
+  V8 z{}, m{}, v;
+  std::size_t j = 0;
+  for (; j + 8 <= n; j += 8) {
+    Load8(&v, x + j);
+    z += v - v;
+    const V8 a = v < 0 ? -v : v;
+    m = a > m ? a : m;
+  }
+  float zs = Sum8(z);
+  float lanes[8];
+  std::memcpy(lanes, &m, sizeof m);
+  float mx = 0.0f;
+  for (float l : lanes) mx = std::max(mx, l);
+  for (; j < n; ++j) {
+    zs += x[j] - x[j];
+    mx = std::max(mx, std::fabs(x[j]));
+  }
+  return zs == 0.0f && mx <= bound;
+}
+
+// Σ x² in double, for the rare chunk whose float sum of squares overflows.
+double SquaredNormDouble(const float* x, std::size_t n) {
+  double s = 0.0;
+  for (std::size_t j = 0; j < n; ++j) s += static_cast<double>(x[j]) * x[j];
+  return s;
+}
+
 using RowMatrix = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 using ConstBlock = Eigen::Map<const RowMatrix, Eigen::Unaligned, Eigen::OuterStride<>>;
 using ConstFlat = Eigen::Map<const Eigen::VectorXf>;
@@ -209,7 +239,8 @@ KernelDensity::KernelDensity(ChunkShape shape, const float* windows, const float
       sq_norm_(count),
       a_centred_(active_),
       acc_(active_),
-      r_(count) {
+      r_(count),
+      logits_(count) {
   if (count_ == 0) return;
   for (std::size_t i = 0; i < count_; ++i) PackActive(shape_, windows + i * shape_.size(), &centred_[i * active_]);
   // μ in double, so that the centring itself adds no error worth counting.
@@ -227,32 +258,36 @@ KernelDensity::KernelDensity(ChunkShape shape, const float* windows, const float
 }
 
 void KernelDensity::Logits(const float* a) {
-  // A' = A − μ, packed, and ‖A'‖², in one pass.
-  float a_sq = 0.0f;
+  // A' = A − μ, packed, in one pass.
   if (shape_.robot_dim == shape_.dim) {
-    a_sq = SubtractSquaredNorm(a, mean_.data(), a_centred_.data(), active_);
+    SubtractSquaredNorm(a, mean_.data(), a_centred_.data(), active_);
   } else {
     const auto dr = static_cast<std::size_t>(shape_.robot_dim);
     for (int h = 0; h < shape_.horizon; ++h) {
       const std::size_t row = static_cast<std::size_t>(h) * dr;
-      a_sq += SubtractSquaredNorm(a + static_cast<std::size_t>(h) * shape_.dim, &mean_[row], &a_centred_[row], dr);
+      SubtractSquaredNorm(a + static_cast<std::size_t>(h) * shape_.dim, &mean_[row], &a_centred_[row], dr);
     }
   }
   // All K dot products A'·C_i in one pass over the packed windows.
   PackedDots(centred_.data(), count_, active_, a_centred_.data(), r_.data());
-  const float inv_two_var = 1.0f / (2.0f * sigma_ * sigma_);
+  // ‖A − A_i‖² = ‖A'‖² − 2 A'·C_i + ‖C_i‖². The ‖A'‖² term is the same for every window and
+  // cancels in the normalization, so it is left out: far from the windows it would dwarf
+  // the terms that tell them apart and float rounding would erase the difference. The
+  // logits are formed in double, where no product of in-range inputs overflows.
+  const double inv_two_var = 1.0 / (2.0 * static_cast<double>(sigma_) * sigma_);
   for (std::size_t i = 0; i < count_; ++i) {
-    const float sq = std::max(0.0f, a_sq - 2.0f * r_[i] + sq_norm_[i]);  // ≥ 0 despite rounding
-    r_[i] = log_prior_[i] - sq * inv_two_var;
+    logits_[i] = static_cast<double>(log_prior_[i]) -
+                 (static_cast<double>(sq_norm_[i]) - 2.0 * static_cast<double>(r_[i])) * inv_two_var;
   }
 }
 
 void KernelDensity::ComputeResponsibilities(const float* a) {
   Logits(a);
-  Eigen::Map<Eigen::ArrayXf> resp(r_.data(), static_cast<Eigen::Index>(count_));
   // The largest term is exp(0) = 1, so the sum is >= 1 and never 0/0.
-  resp = (resp - resp.maxCoeff()).exp();
-  resp /= resp.sum();
+  const double max_logit = *std::max_element(logits_.begin(), logits_.end());
+  double sum = 0.0;
+  for (std::size_t i = 0; i < count_; ++i) sum += (logits_[i] = std::exp(logits_[i] - max_logit));
+  for (std::size_t i = 0; i < count_; ++i) r_[i] = static_cast<float>(logits_[i] / sum);
 }
 
 void KernelDensity::Responsibilities(const float* a, float* r) {
@@ -273,6 +308,7 @@ float KernelDensity::Score(const float* a, float scale, float* score) {
   float sq = 0.0f;
   if (shape_.robot_dim == shape_.dim) {
     sq = ScaledDifferenceSquaredNorm(acc_.data(), a_centred_.data(), factor, score, active_);
+    if (!std::isfinite(sq)) sq = static_cast<float>(SquaredNormDouble(score, active_));
   } else {
     const auto dr = static_cast<std::size_t>(shape_.robot_dim);
     for (int h = 0; h < shape_.horizon; ++h) {
@@ -281,7 +317,11 @@ float KernelDensity::Score(const float* a, float scale, float* score) {
       sq += ScaledDifferenceSquaredNorm(&acc_[row], &a_centred_[row], factor, out, dr);
       std::fill(out + dr, out + shape_.dim, 0.0f);  // padded columns get no guidance
     }
+    if (!std::isfinite(sq)) sq = static_cast<float>(SquaredNormDouble(score, shape_.size()));
   }
+  // Beyond float's range the norm itself is computed in double (squares of in-range
+  // scores can overflow a float sum even though the score and its norm do not).
+  if (!std::isfinite(sq)) return static_cast<float>(std::sqrt(SquaredNormDouble(score, shape_.size())));
   return std::sqrt(sq);
 }
 
@@ -316,22 +356,30 @@ float ActiveBlockNorm(const ChunkShape& shape, const float* chunk) {
 float SquaredNorm(const float* x, std::size_t n) { return SquaredNormKernel(x, n); }
 
 float AddSquaredNorm(const float* a, const float* b, float* out, std::size_t n) {
-  return AddSquaredNormKernel(a, b, out, n);
+  const float sq = AddSquaredNormKernel(a, b, out, n);
+  if (std::isfinite(sq)) return sq;
+  return static_cast<float>(std::min(SquaredNormDouble(out, n),
+                                     static_cast<double>(std::numeric_limits<float>::max())));
 }
 
 bool AllFinite(const float* x, std::size_t n) { return AllFiniteKernel(x, n); }
 
+bool AllWithin(const float* x, std::size_t n, float bound) { return AllWithinKernel(x, n, bound); }
+
 void LogSoftmaxPrior(const float* similarities, std::size_t n, float temperature, float* log_w) {
   if (n == 0) return;
-  float max_logit = -std::numeric_limits<float>::infinity();
+  // In double: temperature · a of a finite similarity never overflows there, and the
+  // log-weights of the losing windows may then round to -inf as floats (weight 0).
+  std::vector<double> logit(n);
+  double max_logit = -std::numeric_limits<double>::infinity();
   for (std::size_t i = 0; i < n; ++i) {
-    log_w[i] = temperature * similarities[i];
-    max_logit = std::max(max_logit, log_w[i]);
+    logit[i] = static_cast<double>(temperature) * similarities[i];
+    max_logit = std::max(max_logit, logit[i]);
   }
-  float sum = 0.0f;
-  for (std::size_t i = 0; i < n; ++i) sum += std::exp(log_w[i] - max_logit);
-  const float log_norm = max_logit + std::log(sum);
-  for (std::size_t i = 0; i < n; ++i) log_w[i] -= log_norm;
+  double sum = 0.0;
+  for (std::size_t i = 0; i < n; ++i) sum += std::exp(logit[i] - max_logit);
+  const double log_norm = max_logit + std::log(sum);
+  for (std::size_t i = 0; i < n; ++i) log_w[i] = static_cast<float>(logit[i] - log_norm);
 }
 
 void LogUniformPrior(std::size_t n, float* log_w) {

@@ -11,8 +11,10 @@
 // packed contiguously and centred on their mean μ, with ‖A_i − μ‖² precomputed. A step then
 // needs one dot product and one multiply-add per window element:
 //   ‖A − A_i‖² = ‖A'‖² − 2 A'·C_i + ‖C_i‖²,   A' = A − μ,  C_i = A_i − μ,
-// and the centring keeps the float cancellation error at the scale of the windows' spread,
-// not of their distance from the origin.
+// where ‖A'‖² is common to every window and cancels in r_i, so it is never formed: the
+// responsibilities stay exact however far A is from the windows (a window 1e5 away is
+// still told apart from its neighbours), and the centring keeps the rounding at the scale
+// of the windows' spread. Logits and their normalization run in double.
 //
 // Thread safety: the density owns scratch buffers; one thread uses it at a time.
 // Inputs are not re-checked here for NaN: GuidanceField checks them once per query.
@@ -65,7 +67,8 @@ class KernelDensity {
   std::vector<float> sq_norm_;    // ‖C_i‖², count
   std::vector<float> a_centred_;  // scratch: A − μ, active
   std::vector<float> acc_;        // scratch: Σ r_i C_i, active
-  std::vector<float> r_;          // scratch: logits, then responsibilities
+  std::vector<float> r_;          // scratch: dot products A'·C_i, then responsibilities
+  std::vector<double> logits_;    // scratch: logits, count
 };
 
 // Returns the Frobenius norm of a chunk's active H×d_robot block (SPEC §1).
@@ -78,6 +81,8 @@ float SquaredNorm(const float* x, std::size_t n);
 float AddSquaredNorm(const float* a, const float* b, float* out, std::size_t n);
 // True when every value is finite.
 bool AllFinite(const float* x, std::size_t n);
+// True when every value is finite and within ±bound.
+bool AllWithin(const float* x, std::size_t n, float bound);
 
 // Writes log w_i = log softmax_i(temperature · a_i) for n similarities (stable form).
 void LogSoftmaxPrior(const float* similarities, std::size_t n, float temperature, float* log_w);
