@@ -17,246 +17,22 @@
 
 #include <nlohmann/json.hpp>
 
+#include "bank/sqlite_db.h"
+#include "bank/store_schema.h"
 #include "common/finite.h"
 
 namespace traceflow::bank {
+
+using sqlite::DbPtr;
+using sqlite::Exec;
+using sqlite::PragmaInt;
+using sqlite::PragmaText;
+using sqlite::Query;
+using sqlite::SqlError;
+using sqlite::StmtPtr;
+using sqlite::Txn;
+
 namespace {
-
-// ---- Schema -------------------------------------------------------------------------
-//
-// Forward-only migrations: kMigrations[i] brings the file from version i to i + 1, in one
-// transaction that also sets PRAGMA user_version. Never edit a step that has shipped; add
-// a new one. See docs/bank.md ("Schema") for the tables and how later features extend them.
-constexpr const char* kMigrations[] = {
-    // v1: banks, rounds, tasks, traces, steps, retrieval heads.
-    R"sql(
-CREATE TABLE retrieval_heads (
-  fingerprint    TEXT PRIMARY KEY NOT NULL,
-  metadata_json  TEXT NOT NULL DEFAULT '{}',
-  path           TEXT NOT NULL DEFAULT '',
-  created_unix_s INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER))
-) WITHOUT ROWID;
-
-CREATE TABLE banks (
-  bank_id          INTEGER PRIMARY KEY,
-  name             TEXT NOT NULL UNIQUE,
-  key_dim          INTEGER NOT NULL CHECK (key_dim > 0),
-  action_dim       INTEGER NOT NULL CHECK (action_dim > 0),
-  anchor_stride    INTEGER NOT NULL CHECK (anchor_stride >= 1),
-  head_input_dim   INTEGER NOT NULL DEFAULT 0 CHECK (head_input_dim >= 0),
-  head_fingerprint TEXT REFERENCES retrieval_heads (fingerprint),
-  created_unix_s   INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER))
-);
-
-CREATE TABLE rounds (
-  bank_id        INTEGER NOT NULL REFERENCES banks (bank_id) ON DELETE CASCADE,
-  round          INTEGER NOT NULL CHECK (round >= 0),
-  created_unix_s INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER)),
-  PRIMARY KEY (bank_id, round)
-) WITHOUT ROWID;
-
-CREATE TABLE tasks (
-  task_id INTEGER PRIMARY KEY,
-  name    TEXT NOT NULL UNIQUE
-);
-
-CREATE TABLE traces (
-  trace_id       INTEGER PRIMARY KEY AUTOINCREMENT,
-  bank_id        INTEGER NOT NULL,
-  round          INTEGER NOT NULL,
-  task_id        INTEGER NOT NULL REFERENCES tasks (task_id),
-  outcome        INTEGER NOT NULL CHECK (outcome IN (0, 1)),
-  source         INTEGER NOT NULL CHECK (source IN (0, 1)),
-  length         INTEGER NOT NULL CHECK (length >= 1),
-  metadata_json  TEXT NOT NULL DEFAULT '{}',
-  created_unix_s INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER)),
-  FOREIGN KEY (bank_id, round) REFERENCES rounds (bank_id, round) ON DELETE CASCADE
-);
-CREATE INDEX traces_by_bank_round ON traces (bank_id, round);
-
-CREATE TABLE steps (
-  trace_id   INTEGER NOT NULL REFERENCES traces (trace_id) ON DELETE CASCADE,
-  step       INTEGER NOT NULL CHECK (step >= 0),
-  progress   REAL NOT NULL,
-  gripper    REAL,
-  key        BLOB NOT NULL,
-  action     BLOB NOT NULL,
-  head_input BLOB,
-  PRIMARY KEY (trace_id, step)
-);
-)sql",
-    // v2: pinning and forking of banks; recorded episodes (pending rollouts) and their steps.
-    R"sql(
-ALTER TABLE banks ADD COLUMN parent_bank_id INTEGER REFERENCES banks (bank_id);
-ALTER TABLE banks ADD COLUMN fork_round INTEGER;
-ALTER TABLE banks ADD COLUMN pinned_round INTEGER;
-
-CREATE TABLE episodes (
-  episode_id      INTEGER PRIMARY KEY AUTOINCREMENT,
-  bank_id         INTEGER NOT NULL REFERENCES banks (bank_id) ON DELETE CASCADE,
-  task_id         INTEGER NOT NULL REFERENCES tasks (task_id),
-  collected_round INTEGER NOT NULL CHECK (collected_round >= 0),
-  session_id      INTEGER NOT NULL DEFAULT 0,
-  state           INTEGER NOT NULL DEFAULT 0 CHECK (state IN (0, 1, 2, 3)),
-  outcome         INTEGER CHECK (outcome IN (0, 1)),
-  length          INTEGER NOT NULL DEFAULT 0 CHECK (length >= 0),
-  metadata_json   TEXT NOT NULL DEFAULT '{}',
-  decided_round   INTEGER,
-  trace_id        INTEGER REFERENCES traces (trace_id) ON DELETE SET NULL,
-  reason          TEXT NOT NULL DEFAULT '',
-  created_unix_s  INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER)),
-  updated_unix_s  INTEGER NOT NULL DEFAULT (CAST(strftime('%s', 'now') AS INTEGER))
-);
-CREATE INDEX episodes_by_bank_state ON episodes (bank_id, state, collected_round);
-
-CREATE TABLE episode_steps (
-  episode_id INTEGER NOT NULL REFERENCES episodes (episode_id) ON DELETE CASCADE,
-  step       INTEGER NOT NULL CHECK (step >= 0),
-  gripper    REAL,
-  key        BLOB NOT NULL,
-  action     BLOB NOT NULL,
-  head_input BLOB,
-  PRIMARY KEY (episode_id, step)
-);
-)sql",
-};
-constexpr int kLatestVersion = static_cast<int>(std::size(kMigrations));
-// PRAGMA application_id of a TraceFlow store: "TFlw" as a big-endian int32.
-constexpr std::int64_t kApplicationId = 0x54466C77;
-
-// ---- RAII over the SQLite C API -----------------------------------------------------
-
-struct DbCloser {
-  void operator()(sqlite3* db) const { sqlite3_close_v2(db); }
-};
-using DbPtr = std::unique_ptr<sqlite3, DbCloser>;
-
-struct StmtFinalizer {
-  void operator()(sqlite3_stmt* s) const { sqlite3_finalize(s); }
-};
-using StmtPtr = std::unique_ptr<sqlite3_stmt, StmtFinalizer>;
-
-// Maps a SQLite result code to a Status with the connection's message.
-Status SqlError(sqlite3* db, int rc, std::string_view what) {
-  std::string msg(what);
-  msg += ": ";
-  msg += db != nullptr ? sqlite3_errmsg(db) : sqlite3_errstr(rc);
-  msg += " (";
-  msg += sqlite3_errstr(rc);
-  msg += ")";
-  switch (rc & 0xff) {
-    case SQLITE_BUSY:
-    case SQLITE_LOCKED:
-      return Status::Unavailable(std::move(msg));
-    case SQLITE_CORRUPT:
-      return Status::DataLoss(std::move(msg));
-    case SQLITE_NOTADB:
-    case SQLITE_READONLY:
-      return Status::FailedPrecondition(std::move(msg));
-    case SQLITE_FULL:
-    case SQLITE_NOMEM:
-      return Status::ResourceExhausted(std::move(msg));
-    case SQLITE_CANTOPEN:
-      return Status::NotFound(std::move(msg));
-    default:
-      return Status::Internal(std::move(msg));
-  }
-}
-
-// Runs SQL that returns no rows (may hold several statements).
-Status Exec(sqlite3* db, const char* sql) {
-  const int rc = sqlite3_exec(db, sql, nullptr, nullptr, nullptr);
-  if (rc != SQLITE_OK) return SqlError(db, rc, "executing '" + std::string(sql).substr(0, 80) + "'");
-  return Status::Ok();
-}
-
-// One use of a prepared statement: binds, steps, reads columns, and on destruction resets
-// the statement and clears its bindings (so no read snapshot or borrowed blob outlives it).
-class Query {
- public:
-  Query(sqlite3* db, sqlite3_stmt* stmt) : db_(db), stmt_(stmt) {}
-  ~Query() {
-    sqlite3_reset(stmt_);
-    sqlite3_clear_bindings(stmt_);
-  }
-  Query(const Query&) = delete;
-  Query& operator=(const Query&) = delete;
-
-  Query& Bind(int i, std::int64_t v) { return Check(sqlite3_bind_int64(stmt_, i, v)); }
-  Query& Bind(int i, double v) { return Check(sqlite3_bind_double(stmt_, i, v)); }
-  Query& Bind(int i, const std::string& v) {
-    return Check(sqlite3_bind_text(stmt_, i, v.data(), static_cast<int>(v.size()), SQLITE_TRANSIENT));
-  }
-  Query& BindNull(int i) { return Check(sqlite3_bind_null(stmt_, i)); }
-  // Borrows `bytes` until this Query is destroyed or the parameter is rebound.
-  Query& BindBlob(int i, const void* data, std::size_t bytes) {
-    return Check(sqlite3_bind_blob64(stmt_, i, data, bytes, SQLITE_STATIC));
-  }
-
-  // True with a row to read, false when done.
-  Result<bool> Step() {
-    if (bind_rc_ != SQLITE_OK) return SqlError(db_, bind_rc_, "binding a parameter");
-    const int rc = sqlite3_step(stmt_);
-    if (rc == SQLITE_ROW) return true;
-    if (rc == SQLITE_DONE) return false;
-    return SqlError(db_, rc, std::string("running '") + sqlite3_sql(stmt_) + "'");
-  }
-  // Rewinds the statement for another run; bindings stay until rebound.
-  void Reset() { sqlite3_reset(stmt_); }
-  // Runs a statement that returns no row.
-  Status Run() {
-    TF_ASSIGN_OR_RETURN(bool row, Step());
-    if (row) return Status::Internal(std::string("unexpected row from '") + sqlite3_sql(stmt_) + "'");
-    return Status::Ok();
-  }
-
-  std::int64_t Int(int col) const { return sqlite3_column_int64(stmt_, col); }
-  double Double(int col) const { return sqlite3_column_double(stmt_, col); }
-  bool IsNull(int col) const { return sqlite3_column_type(stmt_, col) == SQLITE_NULL; }
-  std::string Text(int col) const {
-    const auto* p = sqlite3_column_text(stmt_, col);
-    const int n = sqlite3_column_bytes(stmt_, col);
-    return p == nullptr ? std::string() : std::string(reinterpret_cast<const char*>(p), static_cast<std::size_t>(n));
-  }
-  // The blob's bytes (valid until the next Step) and its size.
-  const void* Blob(int col) const { return sqlite3_column_blob(stmt_, col); }
-  std::size_t Bytes(int col) const { return static_cast<std::size_t>(sqlite3_column_bytes(stmt_, col)); }
-
- private:
-  Query& Check(int rc) {
-    if (rc != SQLITE_OK && bind_rc_ == SQLITE_OK) bind_rc_ = rc;
-    return *this;
-  }
-  sqlite3* db_;
-  sqlite3_stmt* stmt_;
-  int bind_rc_ = SQLITE_OK;
-};
-
-// A transaction that rolls back unless committed.
-class Txn {
- public:
-  enum class Kind { kRead, kWrite };
-  static Result<Txn> Begin(sqlite3* db, Kind kind) {
-    // BEGIN IMMEDIATE takes the write lock now (waiting up to busy_timeout), so a writer
-    // never fails halfway through on a lock upgrade.
-    TF_RETURN_IF_ERROR(Exec(db, kind == Kind::kWrite ? "BEGIN IMMEDIATE" : "BEGIN DEFERRED"));
-    return Txn(db);
-  }
-  Txn(Txn&& other) noexcept : db_(std::exchange(other.db_, nullptr)) {}
-  Txn& operator=(Txn&&) = delete;
-  ~Txn() {
-    if (db_ != nullptr) sqlite3_exec(db_, "ROLLBACK", nullptr, nullptr, nullptr);
-  }
-  Status Commit() {
-    TF_RETURN_IF_ERROR(Exec(db_, "COMMIT"));
-    db_ = nullptr;
-    return Status::Ok();
-  }
-
- private:
-  explicit Txn(sqlite3* db) : db_(db) {}
-  sqlite3* db_;
-};
 
 // ---- Float blobs: little-endian float32 --------------------------------------------
 
@@ -735,69 +511,6 @@ struct TraceStore::Impl {
 
 // ---- Open and schema ----------------------------------------------------------------
 
-namespace {
-
-// Runs a one-row statement (a PRAGMA or a COUNT) and returns column 0 read by `read`.
-template <typename Read>
-auto QueryOne(sqlite3* db, const char* sql, Read read) -> Result<decltype(read(std::declval<const Query&>()))> {
-  sqlite3_stmt* raw = nullptr;
-  const int rc = sqlite3_prepare_v2(db, sql, -1, &raw, nullptr);
-  if (rc != SQLITE_OK) return SqlError(db, rc, std::string("preparing '") + sql + "'");
-  StmtPtr stmt(raw);
-  Query q(db, stmt.get());
-  TF_ASSIGN_OR_RETURN(bool row, q.Step());
-  if (!row) return Status::Internal(std::string("no result from '") + sql + "'");
-  return read(q);
-}
-
-Result<std::int64_t> PragmaInt(sqlite3* db, const char* sql) {
-  return QueryOne(db, sql, [](const Query& q) { return q.Int(0); });
-}
-
-Result<std::string> PragmaText(sqlite3* db, const char* sql) {
-  return QueryOne(db, sql, [](const Query& q) { return q.Text(0); });
-}
-
-Status CheckVersion(sqlite3* db, std::int64_t version, const std::string& path) {
-  if (version > kLatestVersion) {
-    return Status::FailedPrecondition("store '" + path + "' has schema version " + std::to_string(version) +
-                                      ", newer than this build's " + std::to_string(kLatestVersion) +
-                                      "; open it with a newer TraceFlow");
-  }
-  if (version > 0) {
-    TF_ASSIGN_OR_RETURN(std::int64_t app_id, PragmaInt(db, "PRAGMA application_id"));
-    if (app_id != kApplicationId) {
-      return Status::FailedPrecondition("'" + path + "' is an SQLite file of another application (application_id " +
-                                        std::to_string(app_id) + ")");
-    }
-  } else {
-    TF_ASSIGN_OR_RETURN(std::int64_t objects, PragmaInt(db, "SELECT COUNT(*) FROM sqlite_schema"));
-    if (objects > 0) {
-      return Status::FailedPrecondition("'" + path + "' holds tables but no TraceFlow schema version");
-    }
-  }
-  return Status::Ok();
-}
-
-// Applies the missing migrations, one transaction each. The version is re-read under the
-// write lock, so two processes opening a fresh file at once apply each step once.
-Status Migrate(sqlite3* db, const std::string& path) {
-  for (;;) {
-    TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(db, Txn::Kind::kWrite));
-    TF_ASSIGN_OR_RETURN(std::int64_t version, PragmaInt(db, "PRAGMA user_version"));
-    TF_RETURN_IF_ERROR(CheckVersion(db, version, path));
-    if (version == kLatestVersion) return txn.Commit();
-    TF_RETURN_IF_ERROR(Exec(db, kMigrations[version]).WithContext("migration to v" + std::to_string(version + 1)));
-    if (version == 0) {
-      TF_RETURN_IF_ERROR(Exec(db, ("PRAGMA application_id = " + std::to_string(kApplicationId)).c_str()));
-    }
-    TF_RETURN_IF_ERROR(Exec(db, ("PRAGMA user_version = " + std::to_string(version + 1)).c_str()));
-    TF_RETURN_IF_ERROR(txn.Commit());
-  }
-}
-
-}  // namespace
-
 const char* SynchronousName(Synchronous s) {
   switch (s) {
     case Synchronous::kOff: return "off";
@@ -807,7 +520,7 @@ const char* SynchronousName(Synchronous s) {
   return "full";
 }
 
-int TraceStore::LatestSchemaVersion() { return kLatestVersion; }
+int TraceStore::LatestSchemaVersion() { return store_schema::LatestVersion(); }
 
 TraceStore::TraceStore(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 TraceStore::~TraceStore() = default;
@@ -860,12 +573,12 @@ Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, co
   {
     TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(d, Txn::Kind::kRead));
     TF_ASSIGN_OR_RETURN(version, PragmaInt(d, "PRAGMA user_version"));
-    TF_RETURN_IF_ERROR(CheckVersion(d, version, path));
+    TF_RETURN_IF_ERROR(store_schema::CheckVersion(d, version, path));
     TF_RETURN_IF_ERROR(txn.Commit());
   }
-  if (options.read_only && version < kLatestVersion) {
+  if (options.read_only && version < store_schema::LatestVersion()) {
     return Status::FailedPrecondition("store '" + path + "' has schema version " + std::to_string(version) + " < " +
-                                      std::to_string(kLatestVersion) + "; open it read-write once to migrate");
+                                      std::to_string(store_schema::LatestVersion()) + "; open it read-write once to migrate");
   }
   if (!options.read_only) {
     // Persistent in the file; set before the first table so that WAL holds from the start.
@@ -885,7 +598,7 @@ Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, co
   const std::string sync = std::string("PRAGMA synchronous = ") + SynchronousName(options.synchronous);
   TF_RETURN_IF_ERROR(Exec(d, sync.c_str()));
   TF_RETURN_IF_ERROR(Exec(d, "PRAGMA foreign_keys = ON"));
-  if (!options.read_only) TF_RETURN_IF_ERROR(Migrate(d, path));
+  if (!options.read_only) TF_RETURN_IF_ERROR(store_schema::Migrate(d, path));
 
   auto impl = std::make_unique<Impl>();
   impl->db = std::move(db);
