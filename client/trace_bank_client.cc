@@ -12,8 +12,12 @@
 #include <utility>
 #include <vector>
 
+#include <sys/timerfd.h>
+#include <unistd.h>
+
 #include <zmq.hpp>
 
+#include "client/reply_checks.h"
 #include "proto/status_codec.h"
 
 namespace traceflow::client {
@@ -110,7 +114,18 @@ Result<CurveClientKeys> LoadCurveClientKeys(const std::string& server_public_pat
 }
 
 struct TraceBankClient::Impl {
+  Impl() = default;
+  Impl(const Impl&) = delete;
+  Impl& operator=(const Impl&) = delete;
+  ~Impl() {
+    if (timer_fd >= 0) ::close(timer_fd);
+  }
+
   ClientOptions options;
+  // A timerfd armed at the end of each attempt: zmq_poll waits in whole milliseconds, the
+  // timer wakes it at the exact instant (-1: none could be made; the poll alone then waits,
+  // rounded up to whole milliseconds).
+  int timer_fd = -1;
   zmq::context_t context{1};
   std::unique_ptr<zmq::socket_t> socket;   // null after a timeout until the next attempt
   std::unique_ptr<zmq::socket_t> monitor;  // PAIR receiving the socket's connection events
@@ -118,6 +133,7 @@ struct TraceBankClient::Impl {
   CallInfo last;
   // Connection state of the current socket, kept up to date from its monitor.
   bool connected = false;      // a ZMTP handshake completed and no disconnect since
+  int disconnects = 0;         // disconnect events of the current socket
   // The socket of a timed-out attempt is closed at the start of the next call, inside that
   // call's deadline: closing it (and its monitor) can take milliseconds, which must never
   // be added to the call that just ran out of time.
@@ -131,6 +147,9 @@ struct TraceBankClient::Impl {
 
   Status BuildSocket();
   void CloseSocket();
+  // Arms the timer to fire at `at` (absolute, CLOCK_MONOTONIC = steady_clock on Linux).
+  bool ArmTimer(Clock::time_point at);
+  void ClearTimer();
   void DrainMonitor();
   Result<std::string> CallOnce(const std::string& method, const std::string& payload, bool idempotent,
                                const CallOptions& call);
@@ -141,6 +160,13 @@ Status TraceBankClient::Impl::BuildSocket() {
   s->set(zmq::sockopt::linger, 0);
   s->set(zmq::sockopt::reconnect_ivl,
          static_cast<int>(std::max<std::int64_t>(1, options.reconnect_interval.count())));
+  if (options.heartbeat_interval.count() > 0) {
+    // A peer that stops answering ZMTP PINGs (frozen, or its host gone without a reset) is
+    // disconnected by libzmq: the monitor then says so, and a timed-out call rebuilds.
+    const auto ivl = static_cast<int>(std::min<std::int64_t>(options.heartbeat_interval.count(), 1 << 24));
+    s->set(zmq::sockopt::heartbeat_ivl, ivl);
+    s->set(zmq::sockopt::heartbeat_timeout, 4 * ivl);
+  }
   if (options.curve) {
     s->set(zmq::sockopt::curve_serverkey, options.curve->server_public_key);
     s->set(zmq::sockopt::curve_publickey, options.curve->client_public_key);
@@ -163,6 +189,7 @@ Status TraceBankClient::Impl::BuildSocket() {
   socket = std::move(s);
   monitor = std::move(m);
   connected = false;
+  disconnects = 0;
   auth_rejected = false;
   handshake_failures = 0;
   awaiting_handshake = false;
@@ -199,6 +226,7 @@ void TraceBankClient::Impl::DrainMonitor() {
       case ZMQ_EVENT_DISCONNECTED:
         if (awaiting_handshake && options.curve) ++handshake_failures;
         connected = false;
+        ++disconnects;
         awaiting_handshake = false;
         break;
       case ZMQ_EVENT_HANDSHAKE_FAILED_AUTH:
@@ -211,6 +239,23 @@ void TraceBankClient::Impl::DrainMonitor() {
       default:
         break;
     }
+  }
+}
+
+bool TraceBankClient::Impl::ArmTimer(Clock::time_point at) {
+  if (timer_fd < 0) return false;
+  const auto ns = std::chrono::duration_cast<std::chrono::nanoseconds>(at.time_since_epoch()).count();
+  if (ns <= 0) return false;
+  itimerspec spec{};
+  spec.it_value.tv_sec = static_cast<time_t>(ns / 1000000000);
+  spec.it_value.tv_nsec = static_cast<long>(ns % 1000000000);
+  return timerfd_settime(timer_fd, TFD_TIMER_ABSTIME, &spec, nullptr) == 0;  // resets a pending expiry
+}
+
+void TraceBankClient::Impl::ClearTimer() {
+  if (timer_fd < 0) return;
+  std::uint64_t expirations = 0;
+  while (::read(timer_fd, &expirations, sizeof expirations) == static_cast<ssize_t>(sizeof expirations)) {
   }
 }
 
@@ -255,6 +300,7 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
     }
     DrainMonitor();
     had_connection = connected;
+    const int disconnects_at_send = disconnects;
 
     const std::uint64_t id = next_request_id++;
     if (next_request_id == 0) next_request_id = 1;
@@ -265,13 +311,17 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
     last.request_id = id;
     ++last.attempts;
     const bool sent = socket->send(zmq::buffer(wire), zmq::send_flags::dontwait).has_value();
+    const bool timed = sent && ArmTimer(attempt_end);
 
     while (sent) {
       const auto t = Clock::now();
       if (t >= attempt_end) break;
-      std::array<zmq::pollitem_t, 2> items{
-          {{socket->handle(), 0, ZMQ_POLLIN, 0}, {monitor->handle(), 0, ZMQ_POLLIN, 0}}};
-      zmq::poll(items.data(), items.size(), std::chrono::milliseconds(CeilMillis(attempt_end - t)));
+      // With the timer the poll's own timeout (1 ms beyond the end) is only a safety net.
+      std::array<zmq::pollitem_t, 3> items{{{socket->handle(), 0, ZMQ_POLLIN, 0},
+                                            {monitor->handle(), 0, ZMQ_POLLIN, 0},
+                                            {nullptr, timer_fd, ZMQ_POLLIN, 0}}};
+      zmq::poll(items.data(), timed ? 3 : 2, std::chrono::milliseconds(CeilMillis(attempt_end - t) + (timed ? 1 : 0)));
+      if (timed && (items[2].revents & ZMQ_POLLIN)) ClearTimer();
       if (items[1].revents & ZMQ_POLLIN) {
         DrainMonitor();
         had_connection = had_connection || connected;
@@ -314,13 +364,17 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
         return finish(std::move(*reply.mutable_payload()));
       }
     }
-    // No reply in this attempt: drop the socket so that nothing of this attempt survives.
+    // No reply in this attempt. A server that is connected (and stayed so since the send) is
+    // merely late: the socket is kept, and its late reply will be dropped by id. Otherwise
+    // the server is judged gone: the socket is dropped so that nothing queued for it survives
+    // to reach a restarted server, and rebuilt (a new handshake) by the next attempt.
     DrainMonitor();
     had_connection = had_connection || connected;
     const bool still_connected = connected;
-    ++last.sockets_rebuilt;
+    const bool keep = still_connected && disconnects == disconnects_at_send;
+    if (!keep) ++last.sockets_rebuilt;
     if (attempt + 1 == attempts || Clock::now() >= end) {
-      close_pending = true;  // nothing of this attempt survives: closed before the next send
+      if (!keep) close_pending = true;  // closed before the next send, inside that call's deadline
       const std::string what = method + " to " + options.endpoint + ": no reply within " +
                                std::to_string(deadline.count()) + " ms (" + std::to_string(last.attempts) +
                                (last.attempts == 1 ? " attempt" : " attempts") + ")";
@@ -338,7 +392,7 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
         return finish(Status::Unavailable(what + "; the connection to the server was lost"));
       return finish(Status::Unavailable(what + "; no connection to the server"));
     }
-    CloseSocket();  // a retry follows, with budget left for the rebuild
+    if (!keep) CloseSocket();  // a retry follows, with budget left for the rebuild
   }
   return finish(Status::DeadlineExceeded(method + " to " + options.endpoint + ": deadline of " +
                                          std::to_string(deadline.count()) + " ms spent"));
@@ -370,6 +424,7 @@ Result<TraceBankClient> TraceBankClient::Create(ClientOptions options) {
     std::random_device rd;
     impl->next_request_id = ((static_cast<std::uint64_t>(rd()) << 32) | rd()) >> 1;  // room before wrap
     if (impl->next_request_id == 0) impl->next_request_id = 1;
+    impl->timer_fd = timerfd_create(CLOCK_MONOTONIC, TFD_NONBLOCK | TFD_CLOEXEC);
     TF_RETURN_IF_ERROR(impl->BuildSocket());
     return TraceBankClient(std::move(impl));
   } catch (const zmq::error_t& e) {
@@ -401,58 +456,82 @@ const ClientOptions& TraceBankClient::options() const {
 
 namespace {
 
-// Serializes `request`, calls `method` and parses the reply as `Reply`.
+// Replies with nothing to check against their request (diagnostics and admin listings,
+// returned as they came).
+template <typename Request, typename Reply>
+Status CheckReplyFits(const Request&, const Reply&) {
+  return Status::Ok();
+}
+Status CheckReplyFits(const v1::RetrieveRequest& q, const v1::RetrieveReply& r) { return CheckRetrieveReply(q, r); }
+Status CheckReplyFits(const v1::RecordStepsRequest& q, const v1::RecordStepsReply& r) {
+  return CheckRecordStepsReply(q, r);
+}
+Status CheckReplyFits(const v1::OpenSessionRequest& q, const v1::OpenSessionReply& r) {
+  return CheckOpenSessionReply(q, r);
+}
+Status CheckReplyFits(const v1::FinishEpisodeRequest& q, const v1::FinishEpisodeReply& r) {
+  return CheckFinishEpisodeReply(q, r);
+}
+Status CheckReplyFits(const v1::ImportTracesRequest& q, const v1::ImportTracesReply& r) {
+  return CheckImportTracesReply(q, r);
+}
+
+}  // namespace
+
 template <typename Reply, typename Request>
-Result<Reply> TypedCall(TraceBankClient& client, std::string_view method, const Request& request,
-                        bool idempotent, const CallOptions& call) {
+Result<Reply> TraceBankClient::TypedCall(std::string_view method, const Request& request, bool idempotent,
+                                         const CallOptions& call) {
   std::string payload;
   if (!request.SerializeToString(&payload)) {
     return Status::InvalidArgument(std::string(method) + ": request cannot be serialized (missing field?)");
   }
   const std::string full = FullMethodName(method);
-  TF_ASSIGN_OR_RETURN(std::string bytes, client.Call(full, payload, idempotent, call));
+  TF_ASSIGN_OR_RETURN(std::string bytes, Call(full, payload, idempotent, call));
   Reply reply;
   if (!reply.ParseFromString(bytes)) {
     return Status::Internal(full + ": unparseable " + Reply::descriptor()->full_name() + " from " +
-                            client.options().endpoint);
+                            options().endpoint);
+  }
+  if (Status fits = CheckReplyFits(request, reply); !fits.ok()) {
+    impl_->last.reply_rejected = true;
+    return Status::Internal(full + " from " + options().endpoint +
+                            ": the reply does not fit the request: " + fits.message());
   }
   return reply;
 }
 
-}  // namespace
-
 Result<v1::HealthReply> TraceBankClient::Health(const CallOptions& call) {
-  return TypedCall<v1::HealthReply>(*this, "Health", v1::HealthRequest(), true, call);
+  return TypedCall<v1::HealthReply>("Health", v1::HealthRequest(), true, call);
 }
 
 Result<v1::GetInfoReply> TraceBankClient::GetInfo(const v1::GetInfoRequest& request,
                                                   const CallOptions& call) {
-  return TypedCall<v1::GetInfoReply>(*this, "GetInfo", request, true, call);
+  return TypedCall<v1::GetInfoReply>("GetInfo", request, true, call);
 }
 
 Result<v1::GetStatsReply> TraceBankClient::GetStats(const CallOptions& call) {
-  return TypedCall<v1::GetStatsReply>(*this, "GetStats", v1::GetStatsRequest(), true, call);
+  return TypedCall<v1::GetStatsReply>("GetStats", v1::GetStatsRequest(), true, call);
 }
 
 Result<v1::CreateBankReply> TraceBankClient::CreateBank(const v1::CreateBankRequest& request,
                                                         const CallOptions& call) {
-  return TypedCall<v1::CreateBankReply>(*this, "CreateBank", request, false, call);
+  return TypedCall<v1::CreateBankReply>("CreateBank", request, false, call);
 }
 
 Result<v1::ImportTracesReply> TraceBankClient::ImportTraces(const v1::ImportTracesRequest& request,
                                                             const CallOptions& call) {
-  return TypedCall<v1::ImportTracesReply>(*this, "ImportTraces", request, false, call);
+  return TypedCall<v1::ImportTracesReply>("ImportTraces", request, false, call);
 }
 
 Result<v1::OpenSessionReply> TraceBankClient::OpenSession(const v1::OpenSessionRequest& request,
                                                           const CallOptions& call) {
-  return TypedCall<v1::OpenSessionReply>(*this, "OpenSession", request, false, call);
+  return TypedCall<v1::OpenSessionReply>("OpenSession", request, false, call);
 }
 
 Status TraceBankClient::CloseSession(std::uint64_t session_id, const CallOptions& call) {
   v1::CloseSessionRequest request;
   request.set_session_id(session_id);
-  auto reply = TypedCall<v1::CloseSessionReply>(*this, "CloseSession", request, true, call);
+  auto reply = TypedCall<v1::CloseSessionReply>("CloseSession", request, true, call);
   if (reply.ok()) return Status::Ok();
   if (reply.status().code() == StatusCode::kNotFound && last_call().attempts > 1) return Status::Ok();
   return reply.status();
@@ -460,48 +539,48 @@ Status TraceBankClient::CloseSession(std::uint64_t session_id, const CallOptions
 
 Result<v1::RetrieveReply> TraceBankClient::Retrieve(const v1::RetrieveRequest& request,
                                                     const CallOptions& call) {
-  return TypedCall<v1::RetrieveReply>(*this, "Retrieve", request, request.session_id() == 0, call);
+  return TypedCall<v1::RetrieveReply>("Retrieve", request, request.session_id() == 0, call);
 }
 
 Result<v1::RecordStepsReply> TraceBankClient::RecordSteps(const v1::RecordStepsRequest& request,
                                                           const CallOptions& call) {
-  return TypedCall<v1::RecordStepsReply>(*this, "RecordSteps", request, true, call);
+  return TypedCall<v1::RecordStepsReply>("RecordSteps", request, true, call);
 }
 
 Result<v1::FinishEpisodeReply> TraceBankClient::FinishEpisode(const v1::FinishEpisodeRequest& request,
                                                               const CallOptions& call) {
-  return TypedCall<v1::FinishEpisodeReply>(*this, "FinishEpisode", request, true, call);
+  return TypedCall<v1::FinishEpisodeReply>("FinishEpisode", request, true, call);
 }
 
 Result<v1::ListEpisodesReply> TraceBankClient::ListEpisodes(const v1::ListEpisodesRequest& request,
                                                             const CallOptions& call) {
-  return TypedCall<v1::ListEpisodesReply>(*this, "ListEpisodes", request, true, call);
+  return TypedCall<v1::ListEpisodesReply>("ListEpisodes", request, true, call);
 }
 
 Result<v1::StackRoundReply> TraceBankClient::StackRound(const v1::StackRoundRequest& request,
                                                         const CallOptions& call) {
-  return TypedCall<v1::StackRoundReply>(*this, "StackRound", request, request.dry_run(), call);
+  return TypedCall<v1::StackRoundReply>("StackRound", request, request.dry_run(), call);
 }
 
 Result<v1::PinRoundReply> TraceBankClient::PinRound(const v1::PinRoundRequest& request, const CallOptions& call) {
-  return TypedCall<v1::PinRoundReply>(*this, "PinRound", request, true, call);
+  return TypedCall<v1::PinRoundReply>("PinRound", request, true, call);
 }
 
 Result<v1::ForkBankReply> TraceBankClient::ForkBank(const v1::ForkBankRequest& request, const CallOptions& call) {
-  return TypedCall<v1::ForkBankReply>(*this, "ForkBank", request, false, call);
+  return TypedCall<v1::ForkBankReply>("ForkBank", request, false, call);
 }
 
 Result<v1::ExportTracesReply> TraceBankClient::ExportTraces(const v1::ExportTracesRequest& request,
                                                             const CallOptions& call) {
-  return TypedCall<v1::ExportTracesReply>(*this, "ExportTraces", request, true, call);
+  return TypedCall<v1::ExportTracesReply>("ExportTraces", request, true, call);
 }
 
 Result<v1::BackupReply> TraceBankClient::Backup(const v1::BackupRequest& request, const CallOptions& call) {
-  return TypedCall<v1::BackupReply>(*this, "Backup", request, false, call);
+  return TypedCall<v1::BackupReply>("Backup", request, false, call);
 }
 
 Result<v1::VerifyReply> TraceBankClient::Verify(const CallOptions& call) {
-  return TypedCall<v1::VerifyReply>(*this, "Verify", v1::VerifyRequest(), true, call);
+  return TypedCall<v1::VerifyReply>("Verify", v1::VerifyRequest(), true, call);
 }
 
 }  // namespace traceflow::client

@@ -2,11 +2,16 @@
 // docs/client.md). One DEALER socket sends each request as one frame, a serialized
 // traceflow.v1.RequestEnvelope; replies are matched by request id and stale ones dropped.
 //
-// Every call has a deadline: it is sent in the envelope and enforced here with zmq_poll,
-// so a call returns within its deadline (plus the poll's 1 ms granularity) whatever the
-// server does. After a timeout the socket is closed with linger 0 and rebuilt, which drops
-// anything queued to or arriving from the lost attempt. Idempotent calls are retried inside
-// the same deadline (Lazy Pirate); calls with side effects are never retried.
+// Every call has a deadline: it is sent in the envelope and enforced here with zmq_poll
+// woken by a timerfd at the exact instant, so a call returns within its deadline plus the
+// time its thread takes to be scheduled again (docs/client.md, "Deadlines": within 1 ms,
+// measured) whatever the server does. A server that stays connected but answers late keeps
+// its socket (its late reply is dropped by request id); one judged gone (no connection, a
+// disconnect during the attempt, no answer to heartbeats) has its socket closed with
+// linger 0 and rebuilt, which drops anything queued for it. Idempotent calls are retried
+// inside the same deadline (Lazy Pirate); calls with side effects are never retried.
+// Typed calls check each reply against its request (client/reply_checks.h) before
+// returning it.
 //
 // Thread safety: a client owns one ZeroMQ socket and is NOT thread-safe. Use one client per
 // thread (each is cheap: one socket and one I/O thread), or guard a shared one with a mutex.
@@ -53,6 +58,9 @@ struct ClientOptions {
   int retries = 2;                                   // extra attempts after a timeout (idempotent calls only)
   std::optional<CurveClientKeys> curve;              // none: no encryption (loopback default of the server)
   std::chrono::milliseconds reconnect_interval{10};  // libzmq's reconnect interval while the server is down
+  // ZMTP heartbeat: a PING this often; a connection silent for 4 intervals is dropped (the
+  // server is judged gone, and the next timed-out call rebuilds its socket). 0: none.
+  std::chrono::milliseconds heartbeat_interval{250};
 };
 
 // Per-call overrides of ClientOptions.
@@ -70,6 +78,8 @@ struct CallInfo {
   int sockets_rebuilt = 0;               // sockets closed after a timeout during this call
   std::chrono::microseconds elapsed{0};  // wall time of the whole call
   std::uint64_t server_time_us = 0;      // the server's own time for the answered attempt
+  bool reply_rejected = false;           // a typed call's reply came but did not fit its request
+                                         // (client/reply_checks.h): the call returned INTERNAL
 };
 
 class TraceBankClient {
@@ -129,7 +139,8 @@ class TraceBankClient {
   // reply payload. `idempotent` enables retries. Errors: the server's status (code and
   // message) when it answered with one; DEADLINE_EXCEEDED when connected but no reply
   // came in time; UNAVAILABLE when no connection to the server stood during the call;
-  // UNAUTHENTICATED when the Curve handshake was rejected; INTERNAL on an unparseable reply.
+  // UNAUTHENTICATED when the Curve handshake was rejected; INTERNAL on an unparseable reply
+  // (and, from the typed calls, on a reply that does not fit its request).
   // Messages name the method, the endpoint and the deadline.
   Result<std::string> Call(std::string_view method, const std::string& payload, bool idempotent,
                            const CallOptions& call = {});
@@ -141,6 +152,9 @@ class TraceBankClient {
  private:
   struct Impl;
   explicit TraceBankClient(std::unique_ptr<Impl> impl);
+  // Serializes `request`, calls `method`, parses the reply and checks it against the request.
+  template <typename Reply, typename Request>
+  Result<Reply> TypedCall(std::string_view method, const Request& request, bool idempotent, const CallOptions& call);
   std::unique_ptr<Impl> impl_;
 };
 

@@ -11,6 +11,7 @@
 #include <nlohmann/json.hpp>
 
 #include "common/finite.h"
+#include "guidance/sidecar/sidecar_reply_checks.h"
 #include "proto/tensor_codec.h"
 
 namespace traceflow::sidecar {
@@ -354,13 +355,18 @@ Status Sidecar::OpenSession(milliseconds deadline) {
   }
   auto reply = client_.OpenSession(req, client::CallOptions{deadline, 0});
   if (!reply.ok()) {
+    if (client_.last_call().reply_rejected) ++counters_.bad_replies;
     if (req.resume_episode_id() != 0 && reply.status().code() == StatusCode::kFailedPrecondition) {
       AbandonRecording();  // the episode was labeled or stacked meanwhile
     }
     return reply.status();
   }
-  if (reply->session_id() == 0) return Status::Internal("OpenSession: the bank returned session id 0");
+  if (Status fits = CheckResumedRound(req, *reply, episode_round_); !fits.ok()) {
+    ++counters_.bad_replies;
+    return fits;
+  }
   session_id_ = reply->session_id();
+  session_round_ = reply->as_of_round();
   bank_fingerprint_ = reply->head_fingerprint();
   if (episode_round_ < 0) episode_round_ = reply->as_of_round();
   if (req.record()) episode_id_ = reply->episode_id();
@@ -408,8 +414,11 @@ void Sidecar::BufferExecuted(int n, const float* executed_actions) {
     AbandonRecording();
     return;
   }
+  // One call's keys share one width: a key of another size (a bank whose token size
+  // changed, a caller's head input that did) starts a new segment, which the bank judges.
   if (segments_.empty() || segments_.back().is_token != last_key_is_token_ ||
-      segments_.back().fingerprint != last_key_fingerprint_) {
+      segments_.back().fingerprint != last_key_fingerprint_ ||
+      (segments_.back().steps > 0 && segments_.back().keys.size() != segments_.back().steps * last_key_.size())) {
     segments_.push_back(RecordSegment{last_key_is_token_, last_key_fingerprint_, 0, {}, {}, {}});
   }
   RecordSegment& seg = segments_.back();
@@ -451,8 +460,19 @@ Status Sidecar::FlushRecording(Clock::time_point end) {
     }
     if (!seg.gripper.empty()) proto::EncodeTensor(seg.gripper.data(), seg.gripper.size(), {n}, req.mutable_gripper());
     auto reply = client_.RecordSteps(req, client::CallOptions{left, std::nullopt});
+    bool rejected = client_.last_call().reply_rejected;
+    if (reply.ok()) {
+      if (Status fits = CheckRecordedLength(recorded_steps_, n, reply->length()); !fits.ok()) {
+        reply = fits;
+        rejected = true;
+      }
+    }
     if (!reply.ok()) {
       ++counters_.record_failures;
+      if (rejected) {
+        ++counters_.bad_replies;
+        return reply.status();  // a bank error: these steps stay buffered for the next flush
+      }
       const StatusCode code = reply.status().code();
       if (code == StatusCode::kInvalidArgument || code == StatusCode::kFailedPrecondition ||
           code == StatusCode::kNotFound) {
@@ -460,7 +480,7 @@ Status Sidecar::FlushRecording(Clock::time_point end) {
       }
       return reply.status();
     }
-    counters_.steps_recorded += static_cast<std::uint64_t>(std::max<std::int64_t>(reply->length() - recorded_steps_, 0));
+    counters_.steps_recorded += static_cast<std::uint64_t>(n);
     recorded_steps_ = reply->length();
     buffered_steps_ -= seg.steps;
     segments_.erase(segments_.begin());
@@ -495,6 +515,7 @@ Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
   if (session_id_ != 0) {
     const std::uint64_t id = session_id_;
     session_id_ = 0;
+    session_round_ = -1;
     Status closed = client_.CloseSession(id, client::CallOptions{config_.session_deadline, std::nullopt});
     if (first.ok()) first = closed;
   }
@@ -511,7 +532,9 @@ Status Sidecar::LabelEpisode(bool success, std::string_view metadata_json) {
   req.set_episode_id(episode_id_);
   req.set_success(success);
   req.set_metadata_json(std::string(metadata_json));
-  return client_.FinishEpisode(req, client::CallOptions{config_.session_deadline, std::nullopt}).status();
+  const Status labeled = client_.FinishEpisode(req, client::CallOptions{config_.session_deadline, std::nullopt}).status();
+  if (!labeled.ok() && client_.last_call().reply_rejected) ++counters_.bad_replies;
+  return labeled;
 }
 
 Status Sidecar::DecodeWindows(const v1::WindowSet& set, bool success, std::vector<float>* out,
@@ -574,11 +597,12 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
       diag->retrieval_status = Status::DeadlineExceeded("no time left to open a session");
       return UnguidedReason::kDeadline;
     }
+    const std::uint64_t bad_before = counters_.bad_replies;
     const Status opened = OpenSession(left);
     if (!opened.ok()) {
       account();
       diag->retrieval_status = opened;
-      return Classify(opened);
+      return counters_.bad_replies != bad_before ? UnguidedReason::kBadReply : Classify(opened);
     }
   }
 
@@ -610,6 +634,20 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
   }
   auto reply = client_.Retrieve(req, client::CallOptions{left, 0});
   account();
+  bool rejected = client_.last_call().reply_rejected;
+  if (reply.ok() && config_.use_session) {
+    if (Status fits = CheckSessionRound(*reply, session_round_); !fits.ok()) {
+      reply = fits;
+      rejected = true;
+    }
+  }
+  if (rejected) {
+    // A reply came and did not fit: the bank's cursors have moved; nothing of it is used.
+    pending_n_exec_ = 0;
+    ++counters_.bad_replies;
+    diag->retrieval_status = reply.status();
+    return UnguidedReason::kBadReply;
+  }
   if (!reply.ok()) {
     diag->retrieval_status = reply.status();
     if (reply.status().code() == StatusCode::kNotFound && config_.use_session) {
@@ -633,6 +671,7 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
     failure_windows_.clear();
     diag->success_count = diag->failure_count = 0;
     diag->retrieval_status = s.WithContext("Retrieve reply");
+    ++counters_.bad_replies;
     return UnguidedReason::kBadReply;
   }
   if (diag->success_count == 0 && diag->failure_count == 0) return UnguidedReason::kNoWindows;

@@ -5,10 +5,10 @@
 // them to the model's d, builds a GuidanceField and runs the EulerSampler around the
 // policy's velocity function.
 //
-// Degradation: if the bank is slow, down, or answers with an error, the query runs
-// unguided (the base policy alone), the miss is counted by reason, and the retrieval part
-// returns within its deadline (plus the poll's 1 ms granularity): the control loop is never
-// blocked by the bank. Only a failure of the sampler itself (NaN noise, a failing velocity
+// Degradation: if the bank is slow, down, answers with an error or with a reply that does
+// not fit what was sent, the query runs unguided (the base policy alone), the miss is
+// counted by reason, and the retrieval part returns within its deadline plus 1 ms
+// (docs/sidecar.md, "Timing"): the control loop is never blocked by the bank. Only a failure of the sampler itself (NaN noise, a failing velocity
 // function) makes Query return an error.
 //
 // Thread safety: a Sidecar serves one policy thread (it owns one socket and scratch
@@ -85,7 +85,7 @@ enum class UnguidedReason : int {
   kUnavailable,   // no connection to the bank (down, unreachable, handshake failing)
   kBankError,     // the bank answered with an error status
   kSessionLost,   // the bank no longer knows the session (expired, server restarted): reopened next query
-  kBadReply,      // the reply did not fit the chunk shape (action_dim, H, counts)
+  kBadReply,      // the reply did not fit the request or the chunk (docs/sidecar.md, "Reply checks")
   kInvalidInput,  // the caller's token / head input was unusable (empty, both set, non-finite)
 };
 inline constexpr int kUnguidedReasonCount = 9;
@@ -136,6 +136,8 @@ struct SidecarCounters {
   std::uint64_t steps_recorded = 0;        // steps the bank has confirmed
   std::uint64_t record_failures = 0;       // RecordSteps calls that failed (steps kept for the next)
   std::uint64_t episodes_abandoned = 0;    // recordings given up (buffer full, input kind changed)
+  std::uint64_t bad_replies = 0;           // replies of any call that did not fit what was sent
+                                           // (docs/sidecar.md, "Reply checks"): bank errors
 
   // Queries that ran unguided because of the bank (IsMiss reasons).
   std::uint64_t misses() const;
@@ -235,6 +237,7 @@ class Sidecar {
   };
   std::int64_t episode_id_ = 0;
   std::int64_t episode_round_ = -1;     // the round the episode's first session saw
+  std::int64_t session_round_ = -1;     // the round the open session sees; -1 when none
   std::string bank_fingerprint_;        // the bank's head, from OpenSession
   std::int64_t recorded_steps_ = 0;
   bool recording_abandoned_ = false;

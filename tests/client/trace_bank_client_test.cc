@@ -203,7 +203,7 @@ TEST(TraceBankClient, RetriesOnlyIdempotentCalls) {
   EXPECT_LE(reqs[0].envelope.deadline_ms(), 31u);
 }
 
-TEST(TraceBankClient, RetryAfterADroppedRequestSucceedsOnARebuiltSocket) {
+TEST(TraceBankClient, RetryAfterADroppedRequestSucceedsOnTheSameConnection) {
   FakeServer server(
       [](const v1::RequestEnvelope& r, int index) { return index == 0 ? Drop() : AnswerAll(r); });
   auto client = MakeClient(server.endpoint(), milliseconds(600), 2);
@@ -212,10 +212,10 @@ TEST(TraceBankClient, RetryAfterADroppedRequestSucceedsOnARebuiltSocket) {
   ASSERT_TRUE(reply.ok()) << reply.status().ToString();
   EXPECT_LE(t.charged(), milliseconds(600) + kSlack) << t.ToString();
   EXPECT_EQ(client.last_call().attempts, 2);
-  EXPECT_EQ(client.last_call().sockets_rebuilt, 1);
+  EXPECT_EQ(client.last_call().sockets_rebuilt, 0) << "the server stayed connected: merely late, not gone";
   const auto reqs = server.requests();
   ASSERT_EQ(reqs.size(), 2u);
-  EXPECT_NE(reqs[0].identity, reqs[1].identity) << "the retry must come from a new socket";
+  EXPECT_EQ(reqs[0].identity, reqs[1].identity) << "the retry goes over the connection that stood";
 }
 
 TEST(TraceBankClient, LaterCallSucceedsAfterATimeoutAndIgnoresTheLateReply) {
@@ -229,15 +229,16 @@ TEST(TraceBankClient, LaterCallSucceedsAfterATimeoutAndIgnoresTheLateReply) {
   auto first = client.Retrieve(req, CallOptions{milliseconds(100), std::nullopt});
   ASSERT_FALSE(first.ok());
   EXPECT_EQ(first.status().code(), StatusCode::kDeadlineExceeded) << first.status().ToString();
-  EXPECT_EQ(client.last_call().sockets_rebuilt, 1);
-  // The second call waits long enough for the late reply to have been sent: it must get its own.
+  EXPECT_EQ(client.last_call().sockets_rebuilt, 0) << "a late server keeps its connection";
+  // The second call waits long enough for the late reply to arrive: it is dropped by its
+  // id, and the call gets its own reply.
   auto second = client.OpenSession(v1::OpenSessionRequest(), CallOptions{milliseconds(1000), std::nullopt});
   ASSERT_TRUE(second.ok()) << second.status().ToString();
   EXPECT_EQ(second->session_id(), 77u);
-  EXPECT_EQ(client.last_call().stale_replies, 0) << "the late reply went to the closed socket";
+  EXPECT_EQ(client.last_call().stale_replies, 1) << "the late reply to the first call";
   const auto reqs = server.requests();
   ASSERT_EQ(reqs.size(), 2u);
-  EXPECT_NE(reqs[0].identity, reqs[1].identity);
+  EXPECT_EQ(reqs[0].identity, reqs[1].identity);
 }
 
 TEST(TraceBankClient, StaleRepliesAreDropped) {

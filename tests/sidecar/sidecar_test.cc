@@ -32,6 +32,8 @@ using testing::FakeAction;
 using testing::FakeServer;
 using sidecar_test::kShape;  // H, d, d_robot: 4 padded columns
 using sidecar_test::Noise;
+using sidecar_test::RawWindow;
+using sidecar_test::WindowsReply;
 
 constexpr milliseconds kDeadline{20};  // SPEC §10's default: the timing tests use it
 constexpr milliseconds kRelaxed{500};  // tests of behaviour, not timing: no load can make them miss
@@ -47,52 +49,13 @@ guidance::NormStats Stats() {
   return s;
 }
 
-// A raw (robot units) window whose every action is `value` + small per-step variation.
-std::vector<float> RawWindow(float value) {
-  std::vector<float> w(static_cast<std::size_t>(kShape.horizon * kShape.robot_dim));
-  for (int h = 0; h < kShape.horizon; ++h) {
-    for (int j = 0; j < kShape.robot_dim; ++j)
-      w[h * kShape.robot_dim + j] = value + 0.01f * static_cast<float>(h - j);
-  }
-  return w;
-}
-
-v1::RetrieveReply WindowsReply(const std::vector<std::vector<float>>& success,
-                               const std::vector<float>& similarity,
-                               const std::vector<std::vector<float>>& failure,
-                               int action_dim = kShape.robot_dim) {
-  v1::RetrieveReply r;
-  auto fill = [&](const std::vector<std::vector<float>>& ws, v1::WindowSet* set) {
-    if (ws.empty()) return;
-    std::vector<float> flat;
-    for (const auto& w : ws) flat.insert(flat.end(), w.begin(), w.end());
-    const auto k = static_cast<std::int64_t>(ws.size());
-    const std::int64_t h = static_cast<std::int64_t>(flat.size()) / (k * action_dim);
-    proto::EncodeTensor(flat, {k, h, action_dim}, set->mutable_windows());
-    for (std::size_t i = 0; i < ws.size(); ++i) {
-      set->add_trace_id(static_cast<std::int64_t>(i + 1));
-      set->add_anchor_step(0);
-      set->add_start_step(0);
-      set->add_progress(0.5f);
-    }
-  };
-  fill(success, r.mutable_success());
-  for (float s : similarity) r.mutable_success()->add_similarity(s);
-  fill(failure, r.mutable_failure());
-  r.set_progress_estimate(0.4f);
-  r.set_round(2);
-  const std::vector<float> token = {1.0f, 0.0f, 0.0f};
-  proto::EncodeTensor(token, {3}, r.mutable_token());
-  r.set_compute_us(123);
-  return r;
-}
-
 // The default bank: a session, then two success windows at 1.2 (robot units, ≈ 0.6
 // normalized) and one failure window at −1.2.
 FakeAction GoodBank(const v1::RequestEnvelope& req) {
   if (req.method().ends_with("/OpenSession")) {
     v1::OpenSessionReply r;
     r.set_session_id(42);
+    r.set_as_of_round(2);  // the round of WindowsReply
     return Answer(req, r);
   }
   if (req.method().ends_with("/CloseSession")) return Answer(req, v1::CloseSessionReply());
@@ -108,6 +71,7 @@ SidecarConfig Config(const std::string& endpoint, milliseconds deadline = kRelax
   c.bank = "bank";
   c.task = "pick";
   c.deadline = deadline;
+  c.record = false;  // recording: sidecar_recording_test, sidecar_reply_checks_test
   c.shape = kShape;
   c.normalization = guidance::NormalizationKind::kQuantile;
   c.norm_stats = Stats();

@@ -43,6 +43,48 @@ inline v1::Trace MakeTrace(bool success, float level, float phase, int length) {
   return t;
 }
 
+// Robot-unit windows and replies of a fake bank (tests/client/fake_server.h).
+// A raw (robot units) window whose every action is `value` + small per-step variation.
+inline std::vector<float> RawWindow(float value) {
+  std::vector<float> w(static_cast<std::size_t>(kShape.horizon * kShape.robot_dim));
+  for (int h = 0; h < kShape.horizon; ++h) {
+    for (int j = 0; j < kShape.robot_dim; ++j)
+      w[h * kShape.robot_dim + j] = value + 0.01f * static_cast<float>(h - j);
+  }
+  return w;
+}
+
+inline v1::RetrieveReply WindowsReply(const std::vector<std::vector<float>>& success,
+                               const std::vector<float>& similarity,
+                               const std::vector<std::vector<float>>& failure,
+                               int action_dim = kShape.robot_dim) {
+  v1::RetrieveReply r;
+  auto fill = [&](const std::vector<std::vector<float>>& ws, v1::WindowSet* set) {
+    if (ws.empty()) return;
+    std::vector<float> flat;
+    for (const auto& w : ws) flat.insert(flat.end(), w.begin(), w.end());
+    const auto k = static_cast<std::int64_t>(ws.size());
+    const std::int64_t h = static_cast<std::int64_t>(flat.size()) / (k * action_dim);
+    proto::EncodeTensor(flat, {k, h, action_dim}, set->mutable_windows());
+    for (std::size_t i = 0; i < ws.size(); ++i) {
+      set->add_trace_id(static_cast<std::int64_t>(i + 1));  // one window per trace
+      set->add_anchor_step(0);
+      set->add_start_step(0);
+      set->add_progress(0.5f);
+    }
+  };
+  fill(success, r.mutable_success());
+  for (float s : similarity) r.mutable_success()->add_similarity(s);
+  fill(failure, r.mutable_failure());
+  for (std::size_t i = 0; i < failure.size(); ++i) r.mutable_failure()->add_similarity(0.5f);
+  r.set_progress_estimate(0.4f);
+  r.set_round(2);
+  const std::vector<float> token = {1.0f, 0.0f, 0.0f};
+  proto::EncodeTensor(token, {3}, r.mutable_token());
+  r.set_compute_us(123);
+  return r;
+}
+
 // Standard normal noise for one chunk, from `seed`.
 inline std::vector<float> Noise(unsigned seed) {
   std::mt19937 rng(seed);
