@@ -19,6 +19,12 @@
 
 namespace traceflow::testing {
 
+// The documented bound (docs/client.md, "Deadlines"; docs/sidecar.md, "Timing"): a client
+// call, and a sidecar query's retrieval, return within the deadline plus this much charged
+// time. Deadline tests hold every call to it except one scheduling hiccup per phase (never
+// later than a second deadline).
+inline constexpr std::chrono::microseconds kDeadlineOvershoot{1000};
+
 // Nanoseconds each thread of this process has spent waiting on a run queue, by thread id
 // (Linux /proc/self/task/<tid>/schedstat); empty when unknown.
 inline std::map<std::string, std::int64_t> RunQueueWaits() {

@@ -28,8 +28,9 @@ using testing::FakeServer;
 using testing::TestClock;
 using testing::TimeCall;
 
-// Slack allowed past a deadline (the poll's granularity is 1 ms). Tests compare it with the
-// time charged to the call: wall time minus the time its thread waited for a CPU (timing.h).
+// Coarse slack past a deadline for the behaviour tests, compared with the time charged to
+// the call: wall time minus the time its thread waited for a CPU (timing.h). The documented
+// bound itself (testing::kDeadlineOvershoot) is pinned by CallsReturnWithinTheDocumentedBound.
 constexpr milliseconds kSlack{5};
 
 v1::HealthReply Serving() {
@@ -151,6 +152,80 @@ TEST(TraceBankClient, DeadlineIsHonouredWhenTheServerNeverAnswers) {
   }
   worst.Print("Retrieve to a silent server");
   EXPECT_EQ(server.count("Retrieve"), 5);
+}
+
+// Runs `n` calls of `call` (each with `deadline`) and holds them to the documented bound:
+// every call back within deadline + kDeadlineOvershoot of charged time, except one
+// scheduling hiccup (a hypervisor's steal time is invisible to the starvation measure),
+// and none later than a second deadline. Returns the codes seen.
+template <typename F>
+std::multiset<StatusCode> ExpectWithinTheBound(const char* phase, int n, milliseconds deadline, F call) {
+  testing::WorstOver worst{deadline};
+  std::multiset<StatusCode> codes;
+  int late = 0;
+  for (int i = 0; i < n; ++i) {
+    Status s;
+    const auto t = TimeCall([&] { s = call(); });
+    worst.Add(t);
+    codes.insert(s.code());
+    EXPECT_GE(t.wall, deadline - milliseconds(1)) << phase << " call " << i << " gave up early: " << s.ToString();
+    if (t.charged() > deadline + testing::kDeadlineOvershoot) {
+      ++late;
+      std::printf("%s: late call %d: %s\n", phase, i, t.ToString().c_str());
+    }
+    EXPECT_LE(t.charged(), 2 * deadline) << phase << " call " << i << ": " << t.ToString();
+  }
+  worst.Print(phase);
+  EXPECT_LE(late, 1) << phase << ": " << late << " of " << n << " calls later than the deadline + "
+                     << testing::kDeadlineOvershoot.count() << " us";
+  return codes;
+}
+
+TEST(TraceBankClient, CallsReturnWithinTheDocumentedBound) {
+  constexpr milliseconds kDeadline{20};
+  {  // connected, silent
+    FakeServer server([](const v1::RequestEnvelope&, int) { return Drop(); });
+    auto client = MakeClient(server.endpoint());
+    ASSERT_FALSE(client.Health(CallOptions{milliseconds(300), 0}).ok());  // connected by now
+    v1::RetrieveRequest req;
+    req.set_session_id(5);
+    const auto codes = ExpectWithinTheBound("silent server", 20, kDeadline, [&] {
+      return client.Retrieve(req, CallOptions{kDeadline, std::nullopt}).status();
+    });
+    EXPECT_EQ(codes.count(StatusCode::kDeadlineExceeded), 20u);
+  }
+  {  // nothing listening; three attempts share the deadline
+    auto client = MakeClient(testing::UnusedEndpoint(), kDeadline, 2);
+    const auto codes = ExpectWithinTheBound("nothing listening", 10, kDeadline, [&] { return client.Health().status(); });
+    EXPECT_EQ(codes.count(StatusCode::kUnavailable), 10u);
+  }
+}
+
+// A server that answers every request, 30 ms late, to a client with a 20 ms deadline: each
+// call misses as DEADLINE_EXCEEDED on the connection that stands, never UNAVAILABLE (a
+// rebuilt socket's handshake could outlast the next deadline), and the late replies are
+// dropped by their request ids.
+TEST(TraceBankClient, ALateServerKeepsItsConnectionAndReadsAsDeadline) {
+  constexpr milliseconds kDeadline{20};
+  FakeServer server([](const v1::RequestEnvelope& r, int) { return Delayed(AnswerAll(r), milliseconds(30)); });
+  auto client = MakeClient(server.endpoint());
+  ASSERT_TRUE(client.Health(CallOptions{milliseconds(1000), 0}).ok());
+  v1::RetrieveRequest req;
+  req.set_session_id(5);
+  int rebuilt = 0, stale = 0;
+  const auto codes = ExpectWithinTheBound("late server", 25, kDeadline, [&] {
+    const Status s = client.Retrieve(req, CallOptions{kDeadline, std::nullopt}).status();
+    rebuilt += client.last_call().sockets_rebuilt;
+    stale += client.last_call().stale_replies;
+    return s;
+  });
+  EXPECT_EQ(codes.count(StatusCode::kDeadlineExceeded), 25u);
+  EXPECT_EQ(codes.count(StatusCode::kUnavailable), 0u);
+  EXPECT_EQ(rebuilt, 0);
+  EXPECT_GT(stale, 0) << "late replies arrive on the kept socket and are dropped by id";
+  std::set<std::string> peers;
+  for (const auto& r : server.requests()) peers.insert(r.identity);
+  EXPECT_EQ(peers.size(), 1u) << "one connection all along";
 }
 
 TEST(TraceBankClient, ConnectedButSilentServerIsDeadlineExceeded) {

@@ -33,7 +33,7 @@ using std::chrono::milliseconds;
 using Clock = std::chrono::steady_clock;
 
 constexpr milliseconds kDeadline{20};
-constexpr milliseconds kSlack{5};
+constexpr std::chrono::microseconds kSlack = testing::kDeadlineOvershoot;  // the documented bound (charged time)
 
 using ::traceflow::testing::TempDir;
 using sidecar_test::Key;
@@ -162,7 +162,7 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
   }
   killer.join();
   ASSERT_EQ(after_kill, 20) << "the killer thread never ran";
-  EXPECT_LE(dying.late, kLatePerPhase) << "queries later than deadline + " << kSlack.count() << " ms";
+  EXPECT_LE(dying.late, kLatePerPhase) << "queries later than deadline + " << kSlack.count() << " us";
   server->Kill();  // reap
   const auto misses_dead = sidecar.counters().misses() - misses_before;
   EXPECT_GE(misses_dead, 19u);
@@ -186,7 +186,7 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
     std::this_thread::sleep_for(milliseconds(2));
   }
   EXPECT_EQ(guided_again, 5) << "retrieval never came back after the restart";
-  EXPECT_LE(back.late, kLatePerPhase) << "queries later than deadline + " << kSlack.count() << " ms";
+  EXPECT_LE(back.late, kLatePerPhase) << "queries later than deadline + " << kSlack.count() << " us";
   EXPECT_GE(sidecar.counters().count(UnguidedReason::kSessionLost), 1u)
       << "the new server knows no old session";
   EXPECT_EQ(sidecar.counters().sessions_opened, 2u);

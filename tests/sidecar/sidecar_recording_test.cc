@@ -44,7 +44,7 @@ using Clock = std::chrono::steady_clock;
 
 constexpr milliseconds kDeadline{20};  // SPEC §10's default, for the timing checks
 constexpr milliseconds kRelaxed{400};  // behaviour tests: no load makes them miss
-constexpr milliseconds kSlack{5};      // back within deadline + 5 ms (charged time)
+constexpr std::chrono::microseconds kSlack = testing::kDeadlineOvershoot;  // the documented bound (charged time)
 const std::vector<float> kMean = {0.5f, -1.0f, 2.0f, 0.0f};
 const std::vector<float> kStd = {2.0f, 0.5f, 1.0f, 3.0f};
 

@@ -37,7 +37,7 @@ using sidecar_test::WindowsReply;
 
 constexpr milliseconds kDeadline{20};  // SPEC §10's default: the timing tests use it
 constexpr milliseconds kRelaxed{500};  // tests of behaviour, not timing: no load can make them miss
-constexpr milliseconds kSlack{5};      // back within deadline + 5 ms (charged time, tests/client/timing.h)
+constexpr std::chrono::microseconds kSlack = testing::kDeadlineOvershoot;  // the documented bound (charged time)
 
 // Robot-unit statistics: quantile over [-2, 2] maps x to about x/2.
 guidance::NormStats Stats() {
@@ -284,26 +284,29 @@ void ExpectUnguidedWithinDeadline(Sidecar& sidecar, int n, std::set<UnguidedReas
     for (const auto& step : diag.steps) EXPECT_EQ(step.g_norm, 0.0f);
   }
   worst.Print(names.c_str());
-  EXPECT_LE(late, 1) << late << " of " << n << " queries returned later than deadline + " << kSlack.count() << " ms";
+  EXPECT_LE(late, 1) << late << " of " << n << " queries returned later than deadline + " << kSlack.count() << " us";
 }
 
-TEST(Sidecar, SlowBankRunsUnguidedWithinTheDeadline) {
+// A bank that answers every Retrieve 30 ms late, at a 20 ms deadline: every query misses as
+// deadline on the connection that stands (the late replies are dropped by id), none as
+// unavailable, and the session opened at BeginEpisode is the only one.
+TEST(Sidecar, SlowBankRunsUnguidedWithinTheDeadlineAndReadsAsDeadline) {
   FakeServer server([](const v1::RequestEnvelope& r, int) {
-    if (r.method().ends_with("/Retrieve")) return Delayed(GoodBank(r), milliseconds(60));
+    if (r.method().ends_with("/Retrieve")) return Delayed(GoodBank(r), milliseconds(30));
     return GoodBank(r);
   });
   Sidecar sidecar = MakeSidecar(Config(server.endpoint(), kDeadline));
   ASSERT_TRUE(sidecar.BeginEpisode().ok());
-  // Each query after a timeout starts on a fresh socket; one whose handshake a loaded
-  // machine does not finish within 20 ms counts as unavailable rather than deadline.
-  ExpectUnguidedWithinDeadline(sidecar, 10, {UnguidedReason::kDeadline, UnguidedReason::kUnavailable});
-  EXPECT_GE(sidecar.counters().count(UnguidedReason::kDeadline), 1u);
-  EXPECT_EQ(sidecar.counters().count(UnguidedReason::kDeadline) +
-                sidecar.counters().count(UnguidedReason::kUnavailable),
-            10u);
-  EXPECT_EQ(sidecar.counters().misses(), 10u);
+  constexpr int kQueries = 40;
+  ExpectUnguidedWithinDeadline(sidecar, kQueries, {UnguidedReason::kDeadline});
+  EXPECT_EQ(sidecar.counters().count(UnguidedReason::kDeadline), static_cast<std::uint64_t>(kQueries));
+  EXPECT_EQ(sidecar.counters().count(UnguidedReason::kUnavailable), 0u);
+  EXPECT_EQ(sidecar.counters().misses(), static_cast<std::uint64_t>(kQueries));
   EXPECT_EQ(sidecar.counters().guided, 0u);
-  EXPECT_EQ(sidecar.counters().queries, 10u);
+  EXPECT_EQ(sidecar.counters().sessions_opened, 1u);
+  std::set<std::string> peers;
+  for (const auto& r : server.requests()) peers.insert(r.identity);
+  EXPECT_EQ(peers.size(), 1u) << "one connection all along";
 }
 
 TEST(Sidecar, AbsentBankRunsUnguidedWithinTheDeadline) {
