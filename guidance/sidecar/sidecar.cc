@@ -652,6 +652,7 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
     diag->retrieval_status = reply.status();
     if (reply.status().code() == StatusCode::kNotFound && config_.use_session) {
       session_id_ = 0;  // reopened at the next query; its n_exec still accumulates
+      session_round_ = -1;
       return UnguidedReason::kSessionLost;
     }
     return Classify(reply.status());

@@ -140,8 +140,8 @@ TEST(TraceBankClient, DeadlineIsHonouredWhenTheServerNeverAnswers) {
     const auto t = TimeCall([&] { r = client.Retrieve(req, CallOptions{milliseconds(40), std::nullopt}); });
     worst.Add(t);
     ASSERT_FALSE(r.ok());
-    // Connected but silent: DEADLINE_EXCEEDED; a handshake not done within 40 ms (a loaded
-    // machine, each call starts on a fresh socket) is UNAVAILABLE.
+    // Connected but silent: DEADLINE_EXCEEDED (the socket is kept); a first handshake not
+    // done within 40 ms (a loaded machine) is UNAVAILABLE.
     EXPECT_TRUE(r.status().code() == StatusCode::kDeadlineExceeded ||
                 r.status().code() == StatusCode::kUnavailable)
         << r.status().ToString();
@@ -359,7 +359,8 @@ TEST(TraceBankClient, ServerStatusIsPropagatedAndNotRetried) {
   FakeServer server([](const v1::RequestEnvelope& r, int) {
     return ErrorReply(r, v1::NOT_FOUND, "no bank named 'ghost'");
   });
-  auto client = MakeClient(server.endpoint());
+  // A budget no loaded machine spends on the first handshake: a retry here is a timeout's.
+  auto client = MakeClient(server.endpoint(), milliseconds(3000));
   v1::GetInfoRequest req;
   req.set_bank("ghost");
   auto info = client.GetInfo(req);
