@@ -281,6 +281,8 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
     close_pending = false;
   }
   bool had_connection = false;
+  Status miss = Status::DeadlineExceeded(method + " to " + options.endpoint + ": deadline of " +
+                                         std::to_string(deadline.count()) + " ms spent");
 
   v1::RequestEnvelope request;
   request.set_method(method);
@@ -373,29 +375,32 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
     const bool still_connected = connected;
     const bool keep = still_connected && disconnects == disconnects_at_send;
     if (!keep) ++last.sockets_rebuilt;
+    const std::string what = method + " to " + options.endpoint + ": no reply within " +
+                             std::to_string(deadline.count()) + " ms (" + std::to_string(last.attempts) +
+                             (last.attempts == 1 ? " attempt" : " attempts") + ")";
+    if (!sent) {
+      miss = Status::Unavailable(what + "; the send queue was full");
+    } else if (still_connected) {
+      miss = Status::DeadlineExceeded(what + "; the server is connected but slow");
+    } else if (handshake_failures > 0 && !had_connection) {
+      // The server took the TCP connection and dropped it during the Curve handshake: it
+      // is up, and it does not accept these credentials.
+      miss = Status::Unauthenticated(
+          what + "; the server closed every connection during the CurveZMQ handshake: check the server's "
+                 "public key, and that this client's key is in its authorized keys");
+    } else if (had_connection) {
+      miss = Status::Unavailable(what + "; the connection to the server was lost");
+    } else {
+      miss = Status::Unavailable(what + "; no connection to the server");
+    }
     if (attempt + 1 == attempts || Clock::now() >= end) {
       if (!keep) close_pending = true;  // closed before the next send, inside that call's deadline
-      const std::string what = method + " to " + options.endpoint + ": no reply within " +
-                               std::to_string(deadline.count()) + " ms (" + std::to_string(last.attempts) +
-                               (last.attempts == 1 ? " attempt" : " attempts") + ")";
-      if (!sent) return finish(Status::Unavailable(what + "; the send queue was full"));
-      if (still_connected)
-        return finish(Status::DeadlineExceeded(what + "; the server is connected but slow"));
-      if (handshake_failures > 0 && !had_connection) {
-        // The server took the TCP connection and dropped it during the Curve handshake:
-        // it is up, and it does not accept these credentials.
-        return finish(Status::Unauthenticated(
-            what + "; the server closed every connection during the CurveZMQ handshake: check the server's "
-                   "public key, and that this client's key is in its authorized keys"));
-      }
-      if (had_connection)
-        return finish(Status::Unavailable(what + "; the connection to the server was lost"));
-      return finish(Status::Unavailable(what + "; no connection to the server"));
+      return finish(miss);
     }
     if (!keep) CloseSocket();  // a retry follows, with budget left for the rebuild
   }
-  return finish(Status::DeadlineExceeded(method + " to " + options.endpoint + ": deadline of " +
-                                         std::to_string(deadline.count()) + " ms spent"));
+  // The budget ran out between attempts: the last attempt's miss says why.
+  return finish(miss);
 }
 
 TraceBankClient::TraceBankClient(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}

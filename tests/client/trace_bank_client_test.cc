@@ -407,7 +407,10 @@ TEST(TraceBankClient, NothingListeningIsUnavailableWithinTheDeadline) {
     EXPECT_NE(r.status().message().find(endpoint), std::string::npos);
     EXPECT_NE(r.status().message().find("60 ms"), std::string::npos);
     EXPECT_LE(t.charged(), milliseconds(60) + kSlack) << t.ToString();
-    EXPECT_EQ(client.last_call().attempts, 3);
+    // A call whose threads waited for a CPU may spend the budget before the third attempt.
+    if (t.starved < milliseconds(2)) {
+      EXPECT_EQ(client.last_call().attempts, 3) << t.ToString();
+    }
   }
   worst.Print("Health (3 attempts) with nothing listening");
 }
