@@ -32,10 +32,12 @@ using testing::FakeAction;
 using testing::FakeServer;
 using sidecar_test::kShape;  // H, d, d_robot: 4 padded columns
 using sidecar_test::Noise;
+using sidecar_test::RawWindow;
+using sidecar_test::WindowsReply;
 
 constexpr milliseconds kDeadline{20};  // SPEC §10's default: the timing tests use it
 constexpr milliseconds kRelaxed{500};  // tests of behaviour, not timing: no load can make them miss
-constexpr milliseconds kSlack{5};      // back within deadline + 5 ms (charged time, tests/client/timing.h)
+constexpr std::chrono::microseconds kSlack = testing::kDeadlineOvershoot;  // the documented bound (charged time)
 
 // Robot-unit statistics: quantile over [-2, 2] maps x to about x/2.
 guidance::NormStats Stats() {
@@ -47,52 +49,13 @@ guidance::NormStats Stats() {
   return s;
 }
 
-// A raw (robot units) window whose every action is `value` + small per-step variation.
-std::vector<float> RawWindow(float value) {
-  std::vector<float> w(static_cast<std::size_t>(kShape.horizon * kShape.robot_dim));
-  for (int h = 0; h < kShape.horizon; ++h) {
-    for (int j = 0; j < kShape.robot_dim; ++j)
-      w[h * kShape.robot_dim + j] = value + 0.01f * static_cast<float>(h - j);
-  }
-  return w;
-}
-
-v1::RetrieveReply WindowsReply(const std::vector<std::vector<float>>& success,
-                               const std::vector<float>& similarity,
-                               const std::vector<std::vector<float>>& failure,
-                               int action_dim = kShape.robot_dim) {
-  v1::RetrieveReply r;
-  auto fill = [&](const std::vector<std::vector<float>>& ws, v1::WindowSet* set) {
-    if (ws.empty()) return;
-    std::vector<float> flat;
-    for (const auto& w : ws) flat.insert(flat.end(), w.begin(), w.end());
-    const auto k = static_cast<std::int64_t>(ws.size());
-    const std::int64_t h = static_cast<std::int64_t>(flat.size()) / (k * action_dim);
-    proto::EncodeTensor(flat, {k, h, action_dim}, set->mutable_windows());
-    for (std::size_t i = 0; i < ws.size(); ++i) {
-      set->add_trace_id(static_cast<std::int64_t>(i + 1));
-      set->add_anchor_step(0);
-      set->add_start_step(0);
-      set->add_progress(0.5f);
-    }
-  };
-  fill(success, r.mutable_success());
-  for (float s : similarity) r.mutable_success()->add_similarity(s);
-  fill(failure, r.mutable_failure());
-  r.set_progress_estimate(0.4f);
-  r.set_round(2);
-  const std::vector<float> token = {1.0f, 0.0f, 0.0f};
-  proto::EncodeTensor(token, {3}, r.mutable_token());
-  r.set_compute_us(123);
-  return r;
-}
-
 // The default bank: a session, then two success windows at 1.2 (robot units, ≈ 0.6
 // normalized) and one failure window at −1.2.
 FakeAction GoodBank(const v1::RequestEnvelope& req) {
   if (req.method().ends_with("/OpenSession")) {
     v1::OpenSessionReply r;
     r.set_session_id(42);
+    r.set_as_of_round(2);  // the round of WindowsReply
     return Answer(req, r);
   }
   if (req.method().ends_with("/CloseSession")) return Answer(req, v1::CloseSessionReply());
@@ -108,6 +71,7 @@ SidecarConfig Config(const std::string& endpoint, milliseconds deadline = kRelax
   c.bank = "bank";
   c.task = "pick";
   c.deadline = deadline;
+  c.record = false;  // recording: sidecar_recording_test, sidecar_reply_checks_test
   c.shape = kShape;
   c.normalization = guidance::NormalizationKind::kQuantile;
   c.norm_stats = Stats();
@@ -320,26 +284,29 @@ void ExpectUnguidedWithinDeadline(Sidecar& sidecar, int n, std::set<UnguidedReas
     for (const auto& step : diag.steps) EXPECT_EQ(step.g_norm, 0.0f);
   }
   worst.Print(names.c_str());
-  EXPECT_LE(late, 1) << late << " of " << n << " queries returned later than deadline + " << kSlack.count() << " ms";
+  EXPECT_LE(late, 1) << late << " of " << n << " queries returned later than deadline + " << kSlack.count() << " us";
 }
 
-TEST(Sidecar, SlowBankRunsUnguidedWithinTheDeadline) {
+// A bank that answers every Retrieve 30 ms late, at a 20 ms deadline: every query misses as
+// deadline on the connection that stands (the late replies are dropped by id), none as
+// unavailable, and the session opened at BeginEpisode is the only one.
+TEST(Sidecar, SlowBankRunsUnguidedWithinTheDeadlineAndReadsAsDeadline) {
   FakeServer server([](const v1::RequestEnvelope& r, int) {
-    if (r.method().ends_with("/Retrieve")) return Delayed(GoodBank(r), milliseconds(60));
+    if (r.method().ends_with("/Retrieve")) return Delayed(GoodBank(r), milliseconds(30));
     return GoodBank(r);
   });
   Sidecar sidecar = MakeSidecar(Config(server.endpoint(), kDeadline));
   ASSERT_TRUE(sidecar.BeginEpisode().ok());
-  // Each query after a timeout starts on a fresh socket; one whose handshake a loaded
-  // machine does not finish within 20 ms counts as unavailable rather than deadline.
-  ExpectUnguidedWithinDeadline(sidecar, 10, {UnguidedReason::kDeadline, UnguidedReason::kUnavailable});
-  EXPECT_GE(sidecar.counters().count(UnguidedReason::kDeadline), 1u);
-  EXPECT_EQ(sidecar.counters().count(UnguidedReason::kDeadline) +
-                sidecar.counters().count(UnguidedReason::kUnavailable),
-            10u);
-  EXPECT_EQ(sidecar.counters().misses(), 10u);
+  constexpr int kQueries = 40;
+  ExpectUnguidedWithinDeadline(sidecar, kQueries, {UnguidedReason::kDeadline});
+  EXPECT_EQ(sidecar.counters().count(UnguidedReason::kDeadline), static_cast<std::uint64_t>(kQueries));
+  EXPECT_EQ(sidecar.counters().count(UnguidedReason::kUnavailable), 0u);
+  EXPECT_EQ(sidecar.counters().misses(), static_cast<std::uint64_t>(kQueries));
   EXPECT_EQ(sidecar.counters().guided, 0u);
-  EXPECT_EQ(sidecar.counters().queries, 10u);
+  EXPECT_EQ(sidecar.counters().sessions_opened, 1u);
+  std::set<std::string> peers;
+  for (const auto& r : server.requests()) peers.insert(r.identity);
+  EXPECT_EQ(peers.size(), 1u) << "one connection all along";
 }
 
 TEST(Sidecar, AbsentBankRunsUnguidedWithinTheDeadline) {
