@@ -1,0 +1,269 @@
+"""TraceFlow guidance in numpy: SPEC §2's g(A_t, t, v), as guidance/guidance_field.cc computes it.
+
+    g+ = -λ(t) s^+,   g- = λ(t) β- s^-,
+    bounded: g+ capped at c_pos‖v‖, g- at c_neg‖v‖, then g = g+ + g- capped at c_total‖v‖;
+    direct:  g = g+ + g-.
+
+`GuidanceConfig` is the one Python definition of the guidance parameters and their
+defaults (the paper's reference bounded configuration); its field names are the C++
+struct's (guidance/guidance_config.h). `NumpyGuidance` is the field of one query: built
+once from the retrieved windows (already in the policy's normalized coordinates, padded
+to the model's d), evaluated at every Euler step. The torch version is `traceflow.torch`.
+
+Numerics follow the C++ field: windows are centred on their mean once per query, squared
+distances are ‖A'‖² − 2A'·C_i + ‖C_i‖² (clamped at 0), responsibilities by log-sum-exp.
+numpy works in float64 internally and returns float32.
+
+A field is immutable after construction; `compute` allocates its outputs, so one field
+may serve several threads. NaN/Inf in windows, similarities, A_t or v raises ValueError,
+and no guidance is returned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping, Optional
+
+import numpy as np
+
+__all__ = ["GuidanceConfig", "NumpyGuidance", "log_softmax_prior", "guidance_config_from"]
+
+_MODES = ("bounded", "direct")
+
+
+@dataclasses.dataclass(frozen=True)
+class GuidanceConfig:
+    """SPEC §2's parameters; defaults = the paper's reference bounded configuration."""
+
+    steps: int = 10             # Euler steps from t = 1 to t = 0; Δt = 1/steps
+    k_pos: int = 16             # K+: success windows asked of the bank
+    k_neg: int = 8              # K-: failure windows asked of the bank
+    sigma_pos: float = 0.30     # σ+: success kernel width, normalized action units
+    sigma_neg: float = 0.30     # σ-: failure kernel width, normalized action units
+    lambda_max: float = 0.20    # λ(1): guidance strength at t = 1
+    beta_neg: float = 0.10      # β-: weight of the failure (repulsion) term
+    t_cut: float = 0.30         # λ(t) = 0 for t <= t_cut
+    c_pos: float = 0.20         # cap of ‖g+‖ relative to ‖v_base‖
+    c_neg: float = 0.10         # cap of ‖g-‖ relative to ‖v_base‖
+    c_total: float = 0.20       # cap of ‖g+ + g-‖ relative to ‖v_base‖
+    temperature: float = 10.0   # success prior w_i = softmax_i(temperature · a_i)
+    mode: str = "bounded"       # "bounded" or "direct" (no cap)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raises ValueError naming the field when a value is out of range (as C++ Validate)."""
+        if int(self.steps) != self.steps or self.steps < 1:
+            raise ValueError(f"guidance config: steps must be an integer >= 1, got {self.steps}")
+        if self.k_pos < 0 or self.k_neg < 0:
+            raise ValueError(f"guidance config: k_pos and k_neg must be >= 0, got {self.k_pos} and {self.k_neg}")
+        for name in ("sigma_pos", "sigma_neg", "lambda_max", "beta_neg", "t_cut", "c_pos", "c_neg",
+                     "c_total", "temperature"):
+            value = getattr(self, name)
+            if not math.isfinite(value):
+                raise ValueError(f"guidance config: {name} must be finite, got {value}")
+            if name.startswith("sigma") and not value > 0.0:
+                raise ValueError(f"guidance config: {name} must be > 0, got {value}")
+            if value < 0.0:
+                raise ValueError(f"guidance config: {name} must be >= 0, got {value}")
+        if not self.t_cut < 1.0:
+            raise ValueError(f"guidance config: t_cut must be < 1, got {self.t_cut}")
+        if self.mode not in _MODES:
+            raise ValueError(f"guidance config: mode must be 'bounded' or 'direct', got {self.mode!r}")
+
+    def lambda_at(self, t: float) -> float:
+        """λ(t) = λ_max (t − t_cut)/(1 − t_cut) for t > t_cut, else exactly 0 (float32 as C++)."""
+        t32 = np.float32(t)
+        cut = np.float32(self.t_cut)
+        if not t32 > cut:
+            return 0.0
+        return float(np.float32(self.lambda_max) * (t32 - cut) / (np.float32(1.0) - cut))
+
+    lam = lambda_at  # the name part A's binding documents (C++ Lambda)
+
+    def replace(self, **changes: Any) -> "GuidanceConfig":
+        """A copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """The fields as a plain dict (SPEC §11's metadata "guidance" map, config files)."""
+        return dataclasses.asdict(self)
+
+
+def guidance_config_from(obj: Any) -> GuidanceConfig:
+    """A GuidanceConfig from a GuidanceConfig, a mapping of its fields, or any object with
+    the same attribute names (e.g. the C++ binding's config); unknown mapping keys raise."""
+    if isinstance(obj, GuidanceConfig):
+        return obj
+    names = [f.name for f in dataclasses.fields(GuidanceConfig)]
+    if isinstance(obj, Mapping):
+        unknown = sorted(set(obj) - set(names))
+        if unknown:
+            raise ValueError(f"guidance config: unknown keys {unknown}")
+        return GuidanceConfig(**dict(obj))
+    values = {}
+    for name in names:
+        if hasattr(obj, name):
+            value = getattr(obj, name)
+            if name == "mode" and not isinstance(value, str):
+                # An enum (e.g. GuidanceMode.kBounded): its name says which.
+                value = "direct" if "direct" in str(value).lower() else "bounded"
+            values[name] = value
+    return GuidanceConfig(**values)
+
+
+def log_softmax_prior(similarities: np.ndarray, temperature: float) -> np.ndarray:
+    """log softmax_i(temperature · a_i), the success prior (float64)."""
+    logits = float(temperature) * np.asarray(similarities, dtype=np.float64)
+    if logits.size == 0:
+        return logits
+    top = logits.max()
+    return logits - (top + np.log(np.exp(logits - top).sum()))
+
+
+def _check_finite(name: str, x: np.ndarray) -> None:
+    if not np.all(np.isfinite(x)):
+        bad = np.argwhere(~np.isfinite(x))[0]
+        raise ValueError(f"{name} holds a non-finite value at index {tuple(int(i) for i in bad)}")
+
+
+class _Density:
+    """One outcome's kernel density over the active block (kernel_density.cc)."""
+
+    def __init__(self, windows: np.ndarray, log_prior: np.ndarray, sigma: float, robot_dim: int):
+        active = windows[:, :, :robot_dim].reshape(windows.shape[0], windows.shape[1] * robot_dim).astype(np.float64)
+        self.count = active.shape[0]
+        self.log_prior = log_prior.astype(np.float64)
+        self.sigma = float(sigma)
+        self.mean = active.mean(axis=0) if self.count else np.zeros(active.shape[1])
+        self.centred = active - self.mean                      # C_i = A_i − μ
+        self.sq_norm = np.einsum("kn,kn->k", self.centred, self.centred)
+
+    def responsibilities(self, a_active: np.ndarray) -> np.ndarray:
+        a_c = a_active - self.mean
+        sq = np.maximum(0.0, a_c @ a_c - 2.0 * (self.centred @ a_c) + self.sq_norm)
+        logits = self.log_prior - sq / (2.0 * self.sigma * self.sigma)
+        r = np.exp(logits - logits.max())
+        return r / r.sum()
+
+    def score(self, a_active: np.ndarray) -> np.ndarray:
+        """s^y over the active block (flat); zeros when empty."""
+        if self.count == 0:
+            return np.zeros_like(a_active)
+        r = self.responsibilities(a_active)
+        # Σ r_i A_i − A = Σ r_i C_i − A' since Σ r_i = 1.
+        return (r @ self.centred - (a_active - self.mean)) / (self.sigma * self.sigma)
+
+
+def _cap(x: np.ndarray, limit: float) -> tuple[np.ndarray, float, bool]:
+    norm = float(np.sqrt(np.sum(x * x)))
+    if norm <= limit or norm == 0.0:
+        return x, norm, False
+    return x * (limit / norm), limit, True
+
+
+class NumpyGuidance:
+    """The guidance field of one query, in numpy.
+
+    success_windows: K+ × H × d (normalized, padded), with success_similarities (K+) or
+    success_log_prior (K+, log w_i, need not be normalized); failure_windows: K- × H × d
+    (uniform prior). Either set may be empty (K = 0 or None). robot_dim: the guided
+    columns (default d).
+    """
+
+    def __init__(self, config: Optional[GuidanceConfig] = None, *,
+                 success_windows: Optional[np.ndarray] = None,
+                 success_similarities: Optional[np.ndarray] = None,
+                 success_log_prior: Optional[np.ndarray] = None,
+                 failure_windows: Optional[np.ndarray] = None,
+                 horizon: Optional[int] = None, dim: Optional[int] = None,
+                 robot_dim: Optional[int] = None):
+        self.config = guidance_config_from(config if config is not None else GuidanceConfig())
+        pos, neg = _as_windows(success_windows), _as_windows(failure_windows)
+        shape = _common_shape(pos, neg, horizon, dim)
+        self.horizon, self.dim = shape
+        self.robot_dim = self.dim if robot_dim is None else int(robot_dim)
+        if not 1 <= self.robot_dim <= self.dim:
+            raise ValueError(f"robot_dim must be in [1, d={self.dim}], got {self.robot_dim}")
+        pos = pos if pos is not None else np.zeros((0,) + shape, np.float32)
+        neg = neg if neg is not None else np.zeros((0,) + shape, np.float32)
+        _check_finite("success windows", pos)
+        _check_finite("failure windows", neg)
+        log_prior = _success_log_prior(pos.shape[0], success_similarities, success_log_prior,
+                                       self.config.temperature)
+        self.success = _Density(pos, log_prior, self.config.sigma_pos, self.robot_dim)
+        self.failure = _Density(neg, np.full(neg.shape[0], -np.log(max(neg.shape[0], 1))),
+                                self.config.sigma_neg, self.robot_dim)
+        self.last_record: dict = {}
+
+    def compute(self, a_t: np.ndarray, t: float, v: np.ndarray) -> np.ndarray:
+        """g(A_t, t, v) as float32 H × d (padded columns 0); `last_record` gets the step's
+        norms and cap flags (the C++ StepRecord's fields)."""
+        h, d, dr = self.horizon, self.dim, self.robot_dim
+        a_t = np.asarray(a_t)
+        v = np.asarray(v)
+        if a_t.shape != (h, d) or v.shape != (h, d):
+            raise ValueError(f"A_t and v must be {h}×{d}, got {a_t.shape} and {v.shape}")
+        if not math.isfinite(t):
+            raise ValueError("solver time t must be finite")
+        _check_finite("A_t", a_t)
+        _check_finite("v_base", v)
+        cfg = self.config
+        lam = cfg.lambda_at(t)
+        v_norm = float(np.sqrt(np.sum(v[:, :dr].astype(np.float64) ** 2)))
+        rec = dict(t=float(t), **{"lambda": lam}, v_norm=v_norm, g_pos_norm=0.0, g_neg_norm=0.0,
+                   g_norm=0.0, g_pos_raw_norm=0.0, g_neg_raw_norm=0.0, cap_pos=False,
+                   cap_neg=False, cap_total=False)
+        g = np.zeros((h, d), np.float32)
+        if lam == 0.0 or (self.success.count == 0 and self.failure.count == 0):
+            self.last_record = rec
+            return g
+        a = a_t[:, :dr].astype(np.float64).reshape(-1)
+        g_pos = -lam * self.success.score(a)
+        g_neg = lam * cfg.beta_neg * self.failure.score(a)
+        rec["g_pos_raw_norm"] = float(np.sqrt(np.sum(g_pos * g_pos)))
+        rec["g_neg_raw_norm"] = float(np.sqrt(np.sum(g_neg * g_neg)))
+        unbounded = cfg.mode != "bounded"
+        g_pos, rec["g_pos_norm"], rec["cap_pos"] = _cap(g_pos, math.inf if unbounded else cfg.c_pos * v_norm)
+        g_neg, rec["g_neg_norm"], rec["cap_neg"] = _cap(g_neg, math.inf if unbounded else cfg.c_neg * v_norm)
+        total, rec["g_norm"], rec["cap_total"] = _cap(g_pos + g_neg,
+                                                      math.inf if unbounded else cfg.c_total * v_norm)
+        g[:, :dr] = total.reshape(h, dr)
+        self.last_record = rec
+        return g
+
+
+def _as_windows(w: Optional[np.ndarray]) -> Optional[np.ndarray]:
+    if w is None:
+        return None
+    w = np.asarray(w)
+    if w.ndim != 3:
+        raise ValueError(f"windows must be K × H × d, got shape {w.shape}")
+    return w
+
+
+def _common_shape(pos, neg, horizon, dim) -> tuple[int, int]:
+    shapes = {tuple(w.shape[1:]) for w in (pos, neg) if w is not None and w.shape[0] > 0}
+    if horizon is not None and dim is not None:
+        shapes.add((int(horizon), int(dim)))
+    if not shapes:
+        shapes = {tuple(w.shape[1:]) for w in (pos, neg) if w is not None}
+    if len(shapes) != 1:
+        raise ValueError(f"windows disagree on H × d (or none is given): {sorted(shapes)}")
+    return shapes.pop()
+
+
+def _success_log_prior(count: int, similarities, log_prior, temperature: float) -> np.ndarray:
+    if similarities is not None and log_prior is not None:
+        raise ValueError("give success_similarities or success_log_prior, not both")
+    if count == 0:
+        return np.zeros(0)
+    if similarities is None and log_prior is None:
+        raise ValueError(f"{count} success windows need success_similarities or success_log_prior")
+    values = np.asarray(similarities if similarities is not None else log_prior, dtype=np.float64)
+    if values.shape != (count,):
+        raise ValueError(f"want {count} success similarities / log-weights, got shape {values.shape}")
+    _check_finite("success similarities" if similarities is not None else "success log prior", values)
+    return log_softmax_prior(values, temperature) if similarities is not None else values

@@ -1,0 +1,175 @@
+"""TraceFlow guidance on torch tensors: SPEC §2's g(A_t, t, v), batched, on the tensors' device.
+
+The same field as traceflow.guidance.NumpyGuidance and the C++ GuidanceField (log-sum-exp
+responsibilities over windows centred on their mean, success prior softmax(temperature·a),
+uniform failure prior, caps in bounded mode, none in direct mode), written for a policy's
+own Euler loop:
+
+- batched over a leading batch dimension: A_t and v are B × H × d (or H × d);
+- windows are copied to the policy's device once per query (at construction); a step then
+  runs on that device with no host round trip: λ(t) is a tensor when t is one;
+- under torch.no_grad: guidance is not part of any autograd graph;
+- exactly zero for t <= t_cut (and with no windows): when t is a Python number or a CPU
+  tensor no kernel math runs at all; for a device tensor t the math runs and λ = 0 makes
+  every term exactly zero (no host sync to decide);
+- only the first robot_dim columns are guided; padded columns are exactly zero.
+
+This module imports torch; the rest of the package (the bank client, numpy guidance) does
+not, so client-only users never need it. NaN/Inf in the windows raises ValueError at
+construction. Per-step inputs are checked when they live on the CPU; on an accelerator a
+check would cost a sync per step, so there a non-finite A_t or v gives a non-finite g, which
+TraceFlowPolicy (traceflow.integrations) rejects in the final chunk before any robot sees it.
+
+A TorchGuidance is immutable after construction and keeps no scratch: one instance may
+serve several threads.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Union
+
+import numpy as np
+import torch
+
+from traceflow.guidance import GuidanceConfig, _as_windows, _common_shape, _success_log_prior, \
+    guidance_config_from
+
+__all__ = ["TorchGuidance"]
+
+TimeLike = Union[float, torch.Tensor]
+
+
+class _TorchDensity:
+    """One outcome's kernel density over the active block, on `device`."""
+
+    def __init__(self, windows: np.ndarray, log_prior: np.ndarray, sigma: float, robot_dim: int,
+                 device, dtype):
+        k = windows.shape[0]
+        active = windows[:, :, :robot_dim].reshape(k, windows.shape[1] * robot_dim).astype(np.float64)
+        # μ rounded to the working precision first, so that C_i = A_i − μ and A' = A − μ are
+        # centred on the same point (as the C++ density does; else the rounding of μ
+        # enters the score as an offset).
+        mean = torch.as_tensor(active.mean(axis=0) if k else np.zeros(active.shape[1])).to(dtype).double().numpy()
+        centred = active - mean
+        self.count = k
+        self.inv_var = 1.0 / (float(np.float32(sigma)) ** 2)
+        self.mean = torch.as_tensor(mean, dtype=dtype, device=device)
+        self.centred = torch.as_tensor(centred, dtype=dtype, device=device)          # K × N
+        self.log_prior = torch.as_tensor(log_prior, dtype=dtype, device=device)
+
+    def score(self, a: torch.Tensor) -> torch.Tensor:
+        """s^y (B × N) at active blocks a (B × N)."""
+        a_c = a - self.mean
+        # Squared distances from the differences themselves (B × K × N is small: K <= a few
+        # dozen): the expansion ‖A'‖² − 2A'·C + ‖C‖² loses digits to cancellation in float32.
+        diff = a_c[:, None, :] - self.centred
+        sq = (diff * diff).sum(-1)
+        logits = self.log_prior - sq * (0.5 * self.inv_var)
+        r = torch.softmax(logits, dim=-1)                                             # B × K
+        return (r @ self.centred - a_c) * self.inv_var
+
+
+def _cap(x: torch.Tensor, limit: torch.Tensor) -> torch.Tensor:
+    """x · min(1, limit/‖x‖) per batch row; a zero norm never divides."""
+    norm = torch.linalg.vector_norm(x, dim=-1, keepdim=True)
+    scale = torch.where((norm > limit) & (norm > 0), limit / norm.clamp_min(torch.finfo(x.dtype).tiny),
+                        torch.ones_like(norm))
+    return x * scale
+
+
+class TorchGuidance:
+    """The guidance field of one query on torch tensors.
+
+    success_windows: K+ × H × d (numpy or tensor; normalized, padded to the model's d) with
+    success_similarities (K+) or success_log_prior (K+); failure_windows: K- × H × d. Either
+    may be empty or None. robot_dim: the guided columns (default d). device / dtype: where
+    and in what precision the steps run (default: CPU, float32; pass the policy's device).
+    Call it as g = guidance(x_t, t, v).
+    """
+
+    def __init__(self, config: Optional[GuidanceConfig] = None, *,
+                 success_windows=None, success_similarities=None, success_log_prior=None,
+                 failure_windows=None, horizon: Optional[int] = None, dim: Optional[int] = None,
+                 robot_dim: Optional[int] = None, device=None, dtype: torch.dtype = torch.float32):
+        self.config = guidance_config_from(config if config is not None else GuidanceConfig())
+        pos, neg = _as_windows(_to_numpy(success_windows)), _as_windows(_to_numpy(failure_windows))
+        self.horizon, self.dim = _common_shape(pos, neg, horizon, dim)
+        shape = (self.horizon, self.dim)
+        self.robot_dim = self.dim if robot_dim is None else int(robot_dim)
+        if not 1 <= self.robot_dim <= self.dim:
+            raise ValueError(f"robot_dim must be in [1, d={self.dim}], got {self.robot_dim}")
+        pos = pos if pos is not None else np.zeros((0,) + shape, np.float32)
+        neg = neg if neg is not None else np.zeros((0,) + shape, np.float32)
+        for name, w in (("success windows", pos), ("failure windows", neg)):
+            if not np.all(np.isfinite(w)):
+                raise ValueError(f"{name} hold a non-finite value")
+        log_prior = _success_log_prior(pos.shape[0], _to_numpy(success_similarities),
+                                       _to_numpy(success_log_prior), self.config.temperature)
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+        self.success = _TorchDensity(pos, log_prior, self.config.sigma_pos, self.robot_dim, self.device, dtype)
+        self.failure = _TorchDensity(neg, np.full(neg.shape[0], -np.log(max(neg.shape[0], 1))),
+                                     self.config.sigma_neg, self.robot_dim, self.device, dtype)
+
+    @property
+    def empty(self) -> bool:
+        """True when there is no window at all (g is then always zero)."""
+        return self.success.count == 0 and self.failure.count == 0
+
+    def lambda_of(self, t: TimeLike, batch: int) -> Union[float, torch.Tensor]:
+        """λ(t): a float for a Python number, else a B-vector on the guidance's device."""
+        cfg = self.config
+        if not isinstance(t, torch.Tensor):
+            return cfg.lambda_at(float(t))
+        t = t.to(device=self.device, dtype=self.dtype).reshape(-1).expand(batch)
+        ramp = cfg.lambda_max * (t - cfg.t_cut) / (1.0 - cfg.t_cut)
+        return torch.where(t > cfg.t_cut, ramp, torch.zeros_like(ramp))
+
+    @torch.no_grad()
+    def __call__(self, x_t: torch.Tensor, t: TimeLike, v: torch.Tensor) -> torch.Tensor:
+        """g(A_t, t, v) with A_t's shape (B × H × d or H × d), dtype and device. t: a number,
+        a 0-d tensor or a B-vector (openpi passes the time expanded to the batch)."""
+        h, d, dr = self.horizon, self.dim, self.robot_dim
+        unbatched = x_t.dim() == 2
+        x = x_t.unsqueeze(0) if unbatched else x_t
+        vb = v.unsqueeze(0) if v.dim() == 2 else v
+        if x.shape[1:] != (h, d) or vb.shape != x.shape:
+            raise ValueError(f"A_t and v must be B × {h} × {d}, got {tuple(x_t.shape)} and {tuple(v.shape)}")
+        batch = x.shape[0]
+        out = torch.zeros_like(x)
+        if isinstance(t, torch.Tensor) and t.device.type == "cpu":
+            if not torch.isfinite(t).all():
+                raise ValueError("solver time t must be finite")
+            t = float(t.reshape(-1)[0]) if t.numel() == 1 else t
+        lam = self.lambda_of(t, batch)
+        if self.empty or (not isinstance(lam, torch.Tensor) and lam == 0.0):
+            return out.squeeze(0) if unbatched else out
+        if x.device.type == "cpu":
+            if not torch.isfinite(x).all():
+                raise ValueError("A_t holds a non-finite value")
+            if not torch.isfinite(vb).all():
+                raise ValueError("v_base holds a non-finite value")
+        cfg = self.config
+        a = x[..., :dr].to(self.dtype).reshape(batch, h * dr)
+        va = vb[..., :dr].to(self.dtype).reshape(batch, h * dr)
+        lam_col = lam.reshape(batch, 1) if isinstance(lam, torch.Tensor) else lam
+        zero = torch.zeros_like(a)
+        g_pos = -lam_col * self.success.score(a) if self.success.count else zero
+        g_neg = (lam_col * cfg.beta_neg) * self.failure.score(a) if self.failure.count else zero
+        if cfg.mode == "bounded":
+            v_norm = torch.linalg.vector_norm(va, dim=-1, keepdim=True)
+            g_pos = _cap(g_pos, cfg.c_pos * v_norm)
+            g_neg = _cap(g_neg, cfg.c_neg * v_norm)
+            g = _cap(g_pos + g_neg, cfg.c_total * v_norm)
+        else:
+            g = g_pos + g_neg
+        out[..., :dr] = g.reshape(batch, h, dr).to(out.dtype)
+        return out.squeeze(0) if unbatched else out
+
+
+def _to_numpy(x):
+    if x is None or isinstance(x, np.ndarray):
+        return x
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
