@@ -180,6 +180,18 @@ class MockPolicy:
         self._generator.manual_seed(seed)
         self._head_input_dim = head_input_dim
 
+    @classmethod
+    def demo(cls, horizon: int = 10, dim: int = 3, robot_dim: int = 3, seed: int = 0, modes: int = 3,
+             device: str = "cpu") -> "MockPolicy":
+        """A fixed demo policy (traceflow.serve's default): `modes` modes with means ~ N(0, 0.5²)
+        on the robot columns (padded columns 0), weights ∝ 1, 2, 3..., std 0.05; identity
+        normalization (robot units = the model's coordinates)."""
+        rng = np.random.default_rng(seed)
+        means = np.zeros((modes, horizon, dim), np.float32)
+        means[:, :, :robot_dim] = 0.5 * rng.normal(size=(modes, horizon, robot_dim))
+        mixture = Mixture(means, np.arange(1, modes + 1, dtype=np.float64), 0.05)
+        return cls(MixtureFlowModel(horizon, dim, mixture), robot_dim=robot_dim, seed=seed, device=device)
+
     @property
     def metadata(self) -> dict:
         return {"policy": "traceflow.mock", "action_horizon": self._model.config.action_horizon,

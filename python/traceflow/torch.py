@@ -121,7 +121,10 @@ class TorchGuidance:
         cfg = self.config
         if not isinstance(t, torch.Tensor):
             return cfg.lambda_at(float(t))
-        t = t.to(device=self.device, dtype=self.dtype).reshape(-1).expand(batch)
+        t = t.to(device=self.device, dtype=self.dtype)
+        if t.dim() >= 2:  # LeRobot's hard prefix: B × H times, prefix rows 0; the solver time is the largest
+            t = t.reshape(t.shape[0], -1).amax(-1)
+        t = t.reshape(-1).expand(batch)
         ramp = cfg.lambda_max * (t - cfg.t_cut) / (1.0 - cfg.t_cut)
         return torch.where(t > cfg.t_cut, ramp, torch.zeros_like(ramp))
 

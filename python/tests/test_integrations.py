@@ -1,0 +1,180 @@
+"""The drop-in integrations on the torch mixture mock (no bank needed here).
+
+- the mock's velocity is the exact mixture field: its Euler samples land on the modes;
+- openpi: the wrapped denoise_step, run by the model's own openpi-style while loop, gives
+  the chunk of an independent guided Euler loop A ← A − Δt (v + g) written here with
+  numpy guidance; unguided calls are bit-identical to the unwrapped model;
+- LeRobot: euler_integrate (LeRobot's loop, copied below from
+  lerobot/policies/common/flow_matching.py without its RTC branches) with a wrapped
+  denoise_fn, and with guide_euler_integrate on a module, gives the same chunk;
+- the hook reconstructs the loop's final chunk exactly;
+- a compiled-before-wrapping model (a loop that never calls the wrapper) is detected.
+"""
+
+import types
+
+import numpy as np
+import pytest
+import torch
+
+from traceflow.guidance import GuidanceConfig, NumpyGuidance
+from traceflow.integrations import GuidanceHook, guide_euler_integrate, guide_openpi_model, guided_velocity
+from traceflow.mock import Mixture, MixtureFlowModel, mixture_velocity
+from traceflow.torch import TorchGuidance
+
+H, D, DR = 10, 8, 3
+
+
+def lerobot_euler_integrate(denoise_fn, noise, num_steps):
+    """LeRobot's loop (flow_matching.euler_integrate) without real-time chunking."""
+    bsize = noise.shape[0]
+    device = noise.device
+    dt = -1.0 / num_steps
+    x_t = noise
+    for step in range(num_steps):
+        time = 1.0 + step * dt
+        time_tensor = torch.tensor(time, dtype=torch.float32, device=device).expand(bsize)
+
+        def denoise_step_partial_call(input_x_t, current_timestep=time_tensor):
+            return denoise_fn(input_x_t, current_timestep)
+
+        v_t = denoise_step_partial_call(x_t)
+        x_t = x_t + dt * v_t
+    return x_t
+
+
+def _setup(seed=0, mode="bounded"):
+    rng = np.random.default_rng(seed)
+    means = np.zeros((3, H, D), np.float32)
+    means[:, :, :DR] = rng.normal(size=(3, H, DR))
+    mixture = Mixture(means, [1.0, 1.0, 1.0], 0.05)
+    # Success windows near mode 2, failures near mode 0: guidance pulls toward mode 2.
+    success = (means[2] + 0.05 * rng.normal(size=(6, H, D))).astype(np.float32)
+    success[:, :, DR:] = 0.0
+    failure = (means[0] + 0.05 * rng.normal(size=(4, H, D))).astype(np.float32)
+    failure[:, :, DR:] = 0.0
+    config = GuidanceConfig(mode=mode, lambda_max=1.0, sigma_pos=1.0, sigma_neg=1.0)
+    kw = dict(success_windows=success, success_similarities=rng.uniform(0.5, 1.0, 6), failure_windows=failure,
+              robot_dim=DR)
+    noise = torch.from_numpy(rng.normal(size=(1, H, D)).astype(np.float32))
+    return mixture, config, kw, noise
+
+
+def _reference_loop(mixture, config, kw, noise, steps=10):
+    """SPEC §2.5 written independently: A ← A − Δt (v + g) at t_k = (steps − k)/steps."""
+    field = NumpyGuidance(config, **kw)
+    prefix = mixture.as_prefix(1, "cpu")
+    a = noise[0].numpy().astype(np.float32)
+    for k in range(steps):
+        t = (steps - k) / steps
+        v = mixture_velocity(torch.from_numpy(a)[None], torch.tensor([t]), prefix)[0].numpy()
+        a = (a - (1.0 / steps) * (v + field.compute(a, t, v))).astype(np.float32)
+    return a
+
+
+def test_mock_samples_the_mixture():
+    rng = np.random.default_rng(5)
+    means = rng.normal(size=(3, H, D)).astype(np.float32)
+    model = MixtureFlowModel(H, D, Mixture(means, [0.5, 0.3, 0.2], 0.03))
+    x = model.sample_actions("cpu", {}, noise=torch.from_numpy(rng.normal(size=(600, H, D)).astype(np.float32)),
+                             num_steps=50).numpy()
+    d2 = ((x[:, None] - means[None]) ** 2).sum((2, 3))
+    nearest = d2.argmin(1)
+    # Every sample sits on a mode (within a few mode widths over H·D dims) in the right proportions.
+    assert np.sqrt(d2.min(1)).max() < 0.03 * np.sqrt(H * D) * 2.0
+    fractions = np.bincount(nearest, minlength=3) / len(nearest)
+    assert np.allclose(fractions, [0.5, 0.3, 0.2], atol=0.06), fractions
+
+
+@pytest.mark.parametrize("mode", ["bounded", "direct"])
+def test_openpi_wrapper_equals_the_guided_euler_loop(mode):
+    mixture, config, kw, noise = _setup(mode=mode)
+    model = MixtureFlowModel(H, D, mixture)
+    base = model.sample_actions("cpu", {}, noise=noise.clone())
+    hook = guide_openpi_model(model)
+    assert guide_openpi_model(model) is hook  # idempotent
+    with hook.installed(None):
+        unguided = model.sample_actions("cpu", {}, noise=noise.clone())
+    assert torch.equal(unguided, base)
+    with hook.installed(TorchGuidance(config, **kw)):
+        guided = model.sample_actions("cpu", {}, noise=noise.clone())
+        final = hook.final_chunk()
+    assert hook.steps == 10
+    reference = _reference_loop(mixture, config, kw, noise)
+    assert np.abs(guided[0].numpy() - reference).max() < 1e-4
+    assert np.abs(guided[0].numpy() - base[0].numpy()).max() > 1e-2  # guidance did something
+    assert torch.all(guided[0, :, DR:] == base[0, :, DR:])            # padded columns untouched
+    assert torch.allclose(final, guided, atol=1e-6)
+
+
+def test_lerobot_wrappers_equal_the_openpi_wrapper():
+    mixture, config, kw, noise = _setup(seed=1)
+    prefix = mixture.as_prefix(1, "cpu")
+    guidance = TorchGuidance(config, **kw)
+
+    def denoise_fn(x_t, timestep):
+        return mixture_velocity(x_t, timestep, prefix)
+
+    wrapped = lerobot_euler_integrate(guided_velocity(denoise_fn, guidance), noise.clone(), 10)
+    module = types.SimpleNamespace(euler_integrate=lerobot_euler_integrate)
+    hook = guide_euler_integrate(module)
+    with hook.installed(guidance):
+        patched = module.euler_integrate(denoise_fn, noise.clone(), 10)
+    with hook.installed(None):
+        unguided = module.euler_integrate(denoise_fn, noise.clone(), 10)
+    model = MixtureFlowModel(H, D, mixture)
+    openpi_hook = guide_openpi_model(model)
+    with openpi_hook.installed(guidance):
+        openpi = model.sample_actions("cpu", {}, noise=noise.clone())
+    assert torch.allclose(wrapped, openpi, atol=1e-5)
+    assert torch.equal(wrapped, patched)
+    assert torch.allclose(unguided, lerobot_euler_integrate(denoise_fn, noise.clone(), 10), atol=0)
+    assert (wrapped - unguided).abs().max() > 1e-3
+
+
+def test_guidance_is_exactly_zero_below_t_cut_inside_the_loop():
+    mixture, config, kw, noise = _setup(seed=2)
+    guidance = TorchGuidance(config, **kw)
+    seen = []
+
+    class Recorder:
+        def __call__(self, x_t, t, v):
+            g = guidance(x_t, t, v)
+            seen.append((float(t.reshape(-1)[0]), float(g.abs().max())))
+            return g
+
+    model = MixtureFlowModel(H, D, mixture)
+    hook = guide_openpi_model(model)
+    with hook.installed(Recorder()):
+        model.sample_actions("cpu", {}, noise=noise)
+    assert len(seen) == 10
+    for t, g in seen:
+        assert (g == 0.0) == (t <= config.t_cut + 1e-6), (t, g)
+
+
+def test_a_loop_that_bypasses_the_wrapper_is_reported():
+    from traceflow.integrations import TraceFlowPolicy
+    from traceflow.mock import MockPolicy
+
+    policy = MockPolicy.demo(horizon=H, dim=D, robot_dim=DR)
+
+    class Compiled:  # a policy whose sampling no longer goes through model.denoise_step
+        metadata = {}
+        _model = policy._model
+
+        def infer(self, obs):
+            return {"actions": np.zeros((H, DR), np.float32)}
+
+    wrapper = TraceFlowPolicy(Compiled(), None)
+    with pytest.raises(RuntimeError, match="denoise_step"):
+        wrapper.infer({})
+    out = TraceFlowPolicy(policy, None).infer({"prompt": "p"})
+    assert out["actions"].shape == (H, DR) and out["traceflow"]["guided"] is False
+
+
+def test_hook_final_chunk_with_batch_times():
+    hook = GuidanceHook()
+    with hook.installed(None):
+        x = torch.ones(2, 3, 4)
+        hook.apply(x, torch.tensor([0.1, 0.1]), torch.full((2, 3, 4), 2.0))
+        assert torch.allclose(hook.final_chunk(), torch.full((2, 3, 4), 0.8))

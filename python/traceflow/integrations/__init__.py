@@ -1,0 +1,20 @@
+"""Drop-in TraceFlow guidance for Python policy runtimes (docs/python.md).
+
+- `guide_openpi_model(model)`: openpi PyTorch (PI0Pytorch / PI05): wraps the instance's
+  denoise_step so that it returns v_t + g. Apply before any torch.compile.
+- `guide_euler_integrate(module)` / `guided_velocity(denoise_fn, guidance)`: LeRobot's
+  `euler_integrate(denoise_fn, noise, num_steps, ...)`.
+- `TraceFlowPolicy(policy, sidecar)`: any openpi-style policy (`infer(obs) -> dict`,
+  `metadata`): one retrieval per infer, guidance installed for that call, executed steps
+  recorded, SPEC §11's request keys and reply fields.
+
+Importing this package imports torch (the guidance runs on the policy's device).
+"""
+
+from traceflow.integrations.hook import GuidanceHook, guided_velocity
+from traceflow.integrations.lerobot import guide_euler_integrate
+from traceflow.integrations.openpi import guide_openpi_model
+from traceflow.integrations.policy import TRACEFLOW_KEYS, TraceFlowPolicy
+
+__all__ = ["GuidanceHook", "guided_velocity", "guide_euler_integrate", "guide_openpi_model", "TraceFlowPolicy",
+           "TRACEFLOW_KEYS"]

@@ -1,0 +1,240 @@
+"""TraceFlowPolicy: TraceFlow around any openpi-style policy (`infer(obs) -> dict`, `metadata`).
+
+Per `infer` (SPEC §10, §11):
+1. the request's `traceflow/*` keys are taken out of the observation: `traceflow/episode`
+   (a new value begins an episode), `traceflow/task` (default: the prompt),
+   `traceflow/n_exec`, `traceflow/executed_actions` (n_exec × d_robot, robot units),
+   `traceflow/guidance` ("on"/"off", per episode), `traceflow/control` ("end_episode");
+2. ONE retrieval (Sidecar.retrieve, on the CPU, never past its deadline), which also
+   records the executed steps of the previous chunk into the episode;
+3. the policy's own `infer`, with the guidance of that retrieval installed in the model's
+   velocity (guide_openpi_model: denoise_step returns v_t + g) for this call only; the
+   guidance runs on the model's device;
+4. the loop's final normalized chunk goes back to the sidecar (commit_chunk), so that its
+   first n_exec rows are recorded at the next query when the robot does not report them;
+5. the reply is the policy's (actions in robot units, policy_timing) plus
+   `"traceflow": {"episode_id", "guided", "reason", "retrieval_ms", "success_windows",
+   "failure_windows", "progress"}`.
+
+Without any `traceflow/*` key the whole use of the object is one episode and `n_exec`
+defaults to `replan_interval` (0 at the first query). Labels never pass through here: the
+bridge sends FinishEpisode to the bank.
+
+A non-finite chunk raises ValueError and is never returned. A policy whose model never
+called the wrapped denoise_step (e.g. compiled before wrapping) raises RuntimeError.
+
+Thread safety: one TraceFlowPolicy per episode stream (one per connection in
+traceflow.serve); several may share one policy, whose calls then take turns on the hook.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Callable, Mapping, Optional
+
+import numpy as np
+
+from traceflow.guidance import GuidanceConfig, guidance_config_from
+
+__all__ = ["TraceFlowPolicy", "TRACEFLOW_KEYS"]
+
+TRACEFLOW_KEYS = ("traceflow/episode", "traceflow/task", "traceflow/n_exec", "traceflow/executed_actions",
+                  "traceflow/guidance", "traceflow/control")
+
+
+class TraceFlowPolicy:
+    """openpi's Policy interface with TraceFlow inside.
+
+    policy: has infer(obs) -> dict with "actions" (H × d_robot robot units) and metadata.
+    sidecar: a traceflow.Sidecar (or None: the policy runs unguided and nothing is recorded).
+    model: the module whose denoise_step openpi's loop calls (default: policy._model, where
+    openpi's Policy keeps it). head_input_fn(obs) / token_fn(obs): the retrieval key of an
+    observation (default: policy.head_input if the policy has one). device: where guidance
+    runs (default: the model's parameters' device, else the policy's `_device`, else CPU).
+    """
+
+    def __init__(self, policy, sidecar, *, model=None, head_input_fn: Optional[Callable] = None,
+                 token_fn: Optional[Callable] = None, device=None, replan_interval: int = 5,
+                 guidance_config: Optional[GuidanceConfig] = None, bank: Optional[str] = None):
+        from traceflow.integrations.openpi import guide_openpi_model
+
+        self._policy = policy
+        self._sidecar = sidecar
+        self._model = model if model is not None else getattr(policy, "_model", None)
+        if self._model is None:
+            raise ValueError("TraceFlowPolicy: pass model= (the module with denoise_step); the policy has no _model")
+        self._hook = guide_openpi_model(self._model)
+        if head_input_fn is None and token_fn is None:
+            head_input_fn = getattr(policy, "head_input", None)
+        self._head_input_fn = head_input_fn
+        self._token_fn = token_fn
+        self._device = device if device is not None else _device_of(self._model, policy)
+        self._replan_interval = int(replan_interval)
+        if guidance_config is None and sidecar is not None:
+            guidance_config = getattr(sidecar, "guidance_config", None)
+        self._config = guidance_config_from(guidance_config) if guidance_config is not None else GuidanceConfig()
+        shape = getattr(sidecar, "shape", None) if sidecar is not None else None
+        model_config = getattr(self._model, "config", None)
+        self._horizon = getattr(shape, "horizon", getattr(model_config, "action_horizon", None))
+        self._dim = getattr(shape, "dim", getattr(model_config, "action_dim", None))
+        self._robot_dim = getattr(shape, "robot_dim", getattr(policy, "robot_dim", self._dim))
+        self._bank = bank if bank is not None else str(getattr(sidecar, "bank", "") or "")
+        self._in_episode = False
+        self._episode_key: Optional[str] = None
+        self._guidance_on = True
+        self._queries_in_episode = 0
+
+    # --- openpi's Policy interface ---------------------------------------------------
+
+    @property
+    def metadata(self) -> dict:
+        """The policy's metadata plus SPEC §11's "traceflow" map."""
+        meta = dict(getattr(self._policy, "metadata", {}) or {})
+        meta["traceflow"] = {"version": 1, "bank": self._bank, "action_horizon": self._horizon,
+                             "action_dim": self._robot_dim, "guidance": self._config.to_dict()}
+        return meta
+
+    def infer(self, obs: Mapping) -> dict:
+        obs = dict(obs)
+        tf = {k: obs.pop(k) for k in list(obs) if k.startswith("traceflow/")}
+        unknown = sorted(set(tf) - set(TRACEFLOW_KEYS))
+        if unknown:
+            raise ValueError(f"unknown traceflow request keys {unknown}; known: {list(TRACEFLOW_KEYS)}")
+        if "traceflow/control" in tf:
+            return self._control(tf, obs)
+        implicit = not tf
+        self._maybe_begin(tf, obs)
+        n_exec = self._n_exec(tf, implicit)
+        executed = self._executed_actions(tf, n_exec)
+
+        retrieval, guidance = None, None
+        start = time.monotonic()
+        if self._sidecar is not None:
+            retrieval = self._sidecar.retrieve(token=self._key(self._token_fn, obs),
+                                               head_input=self._key(self._head_input_fn, obs),
+                                               n_exec=n_exec, executed_actions=executed)
+            if retrieval.guided and self._guidance_on:
+                guidance = self._guidance_from(retrieval)
+        retrieval_ms = (time.monotonic() - start) * 1000.0
+
+        with self._hook.installed(guidance) as hook:
+            out = dict(self._policy.infer(obs))
+            if hook.steps == 0:
+                raise RuntimeError("the model never called its wrapped denoise_step: guidance was not applied "
+                                   "(was the model torch.compile'd before guide_openpi_model?)")
+            chunk = hook.final_chunk()
+        actions = np.asarray(out.get("actions"))
+        if actions.dtype == object or not np.all(np.isfinite(actions)):
+            raise ValueError("the policy produced a non-finite action chunk; it is not sent")
+        if self._sidecar is not None:
+            self._sidecar.commit_chunk(np.ascontiguousarray(chunk[0].detach().cpu().numpy(), dtype=np.float32))
+        self._queries_in_episode += 1
+        out["traceflow"] = self._reply(retrieval, retrieval_ms)
+        return out
+
+    def close(self) -> None:
+        """Ends an open episode (flushes its recording); call when the stream ends."""
+        if self._in_episode:
+            self._end(0, None)
+
+    # --- internals -------------------------------------------------------------------
+
+    def _control(self, tf: dict, obs: dict) -> dict:
+        control = tf["traceflow/control"]
+        if control != "end_episode":
+            raise ValueError(f"unknown traceflow/control {control!r}; known: 'end_episode'")
+        if obs:
+            raise ValueError(f"a control message carries no observation, got keys {sorted(obs)}")
+        episode = tf.get("traceflow/episode")
+        if episode is not None and self._episode_key is not None and str(episode) != self._episode_key:
+            raise ValueError(f"end_episode names episode {episode!r}, the open one is {self._episode_key!r}")
+        n_exec = int(tf.get("traceflow/n_exec", 0))
+        if n_exec < 0:
+            raise ValueError(f"traceflow/n_exec must be >= 0, got {n_exec}")
+        episode_id = self._end(n_exec, self._executed_actions(tf, n_exec)) if self._in_episode else 0
+        return {"traceflow": {"episode_id": int(episode_id), "ended": True}}
+
+    def _maybe_begin(self, tf: dict, obs: dict) -> None:
+        key = tf.get("traceflow/episode")
+        key = None if key is None else str(key)
+        if self._in_episode and (key is None or key == self._episode_key):
+            return
+        if self._in_episode:
+            self._end(0, None)
+        task = tf.get("traceflow/task", obs.get("prompt", ""))
+        guidance = tf.get("traceflow/guidance", "on")
+        if guidance not in ("on", "off"):
+            raise ValueError(f"traceflow/guidance must be 'on' or 'off', got {guidance!r}")
+        if self._sidecar is not None:
+            self._sidecar.begin_episode(str(task or ""))
+        self._in_episode, self._episode_key = True, key
+        self._guidance_on = guidance == "on"
+        self._queries_in_episode = 0
+
+    def _end(self, n_exec: int, executed) -> int:
+        episode_id = 0
+        try:
+            if self._sidecar is not None:
+                self._sidecar.end_episode(n_exec, executed)
+                episode_id = int(self._sidecar.episode_id)
+        finally:
+            self._in_episode, self._episode_key = False, None
+        return episode_id
+
+    def _n_exec(self, tf: dict, implicit: bool) -> int:
+        if "traceflow/n_exec" in tf:
+            n_exec = int(tf["traceflow/n_exec"])
+        else:
+            n_exec = self._replan_interval if implicit and self._queries_in_episode > 0 else 0
+        if n_exec < 0:
+            raise ValueError(f"traceflow/n_exec must be >= 0, got {n_exec}")
+        return n_exec
+
+    def _executed_actions(self, tf: dict, n_exec: int):
+        if "traceflow/executed_actions" not in tf:
+            return None
+        executed = np.asarray(tf["traceflow/executed_actions"])
+        if executed.dtype == object or executed.dtype.kind not in "fiu":
+            raise ValueError("traceflow/executed_actions must be a numeric array")
+        executed = np.ascontiguousarray(executed, dtype=np.float32)
+        if self._robot_dim is not None and executed.shape != (n_exec, self._robot_dim):
+            raise ValueError(f"traceflow/executed_actions must be n_exec × d_robot = {n_exec} × {self._robot_dim}, "
+                             f"got {executed.shape}")
+        if not np.all(np.isfinite(executed)):
+            raise ValueError("traceflow/executed_actions holds NaN/Inf")
+        return executed
+
+    def _key(self, fn: Optional[Callable], obs: dict):
+        if fn is None:
+            return None
+        key = fn(obs)
+        return None if key is None else np.ascontiguousarray(np.asarray(key, np.float32).reshape(-1))
+
+    def _guidance_from(self, retrieval):
+        from traceflow.torch import TorchGuidance
+
+        return TorchGuidance(self._config, success_windows=retrieval.success_windows,
+                             success_log_prior=retrieval.success_log_weights,
+                             failure_windows=retrieval.failure_windows, horizon=self._horizon, dim=self._dim,
+                             robot_dim=self._robot_dim, device=self._device)
+
+    def _reply(self, retrieval, retrieval_ms: float) -> dict:
+        episode_id = int(getattr(self._sidecar, "episode_id", 0)) if self._sidecar is not None else 0
+        if retrieval is None:
+            return {"episode_id": episode_id, "guided": False, "reason": "no_sidecar", "retrieval_ms": retrieval_ms,
+                    "success_windows": 0, "failure_windows": 0, "progress": None}
+        guided = bool(retrieval.guided) and self._guidance_on
+        reason = str(retrieval.reason) if retrieval.guided is False or self._guidance_on else "guidance_off"
+        progress = retrieval.progress_estimate
+        return {"episode_id": episode_id, "guided": guided, "reason": reason,
+                "retrieval_ms": float(getattr(retrieval, "retrieval_latency_us", retrieval_ms * 1000.0)) / 1000.0,
+                "success_windows": int(retrieval.success_count), "failure_windows": int(retrieval.failure_count),
+                "progress": None if progress is None or not math.isfinite(progress) else float(progress)}
+
+
+def _device_of(model, policy) -> Any:
+    try:
+        return next(model.parameters()).device
+    except (AttributeError, StopIteration, TypeError):
+        return getattr(policy, "_device", "cpu")

@@ -1,0 +1,258 @@
+"""traceflow.serve: an openpi-compatible policy server with TraceFlow inside (SPEC §11).
+
+    /usr/bin/python3 -m traceflow.serve --sidecar-config sidecar.json [--port 8000]
+
+openpi's serving protocol, unchanged, so an unmodified openpi client works against it:
+WebSocket (websockets' asyncio server), binary frames of msgpack with openpi's
+msgpack_numpy array maps {"__ndarray__": True, "data": bytes, "dtype": str, "shape": [...]}
+(object, void and complex dtypes refused); on connect the server first sends its metadata
+map (with SPEC §11's "traceflow" entry); `GET /healthz` answers 200; a request that fails
+gets a text frame with the error and then the connection closes (code 1011).
+
+Each connection gets its own TraceFlowPolicy and its own Sidecar (episodes belong to their
+connection); the policy itself is shared and its calls take turns. A connection's requests
+run on that connection's worker thread, so a slow inference never stalls the event loop
+(health checks, other connections). When a connection closes, its open episode is ended.
+
+The default policy is the torch mixture mock (traceflow.mock) shaped by the sidecar
+config's chunk; `--policy module:function` serves any openpi-style policy the function
+returns (called once with no arguments; it must keep its model as `_model` or the function
+must return (policy, model)).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import concurrent.futures
+import functools
+import http
+import json
+import os
+import signal
+import sys
+import time
+import traceback
+from typing import Any, Callable, Optional
+
+import msgpack
+import numpy as np
+
+__all__ = ["packb", "unpackb", "PolicyServer", "main"]
+
+_REFUSED_KINDS = ("V", "O", "c")
+
+
+# --- openpi's msgpack_numpy ------------------------------------------------------------
+
+def _pack_array(obj):
+    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in _REFUSED_KINDS:
+        raise ValueError(f"unsupported dtype: {obj.dtype}")
+    if isinstance(obj, np.ndarray):
+        return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
+    if isinstance(obj, np.generic):
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    return obj
+
+
+def _field(obj: dict, name: str):
+    key = name.encode()
+    return obj[key] if key in obj else obj[name]
+
+
+def _unpack_array(obj):
+    if b"__ndarray__" in obj or "__ndarray__" in obj:
+        dtype = np.dtype(_field(obj, "dtype"))
+        if dtype.kind in _REFUSED_KINDS:
+            raise ValueError(f"unsupported dtype: {dtype}")
+        return np.ndarray(buffer=_field(obj, "data"), dtype=dtype, shape=tuple(_field(obj, "shape")))
+    if b"__npgeneric__" in obj or "__npgeneric__" in obj:
+        dtype = np.dtype(_field(obj, "dtype"))
+        if dtype.kind in _REFUSED_KINDS:
+            raise ValueError(f"unsupported dtype: {dtype}")
+        return dtype.type(_field(obj, "data"))
+    return obj
+
+
+packb = functools.partial(msgpack.packb, default=_pack_array)
+unpackb = functools.partial(msgpack.unpackb, object_hook=_unpack_array)
+
+
+# --- the server --------------------------------------------------------------------------
+
+class PolicyServer:
+    """Serves `make_session()` objects (infer(obs) -> dict, close(), metadata) over openpi's
+    WebSocket protocol; one session per connection."""
+
+    def __init__(self, make_session: Callable[[], Any], host: str = "127.0.0.1", port: int = 8000):
+        self._make_session = make_session
+        self._host = host
+        self._port = port
+        self.bound_port: Optional[int] = None
+
+    async def _health(self, path, request_headers):
+        if path == "/healthz":
+            return http.HTTPStatus.OK, [("Content-Type", "text/plain")], b"OK\n"
+        return None
+
+    async def _handler(self, websocket, path=None):
+        import websockets
+
+        loop = asyncio.get_running_loop()
+        worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="traceflow-conn")
+        session = None
+        try:
+            try:
+                session = await loop.run_in_executor(worker, self._make_session)
+                await websocket.send(packb(session.metadata))
+            except websockets.ConnectionClosed:
+                return
+            except Exception:
+                await self._fail(websocket)
+                return
+            prev_total = None
+            while True:
+                try:
+                    message = await websocket.recv()
+                except websockets.ConnectionClosed:
+                    break
+                start = time.monotonic()
+                try:
+                    if isinstance(message, str):
+                        raise ValueError("requests are binary msgpack frames, got a text frame")
+                    obs = unpackb(message)
+                    if not isinstance(obs, dict):
+                        raise ValueError(f"a request is a msgpack map, got {type(obs).__name__}")
+                    infer_start = time.monotonic()
+                    reply = await loop.run_in_executor(worker, session.infer, obs)
+                    reply["server_timing"] = {"infer_ms": (time.monotonic() - infer_start) * 1000.0}
+                    if prev_total is not None:
+                        reply["server_timing"]["prev_total_ms"] = prev_total * 1000.0
+                    data = packb(reply)
+                except Exception:
+                    await self._fail(websocket)
+                    break
+                try:
+                    await websocket.send(data)
+                except websockets.ConnectionClosed:
+                    break
+                prev_total = time.monotonic() - start
+        finally:
+            if session is not None:
+                try:
+                    await loop.run_in_executor(worker, session.close)
+                except Exception:
+                    traceback.print_exc()
+            worker.shutdown(wait=False)
+
+    async def _fail(self, websocket):
+        """openpi's behaviour: the traceback as a text frame, then close with 1011."""
+        import websockets
+
+        text = traceback.format_exc()
+        print(f"traceflow.serve: request failed:\n{text}", file=sys.stderr, flush=True)
+        try:
+            await websocket.send(text)
+            await websocket.close(code=1011, reason="Internal server error. Traceback included in previous frame.")
+        except websockets.ConnectionClosed:
+            pass
+
+    async def run(self, ready: Optional[Callable[[int], None]] = None, stop: Optional[asyncio.Future] = None):
+        """Serves until `stop` completes (default: SIGINT / SIGTERM)."""
+        import websockets
+
+        loop = asyncio.get_running_loop()
+        if stop is None:
+            stop = loop.create_future()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, lambda: stop.done() or stop.set_result(None))
+        server = await websockets.serve(self._handler, self._host, self._port, process_request=self._health,
+                                        compression=None, max_size=None)
+        self.bound_port = server.sockets[0].getsockname()[1]
+        if ready is not None:
+            ready(self.bound_port)
+        try:
+            await stop
+        finally:
+            server.close()
+            await server.wait_closed()
+
+
+# --- the command line --------------------------------------------------------------------
+
+def _load_policy(spec: Optional[str], chunk: dict, seed: int, device: str):
+    """(policy, model): the mock by default, else module:function's result."""
+    if spec in (None, "mock"):
+        from traceflow.mock import MockPolicy
+
+        policy = MockPolicy.demo(horizon=int(chunk.get("horizon", 10)), dim=int(chunk.get("dim", 3)),
+                                 robot_dim=int(chunk.get("robot_dim", chunk.get("dim", 3))), seed=seed,
+                                 device=device)
+        return policy, policy._model
+    module_name, _, function = spec.partition(":")
+    if not function:
+        raise SystemExit(f"traceflow.serve: --policy must be 'mock' or 'module:function', got {spec!r}")
+    import importlib
+
+    made = getattr(importlib.import_module(module_name), function)()
+    return made if isinstance(made, tuple) else (made, getattr(made, "_model", None))
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python3 -m traceflow.serve",
+        description="openpi-compatible policy server (WebSocket + msgpack_numpy) with TraceFlow guidance "
+                    "inside (SPEC §11). Each connection is its own stream of episodes.")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; 0.0.0.0 for all)")
+    p.add_argument("--port", type=int, default=8000, help="port (default 8000; 0 picks a free one, printed)")
+    p.add_argument("--sidecar-config", default=None,
+                   help="the sidecar's JSON config (docs/sidecar.md); without it the policy runs unguided "
+                        "and nothing is recorded")
+    p.add_argument("--policy", default="mock",
+                   help="'mock' (default: the torch mixture mock shaped by the config's chunk) or "
+                        "module:function returning an openpi-style policy (or (policy, model))")
+    p.add_argument("--replan-interval", type=int, default=5,
+                   help="n_exec assumed for requests without traceflow/* keys (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="the mock's mixture and noise seed (default 0)")
+    p.add_argument("--device", default="cpu", help="torch device of the mock and of guidance (default cpu)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    if args.port < 0 or args.port > 65535:
+        raise SystemExit(f"traceflow.serve: --port must be in [0, 65535], got {args.port}")
+    config_text, chunk = None, {}
+    if args.sidecar_config is not None:
+        with open(args.sidecar_config, encoding="utf-8") as f:
+            config_text = f.read()
+        config = json.loads(config_text)
+        chunk = config.get("chunk", {})
+        kind = config.get("normalizer", {}).get("kind", "identity")
+        if args.policy == "mock" and kind != "identity":
+            raise SystemExit("traceflow.serve: the mock policy works in robot units: use the identity normalizer")
+    policy, model = _load_policy(args.policy, chunk, args.seed, args.device)
+    from traceflow.integrations import TraceFlowPolicy
+
+    base_dir = os.path.dirname(os.path.abspath(args.sidecar_config)) if args.sidecar_config else "."
+
+    def make_session():
+        sidecar = None
+        if config_text is not None:
+            import traceflow
+
+            sidecar = traceflow.Sidecar.from_json(config_text, base_dir=base_dir)
+        return TraceFlowPolicy(policy, sidecar, model=model, replan_interval=args.replan_interval,
+                               device=args.device)
+
+    server = PolicyServer(make_session, host=args.host, port=args.port)
+
+    def ready(port):
+        print(f"traceflow.serve: listening on ws://{args.host}:{port}", flush=True)
+
+    asyncio.run(server.run(ready=ready))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
