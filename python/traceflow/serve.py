@@ -213,6 +213,9 @@ def _parser() -> argparse.ArgumentParser:
                         "module:function returning an openpi-style policy (or (policy, model))")
     p.add_argument("--replan-interval", type=int, default=5,
                    help="n_exec assumed for requests without traceflow/* keys (default 5)")
+    p.add_argument("--key", choices=("head_input", "token"), default="head_input",
+                   help="how the mock's observation/state is sent to the bank: as the head's raw input "
+                        "(default; the bank applies its head) or as a ready token (a bank without a head)")
     p.add_argument("--seed", type=int, default=0, help="the mock's mixture and noise seed (default 0)")
     p.add_argument("--device", default="cpu", help="torch device of the mock and of guidance (default cpu)")
     return p
@@ -242,8 +245,10 @@ def main(argv=None) -> int:
             import traceflow
 
             sidecar = traceflow.Sidecar.from_json(config_text, base_dir=base_dir)
+        key_fn = getattr(policy, "head_input", None)
+        keys = {"token_fn": key_fn} if args.key == "token" else {"head_input_fn": key_fn}
         return TraceFlowPolicy(policy, sidecar, model=model, replan_interval=args.replan_interval,
-                               device=args.device)
+                               device=args.device, **keys)
 
     server = PolicyServer(make_session, host=args.host, port=args.port)
 
