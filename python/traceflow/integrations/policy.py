@@ -84,6 +84,7 @@ class TraceFlowPolicy:
         self._episode_key: Optional[str] = None
         self._guidance_on = True
         self._queries_in_episode = 0
+        self.last_episode_error = ""  # the last begin/end_episode failure, "" when none
 
     # --- openpi's Policy interface ---------------------------------------------------
 
@@ -152,8 +153,12 @@ class TraceFlowPolicy:
         n_exec = int(tf.get("traceflow/n_exec", 0))
         if n_exec < 0:
             raise ValueError(f"traceflow/n_exec must be >= 0, got {n_exec}")
-        episode_id = self._end(n_exec, self._executed_actions(tf, n_exec)) if self._in_episode else 0
-        return {"traceflow": {"episode_id": int(episode_id), "ended": True}}
+        reply = {"episode_id": 0, "ended": True}
+        if self._in_episode:
+            reply["episode_id"], error = self._end(n_exec, self._executed_actions(tf, n_exec))
+            if error:
+                reply["error"] = error
+        return {"traceflow": reply}
 
     def _maybe_begin(self, tf: dict, obs: dict) -> None:
         key = tf.get("traceflow/episode")
@@ -167,20 +172,32 @@ class TraceFlowPolicy:
         if guidance not in ("on", "off"):
             raise ValueError(f"traceflow/guidance must be 'on' or 'off', got {guidance!r}")
         if self._sidecar is not None:
-            self._sidecar.begin_episode(str(task or ""))
+            try:
+                self._sidecar.begin_episode(str(task or ""))
+            except Exception as e:  # noqa: BLE001 - the bank being away never stops the policy
+                # (SPEC §10): the sidecar opens the session inside the next query's budget.
+                self.last_episode_error = f"begin_episode: {e}"
         self._in_episode, self._episode_key = True, key
         self._guidance_on = guidance == "on"
         self._queries_in_episode = 0
 
-    def _end(self, n_exec: int, executed) -> int:
-        episode_id = 0
+    def _end(self, n_exec: int, executed) -> tuple:
+        """Ends the episode; returns (episode id, "" or the sidecar's error). The episode is
+        over either way (a failed flush means steps are missing: the error says so)."""
+        episode_id, error = 0, ""
         try:
             if self._sidecar is not None:
-                self._sidecar.end_episode(n_exec, executed)
                 episode_id = int(self._sidecar.episode_id)
+                try:
+                    self._sidecar.end_episode(n_exec, executed)
+                except Exception as e:  # noqa: BLE001 - reported in the reply, not a dead connection
+                    error = f"end_episode: {e}"
+                episode_id = int(self._sidecar.episode_id) or episode_id
         finally:
             self._in_episode, self._episode_key = False, None
-        return episode_id
+        if error:
+            self.last_episode_error = error
+        return episode_id, error
 
     def _n_exec(self, tf: dict, implicit: bool) -> int:
         if "traceflow/n_exec" in tf:
@@ -225,7 +242,10 @@ class TraceFlowPolicy:
             return {"episode_id": episode_id, "guided": False, "reason": "no_sidecar", "retrieval_ms": retrieval_ms,
                     "success_windows": 0, "failure_windows": 0, "progress": None}
         guided = bool(retrieval.guided) and self._guidance_on
-        reason = str(retrieval.reason) if retrieval.guided is False or self._guidance_on else "guidance_off"
+        if retrieval.guided and not self._guidance_on:
+            reason = "guidance_off"  # the episode asked for the base policy (paired A/B runs)
+        else:
+            reason = str(retrieval.reason)
         progress = retrieval.progress_estimate
         return {"episode_id": episode_id, "guided": guided, "reason": reason,
                 "retrieval_ms": float(getattr(retrieval, "retrieval_latency_us", retrieval_ms * 1000.0)) / 1000.0,
