@@ -16,6 +16,7 @@ option(TRACEFLOW_WERROR "Treat compiler warnings as errors (CI builds)" OFF)
 option(TRACEFLOW_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
 option(TRACEFLOW_BUILD_TESTS "Build the unit and integration tests" ON)
 option(TRACEFLOW_BUILD_BENCH "Build the benchmarks" ON)
+option(TRACEFLOW_BUILD_PYTHON "Build the Python package traceflow (needs pybind11; never with TRACEFLOW_SANITIZE)" ON)
 
 # Warnings apply to project targets only, through this interface target.
 add_library(traceflow_warnings INTERFACE)
@@ -71,6 +72,9 @@ add_subdirectory(tests/support/mock)
 add_subdirectory(client/admin)
 add_subdirectory(client/eval)
 add_subdirectory(examples)
+if(TRACEFLOW_BUILD_PYTHON AND NOT TRACEFLOW_SANITIZE)
+  add_subdirectory(python)
+endif()
 
 if(TRACEFLOW_BUILD_TESTS)
   enable_testing()

@@ -1,6 +1,7 @@
 #include "guidance/sidecar/sidecar.h"
 
 #include <algorithm>
+#include <cmath>
 #include <filesystem>
 #include <fstream>
 #include <limits>
@@ -376,6 +377,7 @@ void Sidecar::ResetRecording() {
   last_chunk_.clear();
   last_key_.clear();
   last_query_unusable_ = false;
+  awaiting_chunk_ = false;
   buffered_steps_ = 0;
   segments_.clear();
 }
@@ -483,6 +485,7 @@ Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
   BufferExecuted(final_n_exec, executed_actions);
   last_chunk_.clear();
   last_key_.clear();
+  awaiting_chunk_ = false;
   if (Recording() && buffered_steps_ != 0) {
     // A bank that was down all episode long gets its episode now, if it came back.
     if (session_id_ == 0 && !recording_abandoned_) first = OpenSession(config_.session_deadline);
@@ -639,12 +642,9 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
   return UnguidedReason::kNone;
 }
 
-Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& velocity, const float* noise,
-                      float* chunk, QueryDiagnostics* diagnostics) {
-  const auto t0 = Clock::now();
-  const auto end = t0 + config_.deadline;
-  QueryDiagnostics local;
-  QueryDiagnostics& diag = diagnostics != nullptr ? *diagnostics : local;
+UnguidedReason Sidecar::RetrieveForQuery(const QueryInput& input, Clock::time_point end, QueryDiagnostics* diagnostics,
+                                         std::optional<guidance::GuidanceField>* field) {
+  QueryDiagnostics& diag = *diagnostics;
   diag.guided = false;
   diag.reason = UnguidedReason::kNone;
   diag.retrieval_status = Status::Ok();
@@ -655,6 +655,7 @@ Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& veloc
   diag.round = -1;
   diag.n_exec_sent = 0;
   diag.token.clear();
+  diag.steps.clear();
   success_windows_.clear();
   failure_windows_.clear();
   ++counters_.queries;
@@ -675,14 +676,14 @@ Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& veloc
     }
   }
 
-  std::optional<guidance::GuidanceField> field;
+  field->reset();
   if (reason == UnguidedReason::kNone) {
     auto built = guidance::GuidanceField::Create(
         config_.guidance, config_.shape,
         {success_windows_.data(), success_similarities_.data(), static_cast<std::size_t>(diag.success_count)},
         {failure_windows_.data(), nullptr, static_cast<std::size_t>(diag.failure_count)});
     if (built.ok()) {
-      field.emplace(std::move(built).value());
+      field->emplace(std::move(built).value());
     } else {
       diag.retrieval_status = built.status();
       reason = UnguidedReason::kBadReply;
@@ -700,20 +701,18 @@ Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& veloc
   // buffered for the next query (RecordSteps is idempotent per first step).
   if (Recording() && reason != UnguidedReason::kInvalidInput) (void)FlushRecording(end);
 
-  const Status sampled = sampler_.Sample(velocity, noise, field ? &*field : nullptr, chunk, &diag.steps);
+  // This query's key: the first n_exec rows of the chunk it produces (CommitChunk) are the
+  // next query's steps. Keys: the caller's token; or, for a head input, the token the bank
+  // made from it (a T-input head takes one state per query, which the bank cannot key again
+  // alone), or the raw head input when the bank did not answer.
+  const bool has_token = input.token != nullptr && input.token_size > 0;
+  const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
+  awaiting_chunk_ = has_token != has_head && reason != UnguidedReason::kInvalidInput;
   if (Recording()) {
-    // This query's key and chunk: their first n_exec rows are the next query's steps.
-    // Keys: the caller's token; or, for a head input, the token the bank made from it (a
-    // T-input head takes one state per query, which the bank cannot key again alone), or
-    // the raw head input when the bank did not answer.
-    const bool has_token = input.token != nullptr && input.token_size > 0;
-    const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
     last_chunk_.clear();
     last_key_.clear();
-    last_query_unusable_ = true;
-    if (sampled.ok() && has_token != has_head && reason != UnguidedReason::kInvalidInput) {
-      last_query_unusable_ = false;
-      last_chunk_.assign(chunk, chunk + config_.shape.size());
+    last_query_unusable_ = true;  // until the chunk comes
+    if (awaiting_chunk_) {
       if (has_token) {
         last_key_is_token_ = true;
         last_key_fingerprint_ = config_.token_fingerprint;
@@ -729,8 +728,81 @@ Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& veloc
       }
     }
   }
+  return reason;
+}
+
+Status Sidecar::CommitChunk(const float* chunk) {
+  if (!awaiting_chunk_) {
+    return Status::FailedPrecondition("CommitChunk: no retrieval awaits a chunk (call Retrieve first, once per chunk)");
+  }
+  TF_RETURN_IF_ERROR(CheckFinite(chunk, config_.shape.size(), "committed chunk"));
+  awaiting_chunk_ = false;
+  if (Recording()) {
+    last_chunk_.assign(chunk, chunk + config_.shape.size());
+    last_query_unusable_ = false;
+  }
+  return Status::Ok();
+}
+
+Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& velocity, const float* noise,
+                      float* chunk, QueryDiagnostics* diagnostics) {
+  const auto t0 = Clock::now();
+  QueryDiagnostics local;
+  QueryDiagnostics& diag = diagnostics != nullptr ? *diagnostics : local;
+  std::optional<guidance::GuidanceField> field;
+  (void)RetrieveForQuery(input, t0 + config_.deadline, &diag, &field);
+  const Status sampled = sampler_.Sample(velocity, noise, field ? &*field : nullptr, chunk, &diag.steps);
+  if (sampled.ok() && awaiting_chunk_) (void)CommitChunk(chunk);
+  awaiting_chunk_ = false;  // a failed sample leaves no chunk to record from
   diag.total_latency = std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - t0);
   return sampled;
+}
+
+Status Sidecar::Retrieve(const QueryInput& input, RetrievalResult* out) {
+  // Unusable input is refused before anything changes (Query instead runs it unguided).
+  if (input.n_exec < 0) return Status::InvalidArgument("n_exec must be >= 0, got " + std::to_string(input.n_exec));
+  const bool has_token = input.token != nullptr && input.token_size > 0;
+  const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
+  if (has_token == has_head) return Status::InvalidArgument("query needs exactly one of a token and a head input");
+  TF_RETURN_IF_ERROR(has_token ? CheckFinite(input.token, input.token_size, "query token")
+                               : CheckFinite(input.head_input, input.head_input_size, "query head input"));
+  if (input.executed_actions != nullptr) {
+    TF_RETURN_IF_ERROR(CheckFinite(input.executed_actions,
+                                   static_cast<std::size_t>(input.n_exec) *
+                                       static_cast<std::size_t>(config_.shape.robot_dim),
+                                   "executed actions"));
+  }
+  const auto t0 = Clock::now();
+  std::optional<guidance::GuidanceField> field;
+  QueryDiagnostics& diag = out->diagnostics;
+  (void)RetrieveForQuery(input, t0 + config_.deadline, &diag, &field);
+  out->success_windows.clear();
+  out->success_similarities.clear();
+  out->success_log_weights.clear();
+  out->failure_windows.clear();
+  out->failure_log_weights.clear();
+  if (!diag.guided) diag.success_count = diag.failure_count = 0;  // no windows come with it
+  if (diag.guided) {
+    const std::size_t kp = static_cast<std::size_t>(diag.success_count);
+    const std::size_t kn = static_cast<std::size_t>(diag.failure_count);
+    out->success_windows.assign(success_windows_.begin(), success_windows_.end());
+    out->success_similarities.assign(success_similarities_.begin(),
+                                     success_similarities_.begin() + static_cast<std::ptrdiff_t>(kp));
+    if (kp > 0) {
+      // log softmax(temperature · a), shifted by the maximum for stability.
+      const float temp = config_.guidance.temperature;
+      float top = -std::numeric_limits<float>::infinity();
+      for (float a : out->success_similarities) top = std::max(top, temp * a);
+      double sum = 0.0;
+      for (float a : out->success_similarities) sum += std::exp(static_cast<double>(temp * a - top));
+      const float log_z = top + static_cast<float>(std::log(sum));
+      for (float a : out->success_similarities) out->success_log_weights.push_back(temp * a - log_z);
+    }
+    out->failure_windows.assign(failure_windows_.begin(), failure_windows_.end());
+    if (kn > 0) out->failure_log_weights.assign(kn, -static_cast<float>(std::log(static_cast<double>(kn))));
+  }
+  diag.total_latency = std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - t0);
+  return Status::Ok();
 }
 
 }  // namespace traceflow::sidecar

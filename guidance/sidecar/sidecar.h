@@ -126,6 +126,19 @@ struct QueryDiagnostics {
   std::vector<guidance::StepRecord> steps;  // one record per Euler step
 };
 
+// The retrieval half of a query, for runtimes that keep their own Euler loop (Python
+// frameworks, docs/python.md): the windows in the policy's normalized coordinates, padded to
+// d, with their prior log-weights (SPEC §2: success log softmax(temperature · a), failure
+// uniform log(1/K−)). Empty (count 0) when the query is unguided.
+struct RetrievalResult {
+  QueryDiagnostics diagnostics;             // as Query fills it, except steps and total_latency
+  std::vector<float> success_windows;       // success_count × H × d
+  std::vector<float> success_similarities;  // success_count cosine similarities a_i
+  std::vector<float> success_log_weights;   // success_count
+  std::vector<float> failure_windows;       // failure_count × H × d
+  std::vector<float> failure_log_weights;   // failure_count
+};
+
 // Counters since the sidecar was created.
 struct SidecarCounters {
   std::uint64_t queries = 0;
@@ -178,6 +191,22 @@ class Sidecar {
   Status Query(const QueryInput& input, const guidance::VelocityFn& velocity, const float* noise,
                float* chunk, QueryDiagnostics* diagnostics = nullptr);
 
+  // The query split in two, for a caller that integrates the chunk itself. Retrieve does
+  // everything Query does before sampling, through the same code (n_exec reported, the
+  // previous chunk's executed rows recorded, retrieval and recording within the deadline,
+  // counters); an unguided query is OK with its reason in the diagnostics. Unusable input
+  // (n_exec < 0, none or both of token and head input, NaN/Inf in them or in
+  // executed_actions) is INVALID_ARGUMENT and changes nothing: nothing counted, sent or
+  // recorded.
+  Status Retrieve(const QueryInput& input, RetrievalResult* out);
+  // Hands back the chunk (H×d, normalized) the caller produced for the last Retrieve: its
+  // first n_exec rows are the steps the next query records, as Query does with its own
+  // chunk. A Retrieve left without one makes the next query's executed steps unknown (the
+  // recording is then abandoned, as after a failed sample). INVALID_ARGUMENT for NaN/Inf
+  // (nothing kept); FAILED_PRECONDITION when no Retrieve awaits a chunk (none since the
+  // last chunk or episode boundary, or its input was unusable).
+  Status CommitChunk(const float* chunk);
+
   const SidecarCounters& counters() const { return counters_; }
   // The open session's id, 0 when none.
   std::uint64_t session_id() const { return session_id_; }
@@ -197,6 +226,11 @@ class Sidecar {
   // Retrieves and fills the window buffers; returns the reason when it cannot guide.
   UnguidedReason Retrieve(const QueryInput& input, std::chrono::steady_clock::time_point end,
                           QueryDiagnostics* diag);
+  // The part of a query before sampling, shared by Query and the public Retrieve: resets and
+  // fills `diag`, retrieves, builds the field into `field` when guided, counts, flushes the
+  // recording within `end` and keeps this query's key for the chunk CommitChunk takes.
+  UnguidedReason RetrieveForQuery(const QueryInput& input, std::chrono::steady_clock::time_point end,
+                                  QueryDiagnostics* diag, std::optional<guidance::GuidanceField>* field);
   // Decodes one outcome's windows into `out` (count × H × d, normalized, padded).
   Status DecodeWindows(const traceflow::v1::WindowSet& set, bool success, std::vector<float>* out,
                        std::vector<float>* similarities, int* count);
@@ -241,6 +275,7 @@ class Sidecar {
   std::vector<float> last_chunk_;       // H × d, normalized; empty: the next steps cannot be keyed
   std::vector<float> last_key_;         // the previous query's token or head input
   bool last_query_unusable_ = false;    // the previous query left no chunk to record from
+  bool awaiting_chunk_ = false;         // a usable query's key is kept; CommitChunk takes its chunk
   bool last_key_is_token_ = true;
   std::string last_key_fingerprint_;
   std::size_t buffered_steps_ = 0;

@@ -1,0 +1,357 @@
+// traceflow._core.Sidecar: the C++ sidecar (docs/sidecar.md) for Python policy runtimes.
+// retrieve() + commit_chunk() split a query for frameworks with their own Euler loop;
+// query() runs the C++ loop around a Python velocity callable. Every call that may wait on
+// the bank releases the GIL; query() takes it back only while calling the velocity.
+#include <pybind11/functional.h>
+#include <pybind11/stl.h>
+
+#include <memory>
+#include <mutex>
+#include <optional>
+#include <string>
+
+#include "guidance/sidecar/sidecar.h"
+#include "python/src/bindings.h"
+
+namespace traceflow::python {
+namespace {
+
+using sidecar::QueryDiagnostics;
+using sidecar::QueryInput;
+using sidecar::RetrievalResult;
+using sidecar::Sidecar;
+
+// The sidecar serves one thread; the mutex makes Python threads sharing one take turns.
+struct PySidecar {
+  std::optional<Sidecar> sidecar;
+  std::mutex mu;
+};
+
+// The caller's query input, converted while the GIL is held (the arrays outlive the call).
+struct Input {
+  FloatArray token, head, executed;
+  QueryInput in;
+};
+
+Input MakeInput(const Sidecar& s, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions) {
+  Input x;
+  if (!token.is_none()) {
+    x.token = ShapedArray(token, {-1}, "token");
+    x.in.token = x.token.data();
+    x.in.token_size = static_cast<std::size_t>(x.token.size());
+  }
+  if (!head_input.is_none()) {
+    FloatArray h = FloatArray::ensure(head_input);
+    if (!h) PyErr_Clear();
+    if (!h) ThrowInvalid("head_input: not convertible to a float32 array");
+    x.head = h;
+    x.in.head_input = x.head.data();
+    x.in.head_input_size = static_cast<std::size_t>(x.head.size());
+  }
+  x.in.n_exec = n_exec;
+  if (!executed_actions.is_none()) {
+    x.executed = ShapedArray(executed_actions, {n_exec, s.config().shape.robot_dim}, "executed_actions");
+    x.in.executed_actions = x.executed.data();
+  }
+  return x;
+}
+
+void FillDiagnostics(const QueryDiagnostics& d, py::dict& out) {
+  out["guided"] = d.guided;
+  out["reason"] = std::string(sidecar::UnguidedReasonName(d.reason));
+  out["status_code"] = std::string(StatusCodeName(d.retrieval_status.code()));
+  out["status"] = d.retrieval_status.message();
+  out["retrieval_latency_us"] = d.retrieval_latency.count();
+  out["total_latency_us"] = d.total_latency.count();
+  out["server_compute_us"] = d.server_compute_us;
+  out["success_count"] = d.success_count;
+  out["failure_count"] = d.failure_count;
+  out["progress_estimate"] = d.progress_estimate ? py::object(py::float_(*d.progress_estimate)) : py::object(py::none());
+  out["round"] = d.round;
+  out["n_exec_sent"] = d.n_exec_sent;
+}
+
+// One retrieval's result; its numpy arrays are read-only views that keep this object alive.
+struct PyRetrieval {
+  RetrievalResult r;
+  guidance::ChunkShape shape;
+  float temperature = 0.0f;
+};
+
+py::dict Counters(const sidecar::SidecarCounters& c) {
+  py::dict d, by_reason;
+  d["queries"] = c.queries;
+  d["guided"] = c.guided;
+  d["misses"] = c.misses();
+  for (int i = 1; i < sidecar::kUnguidedReasonCount; ++i) {
+    by_reason[py::str(std::string(sidecar::UnguidedReasonName(static_cast<sidecar::UnguidedReason>(i))))] =
+        c.unguided[static_cast<std::size_t>(i)];
+  }
+  d["unguided"] = by_reason;
+  d["sessions_opened"] = c.sessions_opened;
+  d["max_retrieval_latency_us"] = c.max_retrieval_latency.count();
+  d["steps_recorded"] = c.steps_recorded;
+  d["record_failures"] = c.record_failures;
+  d["episodes_abandoned"] = c.episodes_abandoned;
+  return d;
+}
+
+std::unique_ptr<PySidecar> Make(Result<sidecar::SidecarConfig> config) {
+  ThrowIfError(config.status());
+  auto s = Sidecar::Create(std::move(config).value());
+  ThrowIfError(s.status());
+  auto out = std::make_unique<PySidecar>();
+  out->sidecar.emplace(std::move(s).value());
+  return out;
+}
+
+}  // namespace
+
+void BindSidecar(py::module_& m) {
+  py::class_<PyRetrieval>(m, "RetrievalResult", "The retrieval half of one query (Sidecar.retrieve).")
+      .def_property_readonly("guided", [](const PyRetrieval& p) { return p.r.diagnostics.guided; })
+      .def_property_readonly("reason", [](const PyRetrieval& p) {
+        return std::string(sidecar::UnguidedReasonName(p.r.diagnostics.reason));
+      })
+      .def_property_readonly("status_code", [](const PyRetrieval& p) {
+        return std::string(StatusCodeName(p.r.diagnostics.retrieval_status.code()));
+      })
+      .def_property_readonly("status", [](const PyRetrieval& p) { return p.r.diagnostics.retrieval_status.message(); })
+      .def_property_readonly("success_count", [](const PyRetrieval& p) { return p.r.diagnostics.success_count; })
+      .def_property_readonly("failure_count", [](const PyRetrieval& p) { return p.r.diagnostics.failure_count; })
+      .def_property_readonly("progress_estimate", [](const PyRetrieval& p) { return p.r.diagnostics.progress_estimate; })
+      .def_property_readonly("round", [](const PyRetrieval& p) { return p.r.diagnostics.round; })
+      .def_property_readonly("n_exec_sent", [](const PyRetrieval& p) { return p.r.diagnostics.n_exec_sent; })
+      .def_property_readonly("retrieval_latency_us",
+                             [](const PyRetrieval& p) { return p.r.diagnostics.retrieval_latency.count(); })
+      .def_property_readonly("total_latency_us", [](const PyRetrieval& p) { return p.r.diagnostics.total_latency.count(); })
+      .def_property_readonly("server_compute_us", [](const PyRetrieval& p) { return p.r.diagnostics.server_compute_us; })
+      .def_property_readonly("temperature", [](const PyRetrieval& p) { return p.temperature; })
+      .def_property_readonly("success_windows", [](py::object self) {
+        const auto& p = self.cast<const PyRetrieval&>();
+        return ViewArray(p.r.success_windows, {p.r.diagnostics.success_count, p.shape.horizon, p.shape.dim}, self);
+      })
+      .def_property_readonly("failure_windows", [](py::object self) {
+        const auto& p = self.cast<const PyRetrieval&>();
+        return ViewArray(p.r.failure_windows, {p.r.diagnostics.failure_count, p.shape.horizon, p.shape.dim}, self);
+      })
+      .def_property_readonly("success_similarities", [](py::object self) {
+        const auto& p = self.cast<const PyRetrieval&>();
+        return ViewArray(p.r.success_similarities, {p.r.diagnostics.success_count}, self);
+      })
+      .def_property_readonly("success_log_weights", [](py::object self) {
+        const auto& p = self.cast<const PyRetrieval&>();
+        return ViewArray(p.r.success_log_weights, {p.r.diagnostics.success_count}, self);
+      })
+      .def_property_readonly("failure_log_weights", [](py::object self) {
+        const auto& p = self.cast<const PyRetrieval&>();
+        return ViewArray(p.r.failure_log_weights, {p.r.diagnostics.failure_count}, self);
+      })
+      .def_property_readonly("token", [](py::object self) {
+        const auto& p = self.cast<const PyRetrieval&>();
+        return ViewArray(p.r.diagnostics.token, {static_cast<py::ssize_t>(p.r.diagnostics.token.size())}, self);
+      })
+      .def("diagnostics", [](const PyRetrieval& p) {
+        py::dict d;
+        FillDiagnostics(p.r.diagnostics, d);
+        return d;
+      })
+      .def("__repr__", [](const PyRetrieval& p) {
+        return "RetrievalResult(guided=" + std::string(p.r.diagnostics.guided ? "True" : "False") + ", reason='" +
+               std::string(sidecar::UnguidedReasonName(p.r.diagnostics.reason)) + "', success_count=" +
+               std::to_string(p.r.diagnostics.success_count) + ", failure_count=" +
+               std::to_string(p.r.diagnostics.failure_count) + ")";
+      });
+
+  py::class_<PySidecar>(m, "Sidecar")
+      .def_static(
+          "from_config", [](const std::string& path) { return Make(sidecar::LoadSidecarConfig(path)); },
+          py::arg("path"))
+      .def_static(
+          "from_json",
+          [](const std::string& text, const std::string& base_dir) {
+            return Make(sidecar::ParseSidecarConfig(text, base_dir));
+          },
+          py::arg("text"), py::arg("base_dir") = ".")
+      .def(
+          "begin_episode",
+          [](PySidecar& self, const std::string& task) {
+            Status s;
+            {
+              py::gil_scoped_release release;
+              std::lock_guard<std::mutex> lock(self.mu);
+              s = self.sidecar->BeginEpisode(task);
+            }
+            ThrowIfError(s);
+          },
+          py::arg("task") = "")
+      .def(
+          "end_episode",
+          [](PySidecar& self, int final_n_exec, py::handle executed_actions) {
+            if (final_n_exec < 0) ThrowInvalid("final_n_exec must be >= 0, got " + std::to_string(final_n_exec));
+            FloatArray executed;
+            if (!executed_actions.is_none()) {
+              executed = ShapedArray(executed_actions, {final_n_exec, self.sidecar->config().shape.robot_dim},
+                                     "executed_actions");
+            }
+            Status s;
+            {
+              py::gil_scoped_release release;
+              std::lock_guard<std::mutex> lock(self.mu);
+              s = self.sidecar->EndEpisode(final_n_exec, executed ? executed.data() : nullptr);
+            }
+            ThrowIfError(s);
+          },
+          py::arg("final_n_exec") = 0, py::arg("executed_actions") = py::none())
+      .def(
+          "label_episode",
+          [](PySidecar& self, bool success, const std::string& metadata_json) {
+            Status s;
+            {
+              py::gil_scoped_release release;
+              std::lock_guard<std::mutex> lock(self.mu);
+              s = self.sidecar->LabelEpisode(success, metadata_json);
+            }
+            ThrowIfError(s);
+          },
+          py::arg("success"), py::arg("metadata_json") = "")
+      .def(
+          "retrieve",
+          [](PySidecar& self, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions) {
+            Input x = MakeInput(*self.sidecar, token, head_input, n_exec, executed_actions);
+            auto out = std::make_unique<PyRetrieval>();
+            out->shape = self.sidecar->config().shape;
+            out->temperature = self.sidecar->config().guidance.temperature;
+            Status s;
+            {
+              py::gil_scoped_release release;
+              std::lock_guard<std::mutex> lock(self.mu);
+              s = self.sidecar->Retrieve(x.in, &out->r);
+            }
+            ThrowIfError(s);
+            return out;
+          },
+          py::arg("token") = py::none(), py::arg("head_input") = py::none(), py::arg("n_exec") = 0,
+          py::arg("executed_actions") = py::none())
+      .def(
+          "commit_chunk",
+          [](PySidecar& self, py::handle chunk) {
+            const auto& shape = self.sidecar->config().shape;
+            FloatArray c = ShapedArray(chunk, {shape.horizon, shape.dim}, "chunk");
+            std::lock_guard<std::mutex> lock(self.mu);  // no network: the GIL stays
+            ThrowIfError(self.sidecar->CommitChunk(c.data()));
+          },
+          py::arg("chunk"))
+      .def(
+          "query",
+          [](PySidecar& self, py::function velocity_fn, py::handle noise, py::handle token, py::handle head_input,
+             int n_exec, py::handle executed_actions) {
+            const guidance::ChunkShape shape = self.sidecar->config().shape;
+            const py::ssize_t h = shape.horizon, d = shape.dim;
+            FloatArray n = ShapedArray(noise, {h, d}, "noise");
+            Input x = MakeInput(*self.sidecar, token, head_input, n_exec, executed_actions);
+            py::array_t<float> chunk({h, d});
+            float* chunk_data = chunk.mutable_data();
+            bool python_raised = false;
+            std::string bad_velocity;
+            // Called from the sampler with the GIL released: takes it for the Python call only.
+            guidance::VelocityFn velocity = [&](const float* a_t, float t, float* v) -> Status {
+              py::gil_scoped_acquire acquire;
+              try {
+                py::object out = velocity_fn(NewArray(a_t, {h, d}), t);
+                FloatArray va = FloatArray::ensure(out);
+                if (!va || va.ndim() != 2 || va.shape(0) != h || va.shape(1) != d) {
+                  bad_velocity = "velocity_fn must return a float array of shape (" + std::to_string(h) + ", " +
+                                 std::to_string(d) + ")";
+                  PyErr_Clear();
+                  return Status::InvalidArgument(bad_velocity);
+                }
+                std::copy(va.data(), va.data() + va.size(), v);
+                return Status::Ok();
+              } catch (py::error_already_set& e) {
+                e.restore();  // re-raised below, once the sampler has returned
+                python_raised = true;
+                return Status(StatusCode::kCancelled, "velocity_fn raised");
+              }
+            };
+            QueryDiagnostics diag;
+            Status s;
+            {
+              py::gil_scoped_release release;
+              std::lock_guard<std::mutex> lock(self.mu);
+              s = self.sidecar->Query(x.in, velocity, n.data(), chunk_data, &diag);
+            }
+            if (python_raised) throw py::error_already_set();
+            ThrowIfError(s);
+            py::dict info;
+            FillDiagnostics(diag, info);
+            py::list steps;
+            for (const auto& r : diag.steps) {
+              py::dict st;
+              st["t"] = r.t;
+              st["lambda"] = r.lambda;
+              st["v_norm"] = r.v_norm;
+              st["g_norm"] = r.g_norm;
+              st["g_pos_norm"] = r.g_pos_norm;
+              st["g_neg_norm"] = r.g_neg_norm;
+              st["cap_pos"] = r.cap_pos;
+              st["cap_neg"] = r.cap_neg;
+              st["cap_total"] = r.cap_total;
+              steps.append(st);
+            }
+            info["steps"] = steps;
+            return py::make_tuple(chunk, info);
+          },
+          py::arg("velocity_fn"), py::arg("noise"), py::arg("token") = py::none(), py::arg("head_input") = py::none(),
+          py::arg("n_exec") = 0, py::arg("executed_actions") = py::none())
+      .def(
+          "normalize",
+          [](PySidecar& self, py::handle actions) {
+            const auto& shape = self.sidecar->config().shape;
+            FloatArray a = ShapedArray(actions, {-1, shape.robot_dim}, "actions");
+            py::array_t<float> out({a.shape(0), static_cast<py::ssize_t>(shape.dim)});
+            std::fill(out.mutable_data(), out.mutable_data() + out.size(), 0.0f);
+            ThrowIfError(self.sidecar->normalizer().Normalize(a.data(), static_cast<std::size_t>(a.shape(0)),
+                                                              out.mutable_data(), 0,
+                                                              static_cast<std::size_t>(shape.dim)));
+            return out;
+          },
+          py::arg("actions"), "Robot units (n, d_robot) -> normalized, padded (n, d).")
+      .def(
+          "unnormalize",
+          [](PySidecar& self, py::handle chunk) {
+            const auto& shape = self.sidecar->config().shape;
+            FloatArray a = ShapedArray(chunk, {-1, shape.dim}, "chunk");
+            py::array_t<float> out({a.shape(0), static_cast<py::ssize_t>(shape.robot_dim)});
+            ThrowIfError(self.sidecar->normalizer().Unnormalize(a.data(), static_cast<std::size_t>(a.shape(0)),
+                                                                out.mutable_data(), static_cast<std::size_t>(shape.dim),
+                                                                0));
+            return out;
+          },
+          py::arg("chunk"), "Normalized (n, d) -> robot units (n, d_robot), the first d_robot columns.")
+      .def("counters",
+           [](PySidecar& self) {
+             std::lock_guard<std::mutex> lock(self.mu);
+             return Counters(self.sidecar->counters());
+           })
+      .def_property_readonly("episode_id", [](PySidecar& self) { return self.sidecar->episode_id(); })
+      .def_property_readonly("recorded_steps", [](PySidecar& self) { return self.sidecar->recorded_steps(); })
+      .def_property_readonly("buffered_steps", [](PySidecar& self) { return self.sidecar->buffered_steps(); })
+      .def_property_readonly("session_id", [](PySidecar& self) { return self.sidecar->session_id(); })
+      .def_property_readonly("shape",
+                             [](PySidecar& self) {
+                               const auto& s = self.sidecar->config().shape;
+                               return py::make_tuple(s.horizon, s.dim, s.robot_dim);
+                             })
+      .def_property_readonly("guidance_config",
+                             [](PySidecar& self) { return GuidanceConfigDict(self.sidecar->config().guidance); })
+      .def_property_readonly("deadline_ms",
+                             [](PySidecar& self) { return self.sidecar->config().deadline.count(); })
+      .def_property_readonly("bank", [](PySidecar& self) { return self.sidecar->config().bank; })
+      .def_property_readonly("task", [](PySidecar& self) { return self.sidecar->config().task; })
+      .def_property_readonly("normalization", [](PySidecar& self) {
+        return std::string(guidance::NormalizationKindName(self.sidecar->config().normalization));
+      });
+}
+
+}  // namespace traceflow::python
