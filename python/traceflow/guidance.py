@@ -4,15 +4,15 @@
     bounded: g+ capped at c_pos‖v‖, g- at c_neg‖v‖, then g = g+ + g- capped at c_total‖v‖;
     direct:  g = g+ + g-.
 
-`GuidanceConfig` is the one Python definition of the guidance parameters and their
-defaults (the paper's reference bounded configuration); its field names are the C++
-struct's (guidance/guidance_config.h). `NumpyGuidance` is the field of one query: built
+`GuidanceConfig` (traceflow.config, re-exported here) is the one Python definition of the
+guidance parameters and their defaults (the paper's reference bounded configuration); its
+field names are the C++ struct's (guidance/guidance_config.h). `NumpyGuidance` is the field of one query: built
 once from the retrieved windows (already in the policy's normalized coordinates, padded
 to the model's d), evaluated at every Euler step. The torch version is `traceflow.torch`.
 
 Numerics follow the C++ field: windows are centred on their mean once per query, squared
 distances are ‖A'‖² − 2A'·C_i + ‖C_i‖² (clamped at 0), responsibilities by log-sum-exp.
-numpy works in float64 internally and returns float32.
+numpy works in float64 internally and returns float32. λ(t) is the C++ Lambda (cfg.lam).
 
 A field is immutable after construction; `compute` allocates its outputs, so one field
 may serve several threads. NaN/Inf in windows, similarities, A_t or v raises ValueError,
@@ -27,82 +27,30 @@ from typing import Any, Mapping, Optional
 
 import numpy as np
 
-__all__ = ["GuidanceConfig", "NumpyGuidance", "log_softmax_prior", "guidance_config_from"]
+from traceflow.config import GuidanceConfig  # the one definition of the parameters and defaults
 
-_MODES = ("bounded", "direct")
+__all__ = ["GuidanceConfig", "NumpyGuidance", "log_softmax_prior", "guidance_config_from", "config_dict"]
 
 
-@dataclasses.dataclass(frozen=True)
-class GuidanceConfig:
-    """SPEC §2's parameters; defaults = the paper's reference bounded configuration."""
-
-    steps: int = 10             # Euler steps from t = 1 to t = 0; Δt = 1/steps
-    k_pos: int = 16             # K+: success windows asked of the bank
-    k_neg: int = 8              # K-: failure windows asked of the bank
-    sigma_pos: float = 0.30     # σ+: success kernel width, normalized action units
-    sigma_neg: float = 0.30     # σ-: failure kernel width, normalized action units
-    lambda_max: float = 0.20    # λ(1): guidance strength at t = 1
-    beta_neg: float = 0.10      # β-: weight of the failure (repulsion) term
-    t_cut: float = 0.30         # λ(t) = 0 for t <= t_cut
-    c_pos: float = 0.20         # cap of ‖g+‖ relative to ‖v_base‖
-    c_neg: float = 0.10         # cap of ‖g-‖ relative to ‖v_base‖
-    c_total: float = 0.20       # cap of ‖g+ + g-‖ relative to ‖v_base‖
-    temperature: float = 10.0   # success prior w_i = softmax_i(temperature · a_i)
-    mode: str = "bounded"       # "bounded" or "direct" (no cap)
-
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self) -> None:
-        """Raises ValueError naming the field when a value is out of range (as C++ Validate)."""
-        if int(self.steps) != self.steps or self.steps < 1:
-            raise ValueError(f"guidance config: steps must be an integer >= 1, got {self.steps}")
-        if self.k_pos < 0 or self.k_neg < 0:
-            raise ValueError(f"guidance config: k_pos and k_neg must be >= 0, got {self.k_pos} and {self.k_neg}")
-        for name in ("sigma_pos", "sigma_neg", "lambda_max", "beta_neg", "t_cut", "c_pos", "c_neg",
-                     "c_total", "temperature"):
-            value = getattr(self, name)
-            if not math.isfinite(value):
-                raise ValueError(f"guidance config: {name} must be finite, got {value}")
-            if name.startswith("sigma") and not value > 0.0:
-                raise ValueError(f"guidance config: {name} must be > 0, got {value}")
-            if value < 0.0:
-                raise ValueError(f"guidance config: {name} must be >= 0, got {value}")
-        if not self.t_cut < 1.0:
-            raise ValueError(f"guidance config: t_cut must be < 1, got {self.t_cut}")
-        if self.mode not in _MODES:
-            raise ValueError(f"guidance config: mode must be 'bounded' or 'direct', got {self.mode!r}")
-
-    def lambda_at(self, t: float) -> float:
-        """λ(t) = λ_max (t − t_cut)/(1 − t_cut) for t > t_cut, else exactly 0 (float32 as C++)."""
-        t32 = np.float32(t)
-        cut = np.float32(self.t_cut)
-        if not t32 > cut:
-            return 0.0
-        return float(np.float32(self.lambda_max) * (t32 - cut) / (np.float32(1.0) - cut))
-
-    lam = lambda_at  # the name part A's binding documents (C++ Lambda)
-
-    def replace(self, **changes: Any) -> "GuidanceConfig":
-        """A copy with some fields changed (validated)."""
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        """The fields as a plain dict (SPEC §11's metadata "guidance" map, config files)."""
-        return dataclasses.asdict(self)
+def config_dict(config: GuidanceConfig) -> dict:
+    """The fields as a plain dict (SPEC §11's metadata "guidance" map, config files)."""
+    return dataclasses.asdict(config)
 
 
 def guidance_config_from(obj: Any) -> GuidanceConfig:
     """A GuidanceConfig from a GuidanceConfig, a mapping of its fields, or any object with
     the same attribute names (e.g. the C++ binding's config); unknown mapping keys raise."""
     if isinstance(obj, GuidanceConfig):
+        obj.validate()
         return obj
     names = [f.name for f in dataclasses.fields(GuidanceConfig)]
     if isinstance(obj, Mapping):
         unknown = sorted(set(obj) - set(names))
         if unknown:
             raise ValueError(f"guidance config: unknown keys {unknown}")
-        return GuidanceConfig(**dict(obj))
+        config = GuidanceConfig(**dict(obj))
+        config.validate()
+        return config
     values = {}
     for name in names:
         if hasattr(obj, name):
@@ -111,7 +59,9 @@ def guidance_config_from(obj: Any) -> GuidanceConfig:
                 # An enum (e.g. GuidanceMode.kBounded): its name says which.
                 value = "direct" if "direct" in str(value).lower() else "bounded"
             values[name] = value
-    return GuidanceConfig(**values)
+    config = GuidanceConfig(**values)
+    config.validate()
+    return config
 
 
 def log_softmax_prior(similarities: np.ndarray, temperature: float) -> np.ndarray:
@@ -211,7 +161,7 @@ class NumpyGuidance:
         _check_finite("A_t", a_t)
         _check_finite("v_base", v)
         cfg = self.config
-        lam = cfg.lambda_at(t)
+        lam = cfg.lam(t)
         v_norm = float(np.sqrt(np.sum(v[:, :dr].astype(np.float64) ** 2)))
         rec = dict(t=float(t), **{"lambda": lam}, v_norm=v_norm, g_pos_norm=0.0, g_neg_norm=0.0,
                    g_norm=0.0, g_pos_raw_norm=0.0, g_neg_raw_norm=0.0, cap_pos=False,

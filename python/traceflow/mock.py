@@ -19,9 +19,10 @@ integrations in traceflow.integrations run on it unchanged:
   `metadata`; it unnormalizes the model's chunk (z-score, openpi's convention) and keeps
   the model as `_model`, where openpi keeps it.
 
-Observations: a mapping with "mixture" (a `Mixture`), or with "traceflow/mixture_means"
-(K × H × d, normalized), "traceflow/mixture_weights" (K) and optionally
-"traceflow/mixture_stds" (K); without either the model's default mixture is used.
+Observations: a mapping with "mock/mixture" (a `Mixture`), or with "mock/mixture_means"
+(K × H × d, normalized), "mock/mixture_weights" (K) and optionally "mock/mixture_stds"
+(K); without either the model's default mixture is used. "mock/noise" (H × d) fixes the
+flow's A_1 of one call (MockPolicy).
 `packing_mixture` builds the packing task's base-policy mixture from an observation, as
 tests/support/mock/packing_policy.cc does.
 
@@ -106,11 +107,11 @@ class MixtureFlowModel(torch.nn.Module):
     def mixture_of(self, observation: Any) -> Mixture:
         """The mixture an observation conditions on (see the module docstring)."""
         if isinstance(observation, Mapping):
-            if "mixture" in observation:
-                return observation["mixture"]
-            if "traceflow/mixture_means" in observation:
-                return Mixture(observation["traceflow/mixture_means"], observation["traceflow/mixture_weights"],
-                               observation.get("traceflow/mixture_stds", 0.03))
+            if "mock/mixture" in observation:
+                return observation["mock/mixture"]
+            if "mock/mixture_means" in observation:
+                return Mixture(observation["mock/mixture_means"], observation["mock/mixture_weights"],
+                               observation.get("mock/mixture_stds", 0.03))
         if self.default_mixture is None:
             raise ValueError("observation names no mixture and the model has no default")
         return self.default_mixture
@@ -165,7 +166,7 @@ class MockPolicy:
     """openpi's Policy around a MixtureFlowModel: infer(obs) -> {"actions": H × d_robot
     robot units, "policy_timing": {"infer_ms"}}. Normalization is a z-score over d_robot
     columns (mean/std; identity when None). Noise comes from `seed` (one stream per policy)
-    unless the observation carries "traceflow/noise" (H × d)."""
+    unless the observation carries "mock/noise" (H × d)."""
 
     def __init__(self, model: MixtureFlowModel, *, robot_dim: Optional[int] = None, num_steps: int = 10,
                  norm_mean: Optional[Sequence[float]] = None, norm_std: Optional[Sequence[float]] = None,
@@ -202,7 +203,7 @@ class MockPolicy:
         x = np.asarray(chunk, np.float32)[..., : self.robot_dim]
         if self._mean is None:
             return x.copy()
-        return x * (self._std + np.float32(1e-6)) + self._mean
+        return x * _denominator(self._std) + self._mean
 
     def head_input(self, obs: Mapping) -> Optional[np.ndarray]:
         """The observation's "observation/state" as the retrieval head's input (the mock's
@@ -213,8 +214,8 @@ class MockPolicy:
     def infer(self, obs: Mapping) -> dict:
         start = _time.monotonic()
         h, d = self._model.config.action_horizon, self._model.config.action_dim
-        if isinstance(obs, Mapping) and "traceflow/noise" in obs:
-            noise = torch.as_tensor(np.asarray(obs["traceflow/noise"], np.float32).reshape(1, h, d),
+        if isinstance(obs, Mapping) and "mock/noise" in obs:
+            noise = torch.as_tensor(np.asarray(obs["mock/noise"], np.float32).reshape(1, h, d),
                                     device=self._device)
         else:
             noise = torch.randn((1, h, d), generator=self._generator, device=self._device, dtype=torch.float32)
@@ -222,6 +223,11 @@ class MockPolicy:
         normalized = chunk[0].cpu().numpy()
         return {"actions": self.unnormalize(normalized),
                 "policy_timing": {"infer_ms": (_time.monotonic() - start) * 1000.0}}
+
+
+def _denominator(std) -> np.ndarray:
+    """openpi's z-score denominator std + 1e-6, rounded as the C++ Normalizer rounds it."""
+    return (np.asarray(std, np.float32).astype(np.float64) + 1e-6).astype(np.float32)
 
 
 # --- The packing task's base policy (tests/support/mock/packing_policy.cc) ---------------
@@ -269,7 +275,7 @@ def packing_mixture(config: PackingConfig, obs: Mapping) -> Mixture:
     std = np.asarray(config.norm_std, np.float32)
 
     def normalized(plan):
-        return (plan - mean) / (std + np.float32(1e-6))
+        return (plan - mean) / _denominator(std)
 
     ee = np.asarray(obs["ee"], np.float64)
     if int(obs["held"]) >= 0:

@@ -120,7 +120,7 @@ class TorchGuidance:
         """λ(t): a float for a Python number, else a B-vector on the guidance's device."""
         cfg = self.config
         if not isinstance(t, torch.Tensor):
-            return cfg.lambda_at(float(t))
+            return cfg.lam(float(t))
         t = t.to(device=self.device, dtype=self.dtype)
         if t.dim() >= 2:  # LeRobot's hard prefix: B × H times, prefix rows 0; the solver time is the largest
             t = t.reshape(t.shape[0], -1).amax(-1)

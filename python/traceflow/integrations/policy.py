@@ -35,7 +35,7 @@ from typing import Any, Callable, Mapping, Optional
 
 import numpy as np
 
-from traceflow.guidance import GuidanceConfig, guidance_config_from
+from traceflow.guidance import GuidanceConfig, config_dict, guidance_config_from
 
 __all__ = ["TraceFlowPolicy", "TRACEFLOW_KEYS"]
 
@@ -93,7 +93,7 @@ class TraceFlowPolicy:
         """The policy's metadata plus SPEC §11's "traceflow" map."""
         meta = dict(getattr(self._policy, "metadata", {}) or {})
         meta["traceflow"] = {"version": 1, "bank": self._bank, "action_horizon": self._horizon,
-                             "action_dim": self._robot_dim, "guidance": self._config.to_dict()}
+                             "action_dim": self._robot_dim, "guidance": config_dict(self._config)}
         return meta
 
     def infer(self, obs: Mapping) -> dict:

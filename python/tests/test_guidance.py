@@ -1,0 +1,141 @@
+"""traceflow.guidance (numpy) and traceflow.torch against the C++ GuidanceField (part A's
+binding traceflow.GuidanceField) on random cases, and the properties SPEC §2 fixes.
+
+Agreement: for every case, max |g − g_C++| ≤ 1e-5 · max |g_C++| (relative to the field's
+own scale; elementwise rtol would be meaningless on entries that are ~0), and exactly zero
+where the C++ field is exactly zero.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+import traceflow
+from traceflow.guidance import GuidanceConfig, NumpyGuidance
+from traceflow.torch import TorchGuidance
+
+from guidance_cases import cases
+
+CASES = cases(400)
+RTOL = 1e-5
+
+
+def _kwargs(c):
+    return dict(success_windows=c["success"], success_similarities=c["similarities"],
+                failure_windows=c["failure"], robot_dim=c["robot_dim"])
+
+
+def _cpp(c):
+    field = traceflow.GuidanceField(c["config"], traceflow.ChunkShape(c["H"], c["d"], c["robot_dim"]),
+                                    success_windows=c["success"], success_similarities=c["similarities"],
+                                    failure_windows=c["failure"])
+    return field.guidance_record(c["a_t"], c["t"], c["v"])
+
+
+def _assert_close(g, reference, what):
+    scale = float(np.abs(reference).max())
+    if scale == 0.0:
+        assert np.all(g == 0.0), f"{what}: the C++ field is exactly zero, got max |g| = {np.abs(g).max()}"
+        return
+    err = float(np.abs(g - reference).max()) / scale
+    assert err <= RTOL, f"{what}: relative error {err:.3g}"
+
+
+def test_cases_cover_what_the_spec_names():
+    """The case set exercises every regime (checked on the C++ field's own records)."""
+    records = [_cpp(c)[1] for c in CASES]
+    active = [r for r in records if r["g_norm"] > 0]
+    assert len(active) >= 200
+    assert sum(r["cap_pos"] or r["cap_neg"] or r["cap_total"] for r in active) >= 20
+    assert sum(not (r["cap_pos"] or r["cap_neg"] or r["cap_total"]) for r in active) >= 20
+    assert sum(c["config"].mode == "direct" for c in CASES) >= 50
+    assert sum(c["robot_dim"] < c["d"] for c in CASES) >= 100
+    assert sum(len(c["success"]) == 0 for c in CASES) >= 20
+    assert sum(len(c["failure"]) == 0 for c in CASES) >= 20
+    assert sum(c["t"] <= c["config"].t_cut for c in CASES) >= 20
+
+
+@pytest.mark.parametrize("index", range(len(CASES)))
+def test_numpy_and_torch_match_the_cpp_field(index):
+    c = CASES[index]
+    g_cpp, _ = _cpp(c)
+    g_np = NumpyGuidance(c["config"], **_kwargs(c)).compute(c["a_t"], c["t"], c["v"])
+    _assert_close(g_np, g_cpp, "numpy")
+    g_torch = TorchGuidance(c["config"], **_kwargs(c))(torch.from_numpy(c["a_t"]), c["t"],
+                                                       torch.from_numpy(c["v"])).numpy()
+    _assert_close(g_torch, g_cpp, "torch")
+    # A device-resident time (a tensor, openpi's expanded_time) takes the no-sync path.
+    g_tensor_t = TorchGuidance(c["config"], **_kwargs(c))(
+        torch.from_numpy(c["a_t"])[None], torch.tensor([c["t"]]), torch.from_numpy(c["v"])[None])[0].numpy()
+    _assert_close(g_tensor_t, g_cpp, "torch, tensor t")
+
+
+def test_torch_batches_over_the_leading_dimension():
+    rows = [c for c in CASES if (c["H"], c["d"], c["robot_dim"]) == (CASES[0]["H"], CASES[0]["d"],
+                                                                     CASES[0]["robot_dim"])]
+    c = rows[0]
+    guidance = TorchGuidance(c["config"], **_kwargs(c))
+    xs = torch.stack([torch.from_numpy(r["a_t"]) for r in rows])
+    vs = torch.stack([torch.from_numpy(r["v"]) for r in rows])
+    ts = torch.tensor([r["t"] for r in rows])
+    batched = guidance(xs, ts, vs)
+    for i, r in enumerate(rows):
+        single = guidance(xs[i], r["t"], vs[i])
+        assert torch.allclose(batched[i], single, rtol=1e-6, atol=1e-7 * float(single.abs().max()))
+
+
+def test_zero_at_and_below_t_cut_and_on_padded_columns():
+    rng = np.random.default_rng(3)
+    h, d, dr = 50, 32, 14
+    config = GuidanceConfig(mode="direct")
+    windows = rng.normal(size=(16, h, d)).astype(np.float32)
+    kw = dict(success_windows=windows, success_similarities=rng.uniform(size=16), failure_windows=windows[:8],
+              robot_dim=dr)
+    a, v = rng.normal(size=(h, d)).astype(np.float32), rng.normal(size=(h, d)).astype(np.float32)
+    numpy_field, torch_field = NumpyGuidance(config, **kw), TorchGuidance(config, **kw)
+    for t in (0.3, np.nextafter(np.float32(0.3), np.float32(0)), 0.1, 0.0):
+        assert np.all(numpy_field.compute(a, float(t), v) == 0.0)
+        assert torch.all(torch_field(torch.from_numpy(a), float(t), torch.from_numpy(v)) == 0.0)
+        assert torch.all(torch_field(torch.from_numpy(a), torch.tensor([float(t)]), torch.from_numpy(v)) == 0.0)
+    g = numpy_field.compute(a, 0.9, v)
+    assert np.all(g[:, dr:] == 0.0) and np.abs(g[:, :dr]).max() > 0.0
+    g = torch_field(torch.from_numpy(a), 0.9, torch.from_numpy(v))
+    assert torch.all(g[:, dr:] == 0.0) and g[:, :dr].abs().max() > 0.0
+
+
+def test_empty_sets_give_zero():
+    a = np.ones((10, 3), np.float32)
+    assert np.all(NumpyGuidance(horizon=10, dim=3).compute(a, 0.9, a) == 0.0)
+    assert torch.all(TorchGuidance(horizon=10, dim=3)(torch.from_numpy(a), 0.9, torch.from_numpy(a)) == 0.0)
+
+
+def test_non_finite_input_is_rejected():
+    w = np.zeros((2, 4, 3), np.float32)
+    bad = w.copy()
+    bad[1, 2, 0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        NumpyGuidance(success_windows=bad, success_similarities=[1.0, 1.0])
+    with pytest.raises(ValueError, match="non-finite"):
+        TorchGuidance(failure_windows=bad)
+    field = NumpyGuidance(success_windows=w, success_similarities=[1.0, 1.0])
+    a = np.zeros((4, 3), np.float32)
+    a[0, 0] = np.inf
+    with pytest.raises(ValueError, match="A_t"):
+        field.compute(a, 0.9, np.ones((4, 3), np.float32))
+    with pytest.raises(ValueError, match="A_t"):
+        TorchGuidance(success_windows=w, success_similarities=[1.0, 1.0])(torch.from_numpy(a), 0.9,
+                                                                           torch.ones(4, 3))
+
+
+def test_config_defaults_and_validation():
+    c = GuidanceConfig()
+    assert (c.steps, c.k_pos, c.k_neg, c.sigma_pos, c.lambda_max, c.beta_neg, c.t_cut, c.c_pos, c.c_neg,
+            c.c_total, c.temperature, c.mode) == (10, 16, 8, 0.30, 0.20, 0.10, 0.30, 0.20, 0.10, 0.20, 10.0,
+                                                  "bounded")
+    assert c.lam(0.3) == 0.0 and abs(c.lam(1.0) - 0.2) < 1e-7
+    w = np.zeros((1, 4, 3), np.float32)
+    for bad in (dict(sigma_pos=0.0), dict(t_cut=1.0), dict(mode="soft"), dict(steps=0), dict(c_total=float("nan"))):
+        with pytest.raises(traceflow.TraceFlowError, match="INVALID_ARGUMENT"):
+            NumpyGuidance(GuidanceConfig(**bad), success_windows=w, success_similarities=[1.0])
+        with pytest.raises(traceflow.TraceFlowError, match="INVALID_ARGUMENT"):
+            TorchGuidance(c.replace(**bad), failure_windows=w)
