@@ -63,7 +63,9 @@ install(FILES ${TRACEFLOW_PB2} ${TRACEFLOW_PY_OUT}/v1/__init__.py DESTINATION tr
 
 # The pytest suites (python/tests/test_*.py): one ctest entry per file, against the real
 # server, with the build tree on PYTHONPATH. Labels "python;integration", never "unit".
+# (This folder is added before the top level's enable_testing(), hence its own call.)
 if(TRACEFLOW_BUILD_TESTS AND TARGET tracebank-server)
+  enable_testing()
   file(GLOB TRACEFLOW_PYTESTS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/tests/test_*.py)
   foreach(test IN LISTS TRACEFLOW_PYTESTS)
     get_filename_component(name ${test} NAME_WE)

@@ -189,16 +189,18 @@ void BindSidecar(py::module_& m) {
           "end_episode",
           [](PySidecar& self, int final_n_exec, py::handle executed_actions) {
             if (final_n_exec < 0) ThrowInvalid("final_n_exec must be >= 0, got " + std::to_string(final_n_exec));
-            FloatArray executed;
+            FloatArray executed;  // a default array is empty, not null: `rows` says whether one was given
+            const float* rows = nullptr;
             if (!executed_actions.is_none()) {
               executed = ShapedArray(executed_actions, {final_n_exec, self.sidecar->config().shape.robot_dim},
                                      "executed_actions");
+              rows = executed.data();
             }
             Status s;
             {
               py::gil_scoped_release release;
               std::lock_guard<std::mutex> lock(self.mu);
-              s = self.sidecar->EndEpisode(final_n_exec, executed ? executed.data() : nullptr);
+              s = self.sidecar->EndEpisode(final_n_exec, rows);
             }
             ThrowIfError(s);
           },

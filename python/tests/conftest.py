@@ -61,8 +61,23 @@ class ServerProcess:
             return f.read().decode(errors="replace")[-2000:]
 
     def pause(self):
+        """SIGSTOP, and waits (bounded) until every thread of the server is stopped."""
         self.proc.send_signal(signal.SIGSTOP)
         self._paused = True
+        end = time.monotonic() + 2.0
+        task_dir = f"/proc/{self.proc.pid}/task"
+        while time.monotonic() < end:
+            states = []
+            for tid in os.listdir(task_dir):
+                try:
+                    with open(f"{task_dir}/{tid}/stat") as f:
+                        states.append(f.read().rsplit(")", 1)[1].split()[0])
+                except OSError:
+                    pass
+            if states and all(st in ("T", "t") for st in states):
+                return
+            time.sleep(0.001)
+        raise RuntimeError("tracebank-server did not stop on SIGSTOP")
 
     def resume(self):
         self.proc.send_signal(signal.SIGCONT)
@@ -79,6 +94,31 @@ class ServerProcess:
                 self.proc.kill()
                 self.proc.wait(timeout=5)
         self._log.close()
+
+
+def run_queue_waits():
+    """Nanoseconds each thread of this process has waited on a run queue, by thread id."""
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/schedstat") as f:
+                out[tid] = int(f.read().split()[1])
+        except (OSError, IndexError, ValueError):
+            pass
+    return out
+
+
+def time_call(f):
+    """Runs f() and returns (result, wall_ms, charged_ms): as tests/client/timing.h, a call is
+    charged its wall time minus the longest run-queue wait of any thread of the process during
+    it (time the shared machine, not the call, spent), so deadline checks hold under load."""
+    w0 = run_queue_waits()
+    t0 = time.monotonic()
+    result = f()
+    wall_ms = (time.monotonic() - t0) * 1000
+    w1 = run_queue_waits()
+    starved_ms = max([(after - w0.get(tid, 0)) / 1e6 for tid, after in w1.items()] + [0.0])
+    return result, wall_ms, wall_ms - min(starved_ms, wall_ms)
 
 
 def server_binary():
