@@ -159,7 +159,10 @@ class WireClient:
 
         self._loop = asyncio.new_event_loop()
         self._timeout = timeout_s
-        self._ws = self._run(websockets.connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None))
+        async def connect():  # built inside the loop, so that the connection belongs to it
+            return await websockets.connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None)
+
+        self._ws = self._run(connect())
         self.metadata = unpack(self._run(self._ws.recv()))
 
     def _run(self, coro):
