@@ -178,3 +178,15 @@ def test_hook_final_chunk_with_batch_times():
         x = torch.ones(2, 3, 4)
         hook.apply(x, torch.tensor([0.1, 0.1]), torch.full((2, 3, 4), 2.0))
         assert torch.allclose(hook.final_chunk(), torch.full((2, 3, 4), 0.8))
+        # LeRobot's hard prefix: B × H times whose prefix rows are 0; the solver time is the row max.
+        hook.apply(x, torch.tensor([[0.0, 0.1, 0.1], [0.0, 0.0, 0.1]]), torch.full((2, 3, 4), 2.0))
+        assert torch.allclose(hook.final_chunk(), torch.full((2, 3, 4), 0.8))
+
+
+def test_guidance_with_lerobot_prefix_times_uses_the_solver_time():
+    mixture, config, kw, noise = _setup(seed=4)
+    guidance = TorchGuidance(config, **kw)
+    x = noise.expand(2, -1, -1).clone()
+    v = torch.ones_like(x)
+    rows = torch.tensor([[0.0] * 3 + [0.8] * (H - 3), [0.8] * H])
+    assert torch.allclose(guidance(x, rows, v), guidance(x, torch.tensor([0.8, 0.8]), v))

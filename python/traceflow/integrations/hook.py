@@ -59,7 +59,10 @@ class GuidanceHook:
         """The loop's result x_0 = x_last − t_last · v_last (B × H × d), None before a step."""
         if self.last_x is None:
             return None
-        t = torch.as_tensor(self.last_t, dtype=self.last_x.dtype, device=self.last_x.device).reshape(-1)
+        t = torch.as_tensor(self.last_t, dtype=self.last_x.dtype, device=self.last_x.device)
+        if t.dim() >= 2:  # LeRobot's B × H times (hard prefix rows 0): the solver time per row
+            t = t.reshape(t.shape[0], -1).amax(-1)
+        t = t.reshape(-1)
         t = t.reshape((t.shape[0],) + (1,) * (self.last_x.dim() - 1)) if t.numel() > 1 else t.reshape(())
         return self.last_x - t * self.last_velocity
 
