@@ -1,9 +1,8 @@
 """TraceFlow guidance on torch tensors: SPEC §2's g(A_t, t, v), batched, on the tensors' device.
 
 The same field as traceflow.guidance.NumpyGuidance and the C++ GuidanceField (log-sum-exp
-responsibilities over windows centred on their mean, success prior softmax(temperature·a),
-uniform failure prior, caps in bounded mode, none in direct mode), written for a policy's
-own Euler loop:
+responsibilities, success prior softmax(temperature·a), uniform failure prior, caps in
+bounded mode, none in direct mode), written for a policy's own Euler loop:
 
 - batched over a leading batch dimension: A_t and v are B × H × d (or H × d);
 - windows are copied to the policy's device once per query (at construction); a step then
@@ -26,6 +25,7 @@ serve several threads.
 
 from __future__ import annotations
 
+import functools
 from typing import Optional, Union
 
 import numpy as np
@@ -39,34 +39,9 @@ __all__ = ["TorchGuidance"]
 TimeLike = Union[float, torch.Tensor]
 
 
-class _TorchDensity:
-    """One outcome's kernel density over the active block, on `device`."""
-
-    def __init__(self, windows: np.ndarray, log_prior: np.ndarray, sigma: float, robot_dim: int,
-                 device, dtype):
-        k = windows.shape[0]
-        active = windows[:, :, :robot_dim].reshape(k, windows.shape[1] * robot_dim).astype(np.float64)
-        # μ rounded to the working precision first, so that C_i = A_i − μ and A' = A − μ are
-        # centred on the same point (as the C++ density does; else the rounding of μ
-        # enters the score as an offset).
-        mean = torch.as_tensor(active.mean(axis=0) if k else np.zeros(active.shape[1])).to(dtype).double().numpy()
-        centred = active - mean
-        self.count = k
-        self.inv_var = 1.0 / (float(np.float32(sigma)) ** 2)
-        self.mean = torch.as_tensor(mean, dtype=dtype, device=device)
-        self.centred = torch.as_tensor(centred, dtype=dtype, device=device)          # K × N
-        self.log_prior = torch.as_tensor(log_prior, dtype=dtype, device=device)
-
-    def score(self, a: torch.Tensor) -> torch.Tensor:
-        """s^y (B × N) at active blocks a (B × N)."""
-        a_c = a - self.mean
-        # Squared distances from the differences themselves (B × K × N is small: K <= a few
-        # dozen): the expansion ‖A'‖² − 2A'·C + ‖C‖² loses digits to cancellation in float32.
-        diff = a_c[:, None, :] - self.centred
-        sq = (diff * diff).sum(-1)
-        logits = self.log_prior - sq * (0.5 * self.inv_var)
-        r = torch.softmax(logits, dim=-1)                                             # B × K
-        return (r @ self.centred - a_c) * self.inv_var
+def _active(windows: np.ndarray, robot_dim: int) -> np.ndarray:
+    """The active H × d_robot blocks of K × H × d windows, flattened (K × N, float64)."""
+    return windows[:, :, :robot_dim].reshape(windows.shape[0], windows.shape[1] * robot_dim).astype(np.float64)
 
 
 def _cap(x: torch.Tensor, limit: torch.Tensor) -> torch.Tensor:
@@ -107,14 +82,25 @@ class TorchGuidance:
                                        _to_numpy(success_log_prior), self.config.temperature)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
-        self.success = _TorchDensity(pos, log_prior, self.config.sigma_pos, self.robot_dim, self.device, dtype)
-        self.failure = _TorchDensity(neg, np.full(neg.shape[0], -np.log(max(neg.shape[0], 1))),
-                                     self.config.sigma_neg, self.robot_dim, self.device, dtype)
+        # Both outcomes' windows in one K × N block (K = K+ + K−), so that a step is a handful
+        # of batched operations (on an accelerator: a handful of kernel launches). Squared
+        # distances and scores come from the differences A_i − A_t themselves, which lose
+        # nothing to cancellation (the C++ density centres on the windows' mean instead).
+        self.k_pos, self.k_neg = pos.shape[0], neg.shape[0]
+        inv_pos = 1.0 / float(np.float32(self.config.sigma_pos)) ** 2
+        inv_neg = 1.0 / float(np.float32(self.config.sigma_neg)) ** 2
+        self._inv_var = (inv_pos, inv_neg)
+        as_tensor = functools.partial(torch.as_tensor, dtype=dtype, device=self.device)
+        self._windows = as_tensor(np.concatenate([_active(pos, self.robot_dim), _active(neg, self.robot_dim)]))
+        self._log_prior = as_tensor(np.concatenate([log_prior, np.full(self.k_neg, -np.log(max(self.k_neg, 1)))]))
+        self._half_inv_var = as_tensor(np.concatenate([np.full(self.k_pos, 0.5 * inv_pos),
+                                                       np.full(self.k_neg, 0.5 * inv_neg)]))
+        self._caps = as_tensor([self.config.c_pos, self.config.c_neg])
 
     @property
     def empty(self) -> bool:
         """True when there is no window at all (g is then always zero)."""
-        return self.success.count == 0 and self.failure.count == 0
+        return self.k_pos == 0 and self.k_neg == 0
 
     def lambda_of(self, t: TimeLike, batch: int) -> Union[float, torch.Tensor]:
         """λ(t): a float for a Python number, else a B-vector on the guidance's device."""
@@ -153,19 +139,26 @@ class TorchGuidance:
             if not torch.isfinite(vb).all():
                 raise ValueError("v_base holds a non-finite value")
         cfg = self.config
+        kp = self.k_pos
         a = x[..., :dr].to(self.dtype).reshape(batch, h * dr)
         va = vb[..., :dr].to(self.dtype).reshape(batch, h * dr)
         lam_col = lam.reshape(batch, 1) if isinstance(lam, torch.Tensor) else lam
-        zero = torch.zeros_like(a)
-        g_pos = -lam_col * self.success.score(a) if self.success.count else zero
-        g_neg = (lam_col * cfg.beta_neg) * self.failure.score(a) if self.failure.count else zero
+        diff = self._windows - a[:, None, :]                                   # B × K × N: A_i − A_t
+        logits = self._log_prior - (diff * diff).sum(-1) * self._half_inv_var  # B × K
+        # Row 0: g+ = −λ s+ = −λ/σ+² Σ r_i (A_i − A_t); row 1: g− = λβ− s− (responsibilities
+        # by softmax = log-sum-exp, per outcome).
+        weights = torch.zeros((batch, 2, logits.shape[1]), dtype=self.dtype, device=self.device)
+        if kp:
+            weights[:, 0, :kp] = torch.softmax(logits[:, :kp], dim=-1) * (-lam_col * self._inv_var[0])
+        if self.k_neg:
+            weights[:, 1, kp:] = torch.softmax(logits[:, kp:], dim=-1) * (lam_col * cfg.beta_neg * self._inv_var[1])
+        terms = torch.bmm(weights, diff)                                       # B × 2 × N
         if cfg.mode == "bounded":
             v_norm = torch.linalg.vector_norm(va, dim=-1, keepdim=True)
-            g_pos = _cap(g_pos, cfg.c_pos * v_norm)
-            g_neg = _cap(g_neg, cfg.c_neg * v_norm)
-            g = _cap(g_pos + g_neg, cfg.c_total * v_norm)
+            terms = _cap(terms, (v_norm * self._caps)[..., None])
+            g = _cap(terms.sum(1), cfg.c_total * v_norm)
         else:
-            g = g_pos + g_neg
+            g = terms.sum(1)
         out[..., :dr] = g.reshape(batch, h, dr).to(out.dtype)
         return out.squeeze(0) if unbatched else out
 
