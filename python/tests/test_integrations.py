@@ -8,7 +8,8 @@
   lerobot/policies/common/flow_matching.py without its RTC branches) with a wrapped
   denoise_fn, and with guide_euler_integrate on a module, gives the same chunk;
 - the hook reconstructs the loop's final chunk exactly;
-- a compiled-before-wrapping model (a loop that never calls the wrapper) is detected.
+- a compiled-before-wrapping model (a loop that never calls the wrapper) is detected;
+- with the bank down, TraceFlowPolicy runs the base policy within the retrieval deadline.
 """
 
 import types
@@ -190,3 +191,35 @@ def test_guidance_with_lerobot_prefix_times_uses_the_solver_time():
     v = torch.ones_like(x)
     rows = torch.tensor([[0.0] * 3 + [0.8] * (H - 3), [0.8] * H])
     assert torch.allclose(guidance(x, rows, v), guidance(x, torch.tensor([0.8, 0.8]), v))
+
+
+def test_traceflow_policy_with_the_bank_down_runs_unguided_within_the_deadline():
+    """SPEC §10 through the Python path: no bank at the endpoint, every query runs the base
+    policy (same chunk as without a sidecar), says why, and returns promptly."""
+    import time
+
+    import traceflow
+    from conftest import free_port
+    from traceflow.integrations import TraceFlowPolicy
+    from traceflow.mock import MockPolicy
+
+    sidecar = traceflow.Sidecar.from_json({
+        "endpoint": f"tcp://127.0.0.1:{free_port()}", "bank": "absent", "task": "t", "deadline_ms": 20,
+        "session_deadline_ms": 50, "chunk": {"horizon": H, "dim": D, "robot_dim": DR}})
+    guided = TraceFlowPolicy(MockPolicy.demo(horizon=H, dim=D, robot_dim=DR), sidecar,
+                             head_input_fn=lambda obs: obs["observation/state"])
+    plain = TraceFlowPolicy(MockPolicy.demo(horizon=H, dim=D, robot_dim=DR), None)
+    noise = np.random.default_rng(9).normal(size=(H, D)).astype(np.float32)
+    for q in range(3):
+        obs = {"observation/state": np.ones(4, np.float32), "mock/noise": noise, "traceflow/episode": "e",
+               "traceflow/n_exec": 0 if q == 0 else 5}
+        start = time.monotonic()
+        reply = guided.infer(obs)
+        retrieval_ms = reply["traceflow"]["retrieval_ms"]
+        assert reply["traceflow"]["guided"] is False and reply["traceflow"]["reason"] in ("unavailable", "deadline")
+        assert retrieval_ms <= 20 + 5, retrieval_ms
+        assert time.monotonic() - start < 5.0
+        base = plain.infer({k: v for k, v in obs.items() if not k.startswith("traceflow/")})
+        assert np.array_equal(reply["actions"], base["actions"])
+    end = guided.infer({"traceflow/control": "end_episode", "traceflow/n_exec": 5})
+    assert end["traceflow"]["ended"] is True
