@@ -62,5 +62,6 @@ def test_torch_mock_through_denoise_step_equals_cpp_query(sidecar, query_step):
     with hook.installed(None):
         unguided = model.sample_actions("cpu", {}, noise=torch.from_numpy(noise)[None])[0].numpy()
 
+    print(f"max |torch - C++| = {np.abs(chunk_torch - chunk_cpp).max():.2e}, guidance moved the chunk by {np.abs(chunk_cpp - unguided).max():.3f}")
     assert np.abs(chunk_torch - chunk_cpp).max() <= 1e-4 * max(1.0, np.abs(chunk_cpp).max())
     assert np.abs(chunk_cpp - unguided).max() > 1e-2, "guidance must matter for the comparison to mean anything"
