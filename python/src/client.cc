@@ -57,7 +57,14 @@ const std::map<std::string, Rpc>& Rpcs() {
          TF_RETURN_IF_ERROR(c.CloseSession(req.session_id(), call));
          return v1::CloseSessionReply().SerializeAsString();
        }},
-      {"Retrieve", Typed(&TraceBankClient::Retrieve)},
+      // The hot path: the reply bytes go to Python as they came (no parse and re-serialize
+      // here); retried only when stateless, TraceBankClient::Retrieve's rule.
+      {"Retrieve",
+       [](TraceBankClient& c, const std::string& payload, const CallOptions& call) -> Result<std::string> {
+         v1::RetrieveRequest req;
+         if (!req.ParseFromString(payload)) return Status::InvalidArgument("request bytes do not parse as RetrieveRequest");
+         return c.Call(client::FullMethodName("Retrieve"), payload, req.session_id() == 0, call);
+       }},
       {"RecordSteps", Typed(&TraceBankClient::RecordSteps)},
       {"FinishEpisode", Typed(&TraceBankClient::FinishEpisode)},
       {"ListEpisodes", Typed(&TraceBankClient::ListEpisodes)},

@@ -5,10 +5,12 @@
 #include <pybind11/functional.h>
 #include <pybind11/stl.h>
 
+#include <chrono>
 #include <memory>
 #include <mutex>
 #include <optional>
 #include <string>
+#include <vector>
 
 #include "guidance/sidecar/sidecar.h"
 #include "python/src/bindings.h"
@@ -235,6 +237,29 @@ void BindSidecar(py::module_& m) {
           },
           py::arg("token") = py::none(), py::arg("head_input") = py::none(), py::arg("n_exec") = 0,
           py::arg("executed_actions") = py::none())
+      .def(
+          "_cpp_retrieve_loop",
+          [](PySidecar& self, py::handle token, int n) {
+            // Benchmark helper (python/bench/retrieve_bench.py): n Retrieve calls timed in C++,
+            // to compare with the same calls made through retrieve() from Python.
+            Input x = MakeInput(*self.sidecar, token, py::none(), 0, py::none());
+            std::vector<double> us;
+            Status failed = Status::Ok();
+            {
+              py::gil_scoped_release release;
+              std::lock_guard<std::mutex> lock(self.mu);
+              RetrievalResult r;
+              for (int i = 0; i < n && failed.ok(); ++i) {
+                const auto t0 = std::chrono::steady_clock::now();
+                failed = self.sidecar->Retrieve(x.in, &r);
+                const auto t1 = std::chrono::steady_clock::now();
+                us.push_back(std::chrono::duration<double, std::micro>(t1 - t0).count());
+              }
+            }
+            ThrowIfError(failed);
+            return us;
+          },
+          py::arg("token"), py::arg("n"))
       .def(
           "commit_chunk",
           [](PySidecar& self, py::handle chunk) {
