@@ -121,6 +121,32 @@ def time_call(f):
     return result, wall_ms, wall_ms - min(starved_ms, wall_ms)
 
 
+def rate_while_waiting(call):
+    """Runs call() in another thread and counts loop iterations in this one meanwhile.
+    Returns (call's result, iterations/s during the call, iterations/s while another thread
+    only sleeps, seconds counted during the call). If the call held the GIL while it waits,
+    this thread could not count: its rate drops to a fraction of the sleeping baseline."""
+    import threading
+    guard = time.monotonic() + 5.0
+
+    def count_while(thread):
+        n, t0 = 0, time.monotonic()
+        while thread.is_alive() and time.monotonic() < guard:
+            n += 1
+        return n, time.monotonic() - t0
+
+    sleeper = threading.Thread(target=time.sleep, args=(0.15,))  # time.sleep releases the GIL
+    sleeper.start()
+    alone, alone_s = count_while(sleeper)
+    sleeper.join()
+    result = {}
+    waiter = threading.Thread(target=lambda: result.update(value=call()))
+    waiter.start()
+    during, during_s = count_while(waiter)
+    waiter.join(timeout=5)
+    return result.get("value"), during / during_s, alone / alone_s, during_s
+
+
 def server_binary():
     binary = os.environ.get("TRACEFLOW_SERVER", "")
     if not binary or not os.access(binary, os.X_OK):

@@ -12,7 +12,7 @@ import pytest
 import traceflow
 from traceflow.v1 import tracebank_pb2 as pb
 
-from conftest import make_bank, unit_keys
+from conftest import make_bank, rate_while_waiting, unit_keys
 
 KEY_DIM, ACTION_DIM, STRIDE, H = 4, 3, 2, 5
 
@@ -127,3 +127,23 @@ def test_a_server_that_is_down_is_unavailable_within_the_deadline(server):
         c.health()
     assert e.value.code() == "UNAVAILABLE"
     assert c.last_call()["elapsed_us"] < 100_000 + 5_000
+
+
+def test_a_call_waiting_on_a_stopped_server_releases_the_gil(server):
+    c = traceflow.Client(server.endpoint, deadline_ms=300, retries=0)
+    assert c.health().status == "SERVING"
+    server.pause()
+    try:
+        def call():
+            try:
+                c.health()
+            except traceflow.TraceFlowError as e:
+                return e.code()
+            return "OK"
+
+        code, rate, alone_rate, counted_s = rate_while_waiting(call)
+        assert code == "DEADLINE_EXCEEDED"
+        assert counted_s > 0.25, counted_s
+        assert rate > 0.5 * alone_rate, (rate, alone_rate)
+    finally:
+        server.resume()

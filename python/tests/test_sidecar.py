@@ -6,7 +6,6 @@ while retrieve() waits; unusable input raises INVALID_ARGUMENT and records nothi
 runs the C++ loop around a Python velocity and equals retrieve() + the C++ field + Euler."""
 
 import json
-import threading
 import time
 
 import numpy as np
@@ -15,7 +14,7 @@ import pytest
 import traceflow
 from traceflow.v1 import tracebank_pb2 as pb
 
-from conftest import make_bank, time_call, unit_keys
+from conftest import make_bank, rate_while_waiting, time_call, unit_keys
 
 KEY_DIM, D_ROBOT, D, H, STRIDE = 4, 3, 5, 6, 2
 SLACK_MS = 5.0  # back within deadline + 5 ms
@@ -175,30 +174,14 @@ def test_a_slow_bank_is_unguided_within_the_deadline_and_the_gil_is_free(server,
         slow = traceflow.Sidecar.from_json(config(server.endpoint, deadline_ms=300, use_session=False,
                                                   scope="whole_bank", record=False))
 
-        def count_while(keep_going):
-            n, t0 = 0, time.monotonic()
-            while keep_going():
-                n += 1
-            return n, time.monotonic() - t0
-
-        # Baseline: the same loop while another thread sleeps (time.sleep releases the GIL).
-        guard = time.monotonic() + 5.0
-        sleeper = threading.Thread(target=time.sleep, args=(0.15,))
-        sleeper.start()
-        alone, alone_s = count_while(lambda: sleeper.is_alive() and time.monotonic() < guard)
-        sleeper.join()
-        result = {}
-        waiter = threading.Thread(target=lambda: result.update(timed=time_call(lambda: slow.retrieve(token=token))))
-        waiter.start()
-        during, during_s = count_while(lambda: waiter.is_alive() and time.monotonic() < guard)
-        waiter.join(timeout=5)
-        r, wall_ms, charged_ms = result["timed"]
+        (r, wall_ms, charged_ms), rate, alone_rate, counted_s = rate_while_waiting(
+            lambda: time_call(lambda: slow.retrieve(token=token)))
         assert not r.guided and r.reason in ("deadline", "unavailable")
         # Its wall time includes GIL hand-overs back to Python (5 ms switch interval): loose.
         assert charged_ms < 300 + 4 * SLACK_MS, (wall_ms, charged_ms)
         # This thread ran for (nearly) the whole wait, at a rate like running alone.
-        assert during_s > 0.25, during_s
-        assert during / during_s > 0.5 * alone / alone_s, (during, during_s, alone, alone_s)
+        assert counted_s > 0.25, counted_s
+        assert rate > 0.5 * alone_rate, (rate, alone_rate)
     finally:
         server.resume()
 
