@@ -241,6 +241,7 @@ Status DoOpenSession(Env& env, const v1::OpenSessionRequest& req, v1::OpenSessio
   reply->set_episode_id(s.episode_id);
   TF_ASSIGN_OR_RETURN(const bank::BankInfo info, env.bank.GetBank(s.bank));
   reply->set_head_fingerprint(info.head_fingerprint);
+  reply->set_head_input_dim(env.bank.Head(s.bank) != nullptr ? static_cast<std::uint32_t>(info.head_input_dim) : 0u);
   return Status::Ok();
 }
 

@@ -369,6 +369,7 @@ Status Sidecar::OpenSession(milliseconds deadline) {
   session_id_ = reply->session_id();
   session_round_ = reply->as_of_round();
   bank_fingerprint_ = reply->head_fingerprint();
+  bank_head_input_dim_ = reply->head_input_dim();
   if (episode_round_ < 0) episode_round_ = reply->as_of_round();
   if (req.record()) episode_id_ = reply->episode_id();
   ++counters_.sessions_opened;
@@ -742,9 +743,11 @@ UnguidedReason Sidecar::RetrieveForQuery(const QueryInput& input, Clock::time_po
   if (Recording() && reason != UnguidedReason::kInvalidInput) (void)FlushRecording(end);
 
   // This query's key: the first n_exec rows of the chunk it produces (CommitChunk) are the
-  // next query's steps. Keys: the caller's token; or, for a head input, the token the bank
-  // made from it (a T-input head takes one state per query, which the bank cannot key again
-  // alone), or the raw head input when the bank did not answer.
+  // next query's steps. Keys: the caller's token; or a head input as it is when it is the
+  // head's full input, whether the bank answered or not, so that every step of an episode
+  // is keyed the same way (the bank stores head inputs on every step of an episode or on
+  // none, and keys them with its head); or, for one state of a T-input head (which the bank
+  // cannot key again alone), the token the bank made from it, else the raw state.
   const bool has_token = input.token != nullptr && input.token_size > 0;
   const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
   awaiting_chunk_ = has_token != has_head && reason != UnguidedReason::kInvalidInput;
@@ -753,11 +756,13 @@ UnguidedReason Sidecar::RetrieveForQuery(const QueryInput& input, Clock::time_po
     last_key_.clear();
     last_query_unusable_ = true;  // until the chunk comes
     if (awaiting_chunk_) {
+      const bool full_head_input =
+          has_head && bank_head_input_dim_ > 0 && input.head_input_size == bank_head_input_dim_;
       if (has_token) {
         last_key_is_token_ = true;
         last_key_fingerprint_ = config_.token_fingerprint;
         last_key_.assign(input.token, input.token + input.token_size);
-      } else if (!diag.token.empty() && !bank_fingerprint_.empty()) {
+      } else if (!full_head_input && !diag.token.empty() && !bank_fingerprint_.empty()) {
         last_key_is_token_ = true;
         last_key_fingerprint_ = bank_fingerprint_;
         last_key_ = diag.token;

@@ -273,6 +273,7 @@ class Sidecar {
   std::int64_t episode_round_ = -1;     // the round the episode's first session saw
   std::int64_t session_round_ = -1;     // the round the open session sees; -1 when none
   std::string bank_fingerprint_;        // the bank's head, from OpenSession
+  std::uint32_t bank_head_input_dim_ = 0;  // its full input's floats (0: no head loaded), from OpenSession
   std::int64_t recorded_steps_ = 0;
   bool recording_abandoned_ = false;
   std::vector<float> last_chunk_;       // H × d, normalized; empty: the next steps cannot be keyed

@@ -581,8 +581,8 @@ TEST_F(SidecarRecordingTest, AReopenedSessionKeepsItsEpisodeAndItsRound) {
 
 // A T-input head (SPEC §8: states at frame offsets [-20, -10, 0]) as a safetensors file
 // written by hand: u64 header length, JSON header, little-endian F32 data.
-std::string WriteTHead(const std::string& path, int state_dim, int hidden, int out) {
-  const int in = 3 * state_dim;
+std::string WriteHead(const std::string& path, int state_dim, int hidden, int out, bool t_input = true) {
+  const int in = (t_input ? 3 : 1) * state_dim;
   std::mt19937 rng(17);
   std::normal_distribution<float> n(0.0f, 0.5f);
   const std::vector<std::pair<std::string, std::vector<int>>> tensors = {
@@ -602,9 +602,9 @@ std::string WriteTHead(const std::string& path, int state_dim, int hidden, int o
     header += "\"" + name + "\":{\"dtype\":\"F32\",\"shape\":[" + dims + "],\"data_offsets\":[" +
               std::to_string(begin) + "," + std::to_string(data.size()) + "]},";
   }
-  header +=
-      R"("__metadata__":{"traceflow.arch":"mlp3","traceflow.input":"T","traceflow.frame_offsets":"[-20,-10,0]","traceflow.state_dim":")" +
-      std::to_string(state_dim) + "\"}}";
+  header += std::string(R"("__metadata__":{"traceflow.arch":"mlp3",)") +
+            (t_input ? R"("traceflow.input":"T","traceflow.frame_offsets":"[-20,-10,0]",)" : R"("traceflow.input":"S",)") +
+            R"("traceflow.state_dim":")" + std::to_string(state_dim) + "\"}}";
   std::string bytes(8, '\0');
   const std::uint64_t len = header.size();
   std::memcpy(bytes.data(), &len, sizeof(len));
@@ -622,7 +622,7 @@ std::string WriteTHead(const std::string& path, int state_dim, int hidden, int o
 // history); the sidecar records those queries' steps like any others.
 TEST_F(SidecarRecordingTest, QueriesWithOneStateOfATInputHeadAreRecorded) {
   constexpr int kState = 2;
-  const std::string head = WriteTHead(dir_.File("t_head.safetensors"), kState, 5, kKeyDim);
+  const std::string head = WriteHead(dir_.File("t_head.safetensors"), kState, 5, kKeyDim);
   v1::CreateBankRequest create;
   create.set_name("thead");
   create.set_action_dim(static_cast<std::uint32_t>(kShape.robot_dim));
@@ -676,6 +676,71 @@ TEST_F(SidecarRecordingTest, QueriesWithOneStateOfATInputHeadAreRecorded) {
   ASSERT_TRUE(listed.ok());
   ASSERT_EQ(listed->episodes_size(), 1);
   EXPECT_EQ(listed->episodes(0).length(), 3 * 5 + 2) << "steps of one-state queries were not recorded";
+}
+
+// Head inputs (the head's full input) key every step of an episode the same way, whether
+// the bank answered the query or not: a query that misses its deadline in the middle of an
+// episode must not make the bank refuse the episode (it stores head inputs on every step
+// or none) and the sidecar abandon it.
+TEST_F(SidecarRecordingTest, AMissedQueryWithHeadInputsLosesNoStep) {
+  constexpr int kState = 3;
+  const std::string head = WriteHead(dir_.File("s_head.safetensors"), kState, 5, kKeyDim, /*t_input=*/false);
+  v1::CreateBankRequest create;
+  create.set_name("shead");
+  create.set_action_dim(static_cast<std::uint32_t>(kShape.robot_dim));
+  create.set_head_path(head);
+  ASSERT_TRUE(admin_->CreateBank(create).ok());
+  v1::ImportTracesRequest import;
+  import.set_bank("shead");
+  v1::Trace* t = import.add_traces();
+  t->set_task("pick");
+  t->set_success(true);
+  std::vector<float> inputs, actions;
+  for (int s = 0; s < 30; ++s) {
+    for (int c = 0; c < kState; ++c) inputs.push_back(0.1f * static_cast<float>(s) - 0.3f * static_cast<float>(c));
+    for (int j = 0; j < kShape.robot_dim; ++j) actions.push_back(0.05f * static_cast<float>(s));
+  }
+  proto::EncodeTensor(inputs, {30, kState}, t->mutable_head_inputs());
+  proto::EncodeTensor(actions, {30, kShape.robot_dim}, t->mutable_actions());
+  ASSERT_TRUE(admin_->ImportTraces(import).ok());
+
+  SidecarConfig c = Config(server_->endpoint(), milliseconds(60));
+  c.bank = "shead";
+  c.session_deadline = milliseconds(2000);
+  Sidecar sidecar = Make(c);
+  ASSERT_TRUE(sidecar.BeginEpisode().ok());
+  const std::int64_t episode = sidecar.episode_id();
+  int missed = 0;
+  for (int k = 0; k < 5; ++k) {
+    if (k == 2) {
+      ASSERT_EQ(kill(server_->pid(), SIGSTOP), 0);
+    }
+    const std::vector<float> state = {0.2f * static_cast<float>(k), 0.1f, -0.1f * static_cast<float>(k)};
+    QueryInput in;
+    in.head_input = state.data();
+    in.head_input_size = state.size();
+    in.n_exec = k == 0 ? 0 : 5;
+    const std::vector<float> noise = Noise(static_cast<unsigned>(k));
+    std::vector<float> chunk(kShape.size());
+    QueryDiagnostics diag;
+    ASSERT_TRUE(sidecar.Query(in, PointMass(0.2f), noise.data(), chunk.data(), &diag).ok());
+    if (k == 2) {
+      missed += diag.guided ? 0 : 1;
+      ASSERT_EQ(kill(server_->pid(), SIGCONT), 0);
+      std::this_thread::sleep_for(milliseconds(50));
+    }
+  }
+  EXPECT_EQ(missed, 1) << "the stopped bank answered";
+  ASSERT_TRUE(sidecar.EndEpisode(2).ok());
+  EXPECT_EQ(sidecar.counters().episodes_abandoned, 0u);
+  EXPECT_EQ(sidecar.recorded_steps(), 4 * 5 + 2);
+  v1::ListEpisodesRequest req;
+  req.set_bank("shead");
+  auto listed = admin_->ListEpisodes(req);
+  ASSERT_TRUE(listed.ok());
+  ASSERT_EQ(listed->episodes_size(), 1);
+  EXPECT_EQ(listed->episodes(0).episode_id(), episode);
+  EXPECT_EQ(listed->episodes(0).length(), 4 * 5 + 2) << "steps around the missed query were lost";
 }
 
 #else
