@@ -61,6 +61,8 @@ set(TRACEFLOW_INCLUDE_ROOT ${CMAKE_CURRENT_SOURCE_DIR})
 
 add_subdirectory(common)
 add_subdirectory(proto)
+# The openpi serving wire codec (policy server and robot bridge).
+add_subdirectory(proto/openpi)
 add_subdirectory(guidance)
 add_subdirectory(bank)
 add_subdirectory(client)
@@ -70,6 +72,8 @@ add_subdirectory(guidance/sidecar)
 add_subdirectory(tests/support/mock)
 add_subdirectory(client/admin)
 add_subdirectory(client/eval)
+# The robot bridge (docs/bridge.md): RobotArm adapters, SafetyStage, control loop, traceflow-bridge.
+add_subdirectory(client/bridge)
 add_subdirectory(examples)
 
 if(TRACEFLOW_BUILD_TESTS)
