@@ -1,0 +1,57 @@
+// PackingScene: the packing mock task (tests/support/mock/packing_task.h) played on a
+// SimArm, so that the bridge's simulated episodes are scored by the task's own success
+// check (docs/bridge.md). The arm is a 2-joint gantry whose joints are the end effector's
+// x and y (table units); the policy's rows (dx, dy, gripper) are deltas (ActionMode::kDelta).
+// After every tick the scene steps a mock::PackingEnv with the arm's MEASURED motion and
+// gripper, so grasps and releases follow what the arm did, not what it was told.
+//
+// Observation sent to the policy server: mock::Observation's fields under the keys the
+// packing mock server reads (docs/bridge.md): "observation/ee" [2], "observation/gripper"
+// [1], "observation/held" int (−1 none), "observation/fruit" [3, 2], "observation/in_box"
+// [3] (0/1), "observation/box" [2], "observation/last_move" [2], "observation/step" int,
+// all float32; and "prompt".
+//
+// Thread safety: one scene per episode runner thread.
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <string>
+
+#include "client/bridge/observation.h"
+#include "client/bridge/safety_stage.h"
+#include "client/bridge/sim_arm.h"
+#include "tests/support/mock/packing_task.h"
+
+namespace traceflow::bridge {
+
+class PackingScene : public EpisodeTask {
+ public:
+  // `arm` must have dof 2 and outlive the scene; the task config must be valid.
+  PackingScene(SimArm* arm, const mock::PackingTaskConfig& task, std::string prompt = "pack the fruits");
+
+  // The arm the scene expects: 2 joints on [−1, 1], fast first-order response.
+  static SimArmConfig ArmConfig(const mock::PackingTaskConfig& task);
+  // The SafetyStage limits that fit the task: [−1, 1], max_speed per tick, delta rows.
+  static SafetyLimits Limits(const mock::PackingTaskConfig& task);
+
+  // A new episode from `seed` (mock::MakeLayout): the arm is placed at the layout's start.
+  Status Reset(std::uint64_t seed);
+
+  Status Fill(const ArmState& arm, Observation* observation) override;
+  Status AfterTick(const ArmState& arm) override;
+  bool done() const override;
+
+  // The episode's outcome by the task's success check (final once done()).
+  mock::EpisodeOutcome outcome() const;
+  const mock::PackingEnv* env() const { return env_.get(); }
+
+ private:
+  SimArm* arm_;
+  mock::PackingTaskConfig task_;
+  std::string prompt_;
+  std::unique_ptr<mock::PackingEnv> env_;
+  JointVector last_position_{};
+};
+
+}  // namespace traceflow::bridge
