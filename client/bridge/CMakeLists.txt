@@ -2,11 +2,21 @@
 # the fixed-rate ControlLoop, the simulated packing scene. Files named *_main.cc become
 # executables. arx5_arm.cc needs arx5-sdk and is built only with TRACEFLOW_WITH_ARX5.
 file(GLOB TRACEFLOW_BRIDGE_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cc)
-list(FILTER TRACEFLOW_BRIDGE_SOURCES EXCLUDE REGEX ".*(_main|arx5_arm)\\.cc$")
+list(FILTER TRACEFLOW_BRIDGE_SOURCES EXCLUDE REGEX ".*(_main|arx5_arm|ws_client)\\.cc$")
+
+# websocketpp 0.8.2 does not compile as C++20 with GCC 12 (template-ids on constructors):
+# the WebSocket client is its own C++17 target whose header uses std types only.
+find_package(websocketpp CONFIG REQUIRED)
+add_library(traceflow_bridge_wsclient STATIC ws_client.cc)
+set_target_properties(traceflow_bridge_wsclient PROPERTIES CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON)
+target_compile_definitions(traceflow_bridge_wsclient PRIVATE ASIO_STANDALONE _WEBSOCKETPP_CPP11_STL_)
+target_include_directories(traceflow_bridge_wsclient PUBLIC ${TRACEFLOW_INCLUDE_ROOT})
+target_link_libraries(traceflow_bridge_wsclient PRIVATE websocketpp::websocketpp Threads::Threads traceflow_warnings)
+
 add_library(traceflow_bridge ${TRACEFLOW_BRIDGE_SOURCES})
 target_link_libraries(traceflow_bridge
-  PUBLIC traceflow_common traceflow_mock Threads::Threads
-  PRIVATE traceflow_warnings)
+  PUBLIC traceflow_common traceflow_mock traceflow_openpi_wire Threads::Threads
+  PRIVATE traceflow_bridge_wsclient traceflow_warnings)
 
 # Arx5Arm. With the real SDK: -DTRACEFLOW_WITH_ARX5=ON -DARX5_SDK_DIR=<arx5-sdk checkout,
 # built>; traceflow-bridge then offers --arm arx5. The tests build the same adapter against
