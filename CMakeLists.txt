@@ -68,6 +68,8 @@ add_subdirectory(bank)
 add_subdirectory(client)
 add_subdirectory(server)
 add_subdirectory(guidance/sidecar)
+# The policy server: openpi's serving protocol with the sidecar inside.
+add_subdirectory(guidance/serving)
 # The mock policy and packing task: a test support library the demo also runs.
 add_subdirectory(tests/support/mock)
 add_subdirectory(client/admin)
