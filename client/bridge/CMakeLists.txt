@@ -39,3 +39,13 @@ if(TRACEFLOW_BUILD_TESTS)
   target_include_directories(traceflow_arx5_double INTERFACE ${TRACEFLOW_INCLUDE_ROOT}/tests/arx5_double/sdk)
   target_link_libraries(traceflow_arx5_double PUBLIC traceflow_bridge Eigen3::Eigen PRIVATE traceflow_warnings)
 endif()
+
+# traceflow-bridge (docs/bridge.md). The trace-file writer comes from the admin CLI's library.
+if(TARGET traceflow_admin)
+  add_executable(traceflow-bridge traceflow_bridge_main.cc)
+  target_link_libraries(traceflow-bridge PRIVATE traceflow_bridge traceflow_client traceflow_admin CLI11::CLI11
+                        traceflow_warnings)
+  if(TARGET traceflow_arx5)
+    target_link_libraries(traceflow-bridge PRIVATE traceflow_arx5)
+  endif()
+endif()

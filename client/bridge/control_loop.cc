@@ -321,7 +321,7 @@ Result<EpisodeReport> ControlLoop::RunEpisode(const std::string& episode) {
         (void)arm_->Hold();
         ++report.held_ticks;
       }
-      if (Status s = task_->AfterTick(state); !s.ok()) {
+      if (Status s = task_->AfterTick(state, sent); !s.ok()) {
         report.stop = StopReason::kArmError;
         report.detail = s.ToString();
         stopped = true;

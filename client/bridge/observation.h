@@ -49,8 +49,9 @@ class EpisodeTask {
   virtual ~EpisodeTask() = default;
   // Writes the observation for a chunk request, given the arm's latest state.
   virtual Status Fill(const ArmState& arm, Observation* observation) = 0;
-  // Called once per tick after the command went out (the scene steps here).
-  virtual Status AfterTick(const ArmState& arm) = 0;
+  // Called once per tick after the command went out (the scene steps here); `row_sent`
+  // says whether a chunk row went to the arm this tick (false: it held).
+  virtual Status AfterTick(const ArmState& arm, bool row_sent) = 0;
   // True when the episode is over (success check reached, or the task's own limit).
   virtual bool done() const = 0;
 };

@@ -5,7 +5,11 @@
 namespace traceflow::bridge {
 
 PackingScene::PackingScene(SimArm* arm, const mock::PackingTaskConfig& task, std::string prompt)
-    : arm_(arm), task_(task), prompt_(std::move(prompt)) {}
+    : arm_(arm), task_(task), prompt_(std::move(prompt)) {
+  mock::VlmFeatureConfig features;
+  features.obs_noise = 0.0;  // the file's head inputs are the clean states
+  if (Result<mock::VlmStateEncoder> e = mock::VlmStateEncoder::Create(features); e.ok()) encoder_.emplace(std::move(*e));
+}
 
 SimArmConfig PackingScene::ArmConfig(const mock::PackingTaskConfig& task) {
   SimArmConfig config;
@@ -42,6 +46,8 @@ Status PackingScene::Reset(std::uint64_t seed) {
   start[1] = static_cast<float>(layout.start.y);
   arm_->Teleport(start, 0.0f);
   last_position_ = arm_->TrueState().position;
+  head_inputs_.clear();
+  if (encoder_) head_inputs_.reserve(static_cast<std::size_t>(task_.max_steps + 1) * encoder_->state_dim());
   return Status::Ok();
 }
 
@@ -71,9 +77,14 @@ Status PackingScene::Fill(const ArmState& /*arm*/, Observation* observation) {
   return Status::Ok();
 }
 
-Status PackingScene::AfterTick(const ArmState& /*arm*/) {
+Status PackingScene::AfterTick(const ArmState& /*arm*/, bool row_sent) {
   if (!env_) return Status::FailedPrecondition("packing scene: Reset first");
   if (env_->done()) return Status::Ok();
+  if (row_sent && encoder_) {
+    const std::size_t at = head_inputs_.size();
+    head_inputs_.resize(at + static_cast<std::size_t>(encoder_->state_dim()));  // within the reserve
+    encoder_->Encode(env_->Observe(), 0, head_inputs_.data() + at);
+  }
   // The scene reads the true arm (a camera would see it), not the possibly stale reading.
   const ArmState truth = arm_->TrueState();
   const float action[mock::kPackingActionDim] = {truth.position[0] - last_position_[0],

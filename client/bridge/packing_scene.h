@@ -16,12 +16,15 @@
 
 #include <cstdint>
 #include <memory>
+#include <optional>
+#include <vector>
 #include <string>
 
 #include "client/bridge/observation.h"
 #include "client/bridge/safety_stage.h"
 #include "client/bridge/sim_arm.h"
 #include "tests/support/mock/packing_task.h"
+#include "tests/support/mock/vlm_features.h"
 
 namespace traceflow::bridge {
 
@@ -39,12 +42,16 @@ class PackingScene : public EpisodeTask {
   Status Reset(std::uint64_t seed);
 
   Status Fill(const ArmState& arm, Observation* observation) override;
-  Status AfterTick(const ArmState& arm) override;
+  Status AfterTick(const ArmState& arm, bool row_sent) override;
   bool done() const override;
 
   // The episode's outcome by the task's success check (final once done()).
   mock::EpisodeOutcome outcome() const;
   const mock::PackingEnv* env() const { return env_.get(); }
+  // The mock VLM state (mock::VlmStateEncoder, noise-free) of the scene before each tick
+  // that sent a row: rows × state_dim, the head inputs of the episode's local trace file.
+  const std::vector<float>& head_inputs() const { return head_inputs_; }
+  int head_input_dim() const { return encoder_ ? encoder_->state_dim() : 0; }
 
  private:
   SimArm* arm_;
@@ -52,6 +59,8 @@ class PackingScene : public EpisodeTask {
   std::string prompt_;
   std::unique_ptr<mock::PackingEnv> env_;
   JointVector last_position_{};
+  std::optional<mock::VlmStateEncoder> encoder_;
+  std::vector<float> head_inputs_;
 };
 
 }  // namespace traceflow::bridge

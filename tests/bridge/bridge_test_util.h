@@ -197,7 +197,7 @@ class FreeTask : public EpisodeTask {
     a.f32[1] = arm.position[1];
     return Status::Ok();
   }
-  Status AfterTick(const ArmState& /*arm*/) override {
+  Status AfterTick(const ArmState& /*arm*/, bool /*row_sent*/) override {
     ++ticks;
     if (on_tick) on_tick(ticks);
     return Status::Ok();
