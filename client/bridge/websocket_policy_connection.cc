@@ -31,7 +31,8 @@ openpi::Value EncodeRequest(const ChunkRequest& r) {
     map.Set("traceflow/control", openpi::Value::String("end_episode"));
   }
   map.Set("traceflow/episode", openpi::Value::String(r.episode));
-  if (!r.task.empty()) map.Set("traceflow/task", openpi::Value::String(r.task));
+  // end_episode carries only the episode, n_exec and the executed rows (SPEC §11).
+  if (!r.task.empty() && !r.end_episode) map.Set("traceflow/task", openpi::Value::String(r.task));
   if (!r.guidance.empty() && !r.end_episode) map.Set("traceflow/guidance", openpi::Value::String(r.guidance));
   map.Set("traceflow/n_exec", openpi::Value::Int(r.n_exec));
   if (r.n_exec > 0 && r.row_dim > 0) {

@@ -46,6 +46,12 @@ async def handler(ws, path=None):
         tf = {"episode_id": episode_ids[key], "guided": True, "reason": "ok", "retrieval_ms": 1.5,
               "success_windows": 1, "failure_windows": 0, "progress": None}
         if req.get("traceflow/control") == "end_episode":
+            allowed = {"traceflow/control", "traceflow/episode", "traceflow/n_exec", "traceflow/executed_actions"}
+            extra = sorted(k for k in req if k not in allowed)
+            if extra:  # SPEC §11: a control message holds no observation and no other traceflow/* keys
+                await ws.send(f"{extra[0]} is not part of an end_episode")
+                await ws.close()
+                return
             await ws.send(msgpack.packb({"traceflow": tf}, default=pack))
             continue
         if "observation/delay_ms" in req:
