@@ -105,9 +105,9 @@ std::string EpisodeReport::Summary() const {
   const double held_pct = ticks > 0 ? 100.0 * held_ticks / ticks : 0.0;
   std::snprintf(buf, sizeof(buf),
                 "stop %s, ticks %d, rows %d, held %d (%.1f %%), clipped %d, rejected %d, chunks %d, failed %d, "
-                "reconnects %d, tick error p50/p99/max %.2f/%.2f/%.2f ms, chunk latency p50/p99/max %.1f/%.1f/%.1f ms",
+                "reconnects %d, guided %d, tick error p50/p99/max %.2f/%.2f/%.2f ms, chunk latency p50/p99/max %.1f/%.1f/%.1f ms",
                 StopReasonName(stop), ticks, rows_sent, held_ticks, held_pct, clipped_rows, rejected_rows, chunks,
-                failed_requests, reconnects, tick_error_p50_ms, tick_error_p99_ms, tick_error_max_ms,
+                failed_requests, reconnects, guided_chunks, tick_error_p50_ms, tick_error_p99_ms, tick_error_max_ms,
                 chunk_latency_p50_ms, chunk_latency_p99_ms, chunk_latency_max_ms);
   return buf;
 }
@@ -213,6 +213,9 @@ Result<EpisodeReport> ControlLoop::RunEpisode(const std::string& episode) {
         continue;
       }
       ++report.chunks;
+      report.guided_chunks += reply.guided ? 1 : 0;
+      report.max_success_windows = std::max(report.max_success_windows, reply.success_windows);
+      report.max_failure_windows = std::max(report.max_failure_windows, reply.failure_windows);
       chunk.swap(reply.actions);
       chunk_rows = reply.horizon;
       // Rows sent since this chunk was requested came from the previous chunk: the new one

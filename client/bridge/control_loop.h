@@ -63,6 +63,9 @@ struct EpisodeReport {
   int reconnects = 0;                    // new server connections during the episode
   double tick_error_p50_ms = 0, tick_error_p99_ms = 0, tick_error_max_ms = 0;  // tick start − its deadline
   double chunk_latency_p50_ms = 0, chunk_latency_p99_ms = 0, chunk_latency_max_ms = 0;
+  int guided_chunks = 0;                 // chunks the server guided (traceflow.guided)
+  int max_success_windows = 0;           // most success / failure windows behind one chunk
+  int max_failure_windows = 0;
   bool end_acknowledged = false;         // the server answered end_episode
   std::vector<std::int64_t> episode_ids; // server episode ids seen, in order (one per server episode)
   std::vector<float> executed;           // rows_sent × row_dim: every row the arm received, in order

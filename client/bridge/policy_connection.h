@@ -40,6 +40,8 @@ struct ChunkReply {
   bool guided = false;
   std::string reason;
   double retrieval_ms = 0.0;
+  int success_windows = 0;         // traceflow.success_windows / failure_windows (0 when absent)
+  int failure_windows = 0;
   double latency_ms = 0.0;         // Submit to reply ready, measured by the connection
 };
 

@@ -62,6 +62,8 @@ Status DecodeReply(const std::string& frame, ChunkReply* reply) {
   reply->guided = false;
   reply->reason.clear();
   reply->retrieval_ms = 0.0;
+  reply->success_windows = 0;
+  reply->failure_windows = 0;
   if (const openpi::Value* tf = value->Find("traceflow"); tf != nullptr && tf->is_map()) {
     if (const openpi::Value* id = tf->Find("episode_id")) {
       if (Result<std::int64_t> i = openpi::ToInt(*id, "traceflow.episode_id"); i.ok()) reply->episode_id = *i;
@@ -71,6 +73,16 @@ Status DecodeReply(const std::string& frame, ChunkReply* reply) {
     }
     if (const openpi::Value* why = tf->Find("reason"); why != nullptr && why->kind() == openpi::Value::Kind::kString) {
       reply->reason = why->as_string();
+    }
+    if (const openpi::Value* n = tf->Find("success_windows")) {
+      if (Result<std::int64_t> i = openpi::ToInt(*n, "traceflow.success_windows"); i.ok()) {
+        reply->success_windows = static_cast<int>(*i);
+      }
+    }
+    if (const openpi::Value* n = tf->Find("failure_windows")) {
+      if (Result<std::int64_t> i = openpi::ToInt(*n, "traceflow.failure_windows"); i.ok()) {
+        reply->failure_windows = static_cast<int>(*i);
+      }
     }
     if (const openpi::Value* ms = tf->Find("retrieval_ms"); ms != nullptr && ms->kind() == openpi::Value::Kind::kFloat) {
       reply->retrieval_ms = ms->as_float();

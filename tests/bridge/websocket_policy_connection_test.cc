@@ -129,6 +129,8 @@ TEST(WebSocketPolicyConnection, SpeaksTheOpenpiProtocolWithTraceflowKeys) {
   EXPECT_TRUE(reply.guided);
   EXPECT_EQ(reply.reason, "ok");
   EXPECT_DOUBLE_EQ(reply.retrieval_ms, 1.5);
+  EXPECT_EQ(reply.success_windows, 1);
+  EXPECT_EQ(reply.failure_windows, 0);
   EXPECT_GT(reply.latency_ms, 0.0);
 
   ChunkRequest end = MakeRequest(6, 1);

@@ -1,0 +1,210 @@
+// The robot bridge end to end (SPEC §11, docs/bridge.md): a real tracebank-server with a
+// bank of a few expert demonstrations, a real traceflow-policy-server (child processes, free
+// loopback ports), and the bridge's ControlLoop in this process on a SimArm playing the
+// packing scene, through the WebSocket connection. A whole episode runs; the bank holds it
+// with exactly the rows the arm received (read back from the bank's SQLite file through
+// TraceStore); the label arrives; after `stack`, the next episode retrieves the stacked
+// round (windows beyond what round 0 can give).
+#include <gtest/gtest.h>
+
+#include <chrono>
+#include <cmath>
+#include <memory>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "bank/trace_store.h"
+#include "client/bridge/control_loop.h"
+#include "client/bridge/packing_scene.h"
+#include "client/bridge/sim_arm.h"
+#include "client/bridge/websocket_policy_connection.h"
+#include "client/trace_bank_client.h"
+#include "proto/tensor_codec.h"
+#include "tests/server/server_process.h"
+#include "tests/support/mock/packing_policy.h"
+#include "tests/support/mock/random.h"
+#include "tests/support/mock/vlm_features.h"
+#include "tests/support/temp_dir.h"
+
+#if defined(TRACEFLOW_POLICY_SERVER_BINARY)
+
+namespace traceflow {
+namespace {
+
+using namespace std::chrono_literals;
+using server::testing::ReadFile;
+using server::testing::ServerProcess;
+using server::testing::Spawn;
+using server::testing::WaitFor;
+
+constexpr char kBank[] = "bridge";
+constexpr int kDemos = 4;
+
+// A SimArm that remembers every command it was sent (the rows "the arm received").
+class CommandLog : public bridge::RobotArm {
+ public:
+  explicit CommandLog(bridge::SimArm* arm) : arm_(arm) {}
+  int dof() const override { return arm_->dof(); }
+  Status ReadState(bridge::ArmState* s) override { return arm_->ReadState(s); }
+  Status SendCommand(const bridge::JointCommand& c) override {
+    commands.push_back(c);
+    return arm_->SendCommand(c);
+  }
+  Status Hold() override { return arm_->Hold(); }
+  Status Damp() override { return arm_->Damp(); }
+  Status GoHome() override { return arm_->GoHome(); }
+  std::vector<bridge::JointCommand> commands;
+
+ private:
+  bridge::SimArm* arm_;
+};
+
+void MakeBank(client::TraceBankClient& admin, const std::string& head_path) {
+  ASSERT_TRUE(mock::WriteRandomHead(head_path, mock::RandomHeadConfig{}).ok());
+  v1::CreateBankRequest create;
+  create.set_name(kBank);
+  create.set_action_dim(mock::kPackingActionDim);
+  create.set_anchor_stride(5);
+  create.set_head_path(head_path);
+  ASSERT_TRUE(admin.CreateBank(create).ok());
+  Result<mock::VlmStateEncoder> encoder = mock::VlmStateEncoder::Create(mock::VlmFeatureConfig{});
+  ASSERT_TRUE(encoder.ok());
+  const mock::PackingTaskConfig task;
+  v1::ImportTracesRequest request;
+  request.set_bank(kBank);
+  for (int i = 0; i < kDemos; ++i) {
+    const auto d = static_cast<std::uint64_t>(i);
+    Result<mock::Demonstration> demo = mock::RunExpert(task, mock::ExpertConfig{},
+                                                       mock::MakeLayout(task, mock::DeriveSeed({11, d, 0})), *encoder,
+                                                       mock::DeriveSeed({11, d, 1}));
+    ASSERT_TRUE(demo.ok());
+    v1::Trace* t = request.add_traces();
+    t->set_task("packing");
+    t->set_success(true);
+    const std::int64_t length = demo->length();
+    proto::EncodeTensor(demo->actions, {length, mock::kPackingActionDim}, t->mutable_actions());
+    proto::EncodeTensor(demo->gripper, {length}, t->mutable_gripper());
+    proto::EncodeTensor(demo->states, {length, encoder->state_dim()}, t->mutable_head_inputs());
+  }
+  Result<v1::ImportTracesReply> imported = admin.ImportTraces(request);
+  ASSERT_TRUE(imported.ok()) << imported.status().ToString();
+}
+
+TEST(BridgeDeployment, AnEpisodeIsRecordedAsSentLabeledAndItsStackedRoundRetrieved) {
+  testing::TempDir dir("bridge-deploy");
+  const std::string work = dir.path().string();
+  ServerProcess bank(work);
+  ASSERT_TRUE(bank.Start({}));
+  client::ClientOptions copts;
+  copts.endpoint = bank.endpoint();
+  copts.deadline = 10s;
+  Result<client::TraceBankClient> admin = client::TraceBankClient::Create(copts);
+  ASSERT_TRUE(admin.ok());
+  ASSERT_NO_FATAL_FAILURE(MakeBank(*admin, work + "/head.safetensors"));
+
+  const std::string port_file = work + "/policy.port";
+  const pid_t policy_pid = Spawn({TRACEFLOW_POLICY_SERVER_BINARY, "--bank", kBank, "--bank-endpoint", bank.endpoint(),
+                                  "--port", "0", "--port-file", port_file},
+                                 work + "/policy.log");
+  ASSERT_GT(policy_pid, 0);
+  struct Reaper {
+    pid_t pid;
+    ~Reaper() {
+      kill(pid, SIGKILL);
+      (void)WaitFor(pid, 5s);
+    }
+  } reaper{policy_pid};
+  std::string port;
+  for (int i = 0; i < 400 && port.empty(); ++i) {
+    port = ReadFile(port_file);
+    if (port.empty()) std::this_thread::sleep_for(50ms);
+  }
+  ASSERT_FALSE(port.empty()) << ReadFile(work + "/policy.log");
+  while (!port.empty() && (port.back() == '\n')) port.pop_back();
+
+  bridge::WebSocketPolicyOptions ws;
+  ws.uri = "ws://127.0.0.1:" + port;
+  bridge::WebSocketPolicyConnection policy(ws);
+  ASSERT_TRUE(policy.Start().ok());
+  ASSERT_TRUE(policy.WaitConnected(20.0)) << policy.last_error();
+  EXPECT_EQ(policy.metadata().action_dim, 3);
+
+  const mock::PackingTaskConfig task;
+  auto sim = bridge::SimArm::Create(bridge::PackingScene::ArmConfig(task));
+  ASSERT_TRUE(sim.ok());
+  CommandLog arm(sim->get());
+  bridge::PackingScene scene(sim->get(), task);
+  bridge::ControlLoopConfig config;
+  config.n_exec = task.n_exec;
+  config.max_ticks = task.max_steps + 60;
+  config.task = "packing";
+  config.watchdog_periods = 10.0;  // a loaded CI machine must not damp this run
+  bridge::ControlLoop loop(config, bridge::PackingScene::Limits(task), &arm, &policy, &scene);
+
+  // Episode 1: round 0 (expert successes only).
+  ASSERT_TRUE(scene.Reset(5).ok());
+  Result<bridge::EpisodeReport> first = loop.RunEpisode("it-ep-1");
+  ASSERT_TRUE(first.ok()) << first.status().ToString();
+  EXPECT_EQ(first->stop, bridge::StopReason::kTaskDone) << first->Summary();
+  EXPECT_TRUE(first->end_acknowledged);
+  ASSERT_EQ(first->episode_ids.size(), 1u) << first->Summary();
+  EXPECT_GT(first->guided_chunks, 0) << first->Summary();
+  EXPECT_LE(first->max_success_windows, kDemos);
+  EXPECT_EQ(first->max_failure_windows, 0);  // round 0 holds no failures
+  const mock::EpisodeOutcome outcome = scene.outcome();
+
+  // The label, by episode id.
+  const std::int64_t episode_id = first->episode_ids[0];
+  v1::FinishEpisodeRequest finish;
+  finish.set_episode_id(episode_id);
+  finish.set_success(outcome.success);
+  ASSERT_TRUE(admin->FinishEpisode(finish).ok());
+
+  // The bank holds exactly the rows the arm received: the deltas between its commands.
+  ASSERT_EQ(arm.commands.size(), static_cast<std::size_t>(first->rows_sent));
+  {
+    bank::TraceStoreOptions ro;
+    ro.read_only = true;
+    auto store = bank::TraceStore::Open(bank.db(), ro);
+    ASSERT_TRUE(store.ok()) << store.status().ToString();
+    Result<bank::EpisodeData> stored = (*store)->ReadEpisode(episode_id);
+    ASSERT_TRUE(stored.ok()) << stored.status().ToString();
+    ASSERT_EQ(stored->info.length, first->rows_sent);
+    ASSERT_EQ(stored->actions.size(), first->executed.size());
+    EXPECT_EQ(stored->actions, first->executed);  // bit for bit: what the SafetyStage sent
+    float x = arm.commands.empty() ? 0.0f : arm.commands[0].position[0] - first->executed[0];
+    for (std::size_t i = 0; i < arm.commands.size(); ++i) {
+      const float dx = arm.commands[i].position[0] - x;
+      x = arm.commands[i].position[0];
+      EXPECT_NEAR(stored->actions[i * 3], dx, 1e-6f) << "row " << i;
+      EXPECT_FLOAT_EQ(stored->actions[i * 3 + 2], arm.commands[i].gripper) << "row " << i;
+    }
+    EXPECT_EQ(stored->info.state, bank::EpisodeState::kLabeled);
+  }
+
+  // Stack round 1 (joint: the episode enters whatever its label).
+  v1::StackRoundRequest stack;
+  stack.set_bank(kBank);
+  stack.set_rule(v1::ADMISSION_RULE_JOINT);
+  Result<v1::StackRoundReply> stacked = admin->StackRound(stack);
+  ASSERT_TRUE(stacked.ok()) << stacked.status().ToString();
+
+  // Episode 2 retrieves the stacked trace: a failure window (round 0 has none), or a
+  // success window beyond the kDemos that round 0 holds.
+  arm.commands.clear();
+  ASSERT_TRUE(scene.Reset(6).ok());
+  Result<bridge::EpisodeReport> second = loop.RunEpisode("it-ep-2");
+  ASSERT_TRUE(second.ok());
+  EXPECT_EQ(second->stop, bridge::StopReason::kTaskDone) << second->Summary();
+  if (outcome.success) {
+    EXPECT_EQ(second->max_success_windows, kDemos + 1) << second->Summary();
+  } else {
+    EXPECT_GT(second->max_failure_windows, 0) << second->Summary();
+  }
+}
+
+}  // namespace
+}  // namespace traceflow
+
+#endif  // TRACEFLOW_POLICY_SERVER_BINARY
