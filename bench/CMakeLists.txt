@@ -12,3 +12,10 @@ endforeach()
 if(TARGET tracebank_loadgen_bench)
   target_link_libraries(tracebank_loadgen_bench PRIVATE traceflow_proto cppzmq Threads::Threads)
 endif()
+
+# The bridge's control loop against the real servers (it starts them from the build tree).
+if(TARGET bridge_loop_bench)
+  if(TARGET traceflow_bridge)
+    target_link_libraries(bridge_loop_bench PRIVATE traceflow_bridge)
+  endif()
+endif()

@@ -1,0 +1,187 @@
+// The bridge's control loop on this machine (docs/bridge.md, issue 12 "Measure"): tick
+// error at 50 Hz (p50 / p99 / max of tick start − deadline), chunk latency and the
+// fraction of held ticks, with a guided traceflow-policy-server and the bank on loopback,
+// then again after the bank is killed (queries run unguided; the loop must not notice).
+// Starts the three processes it needs from the build tree (like deploy/sim-deployment.sh)
+// and runs the bridge's ControlLoop in this process on the simulated packing scene.
+//
+//   bridge_loop_bench [--build DIR] [--episodes N] [--demos M]
+#include <fcntl.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "client/bridge/control_loop.h"
+#include "client/bridge/packing_scene.h"
+#include "client/bridge/sim_arm.h"
+#include "client/bridge/websocket_policy_connection.h"
+
+extern char** environ;
+
+namespace {
+
+using namespace traceflow;
+using namespace traceflow::bridge;
+
+pid_t Spawn(const std::vector<std::string>& args, const std::string& log) {
+  posix_spawn_file_actions_t actions;
+  posix_spawn_file_actions_init(&actions);
+  posix_spawn_file_actions_addopen(&actions, 1, log.c_str(), O_WRONLY | O_CREAT | O_APPEND, 0644);
+  posix_spawn_file_actions_adddup2(&actions, 1, 2);
+  std::vector<char*> argv;
+  for (const std::string& a : args) argv.push_back(const_cast<char*>(a.c_str()));
+  argv.push_back(nullptr);
+  pid_t pid = -1;
+  const int rc = posix_spawn(&pid, argv[0], &actions, nullptr, argv.data(), environ);
+  posix_spawn_file_actions_destroy(&actions);
+  return rc == 0 ? pid : -1;
+}
+
+int RunToExit(const std::vector<std::string>& args, const std::string& log) {
+  const pid_t pid = Spawn(args, log);
+  if (pid < 0) return -1;
+  int status = 0;
+  waitpid(pid, &status, 0);
+  return WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+}
+
+std::string WaitForFile(const std::string& path, double seconds) {
+  const auto end = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
+  while (std::chrono::steady_clock::now() < end) {
+    std::ifstream in(path);
+    std::string s;
+    if (std::getline(in, s) && !s.empty()) return s;
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  }
+  return "";
+}
+
+struct Phase {
+  std::vector<double> p50, p99, max, lat50, lat99;
+  long ticks = 0, held = 0, guided = 0, chunks = 0;
+};
+
+void Print(const char* name, const Phase& p) {
+  auto mean = [](const std::vector<double>& v) {
+    double s = 0;
+    for (double x : v) s += x;
+    return v.empty() ? 0.0 : s / static_cast<double>(v.size());
+  };
+  auto top = [](const std::vector<double>& v) { return v.empty() ? 0.0 : *std::max_element(v.begin(), v.end()); };
+  std::printf("%-26s episodes %zu  ticks %ld  tick error p50 %.3f ms  p99 %.3f ms (worst episode %.3f)  max %.3f ms\n",
+              name, p.p50.size(), p.ticks, mean(p.p50), mean(p.p99), top(p.p99), top(p.max));
+  std::printf("%-26s chunk latency p50 %.2f ms  p99 %.2f ms (worst %.2f)  held ticks %.2f %%  guided chunks %ld/%ld\n",
+              "", mean(p.lat50), mean(p.lat99), top(p.lat99), 100.0 * static_cast<double>(p.held) / std::max(1L, p.ticks),
+              p.guided, p.chunks);
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::string build = "build";
+  int episodes = 5;
+  int demos = 20;
+  for (int i = 1; i + 1 < argc; i += 2) {
+    const std::string flag = argv[i];
+    if (flag == "--build") build = argv[i + 1];
+    else if (flag == "--episodes") episodes = std::atoi(argv[i + 1]);
+    else if (flag == "--demos") demos = std::atoi(argv[i + 1]);
+  }
+  build = std::filesystem::absolute(build).string();
+  const std::string work =
+      (std::filesystem::temp_directory_path() / ("bridge-bench-" + std::to_string(getpid()))).string();
+  std::filesystem::create_directories(work);
+  const std::string log = work + "/processes.log";
+  if (RunToExit({build + "/client/bridge/traceflow-sim-seed", "--out", work, "--demos", std::to_string(demos)}, log) != 0) {
+    std::fprintf(stderr, "traceflow-sim-seed failed (built? --build %s); log %s\n", build.c_str(), log.c_str());
+    return 1;
+  }
+  const pid_t bank = Spawn({build + "/server/tracebank-server", "--db", work + "/bank.db", "--bind", "tcp://127.0.0.1:*",
+                            "--endpoint-file", work + "/bank.endpoint"},
+                           log);
+  const std::string endpoint = WaitForFile(work + "/bank.endpoint", 20);
+  if (bank < 0 || endpoint.empty()) {
+    std::fprintf(stderr, "tracebank-server did not start; log %s\n", log.c_str());
+    return 1;
+  }
+  const std::string admin = build + "/client/admin/tracebank-admin";
+  if (RunToExit({admin, "--server", endpoint, "create", "--bank", "bench", "--action-dim", "3", "--head",
+                 work + "/retrieval_head.safetensors"}, log) != 0 ||
+      RunToExit({admin, "--server", endpoint, "import", "--bank", "bench", work + "/demos.hdf5", "--keys", "",
+                 "--head-inputs", "obs/head_inputs", "--gripper", "gripper", "--task", "packing"}, log) != 0) {
+    std::fprintf(stderr, "creating the bank failed; log %s\n", log.c_str());
+    kill(bank, SIGKILL);
+    return 1;
+  }
+  const pid_t policy_server = Spawn({build + "/guidance/serving/traceflow-policy-server", "--bank", "bench",
+                                     "--bank-endpoint", endpoint, "--port", "0", "--port-file", work + "/policy.port"},
+                                    log);
+  const std::string port = WaitForFile(work + "/policy.port", 20);
+  if (policy_server < 0 || port.empty()) {
+    std::fprintf(stderr, "traceflow-policy-server did not start; log %s\n", log.c_str());
+    kill(bank, SIGKILL);
+    return 1;
+  }
+
+  WebSocketPolicyOptions ws;
+  ws.uri = "ws://127.0.0.1:" + port;
+  WebSocketPolicyConnection policy(ws);
+  (void)policy.Start();
+  if (!policy.WaitConnected(20)) {
+    std::fprintf(stderr, "no policy server: %s\n", policy.last_error().c_str());
+    return 1;
+  }
+  const mock::PackingTaskConfig task;
+  auto sim = SimArm::Create(PackingScene::ArmConfig(task));
+  PackingScene scene(sim->get(), task);
+  ControlLoopConfig config;
+  config.n_exec = task.n_exec;
+  config.max_ticks = task.max_steps + 60;
+  config.task = "packing";
+  ControlLoop loop(config, PackingScene::Limits(task), sim->get(), &policy, &scene);
+
+  auto run_phase = [&](const char* name, int first_seed) {
+    Phase p;
+    for (int e = 0; e < episodes; ++e) {
+      (void)scene.Reset(static_cast<std::uint64_t>(first_seed + e));
+      Result<EpisodeReport> r = loop.RunEpisode(std::string(name) + "-" + std::to_string(e));
+      if (!r.ok()) {
+        std::fprintf(stderr, "%s\n", r.status().ToString().c_str());
+        continue;
+      }
+      p.p50.push_back(r->tick_error_p50_ms);
+      p.p99.push_back(r->tick_error_p99_ms);
+      p.max.push_back(r->tick_error_max_ms);
+      p.lat50.push_back(r->chunk_latency_p50_ms);
+      p.lat99.push_back(r->chunk_latency_p99_ms);
+      p.ticks += r->ticks;
+      p.held += r->held_ticks;
+      p.guided += r->guided_chunks;
+      p.chunks += r->chunks;
+    }
+    return p;
+  };
+  std::printf("bridge control loop at %.0f Hz, n_exec %d, packing mock, %d demos in the bank\n", config.rate_hz,
+              config.n_exec, demos);
+  const Phase with_bank = run_phase("bank-up", 100);
+  Print("guided, bank on loopback", with_bank);
+  kill(bank, SIGKILL);
+  waitpid(bank, nullptr, 0);
+  const Phase without_bank = run_phase("bank-down", 100);
+  Print("bank killed (unguided)", without_bank);
+  kill(policy_server, SIGTERM);
+  waitpid(policy_server, nullptr, 0);
+  std::filesystem::remove_all(work);
+  return 0;
+}
