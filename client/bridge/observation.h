@@ -7,7 +7,9 @@
 #pragma once
 
 #include <cstdint>
+#include <initializer_list>
 #include <string>
+#include <string_view>
 #include <utility>
 #include <vector>
 
@@ -30,16 +32,17 @@ struct Observation {
   std::vector<std::pair<std::string, std::string>> strings;  // e.g. {"prompt", "pack the fruits"}
   std::vector<std::pair<std::string, std::int64_t>> ints;     // integer scalars, e.g. {"observation/step", 12}
 
-  // The array named `key`, created (with that dtype and shape) when missing.
-  ObservationArray& Array(const std::string& key, ObservationArray::Dtype dtype, std::vector<std::int64_t> shape);
-  // Sets the string `key`.
-  void SetString(const std::string& key, const std::string& value);
+  // The array named `key`, created (with that dtype and shape) when missing. Finding an
+  // existing one does not allocate (views and an initializer list, no temporaries).
+  ObservationArray& Array(std::string_view key, ObservationArray::Dtype dtype, std::initializer_list<std::int64_t> shape);
+  // Sets the string `key` (no allocation once it exists with a value at least as long).
+  void SetString(std::string_view key, std::string_view value);
   // Sets the integer `key`.
-  void SetInt(const std::string& key, std::int64_t value);
+  void SetInt(std::string_view key, std::int64_t value);
   // The array named `key`, or null.
-  const ObservationArray* Find(const std::string& key) const;
+  const ObservationArray* Find(std::string_view key) const;
   // The integer named `key`, or `fallback`.
-  std::int64_t IntOr(const std::string& key, std::int64_t fallback) const;
+  std::int64_t IntOr(std::string_view key, std::int64_t fallback) const;
 };
 
 // The world the control loop runs in: it builds observations, advances after each tick and
