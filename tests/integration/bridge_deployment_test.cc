@@ -10,11 +10,13 @@
 #include <chrono>
 #include <cmath>
 #include <memory>
+#include <optional>
 #include <string>
 #include <thread>
 #include <vector>
 
 #include "bank/trace_store.h"
+#include "client/admin/trace_files.h"
 #include "client/bridge/control_loop.h"
 #include "client/bridge/packing_scene.h"
 #include "client/bridge/sim_arm.h"
@@ -203,6 +205,81 @@ TEST(BridgeDeployment, AnEpisodeIsRecordedAsSentLabeledAndItsStackedRoundRetriev
     EXPECT_GT(second->max_failure_windows, 0) << second->Summary();
   }
 }
+
+#if defined(TRACEFLOW_BRIDGE_BINARY)
+// The traceflow-bridge binary, --label-from sim: its label reaches the bank by episode id,
+// and its local HDF5 copy holds the same rows as the bank's recording.
+TEST(BridgeDeployment, TheBridgeBinaryLabelsItsEpisodesAndKeepsALocalCopy) {
+  testing::TempDir dir("bridge-binary");
+  const std::string work = dir.path().string();
+  ServerProcess bank(work);
+  ASSERT_TRUE(bank.Start({}));
+  client::ClientOptions copts;
+  copts.endpoint = bank.endpoint();
+  copts.deadline = 10s;
+  Result<client::TraceBankClient> admin = client::TraceBankClient::Create(copts);
+  ASSERT_TRUE(admin.ok());
+  ASSERT_NO_FATAL_FAILURE(MakeBank(*admin, work + "/head.safetensors"));
+  const std::string port_file = work + "/policy.port";
+  const pid_t policy_pid = Spawn({TRACEFLOW_POLICY_SERVER_BINARY, "--bank", kBank, "--bank-endpoint", bank.endpoint(),
+                                  "--port", "0", "--port-file", port_file},
+                                 work + "/policy.log");
+  ASSERT_GT(policy_pid, 0);
+  struct Reaper {
+    pid_t pid;
+    ~Reaper() {
+      kill(pid, SIGKILL);
+      (void)WaitFor(pid, 5s);
+    }
+  } reaper{policy_pid};
+  std::string port;
+  for (int i = 0; i < 400 && port.empty(); ++i) {
+    port = ReadFile(port_file);
+    if (port.empty()) std::this_thread::sleep_for(50ms);
+  }
+  ASSERT_FALSE(port.empty());
+  while (!port.empty() && port.back() == '\n') port.pop_back();
+
+  const pid_t bridge_pid = Spawn({TRACEFLOW_BRIDGE_BINARY, "--arm", "sim", "--policy", "ws://127.0.0.1:" + port,
+                                  "--bank-endpoint", bank.endpoint(), "--label-from", "sim", "--episodes", "1",
+                                  "--seed", "9", "--episode-prefix", "bin", "--record-dir", work + "/episodes"},
+                                 work + "/bridge.log");
+  ASSERT_GT(bridge_pid, 0);
+  const std::optional<int> rc = WaitFor(bridge_pid, 60s);
+  ASSERT_TRUE(rc.has_value()) << ReadFile(work + "/bridge.log");
+  ASSERT_EQ(*rc, 0) << ReadFile(work + "/bridge.log");
+  const std::string out = ReadFile(work + "/bridge.log");
+  EXPECT_NE(out.find("(bank: sent)"), std::string::npos) << out;
+  const bool success = out.find("label success") != std::string::npos;
+  EXPECT_TRUE(success || out.find("label failure") != std::string::npos) << out;
+
+  v1::ListEpisodesRequest list;
+  list.set_bank(kBank);
+  Result<v1::ListEpisodesReply> episodes = admin->ListEpisodes(list);
+  ASSERT_TRUE(episodes.ok());
+  ASSERT_EQ(episodes->episodes_size(), 1);
+  const v1::Episode& e = episodes->episodes(0);
+  ASSERT_TRUE(e.has_success());
+  EXPECT_EQ(e.success(), success);
+
+  admin::TraceFileOptions read;
+  read.hdf5.keys = "";
+  read.hdf5.head_inputs = "obs/head_inputs";
+  read.hdf5.gripper = "gripper";
+  Result<std::vector<bank::TraceData>> local = admin::ReadTraceFile(work + "/episodes/bin-0.hdf5", read);
+  ASSERT_TRUE(local.ok()) << local.status().ToString();
+  ASSERT_EQ(local->size(), 1u);
+  EXPECT_EQ((*local)[0].outcome == bank::Outcome::kSuccess, success);
+  bank::TraceStoreOptions ro;
+  ro.read_only = true;
+  auto store = bank::TraceStore::Open(bank.db(), ro);
+  ASSERT_TRUE(store.ok());
+  Result<bank::EpisodeData> stored = (*store)->ReadEpisode(e.episode_id());
+  ASSERT_TRUE(stored.ok());
+  EXPECT_EQ((*local)[0].actions, stored->actions);  // the local copy = the bank's recording
+  EXPECT_EQ((*local)[0].length * 256, static_cast<std::int64_t>((*local)[0].head_inputs.size()));
+}
+#endif  // TRACEFLOW_BRIDGE_BINARY
 
 }  // namespace
 }  // namespace traceflow
