@@ -14,6 +14,7 @@
 #include <chrono>
 #include <fcntl.h>
 #include <fstream>
+#include <memory>
 #include <sstream>
 #include <string>
 #include <thread>
@@ -95,14 +96,23 @@ bool WaitReply(WebSocketPolicyConnection& c, ChunkReply* reply, std::chrono::mil
   return false;
 }
 
+// The fake server on a free port and a started connection to it.
+struct FakeDeployment {
+  explicit FakeDeployment(WebSocketPolicyOptions o = {}) : dir("bridge-ws"), server((dir.path() / "server.log").string()) {
+    port = server.Start();
+    o.uri = "ws://127.0.0.1:" + std::to_string(port);
+    connection = std::make_unique<WebSocketPolicyConnection>(o);
+  }
+  TempDir dir;
+  FakeServer server;
+  int port = -1;
+  std::unique_ptr<WebSocketPolicyConnection> connection;
+};
+
 TEST(WebSocketPolicyConnection, SpeaksTheOpenpiProtocolWithTraceflowKeys) {
-  TempDir dir("bridge-ws");
-  FakeServer server((dir.path() / "server.log").string());
-  const int port = server.Start();
-  ASSERT_GT(port, 0);
-  WebSocketPolicyOptions options;
-  options.uri = "ws://127.0.0.1:" + std::to_string(port);
-  WebSocketPolicyConnection c(options);
+  FakeDeployment setup;
+  ASSERT_GT(setup.port, 0);
+  WebSocketPolicyConnection& c = *setup.connection;
   ASSERT_TRUE(c.Start().ok());
   ASSERT_TRUE(c.WaitConnected(10.0)) << c.last_error();
   EXPECT_EQ(c.generation(), 1u);
@@ -144,13 +154,9 @@ TEST(WebSocketPolicyConnection, SpeaksTheOpenpiProtocolWithTraceflowKeys) {
 }
 
 TEST(WebSocketPolicyConnection, SlowRepliesNeverBlockAndErrorsReconnect) {
-  TempDir dir("bridge-ws");
-  FakeServer server((dir.path() / "server.log").string());
-  const int port = server.Start();
-  ASSERT_GT(port, 0);
-  WebSocketPolicyOptions options;
-  options.uri = "ws://127.0.0.1:" + std::to_string(port);
-  WebSocketPolicyConnection c(options);
+  FakeDeployment setup;
+  ASSERT_GT(setup.port, 0);
+  WebSocketPolicyConnection& c = *setup.connection;
   ASSERT_TRUE(c.Start().ok());
   ASSERT_TRUE(c.WaitConnected(10.0)) << c.last_error();
 
@@ -178,15 +184,14 @@ TEST(WebSocketPolicyConnection, SlowRepliesNeverBlockAndErrorsReconnect) {
 }
 
 TEST(WebSocketPolicyConnection, ReconnectsWithBackoffAfterTheServerRestarts) {
-  TempDir dir("bridge-ws");
-  FakeServer server((dir.path() / "server.log").string());
-  const int port = server.Start();
-  ASSERT_GT(port, 0);
   WebSocketPolicyOptions options;
-  options.uri = "ws://127.0.0.1:" + std::to_string(port);
   options.backoff_initial_s = 0.02;
   options.backoff_max_s = 0.2;
-  WebSocketPolicyConnection c(options);
+  FakeDeployment setup(options);
+  ASSERT_GT(setup.port, 0);
+  const int port = setup.port;
+  FakeServer& server = setup.server;
+  WebSocketPolicyConnection& c = *setup.connection;
   ASSERT_TRUE(c.Start().ok());
   ASSERT_TRUE(c.WaitConnected(10.0));
   server.Kill();

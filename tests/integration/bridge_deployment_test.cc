@@ -93,37 +93,50 @@ void MakeBank(client::TraceBankClient& admin, const std::string& head_path) {
   ASSERT_TRUE(imported.ok()) << imported.status().ToString();
 }
 
+// The bank server with the demo bank and the policy server on free loopback ports.
+struct Servers {
+  explicit Servers(const std::string& dir) : work(dir), bank(dir) {}
+  ~Servers() {
+    if (policy_pid > 0) {
+      kill(policy_pid, SIGKILL);
+      (void)WaitFor(policy_pid, 5s);
+    }
+  }
+  void Start() {
+    ASSERT_TRUE(bank.Start({}));
+    client::ClientOptions copts;
+    copts.endpoint = bank.endpoint();
+    copts.deadline = 10s;
+    Result<client::TraceBankClient> created = client::TraceBankClient::Create(copts);
+    ASSERT_TRUE(created.ok());
+    admin.emplace(std::move(*created));
+    ASSERT_NO_FATAL_FAILURE(MakeBank(*admin, work + "/head.safetensors"));
+    const std::string port_file = work + "/policy.port";
+    policy_pid = Spawn({TRACEFLOW_POLICY_SERVER_BINARY, "--bank", kBank, "--bank-endpoint", bank.endpoint(), "--port",
+                        "0", "--port-file", port_file},
+                       work + "/policy.log");
+    ASSERT_GT(policy_pid, 0);
+    for (int i = 0; i < 400 && port.empty(); ++i) {
+      port = ReadFile(port_file);
+      if (port.empty()) std::this_thread::sleep_for(50ms);
+    }
+    ASSERT_FALSE(port.empty()) << ReadFile(work + "/policy.log");
+    while (!port.empty() && port.back() == '\n') port.pop_back();
+  }
+  std::string work;
+  ServerProcess bank;
+  std::optional<client::TraceBankClient> admin;
+  pid_t policy_pid = -1;
+  std::string port;
+};
+
 TEST(BridgeDeployment, AnEpisodeIsRecordedAsSentLabeledAndItsStackedRoundRetrieved) {
   testing::TempDir dir("bridge-deploy");
-  const std::string work = dir.path().string();
-  ServerProcess bank(work);
-  ASSERT_TRUE(bank.Start({}));
-  client::ClientOptions copts;
-  copts.endpoint = bank.endpoint();
-  copts.deadline = 10s;
-  Result<client::TraceBankClient> admin = client::TraceBankClient::Create(copts);
-  ASSERT_TRUE(admin.ok());
-  ASSERT_NO_FATAL_FAILURE(MakeBank(*admin, work + "/head.safetensors"));
-
-  const std::string port_file = work + "/policy.port";
-  const pid_t policy_pid = Spawn({TRACEFLOW_POLICY_SERVER_BINARY, "--bank", kBank, "--bank-endpoint", bank.endpoint(),
-                                  "--port", "0", "--port-file", port_file},
-                                 work + "/policy.log");
-  ASSERT_GT(policy_pid, 0);
-  struct Reaper {
-    pid_t pid;
-    ~Reaper() {
-      kill(pid, SIGKILL);
-      (void)WaitFor(pid, 5s);
-    }
-  } reaper{policy_pid};
-  std::string port;
-  for (int i = 0; i < 400 && port.empty(); ++i) {
-    port = ReadFile(port_file);
-    if (port.empty()) std::this_thread::sleep_for(50ms);
-  }
-  ASSERT_FALSE(port.empty()) << ReadFile(work + "/policy.log");
-  while (!port.empty() && (port.back() == '\n')) port.pop_back();
+  Servers servers(dir.path().string());
+  ASSERT_NO_FATAL_FAILURE(servers.Start());
+  const std::string port = servers.port;
+  ServerProcess& bank = servers.bank;
+  client::TraceBankClient* admin = &*servers.admin;
 
   bridge::WebSocketPolicyOptions ws;
   ws.uri = "ws://127.0.0.1:" + port;
@@ -212,33 +225,11 @@ TEST(BridgeDeployment, AnEpisodeIsRecordedAsSentLabeledAndItsStackedRoundRetriev
 TEST(BridgeDeployment, TheBridgeBinaryLabelsItsEpisodesAndKeepsALocalCopy) {
   testing::TempDir dir("bridge-binary");
   const std::string work = dir.path().string();
-  ServerProcess bank(work);
-  ASSERT_TRUE(bank.Start({}));
-  client::ClientOptions copts;
-  copts.endpoint = bank.endpoint();
-  copts.deadline = 10s;
-  Result<client::TraceBankClient> admin = client::TraceBankClient::Create(copts);
-  ASSERT_TRUE(admin.ok());
-  ASSERT_NO_FATAL_FAILURE(MakeBank(*admin, work + "/head.safetensors"));
-  const std::string port_file = work + "/policy.port";
-  const pid_t policy_pid = Spawn({TRACEFLOW_POLICY_SERVER_BINARY, "--bank", kBank, "--bank-endpoint", bank.endpoint(),
-                                  "--port", "0", "--port-file", port_file},
-                                 work + "/policy.log");
-  ASSERT_GT(policy_pid, 0);
-  struct Reaper {
-    pid_t pid;
-    ~Reaper() {
-      kill(pid, SIGKILL);
-      (void)WaitFor(pid, 5s);
-    }
-  } reaper{policy_pid};
-  std::string port;
-  for (int i = 0; i < 400 && port.empty(); ++i) {
-    port = ReadFile(port_file);
-    if (port.empty()) std::this_thread::sleep_for(50ms);
-  }
-  ASSERT_FALSE(port.empty());
-  while (!port.empty() && port.back() == '\n') port.pop_back();
+  Servers servers(work);
+  ASSERT_NO_FATAL_FAILURE(servers.Start());
+  const std::string& port = servers.port;
+  ServerProcess& bank = servers.bank;
+  client::TraceBankClient* admin = &*servers.admin;
 
   const pid_t bridge_pid = Spawn({TRACEFLOW_BRIDGE_BINARY, "--arm", "sim", "--policy", "ws://127.0.0.1:" + port,
                                   "--bank-endpoint", bank.endpoint(), "--label-from", "sim", "--episodes", "1",
