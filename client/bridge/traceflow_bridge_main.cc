@@ -12,6 +12,9 @@
 #include <atomic>
 #include <chrono>
 #include <csignal>
+#include <poll.h>
+#include <thread>
+#include <unistd.h>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -62,6 +65,43 @@ class ArmStateTask : public EpisodeTask {
  private:
   int dof_;
   std::string prompt_;
+};
+
+// The emergency-stop key: while an episode runs, a line starting with 'e' on a terminal's
+// stdin stops it (damping). Polls, so it ends promptly when the episode does; it reads
+// nothing once stopped, so the label prompt gets the terminal back.
+class EstopKey {
+ public:
+  EstopKey(ControlLoop* loop, bool enabled) : loop_(loop) {
+    if (enabled) thread_ = std::thread([this] { Run(); });
+  }
+  ~EstopKey() {
+    stop_.store(true);
+    if (thread_.joinable()) thread_.join();
+  }
+
+ private:
+  void Run() {
+    std::string line;
+    while (!stop_.load()) {
+      pollfd fd{0, POLLIN, 0};
+      if (::poll(&fd, 1, 50) <= 0 || (fd.revents & POLLIN) == 0) continue;
+      char c = 0;
+      if (::read(0, &c, 1) != 1) return;
+      if (c == '\n') {
+        if (!line.empty() && (line[0] == 'e' || line[0] == 'E')) {
+          loop_->EmergencyStop();
+          std::cout << "emergency stop (key)\n" << std::flush;
+        }
+        line.clear();
+      } else {
+        line += c;
+      }
+    }
+  }
+  ControlLoop* loop_;
+  std::atomic<bool> stop_{false};
+  std::thread thread_;
 };
 
 enum class Label { kSuccess, kFailure, kDiscard };
@@ -231,6 +271,8 @@ int main(int argc, char** argv) {
   ControlLoop loop(loop_config, limits, arm, &policy, episode_task);
   g_loop.store(&loop);
   std::signal(SIGINT, OnSigint);
+  const bool estop_key = ::isatty(0) != 0;
+  if (estop_key) std::cout << "emergency stop: Ctrl-C, or type e and Enter while an episode runs\n";
 
   int successes = 0, wrong = 0, labeled = 0, failed_labels = 0;
   std::ofstream summary;
@@ -248,7 +290,10 @@ int main(int argc, char** argv) {
       std::cerr << "error: going home: " << s.ToString() << "\n";
       return 1;
     }
-    Result<EpisodeReport> report = loop.RunEpisode(key);
+    Result<EpisodeReport> report = [&] {
+      EstopKey key_watch(&loop, estop_key);
+      return loop.RunEpisode(key);
+    }();
     if (!report.ok()) {
       std::cerr << "error: " << report.status().ToString() << "\n";
       return 1;
