@@ -62,15 +62,21 @@ set(TRACEFLOW_INCLUDE_ROOT ${CMAKE_CURRENT_SOURCE_DIR})
 
 add_subdirectory(common)
 add_subdirectory(proto)
+# The openpi serving wire codec (policy server and robot bridge).
+add_subdirectory(proto/openpi)
 add_subdirectory(guidance)
 add_subdirectory(bank)
 add_subdirectory(client)
 add_subdirectory(server)
 add_subdirectory(guidance/sidecar)
+# The policy server: openpi's serving protocol with the sidecar inside.
+add_subdirectory(guidance/serving)
 # The mock policy and packing task: a test support library the demo also runs.
 add_subdirectory(tests/support/mock)
 add_subdirectory(client/admin)
 add_subdirectory(client/eval)
+# The robot bridge (docs/bridge.md): RobotArm adapters, SafetyStage, control loop, traceflow-bridge.
+add_subdirectory(client/bridge)
 add_subdirectory(examples)
 if(TRACEFLOW_BUILD_PYTHON AND NOT TRACEFLOW_SANITIZE)
   add_subdirectory(python)
