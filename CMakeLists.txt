@@ -71,6 +71,8 @@ add_subdirectory(tests/support/mock)
 add_subdirectory(client/admin)
 add_subdirectory(client/eval)
 add_subdirectory(examples)
+# The MuJoCo task's frozen flow-matching policy (docs/mujoco-policy.md).
+add_subdirectory(sim/policy)
 
 if(TRACEFLOW_BUILD_TESTS)
   enable_testing()

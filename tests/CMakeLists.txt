@@ -68,3 +68,15 @@ if(TARGET tracebank-server)
             --protoc ${Protobuf_PROTOC_EXECUTABLE})
   set_tests_properties(python_interop PROPERTIES LABELS "integration;python" TIMEOUT 120)
 endif()
+
+# The MuJoCo policy's training scripts (sim/training/): a few steps each on a tiny synthetic
+# demo file, outputs checked by the C++ loaders (tests/policy/training_test.py).
+if(TARGET flow-policy-tool AND NOT TRACEFLOW_SANITIZE)
+  if(NOT TRACEFLOW_PYTHON3)
+    find_program(TRACEFLOW_PYTHON3 NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+  endif()
+  add_test(NAME policy_training
+    COMMAND ${TRACEFLOW_PYTHON3} -m pytest -q -p no:cacheprovider ${CMAKE_CURRENT_SOURCE_DIR}/policy/training_test.py)
+  set_tests_properties(policy_training PROPERTIES LABELS "integration;python" TIMEOUT 300
+    ENVIRONMENT "FLOW_POLICY_TOOL=$<TARGET_FILE:flow-policy-tool>")
+endif()
