@@ -12,12 +12,21 @@ import math
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 import safetensors_io
 
 ARCH = "flow_mlp"
 EPS = 1e-6  # openpi's normalizer epsilon
+
+
+def linear(x, layer, fast):
+    """layer(x); with fast, the same product as a 1x1 convolution, which runs on oneDNN
+    (~6x faster than Debian's reference BLAS behind nn.Linear on this machine)."""
+    if not fast:
+        return layer(x)
+    return F.conv2d(x[:, :, None, None], layer.weight[:, :, None, None], layer.bias)[:, :, 0, 0]
 
 
 def time_embedding(t, dim, min_period=4e-3, max_period=4.0):
@@ -45,13 +54,14 @@ class FlowMLP(nn.Module):
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
         self.register_buffer("obs_std", torch.ones(obs_dim))
 
-    def forward(self, obs, a_t, t):
-        """obs: raw (B, obs_dim); a_t: normalized (B, H, d); t: (B,). Returns (B, H, d)."""
+    def forward(self, obs, a_t, t, fast=False):
+        """obs: raw (B, obs_dim); a_t: normalized (B, H, d); t: (B,). Returns (B, H, d).
+        fast: the Linear layers run as 1x1 convolutions (training; same math)."""
         z = (obs - self.obs_mean) / (self.obs_std + EPS)
         temb = time_embedding(t, self.time_dim, self.time_min_period, self.time_max_period)
         h = torch.cat([z, a_t.reshape(a_t.shape[0], -1), temb], dim=1)
         for i, layer in enumerate(self.layers):
-            h = layer(h)
+            h = linear(h, layer, fast)
             if i + 1 < self.depth:
                 h = self.act(h)
         return h.reshape(-1, self.horizon, self.action_dim)

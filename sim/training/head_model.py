@@ -6,6 +6,7 @@ import json
 import torch
 from torch import nn
 
+import flow_model
 import safetensors_io
 
 
@@ -17,8 +18,10 @@ class Head(nn.Module):
         self.fc3 = nn.Linear(hidden_dim, out_dim)
         self.act = nn.GELU()
 
-    def forward(self, x):
-        y = self.fc3(self.act(self.fc2(self.act(self.fc1(x)))))
+    def forward(self, x, fast=False):
+        """fast: the Linear layers run as 1x1 convolutions (training; same math)."""
+        lin = lambda h, layer: flow_model.linear(h, layer, fast)  # noqa: E731
+        y = lin(self.act(lin(self.act(lin(x, self.fc1)), self.fc2)), self.fc3)
         return y / y.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
     @classmethod

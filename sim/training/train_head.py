@@ -114,7 +114,7 @@ def main(argv=None):
     ema = None
     for step in range(args.steps):
         idx = torch.randint(0, len(x), (args.batch_size,), generator=gen)
-        z = head(xt[idx])
+        z = head(xt[idx], fast=True)
         logits = (z @ z.T / args.tau).masked_fill(eye, -1e9)
         c, e, p = tt[idx], et[idx], pt[idx]
         w = ((c[:, None] == c[None, :]) & (e[:, None] != e[None, :])).float()

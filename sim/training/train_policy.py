@@ -108,7 +108,7 @@ def main(argv=None):
         eps = torch.randn(a0.shape, generator=gen)
         tt = t.reshape(-1, 1, 1)
         a_t = tt * eps + (1 - tt) * a0
-        return ((model(o, a_t, t) - (eps - a0)) ** 2).mean()
+        return ((model(o, a_t, t, fast=True) - (eps - a0)) ** 2).mean()
 
     val = None
     if val_demos:
