@@ -7,6 +7,8 @@
 #include <numbers>
 #include <utility>
 
+#include <nlohmann/json.hpp>
+
 #include "common/finite.h"
 
 namespace traceflow::sim {
@@ -17,14 +19,7 @@ constexpr char kArchName[] = "flow_mlp";
 constexpr int kMaxDim = 1 << 16;
 constexpr int kMaxDepth = 64;
 
-std::string ShapeString(const std::vector<std::int64_t>& shape) {
-  std::string s = "[";
-  for (std::size_t i = 0; i < shape.size(); ++i) {
-    if (i > 0) s += ", ";
-    s += std::to_string(shape[i]);
-  }
-  return s + "]";
-}
+std::string ShapeString(const std::vector<std::int64_t>& shape) { return nlohmann::json(shape).dump(); }
 
 const std::string* Find(const std::map<std::string, std::string>& meta, const char* key) {
   const auto it = meta.find(key);
