@@ -70,6 +70,8 @@ add_subdirectory(guidance/sidecar)
 add_subdirectory(tests/support/mock)
 add_subdirectory(client/admin)
 add_subdirectory(client/eval)
+# The MuJoCo ordered-packing task (docs/mujoco-packing.md), built when MuJoCo is found.
+add_subdirectory(sim/mujoco_packing)
 add_subdirectory(examples)
 # The MuJoCo task's frozen flow-matching policy (docs/mujoco-policy.md).
 add_subdirectory(sim/policy)
