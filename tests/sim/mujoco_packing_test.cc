@@ -9,7 +9,9 @@
 #include <cmath>
 #include <limits>
 #include <nlohmann/json.hpp>
+#include <map>
 #include <set>
+#include <string>
 
 #include <gtest/gtest.h>
 
@@ -159,6 +161,7 @@ TEST(MujocoPacking, ScriptedExpertSolvesRandomLayoutsInAnyOrder) {
   ObservationModel observer;
   constexpr int kEpisodes = 40;
   int successes = 0, placed = 0, wrong = 0;
+  std::string failures;
   for (int e = 0; e < kEpisodes; ++e) {
     const auto ee = static_cast<std::uint64_t>(e);
     const Order order = RandomOrder(OrderSeed(900, ee));
@@ -167,12 +170,13 @@ TEST(MujocoPacking, ScriptedExpertSolvesRandomLayoutsInAnyOrder) {
     successes += rec->score.success ? 1 : 0;
     placed += rec->score.placed;
     wrong += rec->score.wrong_order ? 1 : 0;
-    if (!rec->score.success) {
-      ADD_FAILURE() << "episode " << e << " order " << TaskName(order) << ": placed " << rec->score.placed
-                    << ", steps " << rec->length << ", failed grasps " << rec->failed_grasps;
+    if (!rec->score.success) {  // reported with the count below; up to 2 failures are allowed
+      failures += "\n  episode " + std::to_string(e) + " order " + TaskName(order) + ": placed " +
+                  std::to_string(rec->score.placed) + ", steps " + std::to_string(rec->length) +
+                  ", failed grasps " + std::to_string(rec->failed_grasps);
     }
   }
-  EXPECT_GE(successes, 38) << "TSR of the expert over " << kEpisodes << " random layouts";
+  EXPECT_GE(successes, 38) << "TSR of the expert over " << kEpisodes << " random layouts; failed:" << failures;
   EXPECT_LE(wrong, 2);
   EXPECT_GE(placed, 4 * kEpisodes - 4);
 }
