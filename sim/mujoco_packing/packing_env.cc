@@ -126,6 +126,12 @@ Result<std::unique_ptr<PackingEnv>> PackingEnv::Create(const PackingEnvConfig& c
   if (config.substeps < 1 || config.max_steps < 1 || !(config.max_delta > 0.0)) {
     return Status::InvalidArgument("PackingEnvConfig: substeps, max_steps and max_delta must be positive");
   }
+  const ActionMap& map = config.action_map;
+  if (!std::isfinite(map.gain) || map.gain <= 0.0 ||
+      !std::all_of(map.offset.begin(), map.offset.end(),
+                   [&](double v) { return std::isfinite(v) && std::abs(v) < config.max_delta; })) {
+    return Status::InvalidArgument("PackingEnvConfig: the action map needs a finite gain > 0 and offsets below max_delta");
+  }
   const std::string path = config.model_path.empty() ? DefaultModelPath() : config.model_path;
   std::error_code ec;
   if (!fs::exists(path, ec)) return Status::NotFound(path + ": no such MJCF file");

@@ -76,6 +76,33 @@ TEST(MujocoPacking, NonFiniteActionIsRejectedAndNothingMoves) {
   EXPECT_EQ(env->Step(inf).code(), StatusCode::kInvalidArgument);
 }
 
+TEST(MujocoPacking, BadConfigsAreRefused) {
+  PackingEnvConfig c;
+  c.model_path = "/nonexistent/packing.xml";
+  EXPECT_EQ(PackingEnv::Create(c).status().code(), StatusCode::kNotFound);
+  c = PackingEnvConfig{};
+  c.action_map.gain = 0.0;
+  EXPECT_EQ(PackingEnv::Create(c).status().code(), StatusCode::kInvalidArgument);
+  c = PackingEnvConfig{};
+  c.action_map.offset = {0.0, std::numeric_limits<double>::quiet_NaN(), 0.0};
+  EXPECT_EQ(PackingEnv::Create(c).status().code(), StatusCode::kInvalidArgument);
+}
+
+// The embodiment's action map: the same deltas move the target by gain * d + offset.
+TEST(MujocoPacking, ActionMapScalesAndOffsetsTheTarget) {
+  PackingEnvConfig c;
+  c.action_map.gain = 1.2;
+  c.action_map.offset = {0.001, -0.002, 0.0};
+  auto env = MakeEnv(c);
+  ASSERT_NE(env, nullptr);
+  ASSERT_TRUE(env->Reset(SampleLayout(2)).ok());
+  const Vec3 start = env->state().target;
+  const float d[kActionDim] = {0.01f, 0.01f, 0.0f, 0.0f};
+  for (int i = 0; i < 3; ++i) ASSERT_TRUE(env->Step(d).ok());
+  EXPECT_NEAR(env->state().target[0] - start[0], 3 * (1.2 * 0.01 + 0.001), 1e-6);
+  EXPECT_NEAR(env->state().target[1] - start[1], 3 * (1.2 * 0.01 - 0.002), 1e-6);
+}
+
 TEST(MujocoPacking, OrdersAndTaskNames) {
   auto o = ParseOrder("pack-2013");
   ASSERT_TRUE(o.ok());
