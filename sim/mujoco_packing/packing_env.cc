@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <cmath>
 #include <filesystem>
+#include <mutex>
 #include <numbers>
 
 #include "common/finite.h"
@@ -136,7 +137,13 @@ Result<std::unique_ptr<PackingEnv>> PackingEnv::Create(const PackingEnvConfig& c
   std::error_code ec;
   if (!fs::exists(path, ec)) return Status::NotFound(path + ": no such MJCF file");
   char error[1000] = {0};
-  mjModel* model = mj_loadXML(path.c_str(), nullptr, error, sizeof(error));
+  mjModel* model = nullptr;
+  {
+    // The XML parser is not documented as thread-safe in MuJoCo 2.2; loads are serialized.
+    static std::mutex load_mutex;
+    std::lock_guard<std::mutex> lock(load_mutex);
+    model = mj_loadXML(path.c_str(), nullptr, error, sizeof(error));
+  }
   if (model == nullptr) return Status::InvalidArgument(path + ": MuJoCo cannot load it: " + error);
   mjData* data = mj_makeData(model);
   if (data == nullptr) {

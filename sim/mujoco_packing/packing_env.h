@@ -4,8 +4,8 @@
 // a task id names the order. PackingEnv owns one mjModel/mjData pair and steps it at the
 // control rate (10 Hz, 25 physics substeps of 4 ms); the policy commands position targets.
 //
-// Thread safety: a PackingEnv is not shared; use one per thread (the model file is read by
-// each Create, nothing else is global).
+// Thread safety: a PackingEnv is not shared; use one per thread. Create may be called from
+// several threads (model loads are serialized); nothing else is global.
 #pragma once
 
 #include <array>
