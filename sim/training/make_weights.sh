@@ -1,0 +1,37 @@
+#!/bin/bash
+# Rebuilds the shipped weights of the MuJoCo packing task (docs/mujoco-policy.md):
+#   1. base-policy TRAIN demos: run seeds 1001..1004, 75 episodes each, uniformly random order;
+#   2. the flow-matching base policy (train_policy.py) + its torch fixture + SHA-256;
+#   3. round-0 demos in each task's order: run seeds 2001..2004 (tasks 0123, 3210, 1302, 2031);
+#   4. the retrieval head (train_head.py) + its torch fixture + SHA-256 + evaluation report.
+# Usage: sim/training/make_weights.sh [BUILD_DIR] [WORK_DIR]   (from the repository root)
+# Runs under nice -n 10; about 25 min wall on the shared 2-core VM (see the doc's figures).
+set -euo pipefail
+BUILD=${1:-build}
+WORK=${2:-out/mujoco-weights}
+PY=/usr/bin/python3
+DEMOS=$BUILD/sim/mujoco_packing/traceflow-sim-demos
+W=sim/policy/weights
+mkdir -p "$WORK" "$W"
+
+for s in 1001 1002 1003 1004; do
+  nice -n 10 "$DEMOS" --out "$WORK/train_$s.hdf5" --episodes 75 --seed $s --order random --overwrite
+done
+nice -n 10 $PY sim/training/train_policy.py --data "$WORK"/train_100?.hdf5 --out $W/base_policy.safetensors \
+  --steps 8000 --batch-size 256 --lr 1e-3 --hidden 256 --depth 4 --time-dim 32 --horizon 10 --norm zscore \
+  --seed 0 --threads 1 | tee "$WORK/train_policy.log"
+$PY sim/training/policy_fixture.py --weights $W/base_policy.safetensors --out $W/base_policy_fixture.safetensors \
+  --rows 32 --seed 0
+(cd $W && sha256sum base_policy.safetensors > base_policy.safetensors.sha256)
+
+tasks=(0123 3210 1302 2031)
+for i in 0 1 2 3; do
+  nice -n 10 "$DEMOS" --out "$WORK/round0_${tasks[$i]}.hdf5" --episodes 20 --seed $((2001 + i)) \
+    --order "${tasks[$i]}" --overwrite
+done
+nice -n 10 $PY sim/training/train_head.py --data "$WORK"/round0_*.hdf5 --out $W/retrieval_head.safetensors \
+  --steps 1500 --batch-size 256 --hidden 256 --out-dim 64 --input S --seed 0 --threads 1 \
+  --report $W/retrieval_head_report.json | tee "$WORK/train_head.log"
+$PY sim/training/policy_fixture.py --weights $W/retrieval_head.safetensors \
+  --out $W/retrieval_head_fixture.safetensors --rows 32 --seed 0
+(cd $W && sha256sum retrieval_head.safetensors > retrieval_head.safetensors.sha256)
