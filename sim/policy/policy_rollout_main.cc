@@ -40,6 +40,7 @@ int main(int argc, char** argv) {
   int episodes = 20, n_exec = 5, steps = 10, max_steps = 300;
   std::uint64_t seed = 900001;
   bool per_episode = false;
+  int trace = -1;
   app.add_option("--weights", weights, "policy safetensors file")->required();
   app.add_option("--episodes", episodes, "episodes to run")->capture_default_str();
   app.add_option("--seed", seed, "run seed (layouts and noise); use one the training demos did not")
@@ -49,6 +50,7 @@ int main(int argc, char** argv) {
   app.add_option("--steps", steps, "Euler steps per query")->capture_default_str();
   app.add_option("--max-steps", max_steps, "control steps per episode")->capture_default_str();
   app.add_flag("--per-episode", per_episode, "also list every episode's outcome");
+  app.add_option("--trace", trace, "print this episode's state and first action per query to stderr");
   CLI11_PARSE(app, argc, argv);
 
   traceflow::Result<ts::FlowPolicy> policy = ts::FlowPolicy::Load(weights);
@@ -106,6 +108,17 @@ int main(int argc, char** argv) {
                                                               robot.data());
           !st.ok()) {
         return Fail("unnormalize", st);
+      }
+      if (e == trace) {
+        std::fprintf(stderr, "step %3d ee %+.3f %+.3f %+.3f gap %.3f g %.2f | a0 %+.3f %+.3f %+.3f %.2f | held",
+                     s.step, s.ee[0], s.ee[1], s.ee[2], s.finger_gap, s.grip_cmd, robot[0], robot[1], robot[2],
+                     robot[3]);
+        for (int k = 0; k < ts::kNumObjects; ++k) {
+          std::fprintf(stderr, " %d:%+.3f,%+.3f,%+.3f%s%s", k, s.obj[static_cast<std::size_t>(k)][0],
+                       s.obj[static_cast<std::size_t>(k)][1], s.obj[static_cast<std::size_t>(k)][2],
+                       s.held[static_cast<std::size_t>(k)] ? "H" : "", s.in_box[static_cast<std::size_t>(k)] ? "B" : "");
+        }
+        std::fprintf(stderr, "\n");
       }
       for (int i = 0; i < n_exec && !(*env)->Done(); ++i) {
         if (Status st = (*env)->Step(robot.data() + static_cast<std::size_t>(i) * ts::kActionDim); !st.ok()) {
