@@ -12,6 +12,8 @@
 #include <map>
 #include <set>
 #include <string>
+#include <thread>
+#include <vector>
 
 #include <gtest/gtest.h>
 
@@ -183,22 +185,33 @@ TEST(MujocoPacking, SameSeedGivesTheSameTrajectoryBitForBit) {
 }
 
 TEST(MujocoPacking, ScriptedExpertSolvesRandomLayoutsInAnyOrder) {
-  auto env = MakeEnv();
-  ASSERT_NE(env, nullptr);
-  ObservationModel observer;
   constexpr int kEpisodes = 40;
+  // Two workers, one env each (episodes are independent; results are kept by index).
+  std::vector<Result<EpisodeRecord>> recs(kEpisodes, Status::Internal("not run"));
+  auto work = [&](int first) {
+    auto env = PackingEnv::Create();
+    if (!env.ok()) return;
+    ObservationModel observer;
+    for (int e = first; e < kEpisodes; e += 2) {
+      const auto ee = static_cast<std::uint64_t>(e);
+      recs[static_cast<std::size_t>(e)] = RunExpertEpisode(**env, observer, ExpertConfig{},
+                                                           SampleLayout(LayoutSeed(900, ee)),
+                                                           RandomOrder(OrderSeed(900, ee)), 900, ee);
+    }
+  };
+  std::thread other(work, 1);
+  work(0);
+  other.join();
   int successes = 0, placed = 0, wrong = 0;
   std::string failures;
   for (int e = 0; e < kEpisodes; ++e) {
-    const auto ee = static_cast<std::uint64_t>(e);
-    const Order order = RandomOrder(OrderSeed(900, ee));
-    auto rec = RunExpertEpisode(*env, observer, ExpertConfig{}, SampleLayout(LayoutSeed(900, ee)), order, 900, ee);
-    ASSERT_TRUE(rec.ok());
+    const auto& rec = recs[static_cast<std::size_t>(e)];
+    ASSERT_TRUE(rec.ok()) << rec.status().ToString();
     successes += rec->score.success ? 1 : 0;
     placed += rec->score.placed;
     wrong += rec->score.wrong_order ? 1 : 0;
     if (!rec->score.success) {  // reported with the count below; up to 2 failures are allowed
-      failures += "\n  episode " + std::to_string(e) + " order " + TaskName(order) + ": placed " +
+      failures += "\n  episode " + std::to_string(e) + " order " + TaskName(rec->order) + ": placed " +
                   std::to_string(rec->score.placed) + ", steps " + std::to_string(rec->length) +
                   ", failed grasps " + std::to_string(rec->failed_grasps);
     }
