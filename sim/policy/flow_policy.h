@@ -87,7 +87,8 @@ class FlowPolicy {
   // The base velocity at one observation, for guidance::EulerSampler and the sidecar:
   // normalizes `obs` and folds it into the first layer once, so each Euler step costs only
   // the chunk and time part. INVALID_ARGUMENT on NaN/Inf in `obs`. The returned function
-  // holds scratch (one thread at a time) and a pointer to this policy (which must outlive it).
+  // holds scratch (one thread at a time) and a pointer to this policy (which must outlive it
+  // and stay where it is: do not move the policy while a returned function is in use).
   Result<guidance::VelocityFn> VelocityAt(const float* obs) const;
 
  private:
