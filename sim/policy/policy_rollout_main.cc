@@ -58,7 +58,9 @@ int main(int argc, char** argv) {
   traceflow::Result<ts::Order> order = ts::ParseOrder(task);
   if (!order.ok()) return Fail("--task", order.status());
   const ts::FlowPolicyArch& arch = policy->arch();
-  if (arch.obs_dim != ts::kPolicyObsDim || arch.action_dim != ts::kActionDim || n_exec < 1 ||
+  // A policy trained with --prev-action reads the previous executed action after the observation.
+  const bool prev_action = arch.obs_dim == ts::kPolicyObsDim + ts::kActionDim;
+  if ((arch.obs_dim != ts::kPolicyObsDim && !prev_action) || arch.action_dim != ts::kActionDim || n_exec < 1 ||
       n_exec > arch.horizon) {
     std::fprintf(stderr, "traceflow-policy-rollout: policy shape obs %d, d %d, H %d does not fit the scene "
                  "(obs %d, d %d) or --n-exec %d\n", arch.obs_dim, arch.action_dim, arch.horizon,
@@ -80,6 +82,7 @@ int main(int argc, char** argv) {
 
   const auto chunk_size = static_cast<std::size_t>(arch.chunk_size());
   std::vector<float> noise(chunk_size), chunk(chunk_size), robot(chunk_size);
+  std::vector<float> policy_obs(static_cast<std::size_t>(arch.obs_dim));
   int successes = 0, wrong_order = 0, complete = 0, placed_total = 0;
   long long control_steps = 0, queries = 0;
   double query_seconds = 0.0;
@@ -91,13 +94,15 @@ int main(int argc, char** argv) {
     const ts::Layout layout = ts::SampleLayout(ts::LayoutSeed(seed, ee));
     if (Status st = (*env)->Reset(layout); !st.ok()) return Fail("reset", st);
     observer.Reset();
+    std::fill(policy_obs.begin(), policy_obs.end(), 0.0f);  // no previous action at the start
     for (std::uint64_t q = 0; !(*env)->Done(); ++q) {
       const ts::PackingState& s = (*env)->state();
       const ts::Observation obs = observer.Observe(s, ts::ObservationSeed(seed, ee, static_cast<std::uint64_t>(s.step)));
       traceflow::mock::Rng rng(traceflow::mock::DeriveSeed({seed, kNoiseStream, ee, q}));
       for (float& x : noise) x = static_cast<float>(rng.Normal());
       const auto q0 = std::chrono::steady_clock::now();
-      traceflow::Result<traceflow::guidance::VelocityFn> fn = policy->VelocityAt(obs.policy.data());
+      std::copy(obs.policy.begin(), obs.policy.end(), policy_obs.begin());
+      traceflow::Result<traceflow::guidance::VelocityFn> fn = policy->VelocityAt(policy_obs.data());
       if (!fn.ok()) return Fail("observation", fn.status());
       if (Status st = sampler->Sample(*fn, noise.data(), nullptr, chunk.data(), nullptr); !st.ok()) {
         return Fail("sample", st);
@@ -121,9 +126,9 @@ int main(int argc, char** argv) {
         std::fprintf(stderr, "\n");
       }
       for (int i = 0; i < n_exec && !(*env)->Done(); ++i) {
-        if (Status st = (*env)->Step(robot.data() + static_cast<std::size_t>(i) * ts::kActionDim); !st.ok()) {
-          return Fail("step", st);
-        }
+        const float* action = robot.data() + static_cast<std::size_t>(i) * ts::kActionDim;
+        if (Status st = (*env)->Step(action); !st.ok()) return Fail("step", st);
+        if (prev_action) std::copy(action, action + ts::kActionDim, policy_obs.begin() + ts::kPolicyObsDim);
       }
     }
     const ts::PackingState& final_state = (*env)->state();

@@ -28,8 +28,9 @@ import flow_model  # noqa: E402
 OBS_STD_FLOOR = 1e-3  # constant observation columns (the bias feature) stay 0, not 1/eps
 
 
-def build_samples(demos, horizon, hold_columns):
-    """Returns (obs [N, o], chunks [N, H, d]) in robot units."""
+def build_samples(demos, horizon, hold_columns, prev_action=False):
+    """Returns (obs [N, o], chunks [N, H, d]) in robot units. prev_action: each observation
+    is followed by the previous executed action (zeros at the first step)."""
     obs, chunks = [], []
     for d in demos:
         n, dim = d.actions.shape
@@ -38,7 +39,11 @@ def build_samples(demos, horizon, hold_columns):
         padded = np.concatenate([d.actions, np.repeat(hold[None], horizon, 0)], 0)
         idx = np.arange(n)[:, None] + np.arange(horizon)[None, :]
         chunks.append(padded[idx])
-        obs.append(d.obs)
+        if prev_action:
+            prev = np.concatenate([np.zeros((1, dim), np.float32), d.actions[:-1]], 0)
+            obs.append(np.concatenate([d.obs, prev], 1))
+        else:
+            obs.append(d.obs)
     return np.concatenate(obs, 0).astype(np.float32), np.concatenate(chunks, 0).astype(np.float32)
 
 
@@ -65,6 +70,8 @@ def main(argv=None):
     ap.add_argument("--norm", choices=("zscore", "quantile"), default="zscore", help="action normalization")
     ap.add_argument("--hold-columns", default="0,1,2",
                     help="action columns set to 0 when padding past a demo's end (motion deltas)")
+    ap.add_argument("--prev-action", action="store_true",
+                    help="append the previous executed action to the observation (obs_dim + d)")
     ap.add_argument("--val-fraction", type=float, default=0.05, help="demos held out for the validation loss")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (results depend on it)")
@@ -83,7 +90,7 @@ def main(argv=None):
     n_val = int(round(args.val_fraction * len(demos))) if len(demos) > 1 else 0
     val_demos = [demos[i] for i in order[:n_val]]
     train_demos = [demos[i] for i in order[n_val:]]
-    obs, chunks = build_samples(train_demos, args.horizon, hold_columns)
+    obs, chunks = build_samples(train_demos, args.horizon, hold_columns, args.prev_action)
     n, horizon, dim = chunks.shape
     all_actions = np.concatenate([d.actions for d in train_demos], 0)
     act_stats = flow_model.action_stats(all_actions)
@@ -112,7 +119,7 @@ def main(argv=None):
 
     val = None
     if val_demos:
-        vo, vc = build_samples(val_demos, args.horizon, hold_columns)
+        vo, vc = build_samples(val_demos, args.horizon, hold_columns, args.prev_action)
         val = (torch.from_numpy(vo), torch.from_numpy(norm.normalize(vc).astype(np.float32)))
 
     def val_loss():
