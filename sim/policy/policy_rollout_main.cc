@@ -41,6 +41,8 @@ int main(int argc, char** argv) {
   std::uint64_t seed = 900001;
   bool per_episode = false;
   int trace = -1;
+  bool rel_objects = false;
+  bool binarize_gripper = false;
   app.add_option("--weights", weights, "policy safetensors file")->required();
   app.add_option("--episodes", episodes, "episodes to run")->capture_default_str();
   app.add_option("--seed", seed, "run seed (layouts and noise); use one the training demos did not")
@@ -50,6 +52,9 @@ int main(int argc, char** argv) {
   app.add_option("--steps", steps, "Euler steps per query")->capture_default_str();
   app.add_option("--max-steps", max_steps, "control steps per episode")->capture_default_str();
   app.add_flag("--per-episode", per_episode, "also list every episode's outcome");
+  app.add_flag("--rel-objects", rel_objects,
+               "the policy was trained with --rel-objects (object positions relative to the gripper follow the observation)");
+  app.add_flag("--binarize-gripper", binarize_gripper, "execute g > 0.5 as 1, else 0 (the expert's commands)");
   app.add_option("--trace", trace, "print this episode's state and first action per query to stderr");
   CLI11_PARSE(app, argc, argv);
 
@@ -59,8 +64,10 @@ int main(int argc, char** argv) {
   if (!order.ok()) return Fail("--task", order.status());
   const ts::FlowPolicyArch& arch = policy->arch();
   // A policy trained with --prev-action reads the previous executed action after the observation.
-  const bool prev_action = arch.obs_dim == ts::kPolicyObsDim + ts::kActionDim;
-  if ((arch.obs_dim != ts::kPolicyObsDim && !prev_action) || arch.action_dim != ts::kActionDim || n_exec < 1 ||
+  constexpr int kRel = 3 * ts::kNumObjects;
+  const int base_dim = ts::kPolicyObsDim + (rel_objects ? kRel : 0);
+  const bool prev_action = arch.obs_dim == base_dim + ts::kActionDim;
+  if ((arch.obs_dim != base_dim && !prev_action) || arch.action_dim != ts::kActionDim || n_exec < 1 ||
       n_exec > arch.horizon) {
     std::fprintf(stderr, "traceflow-policy-rollout: policy shape obs %d, d %d, H %d does not fit the scene "
                  "(obs %d, d %d) or --n-exec %d\n", arch.obs_dim, arch.action_dim, arch.horizon,
@@ -102,6 +109,15 @@ int main(int argc, char** argv) {
       for (float& x : noise) x = static_cast<float>(rng.Normal());
       const auto q0 = std::chrono::steady_clock::now();
       std::copy(obs.policy.begin(), obs.policy.end(), policy_obs.begin());
+      if (rel_objects) {  // as train_policy.relative_objects
+        for (int k = 0; k < ts::kNumObjects; ++k) {
+          for (int j = 0; j < 3; ++j) {
+            policy_obs[static_cast<std::size_t>(ts::kPolicyObsDim + 3 * k + j)] =
+                obs.policy[static_cast<std::size_t>(ts::kObsObjects + ts::kObsPerObject * k + j)] -
+                obs.policy[static_cast<std::size_t>(ts::kObsEe + j)];
+          }
+        }
+      }
       traceflow::Result<traceflow::guidance::VelocityFn> fn = policy->VelocityAt(policy_obs.data());
       if (!fn.ok()) return Fail("observation", fn.status());
       if (Status st = sampler->Sample(*fn, noise.data(), nullptr, chunk.data(), nullptr); !st.ok()) {
@@ -126,9 +142,10 @@ int main(int argc, char** argv) {
         std::fprintf(stderr, "\n");
       }
       for (int i = 0; i < n_exec && !(*env)->Done(); ++i) {
-        const float* action = robot.data() + static_cast<std::size_t>(i) * ts::kActionDim;
+        float* action = robot.data() + static_cast<std::size_t>(i) * ts::kActionDim;
+        if (binarize_gripper) action[3] = action[3] > 0.5f ? 1.0f : 0.0f;
         if (Status st = (*env)->Step(action); !st.ok()) return Fail("step", st);
-        if (prev_action) std::copy(action, action + ts::kActionDim, policy_obs.begin() + ts::kPolicyObsDim);
+        if (prev_action) std::copy(action, action + ts::kActionDim, policy_obs.begin() + base_dim);
       }
     }
     const ts::PackingState& final_state = (*env)->state();

@@ -28,9 +28,16 @@ import flow_model  # noqa: E402
 OBS_STD_FLOOR = 1e-3  # constant observation columns (the bias feature) stay 0, not 1/eps
 
 
-def build_samples(demos, horizon, hold_columns, prev_action=False):
-    """Returns (obs [N, o], chunks [N, H, d]) in robot units. prev_action: each observation
-    is followed by the previous executed action (zeros at the first step)."""
+def relative_objects(obs):
+    """Perceived object positions minus the gripper position, 4 x 3 floats per row
+    (policy_obs layout: ee at [0:3], object k's x, y, z at [10 + 5k : 13 + 5k])."""
+    return np.concatenate([obs[:, 10 + 5 * k:13 + 5 * k] - obs[:, 0:3] for k in range(4)], 1)
+
+
+def build_samples(demos, horizon, hold_columns, prev_action=False, rel_objects=False):
+    """Returns (obs [N, o], chunks [N, H, d]) in robot units. rel_objects: each observation is
+    followed by relative_objects(obs); prev_action: then by the previous executed action
+    (zeros at the first step)."""
     obs, chunks = [], []
     for d in demos:
         n, dim = d.actions.shape
@@ -39,11 +46,12 @@ def build_samples(demos, horizon, hold_columns, prev_action=False):
         padded = np.concatenate([d.actions, np.repeat(hold[None], horizon, 0)], 0)
         idx = np.arange(n)[:, None] + np.arange(horizon)[None, :]
         chunks.append(padded[idx])
+        o = np.concatenate([d.obs, relative_objects(d.obs)], 1) if rel_objects else d.obs
         if prev_action:
             prev = np.concatenate([np.zeros((1, dim), np.float32), d.actions[:-1]], 0)
-            obs.append(np.concatenate([d.obs, prev], 1))
+            obs.append(np.concatenate([o, prev], 1))
         else:
-            obs.append(d.obs)
+            obs.append(o)
     return np.concatenate(obs, 0).astype(np.float32), np.concatenate(chunks, 0).astype(np.float32)
 
 
@@ -72,6 +80,8 @@ def main(argv=None):
                     help="action columns set to 0 when padding past a demo's end (motion deltas)")
     ap.add_argument("--prev-action", action="store_true",
                     help="append the previous executed action to the observation (obs_dim + d)")
+    ap.add_argument("--rel-objects", action="store_true",
+                    help="append object positions relative to the gripper (12 floats) to the observation")
     ap.add_argument("--val-fraction", type=float, default=0.05, help="demos held out for the validation loss")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (results depend on it)")
@@ -90,7 +100,7 @@ def main(argv=None):
     n_val = int(round(args.val_fraction * len(demos))) if len(demos) > 1 else 0
     val_demos = [demos[i] for i in order[:n_val]]
     train_demos = [demos[i] for i in order[n_val:]]
-    obs, chunks = build_samples(train_demos, args.horizon, hold_columns, args.prev_action)
+    obs, chunks = build_samples(train_demos, args.horizon, hold_columns, args.prev_action, args.rel_objects)
     n, horizon, dim = chunks.shape
     all_actions = np.concatenate([d.actions for d in train_demos], 0)
     act_stats = flow_model.action_stats(all_actions)
@@ -119,7 +129,7 @@ def main(argv=None):
 
     val = None
     if val_demos:
-        vo, vc = build_samples(val_demos, args.horizon, hold_columns, args.prev_action)
+        vo, vc = build_samples(val_demos, args.horizon, hold_columns, args.prev_action, args.rel_objects)
         val = (torch.from_numpy(vo), torch.from_numpy(norm.normalize(vc).astype(np.float32)))
 
     def val_loss():
