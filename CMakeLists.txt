@@ -77,6 +77,10 @@ add_subdirectory(client/admin)
 add_subdirectory(client/eval)
 # The robot bridge (docs/bridge.md): RobotArm adapters, SafetyStage, control loop, traceflow-bridge.
 add_subdirectory(client/bridge)
+# The MuJoCo ordered-packing task (docs/mujoco-packing.md), built when MuJoCo is found.
+add_subdirectory(sim/mujoco_packing)
+# The MuJoCo task's frozen flow-matching policy (docs/mujoco-policy.md).
+add_subdirectory(sim/policy)
 add_subdirectory(examples)
 if(TRACEFLOW_BUILD_PYTHON AND NOT TRACEFLOW_SANITIZE)
   add_subdirectory(python)
