@@ -25,18 +25,11 @@ using testing::FakeAction;
 using testing::FakeServer;
 using sidecar_test::kShape;
 using sidecar_test::Noise;
+using sidecar_test::RawWindow;
+using sidecar_test::WindowsReply;
 
 const std::vector<float> kToken = {0.6f, 0.8f, 0.0f};
 const std::vector<float> kSimilarity = {0.9f, 0.7f};
-
-// Robot-unit window: `value` plus a small per-step, per-column variation.
-std::vector<float> RawWindow(float value) {
-  std::vector<float> w;
-  for (int h = 0; h < kShape.horizon; ++h) {
-    for (int j = 0; j < kShape.robot_dim; ++j) w.push_back(value + 0.01f * static_cast<float>(h - j));
-  }
-  return w;
-}
 
 // A bank with a recorded session (episode 5): two success windows, one failure window;
 // RecordSteps answers with the episode's new length.
@@ -45,6 +38,7 @@ FakeAction Bank(const v1::RequestEnvelope& req) {
     v1::OpenSessionReply r;
     r.set_session_id(42);
     r.set_episode_id(5);
+    r.set_as_of_round(3);  // the round its Retrieve replies name
     return Answer(req, r);
   }
   if (req.method().ends_with("/CloseSession")) return Answer(req, v1::CloseSessionReply());
@@ -56,13 +50,7 @@ FakeAction Bank(const v1::RequestEnvelope& req) {
     return Answer(req, r);
   }
   if (req.method().ends_with("/Retrieve")) {
-    v1::RetrieveReply r;
-    std::vector<float> s = RawWindow(1.2f), s2 = RawWindow(0.8f);
-    s.insert(s.end(), s2.begin(), s2.end());
-    proto::EncodeTensor(s, {2, kShape.horizon, kShape.robot_dim}, r.mutable_success()->mutable_windows());
-    for (float a : kSimilarity) r.mutable_success()->add_similarity(a);
-    proto::EncodeTensor(RawWindow(-1.2f), {1, kShape.horizon, kShape.robot_dim},
-                        r.mutable_failure()->mutable_windows());
+    v1::RetrieveReply r = WindowsReply({RawWindow(1.2f), RawWindow(0.8f)}, kSimilarity, {RawWindow(-1.2f)});
     r.set_progress_estimate(0.25f);
     r.set_round(3);
     return Answer(req, r);
