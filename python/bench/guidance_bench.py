@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Per-step guidance cost: traceflow.torch, traceflow.guidance (numpy) and the C++ field
-(traceflow.GuidanceField, part A's binding), side by side in one run.
+(the traceflow.GuidanceField binding), side by side in one run.
 
     PYTHONPATH=python:build/python /usr/bin/python3 python/bench/guidance_bench.py [--repeats N]
 

@@ -1,4 +1,4 @@
-"""Shared pytest fixtures of python/tests (part A owns this file; docs/python.md).
+"""Shared pytest fixtures of python/tests (docs/python.md).
 
 - ``server``: a real tracebank-server (the binary in $TRACEFLOW_SERVER, set by ctest) on a
   free loopback port with a temporary database; attributes ``endpoint``, ``db``, ``port``,

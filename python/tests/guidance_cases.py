@@ -1,4 +1,4 @@
-"""Random guidance cases shared by the agreement test and the benchmark (part B).
+"""Random guidance cases shared by the agreement test and the benchmark.
 
 Each case is a dict: config (GuidanceConfig), H, d, robot_dim, success windows (K+ × H × d),
 similarities (K+), failure windows (K− × H × d), a_t, t, v. The generator covers, by

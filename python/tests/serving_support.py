@@ -1,4 +1,4 @@
-"""Helpers of part B's bank-backed tests: a retrieval head file, a small bank of round-0
+"""Helpers of the bank-backed tests: a retrieval head file, a small bank of round-0
 traces, a sidecar config, traceflow.serve as a subprocess, and an openpi wire client
 written from the wire format alone (msgpack maps, openpi's ndarray maps, metadata first).
 

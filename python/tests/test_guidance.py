@@ -1,4 +1,4 @@
-"""traceflow.guidance (numpy) and traceflow.torch against the C++ GuidanceField (part A's
+"""traceflow.guidance (numpy) and traceflow.torch against the C++ GuidanceField (the
 binding traceflow.GuidanceField) on random cases, and the properties SPEC §2 fixes.
 
 Agreement: for every case, max |g − g_C++| ≤ 1e-5 · max |g_C++| (relative to the field's
