@@ -25,7 +25,8 @@ foreach(src IN LISTS TRACEFLOW_TEST_SOURCES)
       endif()
     endforeach()
   endif()
-  target_link_libraries(${name} PRIVATE traceflow_test_main traceflow_warnings ${libs})
+  # Every test may run programs (common/process: tests/server/server_process.h uses it).
+  target_link_libraries(${name} PRIVATE traceflow_test_main traceflow_warnings traceflow_process ${libs})
   target_compile_definitions(${name} PRIVATE TRACEFLOW_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
   # Tests that start the real server as a child process find it here.
   if(TARGET tracebank-server AND module MATCHES "^(integration|server|client|sidecar|admin)$")

@@ -1,5 +1,6 @@
 // ServerLauncher: runs tracebank-server as a child process for the evaluator, on loopback
-// with port * and --endpoint-file, on an embedded SQLite file, and stops it again.
+// with port * and --endpoint-file, on an embedded SQLite file, and stops it again. A thin
+// layer over process::ChildProcess (common/process/child_process.h), which does the work.
 //
 // No orphans: the child is started with PR_SET_PDEATHSIG (SIGKILL), so it dies with the
 // evaluator even if the evaluator is killed; Stop() sends SIGTERM and waits (bounded),
@@ -14,6 +15,7 @@
 
 #include <sys/types.h>
 
+#include "common/process/child_process.h"
 #include "common/status.h"
 
 namespace traceflow::eval {
@@ -45,12 +47,12 @@ class ServerLauncher {
 
   // The bound endpoint ("tcp://127.0.0.1:PORT"), empty before Start.
   const std::string& endpoint() const { return endpoint_; }
-  bool running() const { return pid_ > 0; }
-  pid_t pid() const { return pid_; }
+  bool running() const { return child_.pid() > 0; }
+  pid_t pid() const { return child_.pid(); }
 
  private:
   ServerLaunchOptions options_;
-  pid_t pid_ = -1;
+  process::ChildProcess child_;
   std::string endpoint_;
 };
 
@@ -60,6 +62,6 @@ class ServerLauncher {
 Result<std::string> FindServerBinary();
 
 // The last `max_bytes` of a file (for error messages); "" when unreadable.
-std::string FileTail(const std::string& path, std::size_t max_bytes = 2000);
+using process::FileTail;
 
 }  // namespace traceflow::eval

@@ -6,22 +6,16 @@
 #include "client/bridge/websocket_policy_connection.h"
 
 #include <gtest/gtest.h>
-#include <signal.h>
-#include <spawn.h>
-#include <sys/wait.h>
-#include <unistd.h>
 
 #include <chrono>
-#include <fcntl.h>
 #include <fstream>
 #include <memory>
 #include <sstream>
 #include <string>
 #include <thread>
 
+#include "common/process/child_process.h"
 #include "tests/support/temp_dir.h"
-
-extern char** environ;
 
 namespace traceflow::bridge {
 namespace {
@@ -29,46 +23,35 @@ namespace {
 using namespace std::chrono_literals;
 using traceflow::testing::TempDir;
 
-// The fake server as a child process; its stdout goes to a log file.
+// The fake server as a child process; its stdout goes to a log file, where it announces
+// "port N" once it listens.
 class FakeServer {
  public:
   explicit FakeServer(std::string log) : log_(std::move(log)) {}
-  ~FakeServer() { Kill(); }
   // Starts on `port` (0 = free); returns the port it listens on, or -1.
   int Start(int port = 0) {
-    ::unlink(log_.c_str());
-    posix_spawn_file_actions_t actions;
-    posix_spawn_file_actions_init(&actions);
-    posix_spawn_file_actions_addopen(&actions, 1, log_.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-    posix_spawn_file_actions_adddup2(&actions, 1, 2);
-    const std::string script = std::string(TRACEFLOW_SOURCE_DIR) + "/tests/bridge/fake_openpi_server.py";
-    const std::string port_arg = std::to_string(port);
-    std::string python = "/usr/bin/python3";
-    char* argv[] = {python.data(), const_cast<char*>(script.c_str()), const_cast<char*>(port_arg.c_str()), nullptr};
-    const int rc = posix_spawn(&pid_, argv[0], &actions, nullptr, argv, environ);
-    posix_spawn_file_actions_destroy(&actions);
-    if (rc != 0) return -1;
-    const auto end = std::chrono::steady_clock::now() + 20s;
-    while (std::chrono::steady_clock::now() < end) {
-      std::ifstream in(log_);
-      std::string word;
-      int p = -1;
-      if (in >> word >> p && word == "port" && p > 0) return p;
-      std::this_thread::sleep_for(20ms);
-    }
-    return -1;
+    process::SpawnOptions options;
+    options.argv = {"/usr/bin/python3", std::string(TRACEFLOW_SOURCE_DIR) + "/tests/bridge/fake_openpi_server.py",
+                    std::to_string(port)};
+    options.log_path = log_;
+    options.truncate_log = true;
+    if (!child_.Start(options).ok()) return -1;
+    int announced = -1;
+    const Status ready = process::WaitUntilReady(
+        child_,
+        [&] {
+          std::ifstream in(log_);
+          std::string word;
+          return in >> word >> announced && word == "port" && announced > 0;
+        },
+        20s, 20ms);
+    return ready.ok() ? announced : -1;
   }
-  void Kill() {
-    if (pid_ <= 0) return;
-    ::kill(pid_, SIGKILL);
-    int status = 0;
-    ::waitpid(pid_, &status, 0);
-    pid_ = -1;
-  }
+  void Kill() { child_.Kill(); }
 
  private:
   std::string log_;
-  pid_t pid_ = -1;
+  process::ChildProcess child_;  // killed when the test ends
 };
 
 ChunkRequest MakeRequest(std::uint64_t seq, int n_exec) {

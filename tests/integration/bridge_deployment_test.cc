@@ -37,8 +37,7 @@ namespace {
 using namespace std::chrono_literals;
 using server::testing::ReadFile;
 using server::testing::ServerProcess;
-using server::testing::Spawn;
-using server::testing::WaitFor;
+using server::testing::StartChild;
 
 constexpr char kBank[] = "bridge";
 constexpr int kDemos = 4;
@@ -96,12 +95,6 @@ void MakeBank(client::TraceBankClient& admin, const std::string& head_path) {
 // The bank server with the demo bank and the policy server on free loopback ports.
 struct Servers {
   explicit Servers(const std::string& dir) : work(dir), bank(dir) {}
-  ~Servers() {
-    if (policy_pid > 0) {
-      kill(policy_pid, SIGKILL);
-      (void)WaitFor(policy_pid, 5s);
-    }
-  }
   void Start() {
     ASSERT_TRUE(bank.Start({}));
     client::ClientOptions copts;
@@ -112,21 +105,18 @@ struct Servers {
     admin.emplace(std::move(*created));
     ASSERT_NO_FATAL_FAILURE(MakeBank(*admin, work + "/head.safetensors"));
     const std::string port_file = work + "/policy.port";
-    policy_pid = Spawn({TRACEFLOW_POLICY_SERVER_BINARY, "--bank", kBank, "--bank-endpoint", bank.endpoint(), "--port",
-                        "0", "--port-file", port_file},
-                       work + "/policy.log");
-    ASSERT_GT(policy_pid, 0);
-    for (int i = 0; i < 400 && port.empty(); ++i) {
-      port = ReadFile(port_file);
-      if (port.empty()) std::this_thread::sleep_for(50ms);
-    }
-    ASSERT_FALSE(port.empty()) << ReadFile(work + "/policy.log");
-    while (!port.empty() && port.back() == '\n') port.pop_back();
+    ASSERT_TRUE(StartChild(policy,
+                           {TRACEFLOW_POLICY_SERVER_BINARY, "--bank", kBank, "--bank-endpoint", bank.endpoint(),
+                            "--port", "0", "--port-file", port_file},
+                           work + "/policy.log"));
+    Result<std::string> announced = process::WaitForLine(policy, port_file, 20s);
+    ASSERT_TRUE(announced.ok()) << announced.status().ToString();
+    port = *announced;
   }
   std::string work;
   ServerProcess bank;
   std::optional<client::TraceBankClient> admin;
-  pid_t policy_pid = -1;
+  process::ChildProcess policy;  // killed (and reaped) before the bank server stops
   std::string port;
 };
 
@@ -231,12 +221,13 @@ TEST(BridgeDeployment, TheBridgeBinaryLabelsItsEpisodesAndKeepsALocalCopy) {
   ServerProcess& bank = servers.bank;
   client::TraceBankClient* admin = &*servers.admin;
 
-  const pid_t bridge_pid = Spawn({TRACEFLOW_BRIDGE_BINARY, "--arm", "sim", "--policy", "ws://127.0.0.1:" + port,
-                                  "--bank-endpoint", bank.endpoint(), "--label-from", "sim", "--episodes", "1",
-                                  "--seed", "9", "--episode-prefix", "bin", "--record-dir", work + "/episodes"},
-                                 work + "/bridge.log");
-  ASSERT_GT(bridge_pid, 0);
-  const std::optional<int> rc = WaitFor(bridge_pid, 60s);
+  process::ChildProcess bridge;
+  ASSERT_TRUE(StartChild(bridge,
+                         {TRACEFLOW_BRIDGE_BINARY, "--arm", "sim", "--policy", "ws://127.0.0.1:" + port,
+                          "--bank-endpoint", bank.endpoint(), "--label-from", "sim", "--episodes", "1", "--seed", "9",
+                          "--episode-prefix", "bin", "--record-dir", work + "/episodes"},
+                         work + "/bridge.log"));
+  const std::optional<int> rc = bridge.WaitFor(60s);
   ASSERT_TRUE(rc.has_value()) << ReadFile(work + "/bridge.log");
   ASSERT_EQ(*rc, 0) << ReadFile(work + "/bridge.log");
   const std::string out = ReadFile(work + "/bridge.log");

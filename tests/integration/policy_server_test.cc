@@ -36,8 +36,7 @@ using namespace std::chrono_literals;
 using json = nlohmann::json;
 using server::testing::ReadFile;
 using server::testing::ServerProcess;
-using server::testing::Spawn;
-using server::testing::WaitFor;
+using server::testing::StartChild;
 
 constexpr char kBank[] = "pack";
 constexpr char kTask[] = "packing";
@@ -119,19 +118,14 @@ TEST(PolicyServerIntegration, OpenpiClientGetsGuidedChunksAndItsEpisodeIsRecorde
                                        "{\"_comment\": \"test\", \"bank\": \"pack\", \"deadline_ms\": 1000, "
                                        "\"session_deadline_ms\": 2000, \"seed\": 3}");
   const std::string port_file = dir.File("port");
-  const pid_t server = Spawn({TRACEFLOW_POLICY_SERVER_BINARY, "--config", config, "--bank-endpoint", bank.endpoint(),
-                              "--port", "0", "--port-file", port_file},
-                             dir.File("policy-server.log"));
-  ASSERT_GT(server, 0);
-  std::string port;
-  for (auto end = std::chrono::steady_clock::now() + 20s; std::chrono::steady_clock::now() < end;) {
-    port = ReadFile(port_file);
-    if (!port.empty() && port.back() == '\n') break;
-    ASSERT_FALSE(WaitFor(server, 0ms).has_value()) << ReadFile(dir.File("policy-server.log"));
-    std::this_thread::sleep_for(10ms);
-  }
-  ASSERT_FALSE(port.empty()) << ReadFile(dir.File("policy-server.log"));
-  port.pop_back();
+  process::ChildProcess server;
+  ASSERT_TRUE(StartChild(server,
+                         {TRACEFLOW_POLICY_SERVER_BINARY, "--config", config, "--bank-endpoint", bank.endpoint(),
+                          "--port", "0", "--port-file", port_file},
+                         dir.File("policy-server.log")));
+  Result<std::string> announced = process::WaitForLine(server, port_file, 20s);
+  ASSERT_TRUE(announced.ok()) << announced.status().ToString();
+  const std::string port = *announced;
   EXPECT_NE(ReadFile(dir.File("policy-server.log")).find("listening on ws://127.0.0.1:" + port), std::string::npos);
 
   const std::string out = dir.File("client.json");
@@ -209,10 +203,9 @@ TEST(PolicyServerIntegration, OpenpiClientGetsGuidedChunksAndItsEpisodeIsRecorde
   finish.set_success(true);
   EXPECT_TRUE(labeler->FinishEpisode(finish).ok());
 
-  kill(server, SIGTERM);
-  const std::optional<int> exit_code = WaitFor(server, 10s);
-  if (!exit_code) kill(server, SIGKILL);
-  EXPECT_EQ(exit_code, std::optional<int>(0)) << ReadFile(dir.File("policy-server.log"));
+  const Result<int> exit_code = server.Stop(10s);
+  EXPECT_TRUE(exit_code.ok() && *exit_code == 0)
+      << exit_code.status().ToString() << "\n" << ReadFile(dir.File("policy-server.log"));
   EXPECT_EQ(bank.Stop(), 0);
 }
 

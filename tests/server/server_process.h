@@ -1,10 +1,9 @@
 // The real tracebank-server as a child process, and a raw ZeroMQ DEALER to talk to it.
-// Every wait is bounded; the destructor kills a child that is still running.
+// The process handling is common/process/child_process.h's; every wait is bounded and the
+// destructor kills a child that is still running.
 #pragma once
 
-#include <fcntl.h>
 #include <signal.h>
-#include <spawn.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -19,67 +18,40 @@
 #include <gtest/gtest.h>
 #include <zmq.hpp>
 
+#include "common/process/child_process.h"
 #include "traceflow/v1/envelope.pb.h"
-
-extern char** environ;
 
 namespace traceflow::server::testing {
 
 using namespace std::chrono_literals;
+using process::ReadFile;
 
-// Runs `args` (args[0] = the program) with stdout and stderr to `log`; returns the pid or -1.
-inline pid_t Spawn(const std::vector<std::string>& args, const std::string& log) {
-  posix_spawn_file_actions_t actions;
-  posix_spawn_file_actions_init(&actions);
-  posix_spawn_file_actions_addopen(&actions, 1, log.c_str(), O_WRONLY | O_CREAT | O_APPEND, 0644);
-  posix_spawn_file_actions_adddup2(&actions, 1, 2);
-  std::vector<char*> argv;
-  for (const std::string& a : args) argv.push_back(const_cast<char*>(a.c_str()));
-  argv.push_back(nullptr);
-  pid_t pid = -1;
-  const int rc = posix_spawn(&pid, argv[0], &actions, nullptr, argv.data(), environ);
-  posix_spawn_file_actions_destroy(&actions);
-  return rc == 0 ? pid : -1;
+// Starts `args` (args[0] = the program) with stdout and stderr appended to `log`.
+inline ::testing::AssertionResult StartChild(process::ChildProcess& child, const std::vector<std::string>& args,
+                                             const std::string& log) {
+  process::SpawnOptions options;
+  options.argv = args;
+  options.log_path = log;
+  const Status s = child.Start(options);
+  if (!s.ok()) return ::testing::AssertionFailure() << s.ToString();
+  return ::testing::AssertionSuccess();
 }
 
-// Waits up to `timeout` for `pid`; returns its exit code, 128+signal, or nullopt (still running).
-inline std::optional<int> WaitFor(pid_t pid, std::chrono::milliseconds timeout) {
-  const auto end = std::chrono::steady_clock::now() + timeout;
-  while (true) {
-    int status = 0;
-    const pid_t r = waitpid(pid, &status, WNOHANG);
-    if (r == pid) return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
-    if (r < 0) return -1;
-    if (std::chrono::steady_clock::now() > end) return std::nullopt;
-    std::this_thread::sleep_for(10ms);
-  }
-}
-
-inline std::string ReadFile(const std::string& path) {
-  std::ifstream in(path);
-  std::stringstream ss;
-  ss << in.rdbuf();
-  return ss.str();
-}
-
-// Runs a command to completion (bounded); returns its exit code.
+// Runs a command to completion (bounded); its exit code, -2 when it had to be killed, -1
+// when it could not start.
 inline int RunToExit(const std::vector<std::string>& args, const std::string& log,
                      std::chrono::milliseconds timeout = 20s) {
-  const pid_t pid = Spawn(args, log);
-  if (pid < 0) return -1;
-  std::optional<int> rc = WaitFor(pid, timeout);
-  if (!rc) {
-    kill(pid, SIGKILL);
-    rc = WaitFor(pid, 5s);
-    return -2;
-  }
-  return *rc;
+  process::SpawnOptions options;
+  options.argv = args;
+  options.log_path = log;
+  const Result<int> rc = process::RunToExit(options, timeout);
+  if (rc.ok()) return *rc;
+  return rc.status().code() == StatusCode::kDeadlineExceeded ? -2 : -1;
 }
 
 class ServerProcess {
  public:
   explicit ServerProcess(std::string dir) : dir_(std::move(dir)) {}
-  ~ServerProcess() { Kill(); }
   ServerProcess(const ServerProcess&) = delete;
   ServerProcess& operator=(const ServerProcess&) = delete;
 
@@ -92,54 +64,36 @@ class ServerProcess {
     std::vector<std::string> args = {TRACEFLOW_SERVER_BINARY, "--db", db(), "--bind", bind,
                                      "--endpoint-file", endpoint_file, "--log-level", "debug"};
     args.insert(args.end(), extra.begin(), extra.end());
-    pid_ = Spawn(args, log());
-    if (pid_ < 0) return ::testing::AssertionFailure() << "cannot spawn " << TRACEFLOW_SERVER_BINARY;
-    const auto end = std::chrono::steady_clock::now() + 20s;
-    while (std::chrono::steady_clock::now() < end) {
-      std::string e = ReadFile(endpoint_file);
-      if (!e.empty() && e.back() == '\n') {
-        e.pop_back();
-        endpoint_ = e;
-        return ::testing::AssertionSuccess();
-      }
-      if (std::optional<int> rc = WaitFor(pid_, 0ms)) {
-        pid_ = -1;
-        return ::testing::AssertionFailure() << "server exited with " << *rc << ":\n" << ReadFile(log());
-      }
-      std::this_thread::sleep_for(10ms);
+    if (auto started = StartChild(child_, args, log()); !started) return started;
+    Result<std::string> endpoint = process::WaitForLine(child_, endpoint_file, 20s);
+    if (!endpoint.ok()) {
+      child_.Kill();
+      return ::testing::AssertionFailure() << endpoint.status().ToString();
     }
-    return ::testing::AssertionFailure() << "server did not bind within 20 s:\n" << ReadFile(log());
+    endpoint_ = *endpoint;
+    return ::testing::AssertionSuccess();
   }
 
-  // Sends `sig` and waits (bounded) for the exit code; -2 if it had to be killed.
+  // Sends `sig` and waits (bounded) for the exit code; -2 if it had to be killed, -1 when
+  // no server was started.
   int Stop(int sig = SIGTERM, std::chrono::milliseconds timeout = 20s) {
-    if (pid_ < 0) return -1;
-    kill(pid_, sig);
-    std::optional<int> rc = WaitFor(pid_, timeout);
-    if (!rc) {
-      Kill();
-      return -2;
-    }
-    pid_ = -1;
-    return *rc;
+    if (child_.pid() < 0) return -1;
+    const Result<int> rc = child_.Stop(timeout, sig);
+    if (rc.ok()) return *rc;
+    return rc.status().code() == StatusCode::kDeadlineExceeded ? -2 : -1;
   }
 
-  void Kill() {
-    if (pid_ < 0) return;
-    kill(pid_, SIGKILL);
-    (void)WaitFor(pid_, 5s);
-    pid_ = -1;
-  }
+  void Kill() { child_.Kill(); }
 
-  bool running() { return pid_ >= 0 && !WaitFor(pid_, 0ms).has_value(); }
-  pid_t pid() const { return pid_; }
+  bool running() { return child_.running(); }
+  pid_t pid() const { return child_.pid(); }
   const std::string& endpoint() const { return endpoint_; }
   std::string db() const { return dir_ + "/bank.db"; }
   std::string log() const { return dir_ + "/server.log"; }
 
  private:
   std::string dir_;
-  pid_t pid_ = -1;
+  process::ChildProcess child_;  // its destructor kills a server still running
   std::string endpoint_;
 };
 
