@@ -8,9 +8,12 @@ foreach(src IN LISTS TRACEFLOW_BENCH_SOURCES)
                         benchmark::benchmark)
 endforeach()
 
-# The load generator speaks the wire protocol itself (raw DEALER + protobuf envelopes).
+# The load generator speaks the wire protocol itself (raw DEALER + protobuf envelopes); its
+# parts are in loadgen/ (options, connection, workload, driver, report).
 if(TARGET tracebank_loadgen_bench)
-  target_link_libraries(tracebank_loadgen_bench PRIVATE traceflow_proto cppzmq Threads::Threads)
+  file(GLOB TRACEFLOW_LOADGEN_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/loadgen/*.cc)
+  target_sources(tracebank_loadgen_bench PRIVATE ${TRACEFLOW_LOADGEN_SOURCES})
+  target_link_libraries(tracebank_loadgen_bench PRIVATE traceflow_proto traceflow_process cppzmq Threads::Threads)
 endif()
 
 # The bridge's control loop against the real servers (it starts them from the build tree).
