@@ -1,0 +1,53 @@
+// TraceStore::Backup: an online copy of the database (SQLite's backup API).
+#include "bank/trace_store_impl.h"
+
+#include <chrono>
+#include <filesystem>
+#include <thread>
+
+namespace traceflow::bank {
+
+Result<std::int64_t> TraceStore::Backup(const std::string& path) const {
+  namespace fs = std::filesystem;
+  std::error_code ec;
+  if (fs::exists(path, ec)) return Status::AlreadyExists("backup target '" + path + "' exists");
+  const std::string tmp = path + ".partial";
+  fs::remove(tmp, ec);
+  sqlite3* raw = nullptr;
+  const int rc = sqlite3_open_v2(tmp.c_str(), &raw, SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE, nullptr);
+  DbPtr dest(raw);
+  if (rc != SQLITE_OK) return SqlError(dest.get(), rc, "opening backup file '" + tmp + "'");
+  Status status = Status::Ok();
+  {
+    std::lock_guard lock(impl_->mu);
+    sqlite3_backup* backup = sqlite3_backup_init(dest.get(), "main", impl_->db.get(), "main");
+    if (backup == nullptr) {
+      status = SqlError(dest.get(), sqlite3_errcode(dest.get()), "starting the backup");
+    } else {
+      // One step copies every page from one read snapshot of the source.
+      const int step = sqlite3_backup_step(backup, -1);
+      const int finish = sqlite3_backup_finish(backup);
+      if (step != SQLITE_DONE) {
+        status = SqlError(dest.get(), step, "copying pages");
+      } else if (finish != SQLITE_OK) {
+        status = SqlError(dest.get(), finish, "finishing the backup");
+      }
+    }
+  }
+  // The copy keeps WAL mode; fold everything into the one file before it is handed out.
+  if (status.ok()) status = Exec(dest.get(), "PRAGMA journal_mode = DELETE");
+  dest.reset();
+  if (status.ok()) {
+    fs::rename(tmp, path, ec);
+    if (ec) status = Status::Unavailable("renaming '" + tmp + "' to '" + path + "': " + ec.message());
+  }
+  if (!status.ok()) {
+    fs::remove(tmp, ec);
+    return status;
+  }
+  const auto bytes = fs::file_size(path, ec);
+  if (ec) return Status::Unavailable("backup '" + path + "': " + ec.message());
+  return static_cast<std::int64_t>(bytes);
+}
+
+}  // namespace traceflow::bank

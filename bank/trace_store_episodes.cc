@@ -1,0 +1,217 @@
+// TraceStore: recorded rollouts (episodes): create, append steps, label, read, list.
+#include "bank/trace_store_impl.h"
+
+#include <bit>
+#include <cstring>
+
+namespace traceflow::bank {
+
+// ---- Episodes -----------------------------------------------------------------------
+
+const char* EpisodeStateName(EpisodeState state) {
+  switch (state) {
+    case EpisodeState::kRecording: return "recording";
+    case EpisodeState::kLabeled: return "labeled";
+    case EpisodeState::kAdmitted: return "admitted";
+    case EpisodeState::kRejected: return "rejected";
+  }
+  return "recording";
+}
+
+Result<std::int64_t> TraceStore::CreateEpisode(const std::string& bank, const std::string& task,
+                                               std::int64_t collected_round, std::uint64_t session_id) {
+  TF_RETURN_IF_ERROR(ValidateTaskName(task).WithContext("an episode"));
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+  TF_RETURN_IF_ERROR(impl_->CheckRound(b, collected_round));
+  if (collected_round == kLatestRound) {
+    TF_ASSIGN_OR_RETURN(collected_round, impl_->LastRound(b.bank_id));
+  }
+  TF_ASSIGN_OR_RETURN(std::int64_t task_id, impl_->GetOrCreateTask(task));
+  TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertEpisode));
+  // Session ids are random 64-bit values; SQLite stores their bits as a signed integer.
+  q->Bind(1, b.bank_id).Bind(2, task_id).Bind(3, collected_round).Bind(4, std::bit_cast<std::int64_t>(session_id));
+  TF_RETURN_IF_ERROR(q->Run());
+  const std::int64_t id = sqlite3_last_insert_rowid(impl_->db.get());
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return id;
+}
+
+Result<std::int64_t> TraceStore::AppendEpisodeSteps(std::int64_t episode_id, const EpisodeSteps& steps) {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(episode_id));
+  const std::string label = "episode " + std::to_string(episode_id);
+  if (steps.count < 1) return Status::InvalidArgument(label + ": a RecordSteps call needs at least one step");
+  if (steps.first_step < 0) return Status::InvalidArgument(label + ": first_step is negative");
+  // A retried call whose steps are stored already succeeds, even after the episode was labeled.
+  if (steps.first_step + steps.count <= e.length) return e.length;
+  if (e.state != EpisodeState::kRecording) {
+    return Status::FailedPrecondition(label + " is " + EpisodeStateName(e.state) + ": no more steps may be recorded");
+  }
+  // A retry whose earlier attempt was stored, extended by newer steps: the stored prefix
+  // is skipped and the rest appended.
+  const std::int64_t skip = std::max<std::int64_t>(0, e.length - steps.first_step);
+  if (steps.first_step > e.length) {
+    return Status::FailedPrecondition(label + " has " + std::to_string(e.length) + " steps; step " +
+                                      std::to_string(steps.first_step) + " would leave a gap");
+  }
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBankById(e.bank_row_id));
+  TraceData check;  // the same rules as a trace's steps
+  check.task = e.task;
+  check.length = steps.count;
+  check.keys = steps.keys;
+  check.actions = steps.actions;
+  check.gripper = steps.gripper;
+  check.head_inputs = steps.head_inputs;
+  TF_RETURN_IF_ERROR(ValidateTrace(b.info, check, 0).WithContext(label));
+  if (e.length > 0) {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlEpisodeFirstStep));
+    q->Bind(1, episode_id);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (row && ((q->Int(0) != 0) != !steps.gripper.empty() || (q->Int(1) != 0) != !steps.head_inputs.empty())) {
+      return Status::InvalidArgument(label + ": gripper values and head inputs must be recorded on every step or none");
+    }
+  }
+  const auto kd = static_cast<std::size_t>(b.info.key_dim);
+  const auto ad = static_cast<std::size_t>(b.info.action_dim);
+  const auto hd = static_cast<std::size_t>(b.info.head_input_dim);
+  std::vector<std::uint32_t> key_le, action_le, head_le;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertEpisodeStep));
+    for (std::int64_t j = skip; j < steps.count; ++j) {
+      const auto sj = static_cast<std::size_t>(j);
+      q->Bind(1, episode_id).Bind(2, steps.first_step + j);
+      if (steps.gripper.empty()) {
+        q->BindNull(3);
+      } else {
+        q->Bind(3, static_cast<double>(steps.gripper[sj]));
+      }
+      q->BindBlob(4, ToLittleEndian(steps.keys.data() + sj * kd, kd, key_le), kd * sizeof(float));
+      q->BindBlob(5, ToLittleEndian(steps.actions.data() + sj * ad, ad, action_le), ad * sizeof(float));
+      if (steps.head_inputs.empty()) {
+        q->BindNull(6);
+      } else {
+        q->BindBlob(6, ToLittleEndian(steps.head_inputs.data() + sj * hd, hd, head_le), hd * sizeof(float));
+      }
+      TF_RETURN_IF_ERROR(q->Run());
+      q->Reset();
+    }
+  }
+  const std::int64_t length = steps.first_step + steps.count;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlSetEpisodeLength));
+    q->Bind(1, episode_id).Bind(2, length);
+    TF_RETURN_IF_ERROR(q->Run());
+  }
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return length;
+}
+
+Result<EpisodeInfo> TraceStore::FinishEpisode(std::int64_t episode_id, Outcome outcome,
+                                              const std::string& metadata_json, bool relabel) {
+  if (!metadata_json.empty() && !IsJsonObject(metadata_json)) {
+    return Status::InvalidArgument("episode " + std::to_string(episode_id) + ": metadata is not a JSON object");
+  }
+  TF_RETURN_IF_ERROR(ValidateMetadataSize(metadata_json).WithContext("episode " + std::to_string(episode_id)));
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(episode_id));
+  const std::string label = "episode " + std::to_string(episode_id);
+  if (e.state == EpisodeState::kAdmitted || e.state == EpisodeState::kRejected) {
+    return Status::FailedPrecondition(label + " was already stacked (" + EpisodeStateName(e.state) +
+                                      " in round " + std::to_string(e.decided_round.value_or(-1)) + ")");
+  }
+  if (e.state == EpisodeState::kLabeled && e.outcome != outcome && !relabel) {
+    return Status::FailedPrecondition(label + " is labeled " +
+                                      (e.outcome == Outcome::kSuccess ? "success" : "failure") +
+                                      "; pass relabel to change it");
+  }
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlLabelEpisode));
+    q->Bind(1, episode_id)
+        .Bind(2, static_cast<std::int64_t>(outcome))
+        .Bind(3, metadata_json.empty() ? e.metadata_json : metadata_json);
+    TF_RETURN_IF_ERROR(q->Run());
+  }
+  TF_ASSIGN_OR_RETURN(EpisodeInfo out, impl_->LoadEpisode(episode_id));
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return out;
+}
+
+Result<EpisodeInfo> TraceStore::GetEpisode(std::int64_t episode_id) const {
+  std::lock_guard lock(impl_->mu);
+  return impl_->LoadEpisode(episode_id);
+}
+
+Result<EpisodeData> TraceStore::ReadEpisode(std::int64_t episode_id) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  EpisodeData out;
+  TF_ASSIGN_OR_RETURN(out.info, impl_->LoadEpisode(episode_id));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBankById(out.info.bank_row_id));
+  const auto kd = static_cast<std::size_t>(b.info.key_dim);
+  const auto ad = static_cast<std::size_t>(b.info.action_dim);
+  const auto hd = static_cast<std::size_t>(b.info.head_input_dim);
+  const auto L = static_cast<std::size_t>(out.info.length);
+  out.keys.resize(L * kd);
+  out.actions.resize(L * ad);
+  std::size_t n = 0, n_gripper = 0, n_head = 0;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGetEpisodeSteps));
+    q->Bind(1, episode_id);
+    for (;; ++n) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      if (n >= L || q->Int(0) != static_cast<std::int64_t>(n) || q->Bytes(2) != kd * sizeof(float) ||
+          q->Bytes(3) != ad * sizeof(float) || (!q->IsNull(4) && q->Bytes(4) != hd * sizeof(float))) {
+        return Status::DataLoss("episode " + std::to_string(episode_id) + ": step " + std::to_string(n) +
+                                " is missing or malformed");
+      }
+      if (!q->IsNull(1)) {
+        if (out.gripper.empty()) out.gripper.resize(L);
+        out.gripper[n] = static_cast<float>(q->Double(1));
+        ++n_gripper;
+      }
+      FromLittleEndian(q->Blob(2), kd, out.keys.data() + n * kd);
+      FromLittleEndian(q->Blob(3), ad, out.actions.data() + n * ad);
+      if (!q->IsNull(4)) {
+        if (out.head_inputs.empty()) out.head_inputs.resize(L * hd);
+        FromLittleEndian(q->Blob(4), hd, out.head_inputs.data() + n * hd);
+        ++n_head;
+      }
+    }
+  }
+  if (n != L || (n_gripper != 0 && n_gripper != L) || (n_head != 0 && n_head != L)) {
+    return Status::DataLoss("episode " + std::to_string(episode_id) + " has " + std::to_string(n) + " of " +
+                            std::to_string(L) + " steps whole");
+  }
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return out;
+}
+
+Result<std::vector<EpisodeInfo>> TraceStore::ListEpisodes(const std::string& bank, const EpisodeFilter& filter) const {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
+  std::vector<EpisodeInfo> out;
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlListEpisodes));
+    q->Bind(1, b.bank_id);
+    for (;;) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      EpisodeInfo e = ReadEpisodeRow(*q);
+      if (!filter.states.empty() && std::find(filter.states.begin(), filter.states.end(), e.state) == filter.states.end()) {
+        continue;
+      }
+      if (filter.collected_round.has_value() && e.collected_round != *filter.collected_round) continue;
+      out.push_back(std::move(e));
+    }
+  }
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return out;
+}
+
+}  // namespace traceflow::bank
