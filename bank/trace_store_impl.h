@@ -1,9 +1,9 @@
 // TraceStore's private parts, shared by its source files: trace_store.cc (open, banks,
-// heads, traces, reading, maintenance), trace_store_lineage.cc (pins and forks),
-// trace_store_episodes.cc (recorded rollouts), trace_store_backup.cc (online backup); the
-// helpers' bodies are in trace_store_impl.cc. The schema and its migrations are
-// store_schema.*, the SQLite wrappers sqlite_db.*. Not a public header: include it only from
-// those files.
+// heads, maintenance), trace_store_traces.cc (writing and reading traces),
+// trace_store_lineage.cc (pins and forks), trace_store_episodes.cc (recorded rollouts),
+// trace_store_backup.cc (online backup); the helpers' bodies are in trace_store_impl.cc.
+// The schema and its migrations are store_schema.*, the SQLite wrappers sqlite_db.*. Not a
+// public header: include it only from those files.
 #pragma once
 
 #include <sqlite3.h>
