@@ -449,6 +449,22 @@ Result<std::string> TraceBankClient::Call(std::string_view method, const std::st
   }
 }
 
+bool TraceBankClient::ConnectionUp() {
+  if (!impl_) return false;
+  try {
+    if (impl_->close_pending) {
+      impl_->CloseSocket();
+      impl_->close_pending = false;
+    }
+    if (!impl_->socket && !impl_->BuildSocket().ok()) return false;
+    impl_->DrainMonitor();
+    return impl_->connected && !impl_->auth_rejected;
+  } catch (const zmq::error_t&) {
+    impl_->CloseSocket();
+    return false;
+  }
+}
+
 const CallInfo& TraceBankClient::last_call() const {
   static const CallInfo kNone;
   return impl_ ? impl_->last : kNone;

@@ -145,6 +145,14 @@ class TraceBankClient {
   Result<std::string> Call(std::string_view method, const std::string& payload, bool idempotent,
                            const CallOptions& call = {});
 
+  // Whether a connection to the server stands now (a ZMTP handshake completed, no
+  // disconnect since). Never waits on the network: it reads the socket's pending connection
+  // events. A socket that a failed call left to be rebuilt is rebuilt here (libzmq then
+  // connects in the background, every reconnect_interval), so that a later ConnectionUp sees
+  // a server that came back. For callers that skip calls while the server is down (the
+  // sidecar's circuit breaker, docs/sidecar.md). False after a rejected Curve handshake.
+  bool ConnectionUp();
+
   // Diagnostics of the last call (valid after any call, failed or not).
   const CallInfo& last_call() const;
   const ClientOptions& options() const;

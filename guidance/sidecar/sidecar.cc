@@ -100,7 +100,54 @@ Sidecar::Sidecar(SidecarConfig config, client::TraceBankClient client, guidance:
       client_(std::move(client)),
       normalizer_(std::move(normalizer)),
       sampler_(std::move(sampler)),
-      episode_task_(config_.task) {}
+      episode_task_(config_.task),
+      breaker_interval_(config_.breaker_probe_interval) {}
+
+bool Sidecar::BankSkipped(bool force) {
+  if (!breaker_open_) return false;
+  const auto now = Clock::now();
+  if (!force && now < next_probe_) return true;
+  if (client_.ConnectionUp()) {  // reads connection events; never waits on the network
+    breaker_open_ = false;
+    breaker_half_open_ = true;  // the next bank call decides
+    return false;
+  }
+  next_probe_ = now + breaker_interval_;
+  return true;
+}
+
+void Sidecar::NoteBankCall(const Status& result, bool counts_deadline) {
+  if (!config_.breaker) return;
+  const StatusCode code = result.code();
+  const bool down = code == StatusCode::kUnavailable || code == StatusCode::kUnauthenticated;
+  const bool late = code == StatusCode::kDeadlineExceeded;
+  if (late && counts_deadline) {
+    ++deadline_streak_;
+  } else if (!late) {
+    deadline_streak_ = 0;
+  }
+  const bool trip = down || (late && (breaker_half_open_ || (counts_deadline && config_.breaker_deadline_misses > 0 &&
+                                                             deadline_streak_ >= config_.breaker_deadline_misses)));
+  if (trip) {
+    breaker_interval_ = breaker_half_open_ ? std::min(2 * breaker_interval_, config_.breaker_max_probe_interval)
+                                           : config_.breaker_probe_interval;
+    breaker_open_ = true;
+    breaker_half_open_ = false;
+    deadline_streak_ = 0;
+    next_probe_ = Clock::now() + breaker_interval_;
+    ++counters_.breaker_trips;
+  } else if (!late) {
+    breaker_half_open_ = false;  // the bank answered
+    breaker_interval_ = config_.breaker_probe_interval;
+  }
+}
+
+Status Sidecar::SkippedStatus() const {
+  return Status::Unavailable("bank at " + config_.client.endpoint +
+                             " skipped: the circuit breaker is open (a call found no connection or kept missing "
+                             "its deadline); the connection is probed every " +
+                             std::to_string(breaker_interval_.count()) + " ms");
+}
 
 Result<Sidecar> Sidecar::Create(SidecarConfig config) {
   TF_RETURN_IF_ERROR(config.Validate());
@@ -220,6 +267,7 @@ Status Sidecar::FlushRecording(Clock::time_point end) {
   while (!segments_.empty() && episode_id_ != 0 && !recording_abandoned_) {
     const auto left = std::chrono::duration_cast<milliseconds>(end - Clock::now());
     if (left.count() < 1) return Status::DeadlineExceeded("no time left to record steps");
+    if (breaker_open_) return SkippedStatus();  // the steps stay buffered
     const RecordSegment& seg = segments_.front();
     v1::RecordStepsRequest req;
     req.set_episode_id(episode_id_);
@@ -236,6 +284,7 @@ Status Sidecar::FlushRecording(Clock::time_point end) {
     }
     if (!seg.gripper.empty()) proto::EncodeTensor(seg.gripper.data(), seg.gripper.size(), {n}, req.mutable_gripper());
     auto reply = client_.RecordSteps(req, client::CallOptions{left, std::nullopt});
+    NoteBankCall(reply.status(), /*counts_deadline=*/false);
     bool rejected = client_.last_call().reply_rejected;
     if (reply.ok()) {
       if (Status fits = CheckRecordedLength(recorded_steps_, n, reply->length()); !fits.ok()) {
@@ -270,7 +319,10 @@ Status Sidecar::BeginEpisode(std::string_view task) {
   episode_task_ = task.empty() ? config_.task : std::string(task);
   pending_n_exec_ = 0;
   if (!config_.use_session) return Status::Ok();
-  return OpenSession(config_.session_deadline);
+  if (BankSkipped(/*force=*/true)) return SkippedStatus();  // the first query after the breaker closes opens it
+  const Status opened = OpenSession(config_.session_deadline);
+  NoteBankCall(opened, /*counts_deadline=*/false);
+  return opened;
 }
 
 Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
@@ -280,9 +332,23 @@ Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
   last_chunk_.clear();
   last_key_.clear();
   awaiting_chunk_ = false;
-  if (Recording() && buffered_steps_ != 0) {
+  const bool has_steps = Recording() && buffered_steps_ != 0;
+  if ((has_steps || session_id_ != 0) && BankSkipped(/*force=*/true)) {
+    // The breaker is open and the connection is still down: nothing waits on the bank. The
+    // session is forgotten (it expires on the server); the buffered steps are not recorded.
+    if (has_steps && !recording_abandoned_) {
+      ++counters_.record_failures;  // the final flush failed (at once, not after its deadline)
+      first = Status::Unavailable(std::to_string(buffered_steps_) + " steps of episode " +
+                                  std::to_string(episode_id_) + " were not recorded: " + SkippedStatus().message());
+    }
+    session_id_ = 0;
+    session_round_ = -1;
+  } else if (has_steps) {
     // A bank that was down all episode long gets its episode now, if it came back.
-    if (session_id_ == 0 && !recording_abandoned_) first = OpenSession(config_.session_deadline);
+    if (session_id_ == 0 && !recording_abandoned_) {
+      first = OpenSession(config_.session_deadline);
+      NoteBankCall(first, /*counts_deadline=*/false);
+    }
     if (first.ok()) first = FlushRecording(Clock::now() + config_.session_deadline);
   }
   if (first.ok() && Recording() && recording_abandoned_) {
@@ -294,6 +360,7 @@ Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
     session_id_ = 0;
     session_round_ = -1;
     Status closed = client_.CloseSession(id, client::CallOptions{config_.session_deadline, std::nullopt});
+    NoteBankCall(closed, /*counts_deadline=*/false);
     if (first.ok()) first = closed;
   }
   return first;
@@ -362,6 +429,11 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
     diag->retrieval_status = finite;
     return UnguidedReason::kInvalidInput;
   }
+  if (BankSkipped()) {  // the breaker is open: unguided at once, n_exec accumulates as for a miss
+    ++counters_.breaker_skips;
+    diag->retrieval_status = SkippedStatus();
+    return UnguidedReason::kUnavailable;
+  }
   const auto t0 = Clock::now();
   auto account = [&]() {
     diag->retrieval_latency = std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - t0);
@@ -376,6 +448,7 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
     }
     const std::uint64_t bad_before = counters_.bad_replies;
     const Status opened = OpenSession(left);
+    NoteBankCall(opened, /*counts_deadline=*/true);
     if (!opened.ok()) {
       account();
       diag->retrieval_status = opened;
@@ -411,6 +484,7 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
   }
   auto reply = client_.Retrieve(req, client::CallOptions{left, 0});
   account();
+  NoteBankCall(reply.status(), /*counts_deadline=*/true);
   bool rejected = client_.last_call().reply_rejected;
   if (reply.ok() && config_.use_session) {
     if (Status fits = CheckSessionRound(*reply, session_round_); !fits.ok()) {

@@ -105,10 +105,14 @@ struct SidecarCounters {
   std::uint64_t sessions_opened = 0;
   std::chrono::microseconds max_retrieval_latency{0};
   std::uint64_t steps_recorded = 0;        // steps the bank has confirmed
-  std::uint64_t record_failures = 0;       // RecordSteps calls that failed (steps kept for the next)
+  std::uint64_t record_failures = 0;       // RecordSteps calls that failed (steps kept for the next),
+                                           // and final flushes the open circuit breaker skipped
   std::uint64_t episodes_abandoned = 0;    // recordings given up (buffer full, input kind changed)
   std::uint64_t bad_replies = 0;           // replies of any call that did not fit what was sent
                                            // (docs/sidecar.md, "Reply checks"): bank errors
+  std::uint64_t breaker_trips = 0;         // times the circuit breaker opened (SidecarConfig::breaker)
+  std::uint64_t breaker_skips = 0;         // queries that skipped the bank while it was open
+                                           // (counted `unavailable` too)
 
   // Queries that ran unguided because of the bank (IsMiss reasons).
   std::uint64_t misses() const;
@@ -191,6 +195,12 @@ class Sidecar {
   // recording within `end` and keeps this query's key for the chunk CommitChunk takes.
   UnguidedReason RetrieveForQuery(const QueryInput& input, std::chrono::steady_clock::time_point end,
                                   QueryDiagnostics* diag, std::optional<guidance::GuidanceField>* field);
+  // Circuit breaker. BankSkipped: true while the breaker is open and no probe has found the
+  // connection up (rate-limited; `force` probes now). NoteBankCall: after each bank call;
+  // `counts_deadline`: whether a DEADLINE_EXCEEDED counts toward breaker_deadline_misses.
+  bool BankSkipped(bool force = false);
+  void NoteBankCall(const Status& result, bool counts_deadline);
+  Status SkippedStatus() const;
   // Decodes one outcome's windows into `out` (count × H × d, normalized, padded).
   Status DecodeWindows(const traceflow::v1::WindowSet& set, bool success, std::vector<float>* out,
                        std::vector<float>* similarities, int* count);
@@ -202,6 +212,11 @@ class Sidecar {
   std::string episode_task_;
   std::uint64_t session_id_ = 0;
   int pending_n_exec_ = 0;  // executed actions not yet reported to the bank (misses accumulate)
+  bool breaker_open_ = false;
+  bool breaker_half_open_ = false;  // the probe found the connection up; the next call decides
+  int deadline_streak_ = 0;         // consecutive query deadline misses
+  std::chrono::milliseconds breaker_interval_{0};
+  std::chrono::steady_clock::time_point next_probe_{};
   SidecarCounters counters_;
   // Per-query buffers, reused.
   std::vector<float> success_windows_;

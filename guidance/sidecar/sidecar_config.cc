@@ -120,6 +120,13 @@ Status SidecarConfig::Validate() const {
   if (deadline.count() <= 0) return Status::InvalidArgument("sidecar config: deadline_ms must be > 0");
   if (session_deadline.count() <= 0)
     return Status::InvalidArgument("sidecar config: session_deadline_ms must be > 0");
+  if (breaker_probe_interval.count() <= 0 || breaker_max_probe_interval < breaker_probe_interval) {
+    return Status::InvalidArgument(
+        "sidecar config: breaker.probe_interval_ms must be > 0 and <= breaker.max_probe_interval_ms");
+  }
+  if (breaker_deadline_misses < 0) {
+    return Status::InvalidArgument("sidecar config: breaker.deadline_misses must be >= 0");
+  }
   if (scope == RetrievalScope::kSameTask && !use_session) {
     return Status::InvalidArgument("sidecar config: scope same_task needs a session (use_session = true)");
   }
@@ -144,7 +151,8 @@ Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::
   TF_RETURN_IF_ERROR(CheckKeys(
       doc, "",
       {"endpoint", "bank", "task", "deadline_ms", "session_deadline_ms", "use_session", "record",
-       "gripper_column", "scope", "tasks", "token_fingerprint", "retries", "reconnect_interval_ms", "chunk", "guidance", "normalizer", "curve"}));
+       "gripper_column", "scope", "tasks", "token_fingerprint", "retries", "reconnect_interval_ms", "chunk", "guidance", "normalizer", "curve",
+       "breaker"}));
   SidecarConfig c;
   TF_RETURN_IF_ERROR(GetString(doc, "endpoint", "", &c.client.endpoint));
   TF_RETURN_IF_ERROR(GetString(doc, "bank", "", &c.bank));
@@ -183,6 +191,15 @@ Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::
     TF_RETURN_IF_ERROR(GetInt(*it, "horizon", "chunk.", &c.shape.horizon));
     TF_RETURN_IF_ERROR(GetInt(*it, "dim", "chunk.", &c.shape.dim));
     TF_RETURN_IF_ERROR(GetInt(*it, "robot_dim", "chunk.", &c.shape.robot_dim));
+  }
+  if (const auto it = doc.find("breaker"); it != doc.end()) {
+    if (!it->is_object()) return Status::InvalidArgument("sidecar config: breaker must be an object");
+    TF_RETURN_IF_ERROR(
+        CheckKeys(*it, "breaker.", {"enabled", "probe_interval_ms", "max_probe_interval_ms", "deadline_misses"}));
+    TF_RETURN_IF_ERROR(GetBool(*it, "enabled", "breaker.", &c.breaker));
+    TF_RETURN_IF_ERROR(GetMillis(*it, "probe_interval_ms", "breaker.", &c.breaker_probe_interval));
+    TF_RETURN_IF_ERROR(GetMillis(*it, "max_probe_interval_ms", "breaker.", &c.breaker_max_probe_interval));
+    TF_RETURN_IF_ERROR(GetInt(*it, "deadline_misses", "breaker.", &c.breaker_deadline_misses));
   }
   if (const auto it = doc.find("guidance"); it != doc.end())
     TF_RETURN_IF_ERROR(ParseGuidance(*it, &c.guidance));

@@ -34,6 +34,20 @@ struct SidecarConfig {
   bool record = true;
   std::size_t max_buffered_steps = 10000;  // steps kept while the bank is unreachable; then
                                            // the episode's recording is abandoned (counted)
+  // Circuit breaker (docs/sidecar.md, "When the bank is down"). When a bank call finds no
+  // connection (UNAVAILABLE), or `breaker_deadline_misses` queries in a row miss their
+  // deadline, the breaker opens: queries skip the bank and run unguided at once (reason
+  // `unavailable`, a miss) instead of waiting out their deadline. While it is open, a probe
+  // reads the client's connection state (TraceBankClient::ConnectionUp, which never waits)
+  // at most every `breaker_probe_interval`; when the connection is up again the next query
+  // goes to the bank (half-open) and closes the breaker if the bank answers. A half-open
+  // query that misses again reopens it with the interval doubled, up to
+  // `breaker_max_probe_interval`. breaker = false: every query waits on the bank, as before.
+  bool breaker = true;
+  std::chrono::milliseconds breaker_probe_interval{50};
+  std::chrono::milliseconds breaker_max_probe_interval{2000};
+  int breaker_deadline_misses = 0;  // 0 (default): deadline misses never open it (a slow bank
+                                    // still answers; each query waits its deadline)
   // The robot action column that holds the gripper command (e.g. 6 of a 7-dof arm), or -1.
   // When set, every recorded step carries that column as its gripper value, so that
   // stacking can use gripper landmarks (SPEC §7 step 5).

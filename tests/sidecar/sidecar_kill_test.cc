@@ -4,6 +4,8 @@
 // while the sidecar retrieves in a loop (every query still returns within deadline + 5 ms,
 // bar one scheduling hiccup per phase, unguided, misses counted); the server restarts on
 // the same database and port, and retrieval is guided again (the lost session is reopened).
+// With the circuit breaker, the queries after the first that found the bank gone do not
+// wait on it at all.
 #include <atomic>
 #include <cmath>
 #include <cstdio>
@@ -53,6 +55,7 @@ struct LoopStats {
   int queries = 0;
   int guided = 0;
   int late = 0;  // queries back later than deadline + slack
+  int waited = 0;  // queries back later than 3 ms charged (they waited on the bank)
   testing::WorstOver worst{kDeadline};
 };
 
@@ -85,6 +88,7 @@ QueryDiagnostics QueryOnce(Sidecar& sidecar, int step, LoopStats* stats) {
   EXPECT_LE(t.charged(), 2 * kDeadline + kSlack)
       << "query " << step << " (" << UnguidedReasonName(diag.reason) << "): " << t.ToString();
   for (float x : chunk) EXPECT_TRUE(std::isfinite(x));
+  if (t.charged() > milliseconds(3)) ++stats->waited;
   ++stats->queries;
   stats->guided += diag.guided;
   stats->worst.Add(t);
@@ -148,8 +152,12 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
   });
   LoopStats dying;
   int after_kill = 0;
+  int waited_after_kill = 0;
   while (after_kill < 20) {
+    const bool was_killed = killed;
+    const int waited_before = dying.waited;
     const QueryDiagnostics d = QueryOnce(sidecar, step++, &dying);
+    if (was_killed) waited_after_kill += dying.waited - waited_before;
     if (killed) {
       ++after_kill;
       if (after_kill > 1) {  // the query in flight when the kill landed may still have been answered
@@ -163,6 +171,10 @@ TEST(SidecarKill, SurvivesAServerKillAndRecoversAfterRestart) {
   killer.join();
   ASSERT_EQ(after_kill, 20) << "the killer thread never ran";
   EXPECT_LE(dying.late, kLatePerPhase) << "queries later than deadline + " << kSlack.count() << " us";
+  // The circuit breaker (docs/sidecar.md): only the queries that found the bank gone (the
+  // one the kill landed in, the first after it) waited on it; the rest ran unguided at once.
+  EXPECT_LE(waited_after_kill, 2 + kLatePerPhase) << waited_after_kill << " queries after the kill waited";
+  EXPECT_GE(sidecar.counters().breaker_skips, 15u);
   server->Kill();  // reap
   const auto misses_dead = sidecar.counters().misses() - misses_before;
   EXPECT_GE(misses_dead, 19u);
