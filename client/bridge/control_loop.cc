@@ -1,6 +1,7 @@
 #include "client/bridge/control_loop.h"
 
 #include <algorithm>
+#include <array>
 #include <charconv>
 #include <chrono>
 #include <cmath>
@@ -80,6 +81,10 @@ Status ControlLoopConfig::Validate() const {
   if (n_exec < 1) return Status::InvalidArgument("control loop: n_exec must be >= 1");
   if (max_ticks < 1) return Status::InvalidArgument("control loop: max_ticks must be >= 1");
   if (!(watchdog_periods >= 1.5)) return Status::InvalidArgument("control loop: watchdog_periods must be >= 1.5");
+  if (lead_ticks < -1 || lead_ticks > n_exec - 1) {
+    return Status::InvalidArgument("control loop: lead_ticks must be -1 (auto) or in [0, n_exec - 1]");
+  }
+  if (!(lead_margin_ms >= 0.0)) return Status::InvalidArgument("control loop: lead_margin_ms must be >= 0");
   if (stale_state_ticks < 1) return Status::InvalidArgument("control loop: stale_state_ticks must be >= 1");
   if (!(end_episode_timeout_s >= 0.0)) return Status::InvalidArgument("control loop: end_episode_timeout_s must be >= 0");
   if (!guidance.empty() && guidance != "on" && guidance != "off") {
@@ -105,9 +110,9 @@ std::string EpisodeReport::Summary() const {
   const double held_pct = ticks > 0 ? 100.0 * held_ticks / ticks : 0.0;
   std::snprintf(buf, sizeof(buf),
                 "stop %s, ticks %d, rows %d, held %d (%.1f %%), clipped %d, rejected %d, chunks %d, failed %d, "
-                "reconnects %d, guided %d, tick error p50/p99/max %.2f/%.2f/%.2f ms, chunk latency p50/p99/max %.1f/%.1f/%.1f ms",
+                "reconnects %d, lead %d, late chunks %d, guided %d, tick error p50/p99/max %.2f/%.2f/%.2f ms, chunk latency p50/p99/max %.1f/%.1f/%.1f ms",
                 StopReasonName(stop), ticks, rows_sent, held_ticks, held_pct, clipped_rows, rejected_rows, chunks,
-                failed_requests, reconnects, guided_chunks, tick_error_p50_ms, tick_error_p99_ms, tick_error_max_ms,
+                failed_requests, reconnects, max_lead_ticks, late_chunks, guided_chunks, tick_error_p50_ms, tick_error_p99_ms, tick_error_max_ms,
                 chunk_latency_p50_ms, chunk_latency_p99_ms, chunk_latency_max_ms);
   return buf;
 }
@@ -146,8 +151,10 @@ Result<EpisodeReport> ControlLoop::RunEpisode(const std::string& episode) {
   request.episode.reserve(episode.size() + 16);
   ChunkReply reply;
   reply.actions.reserve(4096);
-  std::vector<float> chunk;
+  std::vector<float> chunk;  // the chunk being executed
   chunk.reserve(4096);
+  std::vector<float> next_chunk;  // the next one, arrived while the current one still runs
+  next_chunk.reserve(4096);
   std::string server_key = episode;
   server_key.reserve(episode.size() + 16);
 
@@ -169,8 +176,30 @@ Result<EpisodeReport> ControlLoop::RunEpisode(const std::string& episode) {
   bool first_request = true;
   int chunk_rows = 0;
   int next_row = 0;
+  int end_row = 0;  // the current chunk's rows [start, end_row) are executed
   bool chunk_live = false;
+  int next_rows = 0;
+  bool next_ready = false;
+  bool waiting_logged = false;  // this gap between chunks is counted in late_chunks
   int rows_since_request = 0;
+  // Rows sent after the observation of the request in flight but before it went out: the
+  // request goes at the end of a tick, its observation was read before that tick's row.
+  int rows_before_submit = 0;
+  bool sent_this_tick = false;
+  // The chunk latencies of the last requests, for the automatic lead.
+  std::array<double, 8> recent_latency{};
+  std::size_t latency_count = 0;
+  const double period_ms = Ms(period);
+  auto lead = [&]() -> int {
+    if (config_.lead_ticks >= 0) return config_.lead_ticks;
+    double worst = 0.0;
+    for (std::size_t i = 0; i < std::min(latency_count, recent_latency.size()); ++i) {
+      worst = std::max(worst, recent_latency[i]);
+    }
+    const int ticks = static_cast<int>(std::ceil((worst + config_.lead_margin_ms) / period_ms));
+    const int most = config_.n_exec - 1;
+    return most < 1 ? 0 : std::clamp(ticks, 1, most);
+  };
   double last_timestamp = state.timestamp_s;
   int same_timestamp = 0;
   bool stopped = false;
@@ -188,6 +217,8 @@ Result<EpisodeReport> ControlLoop::RunEpisode(const std::string& episode) {
     if (!policy_->Submit(request).ok()) return false;
     outstanding = request.seq;
     requested_at = Clock::now();
+    rows_before_submit = sent_this_tick ? 1 : 0;
+    if (!end_episode && chunk_live) report.max_lead_ticks = std::max(report.max_lead_ticks, end_row - next_row);
     first_request = false;
     rows_since_request = 0;
     request.executed.clear();
@@ -198,6 +229,7 @@ Result<EpisodeReport> ControlLoop::RunEpisode(const std::string& episode) {
       if (reply.seq != outstanding) continue;  // from a request the loop gave up on
       outstanding = 0;
       latencies.push_back(reply.latency_ms);
+      recent_latency[latency_count++ % recent_latency.size()] = reply.latency_ms;
       if (reply.episode_id >= 0 && (report.episode_ids.empty() || report.episode_ids.back() != reply.episode_id)) {
         if (report.episode_ids.size() < report.episode_ids.capacity()) {
           report.episode_ids.push_back(reply.episode_id);
@@ -208,21 +240,30 @@ Result<EpisodeReport> ControlLoop::RunEpisode(const std::string& episode) {
       const bool shape_ok = reply.row_dim == row_dim && reply.horizon >= 1 &&
                             reply.actions.size() == static_cast<std::size_t>(reply.horizon) * row_dim;
       if (!reply.status.ok() || !shape_ok) {
-        ++report.failed_requests;
-        chunk_live = false;
+        ++report.failed_requests;  // the current chunk's rows still run; then a new request
         continue;
       }
       ++report.chunks;
       report.guided_chunks += reply.guided ? 1 : 0;
       report.max_success_windows = std::max(report.max_success_windows, reply.success_windows);
       report.max_failure_windows = std::max(report.max_failure_windows, reply.failure_windows);
-      chunk.swap(reply.actions);
-      chunk_rows = reply.horizon;
-      // Rows sent since this chunk was requested came from the previous chunk: the new one
-      // starts where the arm now is in its plan.
-      next_row = std::min(rows_since_request, std::min(config_.n_exec, chunk_rows) - 1);
-      chunk_live = true;
+      next_chunk.swap(reply.actions);
+      next_rows = reply.horizon;
+      next_ready = true;
     }
+  };
+  // At the boundary: the chunk that arrived takes over. Rows sent since its observation was
+  // read (the row of the request's own tick, and those since the request) came from the
+  // previous chunk, so it starts at the matching row of its plan and runs n_exec rows (fewer
+  // when its horizon ends first).
+  auto switch_chunk = [&]() {
+    chunk.swap(next_chunk);
+    chunk_rows = next_rows;
+    next_ready = false;
+    next_row = std::min(rows_before_submit + rows_since_request, chunk_rows - 1);
+    end_row = std::min(next_row + config_.n_exec, chunk_rows);
+    chunk_live = true;
+    waiting_logged = false;
   };
 
   (void)submit(false);
@@ -284,13 +325,18 @@ Result<EpisodeReport> ControlLoop::RunEpisode(const std::string& episode) {
         first_request = true;
         outstanding = 0;
         chunk_live = false;
+        next_ready = false;
       }
       take_replies(true);
-      if (!policy_->connected()) chunk_live = false;  // the server is gone: hold now
+      if (!policy_->connected()) chunk_live = next_ready = false;  // the server is gone: hold now
+      if (!chunk_live && next_ready) switch_chunk();
+      if (!chunk_live && outstanding != 0 && !waiting_logged && report.chunks > 0) {
+        ++report.late_chunks;  // the previous chunk ran out before this one arrived
+        waiting_logged = true;
+      }
 
       bool sent = false;
-      const int usable = std::min(config_.n_exec, chunk_rows);
-      while (chunk_live && next_row < usable && !sent) {
+      while (chunk_live && next_row < end_row && !sent) {
         JointCommand command;
         const std::size_t row_start = static_cast<std::size_t>(next_row) * row_dim;
         const std::size_t out = report.executed.size();
@@ -319,7 +365,8 @@ Result<EpisodeReport> ControlLoop::RunEpisode(const std::string& episode) {
         sent = true;
       }
       if (stopped) break;
-      if (chunk_live && next_row >= usable) chunk_live = false;
+      sent_this_tick = sent;
+      if (chunk_live && next_row >= end_row) chunk_live = false;
       if (!sent) {
         (void)arm_->Hold();
         ++report.held_ticks;
@@ -335,8 +382,10 @@ Result<EpisodeReport> ControlLoop::RunEpisode(const std::string& episode) {
         stopped = true;
         break;
       }
-      // The current chunk is used up: ask for the next one now.
-      if (!chunk_live && outstanding == 0 && policy_->connected()) {
+      // Ask for the next chunk while `lead` rows of the current one remain (or now, when
+      // it is used up), unless one is in flight or already here.
+      const bool due = !chunk_live || end_row - next_row <= lead();
+      if (due && outstanding == 0 && !next_ready && policy_->connected()) {
         if (task_->Fill(state, &request.observation).ok()) (void)submit(false);
       }
     }

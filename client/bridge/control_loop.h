@@ -1,7 +1,9 @@
 // ControlLoop: the bridge's fixed-rate robot loop (SPEC §11, docs/bridge.md). Each tick
 // (50 Hz by default) it reads the arm, takes a chunk if one arrived, sends the next row of
-// the current chunk through the SafetyStage (or holds), and asks for the next chunk as soon
-// as the current one's n_exec rows are sent. Chunks come from a PolicyConnection, which
+// the current chunk through the SafetyStage (or holds), and asks for the next chunk while
+// `lead` rows of the current one remain, so that it arrives while they execute; the new
+// chunk takes over at the boundary, at the row that matches the rows sent since it was
+// requested. Chunks come from a PolicyConnection, which
 // never blocks: a late chunk, a dead server or a failed request make the arm hold, and the
 // loop keeps its rate. A watchdog thread damps the arm when a tick overruns, and an
 // emergency stop (EmergencyStop(), async-signal-safe) damps it within one tick.
@@ -40,8 +42,15 @@ struct ControlLoopConfig {
   double end_episode_timeout_s = 2;  // wait for the end_episode reply after the last tick
   std::string task;                  // traceflow/task ("" = the server's default: the prompt)
   std::string guidance;              // traceflow/guidance: "on", "off" or "" (server's choice)
+  // Request the next chunk when this many of the current chunk's rows remain to be sent
+  // (docs/bridge.md, "Requesting ahead"). -1 (default): from the measured chunk latency,
+  // ceil((the largest of the last 8 latencies + lead_margin_ms) / period), at least 1; 0:
+  // after the last row (the chunk then has one tick to arrive). At most n_exec − 1.
+  int lead_ticks = -1;
+  double lead_margin_ms = 10.0;
 
-  // OK when the rate is in (0, 1000] Hz, n_exec ≥ 1, max_ticks ≥ 1, watchdog_periods ≥ 1.5.
+  // OK when the rate is in (0, 1000] Hz, n_exec ≥ 1, max_ticks ≥ 1, watchdog_periods ≥ 1.5,
+  // lead_ticks in [-1, n_exec − 1], lead_margin_ms ≥ 0.
   Status Validate() const;
 };
 
@@ -61,6 +70,8 @@ struct EpisodeReport {
   int chunks = 0;                        // chunks received
   int failed_requests = 0;               // replies with an error, malformed chunks
   int reconnects = 0;                    // new server connections during the episode
+  int max_lead_ticks = 0;                // the largest lead a request went out with
+  int late_chunks = 0;                   // switches where the next chunk had not arrived (holds followed)
   double tick_error_p50_ms = 0, tick_error_p99_ms = 0, tick_error_max_ms = 0;  // tick start − its deadline
   double chunk_latency_p50_ms = 0, chunk_latency_p99_ms = 0, chunk_latency_max_ms = 0;
   int guided_chunks = 0;                 // chunks the server guided (traceflow.guided)

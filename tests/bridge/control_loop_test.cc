@@ -10,6 +10,7 @@
 
 #include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <limits>
 #include <thread>
 
@@ -95,11 +96,13 @@ TEST(ControlLoop, NonFiniteAndOutOfLimitRowsNeverReachTheArm) {
     WalkChunk(request, reply);
     const float nan = std::numeric_limits<float>::quiet_NaN();
     const float inf = std::numeric_limits<float>::infinity();
+    // Rows 1 and 2: a chunk starts at row 0 (the first) or 1 (the row of its request's own
+    // tick came after its observation), so both are always executed.
     switch (calls++ % 4) {
-      case 0: reply->actions[0] = nan; break;
-      case 1: reply->actions[3 + 1] = -inf; break;
-      case 2: reply->actions[0] = 50.0f; reply->actions[3] = -50.0f; break;
-      default: reply->actions[2] = 9.0f; break;
+      case 0: reply->actions[3] = nan; break;
+      case 1: reply->actions[6 + 1] = -inf; break;
+      case 2: reply->actions[3] = 50.0f; reply->actions[6] = -50.0f; break;
+      default: reply->actions[3 + 2] = 9.0f; break;
     }
   });
   FreeTask task;
@@ -177,9 +180,11 @@ TEST(ControlLoop, LateChunksHoldWithoutBlockingTheLoop) {
   const SafetyLimits limits = TwoJointLimits();
   RecordingArm arm(limits);
   FakePolicyConnection policy(WalkChunk);
-  policy.set_delay_ms(150);  // far past a tick
+  policy.set_delay_ms(150);  // far past a tick, and past any lead (at most n_exec − 1 = 3 ticks)
   FreeTask task;
-  ControlLoop loop(FastConfig(40), limits, &arm, &policy, &task);
+  ControlLoopConfig config = FastConfig(40);
+  config.lead_ticks = 0;  // request after the last row: every chunk is 150 ms late
+  ControlLoop loop(config, limits, &arm, &policy, &task);
   auto report = loop.RunEpisode("ep-late");
   ASSERT_TRUE(report.ok());
   EXPECT_EQ(report->ticks, 40);
@@ -188,6 +193,97 @@ TEST(ControlLoop, LateChunksHoldWithoutBlockingTheLoop) {
   EXPECT_GT(report->chunk_latency_p50_ms, 140.0);
   // Holds do not stretch the ticks: at most a few late ones on a loaded machine.
   EXPECT_LT(report->tick_error_p50_ms, kPeriodMs / 2);
+}
+
+// Requesting ahead (ControlLoopConfig::lead_ticks): a server that takes 30 ms (one and a
+// half ticks) per chunk. Requested after the last row (lead 0), every chunk makes the arm
+// hold; requested while rows of the current chunk remain (the automatic lead from the
+// measured latency), only the first chunk of the episode is waited for. Either way each
+// request reports exactly the rows sent since the previous one, and each new chunk starts
+// at the row matching the rows sent since its observation was read (WalkChunk's rows are
+// absolute positions from the observed state, so the arm walks on by exactly 0.01 per row:
+// a start one row early repeats a position, one row late skips one).
+struct LeadRun {
+  EpisodeReport report;
+  std::vector<ChunkRequest> requests;
+  std::vector<float> joint0;  // joint 0 of every command the arm received
+};
+
+LeadRun RunWithLead(int lead_ticks, int ticks) {
+  const SafetyLimits limits = TwoJointLimits();
+  RecordingArm arm(limits);
+  FakePolicyConnection policy(WalkChunk);
+  policy.set_delay_ms(30);
+  FreeTask task;
+  ControlLoopConfig config = FastConfig(ticks);
+  config.lead_ticks = lead_ticks;
+  ControlLoop loop(config, limits, &arm, &policy, &task);
+  auto report = loop.RunEpisode("ep-lead");
+  EXPECT_TRUE(report.ok()) << report.status().ToString();
+  LeadRun run;
+  if (!report.ok()) return run;
+  run.report = *report;
+  run.requests = policy.Requests();
+  for (const JointCommand& c : arm.commands) run.joint0.push_back(c.position[0]);
+  EXPECT_EQ(static_cast<int>(arm.commands.size()), run.report.rows_sent);
+  return run;
+}
+
+void ExpectExactReportsAndAlignedStarts(const LeadRun& run) {
+  std::vector<float> reported;
+  for (const ChunkRequest& r : run.requests) {
+    ASSERT_EQ(r.executed.size(), static_cast<std::size_t>(r.n_exec) * 3);
+    reported.insert(reported.end(), r.executed.begin(), r.executed.end());
+  }
+  EXPECT_EQ(reported, run.report.executed) << "the reported rows are exactly the rows sent, in order";
+  // Commands walk up 0.01 per row, across every takeover.
+  ASSERT_GT(run.joint0.size(), 20u);
+  for (std::size_t i = 1; i < run.joint0.size(); ++i) {
+    const float step = run.joint0[i] - run.joint0[i - 1];
+    EXPECT_NEAR(step, 0.01f, 1e-4f) << "row " << i;
+  }
+}
+
+TEST(ControlLoop, RequestingAheadRemovesTheHoldsOfASlowServer) {
+  constexpr int kTicks = 60;
+  const LeadRun at_boundary = RunWithLead(0, kTicks);
+  const LeadRun ahead = RunWithLead(-1, kTicks);
+  std::printf("lead 0: %s\nlead auto: %s\n", at_boundary.report.Summary().c_str(), ahead.report.Summary().c_str());
+  // Lead 0: each chunk arrives a tick or two after the previous one ran out.
+  EXPECT_GE(at_boundary.report.held_ticks, 10);
+  EXPECT_GE(at_boundary.report.late_chunks, 6);
+  // Ahead: the first chunk is waited for (30 ms: two ticks), later ones are already there;
+  // one late chunk is tolerated for a scheduling hiccup on a loaded machine.
+  EXPECT_LE(ahead.report.late_chunks, 1);
+  EXPECT_LE(ahead.report.held_ticks, 3 + 2 * ahead.report.late_chunks);
+  EXPECT_EQ(ahead.report.held_ticks + ahead.report.rows_sent, kTicks);
+  EXPECT_GE(ahead.report.max_lead_ticks, 2) << "30 ms + 10 ms margin at 20 ms ticks: two rows ahead";
+  EXPECT_LE(ahead.report.max_lead_ticks, 3);
+  // Each chunk runs n_exec (4) rows, so once the lead is steady every request reports 4
+  // rows; the first chunk's request goes out `lead` rows early (fewer), and so does one
+  // whose lead grew with the measured latency.
+  ASSERT_GE(ahead.requests.size(), 8u);
+  EXPECT_EQ(ahead.requests.front().n_exec, 0);
+  EXPECT_TRUE(ahead.requests.back().end_episode);
+  int full = 0;
+  for (std::size_t i = 1; i + 1 < ahead.requests.size(); ++i) {
+    EXPECT_GE(ahead.requests[i].n_exec, 1) << "request " << i;
+    EXPECT_LE(ahead.requests[i].n_exec, 4) << "request " << i;
+    full += ahead.requests[i].n_exec == 4;
+  }
+  EXPECT_GE(full, static_cast<int>(ahead.requests.size()) - 5);
+  ExpectExactReportsAndAlignedStarts(at_boundary);
+  ExpectExactReportsAndAlignedStarts(ahead);
+}
+
+TEST(ControlLoop, LeadTicksOutsideTheChunkIsRefused) {
+  ControlLoopConfig config = FastConfig(10);
+  config.lead_ticks = config.n_exec;
+  EXPECT_EQ(config.Validate().code(), StatusCode::kInvalidArgument);
+  config.lead_ticks = -2;
+  EXPECT_EQ(config.Validate().code(), StatusCode::kInvalidArgument);
+  config.lead_ticks = config.n_exec - 1;
+  EXPECT_TRUE(config.Validate().ok());
 }
 
 TEST(ControlLoop, EmergencyStopDampsWithinOneTick) {
