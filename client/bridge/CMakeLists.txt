@@ -2,7 +2,7 @@
 # the fixed-rate ControlLoop, the simulated packing scene. Files named *_main.cc become
 # executables. arx5_arm.cc needs arx5-sdk and is built only with TRACEFLOW_WITH_ARX5.
 file(GLOB TRACEFLOW_BRIDGE_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cc)
-list(FILTER TRACEFLOW_BRIDGE_SOURCES EXCLUDE REGEX ".*(_main|arx5_arm|ws_client)\\.cc$")
+list(FILTER TRACEFLOW_BRIDGE_SOURCES EXCLUDE REGEX ".*(_main|arx5_arm|ws_client|v4l2_camera)\\.cc$")
 
 # websocketpp 0.8.2 does not compile as C++20 with GCC 12 (template-ids on constructors):
 # the WebSocket client is its own C++17 target whose header uses std types only.
@@ -17,6 +17,20 @@ add_library(traceflow_bridge ${TRACEFLOW_BRIDGE_SOURCES})
 target_link_libraries(traceflow_bridge
   PUBLIC traceflow_common traceflow_mock traceflow_openpi_wire Threads::Threads
   PRIVATE traceflow_bridge_wsclient traceflow_warnings)
+
+# V4l2Camera (docs/bridge.md, "Cameras"): Video4Linux2 through the kernel's own header
+# linux/videodev2.h, no library. On by default where the header exists (Linux), so CI's
+# build compiles it; traceflow-bridge then offers --camera KEY=v4l2:/dev/videoN.
+include(CheckIncludeFileCXX)
+check_include_file_cxx(linux/videodev2.h TRACEFLOW_HAVE_VIDEODEV2_H)
+option(TRACEFLOW_WITH_V4L2 "Build the V4L2 camera backend (needs linux/videodev2.h)" ${TRACEFLOW_HAVE_VIDEODEV2_H})
+if(TRACEFLOW_WITH_V4L2)
+  if(NOT TRACEFLOW_HAVE_VIDEODEV2_H)
+    message(FATAL_ERROR "TRACEFLOW_WITH_V4L2=ON needs linux/videodev2.h (Debian: linux-libc-dev)")
+  endif()
+  target_sources(traceflow_bridge PRIVATE v4l2_camera.cc)
+  target_compile_definitions(traceflow_bridge PUBLIC TRACEFLOW_HAVE_V4L2=1)
+endif()
 
 # Arx5Arm. With the real SDK: -DTRACEFLOW_WITH_ARX5=ON -DARX5_SDK_DIR=<arx5-sdk checkout,
 # built>; traceflow-bridge then offers --arm arx5. The tests build the same adapter against

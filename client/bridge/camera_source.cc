@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <string>
 
 namespace traceflow::bridge {
 
@@ -60,6 +61,86 @@ Status ResizeWithPad(const Image& src, int height, int width, Image* dst) {
         out[c] = static_cast<std::uint8_t>(std::clamp(std::lround(v), 0L, 255L));
       }
     }
+  }
+  return Status::Ok();
+}
+
+namespace {
+
+std::uint8_t Clamp8(int v) { return static_cast<std::uint8_t>(std::clamp(v, 0, 255)); }
+
+Status CheckFrame(std::size_t bytes, int width, int height, int bytes_per_line, int min_line, const char* what) {
+  if (width < 1 || height < 1) return Status::InvalidArgument(std::string(what) + ": frame size must be >= 1");
+  if (bytes_per_line < min_line) {
+    return Status::InvalidArgument(std::string(what) + ": bytes_per_line " + std::to_string(bytes_per_line) +
+                                   " is less than a row (" + std::to_string(min_line) + ")");
+  }
+  // The last row needs only its pixels, not the padding after them.
+  const std::size_t need = static_cast<std::size_t>(height - 1) * static_cast<std::size_t>(bytes_per_line) +
+                           static_cast<std::size_t>(min_line);
+  if (bytes < need) {
+    return Status::InvalidArgument(std::string(what) + ": " + std::to_string(bytes) + " bytes, a " +
+                                   std::to_string(width) + "x" + std::to_string(height) + " frame needs " +
+                                   std::to_string(need));
+  }
+  return Status::Ok();
+}
+
+}  // namespace
+
+Status YuyvToRgb(const std::uint8_t* data, std::size_t bytes, int width, int height, int bytes_per_line, Image* rgb) {
+  if (width % 2 != 0) return Status::InvalidArgument("yuyv: the width must be even");
+  if (data == nullptr) return Status::InvalidArgument("yuyv: no data");
+  TF_RETURN_IF_ERROR(CheckFrame(bytes, width, height, bytes_per_line, 2 * width, "yuyv"));
+  rgb->height = height;
+  rgb->width = width;
+  rgb->channels = 3;
+  rgb->pixels.resize(static_cast<std::size_t>(height) * width * 3);
+  std::uint8_t* out = rgb->pixels.data();
+  for (int y = 0; y < height; ++y) {
+    const std::uint8_t* row = data + static_cast<std::size_t>(y) * bytes_per_line;
+    for (int x = 0; x < width; x += 2) {
+      const int y0 = row[2 * x] - 16, u = row[2 * x + 1] - 128, y1 = row[2 * x + 2] - 16, v = row[2 * x + 3] - 128;
+      // BT.601 limited range, fixed point (x256): R = 1.164 Y + 1.596 V, G = 1.164 Y − 0.392 U
+      // − 0.813 V, B = 1.164 Y + 2.017 U.
+      for (int yy : {y0, y1}) {
+        const int c = 298 * yy + 128;
+        *out++ = Clamp8((c + 409 * v) >> 8);
+        *out++ = Clamp8((c - 100 * u - 208 * v) >> 8);
+        *out++ = Clamp8((c + 516 * u) >> 8);
+      }
+    }
+  }
+  return Status::Ok();
+}
+
+Status PackedRgbToImage(const std::uint8_t* data, std::size_t bytes, int width, int height, int bytes_per_line,
+                        Image* rgb) {
+  if (data == nullptr) return Status::InvalidArgument("rgb24: no data");
+  TF_RETURN_IF_ERROR(CheckFrame(bytes, width, height, bytes_per_line, 3 * width, "rgb24"));
+  rgb->height = height;
+  rgb->width = width;
+  rgb->channels = 3;
+  rgb->pixels.resize(static_cast<std::size_t>(height) * width * 3);
+  for (int y = 0; y < height; ++y) {
+    const std::uint8_t* row = data + static_cast<std::size_t>(y) * bytes_per_line;
+    std::copy(row, row + 3 * width, rgb->pixels.begin() + static_cast<std::ptrdiff_t>(y) * width * 3);
+  }
+  return Status::Ok();
+}
+
+CameraObservation::CameraObservation(EpisodeTask* inner, std::vector<std::pair<std::string, CameraSource*>> cameras,
+                                     int height, int width)
+    : inner_(inner), cameras_(std::move(cameras)), height_(height), width_(width) {}
+
+Status CameraObservation::Fill(const ArmState& arm, Observation* observation) {
+  TF_RETURN_IF_ERROR(inner_->Fill(arm, observation));
+  for (auto& [key, camera] : cameras_) {
+    Status s = camera->Capture(&frame_);
+    if (s.ok()) s = ResizeWithPad(frame_, height_, width_, &sized_);
+    if (!s.ok()) return s.WithContext("camera " + key);
+    ObservationArray& a = observation->Array(key, ObservationArray::Dtype::kUint8, {height_, width_, 3});
+    a.u8.assign(sized_.pixels.begin(), sized_.pixels.end());  // same size every frame: no allocation
   }
   return Status::Ok();
 }

@@ -1,5 +1,7 @@
 #include "client/bridge/packing_scene.h"
 
+#include <algorithm>
+#include <cmath>
 #include <utility>
 
 namespace traceflow::bridge {
@@ -96,5 +98,54 @@ Status PackingScene::AfterTick(const ArmState& /*arm*/, bool row_sent) {
 bool PackingScene::done() const { return env_ && env_->done(); }
 
 mock::EpisodeOutcome PackingScene::outcome() const { return env_ ? env_->Outcome() : mock::EpisodeOutcome{}; }
+
+}  // namespace traceflow::bridge
+
+namespace traceflow::bridge {
+
+Status PackingSceneCamera::Capture(Image* image) {
+  if (height_ < 1 || width_ < 1) return Status::InvalidArgument("scene camera: size must be >= 1");
+  const mock::PackingEnv* env = scene_->env();
+  if (env == nullptr) return Status::Unavailable("scene camera: the scene has no episode yet (Reset first)");
+  const mock::Observation o = env->Observe();
+  const mock::PackingTaskConfig& task = scene_->task();
+  image->height = height_;
+  image->width = width_;
+  image->channels = 3;
+  image->pixels.assign(static_cast<std::size_t>(height_) * width_ * 3, 60);  // the table: dark grey
+  // Table units → pixels: [−1, 1] spans the height; y points up.
+  const double scale = 0.5 * height_;
+  const double cx = 0.5 * width_, cy = 0.5 * height_;
+  auto put = [&](int px, int py, std::uint8_t r, std::uint8_t g, std::uint8_t b) {
+    if (px < 0 || py < 0 || px >= width_ || py >= height_) return;
+    std::uint8_t* p = &image->pixels[(static_cast<std::size_t>(py) * width_ + px) * 3];
+    p[0] = r;
+    p[1] = g;
+    p[2] = b;
+  };
+  // Fills the pixels whose centre is within [r_in, r_out] of (x, y) (square: max norm).
+  auto shape = [&](double x, double y, double r_in, double r_out, bool square, std::uint8_t r, std::uint8_t g,
+                   std::uint8_t b) {
+    const double px = cx + x * scale, py = cy - y * scale, ro = r_out * scale, ri = r_in * scale;
+    for (int yy = static_cast<int>(py - ro) - 1; yy <= static_cast<int>(py + ro) + 1; ++yy) {
+      for (int xx = static_cast<int>(px - ro) - 1; xx <= static_cast<int>(px + ro) + 1; ++xx) {
+        const double dx = xx + 0.5 - px, dy = yy + 0.5 - py;
+        const double d = square ? std::max(std::fabs(dx), std::fabs(dy)) : std::sqrt(dx * dx + dy * dy);
+        if (d <= ro && d >= ri) put(xx, yy, r, g, b);
+      }
+    }
+  };
+  shape(o.box.x, o.box.y, 0.0, task.box_radius, true, 40, 70, 200);
+  static constexpr std::uint8_t kFruitColour[mock::kFruitCount][3] = {{220, 40, 40}, {40, 200, 60}, {230, 210, 40}};
+  const double fruit_r = std::max(0.03, 0.75 * task.grasp_radius);
+  for (int i = 0; i < mock::kFruitCount; ++i) {
+    const auto& c = kFruitColour[i];
+    const mock::Vec2 at = o.held == i ? o.ee : o.fruit[static_cast<std::size_t>(i)];
+    shape(at.x, at.y, 0.0, fruit_r, false, c[0], c[1], c[2]);
+  }
+  const bool closed = o.gripper > 0.5;
+  shape(o.ee.x, o.ee.y, closed ? 0.0 : 0.035, 0.05, false, 250, 250, 250);
+  return Status::Ok();
+}
 
 }  // namespace traceflow::bridge

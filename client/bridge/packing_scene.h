@@ -20,6 +20,7 @@
 #include <vector>
 #include <string>
 
+#include "client/bridge/camera_source.h"
 #include "client/bridge/observation.h"
 #include "client/bridge/safety_stage.h"
 #include "client/bridge/sim_arm.h"
@@ -48,6 +49,7 @@ class PackingScene : public EpisodeTask {
   // The episode's outcome by the task's success check (final once done()).
   mock::EpisodeOutcome outcome() const;
   const mock::PackingEnv* env() const { return env_.get(); }
+  const mock::PackingTaskConfig& task() const { return task_; }
   // The mock VLM state (mock::VlmStateEncoder, noise-free) of the scene before each tick
   // that sent a row: rows × state_dim, the head inputs of the episode's local trace file.
   const std::vector<float>& head_inputs() const { return head_inputs_; }
@@ -61,6 +63,25 @@ class PackingScene : public EpisodeTask {
   JointVector last_position_{};
   std::optional<mock::VlmStateEncoder> encoder_;
   std::vector<float> head_inputs_;
+};
+
+// A synthetic camera looking down on a PackingScene: the table [−1, 1]² fills the frame's
+// height, centred (a 4:3 frame such as 240 × 320 leaves side bars, as a real camera's does
+// after resize-with-pad). Drawn each Capture from the scene's current state: the box (blue
+// square of box_radius), the fruits (0 red, 1 green, 2 yellow discs; a held one at the
+// gripper), the gripper (white ring, filled when closed). Frames therefore change with the
+// scene, for tests and the simulated deployment (`--camera KEY=scene`).
+class PackingSceneCamera : public CameraSource {
+ public:
+  // `scene` must outlive the camera.
+  PackingSceneCamera(const PackingScene* scene, int height = 240, int width = 320)
+      : scene_(scene), height_(height), width_(width) {}
+  Status Capture(Image* image) override;
+
+ private:
+  const PackingScene* scene_;
+  int height_;
+  int width_;
 };
 
 }  // namespace traceflow::bridge

@@ -24,11 +24,15 @@
 #include <vector>
 
 #include "client/admin/trace_files.h"
+#include "client/bridge/camera_source.h"
 #include "client/bridge/control_loop.h"
 #include "client/bridge/packing_scene.h"
 #include "client/bridge/sim_arm.h"
 #include "client/bridge/websocket_policy_connection.h"
 #include "client/trace_bank_client.h"
+#ifdef TRACEFLOW_HAVE_V4L2
+#include "client/bridge/v4l2_camera.h"
+#endif
 #ifdef TRACEFLOW_HAVE_ARX5
 #include "client/bridge/arx5_arm.h"
 #endif
@@ -151,6 +155,8 @@ int main(int argc, char** argv) {
   double rate_hz = 50.0;
   int n_exec = 5;
   int max_ticks = 0;
+  int lead_ticks = -1;
+  double lead_margin_ms = 10.0;
   std::uint64_t seed = 1;
   std::string task = "packing";
   std::string guidance;
@@ -159,6 +165,8 @@ int main(int argc, char** argv) {
   std::string episode_prefix;
   double connect_timeout_s = 30.0;
   std::string arx5_model, arx5_interface;
+  std::vector<std::string> camera_specs;
+  int image_size = 224;
   app.add_option("--arm", arm_kind, "sim (the packing scene on SimArm) or arx5")->required()->check(CLI::IsMember({"sim", "arx5"}));
   app.add_option("--policy", policy_uri, "policy server URI")->capture_default_str();
   app.add_option("--bank-endpoint", bank_endpoint, "tracebank-server endpoint for labels (FinishEpisode); empty: no labels sent");
@@ -167,6 +175,12 @@ int main(int argc, char** argv) {
       ->capture_default_str()->check(CLI::IsMember({"terminal", "sim"}));
   app.add_option("--rate-hz", rate_hz, "control rate")->capture_default_str();
   app.add_option("--n-exec", n_exec, "rows of each chunk executed")->capture_default_str();
+  app.add_option("--lead-ticks", lead_ticks,
+                 "request the next chunk when this many rows of the current one remain (-1: from the measured "
+                 "chunk latency + --lead-margin-ms; 0: after the last row)")
+      ->capture_default_str();
+  app.add_option("--lead-margin-ms", lead_margin_ms, "margin over the measured chunk latency for --lead-ticks -1")
+      ->capture_default_str();
   app.add_option("--max-ticks", max_ticks, "tick limit per episode (0: the task's step limit + 60 for sim, 1500 for a robot)");
   app.add_option("--seed", seed, "first layout seed of the simulated scene (episode i uses seed + i)")->capture_default_str();
   app.add_option("--task", task, "traceflow/task sent with every request")->capture_default_str();
@@ -178,6 +192,12 @@ int main(int argc, char** argv) {
   app.add_option("--connect-timeout", connect_timeout_s, "seconds to wait for the policy server at start")->capture_default_str();
   app.add_option("--arx5-model", arx5_model, "ARX robot model, X5 or L5 (required with --arm arx5; no default)");
   app.add_option("--arx5-interface", arx5_interface, "CAN interface, e.g. can0 (required with --arm arx5; no default)");
+  app.add_option("--camera", camera_specs,
+                 "KEY=SOURCE, repeatable: an image under observation key KEY (e.g. observation/image), SOURCE "
+                 "scene (sim: the scene seen from above), synthetic (a moving gradient) or v4l2:/dev/videoN");
+  app.add_option("--image-size", image_size, "images are resized with padding to this square size (openpi: 224)")
+      ->capture_default_str()
+      ->check(CLI::Range(16, 2048));
   CLI11_PARSE(app, argc, argv);
   if (arm_kind == "arx5" && label_from == "sim") {
     std::cerr << "error: --label-from sim needs --arm sim\n";
@@ -262,9 +282,56 @@ int main(int argc, char** argv) {
   std::cout << "connected to " << policy_uri << " (horizon " << meta.action_horizon << ", action_dim "
             << meta.action_dim << (meta.traceflow ? ", bank " + meta.bank : std::string(", plain openpi")) << ")\n";
 
+  // Cameras: their frames join the task's observations (uint8 [S, S, 3], resized with padding).
+  std::vector<std::unique_ptr<CameraSource>> cameras;
+  std::vector<std::pair<std::string, CameraSource*>> camera_keys;
+  for (const std::string& spec : camera_specs) {
+    const auto eq = spec.find('=');
+    const std::string key = eq == std::string::npos ? "" : spec.substr(0, eq);
+    const std::string source = eq == std::string::npos ? "" : spec.substr(eq + 1);
+    if (key.empty() || source.empty()) {
+      std::cerr << "error: --camera wants KEY=SOURCE, got '" << spec << "'\n";
+      return 2;
+    }
+    if (source == "scene") {
+      if (!scene) {
+        std::cerr << "error: --camera " << key << "=scene needs --arm sim\n";
+        return 2;
+      }
+      cameras.push_back(std::make_unique<PackingSceneCamera>(scene.get()));
+    } else if (source == "synthetic") {
+      cameras.push_back(std::make_unique<SyntheticCamera>(480, 640));
+    } else if (source.rfind("v4l2:", 0) == 0) {
+#ifdef TRACEFLOW_HAVE_V4L2
+      V4l2CameraConfig camera_config;
+      camera_config.device = source.substr(5);
+      Result<std::unique_ptr<V4l2Camera>> opened = V4l2Camera::Open(camera_config);
+      if (!opened.ok()) {
+        std::cerr << "error: " << opened.status().ToString() << "\n";
+        return 1;
+      }
+      cameras.push_back(std::move(*opened));
+#else
+      std::cerr << "error: this traceflow-bridge was built without V4L2 (-DTRACEFLOW_WITH_V4L2=ON)\n";
+      return 2;
+#endif
+    } else {
+      std::cerr << "error: unknown camera source '" << source << "' (scene, synthetic, v4l2:/dev/videoN)\n";
+      return 2;
+    }
+    camera_keys.emplace_back(key, cameras.back().get());
+  }
+  std::unique_ptr<CameraObservation> with_cameras;
+  if (!camera_keys.empty()) {
+    with_cameras = std::make_unique<CameraObservation>(episode_task, camera_keys, image_size, image_size);
+    episode_task = with_cameras.get();
+  }
+
   ControlLoopConfig loop_config;
   loop_config.rate_hz = rate_hz;
   loop_config.n_exec = n_exec;
+  loop_config.lead_ticks = lead_ticks;
+  loop_config.lead_margin_ms = lead_margin_ms;
   loop_config.max_ticks = max_ticks;
   loop_config.task = task;
   loop_config.guidance = guidance;
