@@ -95,6 +95,8 @@ py::dict Counters(const sidecar::SidecarCounters& c) {
   d["steps_recorded"] = c.steps_recorded;
   d["record_failures"] = c.record_failures;
   d["episodes_abandoned"] = c.episodes_abandoned;
+  d["breaker_trips"] = c.breaker_trips;
+  d["breaker_skips"] = c.breaker_skips;
   return d;
 }
 

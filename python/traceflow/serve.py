@@ -15,7 +15,8 @@ run on that connection's worker thread, so a slow inference never stalls the eve
 (health checks, other connections). When a connection closes, its open episode is ended.
 
 The default policy is the torch mixture mock (traceflow.mock) shaped by the sidecar
-config's chunk; `--policy module:function` serves any openpi-style policy the function
+config's chunk; `--policy packing` serves the packing task's mock over the keys the robot
+bridge's simulated scene sends (traceflow.packing); `--policy module:function` serves any openpi-style policy the function
 returns (called once with no arguments; it must keep its model as `_model` or the function
 must return (policy, model)).
 """
@@ -189,9 +190,14 @@ def _load_policy(spec: Optional[str], chunk: dict, seed: int, device: str):
                                  robot_dim=int(chunk.get("robot_dim", chunk.get("dim", 3))), seed=seed,
                                  device=device)
         return policy, policy._model
+    if spec == "packing":
+        from traceflow.packing import PackingPolicy
+
+        policy = PackingPolicy(seed=seed, device=device)
+        return policy, policy._model
     module_name, _, function = spec.partition(":")
     if not function:
-        raise SystemExit(f"traceflow.serve: --policy must be 'mock' or 'module:function', got {spec!r}")
+        raise SystemExit(f"traceflow.serve: --policy must be 'mock', 'packing' or 'module:function', got {spec!r}")
     import importlib
 
     made = getattr(importlib.import_module(module_name), function)()
@@ -209,8 +215,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="the sidecar's JSON config (docs/sidecar.md); without it the policy runs unguided "
                         "and nothing is recorded")
     p.add_argument("--policy", default="mock",
-                   help="'mock' (default: the torch mixture mock shaped by the config's chunk) or "
-                        "module:function returning an openpi-style policy (or (policy, model))")
+                   help="'mock' (default: the torch mixture mock shaped by the config's chunk), 'packing' "
+                        "(traceflow.packing: the packing task's mock over the robot bridge's observation keys) "
+                        "or module:function returning an openpi-style policy (or (policy, model))")
     p.add_argument("--replan-interval", type=int, default=5,
                    help="n_exec assumed for requests without traceflow/* keys (default 5)")
     p.add_argument("--key", choices=("head_input", "token"), default="head_input",
