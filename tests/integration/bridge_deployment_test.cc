@@ -4,11 +4,15 @@
 // packing scene, through the WebSocket connection. A whole episode runs; the bank holds it
 // with exactly the rows the arm received (read back from the bank's SQLite file through
 // TraceStore); the label arrives; after `stack`, the next episode retrieves the stacked
-// round (windows beyond what round 0 can give).
+// round (windows beyond what round 0 can give). The policy server SIGKILLed mid-episode: the
+// arm holds within one tick, the loop keeps its rate, and the bridge reconnects to the
+// restarted server (a new server episode).
 #include <gtest/gtest.h>
 
+#include <atomic>
 #include <chrono>
 #include <cmath>
+#include <filesystem>
 #include <memory>
 #include <optional>
 #include <string>
@@ -51,12 +55,18 @@ class CommandLog : public bridge::RobotArm {
   Status ReadState(bridge::ArmState* s) override { return arm_->ReadState(s); }
   Status SendCommand(const bridge::JointCommand& c) override {
     commands.push_back(c);
+    command_times.push_back(std::chrono::steady_clock::now());
     return arm_->SendCommand(c);
   }
-  Status Hold() override { return arm_->Hold(); }
+  Status Hold() override {
+    hold_times.push_back(std::chrono::steady_clock::now());
+    return arm_->Hold();
+  }
   Status Damp() override { return arm_->Damp(); }
   Status GoHome() override { return arm_->GoHome(); }
   std::vector<bridge::JointCommand> commands;
+  std::vector<std::chrono::steady_clock::time_point> command_times;
+  std::vector<std::chrono::steady_clock::time_point> hold_times;
 
  private:
   bridge::SimArm* arm_;
@@ -111,9 +121,15 @@ struct Servers {
     ASSERT_TRUE(created.ok());
     admin.emplace(std::move(*created));
     ASSERT_NO_FATAL_FAILURE(MakeBank(*admin, work + "/head.safetensors"));
+    StartPolicyServer("0");
+  }
+  // Starts traceflow-policy-server on `port_arg` ("0": a free one) and reads its port.
+  void StartPolicyServer(const std::string& port_arg) {
     const std::string port_file = work + "/policy.port";
+    std::filesystem::remove(port_file);
+    port.clear();
     policy_pid = Spawn({TRACEFLOW_POLICY_SERVER_BINARY, "--bank", kBank, "--bank-endpoint", bank.endpoint(), "--port",
-                        "0", "--port-file", port_file},
+                        port_arg, "--port-file", port_file},
                        work + "/policy.log");
     ASSERT_GT(policy_pid, 0);
     for (int i = 0; i < 400 && port.empty(); ++i) {
@@ -217,6 +233,82 @@ TEST(BridgeDeployment, AnEpisodeIsRecordedAsSentLabeledAndItsStackedRoundRetriev
   } else {
     EXPECT_GT(second->max_failure_windows, 0) << second->Summary();
   }
+}
+
+// The real policy server SIGKILLed in the middle of an episode, restarted on the same port
+// half a second later: no command reaches the arm while it is gone, the arm holds from the
+// next tick on, the loop keeps its 50 Hz deadlines, and the bridge reconnects (the rest of
+// the episode is a new server episode, "<key>~1") and sends rows again.
+TEST(BridgeDeployment, ThePolicyServerKilledMidEpisodeHoldsAndTheBridgeReconnects) {
+  testing::TempDir dir("bridge-kill");
+  Servers servers(dir.path().string());
+  ASSERT_NO_FATAL_FAILURE(servers.Start());
+  const std::string port = servers.port;
+
+  bridge::WebSocketPolicyOptions ws;
+  ws.uri = "ws://127.0.0.1:" + port;
+  bridge::WebSocketPolicyConnection policy(ws);
+  ASSERT_TRUE(policy.Start().ok());
+  ASSERT_TRUE(policy.WaitConnected(20.0)) << policy.last_error();
+
+  const mock::PackingTaskConfig task;
+  auto sim = bridge::SimArm::Create(bridge::PackingScene::ArmConfig(task));
+  ASSERT_TRUE(sim.ok());
+  CommandLog arm(sim->get());
+  bridge::PackingScene scene(sim->get(), task);
+  bridge::ControlLoopConfig config;
+  config.n_exec = task.n_exec;
+  config.max_ticks = 100;  // 2 s: kill at 0.5 s, restart at 1.0 s
+  config.task = "packing";
+  config.watchdog_periods = 10.0;
+  bridge::ControlLoop loop(config, bridge::PackingScene::Limits(task), &arm, &policy, &scene);
+  ASSERT_TRUE(scene.Reset(7).ok());
+
+  std::atomic<bool> restarted{false};
+  std::chrono::steady_clock::time_point killed_at{}, restarted_at{};
+  std::thread killer([&] {
+    std::this_thread::sleep_for(500ms);
+    killed_at = std::chrono::steady_clock::now();
+    kill(servers.policy_pid, SIGKILL);
+    (void)WaitFor(servers.policy_pid, 5s);
+    std::this_thread::sleep_for(500ms);
+    servers.StartPolicyServer(port);
+    restarted_at = std::chrono::steady_clock::now();
+    restarted = true;
+  });
+  const auto t0 = std::chrono::steady_clock::now();
+  Result<bridge::EpisodeReport> report = loop.RunEpisode("it-kill");
+  const double elapsed_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  killer.join();
+  ASSERT_TRUE(report.ok()) << report.status().ToString();
+  ASSERT_TRUE(restarted);
+  ASSERT_EQ(servers.port, port) << "restarted on the same port";
+  if (report->stop == bridge::StopReason::kTaskDone) GTEST_SKIP() << "the episode ended before the kill";
+  EXPECT_EQ(report->stop, bridge::StopReason::kMaxTicks) << report->Summary();
+  EXPECT_EQ(report->ticks, 100);
+  // The rate: fixed deadlines, nothing waited on the dead server.
+  EXPECT_GE(elapsed_ms, 99 * 20.0);
+  EXPECT_LT(elapsed_ms, 100 * 20.0 + 300.0) << report->Summary();
+  EXPECT_LT(report->tick_error_p99_ms, 10.0) << report->Summary();
+  // Nothing reached the arm from one tick after the kill until the restart; it held.
+  int during = 0;
+  for (const auto& t : arm.command_times) {
+    if (t > killed_at + 25ms && t < restarted_at) ++during;
+  }
+  EXPECT_EQ(during, 0);
+  bool held_soon = false;
+  for (const auto& t : arm.hold_times) {
+    const double ms = std::chrono::duration<double, std::milli>(t - killed_at).count();
+    if (ms >= 0.0 && ms <= 20.0 + 10.0) held_soon = true;
+  }
+  EXPECT_TRUE(held_soon) << "the arm held within a tick of the kill";
+  // Reconnected: a second server episode, and rows again after the restart.
+  EXPECT_EQ(report->reconnects, 1) << report->Summary();
+  EXPECT_EQ(report->episode_ids.size(), 2u) << report->Summary();
+  int after = 0;
+  for (const auto& t : arm.command_times) after += t > restarted_at ? 1 : 0;
+  EXPECT_GT(after, 5) << report->Summary();
+  std::printf("%s\n", report->Summary().c_str());
 }
 
 #if defined(TRACEFLOW_BRIDGE_BINARY)
