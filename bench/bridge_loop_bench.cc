@@ -5,7 +5,13 @@
 // Starts the three processes it needs from the build tree (like deploy/sim-deployment.sh)
 // and runs the bridge's ControlLoop in this process on the simulated packing scene.
 //
-//   bridge_loop_bench [--build DIR] [--episodes N] [--demos M]
+// The loop requests ahead by default (lead from the measured chunk latency, docs/bridge.md
+// "Requesting ahead"); --lead-ticks 0 requests after the last row instead.
+//
+// --no-breaker gives the policy server a sidecar config with the circuit breaker off
+// (docs/sidecar.md): every query then waits its deadline on the killed bank.
+//
+//   bridge_loop_bench [--build DIR] [--episodes N] [--demos M] [--lead-ticks L] [--no-breaker]
 #include <fcntl.h>
 #include <signal.h>
 #include <spawn.h>
@@ -69,7 +75,8 @@ std::string WaitForFile(const std::string& path, double seconds) {
 
 struct Phase {
   std::vector<double> p50, p99, max, lat50, lat99;
-  long ticks = 0, held = 0, guided = 0, chunks = 0;
+  long ticks = 0, held = 0, guided = 0, chunks = 0, late = 0, successes = 0;
+  int max_lead = 0;
 };
 
 void Print(const char* name, const Phase& p) {
@@ -81,9 +88,11 @@ void Print(const char* name, const Phase& p) {
   auto top = [](const std::vector<double>& v) { return v.empty() ? 0.0 : *std::max_element(v.begin(), v.end()); };
   std::printf("%-26s episodes %zu  ticks %ld  tick error p50 %.3f ms  p99 %.3f ms (worst episode %.3f)  max %.3f ms\n",
               name, p.p50.size(), p.ticks, mean(p.p50), mean(p.p99), top(p.p99), top(p.max));
-  std::printf("%-26s chunk latency p50 %.2f ms  p99 %.2f ms (worst %.2f)  held ticks %.2f %%  guided chunks %ld/%ld\n",
-              "", mean(p.lat50), mean(p.lat99), top(p.lat99), 100.0 * static_cast<double>(p.held) / std::max(1L, p.ticks),
-              p.guided, p.chunks);
+  std::printf("%-26s chunk latency p50 %.2f ms  p99 %.2f ms (worst %.2f)  held ticks %ld (%.2f %%)  guided chunks %ld/%ld\n",
+              "", mean(p.lat50), mean(p.lat99), top(p.lat99), p.held,
+              100.0 * static_cast<double>(p.held) / std::max(1L, p.ticks), p.guided, p.chunks);
+  std::printf("%-26s late chunks %ld  largest lead %d ticks  successes %ld/%zu\n", "", p.late, p.max_lead,
+              p.successes, p.p50.size());
 }
 
 }  // namespace
@@ -92,11 +101,21 @@ int main(int argc, char** argv) {
   std::string build = "build";
   int episodes = 5;
   int demos = 20;
+  int lead_ticks = -1;
+  bool breaker = true;
+  for (int i = 1; i < argc; ++i) {
+    if (std::string(argv[i]) == "--no-breaker") breaker = false;
+  }
   for (int i = 1; i + 1 < argc; i += 2) {
     const std::string flag = argv[i];
+    if (flag == "--no-breaker") {
+      --i;
+      continue;
+    }
     if (flag == "--build") build = argv[i + 1];
     else if (flag == "--episodes") episodes = std::atoi(argv[i + 1]);
     else if (flag == "--demos") demos = std::atoi(argv[i + 1]);
+    else if (flag == "--lead-ticks") lead_ticks = std::atoi(argv[i + 1]);
   }
   build = std::filesystem::absolute(build).string();
   const std::string work =
@@ -124,9 +143,18 @@ int main(int argc, char** argv) {
     kill(bank, SIGKILL);
     return 1;
   }
-  const pid_t policy_server = Spawn({build + "/guidance/serving/traceflow-policy-server", "--bank", "bench",
-                                     "--bank-endpoint", endpoint, "--port", "0", "--port-file", work + "/policy.port"},
-                                    log);
+  std::vector<std::string> policy_args = {build + "/guidance/serving/traceflow-policy-server", "--bank", "bench",
+                                          "--bank-endpoint", endpoint, "--port", "0", "--port-file",
+                                          work + "/policy.port"};
+  if (!breaker) {
+    // The policy server's defaults (deadline 20 ms, session deadline 200 ms), breaker off.
+    std::ofstream(work + "/sidecar.json")
+        << R"({"bank": "bench", "chunk": {"horizon": 10, "dim": 3, "robot_dim": 3}, "deadline_ms": 20, )"
+        << R"("session_deadline_ms": 200, "breaker": {"enabled": false}})";
+    policy_args.push_back("--sidecar-config");
+    policy_args.push_back(work + "/sidecar.json");
+  }
+  const pid_t policy_server = Spawn(policy_args, log);
   const std::string port = WaitForFile(work + "/policy.port", 20);
   if (policy_server < 0 || port.empty()) {
     std::fprintf(stderr, "traceflow-policy-server did not start; log %s\n", log.c_str());
@@ -149,6 +177,7 @@ int main(int argc, char** argv) {
   config.n_exec = task.n_exec;
   config.max_ticks = task.max_steps + 60;
   config.task = "packing";
+  config.lead_ticks = lead_ticks;
   ControlLoop loop(config, PackingScene::Limits(task), sim->get(), &policy, &scene);
 
   auto run_phase = [&](const char* name, int first_seed) {
@@ -169,11 +198,15 @@ int main(int argc, char** argv) {
       p.held += r->held_ticks;
       p.guided += r->guided_chunks;
       p.chunks += r->chunks;
+      p.late += r->late_chunks;
+      p.max_lead = std::max(p.max_lead, r->max_lead_ticks);
+      p.successes += scene.outcome().success ? 1 : 0;
     }
     return p;
   };
-  std::printf("bridge control loop at %.0f Hz, n_exec %d, packing mock, %d demos in the bank\n", config.rate_hz,
-              config.n_exec, demos);
+  std::printf("bridge control loop at %.0f Hz, n_exec %d, lead %s, packing mock, %d demos in the bank, breaker %s\n",
+              config.rate_hz, config.n_exec, lead_ticks < 0 ? "auto" : std::to_string(lead_ticks).c_str(), demos,
+              breaker ? "on" : "off");
   const Phase with_bank = run_phase("bank-up", 100);
   Print("guided, bank on loopback", with_bank);
   kill(bank, SIGKILL);
