@@ -4,6 +4,12 @@
 add_library(traceflow_policy flow_policy.cc)
 target_link_libraries(traceflow_policy PUBLIC traceflow_guidance traceflow_bank traceflow_common Eigen3::Eigen
                       PRIVATE traceflow_warnings nlohmann_json::nlohmann_json)
+# PackingRollout (packing_rollout.h): the policy's closed-loop episode in the MuJoCo scene, part
+# of traceflow_policy when sim/mujoco_packing is built (MuJoCo found).
+if(TARGET traceflow_sim_packing)
+  target_sources(traceflow_policy PRIVATE packing_rollout.cc)
+  target_link_libraries(traceflow_policy PUBLIC traceflow_sim_packing)
+endif()
 
 # flow-policy-tool: checks a policy file against a torch fixture and times one evaluation.
 add_executable(flow-policy-tool flow_policy_tool.cc)
