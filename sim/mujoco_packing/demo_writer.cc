@@ -3,7 +3,10 @@
 #include <hdf5.h>
 #include <unistd.h>
 
+#include <algorithm>
+#include <array>
 #include <chrono>
+#include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <nlohmann/json.hpp>
@@ -17,7 +20,7 @@ namespace {
 namespace fs = std::filesystem;
 
 // Stream ids of DeriveSeed, one per kind of randomness.
-enum Stream : std::uint64_t { kLayout = 101, kOrder = 102, kExpert = 103, kObservation = 104 };
+enum Stream : std::uint64_t { kLayout = 101, kOrder = 102, kExpert = 103, kObservation = 104, kPerturb = 105 };
 
 // Adds one float32 dataset `name` (rows x cols, or rows when cols == 0) under `group`.
 Status AddDataset(hid_t file, const std::string& group, const std::string& name, const std::vector<float>& values,
@@ -47,13 +50,19 @@ std::uint64_t OrderSeed(std::uint64_t seed, std::uint64_t episode) { return mock
 std::uint64_t ExpertSeed(std::uint64_t seed, std::uint64_t episode) {
   return mock::DeriveSeed({seed, kExpert, episode});
 }
+std::uint64_t ExecutionNoiseSeed(std::uint64_t seed, std::uint64_t episode) {
+  return mock::DeriveSeed({seed, kPerturb, episode});
+}
 std::uint64_t ObservationSeed(std::uint64_t seed, std::uint64_t episode, std::uint64_t step) {
   return mock::DeriveSeed({seed, kObservation, episode, step});
 }
 
 Result<EpisodeRecord> RunExpertEpisode(PackingEnv& env, ObservationModel& observer, const ExpertConfig& expert_config,
                                        const Layout& layout, const Order& order, std::uint64_t seed,
-                                       std::uint64_t episode) {
+                                       std::uint64_t episode, const ExecutionNoise& perturb) {
+  if (!(perturb.std >= 0.0) || !(perturb.correlation >= 0.0 && perturb.correlation < 1.0)) {
+    return Status::InvalidArgument("execution noise: std must be >= 0 and correlation in [0, 1)");
+  }
   TF_RETURN_IF_ERROR(env.Reset(layout));
   observer.Reset();
   ScriptedExpert expert(expert_config, order, ExpertSeed(seed, episode));
@@ -61,6 +70,10 @@ Result<EpisodeRecord> RunExpertEpisode(PackingEnv& env, ObservationModel& observ
   rec.seed = seed;
   rec.order = order;
   float action[kActionDim];
+  float executed[kActionDim];
+  mock::Rng perturb_rng(ExecutionNoiseSeed(seed, episode));
+  std::array<double, 3> drift{};
+  const double innovation = perturb.std * std::sqrt(1.0 - perturb.correlation * perturb.correlation);
   while (!env.Done() && !expert.done()) {
     const PackingState& s = env.state();
     const Observation obs = observer.Observe(s, ObservationSeed(seed, episode, static_cast<std::uint64_t>(s.step)));
@@ -75,7 +88,15 @@ Result<EpisodeRecord> RunExpertEpisode(PackingEnv& env, ObservationModel& observ
     rec.stage.push_back(static_cast<float>(in_box));
     rec.actions.insert(rec.actions.end(), action, action + kActionDim);
     rec.gripper.push_back(action[3]);
-    const Status st = env.Step(action);
+    std::copy(action, action + kActionDim, executed);
+    if (perturb.std > 0.0) {
+      for (std::size_t i = 0; i < 3; ++i) {
+        drift[i] = perturb.correlation * drift[i] + innovation * perturb_rng.Normal();
+        executed[i] = static_cast<float>(action[i] + drift[i]);
+      }
+    }
+    rec.executed.insert(rec.executed.end(), executed, executed + kActionDim);
+    const Status st = env.Step(executed);
     ++rec.length;
     if (st.code() == StatusCode::kInternal) {  // the physics diverged: a failed episode
       rec.diverged = true;
@@ -106,7 +127,7 @@ Result<DemoSummary> WriteDemoFile(const std::string& path, const DemoOptions& o)
     const auto ee = static_cast<std::uint64_t>(e);
     const Layout layout = SampleLayout(LayoutSeed(o.seed, ee), o.layout);
     const Order order = o.random_order ? RandomOrder(OrderSeed(o.seed, ee)) : o.order;
-    TF_ASSIGN_OR_RETURN(EpisodeRecord rec, RunExpertEpisode(*env, observer, o.expert, layout, order, o.seed, ee));
+    TF_ASSIGN_OR_RETURN(EpisodeRecord rec, RunExpertEpisode(*env, observer, o.expert, layout, order, o.seed, ee, o.perturb));
     summary.episodes += 1;
     summary.successes += rec.score.success ? 1 : 0;
     summary.placed += rec.score.placed;
@@ -140,6 +161,8 @@ Result<DemoSummary> WriteDemoFile(const std::string& path, const DemoOptions& o)
         {"steps", r.length},
         {"action_gain", o.env.action_map.gain},
         {"action_offset", o.env.action_map.offset},
+        {"execution_noise_std", o.perturb.std},
+        {"execution_noise_correlation", o.perturb.correlation},
         {"generator", "traceflow-sim-demos (sim/mujoco_packing)"},
     };
     t.metadata_json = meta.dump();
@@ -159,6 +182,7 @@ Result<DemoSummary> WriteDemoFile(const std::string& path, const DemoOptions& o)
     st = AddDataset(file, g, "obs/policy_obs", r.policy_obs, len, kPolicyObsDim);
     if (st.ok()) st = AddDataset(file, g, "obs/object_pos", r.object_pos, len, 3 * kNumObjects);
     if (st.ok()) st = AddDataset(file, g, "obs/stage", r.stage, len, 0);
+    if (st.ok()) st = AddDataset(file, g, "executed_actions", r.executed, len, kActionDim);
   }
   if (file >= 0 && H5Fclose(file) < 0 && st.ok()) st = Status::Unavailable("cannot close " + tmp);
   if (st.ok() && !o.overwrite && fs::exists(path, ec)) st = Status::AlreadyExists(path + ": exists (use --overwrite)");

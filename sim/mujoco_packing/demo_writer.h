@@ -28,6 +28,7 @@ struct EpisodeRecord {
   std::vector<float> object_pos;   // L x 3*kNumObjects, true positions
   std::vector<float> stage;        // L: objects in the box before the step
   std::vector<float> gripper;      // L: g of the action
+  std::vector<float> executed;     // L x kActionDim: what ran (actions + the execution noise)
   PackingState final_state;
   EpisodeScore score;            // against `order`
   int failed_grasps = 0;
@@ -40,11 +41,22 @@ std::uint64_t OrderSeed(std::uint64_t seed, std::uint64_t episode);
 std::uint64_t ExpertSeed(std::uint64_t seed, std::uint64_t episode);
 std::uint64_t ObservationSeed(std::uint64_t seed, std::uint64_t episode, std::uint64_t step);
 
+// DART-style noise injection (Laskey et al. 2017): the env EXECUTES the expert's action plus
+// this noise on (dx, dy, dz), while the recorded label stays the expert's own action; the
+// expert is closed-loop on the true state, so its labels correct the drift the noise causes.
+// The noise is AR(1) per axis: n_t = rho n_{t-1} + sqrt(1 - rho^2) std xi_t.
+struct ExecutionNoise {
+  double std = 0.0;          // m per step; 0 = none (the executed action is the label)
+  double correlation = 0.0;  // rho in [0, 1)
+};
+// Seed of episode `episode`'s execution noise.
+std::uint64_t ExecutionNoiseSeed(std::uint64_t seed, std::uint64_t episode);
+
 // Runs the scripted expert on `layout` in `order` until the env is done, recording every
 // step. Errors only from the env (never for valid inputs).
 Result<EpisodeRecord> RunExpertEpisode(PackingEnv& env, ObservationModel& observer, const ExpertConfig& expert,
                                        const Layout& layout, const Order& order, std::uint64_t seed,
-                                       std::uint64_t episode);
+                                       std::uint64_t episode, const ExecutionNoise& perturb = {});
 
 struct DemoOptions {
   int episodes = 100;
@@ -53,6 +65,7 @@ struct DemoOptions {
   Order order{0, 1, 2, 3};    // the task's order when !random_order
   PackingEnvConfig env;       // includes the embodiment's action map
   ExpertConfig expert;
+  ExecutionNoise perturb;     // DART noise on the executed actions (labels stay clean)
   ObservationConfig observation;
   LayoutConfig layout;
   bool overwrite = false;
@@ -68,7 +81,8 @@ struct DemoSummary {
 
 // Runs options.episodes episodes (episode e: SampleLayout(LayoutSeed(seed, e)), order
 // RandomOrder(OrderSeed(seed, e)) or options.order) and writes them to `path` as demo_0 ..
-// demo_{N-1}. Failed episodes are written too, with success = 0.
+// demo_{N-1}. Failed episodes are written too, with success = 0. Beside the labels
+// (`actions`) each demo holds `executed_actions` (what ran; equal without options.perturb).
 Result<DemoSummary> WriteDemoFile(const std::string& path, const DemoOptions& options);
 
 }  // namespace traceflow::sim

@@ -30,6 +30,11 @@ int main(int argc, char** argv) {
       ->delimiter(',')
       ->expected(3);
   app.add_option("--action-noise", o.expert.action_noise, "expert action noise std, m")->capture_default_str();
+  app.add_option("--dart-noise", o.perturb.std,
+                 "DART: std (m) of the noise added to the EXECUTED dx, dy, dz; the recorded label stays the expert's")
+      ->capture_default_str();
+  app.add_option("--dart-correlation", o.perturb.correlation, "DART: AR(1) correlation of that noise, [0, 1)")
+      ->capture_default_str();
   app.add_option("--max-steps", o.env.max_steps, "control steps per episode")->capture_default_str();
   app.add_option("--model", o.env.model_path, "MJCF file (default: assets/packing.xml beside the binary)");
   app.add_flag("--overwrite", o.overwrite, "replace an existing output file");

@@ -1,6 +1,7 @@
 """Demonstration files of the MuJoCo packing task (robomimic layout, see docs/mujoco-policy.md).
 
-    data/demo_i/actions          L x d    executed actions (robot units)
+    data/demo_i/actions          L x d    the expert's actions = the labels (robot units)
+    data/demo_i/executed_actions L x d    what ran (optional; differs from actions under DART noise)
     data/demo_i/obs/policy_obs   L x obs  policy observation before each action
     data/demo_i/obs/head_inputs  L x s    VLM state (retrieval-head input)
     data/demo_i/progress         L        step / (L - 1)
@@ -13,10 +14,11 @@ import numpy as np
 
 
 class Demo:
-    __slots__ = ("name", "actions", "obs", "head_inputs", "progress", "task", "success")
+    __slots__ = ("name", "actions", "obs", "head_inputs", "progress", "task", "success", "executed")
 
-    def __init__(self, name, actions, obs, head_inputs, progress, task, success):
+    def __init__(self, name, actions, obs, head_inputs, progress, task, success, executed=None):
         self.name, self.actions, self.obs = name, actions, obs
+        self.executed = actions if executed is None else executed
         self.head_inputs, self.progress, self.task, self.success = head_inputs, progress, task, success
 
     def __len__(self):
@@ -44,6 +46,9 @@ def load(paths, need=("actions", "obs"), successful_only=True):
                 obs = np.asarray(g["obs/policy_obs"], dtype=np.float32) if "obs" in need else None
                 head = np.asarray(g["obs/head_inputs"], dtype=np.float32) if "head_inputs" in need else None
                 n = actions.shape[0]
+                executed = np.asarray(g["executed_actions"], dtype=np.float32) if "executed_actions" in g else None
+                if executed is not None and (executed.shape != actions.shape or not np.all(np.isfinite(executed))):
+                    raise ValueError(f"{path}:{name}: executed_actions has shape {executed.shape} or NaN/Inf")
                 if "progress" in g:
                     progress = np.asarray(g["progress"], dtype=np.float32)
                 else:
@@ -56,7 +61,7 @@ def load(paths, need=("actions", "obs"), successful_only=True):
                 if not np.all(np.isfinite(actions)):
                     raise ValueError(f"{path}:{name}: actions hold NaN/Inf")
                 demos.append(Demo(f"{path}:{name}", actions, obs, head, progress,
-                                  _attr_str(g.attrs.get("task", "")), success))
+                                  _attr_str(g.attrs.get("task", "")), success, executed))
     if not demos:
         raise ValueError(f"no usable demos in {list(paths)}")
     return demos

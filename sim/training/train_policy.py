@@ -37,7 +37,8 @@ def relative_objects(obs):
 def build_samples(demos, horizon, hold_columns, prev_action=False, rel_objects=False):
     """Returns (obs [N, o], chunks [N, H, d]) in robot units. rel_objects: each observation is
     followed by relative_objects(obs); prev_action: then by the previous executed action
-    (zeros at the first step)."""
+    (zeros at the first step; `executed_actions` where the demo has them, as under DART noise
+    the executed action differs from the label)."""
     obs, chunks = [], []
     for d in demos:
         n, dim = d.actions.shape
@@ -48,7 +49,7 @@ def build_samples(demos, horizon, hold_columns, prev_action=False, rel_objects=F
         chunks.append(padded[idx])
         o = np.concatenate([d.obs, relative_objects(d.obs)], 1) if rel_objects else d.obs
         if prev_action:
-            prev = np.concatenate([np.zeros((1, dim), np.float32), d.actions[:-1]], 0)
+            prev = np.concatenate([np.zeros((1, dim), np.float32), d.executed[:-1]], 0)
             obs.append(np.concatenate([o, prev], 1))
         else:
             obs.append(o)

@@ -429,6 +429,46 @@ TEST(MujocoPacking, DemoFileReadsBackWithTheTraceFileReader) {
   EXPECT_EQ(stage, rec->stage);
   const std::vector<float> object_pos = ReadFloats(path, "data/demo_1/obs/object_pos", &dims);
   EXPECT_EQ(object_pos, rec->object_pos);
+  const std::vector<float> executed = ReadFloats(path, "data/demo_1/executed_actions", &dims);
+  EXPECT_EQ(executed, rec->executed);
+  EXPECT_EQ(executed, rec->actions);  // no execution noise: what ran is the label
+}
+
+// DART noise: the env runs the label plus correlated noise, the label stays the expert's
+// reaction to the true (perturbed) state, and the expert still packs everything.
+TEST(MujocoPacking, ExecutionNoisePerturbsWhatRunsNotTheLabels) {
+  auto env = MakeEnv(PackingEnvConfig{});
+  ASSERT_NE(env, nullptr);
+  ObservationModel observer;
+  const Order order{2, 0, 3, 1};
+  const Layout layout = SampleLayout(LayoutSeed(31, 0));
+  ExecutionNoise perturb;
+  perturb.std = 0.006;
+  perturb.correlation = 0.8;
+  auto clean = RunExpertEpisode(*env, observer, ExpertConfig{}, layout, order, 31, 0);
+  auto noisy = RunExpertEpisode(*env, observer, ExpertConfig{}, layout, order, 31, 0, perturb);
+  auto again = RunExpertEpisode(*env, observer, ExpertConfig{}, layout, order, 31, 0, perturb);
+  ASSERT_TRUE(clean.ok() && noisy.ok() && again.ok());
+  EXPECT_EQ(clean->executed, clean->actions);
+  EXPECT_EQ(noisy->executed, again->executed);  // deterministic
+  ASSERT_EQ(noisy->executed.size(), noisy->actions.size());
+  double sum_sq = 0.0;
+  for (std::size_t t = 0; t < noisy->actions.size(); t += kActionDim) {
+    for (std::size_t i = 0; i < 3; ++i) {
+      const double n = noisy->executed[t + i] - noisy->actions[t + i];
+      sum_sq += n * n;
+    }
+    EXPECT_EQ(noisy->executed[t + 3], noisy->actions[t + 3]);  // the gripper is not perturbed
+  }
+  const double rms = std::sqrt(sum_sq / (3.0 * noisy->length));
+  EXPECT_GT(rms, 0.004);
+  EXPECT_LT(rms, 0.008);
+  EXPECT_NE(noisy->object_pos, clean->object_pos);
+  EXPECT_EQ(noisy->score.placed, kNumObjects);
+  ExecutionNoise bad;
+  bad.correlation = 1.0;
+  EXPECT_EQ(RunExpertEpisode(*env, observer, ExpertConfig{}, layout, order, 31, 0, bad).status().code(),
+            StatusCode::kInvalidArgument);
 }
 
 }  // namespace
