@@ -160,6 +160,7 @@ Result<DemoSummary> WriteDemoFile(const std::string& path, const DemoOptions& o)
         {"diverged", r.diverged},
         {"steps", r.length},
         {"action_gain", o.env.action_map.gain},
+        {"expert_gain", o.expert.gain},
         {"action_offset", o.env.action_map.offset},
         {"execution_noise_std", o.perturb.std},
         {"execution_noise_correlation", o.perturb.correlation},

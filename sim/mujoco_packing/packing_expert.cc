@@ -155,7 +155,7 @@ void ScriptedExpert::Act(const PackingState& s, float* action) {
   // Close the loop on the target the actuators track, with a little noise.
   for (int i = 0; i < 3; ++i) {
     const auto ii = static_cast<std::size_t>(i);
-    const double d = std::clamp(goal[ii] - s.target[ii], -0.03, 0.03) + c.action_noise * rng_.Normal();
+    const double d = std::clamp(c.gain * (goal[ii] - s.target[ii]), -0.03, 0.03) + c.action_noise * rng_.Normal();
     action[i] = static_cast<float>(d);
   }
   action[3] = static_cast<float>(grip);

@@ -26,6 +26,10 @@ struct ExpertConfig {
   int release_steps = 2;       // control steps the gripper opens before retreating
   int max_attempts = 4;        // grasp attempts per object before giving it up
   double action_noise = 0.0015;  // Gaussian noise on dx, dy, dz, m (demo diversity)
+  // Proportional gain of the motion: (dx, dy, dz) = clip(gain * (goal - target), +-0.03).
+  // 1 jumps to the goal in one step once within 3 cm (the chunk's last delta is then a
+  // sawtooth function of the distance); < 1 approaches geometrically (smooth in the distance).
+  double gain = 1.0;
   // A perturbed grasp (tests, failure demos): the fingers aim this far off the object's
   // centre (x, y) and this much higher (z), m. 0 = the nominal grasp.
   Vec3 grasp_offset{0.0, 0.0, 0.0};

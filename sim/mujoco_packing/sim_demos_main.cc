@@ -30,6 +30,9 @@ int main(int argc, char** argv) {
       ->delimiter(',')
       ->expected(3);
   app.add_option("--action-noise", o.expert.action_noise, "expert action noise std, m")->capture_default_str();
+  app.add_option("--expert-gain", o.expert.gain,
+                 "expert's proportional gain: (dx, dy, dz) = clip(gain * (goal - target), +-0.03)")
+      ->capture_default_str();
   app.add_option("--dart-noise", o.perturb.std,
                  "DART: std (m) of the noise added to the EXECUTED dx, dy, dz; the recorded label stays the expert's")
       ->capture_default_str();

@@ -434,6 +434,32 @@ TEST(MujocoPacking, DemoFileReadsBackWithTheTraceFileReader) {
   EXPECT_EQ(executed, rec->actions);  // no execution noise: what ran is the label
 }
 
+// A proportional expert (gain < 1) approaches geometrically and still packs everything.
+TEST(MujocoPacking, ProportionalExpertSolvesLayouts) {
+  auto env = MakeEnv(PackingEnvConfig{});
+  ASSERT_NE(env, nullptr);
+  ObservationModel observer;
+  ExpertConfig proportional;
+  proportional.gain = 0.5;
+  for (std::uint64_t e = 0; e < 3; ++e) {
+    const Layout layout = SampleLayout(LayoutSeed(41, e));
+    const Order order = RandomOrder(OrderSeed(41, e));
+    auto p = RunExpertEpisode(*env, observer, proportional, layout, order, 41, e);
+    auto full = RunExpertEpisode(*env, observer, ExpertConfig{}, layout, order, 41, e);
+    ASSERT_TRUE(p.ok() && full.ok());
+    EXPECT_TRUE(p->score.success) << "episode " << e;
+    EXPECT_NE(p->actions, full->actions);
+    // Consecutive motion deltas of a proportional approach never jump from full speed to
+    // (almost) nothing; the gain-1 expert's do.
+    int jumps = 0;
+    for (std::size_t t = kActionDim; t < p->actions.size(); t += kActionDim) {
+      const double prev = std::abs(p->actions[t - kActionDim]), now = std::abs(p->actions[t]);
+      jumps += (prev > 0.028 && now < 0.004) ? 1 : 0;
+    }
+    EXPECT_EQ(jumps, 0) << "episode " << e;
+  }
+}
+
 // DART noise: the env runs the label plus correlated noise, the label stays the expert's
 // reaction to the true (perturbed) state, and the expert still packs everything.
 TEST(MujocoPacking, ExecutionNoisePerturbsWhatRunsNotTheLabels) {
