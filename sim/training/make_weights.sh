@@ -1,6 +1,7 @@
 #!/bin/bash
 # Rebuilds the shipped weights of the MuJoCo packing task (docs/mujoco-policy.md):
-#   1. base-policy TRAIN demos: run seeds 1001..1004, 75 episodes each, uniformly random order;
+#   1. base-policy TRAIN demos: run seeds 1001..1004, 75 episodes each, uniformly random order,
+#      the proportional expert (--expert-gain 0.5: smooth deltas, see docs/mujoco-policy.md);
 #   2. the flow-matching base policy (train_policy.py) + its torch fixture + SHA-256;
 #   3. round-0 demos in each task's order: run seeds 2001..2004 (tasks 0123, 3210, 1302, 2031);
 #   4. the retrieval head (train_head.py) + its torch fixture + SHA-256 + evaluation report.
@@ -15,7 +16,8 @@ W=sim/policy/weights
 mkdir -p "$WORK" "$W"
 
 for s in 1001 1002 1003 1004; do
-  nice -n 10 "$DEMOS" --out "$WORK/train_$s.hdf5" --episodes 75 --seed $s --order random --overwrite
+  nice -n 10 "$DEMOS" --out "$WORK/train_$s.hdf5" --episodes 75 --seed $s --order random --expert-gain 0.5 \
+    --overwrite
 done
 nice -n 10 $PY sim/training/train_policy.py --data "$WORK"/train_100?.hdf5 --out $W/base_policy.safetensors \
   --steps 8000 --batch-size 256 --lr 1e-3 --hidden 256 --depth 4 --time-dim 32 --horizon 10 --norm zscore \
