@@ -81,6 +81,8 @@ add_subdirectory(client/bridge)
 add_subdirectory(sim/mujoco_packing)
 # The MuJoCo task's frozen flow-matching policy (docs/mujoco-policy.md).
 add_subdirectory(sim/policy)
+# The evaluator's MuJoCo task (needs sim/ above; docs/evaluation.md).
+add_subdirectory(client/eval/mujoco)
 add_subdirectory(examples)
 if(TRACEFLOW_BUILD_PYTHON AND NOT TRACEFLOW_SANITIZE)
   add_subdirectory(python)

@@ -1,32 +1,143 @@
 #include "client/eval/cli.h"
 
 #include <iostream>
+#include <sstream>
 
 namespace traceflow::eval {
 
-void AddEvalFlags(CLI::App& app, EvalOptions* o) {
-  app.add_option("--seed", o->seed, "Seed of every layout and noise (paired across arms)")
+void AddEvalFlags(CLI::App& app, EvalOptions* o, CliExtras* x) {
+  app.add_option("--task", o->task, "Benchmark task: mock (the fast packing mock) or mujoco (the MuJoCo packing scene)")
+      ->check(CLI::IsMember({"mock", "mujoco"}))
       ->capture_default_str();
-  app.add_option("--episodes", o->episodes, "Paired episodes per arm")->capture_default_str();
-  app.add_option("--demos", o->demos, "Scripted expert demonstrations imported as round 0")
+  app.add_option("--seed", o->seed, "Mock task: seed of every layout and noise (paired across arms) and of the demos")
       ->capture_default_str();
-  app.add_option(
-      "--workdir", o->workdir,
-      "Directory for the server's database, the head file and logs (default: a temporary one, removed)");
+  app.add_option("--split", o->split,
+                 "Seed split: dev (run seeds 3001..3099, for choosing settings) or test (4001..4099, for reported "
+                 "figures); the MuJoCo task defaults to dev")
+      ->check(CLI::IsMember({"", "dev", "test"}));
+  app.add_option("--seeds", x->seeds,
+                 "Run seeds of the paired episodes, e.g. 3001, 3001-3005 or 3001,3004 (default: the split's first)");
+  app.add_option("--episodes", o->episodes, "Paired episodes per arm and run seed")->capture_default_str();
+  app.add_option("--demos", o->demos, "Demonstrations imported as round 0 (0 = stack from an empty bank)")
+      ->capture_default_str();
+  app.add_option("--arms", x->arms, "Arms to run, a subset of base,bounded,direct,stacking (default: all)");
+  app.add_option("--rounds", o->rounds,
+                 "Stacking rounds: 1 = one joint round; R > 1 = R rounds of each admission rule")
+      ->capture_default_str();
+  app.add_option("--admission", o->admission, "Only this admission rule for the stacking arm (success, failure, joint)")
+      ->check(CLI::IsMember({"", "success", "failure", "joint"}));
+  app.add_option("--workdir", o->workdir,
+                 "Directory for the server's database, the head file and logs (default: a temporary one, removed)");
   app.add_option("--server-binary", o->server_binary,
                  "tracebank-server to start (default: next to this program, then ../server/, ../../server/)");
   app.add_option("--connect", o->connect,
                  "Use the server at this endpoint instead of starting one (it must read --workdir)");
-  app.add_option("--out-dir", o->out_dir,
-                 "Write results.csv, results.json, rounds.csv and tsr_rounds.png here");
-  app.add_option("--rounds", o->rounds, "Stacking rounds: 1 = one joint round; R > 1 = R rounds of each admission rule")
-      ->capture_default_str();
+  app.add_option("--out-dir", o->out_dir, "Write results.csv, results.json, rounds.csv and tsr_rounds.png here");
   app.add_option("--threads", o->threads, "Worker threads, one Sidecar each (results do not depend on it)")
       ->capture_default_str();
   app.add_option_function<int>(
          "--deadline-ms", [o](int ms) { o->deadline = std::chrono::milliseconds(ms); },
          "Per-query retrieval budget of the Sidecar (generous, so timing never changes results)")
       ->default_val(o->deadline.count());
+
+  MujocoTaskOptions* m = &o->mujoco;
+  app.add_option("--order", m->order, "MuJoCo: the task's order, e.g. 0123 or pack-2031 (the bank's task scope)")
+      ->capture_default_str();
+  app.add_option("--policy", m->policy_path, "MuJoCo: base policy safetensors (default: the shipped weights)");
+  app.add_option("--head", m->head, "MuJoCo: retrieval head, trained (the shipped head) or random (ablation)")
+      ->check(CLI::IsMember({"trained", "random"}))
+      ->capture_default_str();
+  app.add_option("--head-path", m->head_path, "MuJoCo: trained head safetensors (default: the shipped head)");
+  app.add_option("--n-exec", m->n_exec, "MuJoCo: rows executed per query (0 = the rollout's default)")
+      ->capture_default_str();
+  app.add_option("--max-steps", m->max_steps, "MuJoCo: control steps per episode (0 = the rollout's default)")
+      ->capture_default_str();
+  app.add_option("--bank-seed", m->bank_seed, "MuJoCo: run seed of the round-0 demonstrations (5001..)")
+      ->capture_default_str();
+  app.add_option("--bank-gain", m->bank_gain,
+                 "MuJoCo: the demonstrators' action-map gain (1 = the robot's own embodiment)")
+      ->capture_default_str();
+  app.add_option("--bank-offset", m->bank_offset, "MuJoCo: the demonstrators' action-map offset, x y z in m per step")
+      ->expected(3)
+      ->capture_default_str();
+  app.add_option("--bank-mismatch", m->bank_mismatch,
+                 "MuJoCo: windows that do not fit the scene on purpose: none, order (demos of --bank-order), "
+                 "layout (demo i's keys with demo i+1's actions)")
+      ->check(CLI::IsMember({"none", "order", "layout"}))
+      ->capture_default_str();
+  app.add_option("--bank-order", m->bank_order, "MuJoCo: the demos' order for --bank-mismatch order")
+      ->capture_default_str();
+}
+
+Result<std::vector<std::uint64_t>> ParseSeedList(const std::string& text) {
+  std::vector<std::uint64_t> out;
+  std::stringstream ss(text);
+  std::string item;
+  const auto number = [](const std::string& s) -> Result<std::uint64_t> {
+    if (s.empty() || s.find_first_not_of("0123456789") != std::string::npos || s.size() > 18) {
+      return Status::InvalidArgument("not a seed: '" + s + "'");
+    }
+    return static_cast<std::uint64_t>(std::stoull(s));
+  };
+  while (std::getline(ss, item, ',')) {
+    const std::size_t dash = item.find('-');
+    if (dash == std::string::npos) {
+      TF_ASSIGN_OR_RETURN(const std::uint64_t s, number(item));
+      out.push_back(s);
+      continue;
+    }
+    TF_ASSIGN_OR_RETURN(const std::uint64_t a, number(item.substr(0, dash)));
+    TF_ASSIGN_OR_RETURN(const std::uint64_t b, number(item.substr(dash + 1)));
+    if (b < a || b - a >= 100000) return Status::InvalidArgument("bad seed range '" + item + "'");
+    for (std::uint64_t s = a; s <= b; ++s) out.push_back(s);
+  }
+  if (out.empty()) return Status::InvalidArgument("empty seed list '" + text + "'");
+  return out;
+}
+
+Status ResolveCommandLine(const CliExtras& x, EvalOptions* o) {
+  if (o->split.empty() && o->task == "mujoco") o->split = "dev";
+  if (!x.seeds.empty()) {
+    TF_ASSIGN_OR_RETURN(o->run_seeds, ParseSeedList(x.seeds));
+  } else if (o->split == "dev") {
+    o->run_seeds = {kDevSeedFirst};
+  } else if (o->split == "test") {
+    o->run_seeds = {kTestSeedFirst};
+  }
+  if (!o->split.empty()) {
+    const bool dev = o->split == "dev";
+    const std::uint64_t lo = dev ? kDevSeedFirst : kTestSeedFirst, hi = dev ? kDevSeedLast : kTestSeedLast;
+    for (const std::uint64_t s : o->run_seeds) {
+      if (s < lo || s > hi) {
+        return Status::InvalidArgument("run seed " + std::to_string(s) + " is not in the " + o->split + " split (" +
+                                       std::to_string(lo) + ".." + std::to_string(hi) + ")");
+      }
+    }
+  }
+  if (!x.arms.empty()) {
+    const std::vector<ArmSpec> all = DefaultArms(o->rounds, o->admission);
+    std::vector<ArmSpec> chosen;
+    std::stringstream ss(x.arms);
+    std::string name;
+    while (std::getline(ss, name, ',')) {
+      bool found = false;
+      for (const ArmSpec& a : all) {
+        const bool match = (name == "base" && a.kind == ArmKind::kBase) ||
+                           (name == "bounded" && a.kind == ArmKind::kTraceFlow &&
+                            a.guidance.mode == guidance::GuidanceMode::kBounded) ||
+                           (name == "direct" && a.kind == ArmKind::kTraceFlow &&
+                            a.guidance.mode == guidance::GuidanceMode::kDirect) ||
+                           (name == "stacking" && a.kind == ArmKind::kStacking);
+        if (match) {
+          chosen.push_back(a);
+          found = true;
+        }
+      }
+      if (!found) return Status::InvalidArgument("--arms: unknown arm '" + name + "' (base, bounded, direct, stacking)");
+    }
+    o->arms = std::move(chosen);
+  }
+  return Status::Ok();
 }
 
 int RunFromCommandLine(const EvalOptions& options) {

@@ -1,8 +1,12 @@
 // The command line shared by traceflow-eval and traceflow-demo: CLI11 flags onto
-// EvalOptions, and the run itself (table on stdout, files under --out-dir).
+// EvalOptions, the seed splits, and the run itself (table on stdout, files under --out-dir).
 //
 // Thread safety: call from the main thread.
 #pragma once
+
+#include <cstdint>
+#include <string>
+#include <vector>
 
 #include <CLI/CLI.hpp>
 
@@ -10,10 +14,28 @@
 
 namespace traceflow::eval {
 
-// Adds the evaluator's flags (--seed, --episodes, --demos, --workdir, --server-binary,
-// --connect, --out-dir, --rounds, --threads, --deadline-ms) bound to `options`, whose
-// current values are the defaults shown by --help.
-void AddEvalFlags(CLI::App& app, EvalOptions* options);
+// The seed plan of the MuJoCo benchmark (docs/evaluation.md): settings are chosen on DEV run
+// seeds, every reported figure comes from TEST run seeds.
+inline constexpr std::uint64_t kDevSeedFirst = 3001, kDevSeedLast = 3099;
+inline constexpr std::uint64_t kTestSeedFirst = 4001, kTestSeedLast = 4099;
+
+// What the flags fill besides EvalOptions' own fields.
+struct CliExtras {
+  std::string seeds;  // "3001", "3001-3005" or "3001,3004"; "" = the split's first seed
+  std::string arms;   // comma-separated subset of base,bounded,direct,stacking; "" = all
+};
+
+// Adds the evaluator's flags bound to `options` and `extras`; the current values are the
+// defaults shown by --help.
+void AddEvalFlags(CLI::App& app, EvalOptions* options, CliExtras* extras);
+
+// Parses a seed list ("3001", "3001-3005", "3001,3004-3006"); INVALID_ARGUMENT if malformed.
+Result<std::vector<std::uint64_t>> ParseSeedList(const std::string& text);
+
+// Fills options->run_seeds from `extras` and checks them against options->split ("dev" ->
+// 3001..3099, "test" -> 4001..4099; "" = any seeds, and for the MuJoCo task "dev"); selects
+// the arms. INVALID_ARGUMENT on a seed outside its split or an unknown arm name.
+Status ResolveCommandLine(const CliExtras& extras, EvalOptions* options);
 
 // Runs the evaluation, prints progress to stderr and the table to stdout, writes the files
 // when out_dir is set. Returns the process exit code: 0, or 1 on an error (printed).

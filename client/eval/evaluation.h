@@ -1,17 +1,17 @@
-// The TraceFlow evaluator (docs/evaluation.md): the simulated ordered-packing task
-// (tests/support/mock/) run under several arms with PAIRED seeds, through a real
-// tracebank-server and the Sidecar, scored like the paper's Table III (TSR, WS, CSR) with
-// exact McNemar tests against Base.
+// The TraceFlow evaluator (docs/evaluation.md): a benchmark task (client/eval/eval_task.h:
+// the packing mock, or the MuJoCo packing scene) run under several arms with PAIRED seeds,
+// through a real tracebank-server and the Sidecar, scored like the paper's Table III (TSR,
+// WS, CSR) with Wilson intervals and exact paired tests against Base.
 //
-// One evaluation: start (or connect to) a server, write the random retrieval head, create a
-// bank (head, action_dim 3, anchor stride 5), import the scripted expert's demonstrations as
-// round 0, then run every arm on the same episodes: episode e of every arm has the same
-// layout and, query by query, the same flow noise and observation noise, all derived from
-// (seed, e, query). Results are deterministic given the options (the deadline is generous
-// so that timing never turns a query unguided; misses are counted and reported).
+// One evaluation: start (or connect to) a server, write the task's retrieval head, create a
+// bank (head, the task's action_dim, anchor stride 5), import the task's demonstrations as
+// round 0, then run every arm on the same episodes: episode (s, e) of every arm has the
+// same layout and, query by query, the same flow noise and observation noise, all derived
+// from (run seed s, e, query). Results are deterministic given the options (the deadline is
+// generous so that timing never turns a query unguided; misses are counted and reported).
 //
 // Nothing here reads the correct order or the bank's labels: the policy sees observations,
-// the bank returns windows, and only the task's ScoreEpisode judges the outcome.
+// the bank returns windows, and only the task's scoring judges the outcome.
 //
 // Thread safety: RunEvaluation is reentrant (each call owns its server, clients and
 // threads); it runs `threads` worker threads itself, one Sidecar each.
@@ -20,14 +20,15 @@
 #include <chrono>
 #include <cstdint>
 #include <iosfwd>
+#include <memory>
 #include <string>
 #include <vector>
 
 #include "common/status.h"
+#include "client/eval/eval_task.h"
+#include "client/eval/mock_task.h"
+#include "client/eval/mujoco_options.h"
 #include "guidance/guidance_config.h"
-#include "tests/support/mock/packing_policy.h"
-#include "tests/support/mock/packing_task.h"
-#include "tests/support/mock/vlm_features.h"
 
 namespace traceflow::eval {
 
@@ -49,33 +50,42 @@ struct ArmSpec {
 
 // The paper's arms: Base, TraceFlow (bounded), TraceFlow (direct), and TraceFlow after
 // stacking: one joint round (rounds = 1), or `rounds` rounds of each admission rule.
-std::vector<ArmSpec> DefaultArms(int rounds = 1);
+// With `admission` set, the stacking arm is that one rule only (R rounds).
+std::vector<ArmSpec> DefaultArms(int rounds = 1, const std::string& admission = "");
 
 struct EvalOptions {
-  std::uint64_t seed = 1;     // every layout and noise derives from it
-  int episodes = 200;         // paired episodes per arm
-  int demos = 150;            // scripted expert demonstrations imported as round 0
+  std::string task = "mock";  // "mock" or "mujoco" (MakeTask)
+  std::uint64_t seed = 1;     // mock: the run seed and the demos' seed
+  // Run seeds of the paired episodes: episode (s, e) for every s here and e < episodes.
+  // Empty = {seed}. The MuJoCo CLI fills them from --split / --seeds.
+  std::vector<std::uint64_t> run_seeds;
+  std::string split;          // "dev", "test" or "" (a label for the report; --split checks the range)
+  int episodes = 200;         // paired episodes per arm and run seed
+  int demos = 150;            // demonstrations imported as round 0 (0 = an empty bank)
   int threads = 2;            // worker threads (one Sidecar each); results do not depend on it
   int rounds = 1;             // stacking rounds of the stacking arm(s) (DefaultArms)
+  std::string admission;      // "" = DefaultArms' rules; else the one rule of the stacking arm
   std::string workdir;        // the server's database, the head file, logs; "" = a temp dir, removed after
   std::string server_binary;  // "" = FindServerBinary()
   std::string connect;        // an endpoint to use instead of starting a server; the server
                               // must be able to read the head file under `workdir`
   std::string out_dir;        // CSV, JSON and PNG go here; "" = no files
-  std::string task_name = "pack_fruits";             // the bank's task id
   std::chrono::milliseconds deadline{200};           // the Sidecar's per-query retrieval budget
   std::chrono::milliseconds session_deadline{2000};  // Open/CloseSession
   int server_threads = 2;                            // --threads of a started server
-  mock::PackingTaskConfig task;
-  mock::BasePolicyConfig policy;
-  mock::ExpertConfig expert;
-  mock::VlmFeatureConfig features;
-  mock::RandomHeadConfig head;
+  MockTaskConfig mock;        // task = "mock" (demo_seed is set from `seed`)
+  MujocoTaskOptions mujoco;   // task = "mujoco"
   std::vector<ArmSpec> arms;  // empty = DefaultArms(rounds)
 
+  // The run seeds in effect (run_seeds, or {seed}).
+  std::vector<std::uint64_t> EffectiveRunSeeds() const;
   // OK when the sizes are positive and the task/arms are valid.
   Status Validate() const;
 };
+
+// Builds options.task (INVALID_ARGUMENT for an unknown name; FAILED_PRECONDITION for "mujoco"
+// in a build without MuJoCo).
+Result<std::unique_ptr<EvalTask>> MakeTask(const EvalOptions& options);
 
 // A point of the TSR-per-round plot.
 struct RoundPoint {
@@ -89,16 +99,28 @@ struct ArmResult {
   ArmSpec spec;
   bool ran = false;
   std::string not_run_reason;                  // when !ran
-  std::vector<mock::EpisodeOutcome> episodes;  // by episode index: episode e is paired across arms
+  std::vector<TaskOutcome> episodes;  // by paired episode index: paired across arms
   int n = 0;
-  int tsr = 0;     // episodes with every stage in order
-  int ws = 0;      // wrong-sequence episodes
-  int stages = 0;  // stages done, summed (CSR numerator; denominator 3n)
-  // Exact McNemar vs Base over the paired episodes (1 for Base itself and arms not run).
-  std::int64_t tsr_b = 0, tsr_c = 0;  // discordant: arm only / Base only
+  int tsr = 0;           // episodes with every stage in order
+  int ws = 0;            // wrong-sequence episodes
+  int stages = 0;        // stages done, summed (CSR numerator)
+  int stages_total = 0;  // CSR denominator: the task's stages() * n
+  int complete = 0;      // episodes with every stage done, any order
+  // Exact paired tests vs Base (p = 1 for Base itself and arms not run); b: the arm only,
+  // c: Base only. TSR, WS and "complete" by McNemar; the per-episode stage count by the
+  // sign test (b: episodes where the arm placed more, c: fewer; ties dropped).
+  std::int64_t tsr_b = 0, tsr_c = 0;
   std::int64_t ws_b = 0, ws_c = 0;
+  std::int64_t complete_b = 0, complete_c = 0;
+  std::int64_t csr_b = 0, csr_c = 0;
   double p_tsr = 1.0;
   double p_ws = 1.0;
+  double p_complete = 1.0;
+  double p_csr = 1.0;
+  // Time spent producing chunks (Base: the network's Euler loop; TraceFlow: retrieval +
+  // guided Euler loop), over chunk_queries queries.
+  double query_seconds = 0.0;
+  std::uint64_t chunk_queries = 0;
   // Sidecar counters over the arm (0 for Base).
   std::uint64_t queries = 0;
   std::uint64_t guided = 0;
@@ -117,8 +139,15 @@ struct ArmResult {
 };
 
 struct EvalReport {
+  std::string task;          // options.task
+  std::string title;         // EvalTask::title()
+  std::string description;   // EvalTask::Describe()
+  std::string bank_task;     // the bank's task id
+  int stages = 0;            // stages per episode
+  std::string split;
+  std::vector<std::uint64_t> run_seeds;
   std::uint64_t seed = 0;
-  int episodes = 0;
+  int episodes = 0;          // paired episodes per arm (all run seeds)
   int demos = 0;
   int demo_successes = 0;  // expert demonstrations that packed in order (all of them, normally)
   int demo_steps = 0;      // steps over all demonstrations
@@ -134,21 +163,16 @@ struct EvalReport {
 // that cannot run (the stacking arm, for now) is reported as not run, not as an error.
 // The server it started is stopped on every path.
 Result<EvalReport> RunEvaluation(const EvalOptions& options, std::ostream* log);
+// The same with a task built by the caller (options.task is then only a label).
+Result<EvalReport> RunEvaluation(const EvalOptions& options, const EvalTask& task, std::ostream* log);
 
-// The stacking arm: forks the round-0 bank into a branch of its own, then for r =
-// 1..spec.rounds collects `episodes` TraceFlow rollouts on collection seeds (never the
-// evaluation's), recorded by the Sidecar and labeled by the task's success check, stacks
-// them into round r by spec.admission, and evaluates the paired episodes at round r,
-// filling result->rounds, result->stacked and, after the last round, result->episodes.
-struct EvalContext;
-Status RunStackingArm(const ArmSpec& spec, EvalContext& context, ArmResult* result);
-
-// The Table III-style text table (one row per arm; "not run" rows say why).
+// The Table III-style text table (one row per arm; "not run" rows say why), with 95 %
+// Wilson intervals. Defined in report.cc.
 std::string FormatTable(const EvalReport& report);
 
 // Writes results.csv, results.json, rounds.csv and (if gnuplot is on PATH) tsr_rounds.png
 // into `out_dir` (created if missing). A missing gnuplot is reported on `log` and skipped;
-// UNAVAILABLE on I/O errors.
+// UNAVAILABLE on I/O errors. Defined in report.cc.
 Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, std::ostream* log);
 
 }  // namespace traceflow::eval

@@ -43,4 +43,26 @@ Discordance CountDiscordant(const std::vector<bool>& x, const std::vector<bool>&
   return d;
 }
 
+Discordance CountSigns(const std::vector<int>& x, const std::vector<int>& y) {
+  Discordance d;
+  const std::size_t n = std::min(x.size(), y.size());
+  for (std::size_t i = 0; i < n; ++i) {
+    if (x[i] > y[i]) ++d.b;
+    if (x[i] < y[i]) ++d.c;
+  }
+  return d;
+}
+
+Interval WilsonInterval(std::int64_t k, std::int64_t n, double z) {
+  if (n <= 0) return {0.0, 1.0};
+  k = std::clamp<std::int64_t>(k, 0, n);
+  const double nn = static_cast<double>(n);
+  const double p = static_cast<double>(k) / nn;
+  const double z2 = z * z;
+  const double denom = 1.0 + z2 / nn;
+  const double centre = (p + z2 / (2.0 * nn)) / denom;
+  const double half = z * std::sqrt(p * (1.0 - p) / nn + z2 / (4.0 * nn * nn)) / denom;
+  return {std::max(0.0, centre - half), std::min(1.0, centre + half)};
+}
+
 }  // namespace traceflow::eval

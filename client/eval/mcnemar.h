@@ -1,6 +1,7 @@
 // Paired significance tests for the evaluator's arms (docs/evaluation.md): the exact
 // McNemar test, i.e. a two-sided binomial test on the discordant pairs, in log space so that
-// it stays exact (no normal approximation, no underflow) for any number of pairs.
+// it stays exact (no normal approximation, no underflow) for any number of pairs; the
+// paired sign test for counts; and the Wilson score interval of a rate.
 //
 // Thread safety: pure functions; safe to call concurrently.
 #pragma once
@@ -26,5 +27,18 @@ struct Discordance {
   std::int64_t c = 0;
 };
 Discordance CountDiscordant(const std::vector<bool>& x, const std::vector<bool>& y);
+
+// The paired sign test's counts for paired counts (e.g. stages placed per episode):
+// b = #(x_i > y_i), c = #(x_i < y_i); ties are dropped. Its exact two-sided p is
+// McNemarExactP(b, c) (the same binomial test on the untied pairs).
+Discordance CountSigns(const std::vector<int>& x, const std::vector<int>& y);
+
+// The Wilson score interval of k successes in n trials at normal quantile z (1.96: 95 %).
+// [0, 1] when n <= 0; k is clamped to [0, n].
+struct Interval {
+  double low = 0.0;
+  double high = 1.0;
+};
+Interval WilsonInterval(std::int64_t k, std::int64_t n, double z = 1.959963984540054);
 
 }  // namespace traceflow::eval

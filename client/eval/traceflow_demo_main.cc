@@ -1,17 +1,28 @@
 // traceflow-demo: the README's main job. The same evaluation as traceflow-eval with
-// moderate sizes (400 paired episodes, 150 demos: about 20 s on 2 cores, always under 3 minutes) and the
-// table on stdout.
-//   traceflow-demo [--out-dir demo-results/]
+// moderate sizes and the table on stdout. The mock (default): 400 paired episodes, 150
+// demos, about 20 s on 2 cores. --task mujoco: a short MuJoCo run (DEV run seed 3001, 6
+// episodes, 20 demos, Base / bounded / direct; a few minutes on 2 cores).
+//   traceflow-demo [--task mujoco] [--out-dir demo-results/]
 #include <CLI/CLI.hpp>
+#include <iostream>
 
 #include "client/eval/cli.h"
 
 int main(int argc, char** argv) {
   traceflow::eval::EvalOptions options;
-  options.episodes = 400;
-  options.demos = 150;
-  CLI::App app{"TraceFlow demo: frozen policy vs retrieval-guided policy on the ordered-packing mock task"};
-  traceflow::eval::AddEvalFlags(app, &options);
+  traceflow::eval::CliExtras extras;
+  options.episodes = 0;  // 0 = the task's demo default below
+  options.demos = -1;
+  CLI::App app{"TraceFlow demo: frozen policy vs retrieval-guided policy on the packing mock or the MuJoCo scene"};
+  traceflow::eval::AddEvalFlags(app, &options, &extras);
   CLI11_PARSE(app, argc, argv);
+  const bool mujoco = options.task == "mujoco";
+  if (options.episodes == 0) options.episodes = mujoco ? 6 : 400;
+  if (options.demos < 0) options.demos = mujoco ? 20 : 150;
+  if (mujoco && extras.arms.empty()) extras.arms = "base,bounded,direct";
+  if (const traceflow::Status s = traceflow::eval::ResolveCommandLine(extras, &options); !s.ok()) {
+    std::cerr << "traceflow-demo: " << s.ToString() << "\n";
+    return 1;
+  }
   return traceflow::eval::RunFromCommandLine(options);
 }

@@ -164,7 +164,7 @@ TEST(Evaluation, ResultsDoNotDependOnThreadsOrTiming) {
   for (std::size_t a = 0; a < 2; ++a) {
     ASSERT_EQ(one->arms[a].episodes.size(), three->arms[a].episodes.size());
     for (std::size_t e = 0; e < one->arms[a].episodes.size(); ++e) {
-      EXPECT_EQ(one->arms[a].episodes[e].packed, three->arms[a].episodes[e].packed)
+      EXPECT_EQ(one->arms[a].episodes[e].entry_order, three->arms[a].episodes[e].entry_order)
           << "arm " << a << " ep " << e;
       EXPECT_EQ(one->arms[a].episodes[e].steps, three->arms[a].episodes[e].steps)
           << "arm " << a << " ep " << e;

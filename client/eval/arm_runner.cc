@@ -1,0 +1,214 @@
+#include "client/eval/arm_runner.h"
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <memory>
+#include <mutex>
+#include <optional>
+#include <thread>
+
+#include "client/trace_bank_client.h"
+#include "guidance/euler_sampler.h"
+#include "guidance/sidecar/sidecar.h"
+
+namespace traceflow::eval {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+// The per-thread state of one arm: the task's runner and a Sidecar (TraceFlow arms) or a
+// bare sampler (Base).
+struct Worker {
+  std::unique_ptr<EpisodeRunner> runner;
+  std::optional<sidecar::Sidecar> sidecar;
+  std::optional<guidance::EulerSampler> sampler;
+  std::uint64_t session_errors = 0;
+  double query_seconds = 0.0;
+  std::uint64_t chunk_queries = 0;
+};
+
+Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool record) {
+  Worker w;
+  const EvalOptions& o = ctx.options;
+  TF_ASSIGN_OR_RETURN(w.runner, ctx.task->NewRunner());
+  if (spec.kind == ArmKind::kBase) {
+    TF_ASSIGN_OR_RETURN(guidance::EulerSampler sampler,
+                        guidance::EulerSampler::Create(spec.guidance, ctx.task->shape()));
+    w.sampler.emplace(std::move(sampler));
+    return w;
+  }
+  sidecar::SidecarConfig config;
+  config.client.endpoint = ctx.endpoint;
+  config.client.deadline = o.session_deadline;
+  config.bank = ctx.bank;
+  config.task = ctx.task->bank_task();
+  config.deadline = o.deadline;
+  config.session_deadline = o.session_deadline;
+  config.shape = ctx.task->shape();
+  config.guidance = spec.guidance;
+  config.normalization = ctx.task->normalization();
+  config.norm_stats = ctx.task->norm_stats();
+  config.record = record;  // only the stacking arm's collection rollouts are recorded
+  config.gripper_column = ctx.task->gripper_column();
+  TF_ASSIGN_OR_RETURN(sidecar::Sidecar sc, sidecar::Sidecar::Create(std::move(config)));
+  w.sidecar.emplace(std::move(sc));
+  return w;
+}
+
+// One paired episode of one arm. With `label`, the recorded episode gets its terminal bit
+// from the task's own success check (the evaluator's role in SPEC §6).
+Result<TaskOutcome> RunEpisode(const EpisodeKey& key, Worker& w, bool label) {
+  if (w.sidecar && !w.sidecar->BeginEpisode().ok()) ++w.session_errors;  // the first query retries
+  const ChunkFn source = [&w](const ChunkRequest& r, float* chunk) -> Status {
+    const Clock::time_point start = Clock::now();
+    Status s;
+    if (w.sidecar) {
+      sidecar::QueryInput in;
+      in.head_input = r.head_input;
+      in.head_input_size = r.head_input_size;
+      in.n_exec = r.n_exec;
+      s = w.sidecar->Query(in, *r.velocity, r.noise, chunk);
+    } else {
+      s = w.sampler->Sample(*r.velocity, r.noise, nullptr, chunk, nullptr);
+    }
+    w.query_seconds += std::chrono::duration<double>(Clock::now() - start).count();
+    ++w.chunk_queries;
+    return s;
+  };
+  TF_ASSIGN_OR_RETURN(TaskOutcome outcome, w.runner->Run(key.first, key.second, source));
+  if (w.sidecar && !w.sidecar->EndEpisode(outcome.executed_last).ok()) ++w.session_errors;
+  if (label && w.sidecar && !w.sidecar->LabelEpisode(outcome.success).ok()) ++w.session_errors;
+  return outcome;
+}
+
+}  // namespace
+
+Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round) {
+  const int count = static_cast<int>(ctx.episodes.size());
+  const int threads = std::max(1, std::min(ctx.options.threads, count));
+  const bool collect = collect_round > 0;
+  const std::uint64_t first = collect ? static_cast<std::uint64_t>(collect_round) * kCollectOffset : 0;
+  std::vector<Worker> workers;
+  for (int i = 0; i < threads; ++i) {
+    TF_ASSIGN_OR_RETURN(Worker w, MakeWorker(ctx, spec, collect));
+    workers.push_back(std::move(w));
+  }
+  std::vector<std::optional<TaskOutcome>> outcomes(static_cast<std::size_t>(count));
+  std::atomic<int> next{0};
+  std::atomic<bool> failed{false};
+  std::mutex mu;
+  Status first_error;
+  const auto work = [&](Worker& w) {
+    while (!failed.load()) {
+      const int e = next.fetch_add(1);
+      if (e >= count) return;
+      EpisodeKey key = ctx.episodes[static_cast<std::size_t>(e)];
+      key.second += first;
+      Result<TaskOutcome> r = RunEpisode(key, w, collect);
+      if (!r.ok()) {
+        std::lock_guard<std::mutex> lock(mu);
+        if (first_error.ok()) {
+          first_error = r.status().WithContext("episode " + std::to_string(key.second) + " of run seed " +
+                                               std::to_string(key.first));
+        }
+        failed.store(true);
+        return;
+      }
+      outcomes[static_cast<std::size_t>(e)] = std::move(r).value();
+    }
+  };
+  std::vector<std::thread> pool;
+  for (int i = 1; i < threads; ++i) pool.emplace_back(work, std::ref(workers[static_cast<std::size_t>(i)]));
+  work(workers[0]);
+  for (std::thread& t : pool) t.join();
+  TF_RETURN_IF_ERROR(first_error);
+  result->episodes.clear();
+  for (auto& out : outcomes) result->episodes.push_back(std::move(*out));
+  for (const Worker& w : workers) {
+    result->session_errors += w.session_errors;
+    result->query_seconds += w.query_seconds;
+    result->chunk_queries += w.chunk_queries;
+    if (!w.sidecar) continue;
+    const sidecar::SidecarCounters& c = w.sidecar->counters();
+    result->queries += c.queries;
+    result->guided += c.guided;
+    result->misses += c.misses();
+    result->max_retrieval_latency = std::max(result->max_retrieval_latency, c.max_retrieval_latency);
+  }
+  return Status::Ok();
+}
+
+void Summarize(int stages_per_episode, ArmResult* r) {
+  r->n = static_cast<int>(r->episodes.size());
+  r->tsr = r->ws = r->stages = r->complete = 0;
+  for (const TaskOutcome& e : r->episodes) {
+    r->tsr += e.success ? 1 : 0;
+    r->ws += e.wrong_order ? 1 : 0;
+    r->stages += e.placed;
+    r->complete += e.placed >= stages_per_episode ? 1 : 0;
+  }
+  r->stages_total = stages_per_episode * r->n;
+}
+
+Status RunStackingArm(const ArmSpec& spec, EvalContext& context, ArmResult* result) {
+  v1::AdmissionRule rule = v1::ADMISSION_RULE_UNSPECIFIED;
+  if (spec.admission == "success") rule = v1::ADMISSION_RULE_SUCCESS;
+  if (spec.admission == "failure") rule = v1::ADMISSION_RULE_FAILURE;
+  if (spec.admission == "joint") rule = v1::ADMISSION_RULE_JOINT;
+  if (rule == v1::ADMISSION_RULE_UNSPECIFIED) {
+    return Status::InvalidArgument("arm " + spec.name + ": unknown admission rule '" + spec.admission + "'");
+  }
+  client::ClientOptions copts;
+  copts.endpoint = context.endpoint;
+  copts.deadline = std::chrono::milliseconds(120000);
+  TF_ASSIGN_OR_RETURN(client::TraceBankClient admin, client::TraceBankClient::Create(copts));
+  // Each stacking arm grows its own branch of the round-0 bank (SPEC §6: fork), so arms
+  // never see each other's rounds.
+  EvalContext ctx = context;
+  static std::atomic<int> branches{0};
+  ctx.bank = context.bank + "-" + spec.admission + "-" + std::to_string(branches.fetch_add(1));
+  v1::ForkBankRequest fork;
+  fork.set_bank(context.bank);
+  fork.set_round(0);
+  fork.set_new_name(ctx.bank);
+  TF_RETURN_IF_ERROR(admin.ForkBank(fork).status().WithContext("forking the round-0 bank"));
+
+  for (int round = 1; round <= spec.rounds; ++round) {
+    // 1-2. One round of TraceFlow rollouts at round - 1, recorded by the Sidecar and labeled
+    //      by the task's own success check.
+    ArmResult collected;
+    TF_RETURN_IF_ERROR(
+        RunEpisodes(ctx, spec, &collected, round).WithContext("collecting round " + std::to_string(round)));
+    result->session_errors += collected.session_errors;
+    // 3. Stack round `round` under the arm's admission rule.
+    v1::StackRoundRequest stack;
+    stack.set_bank(ctx.bank);
+    stack.set_rule(rule);
+    stack.set_expected_round(round - 1);
+    TF_ASSIGN_OR_RETURN(v1::StackRoundReply stacked, admin.StackRound(stack));
+    int admitted = 0;
+    for (const v1::StackedEpisode& e : stacked.episodes()) admitted += e.admitted() ? 1 : 0;
+    if (stacked.round() != round) return Status::Internal("stacked round " + std::to_string(stacked.round()));
+    // 4. The paired evaluation episodes at this round.
+    ArmResult at_round;
+    at_round.spec = spec;
+    TF_RETURN_IF_ERROR(
+        RunEpisodes(ctx, spec, &at_round).WithContext("evaluating round " + std::to_string(round)));
+    Summarize(ctx.task->stages(), &at_round);
+    result->rounds.push_back({round, at_round.tsr, at_round.n});
+    result->stacked.push_back(
+        {round, static_cast<int>(collected.episodes.size()), stacked.episodes_size(), admitted});
+    result->episodes = std::move(at_round.episodes);
+    result->queries += at_round.queries;
+    result->guided += at_round.guided;
+    result->misses += at_round.misses;
+    result->session_errors += at_round.session_errors;
+    result->query_seconds += at_round.query_seconds;
+    result->chunk_queries += at_round.chunk_queries;
+    result->max_retrieval_latency = std::max(result->max_retrieval_latency, at_round.max_retrieval_latency);
+  }
+  return Status::Ok();
+}
+
+}  // namespace traceflow::eval

@@ -1,0 +1,208 @@
+#include "client/eval/mujoco/mujoco_task.h"
+
+#include <algorithm>
+#include <cstdio>
+#include <filesystem>
+#include <sstream>
+#include <utility>
+
+#include "bank/safetensors.h"
+#include "sim/mujoco_packing/demo_writer.h"
+#include "sim/mujoco_packing/observation_model.h"
+#include "sim/mujoco_packing/packing_env.h"
+#include "sim/mujoco_packing/packing_expert.h"
+#include "sim/policy/flow_policy.h"
+#include "sim/policy/packing_rollout.h"
+#include "tests/support/mock/vlm_features.h"
+
+namespace traceflow::eval {
+namespace {
+
+std::string ShippedWeight(const char* name) { return std::string(TRACEFLOW_EVAL_WEIGHTS_DIR) + "/" + name; }
+
+struct Shared {
+  MujocoTaskOptions options;
+  sim::FlowPolicy policy;
+  sim::Order order{};
+  sim::Order bank_order{};
+  sim::RolloutConfig rollout;
+  guidance::NormalizationKind normalization = guidance::NormalizationKind::kZScore;
+  guidance::NormStats norm_stats;
+};
+
+class MujocoRunner final : public EpisodeRunner {
+ public:
+  MujocoRunner(std::shared_ptr<const Shared> shared, sim::PackingRollout rollout)
+      : s_(std::move(shared)), rollout_(std::move(rollout)) {}
+
+  Result<TaskOutcome> Run(std::uint64_t run_seed, std::uint64_t e, const ChunkFn& chunk) override {
+    const sim::ChunkSource source = [&chunk](const sim::RolloutQuery& q, float* out) -> Status {
+      if (q.observation == nullptr) return Status::Internal("rollout query without an observation");
+      const ChunkRequest r{q.observation->vlm.data(), q.observation->vlm.size(), q.executed, &q.velocity, q.noise};
+      return chunk(r, out);
+    };
+    TF_ASSIGN_OR_RETURN(const sim::RolloutResult r, rollout_.Run(run_seed, e, s_->order, source));
+    TaskOutcome out;
+    out.success = r.score.success;
+    out.wrong_order = r.score.wrong_order;
+    out.placed = r.score.placed;
+    out.steps = r.final_state.step;
+    out.entry_order = r.final_state.entry_order;
+    out.executed_last = r.executed_last;
+    return out;
+  }
+
+ private:
+  std::shared_ptr<const Shared> s_;
+  sim::PackingRollout rollout_;
+};
+
+std::string Short(const std::string& sha) { return sha.substr(0, 12); }
+
+class MujocoTask final : public EvalTask {
+ public:
+  explicit MujocoTask(std::shared_ptr<const Shared> shared) : s_(std::move(shared)) {}
+
+  std::string title() const override { return "Ordered packing (MuJoCo, " + bank_task() + ")"; }
+  std::string bank_task() const override { return sim::TaskName(s_->order); }
+  guidance::ChunkShape shape() const override {
+    const sim::FlowPolicyArch& a = s_->policy.arch();
+    return {a.horizon, a.action_dim, a.action_dim};
+  }
+  int gripper_column() const override { return 3; }  // (dx, dy, dz, g)
+  int stages() const override { return sim::kNumObjects; }
+  int head_input_dim() const override { return s_->rollout.observation.vlm_dim; }
+  guidance::NormalizationKind normalization() const override { return s_->normalization; }
+  guidance::NormStats norm_stats() const override { return s_->norm_stats; }
+
+  Status WriteHead(const std::string& path) const override {
+    if (s_->options.head == "random") {
+      mock::RandomHeadConfig head;
+      head.in_dim = head_input_dim();
+      head.out_dim = 64;  // the shipped trained head's token size (fc3: 256 -> 64)
+      return mock::WriteRandomHead(path, head);
+    }
+    const std::string from = HeadPath();
+    std::error_code ec;
+    std::filesystem::copy_file(from, path, std::filesystem::copy_options::overwrite_existing, ec);
+    if (ec) return Status::Unavailable("cannot copy the retrieval head " + from + " to " + path + ": " + ec.message());
+    return Status::Ok();
+  }
+
+  Result<TaskDemo> Demonstration(int i) const override {
+    const MujocoTaskOptions& o = s_->options;
+    sim::PackingEnvConfig env_config = s_->rollout.env;
+    env_config.max_steps = sim::PackingEnvConfig{}.max_steps;  // the expert's own budget, not --max-steps
+    env_config.action_map.gain = o.bank_gain;
+    env_config.action_map.offset = o.bank_offset;
+    TF_ASSIGN_OR_RETURN(std::unique_ptr<sim::PackingEnv> env, sim::PackingEnv::Create(env_config));
+    sim::ObservationModel observer(s_->rollout.observation);
+    const sim::Order order = o.bank_mismatch == "order" ? s_->bank_order : s_->order;
+    const auto record = [&](int k) {
+      const auto kk = static_cast<std::uint64_t>(k);
+      return sim::RunExpertEpisode(*env, observer, sim::ExpertConfig{},
+                                   sim::SampleLayout(sim::LayoutSeed(o.bank_seed, kk)), order, o.bank_seed, kk);
+    };
+    TF_ASSIGN_OR_RETURN(sim::EpisodeRecord keys, record(i));
+    TaskDemo out;
+    out.success = keys.score.success;
+    if (o.bank_mismatch == "layout") {
+      // Demo i's head inputs with demo i+1's motions: windows retrieved for scene i carry
+      // the actions of another layout.
+      TF_ASSIGN_OR_RETURN(sim::EpisodeRecord moves, record(i + 1));
+      const int length = std::min(keys.length, moves.length);
+      const auto d = static_cast<std::size_t>(sim::kActionDim);
+      const auto v = static_cast<std::size_t>(head_input_dim());
+      out.length = length;
+      out.actions.assign(moves.actions.begin(), moves.actions.begin() + static_cast<std::ptrdiff_t>(length * d));
+      out.gripper.assign(moves.gripper.begin(), moves.gripper.begin() + length);
+      out.head_inputs.assign(keys.vlm.begin(), keys.vlm.begin() + static_cast<std::ptrdiff_t>(length * v));
+      out.success = keys.score.success && moves.score.success;
+    } else {
+      out.length = keys.length;
+      out.actions = std::move(keys.actions);
+      out.gripper = std::move(keys.gripper);
+      out.head_inputs = std::move(keys.vlm);
+    }
+    std::ostringstream meta;
+    meta << "{\"source\":\"scripted_expert\",\"demo\":" << i << ",\"seed\":" << o.bank_seed
+         << ",\"order\":\"" << sim::TaskName(order) << "\",\"gain\":" << o.bank_gain << ",\"offset\":["
+         << o.bank_offset[0] << "," << o.bank_offset[1] << "," << o.bank_offset[2] << "],\"mismatch\":\""
+         << o.bank_mismatch << "\"}";
+    out.metadata_json = meta.str();
+    return out;
+  }
+
+  Result<std::unique_ptr<EpisodeRunner>> NewRunner() const override {
+    TF_ASSIGN_OR_RETURN(sim::PackingRollout rollout, sim::PackingRollout::Create(s_->policy, s_->rollout));
+    return std::unique_ptr<EpisodeRunner>(std::make_unique<MujocoRunner>(s_, std::move(rollout)));
+  }
+
+  std::string Describe() const override {
+    const MujocoTaskOptions& o = s_->options;
+    char line[512];
+    std::snprintf(line, sizeof line,
+                  "MuJoCo task %s: policy %s (sha256 %s), n_exec %d, max_steps %d; head %s%s; bank demos from seed "
+                  "%llu, embodiment gain %.3f offset (%.4f, %.4f, %.4f) m/step, mismatch %s%s",
+                  bank_task().c_str(), PolicyPath().c_str(), Short(s_->policy.fingerprint()).c_str(),
+                  s_->rollout.n_exec, s_->rollout.env.max_steps, o.head.c_str(),
+                  o.head == "random" ? "" : (" (" + HeadPath() + ")").c_str(),
+                  static_cast<unsigned long long>(o.bank_seed), o.bank_gain, o.bank_offset[0], o.bank_offset[1],
+                  o.bank_offset[2], o.bank_mismatch.c_str(),
+                  o.bank_mismatch == "order" ? (" (" + sim::TaskName(s_->bank_order) + ")").c_str() : "");
+    return line;
+  }
+
+ private:
+  std::string PolicyPath() const {
+    return s_->options.policy_path.empty() ? ShippedWeight("base_policy.safetensors") : s_->options.policy_path;
+  }
+  std::string HeadPath() const {
+    return s_->options.head_path.empty() ? ShippedWeight("retrieval_head.safetensors") : s_->options.head_path;
+  }
+
+  std::shared_ptr<const Shared> s_;
+};
+
+}  // namespace
+
+Result<std::unique_ptr<EvalTask>> MakeMujocoTask(const MujocoTaskOptions& options) {
+  if (options.head != "trained" && options.head != "random") {
+    return Status::InvalidArgument("--head must be trained or random");
+  }
+  if (options.bank_mismatch != "none" && options.bank_mismatch != "order" && options.bank_mismatch != "layout") {
+    return Status::InvalidArgument("--bank-mismatch must be none, order or layout");
+  }
+  if (!(options.bank_gain > 0.0) || options.bank_gain > 10.0) {
+    return Status::InvalidArgument("--bank-gain must be in (0, 10]");
+  }
+  for (double x : options.bank_offset) {
+    if (!std::isfinite(x) || std::abs(x) > 0.03) return Status::InvalidArgument("--bank-offset must be within 0.03 m");
+  }
+  if (options.n_exec < 0 || options.max_steps < 0) {
+    return Status::InvalidArgument("--n-exec and --max-steps must be >= 0");
+  }
+  const std::string path =
+      options.policy_path.empty() ? ShippedWeight("base_policy.safetensors") : options.policy_path;
+  TF_ASSIGN_OR_RETURN(bank::SafetensorsFile file, bank::ReadSafetensors(path));
+  TF_ASSIGN_OR_RETURN(sim::FlowPolicy policy, sim::FlowPolicy::FromFile(file));
+  TF_ASSIGN_OR_RETURN(const sim::Order order, sim::ParseOrder(options.order));
+  TF_ASSIGN_OR_RETURN(const sim::Order bank_order, sim::ParseOrder(options.bank_order));
+  TF_ASSIGN_OR_RETURN(guidance::NormStats stats,
+                      guidance::ParseOpenpiNormStats(file.metadata[sim::kPolicyMetaNormStats], "actions"));
+  TF_ASSIGN_OR_RETURN(const guidance::NormalizationKind kind,
+                      guidance::ParseNormalizationKind(file.metadata[sim::kPolicyMetaActionNorm]));
+  sim::RolloutConfig rollout;
+  if (options.n_exec > 0) rollout.n_exec = options.n_exec;
+  if (options.max_steps > 0) {
+    rollout.env.max_steps = options.max_steps;
+    rollout.observation.max_steps = options.max_steps;
+  }
+  // Validates the shapes and that the scene loads, before any server work.
+  TF_RETURN_IF_ERROR(sim::PackingRollout::Create(policy, rollout).status().WithContext("policy " + path));
+  auto shared = std::make_shared<const Shared>(
+      Shared{options, std::move(policy), order, bank_order, rollout, kind, std::move(stats)});
+  return std::unique_ptr<EvalTask>(std::make_unique<MujocoTask>(std::move(shared)));
+}
+
+}  // namespace traceflow::eval

@@ -1,0 +1,95 @@
+// The evaluator on the MuJoCo packing task (client/eval/mujoco/, docs/evaluation.md),
+// through the REAL tracebank-server and the Sidecar: the same options give the same table
+// and the same episodes twice (determinism, issue 13), with a thin round-0 bank of expert
+// demonstrations, and the stacking arm admits the robot's own rollouts into a thin bank. Lean: 2 episodes x 2 arms
+// with a short step limit. Built when the evaluator has its MuJoCo task.
+#include <sstream>
+#include <string>
+
+#include <gtest/gtest.h>
+
+#include "client/eval/evaluation.h"
+
+#ifdef TRACEFLOW_EVAL_MUJOCO
+
+namespace traceflow::eval {
+namespace {
+
+EvalOptions Lean() {
+  EvalOptions o;
+  o.task = "mujoco";
+  o.split = "dev";
+  o.run_seeds = {3001};
+  o.episodes = 2;
+  o.demos = 2;
+  o.threads = 2;
+  o.server_binary = TRACEFLOW_SERVER_BINARY;
+  o.mujoco.max_steps = 120;
+  const std::vector<ArmSpec> all = DefaultArms(1);
+  o.arms = {all[0], all[1]};  // Base, bounded
+  return o;
+}
+
+TEST(MujocoEvaluation, TheSameSeedGivesTheSameTableTwice) {
+  const EvalOptions o = Lean();
+  std::ostringstream log;
+  Result<EvalReport> a = RunEvaluation(o, &log);
+  ASSERT_TRUE(a.ok()) << a.status().ToString() << "\n" << log.str();
+  Result<EvalReport> b = RunEvaluation(o, nullptr);
+  ASSERT_TRUE(b.ok()) << b.status().ToString();
+  std::printf("%s%s", log.str().c_str(), FormatTable(*a).c_str());
+
+  EXPECT_EQ(a->stages, 4);
+  EXPECT_EQ(a->bank_task, "pack-0123");
+  EXPECT_EQ(a->demo_successes, b->demo_successes);
+  EXPECT_GT(a->demo_steps, 0);
+  ASSERT_EQ(a->arms.size(), 2u);
+  ASSERT_EQ(b->arms.size(), 2u);
+  for (std::size_t i = 0; i < 2; ++i) {
+    const ArmResult& x = a->arms[i];
+    const ArmResult& y = b->arms[i];
+    ASSERT_TRUE(x.ran);
+    EXPECT_EQ(x.n, 2);
+    EXPECT_EQ(x.stages_total, 8);
+    ASSERT_EQ(x.episodes.size(), y.episodes.size());
+    for (std::size_t e = 0; e < x.episodes.size(); ++e) {
+      EXPECT_EQ(x.episodes[e].steps, y.episodes[e].steps) << x.spec.name << " ep " << e;
+      EXPECT_EQ(x.episodes[e].entry_order, y.episodes[e].entry_order) << x.spec.name << " ep " << e;
+      EXPECT_EQ(x.episodes[e].placed, y.episodes[e].placed) << x.spec.name << " ep " << e;
+      EXPECT_GT(x.episodes[e].steps, 0);
+    }
+  }
+  // The bounded arm really went through the bank: every query retrieved within the deadline.
+  const ArmResult& bounded = a->arms[1];
+  EXPECT_GT(bounded.queries, 0u);
+  EXPECT_EQ(bounded.misses, 0u);
+  EXPECT_EQ(bounded.session_errors, 0u);
+  EXPECT_EQ(bounded.chunk_queries, bounded.queries);
+  // Identical text apart from nothing: the tables are the same.
+  EXPECT_EQ(FormatTable(*a).substr(0, FormatTable(*a).find("ms/query")),
+            FormatTable(*b).substr(0, FormatTable(*b).find("ms/query")));
+}
+
+TEST(MujocoEvaluation, StacksTheRobotsOwnRolloutsIntoAThinBank) {
+  EvalOptions o = Lean();
+  o.demos = 1;
+  o.episodes = 1;
+  o.threads = 1;
+  o.arms = {DefaultArms(1)[0], DefaultArms(1)[3]};  // Base, one joint round
+  std::ostringstream log;
+  Result<EvalReport> r = RunEvaluation(o, &log);
+  ASSERT_TRUE(r.ok()) << r.status().ToString() << "\n" << log.str();
+  std::printf("%s%s", log.str().c_str(), FormatTable(*r).c_str());
+  const ArmResult& stacking = r->arms[1];
+  ASSERT_TRUE(stacking.ran) << stacking.not_run_reason;
+  ASSERT_EQ(stacking.stacked.size(), 1u);
+  EXPECT_EQ(stacking.stacked[0].collected, 1);
+  EXPECT_EQ(stacking.stacked[0].labeled, 1) << "the rollout was recorded through the sidecar and labeled";
+  EXPECT_EQ(stacking.stacked[0].admitted, 1) << "the joint rule admits it, success or failure";
+  EXPECT_EQ(stacking.misses, 0u);
+}
+
+}  // namespace
+}  // namespace traceflow::eval
+
+#endif  // TRACEFLOW_EVAL_MUJOCO
