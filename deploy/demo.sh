@@ -2,15 +2,35 @@
 # Sets up a fresh Debian 12 machine and runs TraceFlow's main job: traceflow-demo, the
 # end-to-end evaluation on the embedded SQLite default. It starts tracebank-server as a
 # separate process on a loopback port with a database in a temporary directory, creates a
-# bank, imports a scripted expert's demonstrations as round 0, and runs the paired arms on
-# the ordered-packing mock task (Base, TraceFlow bounded, TraceFlow direct, TraceFlow after
-# one joint stacking round of its own rollouts), then prints the table (docs/evaluation.md).
+# bank, imports scripted expert demonstrations as round 0, and runs paired arms
+# (docs/evaluation.md), then prints the Table III-like summary.
+#
+# Two tasks (pick with TRACEFLOW_DEMO_TASK or a first argument --task mock|mujoco):
+#   mock    (default) the ordered-packing mock: Base, TraceFlow bounded, TraceFlow direct,
+#           TraceFlow after one joint stacking round of its own rollouts; 400 episodes, ~30 s.
+#   mujoco  the MuJoCo packing benchmark with the shipped frozen policy and trained head:
+#           Base, bounded, direct on 6 DEV episodes (run seed 3001) with 20 expert demos
+#           from a slightly different embodiment; a few minutes on 2 cores after the build.
 # Extra arguments go to traceflow-demo (try --help; e.g. --out-dir demo-results).
+#   TRACEFLOW_DEMO_TASK=mujoco bash deploy/demo.sh
+#   bash deploy/demo.sh --task mujoco --out-dir demo-results
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+task="${TRACEFLOW_DEMO_TASK:-mock}"
+if [[ "${1:-}" == "--task" && -n "${2:-}" ]]; then
+  task="$2"
+  shift 2
+fi
+case "$task" in
+  mock|mujoco) ;;
+  *) echo "demo.sh: unknown task '$task' (mock, mujoco)" >&2; exit 2 ;;
+esac
 
 bash deploy/install-deps.sh
 jobs=$(nproc 2>/dev/null || echo 2)
 cmake -S . -B build/release -DCMAKE_BUILD_TYPE=Release -DTRACEFLOW_BUILD_TESTS=OFF -DTRACEFLOW_BUILD_BENCH=OFF
 cmake --build build/release -j "$jobs" --target traceflow-demo tracebank-server
-./build/release/client/eval/traceflow-demo --server-binary ./build/release/server/tracebank-server "$@"
+start=$(date +%s)
+./build/release/client/eval/traceflow-demo --task "$task" --server-binary ./build/release/server/tracebank-server "$@"
+echo "demo ($task): $(( $(date +%s) - start )) s wall after the build"

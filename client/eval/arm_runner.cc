@@ -11,6 +11,7 @@
 #include "client/trace_bank_client.h"
 #include "guidance/euler_sampler.h"
 #include "guidance/sidecar/sidecar.h"
+#include "proto/tensor_codec.h"
 
 namespace traceflow::eval {
 namespace {
@@ -26,12 +27,36 @@ struct Worker {
   std::uint64_t session_errors = 0;
   double query_seconds = 0.0;
   std::uint64_t chunk_queries = 0;
+  std::optional<guidance::Normalizer> unnormalize;  // capture mode: the flow's coordinates -> robot units
 };
 
-Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool record) {
+// Capture mode's per-episode state: the previous chunk in robot units and its head input.
+struct Capture {
+  TaskDemo trace;
+  std::vector<float> chunk;
+  std::vector<float> head;
+  // Appends the first `rows` rows of the previous chunk as executed steps.
+  void Executed(int rows, int d, int gripper_column) {
+    for (int i = 0; i < rows; ++i) {
+      const float* a = chunk.data() + static_cast<std::size_t>(i) * static_cast<std::size_t>(d);
+      trace.actions.insert(trace.actions.end(), a, a + d);
+      trace.gripper.push_back(a[gripper_column]);
+      trace.head_inputs.insert(trace.head_inputs.end(), head.begin(), head.end());
+      ++trace.length;
+    }
+  }
+};
+
+Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool record, bool capture) {
   Worker w;
   const EvalOptions& o = ctx.options;
   TF_ASSIGN_OR_RETURN(w.runner, ctx.task->NewRunner());
+  if (capture) {
+    TF_ASSIGN_OR_RETURN(guidance::Normalizer n,
+                        guidance::Normalizer::FromStats(ctx.task->normalization(), ctx.task->norm_stats(),
+                                                        ctx.task->shape().robot_dim));
+    w.unnormalize.emplace(std::move(n));
+  }
   if (spec.kind == ArmKind::kBase) {
     TF_ASSIGN_OR_RETURN(guidance::EulerSampler sampler,
                         guidance::EulerSampler::Create(spec.guidance, ctx.task->shape()));
@@ -58,9 +83,14 @@ Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool reco
 
 // One paired episode of one arm. With `label`, the recorded episode gets its terminal bit
 // from the task's own success check (the evaluator's role in SPEC §6).
-Result<TaskOutcome> RunEpisode(const EpisodeKey& key, Worker& w, bool label) {
+Result<TaskOutcome> RunEpisode(const EvalContext& ctx, const EpisodeKey& key, Worker& w, bool label,
+                               TaskDemo* captured) {
   if (w.sidecar && !w.sidecar->BeginEpisode().ok()) ++w.session_errors;  // the first query retries
-  const ChunkFn source = [&w](const ChunkRequest& r, float* chunk) -> Status {
+  const guidance::ChunkShape shape = ctx.task->shape();
+  const int gripper = ctx.task->gripper_column();
+  Capture cap;
+  const ChunkFn source = [&](const ChunkRequest& r, float* chunk) -> Status {
+    if (captured != nullptr) cap.Executed(r.n_exec, shape.robot_dim, gripper);
     const Clock::time_point start = Clock::now();
     Status s;
     if (w.sidecar) {
@@ -74,27 +104,44 @@ Result<TaskOutcome> RunEpisode(const EpisodeKey& key, Worker& w, bool label) {
     }
     w.query_seconds += std::chrono::duration<double>(Clock::now() - start).count();
     ++w.chunk_queries;
+    if (captured != nullptr && s.ok()) {
+      cap.chunk.resize(static_cast<std::size_t>(shape.horizon) * static_cast<std::size_t>(shape.robot_dim));
+      TF_RETURN_IF_ERROR(w.unnormalize->Unnormalize(chunk, static_cast<std::size_t>(shape.horizon), cap.chunk.data(),
+                                                    static_cast<std::size_t>(shape.dim)));
+      cap.head.assign(r.head_input, r.head_input + r.head_input_size);
+    }
     return s;
   };
   TF_ASSIGN_OR_RETURN(TaskOutcome outcome, w.runner->Run(key.first, key.second, source));
   if (w.sidecar && !w.sidecar->EndEpisode(outcome.executed_last).ok()) ++w.session_errors;
-  if (label && w.sidecar && !w.sidecar->LabelEpisode(outcome.success).ok()) ++w.session_errors;
+  if (label && captured == nullptr && w.sidecar && !w.sidecar->LabelEpisode(outcome.success).ok()) {
+    ++w.session_errors;
+  }
+  if (captured != nullptr) {
+    cap.Executed(outcome.executed_last, shape.robot_dim, gripper);
+    cap.trace.success = outcome.success;
+    cap.trace.metadata_json = "{\"source\":\"rollout\",\"run_seed\":" + std::to_string(key.first) +
+                              ",\"episode\":" + std::to_string(key.second) + "}";
+    *captured = std::move(cap.trace);
+  }
   return outcome;
 }
 
 }  // namespace
 
-Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round) {
+Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round,
+                   std::vector<TaskDemo>* captured) {
   const int count = static_cast<int>(ctx.episodes.size());
   const int threads = std::max(1, std::min(ctx.options.threads, count));
   const bool collect = collect_round > 0;
   const std::uint64_t first = collect ? static_cast<std::uint64_t>(collect_round) * kCollectOffset : 0;
   std::vector<Worker> workers;
   for (int i = 0; i < threads; ++i) {
-    TF_ASSIGN_OR_RETURN(Worker w, MakeWorker(ctx, spec, collect));
+    TF_ASSIGN_OR_RETURN(Worker w, MakeWorker(ctx, spec, collect && captured == nullptr, captured != nullptr));
     workers.push_back(std::move(w));
   }
   std::vector<std::optional<TaskOutcome>> outcomes(static_cast<std::size_t>(count));
+  if (captured != nullptr) captured->assign(static_cast<std::size_t>(count), TaskDemo{});
   std::atomic<int> next{0};
   std::atomic<bool> failed{false};
   std::mutex mu;
@@ -105,7 +152,8 @@ Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* resul
       if (e >= count) return;
       EpisodeKey key = ctx.episodes[static_cast<std::size_t>(e)];
       key.second += first;
-      Result<TaskOutcome> r = RunEpisode(key, w, collect);
+      Result<TaskOutcome> r =
+          RunEpisode(ctx, key, w, collect, captured != nullptr ? &(*captured)[static_cast<std::size_t>(e)] : nullptr);
       if (!r.ok()) {
         std::lock_guard<std::mutex> lock(mu);
         if (first_error.ok()) {
@@ -139,6 +187,30 @@ Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* resul
   return Status::Ok();
 }
 
+Status ImportTaskTraces(client::TraceBankClient& client, const std::string& bank, const EvalTask& task,
+                        const std::vector<TaskDemo>& traces, bool rollout) {
+  if (traces.empty()) return Status::Ok();
+  v1::ImportTracesRequest request;
+  request.set_bank(bank);
+  const std::int64_t d = task.shape().robot_dim;
+  for (const TaskDemo& demo : traces) {
+    v1::Trace* t = request.add_traces();
+    t->set_task(task.bank_task());
+    t->set_success(demo.success);
+    t->set_rollout(rollout);
+    t->set_metadata_json(demo.metadata_json);
+    const std::int64_t length = demo.length;
+    proto::EncodeTensor(demo.actions, {length, d}, t->mutable_actions());
+    proto::EncodeTensor(demo.gripper, {length}, t->mutable_gripper());
+    proto::EncodeTensor(demo.head_inputs, {length, task.head_input_dim()}, t->mutable_head_inputs());
+  }
+  client::CallOptions call;
+  call.deadline = std::chrono::milliseconds(120000);
+  TF_ASSIGN_OR_RETURN(v1::ImportTracesReply reply, client.ImportTraces(request, call));
+  if (reply.trace_ids_size() != request.traces_size()) return Status::Internal("ImportTraces: trace count mismatch");
+  return Status::Ok();
+}
+
 void Summarize(int stages_per_episode, ArmResult* r) {
   r->n = static_cast<int>(r->episodes.size());
   r->tsr = r->ws = r->stages = r->complete = 0;
@@ -168,28 +240,63 @@ Status RunStackingArm(const ArmSpec& spec, EvalContext& context, ArmResult* resu
   EvalContext ctx = context;
   static std::atomic<int> branches{0};
   ctx.bank = context.bank + "-" + spec.admission + "-" + std::to_string(branches.fetch_add(1));
-  v1::ForkBankRequest fork;
-  fork.set_bank(context.bank);
-  fork.set_round(0);
-  fork.set_new_name(ctx.bank);
-  TF_RETURN_IF_ERROR(admin.ForkBank(fork).status().WithContext("forking the round-0 bank"));
-
+  if (context.options.demos > 0) {
+    v1::ForkBankRequest fork;
+    fork.set_bank(context.bank);
+    fork.set_round(0);
+    fork.set_new_name(ctx.bank);
+    TF_RETURN_IF_ERROR(admin.ForkBank(fork).status().WithContext("forking the round-0 bank"));
+  } else {
+    // An empty round 0: a fork could not take the first traces (its round 0 is the parent's),
+    // so the branch is a new empty bank with the same head and layout.
+    v1::CreateBankRequest create;
+    create.set_name(ctx.bank);
+    create.set_key_dim(0);
+    create.set_action_dim(ctx.task->shape().robot_dim);
+    create.set_anchor_stride(5);
+    create.set_head_path(context.head_path);
+    TF_RETURN_IF_ERROR(admin.CreateBank(create).status().WithContext("creating the empty branch"));
+  }
+  std::int64_t bank_round = 0;              // the branch's latest round
+  std::int64_t traces = context.options.demos;  // traces of the task in the branch
   for (int round = 1; round <= spec.rounds; ++round) {
-    // 1-2. One round of TraceFlow rollouts at round - 1, recorded by the Sidecar and labeled
-    //      by the task's own success check.
+    // 1-2. One round of TraceFlow rollouts at the branch's latest round, recorded by the
+    //      Sidecar (or captured, from an empty bank) and labeled by the task's success check.
     ArmResult collected;
-    TF_RETURN_IF_ERROR(
-        RunEpisodes(ctx, spec, &collected, round).WithContext("collecting round " + std::to_string(round)));
+    std::vector<TaskDemo> captured;
+    const bool bootstrap = traces == 0;
+    TF_RETURN_IF_ERROR(RunEpisodes(ctx, spec, &collected, round, bootstrap ? &captured : nullptr)
+                           .WithContext("collecting round " + std::to_string(round)));
     result->session_errors += collected.session_errors;
-    // 3. Stack round `round` under the arm's admission rule.
-    v1::StackRoundRequest stack;
-    stack.set_bank(ctx.bank);
-    stack.set_rule(rule);
-    stack.set_expected_round(round - 1);
-    TF_ASSIGN_OR_RETURN(v1::StackRoundReply stacked, admin.StackRound(stack));
     int admitted = 0;
-    for (const v1::StackedEpisode& e : stacked.episodes()) admitted += e.admitted() ? 1 : 0;
-    if (stacked.round() != round) return Status::Internal("stacked round " + std::to_string(stacked.round()));
+    int labeled = 0;
+    if (bootstrap) {
+      // 3'. Nothing to align to yet: the rollouts the rule admits become the first traces.
+      std::vector<TaskDemo> admit;
+      for (TaskDemo& t : captured) {
+        ++labeled;
+        const bool ok = spec.admission == "joint" || (spec.admission == "success") == t.success;
+        if (ok && t.length > 0) admit.push_back(std::move(t));
+      }
+      TF_RETURN_IF_ERROR(ImportTaskTraces(admin, ctx.bank, *ctx.task, admit, /*rollout=*/true)
+                             .WithContext("importing round " + std::to_string(round) + " into the empty bank"));
+      admitted = static_cast<int>(admit.size());
+      traces += admitted;
+    } else {
+      // 3. Stack a new round under the arm's admission rule.
+      v1::StackRoundRequest stack;
+      stack.set_bank(ctx.bank);
+      stack.set_rule(rule);
+      stack.set_expected_round(bank_round);
+      TF_ASSIGN_OR_RETURN(v1::StackRoundReply stacked, admin.StackRound(stack));
+      for (const v1::StackedEpisode& e : stacked.episodes()) admitted += e.admitted() ? 1 : 0;
+      labeled = stacked.episodes_size();
+      if (stacked.round() != bank_round + 1) {
+        return Status::Internal("stacked round " + std::to_string(stacked.round()));
+      }
+      bank_round = stacked.round();
+      traces += admitted;
+    }
     // 4. The paired evaluation episodes at this round.
     ArmResult at_round;
     at_round.spec = spec;
@@ -197,8 +304,7 @@ Status RunStackingArm(const ArmSpec& spec, EvalContext& context, ArmResult* resu
         RunEpisodes(ctx, spec, &at_round).WithContext("evaluating round " + std::to_string(round)));
     Summarize(ctx.task->stages(), &at_round);
     result->rounds.push_back({round, at_round.tsr, at_round.n});
-    result->stacked.push_back(
-        {round, static_cast<int>(collected.episodes.size()), stacked.episodes_size(), admitted});
+    result->stacked.push_back({round, static_cast<int>(collected.episodes.size()), labeled, admitted});
     result->episodes = std::move(at_round.episodes);
     result->queries += at_round.queries;
     result->guided += at_round.guided;

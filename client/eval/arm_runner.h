@@ -12,6 +12,7 @@
 
 #include "client/eval/eval_task.h"
 #include "client/eval/evaluation.h"
+#include "client/trace_bank_client.h"
 
 namespace traceflow::eval {
 
@@ -26,6 +27,7 @@ struct EvalContext {
   std::string endpoint;
   std::string bank;
   std::string head_fingerprint;
+  std::string head_path;  // the bank's head file (for banks the stacking arm creates)
 };
 
 // Collection rollouts of stacking round r use episode indices from r * kCollectOffset on,
@@ -34,8 +36,16 @@ inline constexpr std::uint64_t kCollectOffset = 10'000'000;
 
 // Runs the paired episodes of `spec` on options.threads workers; fills episodes, counters
 // and timing. `collect_round` > 0: instead, the collection rollouts of that stacking round,
-// recorded into the bank and labeled by the task's success check.
-Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round = 0);
+// recorded into the bank and labeled by the task's success check; with `captured`, they are
+// not recorded by the Sidecar but returned as traces (by episode index): per executed step
+// the robot-unit action, its gripper column and the head input of the query that made it.
+Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round = 0,
+                   std::vector<TaskDemo>* captured = nullptr);
+
+// Imports `traces` of the task into `bank` with ImportTraces (rollout flags the robot's
+// own rollouts). INTERNAL if the server returns fewer ids than traces.
+Status ImportTaskTraces(client::TraceBankClient& client, const std::string& bank, const EvalTask& task,
+                        const std::vector<TaskDemo>& traces, bool rollout);
 
 // Fills n, tsr, ws, stages, stages_total and complete from result->episodes.
 void Summarize(int stages_per_episode, ArmResult* result);
@@ -45,6 +55,9 @@ void Summarize(int stages_per_episode, ArmResult* result);
 // evaluation's), recorded by the Sidecar and labeled by the task's success check, stacks
 // them into round r by spec.admission, and evaluates the paired episodes at round r,
 // filling result->rounds, result->stacked and, after the last round, result->episodes.
+// From an EMPTY bank (no traces yet: StackRound has nothing to align to), the round's
+// rollouts admitted by the rule are imported as the bank's first traces instead (progress
+// step/(L-1), as for demonstrations); later rounds stack against them.
 Status RunStackingArm(const ArmSpec& spec, EvalContext& context, ArmResult* result);
 
 }  // namespace traceflow::eval

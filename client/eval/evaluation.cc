@@ -12,7 +12,6 @@
 #include "client/eval/mcnemar.h"
 #include "client/eval/server_launcher.h"
 #include "client/trace_bank_client.h"
-#include "proto/tensor_codec.h"
 #ifdef TRACEFLOW_EVAL_MUJOCO
 #include "client/eval/mujoco/mujoco_task.h"
 #endif
@@ -50,43 +49,23 @@ class TempDir {
   std::string path_;
 };
 
-// Builds the task's demonstrations and imports them into the bank as round 0.
+// Builds the task's demonstrations and imports them into the bank as round 0, in batches.
 Status ImportDemonstrations(const EvalContext& ctx, client::TraceBankClient& client, EvalReport* report,
                             std::ostream* log) {
-  const EvalOptions& o = ctx.options;
-  const EvalTask& task = *ctx.task;
   constexpr int kBatch = 25;
-  v1::ImportTracesRequest request;
-  request.set_bank(ctx.bank);
-  const auto flush = [&]() -> Status {
-    if (request.traces_size() == 0) return Status::Ok();
-    client::CallOptions call;
-    call.deadline = std::chrono::milliseconds(120000);
-    TF_ASSIGN_OR_RETURN(v1::ImportTracesReply reply, client.ImportTraces(request, call));
-    if (reply.trace_ids_size() != request.traces_size())
-      return Status::Internal("ImportTraces: trace count mismatch");
-    request.clear_traces();
-    return Status::Ok();
-  };
-  const std::int64_t d = task.shape().robot_dim;
-  for (int i = 0; i < o.demos; ++i) {
-    TF_ASSIGN_OR_RETURN(TaskDemo demo, task.Demonstration(i));
+  std::vector<TaskDemo> batch;
+  for (int i = 0; i < ctx.options.demos; ++i) {
+    TF_ASSIGN_OR_RETURN(TaskDemo demo, ctx.task->Demonstration(i));
     report->demo_successes += demo.success ? 1 : 0;
     report->demo_steps += demo.length;
-    v1::Trace* t = request.add_traces();
-    t->set_task(task.bank_task());
-    t->set_success(demo.success);
-    t->set_rollout(false);
-    t->set_metadata_json(demo.metadata_json);
-    const std::int64_t length = demo.length;
-    proto::EncodeTensor(demo.actions, {length, d}, t->mutable_actions());
-    proto::EncodeTensor(demo.gripper, {length}, t->mutable_gripper());
-    proto::EncodeTensor(demo.head_inputs, {length, task.head_input_dim()}, t->mutable_head_inputs());
-    if (request.traces_size() == kBatch) TF_RETURN_IF_ERROR(flush());
+    batch.push_back(std::move(demo));
+    if (static_cast<int>(batch.size()) == kBatch || i + 1 == ctx.options.demos) {
+      TF_RETURN_IF_ERROR(ImportTaskTraces(client, ctx.bank, *ctx.task, batch, /*rollout=*/false));
+      batch.clear();
+    }
   }
-  TF_RETURN_IF_ERROR(flush());
   if (log != nullptr) {
-    *log << "imported " << o.demos << " demonstrations (" << report->demo_successes << " successful, "
+    *log << "imported " << ctx.options.demos << " demonstrations (" << report->demo_successes << " successful, "
          << report->demo_steps << " steps) into bank " << ctx.bank << "\n";
   }
   return Status::Ok();
@@ -141,6 +120,7 @@ Status Evaluate(EvalContext& ctx, const std::string& workdir, EvalReport* report
   const EvalOptions& o = ctx.options;
   const std::string head_path = std::filesystem::absolute(workdir + "/retrieval_head.safetensors").string();
   TF_RETURN_IF_ERROR(ctx.task->WriteHead(head_path));
+  ctx.head_path = head_path;
 
   client::ClientOptions copts;
   copts.endpoint = ctx.endpoint;

@@ -1,7 +1,7 @@
 // The evaluator on the MuJoCo packing task (client/eval/mujoco/, docs/evaluation.md),
 // through the REAL tracebank-server and the Sidecar: the same options give the same table
 // and the same episodes twice (determinism, issue 13), with a thin round-0 bank of expert
-// demonstrations, and the stacking arm admits the robot's own rollouts into a thin bank. Lean: 2 episodes x 2 arms
+// demonstrations, and the stacking arm grows a bank from EMPTY with the robot's own rollouts. Lean: 2 episodes x 2 arms
 // with a short step limit. Built when the evaluator has its MuJoCo task.
 #include <sstream>
 #include <string>
@@ -70,23 +70,31 @@ TEST(MujocoEvaluation, TheSameSeedGivesTheSameTableTwice) {
             FormatTable(*b).substr(0, FormatTable(*b).find("ms/query")));
 }
 
-TEST(MujocoEvaluation, StacksTheRobotsOwnRolloutsIntoAThinBank) {
+TEST(MujocoEvaluation, StacksTheRobotsOwnRolloutsFromAnEmptyBank) {
   EvalOptions o = Lean();
-  o.demos = 1;
+  o.demos = 0;
   o.episodes = 1;
   o.threads = 1;
-  o.arms = {DefaultArms(1)[0], DefaultArms(1)[3]};  // Base, one joint round
+  o.rounds = 2;
+  o.arms = {DefaultArms(1)[0], DefaultArms(2, "joint")[3]};  // Base, two joint rounds
   std::ostringstream log;
   Result<EvalReport> r = RunEvaluation(o, &log);
   ASSERT_TRUE(r.ok()) << r.status().ToString() << "\n" << log.str();
   std::printf("%s%s", log.str().c_str(), FormatTable(*r).c_str());
+  EXPECT_EQ(r->demo_steps, 0);
   const ArmResult& stacking = r->arms[1];
   ASSERT_TRUE(stacking.ran) << stacking.not_run_reason;
-  ASSERT_EQ(stacking.stacked.size(), 1u);
-  EXPECT_EQ(stacking.stacked[0].collected, 1);
-  EXPECT_EQ(stacking.stacked[0].labeled, 1) << "the rollout was recorded through the sidecar and labeled";
-  EXPECT_EQ(stacking.stacked[0].admitted, 1) << "the joint rule admits it, success or failure";
+  ASSERT_EQ(stacking.stacked.size(), 2u);
+  // Round 1: nothing to align to, the rollout becomes the bank's first trace; round 2 is a
+  // real StackRound against it, through the Sidecar's recording.
+  for (const ArmResult::StackedRound& s : stacking.stacked) {
+    EXPECT_EQ(s.collected, 1) << "round " << s.round;
+    EXPECT_EQ(s.labeled, 1) << "round " << s.round;
+    EXPECT_EQ(s.admitted, 1) << "round " << s.round << ": the joint rule admits it, success or failure";
+  }
+  ASSERT_EQ(stacking.rounds.size(), 2u);
   EXPECT_EQ(stacking.misses, 0u);
+  EXPECT_EQ(stacking.session_errors, 0u);
 }
 
 }  // namespace
