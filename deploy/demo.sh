@@ -9,7 +9,7 @@
 #   mock    (default) the ordered-packing mock: Base, TraceFlow bounded, TraceFlow direct,
 #           TraceFlow after one joint stacking round of its own rollouts; 400 episodes, ~30 s.
 #   mujoco  the MuJoCo packing benchmark with the shipped frozen policy and trained head:
-#           Base, bounded, direct on 6 DEV episodes (run seed 3001) with 20 expert demos
+#           Base, bounded, direct on 30 DEV episodes (run seed 3001) with 30 expert demos
 #           from a slightly different embodiment; a few minutes on 2 cores after the build.
 # Extra arguments go to traceflow-demo (try --help; e.g. --out-dir demo-results).
 #   TRACEFLOW_DEMO_TASK=mujoco bash deploy/demo.sh

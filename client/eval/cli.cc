@@ -58,7 +58,6 @@ void AddEvalFlags(CLI::App& app, EvalOptions* o, CliExtras* x) {
                  "MuJoCo: the demonstrators' action-map gain (1 = the robot's own embodiment)")
       ->capture_default_str();
   app.add_option("--bank-offset", m->bank_offset, "MuJoCo: the demonstrators' action-map offset, x y z in m per step")
-      ->expected(3)
       ->capture_default_str();
   app.add_option("--bank-mismatch", m->bank_mismatch,
                  "MuJoCo: windows that do not fit the scene on purpose: none, order (demos of --bank-order), "

@@ -1,7 +1,7 @@
 // traceflow-demo: the README's main job. The same evaluation as traceflow-eval with
 // moderate sizes and the table on stdout. The mock (default): 400 paired episodes, 150
-// demos, about 20 s on 2 cores. --task mujoco: a short MuJoCo run (DEV run seed 3001, 6
-// episodes, 20 demos, Base / bounded / direct; a few minutes on 2 cores).
+// demos, about 30 s on 2 cores. --task mujoco: a short MuJoCo run (DEV run seed 3001, 30
+// episodes, 30 demos, Base / bounded / direct; about 2 minutes on 2 cores).
 //   traceflow-demo [--task mujoco] [--out-dir demo-results/]
 #include <CLI/CLI.hpp>
 #include <iostream>
@@ -17,8 +17,8 @@ int main(int argc, char** argv) {
   traceflow::eval::AddEvalFlags(app, &options, &extras);
   CLI11_PARSE(app, argc, argv);
   const bool mujoco = options.task == "mujoco";
-  if (options.episodes == 0) options.episodes = mujoco ? 6 : 400;
-  if (options.demos < 0) options.demos = mujoco ? 20 : 150;
+  if (options.episodes == 0) options.episodes = mujoco ? 30 : 400;
+  if (options.demos < 0) options.demos = mujoco ? 30 : 150;
   if (mujoco && extras.arms.empty()) extras.arms = "base,bounded,direct";
   if (const traceflow::Status s = traceflow::eval::ResolveCommandLine(extras, &options); !s.ok()) {
     std::cerr << "traceflow-demo: " << s.ToString() << "\n";
