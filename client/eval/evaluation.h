@@ -170,7 +170,8 @@ Result<EvalReport> RunEvaluation(const EvalOptions& options, const EvalTask& tas
 // Wilson intervals. Defined in report.cc.
 std::string FormatTable(const EvalReport& report);
 
-// Writes results.csv, results.json, rounds.csv and (if gnuplot is on PATH) tsr_rounds.png
+// Writes results.csv, results.json, rounds.csv and (if gnuplot is on PATH) tsr_rounds.png and
+// arms.png (TSR / WS / CSR per arm with intervals)
 // into `out_dir` (created if missing). A missing gnuplot is reported on `log` and skipped;
 // UNAVAILABLE on I/O errors. Defined in report.cc.
 Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, std::ostream* log);

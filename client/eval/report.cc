@@ -268,18 +268,36 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
 
   const std::string gnuplot = FindOnPath("gnuplot");
   if (gnuplot.empty()) {
-    if (log != nullptr) *log << "gnuplot not found on PATH: skipping tsr_rounds.png\n";
+    if (log != nullptr) *log << "gnuplot not found on PATH: skipping the PNGs\n";
     return Status::Ok();
   }
-  const std::string script = out_dir + "/tsr_rounds.gp";
+  // Plots: TSR per round (the stacking study) and TSR / WS / CSR per arm (the table), both
+  // with 95 % Wilson intervals.
+  std::string title = report.title;
+  std::replace(title.begin(), title.end(), '\'', ' ');
+  const std::string subtitle = "seeds " + SeedsText(report) + ", n = " + std::to_string(report.episodes) +
+                               " paired episodes, 95% Wilson intervals";
+  {
+    std::ofstream arms(out_dir + "/arms.dat");
+    int i = 0;
+    for (const ArmResult& r : report.arms) {
+      if (!r.ran) continue;
+      const Interval t = WilsonInterval(r.tsr, r.n), w = WilsonInterval(r.ws, r.n),
+                     c = WilsonInterval(r.stages, r.stages_total);
+      std::string name = r.spec.name;
+      std::replace(name.begin(), name.end(), '"', '\'');
+      arms << i++ << " \"" << name << "\" " << 100.0 * r.tsr / std::max(r.n, 1) << " " << 100.0 * t.low << " "
+           << 100.0 * t.high << " " << 100.0 * r.ws / std::max(r.n, 1) << " " << 100.0 * w.low << " "
+           << 100.0 * w.high << " " << 100.0 * r.stages / std::max(r.stages_total, 1) << " " << 100.0 * c.low
+           << " " << 100.0 * c.high << "\n";
+    }
+  }
+  const std::string script = out_dir + "/plots.gp";
   {
     std::ofstream gp(script);
-    std::string title = report.title;
-    std::replace(title.begin(), title.end(), '\'', ' ');
     gp << "set terminal pngcairo size 900,520\n"
        << "set output '" << out_dir << "/tsr_rounds.png'\n"
-       << "set title '" << title << ": TSR per round with 95% Wilson intervals, seeds " << SeedsText(report)
-       << ", n = " << report.episodes << "'\n"
+       << "set title \"" << title << ": TSR per round\\n" << subtitle << "\"\n"
        << "set xlabel 'round'\nset ylabel 'TSR (%)'\nset yrange [0:100]\nset xrange [-0.2:" << max_round + 0.2
        << "]\nset xtics 1\nset key outside right\nset grid\nset bars 2\n"
        << "plot ";
@@ -290,6 +308,14 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
          << " using 1:2:3:4 with yerrorlines lw 2 title '" << name << "'";
     }
     gp << "\n";
+    gp << "reset\nset terminal pngcairo size 900,520\n"
+       << "set output '" << out_dir << "/arms.png'\n"
+       << "set title \"" << title << ": TSR, WS, CSR per arm\\n" << subtitle << "\"\n"
+       << "set ylabel '%'\nset yrange [0:100]\nset xrange [-0.5:" << std::max<std::size_t>(series.size(), 1) - 0.5
+       << "]\nset grid ytics\nset key outside right\nset bars 3\nset xtics rotate by -15\n"
+       << "plot '" << out_dir << "/arms.dat' using ($1-0.2):3:4:5:xtic(2) with yerrorbars pt 7 ps 1.5 lw 2 title 'TSR (up)', "
+       << "'' using 1:6:7:8 with yerrorbars pt 5 ps 1.5 lw 2 title 'WS (down)', "
+       << "'' using ($1+0.2):9:10:11 with yerrorbars pt 9 ps 1.5 lw 2 title 'CSR (up)'\n";
   }
   const int rc = RunProgram({gnuplot, script}, out_dir + "/gnuplot.log");
   if (rc != 0 && log != nullptr) {

@@ -148,6 +148,7 @@ TEST(Evaluation, BoundedTraceFlowLowersWrongSequencesThroughTheRealServer) {
   EXPECT_TRUE(std::filesystem::exists(out / "results.json"));
   EXPECT_TRUE(std::filesystem::exists(out / "rounds.csv"));
   EXPECT_TRUE(std::filesystem::exists(out / "tsr_rounds.png")) << "gnuplot-nox is installed by deploy/install-deps.sh";
+  EXPECT_TRUE(std::filesystem::exists(out / "arms.png"));
   std::filesystem::remove_all(out);
 }
 
