@@ -3,12 +3,18 @@
 // and the same episodes twice (determinism, issue 13), with a thin round-0 bank of expert
 // demonstrations, and the stacking arm grows a bank from EMPTY with the robot's own rollouts. Lean: 2 episodes x 2 arms
 // with a short step limit. Built when the evaluator has its MuJoCo task.
+#include <algorithm>
+#include <memory>
 #include <sstream>
 #include <string>
 
 #include <gtest/gtest.h>
 
 #include "client/eval/evaluation.h"
+
+#ifdef TRACEFLOW_EVAL_MUJOCO
+#include "client/eval/mujoco/mujoco_task.h"
+#endif
 
 #ifdef TRACEFLOW_EVAL_MUJOCO
 
@@ -95,6 +101,61 @@ TEST(MujocoEvaluation, StacksTheRobotsOwnRolloutsFromAnEmptyBank) {
   ASSERT_EQ(stacking.rounds.size(), 2u);
   EXPECT_EQ(stacking.misses, 0u);
   EXPECT_EQ(stacking.session_errors, 0u);
+}
+
+TEST(MujocoEvaluation, MismatchedBanksHoldWhatTheirOptionsSay) {
+  MujocoTaskOptions own;
+  own.bank_gain = 1.0;
+  own.bank_offset = {0.0, 0.0, 0.0};
+  Result<std::unique_ptr<EvalTask>> fit = MakeMujocoTask(own);
+  ASSERT_TRUE(fit.ok()) << fit.status().ToString();
+  EXPECT_EQ((*fit)->head_input_dim(), 128);
+  EXPECT_EQ((*fit)->gripper_column(), 3);
+  Result<TaskDemo> d0 = (*fit)->Demonstration(0);
+  Result<TaskDemo> d1 = (*fit)->Demonstration(1);
+  ASSERT_TRUE(d0.ok() && d1.ok());
+  EXPECT_TRUE(d0->success) << "the scripted expert packs demo 0 in order";
+  ASSERT_EQ(d0->head_inputs.size(), static_cast<std::size_t>(d0->length) * 128u);
+  ASSERT_EQ(d0->actions.size(), static_cast<std::size_t>(d0->length) * 4u);
+
+  // layout: demo 0's keys with demo 1's motions.
+  MujocoTaskOptions layout = own;
+  layout.bank_mismatch = "layout";
+  Result<std::unique_ptr<EvalTask>> lt = MakeMujocoTask(layout);
+  ASSERT_TRUE(lt.ok());
+  Result<TaskDemo> m = (*lt)->Demonstration(0);
+  ASSERT_TRUE(m.ok());
+  EXPECT_EQ(m->length, std::min(d0->length, d1->length));
+  EXPECT_TRUE(std::equal(m->head_inputs.begin(), m->head_inputs.end(), d0->head_inputs.begin()));
+  EXPECT_TRUE(std::equal(m->actions.begin(), m->actions.end(), d1->actions.begin()));
+
+  // order: another order's demos under this task's id.
+  MujocoTaskOptions order = own;
+  order.bank_mismatch = "order";
+  order.bank_order = "3210";
+  Result<std::unique_ptr<EvalTask>> ot = MakeMujocoTask(order);
+  ASSERT_TRUE(ot.ok());
+  EXPECT_EQ((*ot)->bank_task(), "pack-0123");
+  Result<TaskDemo> o = (*ot)->Demonstration(0);
+  ASSERT_TRUE(o.ok());
+  EXPECT_NE(o->metadata_json.find("pack-3210"), std::string::npos) << o->metadata_json;
+  EXPECT_NE(o->actions, d0->actions);
+
+  // another embodiment: the same layout, other commands.
+  MujocoTaskOptions far = own;
+  far.bank_gain = 1.6;
+  Result<std::unique_ptr<EvalTask>> ft = MakeMujocoTask(far);
+  ASSERT_TRUE(ft.ok());
+  Result<TaskDemo> f = (*ft)->Demonstration(0);
+  ASSERT_TRUE(f.ok());
+  EXPECT_NE(f->actions, d0->actions);
+
+  MujocoTaskOptions bad = own;
+  bad.bank_mismatch = "scene";
+  EXPECT_EQ(MakeMujocoTask(bad).status().code(), StatusCode::kInvalidArgument);
+  bad = own;
+  bad.order = "0124";
+  EXPECT_EQ(MakeMujocoTask(bad).status().code(), StatusCode::kInvalidArgument);
 }
 
 }  // namespace
