@@ -15,6 +15,8 @@ int main(int argc, char** argv) {
   options.demos = -1;
   CLI::App app{"TraceFlow demo: frozen policy vs retrieval-guided policy on the packing mock or the MuJoCo scene"};
   traceflow::eval::AddEvalFlags(app, &options, &extras);
+  app.get_option("--episodes")->description("Paired episodes per arm (0 = the demo's: 400 mock, 30 mujoco)");
+  app.get_option("--demos")->description("Demonstrations in round 0 (-1 = the demo's: 150 mock, 30 mujoco)");
   CLI11_PARSE(app, argc, argv);
   const bool mujoco = options.task == "mujoco";
   if (options.episodes == 0) options.episodes = mujoco ? 30 : 400;
