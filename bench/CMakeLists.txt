@@ -19,6 +19,6 @@ endif()
 # The bridge's control loop against the real servers (it starts them from the build tree).
 if(TARGET bridge_loop_bench)
   if(TARGET traceflow_bridge)
-    target_link_libraries(bridge_loop_bench PRIVATE traceflow_bridge)
+    target_link_libraries(bridge_loop_bench PRIVATE traceflow_bridge traceflow_process)
   endif()
 endif()

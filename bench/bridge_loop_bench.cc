@@ -12,10 +12,6 @@
 // (docs/sidecar.md): every query then waits its deadline on the killed bank.
 //
 //   bridge_loop_bench [--build DIR] [--episodes N] [--demos M] [--lead-ticks L] [--no-breaker]
-#include <fcntl.h>
-#include <signal.h>
-#include <spawn.h>
-#include <sys/wait.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -32,45 +28,30 @@
 #include "client/bridge/packing_scene.h"
 #include "client/bridge/sim_arm.h"
 #include "client/bridge/websocket_policy_connection.h"
-
-extern char** environ;
+#include "common/process/child_process.h"
 
 namespace {
 
 using namespace traceflow;
 using namespace traceflow::bridge;
 
-pid_t Spawn(const std::vector<std::string>& args, const std::string& log) {
-  posix_spawn_file_actions_t actions;
-  posix_spawn_file_actions_init(&actions);
-  posix_spawn_file_actions_addopen(&actions, 1, log.c_str(), O_WRONLY | O_CREAT | O_APPEND, 0644);
-  posix_spawn_file_actions_adddup2(&actions, 1, 2);
-  std::vector<char*> argv;
-  for (const std::string& a : args) argv.push_back(const_cast<char*>(a.c_str()));
-  argv.push_back(nullptr);
-  pid_t pid = -1;
-  const int rc = posix_spawn(&pid, argv[0], &actions, nullptr, argv.data(), environ);
-  posix_spawn_file_actions_destroy(&actions);
-  return rc == 0 ? pid : -1;
+// Starts `args` with stdout/stderr appended to `log`; false (with a message) if it cannot.
+bool Spawn(process::ChildProcess& child, const std::vector<std::string>& args, const std::string& log) {
+  process::SpawnOptions options;
+  options.argv = args;
+  options.log_path = log;
+  const Status st = child.Start(options);
+  if (!st.ok()) std::fprintf(stderr, "%s\n", st.ToString().c_str());
+  return st.ok();
 }
 
+// Runs `args` to completion (at most 5 minutes); its exit code, or -1.
 int RunToExit(const std::vector<std::string>& args, const std::string& log) {
-  const pid_t pid = Spawn(args, log);
-  if (pid < 0) return -1;
-  int status = 0;
-  waitpid(pid, &status, 0);
-  return WIFEXITED(status) ? WEXITSTATUS(status) : -1;
-}
-
-std::string WaitForFile(const std::string& path, double seconds) {
-  const auto end = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
-  while (std::chrono::steady_clock::now() < end) {
-    std::ifstream in(path);
-    std::string s;
-    if (std::getline(in, s) && !s.empty()) return s;
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));
-  }
-  return "";
+  process::SpawnOptions options;
+  options.argv = args;
+  options.log_path = log;
+  const Result<int> rc = process::RunToExit(options, std::chrono::minutes(5));
+  return rc.ok() ? *rc : -1;
 }
 
 struct Phase {
@@ -126,11 +107,14 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "traceflow-sim-seed failed (built? --build %s); log %s\n", build.c_str(), log.c_str());
     return 1;
   }
-  const pid_t bank = Spawn({build + "/server/tracebank-server", "--db", work + "/bank.db", "--bind", "tcp://127.0.0.1:*",
-                            "--endpoint-file", work + "/bank.endpoint"},
-                           log);
-  const std::string endpoint = WaitForFile(work + "/bank.endpoint", 20);
-  if (bank < 0 || endpoint.empty()) {
+  process::ChildProcess bank;
+  const bool bank_started = Spawn(bank,
+                                  {build + "/server/tracebank-server", "--db", work + "/bank.db", "--bind",
+                                   "tcp://127.0.0.1:*", "--endpoint-file", work + "/bank.endpoint"},
+                                  log);
+  const Result<std::string> announced = process::WaitForLine(bank, work + "/bank.endpoint", std::chrono::seconds(20));
+  const std::string endpoint = announced.ok() ? *announced : "";
+  if (!bank_started || endpoint.empty()) {
     std::fprintf(stderr, "tracebank-server did not start; log %s\n", log.c_str());
     return 1;
   }
@@ -140,7 +124,6 @@ int main(int argc, char** argv) {
       RunToExit({admin, "--server", endpoint, "import", "--bank", "bench", work + "/demos.hdf5", "--keys", "",
                  "--head-inputs", "obs/head_inputs", "--gripper", "gripper", "--task", "packing"}, log) != 0) {
     std::fprintf(stderr, "creating the bank failed; log %s\n", log.c_str());
-    kill(bank, SIGKILL);
     return 1;
   }
   std::vector<std::string> policy_args = {build + "/guidance/serving/traceflow-policy-server", "--bank", "bench",
@@ -154,11 +137,13 @@ int main(int argc, char** argv) {
     policy_args.push_back("--sidecar-config");
     policy_args.push_back(work + "/sidecar.json");
   }
-  const pid_t policy_server = Spawn(policy_args, log);
-  const std::string port = WaitForFile(work + "/policy.port", 20);
-  if (policy_server < 0 || port.empty()) {
+  process::ChildProcess policy_server;
+  const bool policy_started = Spawn(policy_server, policy_args, log);
+  const Result<std::string> port_line =
+      process::WaitForLine(policy_server, work + "/policy.port", std::chrono::seconds(20));
+  const std::string port = port_line.ok() ? *port_line : "";
+  if (!policy_started || port.empty()) {
     std::fprintf(stderr, "traceflow-policy-server did not start; log %s\n", log.c_str());
-    kill(bank, SIGKILL);
     return 1;
   }
 
@@ -209,12 +194,10 @@ int main(int argc, char** argv) {
               breaker ? "on" : "off");
   const Phase with_bank = run_phase("bank-up", 100);
   Print("guided, bank on loopback", with_bank);
-  kill(bank, SIGKILL);
-  waitpid(bank, nullptr, 0);
+  bank.Kill();
   const Phase without_bank = run_phase("bank-down", 100);
   Print("bank killed (unguided)", without_bank);
-  kill(policy_server, SIGTERM);
-  waitpid(policy_server, nullptr, 0);
+  (void)policy_server.Stop(std::chrono::seconds(10));
   std::filesystem::remove_all(work);
   return 0;
 }

@@ -1,23 +1,19 @@
 // The evaluator's outputs (docs/evaluation.md): the Table III-style text table and the
 // result files (CSV, JSON, rounds, gnuplot PNG). Declared in evaluation.h.
 #include <algorithm>
-#include <cerrno>
+#include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <sstream>
 
-#include <fcntl.h>
 #include <nlohmann/json.hpp>
-#include <spawn.h>
-#include <sys/wait.h>
-#include <unistd.h>
 
 #include "client/eval/evaluation.h"
 #include "client/eval/mcnemar.h"
+#include "common/process/child_process.h"
 
-extern char** environ;
 
 namespace traceflow::eval {
 namespace {
@@ -79,39 +75,6 @@ std::string SeedsText(const EvalReport& report) {
 nlohmann::json RateJson(int k, int n) {
   const Interval ci = WilsonInterval(k, n);
   return {{"k", k}, {"n", n}, {"rate", n > 0 ? static_cast<double>(k) / n : 0.0}, {"wilson95", {ci.low, ci.high}}};
-}
-
-// The first executable `name` on PATH, or "".
-std::string FindOnPath(const std::string& name) {
-  const char* path = std::getenv("PATH");
-  std::stringstream ss(path != nullptr ? path : "/usr/bin:/bin");
-  std::string dir;
-  while (std::getline(ss, dir, ':')) {
-    if (dir.empty()) continue;
-    const std::string candidate = dir + "/" + name;
-    if (access(candidate.c_str(), X_OK) == 0) return candidate;
-  }
-  return "";
-}
-
-// Runs `args` to completion with stdout/stderr into `log_path`; the exit code or -1.
-int RunProgram(const std::vector<std::string>& args, const std::string& log_path) {
-  posix_spawn_file_actions_t actions;
-  posix_spawn_file_actions_init(&actions);
-  posix_spawn_file_actions_addopen(&actions, 1, log_path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
-  posix_spawn_file_actions_adddup2(&actions, 1, 2);
-  std::vector<char*> argv;
-  for (const std::string& a : args) argv.push_back(const_cast<char*>(a.c_str()));
-  argv.push_back(nullptr);
-  pid_t pid = -1;
-  const int rc = posix_spawn(&pid, argv[0], &actions, nullptr, argv.data(), environ);
-  posix_spawn_file_actions_destroy(&actions);
-  if (rc != 0) return -1;
-  int status = 0;
-  while (waitpid(pid, &status, 0) < 0) {
-    if (errno != EINTR) return -1;
-  }
-  return WIFEXITED(status) ? WEXITSTATUS(status) : -1;
 }
 
 }  // namespace
@@ -266,7 +229,8 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
   csv.close();
   if (!csv || !rounds) return Status::Unavailable("cannot write the result files in " + out_dir);
 
-  const std::string gnuplot = FindOnPath("gnuplot");
+  const Result<std::string> found = process::FindOnPath("gnuplot");
+  const std::string gnuplot = found.ok() ? *found : "";
   if (gnuplot.empty()) {
     if (log != nullptr) *log << "gnuplot not found on PATH: skipping the PNGs\n";
     return Status::Ok();
@@ -317,7 +281,12 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
        << "'' using 1:6:7:8 with yerrorbars pt 5 ps 1.5 lw 2 title 'WS (down)', "
        << "'' using ($1+0.2):9:10:11 with yerrorbars pt 9 ps 1.5 lw 2 title 'CSR (up)'\n";
   }
-  const int rc = RunProgram({gnuplot, script}, out_dir + "/gnuplot.log");
+  process::SpawnOptions plot;
+  plot.argv = {gnuplot, script};
+  plot.log_path = out_dir + "/gnuplot.log";
+  plot.truncate_log = true;
+  const Result<int> ran = process::RunToExit(plot, std::chrono::seconds(60));
+  const int rc = ran.ok() ? *ran : -1;
   if (rc != 0 && log != nullptr) {
     *log << "gnuplot failed (exit " << rc << ", see " << out_dir << "/gnuplot.log): no PNG\n";
   }
