@@ -38,7 +38,7 @@ TEST(FrozenServer, IsLateFirstThenJudgedGoneByTheHeartbeatAndReachedAgainAfterSI
   TraceBankClient& client = *made;
   ASSERT_TRUE(client.Health(CallOptions{milliseconds(5000), 0}).ok());
 
-  ASSERT_EQ(kill(server.pid(), SIGSTOP), 0);
+  ASSERT_TRUE(server::testing::FreezeProcess(server.pid()));
   const CallOptions call{milliseconds(30), 0};
   int deadline_first = 0, rebuilt = 0;
   bool unavailable = false;

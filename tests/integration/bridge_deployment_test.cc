@@ -117,14 +117,20 @@ struct Servers {
     StartPolicyServer("0");
   }
   // Starts traceflow-policy-server on `port_arg` ("0": a free one) and reads its port.
-  void StartPolicyServer(const std::string& port_arg) {
+  // `from_short_thread`: called from a thread that ends before the test does; the child then
+  // does not take PR_SET_PDEATHSIG, which Linux ties to the starting thread (the ChildProcess
+  // still kills it when `policy` goes).
+  void StartPolicyServer(const std::string& port_arg, bool from_short_thread = false) {
     const std::string port_file = work + "/policy.port";
     std::filesystem::remove(port_file);
     port.clear();
-    ASSERT_TRUE(StartChild(policy,
-                           {TRACEFLOW_POLICY_SERVER_BINARY, "--bank", kBank, "--bank-endpoint", bank.endpoint(),
-                            "--port", port_arg, "--port-file", port_file},
-                           work + "/policy.log"));
+    process::SpawnOptions options;
+    options.argv = {TRACEFLOW_POLICY_SERVER_BINARY, "--bank", kBank, "--bank-endpoint", bank.endpoint(),
+                    "--port", port_arg, "--port-file", port_file};
+    options.log_path = work + "/policy.log";
+    options.die_with_parent = !from_short_thread;
+    const Status started = policy.Start(options);
+    ASSERT_TRUE(started.ok()) << started.ToString();
     Result<std::string> announced = process::WaitForLine(policy, port_file, 20s);
     ASSERT_TRUE(announced.ok()) << announced.status().ToString();
     port = *announced;
@@ -261,7 +267,7 @@ TEST(BridgeDeployment, ThePolicyServerKilledMidEpisodeHoldsAndTheBridgeReconnect
     killed_at = std::chrono::steady_clock::now();
     servers.policy.Kill();
     std::this_thread::sleep_for(500ms);
-    servers.StartPolicyServer(port);
+    servers.StartPolicyServer(port, /*from_short_thread=*/true);
     restarted_at = std::chrono::steady_clock::now();
     restarted = true;
   });

@@ -26,6 +26,27 @@ namespace traceflow::server::testing {
 using namespace std::chrono_literals;
 using process::ReadFile;
 
+// Stops process `pid` (SIGSTOP) and waits, bounded, until the kernel reports it stopped
+// (/proc/<pid>/stat state T): kill() only queues the signal, and a server thread running on
+// another core may still answer a request sent right after it.
+inline ::testing::AssertionResult FreezeProcess(pid_t pid, std::chrono::milliseconds timeout = 2s) {
+  if (kill(pid, SIGSTOP) != 0) return ::testing::AssertionFailure() << "kill(SIGSTOP) failed";
+  const auto end = std::chrono::steady_clock::now() + timeout;
+  const std::string stat_path = "/proc/" + std::to_string(pid) + "/stat";
+  while (std::chrono::steady_clock::now() < end) {
+    std::ifstream in(stat_path);
+    std::string line;
+    std::getline(in, line);
+    const std::size_t close = line.rfind(')');  // the name may hold spaces: the state follows ") "
+    if (close != std::string::npos && close + 2 < line.size() &&
+        (line[close + 2] == 'T' || line[close + 2] == 't')) {
+      return ::testing::AssertionSuccess();
+    }
+    std::this_thread::sleep_for(1ms);
+  }
+  return ::testing::AssertionFailure() << "process " << pid << " did not stop";
+}
+
 // Starts `args` (args[0] = the program) with stdout and stderr appended to `log`.
 inline ::testing::AssertionResult StartChild(process::ChildProcess& child, const std::vector<std::string>& args,
                                              const std::string& log) {

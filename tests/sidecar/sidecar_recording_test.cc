@@ -713,7 +713,7 @@ TEST_F(SidecarRecordingTest, AMissedQueryWithHeadInputsLosesNoStep) {
   int missed = 0;
   for (int k = 0; k < 5; ++k) {
     if (k == 2) {
-      ASSERT_EQ(kill(server_->pid(), SIGSTOP), 0);
+      ASSERT_TRUE(server::testing::FreezeProcess(server_->pid()));
     }
     const std::vector<float> state = {0.2f * static_cast<float>(k), 0.1f, -0.1f * static_cast<float>(k)};
     QueryInput in;
