@@ -5,7 +5,7 @@
 // with exactly the rows the arm received (read back from the bank's SQLite file through
 // TraceStore); the label arrives; after `stack`, the next episode retrieves the stacked
 // round (windows beyond what round 0 can give). The policy server SIGKILLed mid-episode: the
-// arm holds within one tick, the loop keeps its rate, and the bridge reconnects to the
+// arm runs out the chunk it has and holds at the next tick, the loop keeps its rate, and the bridge reconnects to the
 // restarted server (a new server episode).
 #include <gtest/gtest.h>
 
@@ -285,18 +285,28 @@ TEST(BridgeDeployment, ThePolicyServerKilledMidEpisodeHoldsAndTheBridgeReconnect
   EXPECT_GE(elapsed_ms, 99 * 20.0);
   EXPECT_LT(elapsed_ms, 100 * 20.0 + 300.0) << report->Summary();
   EXPECT_LT(report->tick_error_p99_ms, 10.0) << report->Summary();
-  // Nothing reached the arm from one tick after the kill until the restart; it held.
-  int during = 0;
+  // After the kill the arm may still run the rows of the chunk it already had (at most
+  // n_exec), then holds at the very next tick (within one period plus slack), and no command
+  // reaches it from that hold until the restart.
+  std::vector<std::chrono::steady_clock::time_point> rows_after_kill;
   for (const auto& t : arm.command_times) {
-    if (t > killed_at + 25ms && t < restarted_at) ++during;
+    if (t > killed_at && t < restarted_at) rows_after_kill.push_back(t);
   }
-  EXPECT_EQ(during, 0);
-  bool held_soon = false;
+  std::optional<std::chrono::steady_clock::time_point> first_hold;
   for (const auto& t : arm.hold_times) {
-    const double ms = std::chrono::duration<double, std::milli>(t - killed_at).count();
-    if (ms >= 0.0 && ms <= 20.0 + 10.0) held_soon = true;
+    if (t > killed_at && (!first_hold || t < *first_hold)) first_hold = t;
   }
-  EXPECT_TRUE(held_soon) << "the arm held within a tick of the kill";
+  ASSERT_TRUE(first_hold.has_value()) << "the arm never held after the kill";
+  EXPECT_LE(rows_after_kill.size(), static_cast<std::size_t>(config.n_exec)) << report->Summary();
+  std::chrono::steady_clock::time_point last_row = killed_at;
+  int after_hold = 0;
+  for (const auto& t : rows_after_kill) {
+    if (t < *first_hold) last_row = std::max(last_row, t);
+    if (t > *first_hold) ++after_hold;
+  }
+  EXPECT_EQ(after_hold, 0) << "a command reached the arm after it held, before the restart";
+  const double hold_delay_ms = std::chrono::duration<double, std::milli>(*first_hold - last_row).count();
+  EXPECT_LE(hold_delay_ms, 20.0 + 10.0) << "the arm held " << hold_delay_ms << " ms after its last row";
   // Reconnected: a second server episode, and rows again after the restart.
   EXPECT_EQ(report->reconnects, 1) << report->Summary();
   EXPECT_EQ(report->episode_ids.size(), 2u) << report->Summary();

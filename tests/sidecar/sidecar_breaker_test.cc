@@ -30,6 +30,7 @@ using testing::ErrorReply;
 using testing::FakeAction;
 using testing::FakeServer;
 using sidecar_test::kShape;
+using sidecar_test::MakeSidecar;
 using sidecar_test::Noise;
 using sidecar_test::RawWindow;
 using sidecar_test::WindowsReply;
@@ -63,12 +64,6 @@ SidecarConfig Config(const std::string& endpoint) {
   c.record = false;
   c.shape = kShape;
   return c;
-}
-
-Sidecar Make(const SidecarConfig& c) {
-  auto s = Sidecar::Create(c);
-  EXPECT_TRUE(s.ok()) << s.status().ToString();
-  return std::move(s).value();
 }
 
 guidance::VelocityFn PointMass() {
@@ -110,7 +105,7 @@ microseconds Median(std::vector<microseconds> v) {
 microseconds UnguidedMedian(const std::string& endpoint) {
   SidecarConfig c = Config(endpoint);
   c.guidance.k_pos = c.guidance.k_neg = 0;
-  Sidecar off = Make(c);
+  Sidecar off = MakeSidecar(c);
   std::vector<microseconds> t;
   for (int i = 0; i < 10; ++i) t.push_back(QueryOnce(off, i).timing.charged());
   return Median(t);
@@ -120,7 +115,7 @@ TEST(SidecarBreaker, GoneBankFailsFastAndComesBackGuided) {
   auto server = std::make_unique<FakeServer>([](const v1::RequestEnvelope& r, int) { return GoodBank(r); });
   const std::string endpoint = server->endpoint();
   const microseconds unguided = UnguidedMedian(endpoint);
-  Sidecar sidecar = Make(Config(endpoint));
+  Sidecar sidecar = MakeSidecar(Config(endpoint));
   ASSERT_TRUE(sidecar.BeginEpisode().ok());
   int step = 0;
   for (int i = 0; i < 3; ++i) {
@@ -175,7 +170,7 @@ TEST(SidecarBreaker, WithoutTheBreakerEveryQueryWaitsOnTheGoneBank) {
   auto server = std::make_unique<FakeServer>([](const v1::RequestEnvelope& r, int) { return GoodBank(r); });
   SidecarConfig c = Config(server->endpoint());
   c.breaker = false;
-  Sidecar sidecar = Make(c);
+  Sidecar sidecar = MakeSidecar(c);
   ASSERT_TRUE(sidecar.BeginEpisode().ok());
   EXPECT_TRUE(QueryOnce(sidecar, 0).diag.guided);
   server.reset();
@@ -199,7 +194,7 @@ TEST(SidecarBreaker, SlowBankOpensItAfterMissesInARowAndBacksOff) {
   c.breaker_deadline_misses = 3;
   c.breaker_probe_interval = milliseconds(40);
   c.breaker_max_probe_interval = milliseconds(1000);
-  Sidecar sidecar = Make(c);
+  Sidecar sidecar = MakeSidecar(c);
   ASSERT_TRUE(sidecar.BeginEpisode().ok());
   for (int i = 0; i < 3; ++i) EXPECT_EQ(QueryOnce(sidecar, i).diag.reason, UnguidedReason::kDeadline);
   EXPECT_EQ(sidecar.counters().breaker_trips, 1u);

@@ -20,6 +20,7 @@ namespace {
 
 using std::chrono::milliseconds;
 using sidecar_test::kShape;
+using sidecar_test::MakeSidecar;
 using sidecar_test::Noise;
 using sidecar_test::RawWindow;
 using sidecar_test::WindowsReply;
@@ -98,12 +99,6 @@ SidecarConfig Config(const std::string& endpoint) {
   return c;
 }
 
-Sidecar Make(const SidecarConfig& c) {
-  auto s = Sidecar::Create(c);
-  EXPECT_TRUE(s.ok()) << s.status().ToString();
-  return std::move(s).value();
-}
-
 const std::vector<float> kToken = {0.6f, 0.8f, 0.0f};
 
 // One query with `n_exec`; the base policy lands on 0.25 everywhere.
@@ -158,7 +153,7 @@ TEST(SidecarReplyChecks, ARecordStepsLengthThatDoesNotFitKeepsEveryStepBuffered)
     Script bad, good;
     bad.length = c.length;
     FakeServer server([&](const v1::RequestEnvelope& r, int) { return Bank(spoil ? bad : good, r); });
-    Sidecar sidecar = Make(Config(server.endpoint()));
+    Sidecar sidecar = MakeSidecar(Config(server.endpoint()));
     ASSERT_TRUE(sidecar.BeginEpisode().ok());
     ASSERT_EQ(sidecar.episode_id(), kEpisode);
     EXPECT_TRUE(QueryOnce(sidecar, 0).guided);
@@ -193,7 +188,7 @@ TEST(SidecarReplyChecks, StepsKeptThroughBadRepliesReachAFittingBank) {
   Script bad, good;
   bad.length = [](std::int64_t, std::int64_t) { return std::int64_t{-5}; };
   FakeServer server([&](const v1::RequestEnvelope& r, int) { return Bank(spoil ? bad : good, r); });
-  Sidecar sidecar = Make(Config(server.endpoint()));
+  Sidecar sidecar = MakeSidecar(Config(server.endpoint()));
   ASSERT_TRUE(sidecar.BeginEpisode().ok());
   QueryOnce(sidecar, 0);
   QueryOnce(sidecar, 5);
@@ -254,7 +249,7 @@ TEST(SidecarReplyChecks, RetrieveRepliesThatDoNotFitAreBadRepliesAndMoveNoCursor
     Script bad, good;
     bad.retrieve = c.spoil;
     FakeServer server([&](const v1::RequestEnvelope& r, int) { return Bank(spoil ? bad : good, r); });
-    Sidecar sidecar = Make(Config(server.endpoint()));
+    Sidecar sidecar = MakeSidecar(Config(server.endpoint()));
     ASSERT_TRUE(sidecar.BeginEpisode().ok());
     const QueryDiagnostics first = QueryOnce(sidecar, 3);
     EXPECT_EQ(first.reason, UnguidedReason::kBadReply) << UnguidedReasonName(first.reason);
@@ -287,7 +282,7 @@ TEST(SidecarReplyChecks, OpenSessionRepliesThatDoNotFitOpenNoSession) {
     Script bad, good;
     bad.open = c.spoil;
     FakeServer server([&](const v1::RequestEnvelope& r, int) { return Bank(spoil ? bad : good, r); });
-    Sidecar sidecar = Make(Config(server.endpoint()));
+    Sidecar sidecar = MakeSidecar(Config(server.endpoint()));
     const Status begun = sidecar.BeginEpisode();
     EXPECT_EQ(begun.code(), StatusCode::kInternal) << begun.ToString();
     EXPECT_EQ(sidecar.session_id(), 0u);
@@ -318,7 +313,7 @@ TEST(SidecarReplyChecks, AResumedSessionMustNameTheEpisodeAndItsRound) {
     FakeServer server([&](const v1::RequestEnvelope& r, int) {
       return Bank(phase == 0 ? fine : phase == 1 ? lost : bad, r);
     });
-    Sidecar sidecar = Make(Config(server.endpoint()));
+    Sidecar sidecar = MakeSidecar(Config(server.endpoint()));
     ASSERT_TRUE(sidecar.BeginEpisode().ok());
     QueryOnce(sidecar, 0);
     QueryOnce(sidecar, 3);
@@ -364,7 +359,7 @@ TEST(SidecarReplyChecks, AFinishEpisodeReplyForAnotherEpisodeOrBitIsABankError) 
     Script bad;
     bad.finish = c.spoil;
     FakeServer server([&](const v1::RequestEnvelope& r, int) { return Bank(bad, r); });
-    Sidecar sidecar = Make(Config(server.endpoint()));
+    Sidecar sidecar = MakeSidecar(Config(server.endpoint()));
     ASSERT_TRUE(sidecar.BeginEpisode().ok());
     QueryOnce(sidecar, 0);
     ASSERT_TRUE(sidecar.EndEpisode(3).ok());

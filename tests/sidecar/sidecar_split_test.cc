@@ -24,6 +24,7 @@ using testing::ErrorReply;
 using testing::FakeAction;
 using testing::FakeServer;
 using sidecar_test::kShape;
+using sidecar_test::MakeSidecar;
 using sidecar_test::Noise;
 using sidecar_test::RawWindow;
 using sidecar_test::WindowsReply;
@@ -71,12 +72,6 @@ SidecarConfig Config(const std::string& endpoint) {
   return c;
 }
 
-Sidecar Make(const SidecarConfig& c) {
-  auto s = Sidecar::Create(c);
-  EXPECT_TRUE(s.ok()) << s.status().ToString();
-  return std::move(s).value();
-}
-
 QueryInput Token(int n_exec) {
   QueryInput in;
   in.token = kToken.data();
@@ -96,8 +91,8 @@ guidance::VelocityFn Pull(float value) {
 
 TEST(SidecarSplit, RetrieveGivesTheWindowsQueryGuidesWith) {
   FakeServer server([](const v1::RequestEnvelope& r, int) { return Bank(r); });
-  Sidecar split = Make(Config(server.endpoint()));
-  Sidecar whole = Make(Config(server.endpoint()));
+  Sidecar split = MakeSidecar(Config(server.endpoint()));
+  Sidecar whole = MakeSidecar(Config(server.endpoint()));
   ASSERT_TRUE(split.BeginEpisode().ok());
   ASSERT_TRUE(whole.BeginEpisode().ok());
 
@@ -157,7 +152,7 @@ TEST(SidecarSplit, RetrieveGivesTheWindowsQueryGuidesWith) {
 
 TEST(SidecarSplit, UnusableInputIsRefusedAndChangesNothing) {
   FakeServer server([](const v1::RequestEnvelope& r, int) { return Bank(r); });
-  Sidecar sidecar = Make(Config(server.endpoint()));
+  Sidecar sidecar = MakeSidecar(Config(server.endpoint()));
   ASSERT_TRUE(sidecar.BeginEpisode().ok());
   RetrievalResult r;
   ASSERT_TRUE(sidecar.Retrieve(Token(0), &r).ok());
@@ -196,7 +191,7 @@ TEST(SidecarSplit, UnusableInputIsRefusedAndChangesNothing) {
 
 TEST(SidecarSplit, CommittedChunksAreRecordedLikeQueryChunks) {
   FakeServer server([](const v1::RequestEnvelope& r, int) { return Bank(r); });
-  Sidecar split = Make(Config(server.endpoint()));
+  Sidecar split = MakeSidecar(Config(server.endpoint()));
   ASSERT_TRUE(split.BeginEpisode().ok());
   std::vector<float> chunk(kShape.size());
   for (std::size_t i = 0; i < chunk.size(); ++i) chunk[i] = 0.01f * static_cast<float>(i);

@@ -31,6 +31,7 @@ using testing::ErrorReply;
 using testing::FakeAction;
 using testing::FakeServer;
 using sidecar_test::kShape;  // H, d, d_robot: 4 padded columns
+using sidecar_test::MakeSidecar;
 using sidecar_test::Noise;
 using sidecar_test::RawWindow;
 using sidecar_test::WindowsReply;
@@ -76,12 +77,6 @@ SidecarConfig Config(const std::string& endpoint, milliseconds deadline = kRelax
   c.normalization = guidance::NormalizationKind::kQuantile;
   c.norm_stats = Stats();
   return c;
-}
-
-Sidecar MakeSidecar(const SidecarConfig& c) {
-  auto s = Sidecar::Create(c);
-  EXPECT_TRUE(s.ok()) << s.status().ToString();
-  return std::move(s).value();
 }
 
 // The exact flow-matching velocity of a point mass at `target` (normalized coordinates):

@@ -1,5 +1,5 @@
 // What the sidecar tests share: the chunk shape, drifting unit keys, traces made of them,
-// and seeded noise.
+// seeded noise, and MakeSidecar.
 #pragma once
 
 #include <cmath>
@@ -10,6 +10,7 @@
 
 #include "client/trace_bank_client.h"
 #include "guidance/guidance_config.h"
+#include "guidance/sidecar/sidecar.h"
 #include "proto/tensor_codec.h"
 #include "traceflow/v1/tracebank.pb.h"
 
@@ -115,6 +116,13 @@ inline ::testing::AssertionResult CreateBankOfThreeTraces(client::TraceBankClien
     return ::testing::AssertionFailure() << "ImportTraces stored " << imported->trace_ids_size() << " traces, not 3";
   }
   return ::testing::AssertionSuccess();
+}
+
+// A sidecar made from `c` (a failure is a test failure, not an abort).
+inline Sidecar MakeSidecar(const SidecarConfig& c) {
+  auto s = Sidecar::Create(c);
+  EXPECT_TRUE(s.ok()) << s.status().ToString();
+  return std::move(s).value();
 }
 
 }  // namespace traceflow::sidecar::sidecar_test
