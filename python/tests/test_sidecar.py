@@ -160,7 +160,9 @@ def test_a_slow_bank_is_unguided_within_the_deadline_and_the_gil_is_free(server,
     sidecar = traceflow.Sidecar.from_json(config(server.endpoint, deadline_ms=20))
     sidecar.begin_episode()
     token = bank["keys"][0]
-    assert sidecar.retrieve(token=token).guided
+    # The bank answers within 20 ms while it runs: a few tries, since the first call also
+    # connects and a loaded machine may delay one (a CI run failed on a single try).
+    assert any(sidecar.retrieve(token=token).guided for _ in range(5))
     server.pause()  # connected, never answers
     try:
         for _ in range(3):
