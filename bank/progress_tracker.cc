@@ -143,13 +143,21 @@ Result<SessionRetrieval> RetrieveForSession(const SimilarityGate& gate,
     return Status::InvalidArgument("query dim " + std::to_string(dim) + " != key_dim " +
                                    std::to_string(gate.key_dim()));
   }
+  using Clock = std::chrono::steady_clock;
+  auto micros = [](Clock::time_point a, Clock::time_point b) {
+    return std::chrono::duration_cast<std::chrono::microseconds>(b - a).count();
+  };
+  RetrievalTimings timings;
+  const Clock::time_point t0 = Clock::now();
   // Work on a copy: the session changes only when the whole query succeeds.
   ProgressTracker next = *session;
   TF_RETURN_IF_ERROR(next.AdvanceAll(z, dim, n_exec, provider));  // (1)
+  const Clock::time_point t1 = Clock::now();
   TF_ASSIGN_OR_RETURN(std::vector<GateHit> pos,
                       params.combiner != nullptr
                           ? params.combiner->SearchSuccess(gate, z, dim, params.k_pos, params.filter, params.deadline)
                           : gate.SearchSuccess(z, dim, params.k_pos, params.filter, scratch));  // (2)
+  const Clock::time_point t2 = Clock::now();
 
   std::int32_t action_dim = -1;
   auto lookup = [&](const GateHit& h) -> Result<const TraceSteps*> {
@@ -193,14 +201,22 @@ Result<SessionRetrieval> RetrieveForSession(const SimilarityGate& gate,
 
   std::optional<ProgressBand> band;
   if (out.progress) band = ProgressBand{*out.progress, next.config().progress_band};
+  const Clock::time_point t3 = Clock::now();
   TF_ASSIGN_OR_RETURN(std::vector<GateHit> neg,
                       params.combiner != nullptr
                           ? params.combiner->SearchFailure(gate, z, dim, params.k_neg, params.filter, band, params.deadline)
                           : gate.SearchFailure(z, dim, params.k_neg, params.filter, band, scratch));  // (6)
+  const Clock::time_point t4 = Clock::now();
   for (const GateHit& h : neg) {
     TF_ASSIGN_OR_RETURN(const TraceSteps* t, lookup(h));
     out.failure.push_back(window(*t, h, h.step));
   }
+  const Clock::time_point t5 = Clock::now();
+  timings.advance_us = micros(t0, t1);
+  timings.success_search_us = micros(t1, t2);
+  timings.failure_search_us = micros(t3, t4);
+  timings.windows_us = micros(t2, t3) + micros(t4, t5);
+  out.timings = timings;
   if (params.deadline && std::chrono::steady_clock::now() > *params.deadline) {
     return Status::DeadlineExceeded(
         "the deadline passed while the retrieval ran; the session's cursors are unchanged");

@@ -139,10 +139,19 @@ struct RetrievedWindow {
   std::vector<float> window;     // H × action_dim
 };
 
+// Where one query's time went (microseconds, steady clock), for the server's stage stats.
+struct RetrievalTimings {
+  std::int64_t advance_us = 0;         // (1) copying the session's tracker and advancing its cursors
+  std::int64_t success_search_us = 0;  // (2) the success search, waiting for a search slot included
+  std::int64_t failure_search_us = 0;  // (6) the failure search, likewise
+  std::int64_t windows_us = 0;         // (3)-(5) and the failure windows: lookups, cursors, copies
+};
+
 struct SessionRetrieval {
   std::vector<RetrievedWindow> success;  // gate order (best first)
   std::vector<RetrievedWindow> failure;  // gate order (best first)
   std::optional<float> progress;         // p_session; nullopt when no success trace came back
+  RetrievalTimings timings;
 };
 
 // The per-query sequence of SPEC §5, in this order:

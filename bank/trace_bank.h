@@ -80,6 +80,7 @@ struct RetrieveResult {
   std::int32_t action_dim = 0;   // floats per action in every window
   std::int32_t horizon = 0;      // actions per window
   std::int64_t compute_us = 0;   // engine time of this request, microseconds
+  std::int64_t session_wait_us = 0;  // of it: waiting for the session's previous query
 };
 
 // An open retrieval session: one rollout of one task.

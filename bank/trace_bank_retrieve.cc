@@ -135,9 +135,12 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
 
   std::shared_ptr<Session> session;
   std::unique_lock<std::mutex> session_lock;
+  std::int64_t session_wait_us = 0;
   if (request.session_id != 0) {
     TF_ASSIGN_OR_RETURN(session, impl_->FindSession(request.session_id));
+    const auto wait_start = Clock::now();
     session_lock = std::unique_lock(session->mu);  // waits while the session's previous query runs
+    session_wait_us = std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - wait_start).count();
     if (request.deadline && Clock::now() > *request.deadline) {
       return Status::DeadlineExceeded("the deadline passed while the session's previous query was still running");
     }
@@ -212,6 +215,7 @@ Result<RetrieveResult> TraceBank::Retrieve(const RetrieveRequest& request) {
     result.windows = std::move(retrieved).value();
   }
   result.token = std::move(token);
+  result.session_wait_us = session_wait_us;
   result.compute_us =
       std::chrono::duration_cast<std::chrono::microseconds>(Clock::now() - start).count();
   return result;

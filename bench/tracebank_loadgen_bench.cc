@@ -35,6 +35,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
+#include <map>
 #include <mutex>
 #include <optional>
 #include <string>
@@ -114,6 +115,45 @@ class Watchdog {
   bool done_ = false;
   std::thread thread_;
 };
+
+// The server's stage counters (GetStats.stages): count and total time per stage since start.
+using StageTotals = std::map<std::string, std::pair<double, double>>;  // stage -> (count, total ms)
+
+StageTotals FetchStages(Connection& admin) {
+  StageTotals out;
+  v1::GetStatsReply stats;
+  if (!CallOk(admin, "GetStats", v1::GetStatsRequest(), &stats, 2000, milliseconds(5000))) return out;
+  for (const auto& st : stats.stages()) out[st.stage()] = {static_cast<double>(st.count()), st.total_ms()};
+  return out;
+}
+
+// Where a level's mean round trip went: the server's stages (means over the level, from the
+// counters' differences) and the rest, outside the server (the client's measured wire time).
+void PrintStages(const char* method, const StageTotals& before, const StageTotals& after, const Level& l) {
+  auto mean = [&](const std::string& stage) {
+    const std::string key = std::string(method) + "." + stage;
+    const auto a = after.find(key);
+    if (a == after.end()) return 0.0;
+    const auto b = before.find(key);
+    const double n = a->second.first - (b == before.end() ? 0.0 : b->second.first);
+    const double t = a->second.second - (b == before.end() ? 0.0 : b->second.second);
+    return n > 0 ? t / n : 0.0;
+  };
+  double wire = 0, rtt = 0;
+  for (double v : l.s.wire_us) wire += v;
+  for (double v : l.s.rtt_us) rtt += v;
+  const double n = static_cast<double>(l.s.rtt_us.size());
+  std::printf("  stages, %s, mean ms: round trip %.3f = outside the server %.3f + queue %.3f + parse %.3f + handle "
+              "%.3f + encode %.3f + reply %.3f",
+              method, n > 0 ? rtt / n / 1000 : 0.0, n > 0 ? wire / n / 1000 : 0.0, mean("queue"), mean("parse"),
+              mean("handle"), mean("encode"), mean("reply"));
+  if (std::string(method) == "Retrieve") {
+    std::printf("; engine %.3f (session wait %.3f, cursors %.3f, success search %.3f, failure search %.3f, windows %.3f)",
+                mean("engine.total"), mean("engine.session_wait"), mean("engine.advance"),
+                mean("engine.success_search"), mean("engine.failure_search"), mean("engine.windows"));
+  }
+  std::printf("\n");
+}
 
 int Run(const Options& o) {
   PrintMachine();
@@ -232,9 +272,12 @@ int Run(const Options& o) {
                 o.rate_hz, o.duration_s, o.deadline_ms, o.k_pos, o.k_neg, o.horizon, o.n_exec);
     PrintLevelHeader();
     // Health at the same cadence as one session: the floor for the transport overhead.
+    StageTotals stages_before = FetchStages(admin);
     const Level paced_health = RunLevel(lc, 1, o.rate_hz, o.duration_s, /*health_only=*/true);
     std::printf("(Health alone, paced)\n");
     PrintLevel(paced_health);
+    StageTotals stages_after = FetchStages(admin);
+    PrintStages("Health", stages_before, stages_after, paced_health);
     // Warm the trace cache and the page cache a little so that level 1 is not all cold.
     std::printf("(warm-up, not counted)\n");
     PrintLevel(RunLevel(lc, 4, o.rate_hz, std::min(2.0, o.duration_s)));
@@ -244,15 +287,22 @@ int Run(const Options& o) {
     ab_health.sessions = 1;
     ab_health.rate_hz = o.rate_hz / 2;
     ab_health.duration_s = o.duration_s;
+    stages_before = FetchStages(admin);
     Level ab = RunLevel(lc, 1, o.rate_hz, o.duration_s, false, &ab_health.s);
+    stages_after = FetchStages(admin);
     ab.rate_hz = o.rate_hz / 2;
     ab_health.loadavg = ab.loadavg;
     std::printf("(A/B: one session alternating Retrieve and Health, %.1f Hz each)\n", o.rate_hz / 2);
     PrintLevel(ab);
     PrintLevel(ab_health);
+    PrintStages("Retrieve", stages_before, stages_after, ab);
+    PrintStages("Health", stages_before, stages_after, ab_health);
     for (int c : o.levels) {
+      stages_before = FetchStages(admin);
       levels.push_back(RunLevel(lc, c, o.rate_hz, o.duration_s));
       PrintLevel(levels.back());
+      stages_after = FetchStages(admin);
+      PrintStages("Retrieve", stages_before, stages_after, levels.back());
     }
     for (const Level& l : levels) {
       if (l.sessions == 1 || l.sessions == 16) PrintComputeByPlace(l);

@@ -1,9 +1,16 @@
-// Server: the ZeroMQ front end of tracebank-server. One I/O thread owns a ROUTER socket on
-// the configured endpoint, checks the framing, the size limit and the queue limit, reads
-// each message's role (Curve User-Id), and hands requests to a pool of worker threads that
-// call the Service; workers return replies over an inproc PUSH/PULL pipe and the I/O thread
-// sends them (ZeroMQ sockets are used by one thread each). With Curve a ZapHandler checks
-// every client key (auth.h). The framing rules are in docs/protocol.md.
+// Server: the ZeroMQ front end of tracebank-server. A pool of identical threads shares one
+// ROUTER socket on the configured endpoint (leader/followers): one of them at a time waits
+// for the socket; when requests arrive it reads them (checking the framing, the size limit
+// and the queue limit, and each message's role from its Curve User-Id), hands the waiting
+// role to another thread, and runs the first request itself; further requests go to a
+// queue that the other threads take from. A thread that finishes a request sends its reply
+// on the socket itself. So a lone request costs no hand-off between threads of the server:
+// the thread that read it runs it and replies (docs/operations.md §7, "The round trip").
+// The socket is used by one thread at a time (`socket_mu_`); the waiting thread polls the
+// socket's ZMQ_FD without touching the socket, and every thread that used the socket reads
+// what arrived before it lets go (the FD is edge-triggered), so no request is left unread.
+// With Curve a ZapHandler checks every client key (auth.h). The framing rules are in
+// docs/protocol.md.
 //
 // Thread safety: Start, Stop and the destructor are called by one owner thread.
 #pragma once
@@ -64,31 +71,37 @@ class Server {
 
   Server(Service* service, ServerOptions options);
   Status Bind();
-  void IoLoop();
   void WorkerLoop();
-  // Reads one multipart message from the ROUTER and queues or refuses it.
-  void ReadRequest();
-  // Sends route + reply on the ROUTER (I/O thread only).
-  void SendReply(std::vector<zmq::message_t>& route, const traceflow::v1::ReplyEnvelope& reply);
+  // The waiting role: polls the socket's FD until requests were queued or the server stops.
+  void WaitForRequests();
+  // Runs one request and sends its reply.
+  void Run(Job& job);
+  // With socket_mu_ held: reads every message waiting on the ROUTER (nothing once the server
+  // stops), refuses the bad ones at once and queues the others; returns how many it queued.
+  std::size_t ReadRequestsLocked();
+  // With socket_mu_ held: sends route + reply on the ROUTER.
+  void SendLocked(std::vector<zmq::message_t>& route, zmq::message_t& reply);
+  // Wakes up to `n` threads waiting for work (or for the waiting role).
+  void Wake(std::size_t n);
 
   Service* service_;
   ServerOptions options_;
   std::string endpoint_;
   zmq::context_t context_;
   std::unique_ptr<ZapHandler> zap_;
-  std::unique_ptr<zmq::socket_t> router_;
-  std::unique_ptr<zmq::socket_t> replies_;  // PULL: replies from the workers
-  std::string replies_endpoint_;
+  std::mutex socket_mu_;                   // held while a thread uses router_
+  std::unique_ptr<zmq::socket_t> router_;  // guarded by socket_mu_ (after Start)
+  int router_fd_ = -1;                     // its ZMQ_FD, polled without the lock
+  int wake_fd_ = -1;                       // eventfd: Stop wakes the waiting thread
 
   std::mutex mu_;
   std::condition_variable work_cv_;
   std::deque<Job> queue_;          // guarded by mu_
   std::size_t queued_bytes_ = 0;   // guarded by mu_: request bytes in queue_
-  bool workers_exit_ = false;      // guarded by mu_
-  std::size_t in_flight_ = 0;      // queued or running; I/O thread only
+  bool waiting_role_taken_ = false;  // guarded by mu_: a thread polls the socket
+  std::size_t idle_ = 0;             // guarded by mu_: threads waiting for work
 
   std::atomic<bool> stop_requested_{false};
-  std::thread io_thread_;
   std::vector<std::thread> workers_;
   bool stopped_ = false;
 };

@@ -450,6 +450,14 @@ Status DoRetrieve(Env& env, const v1::RetrieveRequest& req, v1::RetrieveReply* r
   reply->set_round(result.round);
   proto::EncodeTensor(result.token, {static_cast<std::int64_t>(result.token.size())}, reply->mutable_token());
   reply->set_compute_us(static_cast<std::uint64_t>(std::max<std::int64_t>(result.compute_us, 0)));
+  constexpr std::string_view kMethod = "Retrieve";
+  const bank::RetrievalTimings& t = result.windows.timings;
+  env.stats.RecordStage(kMethod, "engine.session_wait", result.session_wait_us);
+  env.stats.RecordStage(kMethod, "engine.advance", t.advance_us);
+  env.stats.RecordStage(kMethod, "engine.success_search", t.success_search_us);
+  env.stats.RecordStage(kMethod, "engine.failure_search", t.failure_search_us);
+  env.stats.RecordStage(kMethod, "engine.windows", t.windows_us);
+  env.stats.RecordStage(kMethod, "engine.total", result.compute_us);
   return Status::Ok();
 }
 
@@ -467,11 +475,23 @@ Status DoGetStats(Env& env, const v1::GetStatsRequest&, v1::GetStatsReply* reply
   }
   reply->set_open_sessions(static_cast<std::int64_t>(env.bank.SessionCount()));
   reply->set_malformed_requests(env.stats.malformed());
+  reply->set_late_reads(env.stats.late_reads());
   if (const auto c = env.bank.SearchCombinerStats()) {
     reply->set_searches(c->searches);
     reply->set_search_passes(c->batches);
     reply->set_batched_searches(c->batched_searches);
     reply->set_largest_batch(c->largest_batch);
+  }
+  for (const StageSnapshot& st : env.stats.StageSnapshots()) {
+    v1::StageStats* out = reply->add_stages();
+    out->set_stage(st.stage);
+    out->set_count(st.count);
+    out->set_mean_ms(st.mean_ms);
+    out->set_p50_ms(st.p50_ms);
+    out->set_p90_ms(st.p90_ms);
+    out->set_p99_ms(st.p99_ms);
+    out->set_max_ms(st.max_ms);
+    out->set_total_ms(st.total_ms);
   }
   return Status::Ok();
 }
@@ -595,12 +615,14 @@ v1::ReplyEnvelope Service::Handle(const v1::RequestEnvelope& request, const Call
                                       RoleName(context.role));
   } else {
     Env env{*bank_, stats_, deadline};
+    const Clock::time_point call_start = Clock::now();
     try {
       status = method->call(env, request.payload(), &payload);
     } catch (const std::exception& e) {
       status = Status::Internal(std::string("unexpected error: ") + e.what());
     }
     const Clock::time_point finished = Clock::now();
+    stats_.RecordStage(method->name, "handle", MicrosSince(call_start, finished));
     if (finished > deadline) {
       status = Status::DeadlineExceeded(
           "deadline of " + std::to_string(deadline_ms) + " ms passed while the request ran (" +
@@ -626,7 +648,9 @@ v1::ReplyEnvelope Service::Handle(const v1::RequestEnvelope& request, const Call
   return reply;
 }
 
-v1::ReplyEnvelope Service::HandleBytes(const void* data, std::size_t size, const CallContext& context) {
+v1::ReplyEnvelope Service::HandleBytes(const void* data, std::size_t size, const CallContext& context,
+                                       std::string* method) {
+  const Clock::time_point started = Clock::now();
   if (size > options_.max_request_bytes) {
     return Refuse(data, size,
                   Status::ResourceExhausted("request of " + std::to_string(size) + " bytes exceeds the limit of " +
@@ -646,6 +670,12 @@ v1::ReplyEnvelope Service::HandleBytes(const void* data, std::size_t size, const
     spdlog::debug("request method=<malformed> code=INVALID_ARGUMENT latency_us={} request_id={} peer={} bytes={}",
                   latency_us, header.request_id, context.peer, size);
     return reply;
+  }
+  const Method* known = FindMethod(request.method());
+  if (known != nullptr) {
+    stats_.RecordStage(known->name, "queue", MicrosSince(context.received, started));
+    stats_.RecordStage(known->name, "parse", MicrosSince(started, Clock::now()));
+    if (method != nullptr) *method = known->name;
   }
   return Handle(request, context);
 }

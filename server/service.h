@@ -53,7 +53,10 @@ class Service {
   traceflow::v1::ReplyEnvelope Handle(const traceflow::v1::RequestEnvelope& request, Role role);
   // Parses the serialized RequestEnvelope `data` and answers it; INVALID_ARGUMENT (and one
   // malformed request counted) when it does not parse; RESOURCE_EXHAUSTED above the size limit.
-  traceflow::v1::ReplyEnvelope HandleBytes(const void* data, std::size_t size, const CallContext& context);
+  // `method`, when given, receives the full name of a known method (for the caller's own
+  // stage timings: stats().RecordStage) and is left alone otherwise.
+  traceflow::v1::ReplyEnvelope HandleBytes(const void* data, std::size_t size, const CallContext& context,
+                                           std::string* method = nullptr);
   // A reply with `status` (not OK) for a request that is not run (too large, bad framing,
   // server overloaded); the request id and method are read from `data` where it is a
   // readable envelope (without parsing the payload), and the reply is counted in the stats.

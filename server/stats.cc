@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 
 namespace traceflow::server {
 
@@ -14,11 +15,32 @@ std::int64_t NearestRankQuantile(std::vector<std::int64_t>& values, double q) {
   return values[index];
 }
 
+namespace {
+
+// "traceflow.v1.TraceBank/Retrieve" -> "Retrieve"; a short name stays as it is.
+std::string_view ShortMethod(std::string_view method) {
+  const std::size_t slash = method.rfind('/');
+  return slash == std::string_view::npos ? method : method.substr(slash + 1);
+}
+
+}  // namespace
+
 ServerStats::ServerStats(const std::vector<std::string>& methods, std::size_t reservoir)
     : reservoir_(std::max<std::size_t>(reservoir, 1)), start_(std::chrono::steady_clock::now()) {
   for (const std::string& m : methods) entries_.emplace(m, std::make_unique<Entry>());
   entries_.emplace(std::string(kUnknownMethod), std::make_unique<Entry>());
+  auto add_stage = [this](std::string name) {
+    if (stages_.emplace(name, std::make_unique<Entry>()).second) stage_order_.push_back(std::move(name));
+  };
+  for (const std::string& m : methods) {
+    const std::string short_name(ShortMethod(m));
+    for (std::string_view stage : kRequestStages) add_stage(short_name + "." + std::string(stage));
+    if (short_name == "Retrieve") {
+      for (std::string_view stage : kRetrieveEngineStages) add_stage(short_name + "." + std::string(stage));
+    }
+  }
 }
+
 
 ServerStats::Entry& ServerStats::Find(std::string_view method) {
   auto it = entries_.find(method);
@@ -60,6 +82,55 @@ std::vector<MethodSnapshot> ServerStats::Snapshot() const {
       ring = entry->ring;
     }
     s.method = name;
+    s.p50_ms = static_cast<double>(NearestRankQuantile(ring, 0.50)) / 1000.0;
+    s.p90_ms = static_cast<double>(NearestRankQuantile(ring, 0.90)) / 1000.0;
+    s.p99_ms = static_cast<double>(NearestRankQuantile(ring, 0.99)) / 1000.0;
+    out.push_back(std::move(s));
+  }
+  return out;
+}
+
+void ServerStats::RecordStage(std::string_view method, std::string_view stage, std::int64_t us) {
+  char key[128];
+  const std::string_view m = ShortMethod(method);
+  if (m.size() + stage.size() + 1 > sizeof(key)) return;
+  std::memcpy(key, m.data(), m.size());
+  key[m.size()] = '.';
+  std::memcpy(key + m.size() + 1, stage.data(), stage.size());
+  auto it = stages_.find(std::string_view(key, m.size() + 1 + stage.size()));
+  if (it == stages_.end()) return;
+  Entry& e = *it->second;
+  us = std::max<std::int64_t>(us, 0);
+  std::lock_guard<std::mutex> lock(e.mu);
+  ++e.requests;
+  if (e.ring.size() < reservoir_) {
+    e.ring.push_back(us);
+  } else {
+    e.ring[e.next] = us;
+  }
+  e.next = (e.next + 1) % reservoir_;
+  e.max_us = std::max(e.max_us, us);
+  e.sum_us += us;
+}
+
+std::vector<StageSnapshot> ServerStats::StageSnapshots() const {
+  std::vector<StageSnapshot> out;
+  for (const std::string& name : stage_order_) {
+    const Entry& entry = *stages_.find(name)->second;
+    std::vector<std::int64_t> ring;
+    StageSnapshot s;
+    {
+      std::lock_guard<std::mutex> lock(entry.mu);
+      if (entry.requests == 0) continue;
+      s.count = entry.requests;
+      s.max_ms = static_cast<double>(entry.max_us) / 1000.0;
+      s.total_ms = static_cast<double>(entry.sum_us) / 1000.0;
+      ring = entry.ring;
+    }
+    s.stage = name;
+    double sum = 0.0;
+    for (std::int64_t v : ring) sum += static_cast<double>(v);
+    s.mean_ms = ring.empty() ? 0.0 : sum / static_cast<double>(ring.size()) / 1000.0;
     s.p50_ms = static_cast<double>(NearestRankQuantile(ring, 0.50)) / 1000.0;
     s.p90_ms = static_cast<double>(NearestRankQuantile(ring, 0.90)) / 1000.0;
     s.p99_ms = static_cast<double>(NearestRankQuantile(ring, 0.99)) / 1000.0;

@@ -34,6 +34,26 @@ struct MethodSnapshot {
   double max_ms = 0;                                 // largest since start
 };
 
+// One stage's timings as seen at one moment (docs/operations.md §6, "Stages").
+struct StageSnapshot {
+  std::string stage;  // "Retrieve.queue", "Retrieve.engine.success_search", ...
+  std::uint64_t count = 0;
+  double mean_ms = 0;                        // over the recent window
+  double p50_ms = 0, p90_ms = 0, p99_ms = 0;  // over the recent window
+  double max_ms = 0;                         // largest since start
+  double total_ms = 0;                       // sum since start (a mean over any span: Δtotal / Δcount)
+};
+
+// The per-request stages every method is timed in, in the order a request meets them:
+// queue (receipt to a thread taking it), parse (the envelope), handle (the method: payload
+// parse, the work, payload encoding), encode (the reply envelope), reply (to the socket).
+inline constexpr std::string_view kRequestStages[] = {"queue", "parse", "handle", "encode", "reply"};
+// Retrieve's engine, inside "handle": the session's previous query, the cursors, the two
+// searches, the windows, and the whole engine call (compute_us).
+inline constexpr std::string_view kRetrieveEngineStages[] = {
+    "engine.session_wait", "engine.advance", "engine.success_search", "engine.failure_search",
+    "engine.windows",      "engine.total"};
+
 class ServerStats {
  public:
   // Keeps counters for `methods` and for kUnknownMethod; `reservoir` latencies per method.
@@ -41,6 +61,15 @@ class ServerStats {
 
   // Counts one reply of `method` (an unknown name counts under kUnknownMethod).
   void Record(std::string_view method, StatusCode code, std::int64_t latency_us);
+  // Adds one timing of `stage` of `method` (full or short name: "Retrieve" and
+  // "traceflow.v1.TraceBank/Retrieve" are the same); an unknown method or stage is ignored.
+  void RecordStage(std::string_view method, std::string_view stage, std::int64_t us);
+  // Every stage that has seen at least one timing, by method then in the order above.
+  std::vector<StageSnapshot> StageSnapshots() const;
+  // Counts requests that the server's socket did not signal and a periodic check found
+  // (Server: a missed wake-up; expected to stay 0).
+  void RecordLateReads(std::uint64_t n) { late_reads_.fetch_add(n, std::memory_order_relaxed); }
+  std::uint64_t late_reads() const { return late_reads_.load(std::memory_order_relaxed); }
   // Counts one envelope that could not be parsed at all.
   void RecordMalformed() { malformed_.fetch_add(1, std::memory_order_relaxed); }
 
@@ -58,12 +87,17 @@ class ServerStats {
     std::vector<std::int64_t> ring;           // latencies, microseconds
     std::size_t next = 0;                     // ring slot written next
     std::int64_t max_us = 0;
+    std::int64_t sum_us = 0;  // stages only
   };
   Entry& Find(std::string_view method);
 
   std::size_t reservoir_;
   std::map<std::string, std::unique_ptr<Entry>, std::less<>> entries_;  // fixed after construction
+  // Keyed by "<short method>.<stage>"; fixed after construction, listed in `stage_order_`.
+  std::map<std::string, std::unique_ptr<Entry>, std::less<>> stages_;
+  std::vector<std::string> stage_order_;
   std::atomic<std::uint64_t> malformed_{0};
+  std::atomic<std::uint64_t> late_reads_{0};
   std::chrono::steady_clock::time_point start_;
 };
 

@@ -293,6 +293,40 @@ TEST(StatsTest, PercentilesOverABoundedWindow) {
   EXPECT_EQ(snap[0].requests, 1000u);
 }
 
+TEST(StatsTest, StagesAreKeptPerMethodWithMeansOverAnySpan) {
+  ServerStats stats({"traceflow.v1.TraceBank/Retrieve", "traceflow.v1.TraceBank/Health"}, 4);
+  EXPECT_TRUE(stats.StageSnapshots().empty());
+  // Full and short method names are the same stage; unknown methods and stages are dropped.
+  stats.RecordStage("traceflow.v1.TraceBank/Retrieve", "queue", 1000);
+  stats.RecordStage("Retrieve", "queue", 3000);
+  stats.RecordStage("Retrieve", "engine.total", 5000);
+  stats.RecordStage("Health", "queue", 200);
+  stats.RecordStage("Health", "engine.total", 7);   // Health has no engine stages
+  stats.RecordStage("Retrieve", "no-such-stage", 7);
+  stats.RecordStage("Nope", "queue", 7);
+  stats.RecordStage("Retrieve", std::string(200, 'x'), 7);  // longer than any stage name
+  auto snap = stats.StageSnapshots();
+  ASSERT_EQ(snap.size(), 3u);
+  EXPECT_EQ(snap[0].stage, "Retrieve.queue");  // by method (the order given), then by stage
+  EXPECT_EQ(snap[0].count, 2u);
+  EXPECT_DOUBLE_EQ(snap[0].mean_ms, 2.0);
+  EXPECT_DOUBLE_EQ(snap[0].total_ms, 4.0);
+  EXPECT_DOUBLE_EQ(snap[0].max_ms, 3.0);
+  EXPECT_EQ(snap[1].stage, "Retrieve.engine.total");
+  EXPECT_EQ(snap[2].stage, "Health.queue");
+  EXPECT_DOUBLE_EQ(snap[2].p50_ms, 0.2);
+  // The window keeps the latest 4; count, total and max cover everything since start.
+  for (int i = 0; i < 4; ++i) stats.RecordStage("Retrieve", "queue", 10);
+  snap = stats.StageSnapshots();
+  EXPECT_EQ(snap[0].count, 6u);
+  EXPECT_DOUBLE_EQ(snap[0].p99_ms, 0.01);
+  EXPECT_DOUBLE_EQ(snap[0].mean_ms, 0.01);
+  EXPECT_DOUBLE_EQ(snap[0].total_ms, 4.04);
+  EXPECT_DOUBLE_EQ(snap[0].max_ms, 3.0);
+  stats.RecordStage("Retrieve", "queue", -5);  // a clock step backwards counts as 0
+  EXPECT_DOUBLE_EQ(stats.StageSnapshots()[0].total_ms, 4.04);
+}
+
 TEST(StatsTest, NearestRank) {
   std::vector<std::int64_t> v;
   EXPECT_EQ(NearestRankQuantile(v, 0.5), 0);

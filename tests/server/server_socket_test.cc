@@ -5,7 +5,10 @@
 
 #include <filesystem>
 #include <limits>
+#include <map>
 #include <random>
+#include <set>
+#include <thread>
 
 #include <gtest/gtest.h>
 
@@ -123,6 +126,85 @@ TEST_F(ServerSocketTest, RoundTripsMatchTheEngineInProcess) {
     }
   }
   EXPECT_TRUE(saw_retrieve);
+
+  // Stage timings: every Retrieve passed through each stage once; the engine's parts add up
+  // to no more than its total (each is truncated to whole microseconds), which is within
+  // the handler's time.
+  std::map<std::string, v1::StageStats> stages;
+  for (const auto& st : stats.stages()) stages[st.stage()] = st;
+  for (const char* stage : {"queue", "parse", "handle", "encode", "reply", "engine.session_wait", "engine.advance",
+                            "engine.success_search", "engine.failure_search", "engine.windows", "engine.total"}) {
+    const std::string name = std::string("Retrieve.") + stage;
+    ASSERT_EQ(stages.count(name), 1u) << name;
+    EXPECT_EQ(stages[name].count(), 10u) << name;
+    EXPECT_LE(stages[name].p50_ms(), stages[name].p99_ms()) << name;
+    EXPECT_LE(stages[name].p99_ms(), stages[name].max_ms()) << name;
+    EXPECT_GE(stages[name].total_ms(), stages[name].max_ms()) << name;
+  }
+  const double parts = stages["Retrieve.engine.session_wait"].total_ms() + stages["Retrieve.engine.advance"].total_ms() +
+                       stages["Retrieve.engine.success_search"].total_ms() +
+                       stages["Retrieve.engine.failure_search"].total_ms() + stages["Retrieve.engine.windows"].total_ms();
+  EXPECT_LE(parts, stages["Retrieve.engine.total"].total_ms() + 0.001);
+  EXPECT_GT(stages["Retrieve.engine.success_search"].total_ms(), 0.0);
+  EXPECT_LE(stages["Retrieve.engine.total"].total_ms(), stages["Retrieve.handle"].total_ms() + 0.001);
+  EXPECT_EQ(stages.count("Health.queue"), 1u);
+  EXPECT_GE(stages["Health.queue"].count(), 1u);  // the one above (and the launcher's readiness probes)
+  EXPECT_EQ(stages.count("Health.engine.total"), 0u);
+}
+
+// Threads share one socket (leader/followers): whatever the pool size, every pipelined
+// request of every client is read and answered exactly once, with its own id, including
+// those that arrive while a thread is sending a reply (the socket's FD is edge-triggered).
+TEST_F(ServerSocketTest, EveryPipelinedRequestOfManyClientsIsAnsweredOnce) {
+  for (const char* threads : {"1", "3"}) {
+    server_.Kill();
+    ASSERT_TRUE(server_.Start({"--threads", threads})) << threads;
+    constexpr int kClients = 6, kBursts = 20, kPerBurst = 6;
+    std::vector<std::string> failures(kClients);
+    std::vector<std::thread> clients;
+    for (int c = 0; c < kClients; ++c) {
+      clients.emplace_back([&, c] {
+        RawClient client(ctx_, server_.endpoint());
+        for (int b = 0; b < kBursts; ++b) {
+          std::set<std::uint64_t> want;
+          for (int i = 0; i < kPerBurst; ++i) {
+            const std::uint64_t id = 1000000 * (c + 1) + 1000 * b + i;
+            want.insert(id);
+            if (i % 3 == 2) {
+              client.SendFrames({Envelope("GetInfo", v1::GetInfoRequest(), id).SerializeAsString()});
+            } else {
+              client.SendFrames({Envelope("Health", v1::HealthRequest(), id).SerializeAsString()});
+            }
+          }
+          for (int i = 0; i < kPerBurst; ++i) {
+            auto r = client.Recv(10s);
+            if (!r.has_value()) {
+              failures[c] = "burst " + std::to_string(b) + ": " + std::to_string(want.size()) + " replies missing";
+              return;
+            }
+            if (r->code() != v1::OK || want.erase(r->request_id()) != 1) {
+              failures[c] = "burst " + std::to_string(b) + ": unexpected reply id " + std::to_string(r->request_id()) +
+                            " code " + std::to_string(r->code());
+              return;
+            }
+          }
+          if (client.Recv(std::chrono::milliseconds(1 + (b + c) % 3)).has_value()) {
+            failures[c] = "burst " + std::to_string(b) + ": a reply came twice";
+            return;
+          }
+        }
+      });
+    }
+    for (std::thread& t : clients) t.join();
+    for (int c = 0; c < kClients; ++c) EXPECT_EQ(failures[c], "") << "--threads " << threads << ", client " << c;
+    // None of them waited for the periodic check: the socket signalled every one.
+    RawClient c(ctx_, server_.endpoint());
+    v1::ReplyEnvelope r = MustCall(c, Envelope("GetStats", v1::GetStatsRequest(), 1));
+    ASSERT_EQ(r.code(), v1::OK);
+    v1::GetStatsReply stats;
+    ASSERT_TRUE(stats.ParseFromString(r.payload()));
+    EXPECT_EQ(stats.late_reads(), 0u) << "--threads " << threads;
+  }
 }
 
 TEST_F(ServerSocketTest, BadInputGetsItsStatusAndTheServerKeepsServing) {
@@ -227,10 +309,13 @@ TEST_F(ServerSocketTest, BadInputGetsItsStatusAndTheServerKeepsServing) {
 }
 
 TEST_F(ServerSocketTest, ExpiredDeadlinesAreDeadlineExceeded) {
-  ASSERT_TRUE(server_.Start({"--threads", "1"}));
+  // Two threads: while one runs the import, the other keeps reading the socket (a single
+  // thread reads nothing while it runs a request, so a request's clock would start later).
+  ASSERT_TRUE(server_.Start({"--threads", "2"}));
   RawClient c(ctx_, server_.endpoint());
   ASSERT_EQ(MustCall(c, Envelope("CreateBank", CreateBankRequest(), 1)).code(), v1::OK);
-  // A slow import occupies the only worker; a Health with a 1 ms budget queues behind it.
+  // A slow import occupies one thread; a Health with a 1 ms budget is read by the other and
+  // queues behind the import (the reader stays the reader while no thread is free).
   c.SendFrames({Envelope("ImportTraces", ImportRequest(MixedTraces(5, 150)), 2).SerializeAsString()});
   c.SendFrames({Envelope("Health", v1::HealthRequest(), 3, 1).SerializeAsString()});
   std::map<std::uint64_t, v1::ReplyEnvelope> replies;
