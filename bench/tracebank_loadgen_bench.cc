@@ -297,12 +297,14 @@ int Run(const Options& o) {
     PrintLevel(ab_health);
     PrintStages("Retrieve", stages_before, stages_after, ab);
     PrintStages("Health", stages_before, stages_after, ab_health);
+    std::map<int, std::pair<StageTotals, StageTotals>> level_stages;  // sessions -> before, after
     for (int c : o.levels) {
       stages_before = FetchStages(admin);
       levels.push_back(RunLevel(lc, c, o.rate_hz, o.duration_s));
       PrintLevel(levels.back());
       stages_after = FetchStages(admin);
       PrintStages("Retrieve", stages_before, stages_after, levels.back());
+      level_stages[c] = {stages_before, stages_after};
     }
     for (const Level& l : levels) {
       if (l.sessions == 1 || l.sessions == 16) PrintComputeByPlace(l);
@@ -398,6 +400,33 @@ int Run(const Options& o) {
       std::printf("         at 1 session: overhead p50 %.1f us (outside the server %.1f us); Health paced alone p50 "
                   "%.1f us, back-to-back p50 %.1f us\n",
                   over, wire, paced, floor->p50_us);
+      // Issue targets for the round trip and the compute per query (docs/operations.md §7).
+      for (const Level* l : {one, sixteen}) {
+        if (l == nullptr || l->s.overhead_us.empty()) continue;
+        const double o50 = Percentile(l->s.overhead_us, 0.5);
+        std::printf("  [%s] Retrieve overhead at %d session(s): p50 %.1f us <= 2 x Health paced alone p50 %.1f us\n",
+                    o50 <= 2 * paced ? "PASS" : "FAIL", l->sessions, o50, paced);
+      }
+      const auto st = level_stages.find(1);
+      if (st != level_stages.end()) {
+        auto mean = [&](const std::string& stage) {
+          const auto a = st->second.second.find("Retrieve." + stage);
+          const auto b = st->second.first.find("Retrieve." + stage);
+          if (a == st->second.second.end()) return 0.0;
+          const double n = a->second.first - (b == st->second.first.end() ? 0.0 : b->second.first);
+          const double t = a->second.second - (b == st->second.first.end() ? 0.0 : b->second.second);
+          return n > 0 ? t / n : 0.0;
+        };
+        const double total = mean("engine.total"), scan = mean("engine.success_search");
+        if (scan > 0) {
+          std::printf("  [%s] compute per query at 1 session: mean %.3f ms <= 1.25 x the success search's mean %.3f ms "
+                      "(ratio %.2f; means, from the server's stage totals)\n",
+                      total <= 1.25 * scan ? "PASS" : "FAIL", total, scan, total / scan);
+        }
+        const double c50 = Percentile(one->s.compute_us, 0.5), c99 = Percentile(one->s.compute_us, 0.99);
+        std::printf("  [%s] compute tail at 1 session: p99 %.3f ms <= 2 x p50 %.3f ms\n", c99 <= 2 * c50 ? "PASS" : "FAIL",
+                    c99 / 1e3, c50 / 1e3);
+      }
       if (sixteen != nullptr) {
         const double p99 = Percentile(sixteen->s.rtt_us, 0.99);
         const bool ok16 = sixteen->s.Misses() == 0 && p99 <= 3 * service;
