@@ -1,9 +1,12 @@
 // Benchmark of one guided Euler step (GuidanceField::Compute) against the memory-bound
 // limit: a single pass that reads every retrieved window once, measured in the same run.
+// The step runs with each score kernel (ScoreKernel): the fused pass (the default), the
+// same pass built for the baseline ISA, and the two-pass kernel it replaced.
 //
 //   build/bench/guidance_bench            (prints Google Benchmark's table, then the ratios)
 //
-// Target (issue: guidance field): one step costs at most 3x the single pass.
+// Target (issue 14, item 4): one step costs at most 2x the single pass at pi0 shape.
+#include <algorithm>
 #include <cstdio>
 #include <cstring>
 #include <map>
@@ -49,6 +52,13 @@ Workload& Get(int which) {
   return which == 0 ? large : small;
 }
 
+// range(1) picks the score kernel; the last one is the two-pass kernel the others replace.
+constexpr tg::ScoreKernel kKernels[] = {tg::ScoreKernel::kFused, tg::ScoreKernel::kFusedAvx2,
+                                        tg::ScoreKernel::kFusedPortable, tg::ScoreKernel::kTwoPass};
+constexpr int kNumKernels = 4;
+constexpr const char* kKernelNames[] = {"fused (new, default)", "fused, AVX2+FMA", "fused, baseline ISA",
+                                        "two-pass (old)"};
+
 void BM_GuidedStep(benchmark::State& state) {
   Workload& w = Get(static_cast<int>(state.range(0)));
   auto field = tg::GuidanceField::Create(tg::GuidanceConfig{}, w.shape,
@@ -58,6 +68,7 @@ void BM_GuidedStep(benchmark::State& state) {
     state.SkipWithError(field.status().ToString().c_str());
     return;
   }
+  field->set_score_kernel(kKernels[state.range(1)]);
   std::vector<float> g(w.shape.size());
   tg::StepRecord rec;
   for (auto _ : state) {
@@ -103,19 +114,59 @@ TF_BENCH_MULTIVERSION float StreamSum(const float* x, std::size_t n) {
   return total;
 }
 
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+#define TF_BENCH_AVX512 1
+using V16 = float __attribute__((vector_size(64)));
+
+// The same sum with four 16-lane chains in AVX-512, the widest build of the fused step.
+__attribute__((target("avx512f"))) float StreamSum512(const float* x, std::size_t n) {
+  V16 s0{}, s1{}, s2{}, s3{};
+  std::size_t i = 0;
+  for (; i + 64 <= n; i += 64) {
+    V16 v0, v1, v2, v3;
+    std::memcpy(&v0, x + i, 64);
+    std::memcpy(&v1, x + i + 16, 64);
+    std::memcpy(&v2, x + i + 32, 64);
+    std::memcpy(&v3, x + i + 48, 64);
+    s0 += v0;
+    s1 += v1;
+    s2 += v2;
+    s3 += v3;
+  }
+  V16 s = (s0 + s1) + (s2 + s3);
+  float lanes[16];
+  std::memcpy(lanes, &s, 64);
+  float total = 0.0f;
+  for (float l : lanes) total += l;
+  for (; i < n; ++i) total += x[i];
+  return total;
+}
+#endif
+
 // The memory-bound limit: read the active block of every window once (a plain sum), with
 // the same ISA as the step (one flat pass when d_robot == d, row by row otherwise).
+// range(1): 0 the AVX2 (or SSE2) sum, 1 the AVX-512 sum.
 void BM_ReadWindowsOnce(benchmark::State& state) {
   Workload& w = Get(static_cast<int>(state.range(0)));
   const std::size_t n = w.shape.size();
   const bool flat = w.shape.robot_dim == w.shape.dim;
+  float (*sum)(const float*, std::size_t) = StreamSum;
+  if (state.range(1) == 1) {
+#ifdef TF_BENCH_AVX512
+    if (__builtin_cpu_supports("avx512f")) sum = StreamSum512;
+#endif
+    if (sum == StreamSum) {
+      state.SkipWithError("no AVX-512 on this CPU");
+      return;
+    }
+  }
   auto sum_all = [&](const std::vector<float>& windows, int count) {
-    if (flat) return StreamSum(windows.data(), static_cast<std::size_t>(count) * n);
+    if (flat) return sum(windows.data(), static_cast<std::size_t>(count) * n);
     float total = 0.0f;
     for (int i = 0; i < count; ++i) {
       for (int h = 0; h < w.shape.horizon; ++h) {
-        total += StreamSum(windows.data() + i * n + static_cast<std::size_t>(h) * w.shape.dim,
-                           static_cast<std::size_t>(w.shape.robot_dim));
+        total += sum(windows.data() + i * n + static_cast<std::size_t>(h) * w.shape.dim,
+                     static_cast<std::size_t>(w.shape.robot_dim));
       }
     }
     return total;
@@ -128,8 +179,8 @@ void BM_ReadWindowsOnce(benchmark::State& state) {
   state.SetBytesProcessed(static_cast<int64_t>(state.iterations() * w.window_bytes()));
 }
 
-BENCHMARK(BM_GuidedStep)->Arg(0)->Arg(1)->ArgName("shape");
-BENCHMARK(BM_ReadWindowsOnce)->Arg(0)->Arg(1)->ArgName("shape");
+BENCHMARK(BM_GuidedStep)->ArgsProduct({{0, 1}, {0, 1, 2, 3}})->ArgNames({"shape", "kernel"});
+BENCHMARK(BM_ReadWindowsOnce)->ArgsProduct({{0, 1}, {0, 1}})->ArgNames({"shape", "isa"});
 
 // Collects per-iteration times so that the ratio is printed from the same run.
 class RatioReporter : public benchmark::ConsoleReporter {
@@ -137,26 +188,62 @@ class RatioReporter : public benchmark::ConsoleReporter {
   void ReportRuns(const std::vector<Run>& runs) override {
     for (const Run& r : runs) {
       if (r.run_type == Run::RT_Iteration && r.iterations > 0) {
-        times_[r.benchmark_name()] = r.GetAdjustedRealTime();
+        // Keyed without the repetition: repetitions add up to a mean and a minimum.
+        Stat& s = times_[r.run_name.function_name + "/" + r.run_name.args];
+        const double t = r.GetAdjustedRealTime();
+        s.total += t;
+        s.min = s.count == 0 ? t : std::min(s.min, t);
+        ++s.count;
       }
     }
     ConsoleReporter::ReportRuns(runs);
   }
+  // One line per shape and kernel, from the same run: the mean over repetitions, real time,
+  // and in brackets the fastest repetition; ratios to the single pass in AVX2 and, where
+  // the CPU has it, in AVX-512 (ratios of means [of fastest runs]).
   void PrintRatios() const {
     const char* names[] = {"H=50 d=32 K+=16 K-=8", "H=10 d=7 K+=16 K-=8"};
-    std::printf("\nguided step / single pass over the windows (target <= 3.0):\n");
+    std::printf("\nguided step / single pass over the windows (target <= 2.0 at pi0 shape);"
+                " mean [fastest] of the repetitions:\n");
     for (int shape = 0; shape < 2; ++shape) {
-      const std::string suffix = "/shape:" + std::to_string(shape);
-      auto step = times_.find("BM_GuidedStep" + suffix);
-      auto pass = times_.find("BM_ReadWindowsOnce" + suffix);
-      if (step == times_.end() || pass == times_.end()) continue;
-      std::printf("  %-22s step %9.1f ns  pass %9.1f ns  ratio %.2f  (%.0f window bytes)\n", names[shape],
-                  step->second, pass->second, step->second / pass->second, Get(shape).window_bytes());
+      const std::string pass_name = "BM_ReadWindowsOnce/shape:" + std::to_string(shape) + "/isa:";
+      const double pass = Find(pass_name + "0"), pass_min = Find(pass_name + "0", true);
+      const double wide = Find(pass_name + "1"), wide_min = Find(pass_name + "1", true);
+      if (pass <= 0) continue;
+      std::printf("  %s (%.0f window bytes): single pass AVX2 %.1f [%.1f] ns", names[shape],
+                  Get(shape).window_bytes(), pass, pass_min);
+      if (wide > 0) std::printf(", AVX-512 %.1f [%.1f] ns", wide, wide_min);
+      std::printf("\n");
+      const std::string step_name = "BM_GuidedStep/shape:" + std::to_string(shape) + "/kernel:";
+      const std::string old_name = step_name + std::to_string(kNumKernels - 1);
+      const double old_step = Find(old_name), old_min = Find(old_name, true);
+      for (int kernel = 0; kernel < kNumKernels; ++kernel) {
+        const double step = Find(step_name + std::to_string(kernel));
+        const double step_min = Find(step_name + std::to_string(kernel), true);
+        if (step <= 0) continue;
+        std::printf("    %-21s step %8.1f [%8.1f] ns  ratio %5.2f [%5.2f]", kKernelNames[kernel], step, step_min,
+                    step / pass, step_min / pass_min);
+        if (wide > 0) std::printf("  vs AVX-512 pass %5.2f [%5.2f]", step / wide, step_min / wide_min);
+        if (old_step > 0 && kernel != kNumKernels - 1) {
+          std::printf("  time vs two-pass %.2f [%.2f]", step / old_step, step_min / old_min);
+        }
+        std::printf("\n");
+      }
     }
   }
 
  private:
-  std::map<std::string, double> times_;
+  struct Stat {
+    double total = 0.0, min = 0.0;
+    int count = 0;
+  };
+  // The mean over repetitions, or with `min` the fastest; -1 when the benchmark did not run.
+  double Find(const std::string& name, bool min = false) const {
+    auto it = times_.find(name);
+    if (it == times_.end() || it->second.count == 0) return -1.0;
+    return min ? it->second.min : it->second.total / it->second.count;
+  }
+  std::map<std::string, Stat> times_;
 };
 
 }  // namespace

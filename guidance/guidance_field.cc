@@ -2,9 +2,11 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <string>
 
 #include "common/finite.h"
+#include "guidance/score_kernel.h"
 
 namespace traceflow::guidance {
 namespace {
@@ -77,7 +79,75 @@ Result<GuidanceField> GuidanceField::Create(const GuidanceConfig& config, ChunkS
   return GuidanceField(config, shape, success, failure);
 }
 
+void GuidanceField::set_score_kernel(ScoreKernel kernel) {
+  kernel_ = kernel;
+  success_.set_score_kernel(kernel);
+  failure_.set_score_kernel(kernel);
+}
+
+Status GuidanceField::InputError(const float* a_t, const float* v) const {
+  const std::size_t n = shape_.size();
+  if (!AllWithin(a_t, n, kMaxGuidanceMagnitude)) {
+    TF_RETURN_IF_ERROR(CheckFinite(a_t, n, "A_t"));
+    return OutOfRange("A_t", a_t, n, shape_.dim);
+  }
+  TF_RETURN_IF_ERROR(CheckFinite(v, n, "v_base"));
+  return OutOfRange("v_base", v, n, shape_.dim);
+}
+
 Status GuidanceField::Compute(const float* a_t, float t, const float* v, float* g, StepRecord* record) {
+  if (kernel_ == ScoreKernel::kTwoPass) return ComputeTwoPass(a_t, t, v, g, record);
+  const detail::Isa isa = detail::KernelIsa(kernel_);
+  const std::size_t n = shape_.size();
+  if (!std::isfinite(t)) return Status::InvalidArgument("solver time t must be finite");
+  // One pass checks A_t and v and takes ‖v‖²; only a failure searches for the culprit.
+  float v_sq = 0.0f;
+  if (!detail::BothWithinSquaredNorm(isa, a_t, v, n, kMaxGuidanceMagnitude, &v_sq)) return InputError(a_t, v);
+
+  StepRecord rec;
+  rec.t = t;
+  rec.lambda = config_.Lambda(t);
+  // v within ±1e9 can still overflow a float sum of squares: then the exact norm.
+  rec.v_norm = shape_.robot_dim == shape_.dim && std::isfinite(v_sq) ? std::sqrt(v_sq) : ActiveNorm(shape_, v);
+  if (rec.lambda == 0.0f || (success_.empty() && failure_.empty())) {
+    std::fill(g, g + n, 0.0f);
+    if (record != nullptr) *record = rec;
+    return Status::Ok();
+  }
+
+  // g+ = −λ s^+ and g− = λ β− s^−; scores are zero on padded columns and for empty sets,
+  // so norms over the whole chunk equal norms over the active block.
+  rec.g_pos_raw_norm = success_.Score(a_t, -rec.lambda, g_pos_.data());
+  rec.g_neg_raw_norm = failure_.Score(a_t, rec.lambda * config_.beta_neg, g_neg_.data());
+  rec.g_pos_norm = rec.g_pos_raw_norm;
+  rec.g_neg_norm = rec.g_neg_raw_norm;
+
+  // The caps of g+ and g− become factors of the one pass that adds them.
+  const bool bounded = config_.mode == GuidanceMode::kBounded;
+  float scale_pos = 1.0f, scale_neg = 1.0f;
+  auto cap = [](float* norm, float limit, float* scale) {
+    if (*norm <= limit || *norm == 0.0f) return false;
+    *scale = limit / *norm;
+    *norm = limit;
+    return true;
+  };
+  if (bounded) {
+    rec.cap_pos = cap(&rec.g_pos_norm, config_.c_pos * rec.v_norm, &scale_pos);
+    rec.cap_neg = cap(&rec.g_neg_norm, config_.c_neg * rec.v_norm, &scale_neg);
+  }
+  float g_sq = detail::AddScaledSquaredNorm(isa, g_pos_.data(), scale_pos, g_neg_.data(), scale_neg, g, n);
+  if (!std::isfinite(g_sq)) {
+    double sum = 0.0;
+    for (std::size_t i = 0; i < n; ++i) sum += static_cast<double>(g[i]) * g[i];
+    g_sq = static_cast<float>(std::min(sum, static_cast<double>(std::numeric_limits<float>::max())));
+  }
+  rec.g_norm = std::sqrt(g_sq);
+  if (bounded) rec.cap_total = CapNorm(g, n, &rec.g_norm, config_.c_total * rec.v_norm);
+  if (record != nullptr) *record = rec;
+  return Status::Ok();
+}
+
+Status GuidanceField::ComputeTwoPass(const float* a_t, float t, const float* v, float* g, StepRecord* record) {
   const std::size_t n = shape_.size();
   if (!std::isfinite(t)) return Status::InvalidArgument("solver time t must be finite");
   // The fast check runs every step; the exact search only names the culprit.

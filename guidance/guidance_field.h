@@ -61,6 +61,10 @@ class GuidanceField {
   // INVALID_ARGUMENT when `a_t` or `v` holds NaN/Inf or a value beyond ±1e9.
   Status Compute(const float* a_t, float t, const float* v, float* g, StepRecord* record);
 
+  // Selects the score kernel of both densities and the per-step passes that go with it
+  // (default ScoreKernel::kFused; kTwoPass runs the step as it was before issue 14).
+  void set_score_kernel(ScoreKernel kernel);
+
   const GuidanceConfig& config() const { return config_; }
   const ChunkShape& shape() const { return shape_; }
   // The success and failure densities, for tests and diagnostics.
@@ -70,11 +74,17 @@ class GuidanceField {
  private:
   GuidanceField(const GuidanceConfig& config, ChunkShape shape, WindowSet success,
                 WindowSet failure);
+  // Compute with the kernels before issue 14 (ScoreKernel::kTwoPass): one pass per check,
+  // norm and cap.
+  Status ComputeTwoPass(const float* a_t, float t, const float* v, float* g, StepRecord* record);
+  // Names the first bad entry of a_t or v (the fast check found one).
+  Status InputError(const float* a_t, const float* v) const;
 
   GuidanceConfig config_;
   ChunkShape shape_;
   KernelDensity success_;
   KernelDensity failure_;
+  ScoreKernel kernel_ = ScoreKernel::kFused;
   // Scratch reused at every step: no allocation in the Euler loop.
   std::vector<float> g_pos_;
   std::vector<float> g_neg_;

@@ -7,6 +7,8 @@
 
 #include <Eigen/Core>
 
+#include "guidance/score_kernel.h"
+
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && !defined(TRACEFLOW_NO_MULTIVERSION)
 // AVX2 clone chosen at load time on CPUs that have it; SSE2 baseline elsewhere.
 #define TF_GUIDANCE_MULTIVERSION __attribute__((target_clones("avx2", "default")))
@@ -301,6 +303,65 @@ float KernelDensity::Score(const float* a, float scale, float* score) {
     std::fill(score, score + shape_.size(), 0.0f);
     return 0.0f;
   }
+  switch (kernel_) {
+    case ScoreKernel::kFused:
+    case ScoreKernel::kFusedAvx2:
+    case ScoreKernel::kFusedPortable: return ScoreFused(a, scale, score);
+    case ScoreKernel::kTwoPass: break;
+  }
+  return ScoreTwoPass(a, scale, score);
+}
+
+namespace detail {
+Isa KernelIsa(ScoreKernel kernel) {
+  switch (kernel) {
+    case ScoreKernel::kFused: return Isa::kAvx512;
+    case ScoreKernel::kFusedAvx2: return Isa::kAvx2Fma;
+    case ScoreKernel::kFusedPortable:
+    case ScoreKernel::kTwoPass: break;
+  }
+  return Isa::kBaseline;
+}
+}  // namespace detail
+
+float KernelDensity::ScoreFused(const float* a, float scale, float* score) {
+  const detail::Isa isa = detail::KernelIsa(kernel_);
+  const bool flat = shape_.robot_dim == shape_.dim;
+  const auto dr = static_cast<std::size_t>(shape_.robot_dim);
+  if (flat) {
+    detail::Subtract(isa, a, mean_.data(), a_centred_.data(), active_);
+  } else {
+    for (int h = 0; h < shape_.horizon; ++h) {
+      const std::size_t row = static_cast<std::size_t>(h) * dr;
+      detail::Subtract(isa, a + static_cast<std::size_t>(h) * shape_.dim, &mean_[row], &a_centred_[row], dr);
+    }
+  }
+  detail::FusedScoreInput in;
+  in.windows = centred_.data();
+  in.sq_norm = sq_norm_.data();
+  in.log_prior = log_prior_.data();
+  in.count = count_;
+  in.n = active_;
+  in.a_centred = a_centred_.data();
+  in.inv_two_var = 1.0 / (2.0 * static_cast<double>(sigma_) * sigma_);
+  in.factor = scale / (sigma_ * sigma_);
+  // A full-width chunk is the packed block itself: the pass writes the score in place.
+  // Otherwise it writes the packed block into acc_, spread here over the rows.
+  float sq = detail::FusedScore(isa, in, acc_.data(), flat ? score : acc_.data());
+  if (!flat) {
+    for (int h = 0; h < shape_.horizon; ++h) {
+      float* out = score + static_cast<std::size_t>(h) * shape_.dim;
+      std::copy_n(&acc_[static_cast<std::size_t>(h) * dr], dr, out);
+      std::fill(out + dr, out + shape_.dim, 0.0f);  // padded columns get no guidance
+    }
+  }
+  // Squares of in-range scores can overflow a float sum even though the score and its norm
+  // do not: the norm is then computed in double.
+  if (!std::isfinite(sq)) return static_cast<float>(std::sqrt(SquaredNormDouble(score, shape_.size())));
+  return std::sqrt(sq);
+}
+
+float KernelDensity::ScoreTwoPass(const float* a, float scale, float* score) {
   ComputeResponsibilities(a);
   // Σ_i r_i A_i − A = Σ_i r_i C_i − A' since Σ_i r_i = 1.
   PackedWeightedSum(centred_.data(), count_, active_, r_.data(), acc_.data());

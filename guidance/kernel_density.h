@@ -16,6 +16,11 @@
 // still told apart from its neighbours), and the centring keeps the rounding at the scale
 // of the windows' spread. Logits and their normalization run in double.
 //
+// Score runs one fused pass over the windows (guidance/score_kernel.h): per block of four
+// windows the dot products, an online log-sum-exp of the logits and the weighted sum, in
+// AVX-512 or AVX2 with FMA where the CPU has them. The earlier two-pass kernel stays selectable (ScoreKernel) so
+// that the benchmark and the tests can set the two side by side.
+//
 // Thread safety: the density owns scratch buffers; one thread uses it at a time.
 // Inputs are not re-checked here for NaN: GuidanceField checks them once per query.
 #pragma once
@@ -26,6 +31,15 @@
 #include "guidance/guidance_config.h"
 
 namespace traceflow::guidance {
+
+// Which implementation KernelDensity::Score (and GuidanceField::Compute) runs. Production
+// uses the default; benchmarks and tests compare the others against it.
+enum class ScoreKernel {
+  kFused,          // one pass over the windows, online log-sum-exp; AVX-512 or AVX2+FMA where the CPU has them
+  kFusedAvx2,      // the same pass, at most AVX2+FMA (what a CPU without AVX-512 runs)
+  kFusedPortable,  // the same pass built for the baseline ISA (what a CPU without AVX2/FMA runs)
+  kTwoPass,        // the kernel before issue 14: all dot products, then the weighted sum
+};
 
 class KernelDensity {
  public:
@@ -51,22 +65,29 @@ class KernelDensity {
   // directly in double (for tests and diagnostics). −inf when empty.
   double LogDensity(const float* a) const;
 
+  // Selects the implementation of Score (default kFused); results agree to rounding.
+  void set_score_kernel(ScoreKernel kernel) { kernel_ = kernel; }
+  ScoreKernel score_kernel() const { return kernel_; }
+
  private:
   // Centres the active block of `a` into a_centred_ and fills r_ with the logits.
   void Logits(const float* a);
   // Fills r_ with the responsibilities at `a` (count_ > 0).
   void ComputeResponsibilities(const float* a);
+  float ScoreTwoPass(const float* a, float scale, float* score);
+  float ScoreFused(const float* a, float scale, float* score);
 
   ChunkShape shape_;
   std::size_t count_ = 0;
   std::size_t active_ = 0;        // H · d_robot
   float sigma_ = 1.0f;
+  ScoreKernel kernel_ = ScoreKernel::kFused;
   std::vector<float> log_prior_;  // count
   std::vector<float> mean_;       // μ, active
   std::vector<float> centred_;    // C_i = A_i − μ, count × active, packed
   std::vector<float> sq_norm_;    // ‖C_i‖², count
   std::vector<float> a_centred_;  // scratch: A − μ, active
-  std::vector<float> acc_;        // scratch: Σ r_i C_i, active
+  std::vector<float> acc_;        // scratch: Σ r_i C_i (or Σ e_i C_i in the fused pass), active
   std::vector<float> r_;          // scratch: dot products A'·C_i, then responsibilities
   std::vector<double> logits_;    // scratch: logits, count
 };

@@ -1,0 +1,60 @@
+// The fused score kernel of KernelDensity (issue 14, item 4) and the small per-step kernels
+// of GuidanceField, each built three times from one source (score_kernel.inc): for AVX-512,
+// for AVX2 with FMA, and for the baseline ISA (SSE2 on x86-64, whatever the compiler
+// targets elsewhere). Internal to guidance/: callers name the widest build they want, and
+// get the widest one at most that wide which the CPU runs.
+//
+// The fused pass reads every window once. Windows go in blocks of kBlock rows (4 rows of a
+// pi0 window are 25.6 kB, which stay in L1): per block the dot products A'·C_i, the block's
+// logits and their exp in double against a running maximum m (an online log-sum-exp), and
+// then the weighted rows into the accumulator while they are still in L1. When a block
+// raises m, the accumulated sum is rescaled by exp(m_old − m_new) in the same pass over the
+// accumulator, so every weight stays <= 1 and nothing overflows. The last block writes the
+// score itself: factor · (Σ_i e_i C_i / Σ_i e_i − A').
+#pragma once
+
+#include <cstddef>
+
+#include "guidance/kernel_density.h"
+
+namespace traceflow::guidance::detail {
+
+inline constexpr std::size_t kBlock = 4;  // windows per block of the fused pass
+
+// The instruction sets the kernels are built for, narrowest first.
+enum class Isa { kBaseline, kAvx2Fma, kAvx512 };
+
+// The widest build a ScoreKernel asks for (kTwoPass: kBaseline, unused).
+Isa KernelIsa(ScoreKernel kernel);
+
+// The widest build this CPU runs (kBaseline off x86-64 or with TRACEFLOW_NO_MULTIVERSION).
+Isa BestIsa();
+// Returns "AVX-512", "AVX2+FMA" or "baseline".
+const char* IsaName(Isa isa);
+
+struct FusedScoreInput {
+  const float* windows = nullptr;    // count × n: the packed, centred rows C_i = A_i − μ
+  const float* sq_norm = nullptr;    // count: ‖C_i‖²
+  const float* log_prior = nullptr;  // count: log w_i
+  std::size_t count = 0;             // >= 1
+  std::size_t n = 0;                 // H · d_robot
+  const float* a_centred = nullptr;  // n: A' = A − μ
+  double inv_two_var = 0.0;          // 1 / (2σ²)
+  float factor = 0.0f;               // scale / σ²
+};
+
+// Writes out = factor · (Σ_i r_i C_i − A') (n floats; out may be acc) and returns Σ out²
+// (may overflow to inf: the caller then recomputes in double). `acc` is n floats of scratch.
+float FusedScore(Isa isa, const FusedScoreInput& in, float* acc, float* out);
+
+// out = x − mu over n floats.
+void Subtract(Isa isa, const float* x, const float* mu, float* out, std::size_t n);
+
+// True when every entry of a and b is finite and within ±bound; writes Σ b² to *b_sq.
+bool BothWithinSquaredNorm(Isa isa, const float* a, const float* b, std::size_t n, float bound, float* b_sq);
+
+// out = sa · a + sb · b over n floats; returns Σ out² (may overflow to inf).
+float AddScaledSquaredNorm(Isa isa, const float* a, float sa, const float* b, float sb, float* out,
+                           std::size_t n);
+
+}  // namespace traceflow::guidance::detail
