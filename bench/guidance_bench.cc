@@ -53,11 +53,10 @@ Workload& Get(int which) {
 }
 
 // range(1) picks the score kernel; the last one is the two-pass kernel the others replace.
-constexpr tg::ScoreKernel kKernels[] = {tg::ScoreKernel::kFused, tg::ScoreKernel::kFusedAvx2,
-                                        tg::ScoreKernel::kFusedPortable, tg::ScoreKernel::kTwoPass};
-constexpr int kNumKernels = 4;
-constexpr const char* kKernelNames[] = {"fused (new, default)", "fused, AVX2+FMA", "fused, baseline ISA",
-                                        "two-pass (old)"};
+constexpr tg::ScoreKernel kKernels[] = {tg::ScoreKernel::kFused, tg::ScoreKernel::kFusedPortable,
+                                        tg::ScoreKernel::kTwoPass};
+constexpr int kNumKernels = 3;
+constexpr const char* kKernelNames[] = {"fused (new)", "fused, baseline ISA", "two-pass (old)"};
 
 void BM_GuidedStep(benchmark::State& state) {
   Workload& w = Get(static_cast<int>(state.range(0)));
@@ -114,59 +113,19 @@ TF_BENCH_MULTIVERSION float StreamSum(const float* x, std::size_t n) {
   return total;
 }
 
-#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
-#define TF_BENCH_AVX512 1
-using V16 = float __attribute__((vector_size(64)));
-
-// The same sum with four 16-lane chains in AVX-512, the widest build of the fused step.
-__attribute__((target("avx512f"))) float StreamSum512(const float* x, std::size_t n) {
-  V16 s0{}, s1{}, s2{}, s3{};
-  std::size_t i = 0;
-  for (; i + 64 <= n; i += 64) {
-    V16 v0, v1, v2, v3;
-    std::memcpy(&v0, x + i, 64);
-    std::memcpy(&v1, x + i + 16, 64);
-    std::memcpy(&v2, x + i + 32, 64);
-    std::memcpy(&v3, x + i + 48, 64);
-    s0 += v0;
-    s1 += v1;
-    s2 += v2;
-    s3 += v3;
-  }
-  V16 s = (s0 + s1) + (s2 + s3);
-  float lanes[16];
-  std::memcpy(lanes, &s, 64);
-  float total = 0.0f;
-  for (float l : lanes) total += l;
-  for (; i < n; ++i) total += x[i];
-  return total;
-}
-#endif
-
 // The memory-bound limit: read the active block of every window once (a plain sum), with
 // the same ISA as the step (one flat pass when d_robot == d, row by row otherwise).
-// range(1): 0 the AVX2 (or SSE2) sum, 1 the AVX-512 sum.
 void BM_ReadWindowsOnce(benchmark::State& state) {
   Workload& w = Get(static_cast<int>(state.range(0)));
   const std::size_t n = w.shape.size();
   const bool flat = w.shape.robot_dim == w.shape.dim;
-  float (*sum)(const float*, std::size_t) = StreamSum;
-  if (state.range(1) == 1) {
-#ifdef TF_BENCH_AVX512
-    if (__builtin_cpu_supports("avx512f")) sum = StreamSum512;
-#endif
-    if (sum == StreamSum) {
-      state.SkipWithError("no AVX-512 on this CPU");
-      return;
-    }
-  }
   auto sum_all = [&](const std::vector<float>& windows, int count) {
-    if (flat) return sum(windows.data(), static_cast<std::size_t>(count) * n);
+    if (flat) return StreamSum(windows.data(), static_cast<std::size_t>(count) * n);
     float total = 0.0f;
     for (int i = 0; i < count; ++i) {
       for (int h = 0; h < w.shape.horizon; ++h) {
-        total += sum(windows.data() + i * n + static_cast<std::size_t>(h) * w.shape.dim,
-                     static_cast<std::size_t>(w.shape.robot_dim));
+        total += StreamSum(windows.data() + i * n + static_cast<std::size_t>(h) * w.shape.dim,
+                           static_cast<std::size_t>(w.shape.robot_dim));
       }
     }
     return total;
@@ -179,8 +138,8 @@ void BM_ReadWindowsOnce(benchmark::State& state) {
   state.SetBytesProcessed(static_cast<int64_t>(state.iterations() * w.window_bytes()));
 }
 
-BENCHMARK(BM_GuidedStep)->ArgsProduct({{0, 1}, {0, 1, 2, 3}})->ArgNames({"shape", "kernel"});
-BENCHMARK(BM_ReadWindowsOnce)->ArgsProduct({{0, 1}, {0, 1}})->ArgNames({"shape", "isa"});
+BENCHMARK(BM_GuidedStep)->ArgsProduct({{0, 1}, {0, 1, 2}})->ArgNames({"shape", "kernel"});
+BENCHMARK(BM_ReadWindowsOnce)->Arg(0)->Arg(1)->ArgName("shape");
 
 // Collects per-iteration times so that the ratio is printed from the same run.
 class RatioReporter : public benchmark::ConsoleReporter {
@@ -198,22 +157,19 @@ class RatioReporter : public benchmark::ConsoleReporter {
     }
     ConsoleReporter::ReportRuns(runs);
   }
-  // One line per shape and kernel, from the same run: the mean over repetitions, real time,
-  // and in brackets the fastest repetition; ratios to the single pass in AVX2 and, where
-  // the CPU has it, in AVX-512 (ratios of means [of fastest runs]).
+  // One line per shape and kernel, from the same run: the mean over repetitions (real
+  // time, as Google Benchmark reports it) and in brackets the fastest repetition; the
+  // ratios are of means [of the fastest runs].
   void PrintRatios() const {
     const char* names[] = {"H=50 d=32 K+=16 K-=8", "H=10 d=7 K+=16 K-=8"};
     std::printf("\nguided step / single pass over the windows (target <= 2.0 at pi0 shape);"
                 " mean [fastest] of the repetitions:\n");
     for (int shape = 0; shape < 2; ++shape) {
-      const std::string pass_name = "BM_ReadWindowsOnce/shape:" + std::to_string(shape) + "/isa:";
-      const double pass = Find(pass_name + "0"), pass_min = Find(pass_name + "0", true);
-      const double wide = Find(pass_name + "1"), wide_min = Find(pass_name + "1", true);
+      const std::string pass_name = "BM_ReadWindowsOnce/shape:" + std::to_string(shape);
+      const double pass = Find(pass_name), pass_min = Find(pass_name, true);
       if (pass <= 0) continue;
-      std::printf("  %s (%.0f window bytes): single pass AVX2 %.1f [%.1f] ns", names[shape],
-                  Get(shape).window_bytes(), pass, pass_min);
-      if (wide > 0) std::printf(", AVX-512 %.1f [%.1f] ns", wide, wide_min);
-      std::printf("\n");
+      std::printf("  %s (%.0f window bytes): single pass %.1f [%.1f] ns\n", names[shape], Get(shape).window_bytes(),
+                  pass, pass_min);
       const std::string step_name = "BM_GuidedStep/shape:" + std::to_string(shape) + "/kernel:";
       const std::string old_name = step_name + std::to_string(kNumKernels - 1);
       const double old_step = Find(old_name), old_min = Find(old_name, true);
@@ -221,9 +177,8 @@ class RatioReporter : public benchmark::ConsoleReporter {
         const double step = Find(step_name + std::to_string(kernel));
         const double step_min = Find(step_name + std::to_string(kernel), true);
         if (step <= 0) continue;
-        std::printf("    %-21s step %8.1f [%8.1f] ns  ratio %5.2f [%5.2f]", kKernelNames[kernel], step, step_min,
+        std::printf("    %-20s step %8.1f [%8.1f] ns  ratio %5.2f [%5.2f]", kKernelNames[kernel], step, step_min,
                     step / pass, step_min / pass_min);
-        if (wide > 0) std::printf("  vs AVX-512 pass %5.2f [%5.2f]", step / wide, step_min / wide_min);
         if (old_step > 0 && kernel != kNumKernels - 1) {
           std::printf("  time vs two-pass %.2f [%.2f]", step / old_step, step_min / old_min);
         }

@@ -234,28 +234,41 @@ KernelDensity::KernelDensity(ChunkShape shape, const float* windows, const float
     : shape_(shape),
       count_(count),
       active_(static_cast<std::size_t>(shape.horizon) * static_cast<std::size_t>(shape.robot_dim)),
+      stride_(detail::PaddedLength(active_)),
       sigma_(sigma),
       log_prior_(log_prior, log_prior + count),
       mean_(active_, 0.0f),
-      centred_(count * active_),
+      centred_(count * stride_, 0.0f),
       sq_norm_(count),
-      a_centred_(active_),
-      acc_(active_),
+      a_centred_(stride_, 0.0f),
+      acc_(stride_),
       r_(count),
       logits_(count) {
   if (count_ == 0) return;
-  for (std::size_t i = 0; i < count_; ++i) PackActive(shape_, windows + i * shape_.size(), &centred_[i * active_]);
+  std::vector<float> rows(count_ * active_);
+  for (std::size_t i = 0; i < count_; ++i) PackActive(shape_, windows + i * shape_.size(), &rows[i * active_]);
   // μ in double, so that the centring itself adds no error worth counting.
   std::vector<double> mean(active_, 0.0);
   for (std::size_t i = 0; i < count_; ++i) {
-    for (std::size_t j = 0; j < active_; ++j) mean[j] += centred_[i * active_ + j];
+    for (std::size_t j = 0; j < active_; ++j) mean[j] += rows[i * active_ + j];
   }
   for (std::size_t j = 0; j < active_; ++j) mean_[j] = static_cast<float>(mean[j] / static_cast<double>(count_));
   const ConstFlat mu(mean_.data(), static_cast<Eigen::Index>(active_));
   for (std::size_t i = 0; i < count_; ++i) {
-    Flat c(&centred_[i * active_], static_cast<Eigen::Index>(active_));
+    Flat c(&rows[i * active_], static_cast<Eigen::Index>(active_));
     c -= mu;
     sq_norm_[i] = c.squaredNorm();
+    for (std::size_t j = 0; j < active_; ++j) centred_[detail::BlockedOffset(count_, stride_, i, j)] = c[static_cast<Eigen::Index>(j)];
+  }
+}
+
+void KernelDensity::EnsureRows() {
+  if (centred_rows_.size() == count_ * active_) return;
+  centred_rows_.resize(count_ * active_);
+  for (std::size_t i = 0; i < count_; ++i) {
+    for (std::size_t j = 0; j < active_; ++j) {
+      centred_rows_[i * active_ + j] = centred_[detail::BlockedOffset(count_, stride_, i, j)];
+    }
   }
 }
 
@@ -271,7 +284,7 @@ void KernelDensity::Logits(const float* a) {
     }
   }
   // All K dot products A'·C_i in one pass over the packed windows.
-  PackedDots(centred_.data(), count_, active_, a_centred_.data(), r_.data());
+  PackedDots(centred_rows_.data(), count_, active_, a_centred_.data(), r_.data());
   // ‖A − A_i‖² = ‖A'‖² − 2 A'·C_i + ‖C_i‖². The ‖A'‖² term is the same for every window and
   // cancels in the normalization, so it is left out: far from the windows it would dwarf
   // the terms that tell them apart and float rounding would erase the difference. The
@@ -294,6 +307,7 @@ void KernelDensity::ComputeResponsibilities(const float* a) {
 
 void KernelDensity::Responsibilities(const float* a, float* r) {
   if (count_ == 0) return;
+  EnsureRows();
   ComputeResponsibilities(a);
   std::copy(r_.begin(), r_.end(), r);
 }
@@ -305,7 +319,6 @@ float KernelDensity::Score(const float* a, float scale, float* score) {
   }
   switch (kernel_) {
     case ScoreKernel::kFused:
-    case ScoreKernel::kFusedAvx2:
     case ScoreKernel::kFusedPortable: return ScoreFused(a, scale, score);
     case ScoreKernel::kTwoPass: break;
   }
@@ -315,8 +328,7 @@ float KernelDensity::Score(const float* a, float scale, float* score) {
 namespace detail {
 Isa KernelIsa(ScoreKernel kernel) {
   switch (kernel) {
-    case ScoreKernel::kFused: return Isa::kAvx512;
-    case ScoreKernel::kFusedAvx2: return Isa::kAvx2Fma;
+    case ScoreKernel::kFused: return Isa::kAvx2Fma;
     case ScoreKernel::kFusedPortable:
     case ScoreKernel::kTwoPass: break;
   }
@@ -342,6 +354,7 @@ float KernelDensity::ScoreFused(const float* a, float scale, float* score) {
   in.log_prior = log_prior_.data();
   in.count = count_;
   in.n = active_;
+  in.stride = stride_;
   in.a_centred = a_centred_.data();
   in.inv_two_var = 1.0 / (2.0 * static_cast<double>(sigma_) * sigma_);
   in.factor = scale / (sigma_ * sigma_);
@@ -362,9 +375,10 @@ float KernelDensity::ScoreFused(const float* a, float scale, float* score) {
 }
 
 float KernelDensity::ScoreTwoPass(const float* a, float scale, float* score) {
+  EnsureRows();
   ComputeResponsibilities(a);
   // Σ_i r_i A_i − A = Σ_i r_i C_i − A' since Σ_i r_i = 1.
-  PackedWeightedSum(centred_.data(), count_, active_, r_.data(), acc_.data());
+  PackedWeightedSum(centred_rows_.data(), count_, active_, r_.data(), acc_.data());
   const float factor = scale / (sigma_ * sigma_);
   float sq = 0.0f;
   if (shape_.robot_dim == shape_.dim) {
@@ -396,7 +410,7 @@ double KernelDensity::LogDensity(const float* a) const {
     for (int h = 0; h < shape_.horizon; ++h) {
       for (int c = 0; c < shape_.robot_dim; ++c) {
         const std::size_t j = static_cast<std::size_t>(h) * shape_.robot_dim + c;
-        const double window = static_cast<double>(centred_[i * active_ + j]) + mean_[j];
+        const double window = static_cast<double>(centred_[detail::BlockedOffset(count_, stride_, i, j)]) + mean_[j];
         const double diff = a[static_cast<std::size_t>(h) * shape_.dim + c] - window;
         sq += diff * diff;
       }

@@ -8,7 +8,8 @@
 // naive exp underflows to 0/0.
 //
 // Layout for speed: on construction (once per query) the active blocks of the windows are
-// packed contiguously and centred on their mean μ, with ‖A_i − μ‖² precomputed. A step then
+// packed (in the blocked layout of guidance/score_kernel.h) and centred on their mean μ,
+// with ‖A_i − μ‖² precomputed. A step then
 // needs one dot product and one multiply-add per window element:
 //   ‖A − A_i‖² = ‖A'‖² − 2 A'·C_i + ‖C_i‖²,   A' = A − μ,  C_i = A_i − μ,
 // where ‖A'‖² is common to every window and cancels in r_i, so it is never formed: the
@@ -18,7 +19,7 @@
 //
 // Score runs one fused pass over the windows (guidance/score_kernel.h): per block of four
 // windows the dot products, an online log-sum-exp of the logits and the weighted sum, in
-// AVX-512 or AVX2 with FMA where the CPU has them. The earlier two-pass kernel stays selectable (ScoreKernel) so
+// AVX2 with FMA where the CPU has them. The earlier two-pass kernel stays selectable (ScoreKernel) so
 // that the benchmark and the tests can set the two side by side.
 //
 // Thread safety: the density owns scratch buffers; one thread uses it at a time.
@@ -35,8 +36,7 @@ namespace traceflow::guidance {
 // Which implementation KernelDensity::Score (and GuidanceField::Compute) runs. Production
 // uses the default; benchmarks and tests compare the others against it.
 enum class ScoreKernel {
-  kFused,          // one pass over the windows, online log-sum-exp; AVX-512 or AVX2+FMA where the CPU has them
-  kFusedAvx2,      // the same pass, at most AVX2+FMA (what a CPU without AVX-512 runs)
+  kFused,          // one pass over the windows, online log-sum-exp; AVX2+FMA where the CPU has both
   kFusedPortable,  // the same pass built for the baseline ISA (what a CPU without AVX2/FMA runs)
   kTwoPass,        // the kernel before issue 14: all dot products, then the weighted sum
 };
@@ -75,18 +75,23 @@ class KernelDensity {
   // Fills r_ with the responsibilities at `a` (count_ > 0).
   void ComputeResponsibilities(const float* a);
   float ScoreTwoPass(const float* a, float scale, float* score);
+  // Fills centred_rows_ from centred_ (once; only the two-pass kernel and Responsibilities
+  // read it).
+  void EnsureRows();
   float ScoreFused(const float* a, float scale, float* score);
 
   ChunkShape shape_;
   std::size_t count_ = 0;
   std::size_t active_ = 0;        // H · d_robot
+  std::size_t stride_ = 0;        // active_ rounded up to the blocked layout's chunk
   float sigma_ = 1.0f;
   ScoreKernel kernel_ = ScoreKernel::kFused;
   std::vector<float> log_prior_;  // count
   std::vector<float> mean_;       // μ, active
-  std::vector<float> centred_;    // C_i = A_i − μ, count × active, packed
+  std::vector<float> centred_;    // C_i = A_i − μ, count × stride, blocked (score_kernel.h)
+  std::vector<float> centred_rows_;  // the same, count × active row by row, built on demand
   std::vector<float> sq_norm_;    // ‖C_i‖², count
-  std::vector<float> a_centred_;  // scratch: A − μ, active
+  std::vector<float> a_centred_;  // scratch: A − μ, stride (zero-padded)
   std::vector<float> acc_;        // scratch: Σ r_i C_i (or Σ e_i C_i in the fused pass), active
   std::vector<float> r_;          // scratch: dot products A'·C_i, then responsibilities
   std::vector<double> logits_;    // scratch: logits, count

@@ -19,24 +19,12 @@ namespace traceflow::guidance::detail {
 namespace {
 
 #ifdef TF_HAVE_FAST_KERNELS
-// AVX-512: sixteen lanes and the 512-bit FMA (x86-64-v4 without the integer extras).
-namespace wide {
-#pragma GCC push_options
-#pragma GCC target("avx512f,avx512vl,avx512dq,avx512bw,avx2,fma,bmi,bmi2")
-#define TF_KERNEL_BYTES 64
-#define TF_KERNEL_FMA 512
-#include "guidance/score_kernel.inc"
-#undef TF_KERNEL_FMA
-#undef TF_KERNEL_BYTES
-#pragma GCC pop_options
-}  // namespace wide
-
 // AVX2 with FMA (x86-64-v3): eight lanes.
 namespace fast {
 #pragma GCC push_options
 #pragma GCC target("avx2,fma,bmi,bmi2")
 #define TF_KERNEL_BYTES 32
-#define TF_KERNEL_FMA 256
+#define TF_KERNEL_FMA 1
 #include "guidance/score_kernel.inc"
 #undef TF_KERNEL_FMA
 #undef TF_KERNEL_BYTES
@@ -44,9 +32,10 @@ namespace fast {
 }  // namespace fast
 #endif
 
-// The baseline ISA: eight lanes in SSE registers, a multiply and an add.
+// The baseline ISA: four lanes (one SSE register: the eight accumulators of the dot
+// products stay in registers), a multiply and an add.
 namespace portable {
-#define TF_KERNEL_BYTES 32
+#define TF_KERNEL_BYTES 16
 #include "guidance/score_kernel.inc"
 #undef TF_KERNEL_BYTES
 }  // namespace portable
@@ -57,11 +46,6 @@ Isa BestIsa() {
 #ifdef TF_HAVE_FAST_KERNELS
   static const Isa best = [] {
     __builtin_cpu_init();
-    if (__builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl") &&
-        __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512bw") && __builtin_cpu_supports("fma") &&
-        __builtin_cpu_supports("bmi2")) {
-      return Isa::kAvx512;
-    }
     if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") && __builtin_cpu_supports("bmi2")) {
       return Isa::kAvx2Fma;
     }
@@ -75,18 +59,16 @@ Isa BestIsa() {
 
 const char* IsaName(Isa isa) {
   switch (isa) {
-    case Isa::kAvx512: return "AVX-512";
     case Isa::kAvx2Fma: return "AVX2+FMA";
     case Isa::kBaseline: break;
   }
   return "baseline";
 }
 
-// Runs `call` from the widest build at most as wide as `isa` that the CPU runs.
+// Runs `call` from the build `isa` names, or the baseline one where the CPU lacks AVX2/FMA.
 #ifdef TF_HAVE_FAST_KERNELS
 #define TF_DISPATCH(isa, call)                                        \
   switch (std::min(isa, BestIsa())) {                                 \
-    case Isa::kAvx512: return wide::call;                             \
     case Isa::kAvx2Fma: return fast::call;                            \
     case Isa::kBaseline: break;                                       \
   }                                                                   \

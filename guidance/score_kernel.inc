@@ -1,11 +1,11 @@
 // The bodies of the fused score kernels. guidance/score_kernel.cc includes this file once
 // per instruction set, each time in its own namespace and under its own
-// `#pragma GCC target`: TF_KERNEL_BYTES is the vector width (32: eight floats; 64:
-// sixteen), TF_KERNEL_FMA says which fused multiply-add to use (256, 512, or undefined for
-// a separate multiply and add). Not a header: no include guard and no includes, on purpose.
+// `#pragma GCC target`: TF_KERNEL_BYTES is the vector width (32: eight floats),
+// TF_KERNEL_FMA is defined where the build has the 256-bit fused multiply-add (otherwise a
+// separate multiply and add). Not a header: no include guard and no includes, on purpose.
 
-// kLanes float lanes (GCC vector extension): one AVX or AVX-512 register, or several SSE
-// registers in the baseline build. Loads go through memcpy, so no alignment is assumed.
+// kLanes float lanes (GCC vector extension): one AVX register, or two SSE registers in the
+// baseline build. Loads go through memcpy, so no alignment is assumed.
 // Vectors pass by pointer and reference, never by value, so that no ABI depends on the ISA.
 using V = float __attribute__((vector_size(TF_KERNEL_BYTES)));
 using VI = int __attribute__((vector_size(TF_KERNEL_BYTES)));  // comparison results
@@ -16,9 +16,7 @@ constexpr std::size_t kLanes = TF_KERNEL_BYTES / sizeof(float);
 
 // *acc += a · b: one fused multiply-add (a single rounding) where the build has FMA.
 [[gnu::always_inline]] inline void MulAdd(V* acc, const V& a, const V& b) {
-#if defined(TF_KERNEL_FMA) && TF_KERNEL_FMA == 512
-  *acc = _mm512_fmadd_ps(a, b, *acc);
-#elif defined(TF_KERNEL_FMA) && TF_KERNEL_FMA == 256
+#if defined(TF_KERNEL_FMA)
   *acc = _mm256_fmadd_ps(a, b, *acc);
 #else
   *acc += a * b;
@@ -35,152 +33,127 @@ constexpr std::size_t kLanes = TF_KERNEL_BYTES / sizeof(float);
   return lanes[0];
 }
 
-// dots[b] = C_b · a for the B <= 4 rows C_b (n floats each, consecutive) of one block. One
-// load of `a` serves B rows, and 2·B independent chains hide the multiply-add latency. (The
-// accumulators are named, not an array: GCC zeroes an array of vectors through memory.)
+// The blocked layout (score_kernel.h) is walked chunk by chunk with a pointer: chunk c of
+// a block of B rows holds kChunk columns of row 0, then of row 1, ... (B · kChunk floats),
+// kPer vectors per row.
+constexpr std::size_t kPer = kChunk / kLanes;
+static_assert(kChunk % kLanes == 0);
+
+// dots[b] = C_b · a for the B <= 4 rows C_b of one block (stride columns, zero-padded). One
+// load of `a` serves B rows, 2·B independent chains hide the multiply-add latency, and the
+// loads walk the block in address order (one stream for the prefetcher). The accumulators
+// are named, not an array: GCC zeroes an array of vectors through memory.
 template <int B>
-[[gnu::always_inline]] inline void BlockDots(const float* rows, std::size_t n, const float* a, float* dots) {
+[[gnu::always_inline]] inline void BlockDots(const float* block, std::size_t stride, const float* a, float* dots) {
   static_assert(B >= 1 && B <= 4);
-  V s00{}, s01{}, s10{}, s11{}, s20{}, s21{}, s30{}, s31{}, x0, x1, r;
-  const float* r0 = rows;
-  const float* r1 = rows + (B > 1 ? n : 0);
-  const float* r2 = rows + (B > 2 ? 2 * n : 0);
-  const float* r3 = rows + (B > 3 ? 3 * n : 0);
-  std::size_t j = 0;
-  for (; j + 2 * kLanes <= n; j += 2 * kLanes) {
-    Load(&x0, a + j);
-    Load(&x1, a + j + kLanes);
-    Load(&r, r0 + j), MulAdd(&s00, r, x0), Load(&r, r0 + j + kLanes), MulAdd(&s01, r, x1);
-    if constexpr (B > 1) Load(&r, r1 + j), MulAdd(&s10, r, x0), Load(&r, r1 + j + kLanes), MulAdd(&s11, r, x1);
-    if constexpr (B > 2) Load(&r, r2 + j), MulAdd(&s20, r, x0), Load(&r, r2 + j + kLanes), MulAdd(&s21, r, x1);
-    if constexpr (B > 3) Load(&r, r3 + j), MulAdd(&s30, r, x0), Load(&r, r3 + j + kLanes), MulAdd(&s31, r, x1);
-  }
-  if (j + kLanes <= n) {
-    Load(&x0, a + j);
-    Load(&r, r0 + j), MulAdd(&s00, r, x0);
-    if constexpr (B > 1) Load(&r, r1 + j), MulAdd(&s10, r, x0);
-    if constexpr (B > 2) Load(&r, r2 + j), MulAdd(&s20, r, x0);
-    if constexpr (B > 3) Load(&r, r3 + j), MulAdd(&s30, r, x0);
-    j += kLanes;
-  }
-  auto finish = [&](V* lo, const V& hi, const float* row) {
-    *lo += hi;
-    float sum = SumLanes(*lo);
-    for (std::size_t k = j; k < n; ++k) sum += row[k] * a[k];
-    return sum;
+  V s00{}, s01{}, s10{}, s11{}, s20{}, s21{}, s30{}, s31{}, x, r;
+  auto chunk = [&](const float* q, const float* x_at, V* t0, V* t1, V* t2, V* t3) {
+    for (std::size_t v = 0; v < kPer; ++v, q += kLanes, x_at += kLanes) {
+      Load(&x, x_at);
+      Load(&r, q), MulAdd(t0, r, x);
+      if constexpr (B > 1) Load(&r, q + kChunk), MulAdd(t1, r, x);
+      if constexpr (B > 2) Load(&r, q + 2 * kChunk), MulAdd(t2, r, x);
+      if constexpr (B > 3) Load(&r, q + 3 * kChunk), MulAdd(t3, r, x);
+    }
   };
-  dots[0] = finish(&s00, s01, r0);
-  if constexpr (B > 1) dots[1] = finish(&s10, s11, r1);
-  if constexpr (B > 2) dots[2] = finish(&s20, s21, r2);
-  if constexpr (B > 3) dots[3] = finish(&s30, s31, r3);
+  const std::size_t chunks = stride / kChunk;
+  const float* q = block;
+  std::size_t c = 0;
+  for (; c + 2 <= chunks; c += 2, q += 2 * B * kChunk) {
+    chunk(q, a + c * kChunk, &s00, &s10, &s20, &s30);
+    chunk(q + B * kChunk, a + (c + 1) * kChunk, &s01, &s11, &s21, &s31);
+  }
+  if (c < chunks) chunk(q, a + c * kChunk, &s00, &s10, &s20, &s30);
+  dots[0] = SumLanes(s00 + s01);
+  if constexpr (B > 1) dots[1] = SumLanes(s10 + s11);
+  if constexpr (B > 2) dots[2] = SumLanes(s20 + s21);
+  if constexpr (B > 3) dots[3] = SumLanes(s30 + s31);
 }
 
 // How a block's weighted rows join the accumulator: the first block starts it, later ones
 // add to it, rescaled by alpha = exp(m_old − m_new) when the block raised the running max.
 enum AccMode { kStart, kAdd, kRescaleAdd };
 
-// t = (acc scaled as `Mode` says) + Σ_b w_b C_b[j..j+kLanes) for one slice of columns.
+// t = (acc[j..j+kLanes) scaled as `Mode` says) + Σ_b w_b C_b[j..j+kLanes), the rows' slices
+// at q, q + kChunk, ...
 template <int B, AccMode Mode>
-[[gnu::always_inline]] inline void BlockSlice(const float* rows, std::size_t n, std::size_t j, const V* w,
-                                              const V& alpha, const float* acc, V* t) {
+[[gnu::always_inline]] inline void BlockSlice(const float* q, const V* w, const V& alpha, const float* acc_at, V* t) {
   V r;
   if constexpr (Mode == kStart) {
     *t = V{};
   } else {
-    Load(t, acc + j);
+    Load(t, acc_at);
     if constexpr (Mode == kRescaleAdd) *t *= alpha;
   }
-  for (int b = 0; b < B; ++b) Load(&r, rows + b * n + j), MulAdd(t, w[b], r);
+  for (int b = 0; b < B; ++b) Load(&r, q + static_cast<std::size_t>(b) * kChunk), MulAdd(t, w[b], r);
 }
 
+// acc = (acc scaled as `Mode` says) + Σ_b w_b C_b over the stride columns, while the block's
+// rows are still in L1.
 template <int B, AccMode Mode>
-[[gnu::always_inline]] inline float BlockScalar(const float* rows, std::size_t n, std::size_t j, const float* w,
-                                                float alpha, const float* acc) {
-  float t = 0.0f;
-  if constexpr (Mode != kStart) t = acc[j];
-  if constexpr (Mode == kRescaleAdd) t *= alpha;
-  for (int b = 0; b < B; ++b) t += w[b] * rows[b * n + j];
-  return t;
-}
-
-// acc = (acc scaled as `Mode` says) + Σ_b w_b C_b, while the block's rows are still in L1.
-template <int B, AccMode Mode>
-[[gnu::always_inline]] inline void BlockAccumulate(const float* rows, std::size_t n, const float* wf, float alpha_f,
-                                                   float* acc) {
-  V w[B], t0, t1;
+[[gnu::always_inline]] inline void BlockAccumulate(const float* block, std::size_t stride, const float* wf,
+                                                   float alpha_f, float* acc) {
+  V w[B], t;
   for (int b = 0; b < B; ++b) w[b] = V{} + wf[b];
   const V alpha = V{} + alpha_f;
-  std::size_t j = 0;
-  for (; j + 2 * kLanes <= n; j += 2 * kLanes) {
-    BlockSlice<B, Mode>(rows, n, j, w, alpha, acc, &t0);
-    BlockSlice<B, Mode>(rows, n, j + kLanes, w, alpha, acc, &t1);
-    Store(acc + j, t0);
-    Store(acc + j + kLanes, t1);
+  const float* q = block;
+  for (std::size_t c = 0; c < stride; c += kChunk, q += B * kChunk) {
+    for (std::size_t v = 0; v < kPer; ++v) {
+      BlockSlice<B, Mode>(q + v * kLanes, w, alpha, acc + c + v * kLanes, &t);
+      Store(acc + c + v * kLanes, t);
+    }
   }
-  if (j + kLanes <= n) {
-    BlockSlice<B, Mode>(rows, n, j, w, alpha, acc, &t0);
-    Store(acc + j, t0);
-    j += kLanes;
-  }
-  for (; j < n; ++j) acc[j] = BlockScalar<B, Mode>(rows, n, j, wf, alpha_f, acc);
 }
 
-// The last block: out = factor · ((acc scaled) + Σ_b w_b C_b) · inv_sum − A') written
-// directly (out may be acc itself); returns Σ out².
+// The last block: out = factor · ((acc scaled) + Σ_b w_b C_b) · inv_sum − A') for the n
+// true columns (out may be acc itself); returns Σ out². The padded columns of a partial
+// last vector come out exactly 0 (zero rows, zero A') and are not stored.
 template <int B, AccMode Mode>
-[[gnu::always_inline]] inline float BlockFinish(const float* rows, std::size_t n, const float* wf, float alpha_f,
+[[gnu::always_inline]] inline float BlockFinish(const float* block, std::size_t n, const float* wf, float alpha_f,
                                                 const float* acc, const float* a, float inv_sum, float factor,
                                                 float* out) {
-  V w[B], t0, t1, x0, x1, q0{}, q1{};
+  V w[B], t, x, q0{}, q1{};
   for (int b = 0; b < B; ++b) w[b] = V{} + wf[b];
   const V alpha = V{} + alpha_f;
+  const float* q = block;
   std::size_t j = 0;
-  for (; j + 2 * kLanes <= n; j += 2 * kLanes) {
-    BlockSlice<B, Mode>(rows, n, j, w, alpha, acc, &t0);
-    BlockSlice<B, Mode>(rows, n, j + kLanes, w, alpha, acc, &t1);
-    Load(&x0, a + j);
-    Load(&x1, a + j + kLanes);
-    t0 = factor * (t0 * inv_sum - x0);
-    t1 = factor * (t1 * inv_sum - x1);
-    Store(out + j, t0);
-    Store(out + j + kLanes, t1);
-    MulAdd(&q0, t0, t0);
-    MulAdd(&q1, t1, t1);
+  for (; j + kChunk <= n; j += kChunk, q += B * kChunk) {
+    for (std::size_t v = 0; v < kPer; ++v) {
+      BlockSlice<B, Mode>(q + v * kLanes, w, alpha, acc + j + v * kLanes, &t);
+      Load(&x, a + j + v * kLanes);
+      t = factor * (t * inv_sum - x);
+      Store(out + j + v * kLanes, t);
+      MulAdd(v % 2 == 0 ? &q0 : &q1, t, t);
+    }
   }
-  if (j + kLanes <= n) {
-    BlockSlice<B, Mode>(rows, n, j, w, alpha, acc, &t0);
-    Load(&x0, a + j);
-    t0 = factor * (t0 * inv_sum - x0);
-    Store(out + j, t0);
-    MulAdd(&q0, t0, t0);
-    j += kLanes;
+  // The last, partial chunk.
+  for (std::size_t v = 0; j + v * kLanes < n; ++v) {
+    BlockSlice<B, Mode>(q + v * kLanes, w, alpha, acc + j + v * kLanes, &t);
+    Load(&x, a + j + v * kLanes);
+    t = factor * (t * inv_sum - x);
+    std::memcpy(out + j + v * kLanes, &t, std::min(kLanes, n - j - v * kLanes) * sizeof(float));
+    MulAdd(&q0, t, t);
   }
   q0 += q1;
-  float sq = SumLanes(q0);
-  for (; j < n; ++j) {
-    const float t = factor * (BlockScalar<B, Mode>(rows, n, j, wf, alpha_f, acc) * inv_sum - a[j]);
-    out[j] = t;
-    sq += t * t;
-  }
-  return sq;
+  return SumLanes(q0);
 }
 
 template <int B>
-[[gnu::always_inline]] inline float BlockStep(const float* rows, std::size_t n, const float* wf, float alpha,
-                                              AccMode mode, bool last, float* acc, const float* a, float inv_sum,
-                                              float factor, float* out) {
+[[gnu::always_inline]] inline float BlockStep(const float* block, std::size_t stride, std::size_t n,
+                                              const float* wf, float alpha, AccMode mode, bool last, float* acc,
+                                              const float* a, float inv_sum, float factor, float* out) {
   switch (mode) {
     case kStart:
-      if (last) return BlockFinish<B, kStart>(rows, n, wf, alpha, acc, a, inv_sum, factor, out);
-      BlockAccumulate<B, kStart>(rows, n, wf, alpha, acc);
+      if (last) return BlockFinish<B, kStart>(block, n, wf, alpha, acc, a, inv_sum, factor, out);
+      BlockAccumulate<B, kStart>(block, stride, wf, alpha, acc);
       return 0.0f;
     case kAdd:
-      if (last) return BlockFinish<B, kAdd>(rows, n, wf, alpha, acc, a, inv_sum, factor, out);
-      BlockAccumulate<B, kAdd>(rows, n, wf, alpha, acc);
+      if (last) return BlockFinish<B, kAdd>(block, n, wf, alpha, acc, a, inv_sum, factor, out);
+      BlockAccumulate<B, kAdd>(block, stride, wf, alpha, acc);
       return 0.0f;
     case kRescaleAdd:
-      if (last) return BlockFinish<B, kRescaleAdd>(rows, n, wf, alpha, acc, a, inv_sum, factor, out);
-      BlockAccumulate<B, kRescaleAdd>(rows, n, wf, alpha, acc);
+      if (last) return BlockFinish<B, kRescaleAdd>(block, n, wf, alpha, acc, a, inv_sum, factor, out);
+      BlockAccumulate<B, kRescaleAdd>(block, stride, wf, alpha, acc);
       return 0.0f;
   }
   return 0.0f;
@@ -196,13 +169,13 @@ float FusedScore(const FusedScoreInput& in, float* acc, float* out) {
   float sq = 0.0f;
   for (std::size_t i0 = 0; i0 < in.count; i0 += kBlock) {
     const int nb = static_cast<int>(std::min<std::size_t>(kBlock, in.count - i0));
-    const float* rows = in.windows + i0 * in.n;
+    const float* block = in.windows + i0 * in.stride;
     float dots[kBlock];
     switch (nb) {
-      case 1: BlockDots<1>(rows, in.n, in.a_centred, dots); break;
-      case 2: BlockDots<2>(rows, in.n, in.a_centred, dots); break;
-      case 3: BlockDots<3>(rows, in.n, in.a_centred, dots); break;
-      default: BlockDots<4>(rows, in.n, in.a_centred, dots); break;
+      case 1: BlockDots<1>(block, in.stride, in.a_centred, dots); break;
+      case 2: BlockDots<2>(block, in.stride, in.a_centred, dots); break;
+      case 3: BlockDots<3>(block, in.stride, in.a_centred, dots); break;
+      default: BlockDots<4>(block, in.stride, in.a_centred, dots); break;
     }
     // The logits of KernelDensity::Logits, in double: log w_i − (‖C_i‖² − 2 A'·C_i)/(2σ²).
     double logits[kBlock];
@@ -235,7 +208,8 @@ float FusedScore(const FusedScoreInput& in, float* acc, float* out) {
     const bool last = i0 + static_cast<std::size_t>(nb) == in.count;
     // The largest term is exp(0) = 1, so sum >= 1.
     const float inv_sum = last ? static_cast<float>(1.0 / sum) : 0.0f;
-#define TF_STEP(B) BlockStep<B>(rows, in.n, wf, alpha, mode, last, acc, in.a_centred, inv_sum, in.factor, out)
+#define TF_STEP(B) \
+  BlockStep<B>(block, in.stride, in.n, wf, alpha, mode, last, acc, in.a_centred, inv_sum, in.factor, out)
     switch (nb) {
       case 1: sq = TF_STEP(1); break;
       case 2: sq = TF_STEP(2); break;

@@ -166,8 +166,6 @@ TEST(FusedScore, MatchesTheTwoPassKernel) { ExpectSameScores(ScoreKernel::kFused
 TEST(FusedScore, BaselineIsaBuildMatchesTheFastBuilds) {
   std::printf("widest build this CPU runs: %s\n", detail::IsaName(detail::BestIsa()));
   ExpectSameScores(ScoreKernel::kFusedPortable, ScoreKernel::kFused);
-  ExpectSameScores(ScoreKernel::kFusedPortable, ScoreKernel::kFusedAvx2);
-  ExpectSameScores(ScoreKernel::kFusedAvx2, ScoreKernel::kFused);
 }
 
 TEST(FusedScore, BaselineIsaBuildMatchesTheTwoPassKernel) {
@@ -197,7 +195,7 @@ TEST(FusedScore, FarWindowsPickTheNearestOne) {
   }
   KernelDensity all(shape, windows.data(), log_prior.data(), k, 0.3f);
   KernelDensity one(shape, windows.data() + static_cast<std::size_t>(best) * n, log_prior.data(), 1, 0.3f);
-  for (ScoreKernel kernel : {ScoreKernel::kFused, ScoreKernel::kFusedAvx2, ScoreKernel::kFusedPortable}) {
+  for (ScoreKernel kernel : {ScoreKernel::kFused, ScoreKernel::kFusedPortable}) {
     all.set_score_kernel(kernel);
     one.set_score_kernel(ScoreKernel::kTwoPass);
     std::vector<float> got(n), want(n);
@@ -240,7 +238,7 @@ TEST(FusedScore, GuidedStepMatchesTheTwoPassStep) {
     StepRecord old_rec, new_rec;
     field->set_score_kernel(ScoreKernel::kTwoPass);
     ASSERT_TRUE(field->Compute(pos.a.data(), t, v.data(), g_old.data(), &old_rec).ok());
-    for (ScoreKernel kernel : {ScoreKernel::kFused, ScoreKernel::kFusedAvx2, ScoreKernel::kFusedPortable}) {
+    for (ScoreKernel kernel : {ScoreKernel::kFused, ScoreKernel::kFusedPortable}) {
       field->set_score_kernel(kernel);
       ASSERT_TRUE(field->Compute(pos.a.data(), t, v.data(), g_new.data(), &new_rec).ok());
       const std::string what = pos.name + " K-=" + std::to_string(k_neg) + " trial " + std::to_string(trial);
@@ -281,7 +279,7 @@ TEST(FusedScore, StepRefusesEveryBadEntryInBothBuilds) {
         field->set_score_kernel(ScoreKernel::kTwoPass);
         const Status want = field->Compute(a.data(), 0.9f, vv.data(), g.data(), nullptr);
         ASSERT_EQ(want.code(), StatusCode::kInvalidArgument);
-        for (ScoreKernel kernel : {ScoreKernel::kFused, ScoreKernel::kFusedAvx2, ScoreKernel::kFusedPortable}) {
+        for (ScoreKernel kernel : {ScoreKernel::kFused, ScoreKernel::kFusedPortable}) {
           field->set_score_kernel(kernel);
           std::vector<float> out(n, 7.0f);
           const Status got = field->Compute(a.data(), 0.9f, vv.data(), out.data(), nullptr);
@@ -298,7 +296,7 @@ TEST(FusedScore, StepRefusesEveryBadEntryInBothBuilds) {
 TEST(FusedScore, StepHelpersMatchPlainLoops) {
   std::mt19937 rng(8);
   std::normal_distribution<float> normal(0.0f, 1.0f);
-  for (detail::Isa isa : {detail::Isa::kAvx512, detail::Isa::kAvx2Fma, detail::Isa::kBaseline}) {
+  for (detail::Isa isa : {detail::Isa::kAvx2Fma, detail::Isa::kBaseline}) {
     for (std::size_t n : {0u, 1u, 7u, 8u, 9u, 15u, 16u, 17u, 31u, 32u, 33u, 47u, 48u, 49u, 70u, 1600u}) {
       std::vector<float> a(n), b(n), out(n);
       for (float& x : a) x = normal(rng);
