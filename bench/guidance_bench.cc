@@ -148,39 +148,40 @@ class RatioReporter : public benchmark::ConsoleReporter {
     for (const Run& r : runs) {
       if (r.run_type == Run::RT_Iteration && r.iterations > 0) {
         // Keyed without the repetition: repetitions add up to a mean and a minimum.
-        Stat& s = times_[r.run_name.function_name + "/" + r.run_name.args];
-        const double t = r.GetAdjustedRealTime();
-        s.total += t;
-        s.min = s.count == 0 ? t : std::min(s.min, t);
-        ++s.count;
+        const std::string key = r.run_name.function_name + "/" + r.run_name.args;
+        real_[key].Add(r.GetAdjustedRealTime());
+        cpu_[key].Add(r.GetAdjustedCPUTime());
       }
     }
     ConsoleReporter::ReportRuns(runs);
   }
-  // One line per shape and kernel, from the same run: the mean over repetitions (real
-  // time, as Google Benchmark reports it) and in brackets the fastest repetition; the
-  // ratios are of means [of the fastest runs].
+
+  // One line per shape and kernel, from the same run: the mean over repetitions and in
+  // brackets the fastest repetition, in real time (what Google Benchmark's table shows) and
+  // in CPU time (which leaves out the time a shared VM kept the thread waiting); ratios are
+  // of means [of the fastest runs].
   void PrintRatios() const {
     const char* names[] = {"H=50 d=32 K+=16 K-=8", "H=10 d=7 K+=16 K-=8"};
-    std::printf("\nguided step / single pass over the windows (target <= 2.0 at pi0 shape);"
-                " mean [fastest] of the repetitions:\n");
+    std::printf("\nguided step / single pass over the windows (target <= 2.0 at pi0 shape), mean [fastest]:\n");
     for (int shape = 0; shape < 2; ++shape) {
-      const std::string pass_name = "BM_ReadWindowsOnce/shape:" + std::to_string(shape);
-      const double pass = Find(pass_name), pass_min = Find(pass_name, true);
-      if (pass <= 0) continue;
-      std::printf("  %s (%.0f window bytes): single pass %.1f [%.1f] ns\n", names[shape], Get(shape).window_bytes(),
-                  pass, pass_min);
-      const std::string step_name = "BM_GuidedStep/shape:" + std::to_string(shape) + "/kernel:";
-      const std::string old_name = step_name + std::to_string(kNumKernels - 1);
-      const double old_step = Find(old_name), old_min = Find(old_name, true);
+      const std::string pass = "BM_ReadWindowsOnce/shape:" + std::to_string(shape);
+      if (!real_.count(pass)) continue;
+      std::printf("  %s (%.0f window bytes)\n", names[shape], Get(shape).window_bytes());
+      std::printf("    %-20s real %8.1f [%8.1f] ns              cpu %8.1f [%8.1f] ns\n", "single pass",
+                  real_.at(pass).Mean(), real_.at(pass).min, cpu_.at(pass).Mean(), cpu_.at(pass).min);
+      const std::string step = "BM_GuidedStep/shape:" + std::to_string(shape) + "/kernel:";
+      const std::string old = step + std::to_string(kNumKernels - 1);
       for (int kernel = 0; kernel < kNumKernels; ++kernel) {
-        const double step = Find(step_name + std::to_string(kernel));
-        const double step_min = Find(step_name + std::to_string(kernel), true);
-        if (step <= 0) continue;
-        std::printf("    %-20s step %8.1f [%8.1f] ns  ratio %5.2f [%5.2f]", kKernelNames[kernel], step, step_min,
-                    step / pass, step_min / pass_min);
-        if (old_step > 0 && kernel != kNumKernels - 1) {
-          std::printf("  time vs two-pass %.2f [%.2f]", step / old_step, step_min / old_min);
+        const std::string name = step + std::to_string(kernel);
+        if (!real_.count(name)) continue;
+        const Stat& r = real_.at(name);
+        const Stat& c = cpu_.at(name);
+        std::printf("    %-20s real %8.1f [%8.1f] ns  ratio %5.2f [%5.2f]  cpu %8.1f [%8.1f] ns  ratio %5.2f [%5.2f]",
+                    kKernelNames[kernel], r.Mean(), r.min, r.Mean() / real_.at(pass).Mean(),
+                    r.min / real_.at(pass).min, c.Mean(), c.min, c.Mean() / cpu_.at(pass).Mean(),
+                    c.min / cpu_.at(pass).min);
+        if (kernel != kNumKernels - 1 && cpu_.count(old)) {
+          std::printf("  cpu time vs two-pass %.2f [%.2f]", c.Mean() / cpu_.at(old).Mean(), c.min / cpu_.at(old).min);
         }
         std::printf("\n");
       }
@@ -191,14 +192,14 @@ class RatioReporter : public benchmark::ConsoleReporter {
   struct Stat {
     double total = 0.0, min = 0.0;
     int count = 0;
+    void Add(double t) {
+      total += t;
+      min = count == 0 ? t : std::min(min, t);
+      ++count;
+    }
+    double Mean() const { return count == 0 ? 0.0 : total / count; }
   };
-  // The mean over repetitions, or with `min` the fastest; -1 when the benchmark did not run.
-  double Find(const std::string& name, bool min = false) const {
-    auto it = times_.find(name);
-    if (it == times_.end() || it->second.count == 0) return -1.0;
-    return min ? it->second.min : it->second.total / it->second.count;
-  }
-  std::map<std::string, Stat> times_;
+  std::map<std::string, Stat> real_, cpu_;
 };
 
 }  // namespace
