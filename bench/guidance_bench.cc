@@ -25,7 +25,8 @@ namespace {
 struct Workload {
   tg::ChunkShape shape;
   int k_pos, k_neg;
-  std::vector<float> a, v, pos, sims, neg;
+  // Cache-line aligned, as the density's own copies: neither side pays for split loads.
+  tg::AlignedFloats a, v, pos, sims, neg;
 
   Workload(tg::ChunkShape s, int kp, int kn) : shape(s), k_pos(kp), k_neg(kn) {
     std::mt19937 rng(42);
@@ -119,7 +120,7 @@ void BM_ReadWindowsOnce(benchmark::State& state) {
   Workload& w = Get(static_cast<int>(state.range(0)));
   const std::size_t n = w.shape.size();
   const bool flat = w.shape.robot_dim == w.shape.dim;
-  auto sum_all = [&](const std::vector<float>& windows, int count) {
+  auto sum_all = [&](const tg::AlignedFloats& windows, int count) {
     if (flat) return StreamSum(windows.data(), static_cast<std::size_t>(count) * n);
     float total = 0.0f;
     for (int i = 0; i < count; ++i) {
@@ -138,8 +139,40 @@ void BM_ReadWindowsOnce(benchmark::State& state) {
   state.SetBytesProcessed(static_cast<int64_t>(state.iterations() * w.window_bytes()));
 }
 
+// The L1 probe: the score of one density of kProbeWindows success windows at pi0 shape
+// (25.6 kB, which stay in L1 between iterations) against a sum over the same windows. With
+// no L2 traffic left, what remains is the arithmetic and the loads from L1 of the dot
+// products and the weighted sum, per window element, against one load and add: a floor for
+// the ratio of the full step, which also reads its windows from L2 and runs the per-step
+// passes. range(0): the kernel as in BM_GuidedStep.
+constexpr int kProbeWindows = 4;
+
+void BM_ScoreInL1(benchmark::State& state) {
+  Workload& w = Get(0);
+  std::vector<float> log_prior(kProbeWindows, 0.0f);
+  tg::KernelDensity density(w.shape, w.pos.data(), log_prior.data(), kProbeWindows, 0.3f);
+  density.set_score_kernel(kKernels[state.range(0)]);
+  std::vector<float> score(w.shape.size());
+  for (auto _ : state) {
+    float norm = density.Score(w.a.data(), -0.2f, score.data());
+    benchmark::DoNotOptimize(norm);
+    benchmark::DoNotOptimize(score.data());
+    benchmark::ClobberMemory();
+  }
+}
+
+void BM_ReadInL1(benchmark::State& state) {
+  Workload& w = Get(0);
+  for (auto _ : state) {
+    float total = StreamSum(w.pos.data(), static_cast<std::size_t>(kProbeWindows) * w.shape.size());
+    benchmark::DoNotOptimize(total);
+  }
+}
+
 BENCHMARK(BM_GuidedStep)->ArgsProduct({{0, 1}, {0, 1, 2}})->ArgNames({"shape", "kernel"});
 BENCHMARK(BM_ReadWindowsOnce)->Arg(0)->Arg(1)->ArgName("shape");
+BENCHMARK(BM_ScoreInL1)->Arg(0)->Arg(2)->ArgName("kernel");
+BENCHMARK(BM_ReadInL1);
 
 // Collects per-iteration times so that the ratio is printed from the same run.
 class RatioReporter : public benchmark::ConsoleReporter {
@@ -185,6 +218,18 @@ class RatioReporter : public benchmark::ConsoleReporter {
         }
         std::printf("\n");
       }
+    }
+    if (!cpu_.count("BM_ReadInL1/")) return;
+    const Stat& pass = cpu_.at("BM_ReadInL1/");
+    std::printf("  L1 probe: one density of %d windows at pi0 shape (%.1f kB, in L1), cpu time:"
+                " single pass %.1f [%.1f] ns\n",
+                kProbeWindows, kProbeWindows * 6.4, pass.Mean(), pass.min);
+    for (int kernel : {0, 2}) {
+      const std::string name = "BM_ScoreInL1/kernel:" + std::to_string(kernel);
+      if (!cpu_.count(name)) continue;
+      const Stat& c = cpu_.at(name);
+      std::printf("    %-20s score %8.1f [%8.1f] ns  ratio %5.2f [%5.2f]\n", kKernelNames[kernel], c.Mean(), c.min,
+                  c.Mean() / pass.Mean(), c.min / pass.min);
     }
   }
 

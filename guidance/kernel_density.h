@@ -27,11 +27,28 @@
 #pragma once
 
 #include <cstddef>
+#include <new>
 #include <vector>
 
 #include "guidance/guidance_config.h"
 
 namespace traceflow::guidance {
+
+// Allocates on 64-byte (cache-line) boundaries: the kernels' 32-byte loads and stores then
+// never straddle two lines, as half of them do from malloc's 16-byte alignment.
+template <class T>
+struct CacheLineAllocator {
+  using value_type = T;
+  static constexpr std::align_val_t kAlignment{64};
+  CacheLineAllocator() = default;
+  template <class U>
+  CacheLineAllocator(const CacheLineAllocator<U>&) {}  // NOLINT: allocators convert implicitly
+  T* allocate(std::size_t n) { return static_cast<T*>(::operator new(n * sizeof(T), kAlignment)); }
+  void deallocate(T* p, std::size_t) { ::operator delete(p, kAlignment); }
+  template <class U>
+  bool operator==(const CacheLineAllocator<U>&) const { return true; }
+};
+using AlignedFloats = std::vector<float, CacheLineAllocator<float>>;
 
 // Which implementation KernelDensity::Score (and GuidanceField::Compute) runs. Production
 // uses the default; benchmarks and tests compare the others against it.
@@ -87,12 +104,12 @@ class KernelDensity {
   float sigma_ = 1.0f;
   ScoreKernel kernel_ = ScoreKernel::kFused;
   std::vector<float> log_prior_;  // count
-  std::vector<float> mean_;       // μ, active
-  std::vector<float> centred_;    // C_i = A_i − μ, count × stride, blocked (score_kernel.h)
+  AlignedFloats mean_;       // μ, active
+  AlignedFloats centred_;    // C_i = A_i − μ, count × stride, blocked (score_kernel.h)
   std::vector<float> centred_rows_;  // the same, count × active row by row, built on demand
   std::vector<float> sq_norm_;    // ‖C_i‖², count
-  std::vector<float> a_centred_;  // scratch: A − μ, stride (zero-padded)
-  std::vector<float> acc_;        // scratch: Σ r_i C_i (or Σ e_i C_i in the fused pass), active
+  AlignedFloats a_centred_;  // scratch: A − μ, stride (zero-padded)
+  AlignedFloats acc_;        // scratch: Σ r_i C_i (or Σ e_i C_i in the fused pass), active
   std::vector<float> r_;          // scratch: dot products A'·C_i, then responsibilities
   std::vector<double> logits_;    // scratch: logits, count
 };
