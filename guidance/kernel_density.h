@@ -17,7 +17,7 @@
 // still told apart from its neighbours), and the centring keeps the rounding at the scale
 // of the windows' spread. Logits and their normalization run in double.
 //
-// Score runs one fused pass over the windows (guidance/score_kernel.h): per block of four
+// Score runs one fused pass over the windows (guidance/score_kernel.h): per block of eight
 // windows the dot products, an online log-sum-exp of the logits and the weighted sum, in
 // AVX2 with FMA where the CPU has them. The earlier two-pass kernel stays selectable (ScoreKernel) so
 // that the benchmark and the tests can set the two side by side.

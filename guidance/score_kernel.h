@@ -6,10 +6,14 @@
 // lanes, was no faster at pi0 shape on the Zen 5 VM and 15 % slower at H=10, d=7: the pass
 // is bound by loads, not arithmetic.)
 //
-// The fused pass reads every window once. Windows go in blocks of kBlock rows (4 rows of a
-// pi0 window are 25.6 kB, which stay in L1): per block the dot products A'·C_i, the block's
-// logits and their exp in double against a running maximum m (an online log-sum-exp), and
-// then the weighted rows into the accumulator while they are still in L1. When a block
+// The fused pass reads every window from L2 once. Windows go in blocks of kBlock rows (8
+// rows of a pi0 window are 51 kB, about the L1 data cache of the development VM): per block
+// the dot products A'·C_i, the block's logits and their exp in double against a running
+// maximum m (an online log-sum-exp), and then the weighted rows into the accumulator while
+// they are still in L1 (or at least the near end of L2). One load of A' serves eight rows
+// in the dot products and one load and store of the accumulator eight rows in the sum: the
+// pass is bound by loads, so blocks of 8 beat blocks of 4 (equal at pi0 shape, 20 % faster
+// at H=10, d=7, where fewer blocks also mean less per-block work). When a block
 // raises m, the accumulated sum is rescaled by exp(m_old − m_new) in the same pass over the
 // accumulator, so every weight stays <= 1 and nothing overflows. The last block writes the
 // score itself: factor · (Σ_i e_i C_i / Σ_i e_i − A').
@@ -27,7 +31,7 @@
 
 namespace traceflow::guidance::detail {
 
-inline constexpr std::size_t kBlock = 4;   // windows per block of the fused pass
+inline constexpr std::size_t kBlock = 8;   // windows per block of the fused pass
 inline constexpr std::size_t kChunk = 16;  // floats per chunk of the blocked layout (one cache line)
 
 // n rounded up to a multiple of kChunk: the row stride of the blocked layout.

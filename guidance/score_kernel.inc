@@ -39,7 +39,7 @@ constexpr std::size_t kLanes = TF_KERNEL_BYTES / sizeof(float);
 constexpr std::size_t kPer = kChunk / kLanes;
 static_assert(kChunk % kLanes == 0);
 
-// dots[b] = C_b · a for the B <= 4 rows C_b of one block (stride columns, zero-padded). One
+// dots[b] = C_b · a for the B <= 4 rows C_b of a (partial) block (stride columns, zero-padded). One
 // load of `a` serves B rows, 2·B independent chains hide the multiply-add latency, and the
 // loads walk the block in address order (one stream for the prefetcher). The accumulators
 // are named, not an array: GCC zeroes an array of vectors through memory.
@@ -68,6 +68,34 @@ template <int B>
   if constexpr (B > 1) dots[1] = SumLanes(s10 + s11);
   if constexpr (B > 2) dots[2] = SumLanes(s20 + s21);
   if constexpr (B > 3) dots[3] = SumLanes(s30 + s31);
+}
+
+// The same for 4 < B <= 8 rows: one slice of columns per step and one chain per row.
+template <int B>
+[[gnu::always_inline]] inline void WideBlockDots(const float* block, std::size_t stride, const float* a,
+                                                 float* dots) {
+  static_assert(B > 4 && B <= 8);
+  V s0{}, s1{}, s2{}, s3{}, s4{}, s5{}, s6{}, s7{}, x, r;
+  const float* q = block;
+  for (std::size_t c = 0; c < stride; c += kChunk, q += B * kChunk) {
+    for (std::size_t v = 0; v < kPer; ++v) {
+      const float* p = q + v * kLanes;
+      Load(&x, a + c + v * kLanes);
+      Load(&r, p), MulAdd(&s0, r, x);
+      Load(&r, p + kChunk), MulAdd(&s1, r, x);
+      Load(&r, p + 2 * kChunk), MulAdd(&s2, r, x);
+      Load(&r, p + 3 * kChunk), MulAdd(&s3, r, x);
+      Load(&r, p + 4 * kChunk), MulAdd(&s4, r, x);
+      if constexpr (B > 5) Load(&r, p + 5 * kChunk), MulAdd(&s5, r, x);
+      if constexpr (B > 6) Load(&r, p + 6 * kChunk), MulAdd(&s6, r, x);
+      if constexpr (B > 7) Load(&r, p + 7 * kChunk), MulAdd(&s7, r, x);
+    }
+  }
+  dots[0] = SumLanes(s0), dots[1] = SumLanes(s1), dots[2] = SumLanes(s2), dots[3] = SumLanes(s3);
+  dots[4] = SumLanes(s4);
+  if constexpr (B > 5) dots[5] = SumLanes(s5);
+  if constexpr (B > 6) dots[6] = SumLanes(s6);
+  if constexpr (B > 7) dots[7] = SumLanes(s7);
 }
 
 // How a block's weighted rows join the accumulator: the first block starts it, later ones
@@ -161,7 +189,7 @@ template <int B>
 
 // The fused pass (see score_kernel.h): windows in blocks of kBlock rows; per block the dot
 // products, the block's logits and exp(l − m) in double against the running max m, then
-// the block's weighted rows into the accumulator while they are in L1. The last block
+// the block's weighted rows into the accumulator while they are still near. The last block
 // writes the score itself.
 float FusedScore(const FusedScoreInput& in, float* acc, float* out) {
   double running_max = -std::numeric_limits<double>::infinity();
@@ -175,7 +203,11 @@ float FusedScore(const FusedScoreInput& in, float* acc, float* out) {
       case 1: BlockDots<1>(block, in.stride, in.a_centred, dots); break;
       case 2: BlockDots<2>(block, in.stride, in.a_centred, dots); break;
       case 3: BlockDots<3>(block, in.stride, in.a_centred, dots); break;
-      default: BlockDots<4>(block, in.stride, in.a_centred, dots); break;
+      case 4: BlockDots<4>(block, in.stride, in.a_centred, dots); break;
+      case 5: WideBlockDots<5>(block, in.stride, in.a_centred, dots); break;
+      case 6: WideBlockDots<6>(block, in.stride, in.a_centred, dots); break;
+      case 7: WideBlockDots<7>(block, in.stride, in.a_centred, dots); break;
+      default: WideBlockDots<8>(block, in.stride, in.a_centred, dots); break;
     }
     // The logits of KernelDensity::Logits, in double: log w_i − (‖C_i‖² − 2 A'·C_i)/(2σ²).
     double logits[kBlock];
@@ -214,7 +246,11 @@ float FusedScore(const FusedScoreInput& in, float* acc, float* out) {
       case 1: sq = TF_STEP(1); break;
       case 2: sq = TF_STEP(2); break;
       case 3: sq = TF_STEP(3); break;
-      default: sq = TF_STEP(4); break;
+      case 4: sq = TF_STEP(4); break;
+      case 5: sq = TF_STEP(5); break;
+      case 6: sq = TF_STEP(6); break;
+      case 7: sq = TF_STEP(7); break;
+      default: sq = TF_STEP(8); break;
     }
 #undef TF_STEP
   }
