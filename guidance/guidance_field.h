@@ -85,9 +85,10 @@ class GuidanceField {
   KernelDensity success_;
   KernelDensity failure_;
   ScoreKernel kernel_ = ScoreKernel::kFused;
-  // Scratch reused at every step: no allocation in the Euler loop.
-  std::vector<float> g_pos_;
-  std::vector<float> g_neg_;
+  // Scratch reused at every step: no allocation in the Euler loop; cache-line aligned, as
+  // the fused pass writes the scores straight into them.
+  AlignedFloats g_pos_;
+  AlignedFloats g_neg_;
 };
 
 }  // namespace traceflow::guidance

@@ -9,8 +9,8 @@
 //
 // Layout for speed: on construction (once per query) the active blocks of the windows are
 // packed (in the blocked layout of guidance/score_kernel.h) and centred on their mean μ,
-// with ‖A_i − μ‖² precomputed. A step then
-// needs one dot product and one multiply-add per window element:
+// with ‖A_i − μ‖² precomputed. A step then needs one dot product and one multiply-add per
+// window element:
 //   ‖A − A_i‖² = ‖A'‖² − 2 A'·C_i + ‖C_i‖²,   A' = A − μ,  C_i = A_i − μ,
 // where ‖A'‖² is common to every window and cancels in r_i, so it is never formed: the
 // responsibilities stay exact however far A is from the windows (a window 1e5 away is
@@ -19,8 +19,8 @@
 //
 // Score runs one fused pass over the windows (guidance/score_kernel.h): per block of eight
 // windows the dot products, an online log-sum-exp of the logits and the weighted sum, in
-// AVX2 with FMA where the CPU has them. The earlier two-pass kernel stays selectable (ScoreKernel) so
-// that the benchmark and the tests can set the two side by side.
+// AVX2 with FMA where the CPU has them. The earlier two-pass kernel stays selectable
+// (ScoreKernel), so that the benchmark and the tests can set the two side by side.
 //
 // Thread safety: the density owns scratch buffers; one thread uses it at a time.
 // Inputs are not re-checked here for NaN: GuidanceField checks them once per query.
@@ -104,12 +104,12 @@ class KernelDensity {
   float sigma_ = 1.0f;
   ScoreKernel kernel_ = ScoreKernel::kFused;
   std::vector<float> log_prior_;  // count
-  AlignedFloats mean_;       // μ, active
-  AlignedFloats centred_;    // C_i = A_i − μ, count × stride, blocked (score_kernel.h)
+  AlignedFloats mean_;               // μ, active
+  AlignedFloats centred_;            // C_i = A_i − μ, count × stride, blocked (score_kernel.h)
   std::vector<float> centred_rows_;  // the same, count × active row by row, built on demand
-  std::vector<float> sq_norm_;    // ‖C_i‖², count
-  AlignedFloats a_centred_;  // scratch: A − μ, stride (zero-padded)
-  AlignedFloats acc_;        // scratch: Σ r_i C_i (or Σ e_i C_i in the fused pass), active
+  std::vector<float> sq_norm_;       // ‖C_i‖², count
+  AlignedFloats a_centred_;          // scratch: A − μ, stride (zero-padded)
+  AlignedFloats acc_;                // scratch: Σ r_i C_i (Σ e_i C_i in the fused pass), stride
   std::vector<float> r_;          // scratch: dot products A'·C_i, then responsibilities
   std::vector<double> logits_;    // scratch: logits, count
 };
