@@ -231,11 +231,18 @@ float FusedScore(const FusedScoreInput& in, float* acc, float* out) {
       }
       running_max = block_max;
     }
+    // exp(l − m) <= 1 in float (the weight is rounded to float anyway; rounding l − m to
+    // float moves a weight by at most 6e-8 · |l − m| relative, so the score by at most
+    // 6e-8 · max x·e^−x ≈ 2e-8), summed in double. A window whose prior is 0 (log w = −inf,
+    // after a similarity of 1e38 took all the prior) has weight 0, also while every window
+    // so far had one and m is still −inf (−inf − −inf would be NaN).
     float wf[kBlock];
     for (int b = 0; b < nb; ++b) {
-      const double e = std::exp(logits[b] - running_max);
+      const float e = logits[b] == -std::numeric_limits<double>::infinity()
+                          ? 0.0f
+                          : std::exp(static_cast<float>(logits[b] - running_max));
       sum += e;
-      wf[b] = static_cast<float>(e);
+      wf[b] = e;
     }
     const bool last = i0 + static_cast<std::size_t>(nb) == in.count;
     // The largest term is exp(0) = 1, so sum >= 1.

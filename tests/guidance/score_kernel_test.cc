@@ -205,6 +205,38 @@ TEST(FusedScore, FarWindowsPickTheNearestOne) {
   }
 }
 
+// A similarity of 1e38 puts all the prior on one window and log w = −inf on the others;
+// with that window in the last block, every block before it has only zero weights (the
+// running maximum is still −inf there). The score is that of the window alone.
+TEST(FusedScore, ZeroPriorsBeforeTheOnlyWeightedWindow) {
+  std::mt19937 rng(13);
+  std::normal_distribution<float> normal(0.0f, 1.0f);
+  constexpr ChunkShape shape{10, 8, 7};
+  const std::size_t n = shape.size();
+  for (int k : {2, 9, 12, 17}) {
+    std::vector<float> windows(n * static_cast<std::size_t>(k)), a(n), sims(static_cast<std::size_t>(k), 0.2f);
+    for (float& x : windows) x = 0.3f * normal(rng);
+    for (float& x : a) x = 0.3f * normal(rng);
+    sims.back() = 1e38f;
+    std::vector<float> log_prior(static_cast<std::size_t>(k));
+    LogSoftmaxPrior(sims.data(), sims.size(), 10.0f, log_prior.data());
+    ASSERT_TRUE(std::isinf(log_prior[0]));
+    KernelDensity all(shape, windows.data(), log_prior.data(), static_cast<std::size_t>(k), 0.3f);
+    const float zero = 0.0f;
+    KernelDensity one(shape, windows.data() + (static_cast<std::size_t>(k) - 1) * n, &zero, 1, 0.3f);
+    one.set_score_kernel(ScoreKernel::kTwoPass);
+    std::vector<float> want(n);
+    one.Score(a.data(), 1.0f, want.data());
+    for (ScoreKernel kernel : {ScoreKernel::kFused, ScoreKernel::kFusedPortable, ScoreKernel::kTwoPass}) {
+      all.set_score_kernel(kernel);
+      std::vector<float> got(n);
+      const float norm = all.Score(a.data(), 1.0f, got.data());
+      ASSERT_TRUE(std::isfinite(norm)) << "K=" << k;
+      EXPECT_LE(RelativeError(got, want), 1e-6) << "K=" << k;
+    }
+  }
+}
+
 // The guided step with the fused kernel against the step as it was (bounded and direct,
 // caps on and off, empty sets), on shapes of at least 70 entries, where g+ and g− are
 // well conditioned (a 1×1 chunk is covered above, with its conditioning).
