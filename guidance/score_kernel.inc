@@ -231,9 +231,10 @@ float FusedScore(const FusedScoreInput& in, float* acc, float* out) {
       }
       running_max = block_max;
     }
-    // exp(l − m) <= 1 in float (the weight is rounded to float anyway; rounding l − m to
-    // float moves a weight by at most 6e-8 · |l − m| relative, so the score by at most
-    // 6e-8 · max x·e^−x ≈ 2e-8), summed in double. A window whose prior is 0 (log w = −inf,
+    // exp(l − m) <= 1 in float, summed in double. The weight is rounded to float anyway,
+    // and expf errs by an ulp or so as that rounding does; rounding l − m to float moves a
+    // weight by at most 6e-8 · |l − m| relative, so the score by at most
+    // 6e-8 · max_x x·e^−x ≈ 2e-8 relative. A window whose prior is 0 (log w = −inf,
     // after a similarity of 1e38 took all the prior) has weight 0, also while every window
     // so far had one and m is still −inf (−inf − −inf would be NaN).
     float wf[kBlock];
