@@ -59,19 +59,23 @@ Isa BestIsa() {
 
 const char* IsaName(Isa isa) {
   switch (isa) {
-    case Isa::kAvx2Fma: return "AVX2+FMA";
-    case Isa::kBaseline: break;
+    case Isa::kAvx2Fma:
+      return "AVX2+FMA";
+    case Isa::kBaseline:
+      break;
   }
   return "baseline";
 }
 
 // Runs `call` from the build `isa` names, or the baseline one where the CPU lacks AVX2/FMA.
 #ifdef TF_HAVE_FAST_KERNELS
-#define TF_DISPATCH(isa, call)                                        \
-  switch (std::min(isa, BestIsa())) {                                 \
-    case Isa::kAvx2Fma: return fast::call;                            \
-    case Isa::kBaseline: break;                                       \
-  }                                                                   \
+#define TF_DISPATCH(isa, call)        \
+  switch (std::min(isa, BestIsa())) { \
+    case Isa::kAvx2Fma:               \
+      return fast::call;              \
+    case Isa::kBaseline:              \
+      break;                          \
+  }                                   \
   return portable::call
 #else
 #define TF_DISPATCH(isa, call) \

@@ -9,8 +9,9 @@
 // The fused pass reads every window from L2 once. Windows go in blocks of kBlock rows (8
 // rows of a pi0 window are 51 kB, about the L1 data cache of the development VM): per block
 // the dot products A'·C_i, the block's logits in double and their exp against a running
-// maximum m (an online log-sum-exp; the weights e^(l−m) <= 1 in float, their sum in double), and then the weighted rows into the accumulator while
-// they are still in L1 (or at least the near end of L2). One load of A' serves eight rows
+// maximum m (an online log-sum-exp; the weights e^(l−m) <= 1 in float, their sum in
+// double), and then the weighted rows into the accumulator while they are still in L1 (or
+// at least the near end of L2). One load of A' serves eight rows
 // in the dot products and one load and store of the accumulator eight rows in the sum: the
 // pass is bound by loads, so blocks of 8 beat blocks of 4 (equal at pi0 shape, 20 % faster
 // at H=10, d=7, where fewer blocks also mean less per-block work). When a block

@@ -39,12 +39,13 @@ constexpr std::size_t kLanes = TF_KERNEL_BYTES / sizeof(float);
 constexpr std::size_t kPer = kChunk / kLanes;
 static_assert(kChunk % kLanes == 0);
 
-// dots[b] = C_b · a for the B <= 4 rows C_b of a (partial) block (stride columns, zero-padded). One
-// load of `a` serves B rows, 2·B independent chains hide the multiply-add latency, and the
-// loads walk the block in address order (one stream for the prefetcher). The accumulators
-// are named, not an array: GCC zeroes an array of vectors through memory.
+// dots[b] = C_b · a for the B <= 4 rows C_b of a (partial) block, stride columns each,
+// zero-padded. One load of `a` serves B rows, 2·B independent chains hide the multiply-add
+// latency, and the loads walk the block in address order (one stream for the prefetcher).
+// The accumulators are named, not an array: GCC zeroes an array of vectors through memory.
 template <int B>
-[[gnu::always_inline]] inline void BlockDots(const float* block, std::size_t stride, const float* a, float* dots) {
+[[gnu::always_inline]] inline void BlockDots(const float* block, std::size_t stride, const float* a,
+                                             float* dots) {
   static_assert(B >= 1 && B <= 4);
   V s00{}, s01{}, s10{}, s11{}, s20{}, s21{}, s30{}, s31{}, x, r;
   auto chunk = [&](const float* q, const float* x_at, V* t0, V* t1, V* t2, V* t3) {
@@ -105,7 +106,8 @@ enum AccMode { kStart, kAdd, kRescaleAdd };
 // t = (acc[j..j+kLanes) scaled as `Mode` says) + Σ_b w_b C_b[j..j+kLanes), the rows' slices
 // at q, q + kChunk, ...
 template <int B, AccMode Mode>
-[[gnu::always_inline]] inline void BlockSlice(const float* q, const V* w, const V& alpha, const float* acc_at, V* t) {
+[[gnu::always_inline]] inline void BlockSlice(const float* q, const V* w, const V& alpha, const float* acc_at,
+                                              V* t) {
   V r;
   if constexpr (Mode == kStart) {
     *t = V{};
@@ -137,9 +139,9 @@ template <int B, AccMode Mode>
 // true columns (out may be acc itself); returns Σ out². The padded columns of a partial
 // last vector come out exactly 0 (zero rows, zero A') and are not stored.
 template <int B, AccMode Mode>
-[[gnu::always_inline]] inline float BlockFinish(const float* block, std::size_t n, const float* wf, float alpha_f,
-                                                const float* acc, const float* a, float inv_sum, float factor,
-                                                float* out) {
+[[gnu::always_inline]] inline float BlockFinish(const float* block, std::size_t n, const float* wf,
+                                                float alpha_f, const float* acc, const float* a,
+                                                float inv_sum, float factor, float* out) {
   V w[B], t, x, q0{}, q1{};
   for (int b = 0; b < B; ++b) w[b] = V{} + wf[b];
   const V alpha = V{} + alpha_f;
@@ -168,8 +170,9 @@ template <int B, AccMode Mode>
 
 template <int B>
 [[gnu::always_inline]] inline float BlockStep(const float* block, std::size_t stride, std::size_t n,
-                                              const float* wf, float alpha, AccMode mode, bool last, float* acc,
-                                              const float* a, float inv_sum, float factor, float* out) {
+                                              const float* wf, float alpha, AccMode mode, bool last,
+                                              float* acc, const float* a, float inv_sum, float factor,
+                                              float* out) {
   switch (mode) {
     case kStart:
       if (last) return BlockFinish<B, kStart>(block, n, wf, alpha, acc, a, inv_sum, factor, out);
@@ -188,9 +191,9 @@ template <int B>
 }
 
 // The fused pass (see score_kernel.h): windows in blocks of kBlock rows; per block the dot
-// products, the block's logits and exp(l − m) in double against the running max m, then
-// the block's weighted rows into the accumulator while they are still near. The last block
-// writes the score itself.
+// products, the block's logits (double) and weights exp(l − m) against the running max m,
+// then the block's weighted rows into the accumulator while they are still near. The last
+// block writes the score itself.
 float FusedScore(const FusedScoreInput& in, float* acc, float* out) {
   double running_max = -std::numeric_limits<double>::infinity();
   double sum = 0.0;
@@ -200,14 +203,30 @@ float FusedScore(const FusedScoreInput& in, float* acc, float* out) {
     const float* block = in.windows + i0 * in.stride;
     float dots[kBlock];
     switch (nb) {
-      case 1: BlockDots<1>(block, in.stride, in.a_centred, dots); break;
-      case 2: BlockDots<2>(block, in.stride, in.a_centred, dots); break;
-      case 3: BlockDots<3>(block, in.stride, in.a_centred, dots); break;
-      case 4: BlockDots<4>(block, in.stride, in.a_centred, dots); break;
-      case 5: WideBlockDots<5>(block, in.stride, in.a_centred, dots); break;
-      case 6: WideBlockDots<6>(block, in.stride, in.a_centred, dots); break;
-      case 7: WideBlockDots<7>(block, in.stride, in.a_centred, dots); break;
-      default: WideBlockDots<8>(block, in.stride, in.a_centred, dots); break;
+      case 1:
+        BlockDots<1>(block, in.stride, in.a_centred, dots);
+        break;
+      case 2:
+        BlockDots<2>(block, in.stride, in.a_centred, dots);
+        break;
+      case 3:
+        BlockDots<3>(block, in.stride, in.a_centred, dots);
+        break;
+      case 4:
+        BlockDots<4>(block, in.stride, in.a_centred, dots);
+        break;
+      case 5:
+        WideBlockDots<5>(block, in.stride, in.a_centred, dots);
+        break;
+      case 6:
+        WideBlockDots<6>(block, in.stride, in.a_centred, dots);
+        break;
+      case 7:
+        WideBlockDots<7>(block, in.stride, in.a_centred, dots);
+        break;
+      default:
+        WideBlockDots<8>(block, in.stride, in.a_centred, dots);
+        break;
     }
     // The logits of KernelDensity::Logits, in double: log w_i − (‖C_i‖² − 2 A'·C_i)/(2σ²).
     double logits[kBlock];
@@ -251,14 +270,30 @@ float FusedScore(const FusedScoreInput& in, float* acc, float* out) {
 #define TF_STEP(B) \
   BlockStep<B>(block, in.stride, in.n, wf, alpha, mode, last, acc, in.a_centred, inv_sum, in.factor, out)
     switch (nb) {
-      case 1: sq = TF_STEP(1); break;
-      case 2: sq = TF_STEP(2); break;
-      case 3: sq = TF_STEP(3); break;
-      case 4: sq = TF_STEP(4); break;
-      case 5: sq = TF_STEP(5); break;
-      case 6: sq = TF_STEP(6); break;
-      case 7: sq = TF_STEP(7); break;
-      default: sq = TF_STEP(8); break;
+      case 1:
+        sq = TF_STEP(1);
+        break;
+      case 2:
+        sq = TF_STEP(2);
+        break;
+      case 3:
+        sq = TF_STEP(3);
+        break;
+      case 4:
+        sq = TF_STEP(4);
+        break;
+      case 5:
+        sq = TF_STEP(5);
+        break;
+      case 6:
+        sq = TF_STEP(6);
+        break;
+      case 7:
+        sq = TF_STEP(7);
+        break;
+      default:
+        sq = TF_STEP(8);
+        break;
     }
 #undef TF_STEP
   }
@@ -290,7 +325,8 @@ bool BothWithinSquaredNorm(const float* a, const float* b, std::size_t n, float 
     Load(&x, a + j), Load(&y, b + j), within(&ok0, x, y), MulAdd(&q0, y, y);
     Load(&x, a + j + kLanes), Load(&y, b + j + kLanes), within(&ok1, x, y), MulAdd(&q1, y, y);
   }
-  for (; j + kLanes <= n; j += kLanes) Load(&x, a + j), Load(&y, b + j), within(&ok0, x, y), MulAdd(&q0, y, y);
+  for (; j + kLanes <= n; j += kLanes)
+    Load(&x, a + j), Load(&y, b + j), within(&ok0, x, y), MulAdd(&q0, y, y);
   q0 += q1;
   ok0 &= ok1;
   float sq = SumLanes(q0);
@@ -313,8 +349,8 @@ float AddScaledSquaredNorm(const float* a, float sa, const float* b, float sb, f
   std::size_t j = 0;
   for (; j + 2 * kLanes <= n; j += 2 * kLanes) {
     Load(&x, a + j), Load(&y, b + j), t = vb * y, MulAdd(&t, va, x), Store(out + j, t), MulAdd(&q0, t, t);
-    Load(&x, a + j + kLanes), Load(&y, b + j + kLanes), t = vb * y, MulAdd(&t, va, x), Store(out + j + kLanes, t),
-        MulAdd(&q1, t, t);
+    Load(&x, a + j + kLanes), Load(&y, b + j + kLanes), t = vb * y, MulAdd(&t, va, x),
+                                                        Store(out + j + kLanes, t), MulAdd(&q1, t, t);
   }
   for (; j + kLanes <= n; j += kLanes) {
     Load(&x, a + j), Load(&y, b + j), t = vb * y, MulAdd(&t, va, x), Store(out + j, t), MulAdd(&q0, t, t);

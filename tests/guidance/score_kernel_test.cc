@@ -2,6 +2,8 @@
 // AVX2+FMA build against the baseline-ISA build, on random workloads: one window and none,
 // partial blocks, d_robot < d, far windows, windows ordered so that every block raises the
 // running maximum. Plus the per-step helpers of GuidanceField against plain loops.
+#include "guidance/score_kernel.h"
+
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -13,7 +15,6 @@
 
 #include "guidance/guidance_field.h"
 #include "guidance/kernel_density.h"
-#include "guidance/score_kernel.h"
 
 namespace traceflow::guidance {
 namespace {
@@ -70,7 +71,8 @@ Workload MakeWorkload(std::mt19937& rng, ChunkShape shape, int count, float offs
 
 std::vector<Workload> Workloads() {
   std::mt19937 rng(2024);
-  const ChunkShape shapes[] = {{1, 1, 1}, {3, 5, 5}, {10, 7, 7}, {10, 8, 3}, {15, 32, 8}, {50, 32, 14}, {50, 32, 32}};
+  const ChunkShape shapes[] = {{1, 1, 1},   {3, 5, 5},    {10, 7, 7},  {10, 8, 3},
+                               {15, 32, 8}, {50, 32, 14}, {50, 32, 32}};
   const int counts[] = {0, 1, 2, 3, 4, 5, 7, 8, 16, 24};
   std::vector<Workload> out;
   for (const ChunkShape& s : shapes) {
@@ -89,7 +91,8 @@ struct ScoreResult {
 };
 
 ScoreResult RunScore(const Workload& w, ScoreKernel kernel, float scale) {
-  KernelDensity density(w.shape, w.windows.data(), w.log_prior.data(), static_cast<std::size_t>(w.count), w.sigma);
+  KernelDensity density(w.shape, w.windows.data(), w.log_prior.data(), static_cast<std::size_t>(w.count),
+                        w.sigma);
   density.set_score_kernel(kernel);
   ScoreResult r;
   r.score.assign(w.shape.size(), std::numeric_limits<float>::quiet_NaN());
@@ -110,7 +113,8 @@ double Conditioning(const Workload& w) {
   }
   std::vector<double> mu(active.size(), 0.0), logit(k);
   for (std::size_t i = 0; i < k; ++i) {
-    for (std::size_t j = 0; j < active.size(); ++j) mu[j] += w.windows[i * s.size() + active[j]] / static_cast<double>(k);
+    for (std::size_t j = 0; j < active.size(); ++j)
+      mu[j] += w.windows[i * s.size() + active[j]] / static_cast<double>(k);
   }
   double max_logit = -INFINITY;
   for (std::size_t i = 0; i < k; ++i) {
@@ -156,9 +160,10 @@ void ExpectSameScores(ScoreKernel kernel, ScoreKernel reference) {
   }
   // Most workloads are well conditioned: the bound is 1e-6 · (a small factor) there.
   EXPECT_LT(ill_conditioned, 10);
-  std::printf("largest relative difference / kappa: %.3g (difference %.3g at kappa %.3g); %d of the workloads "
-              "have kappa > 10\n",
-              worst / worst_kappa, worst, worst_kappa, ill_conditioned);
+  std::printf(
+      "largest relative difference / kappa: %.3g (difference %.3g at kappa %.3g); %d of the workloads "
+      "have kappa > 10\n",
+      worst / worst_kappa, worst, worst_kappa, ill_conditioned);
 }
 
 TEST(FusedScore, MatchesTheTwoPassKernel) { ExpectSameScores(ScoreKernel::kFused, ScoreKernel::kTwoPass); }
@@ -214,7 +219,8 @@ TEST(FusedScore, ZeroPriorsBeforeTheOnlyWeightedWindow) {
   constexpr ChunkShape shape{10, 8, 7};
   const std::size_t n = shape.size();
   for (int k : {2, 9, 12, 17}) {
-    std::vector<float> windows(n * static_cast<std::size_t>(k)), a(n), sims(static_cast<std::size_t>(k), 0.2f);
+    std::vector<float> windows(n * static_cast<std::size_t>(k)), a(n),
+        sims(static_cast<std::size_t>(k), 0.2f);
     for (float& x : windows) x = 0.3f * normal(rng);
     for (float& x : a) x = 0.3f * normal(rng);
     sims.back() = 1e38f;
@@ -262,8 +268,9 @@ TEST(FusedScore, GuidedStepMatchesTheTwoPassStep) {
     cfg.c_pos = 0.6f * unit(rng);
     cfg.c_neg = 0.6f * unit(rng);
     cfg.c_total = 0.6f * unit(rng);
-    auto field = GuidanceField::Create(cfg, shape, {pos.windows.data(), sims.data(), static_cast<std::size_t>(k_pos)},
-                                       {neg.data(), nullptr, static_cast<std::size_t>(k_neg)});
+    auto field =
+        GuidanceField::Create(cfg, shape, {pos.windows.data(), sims.data(), static_cast<std::size_t>(k_pos)},
+                              {neg.data(), nullptr, static_cast<std::size_t>(k_neg)});
     ASSERT_TRUE(field.ok()) << field.status().ToString();
     const float t = 0.35f + 0.65f * unit(rng);
     std::vector<float> g_old(n), g_new(n);
