@@ -1,9 +1,12 @@
 // Benchmark of one guided Euler step (GuidanceField::Compute) against the memory-bound
 // limit: a single pass that reads every retrieved window once, measured in the same run.
+// The step runs with each score kernel (ScoreKernel): the fused pass (the default), the
+// same pass built for the baseline ISA, and the two-pass kernel it replaced.
 //
 //   build/bench/guidance_bench            (prints Google Benchmark's table, then the ratios)
 //
-// Target (issue: guidance field): one step costs at most 3x the single pass.
+// Target (issue 14, item 4): one step costs at most 2x the single pass at pi0 shape.
+#include <algorithm>
 #include <cstdio>
 #include <cstring>
 #include <map>
@@ -22,7 +25,8 @@ namespace {
 struct Workload {
   tg::ChunkShape shape;
   int k_pos, k_neg;
-  std::vector<float> a, v, pos, sims, neg;
+  // Cache-line aligned, as the density's own copies: neither side pays for split loads.
+  tg::AlignedFloats a, v, pos, sims, neg;
 
   Workload(tg::ChunkShape s, int kp, int kn) : shape(s), k_pos(kp), k_neg(kn) {
     std::mt19937 rng(42);
@@ -49,6 +53,12 @@ Workload& Get(int which) {
   return which == 0 ? large : small;
 }
 
+// range(1) picks the score kernel; the last one is the two-pass kernel the others replace.
+constexpr tg::ScoreKernel kKernels[] = {tg::ScoreKernel::kFused, tg::ScoreKernel::kFusedPortable,
+                                        tg::ScoreKernel::kTwoPass};
+constexpr int kNumKernels = 3;
+constexpr const char* kKernelNames[] = {"fused (new)", "fused, baseline ISA", "two-pass (old)"};
+
 void BM_GuidedStep(benchmark::State& state) {
   Workload& w = Get(static_cast<int>(state.range(0)));
   auto field = tg::GuidanceField::Create(tg::GuidanceConfig{}, w.shape,
@@ -58,6 +68,7 @@ void BM_GuidedStep(benchmark::State& state) {
     state.SkipWithError(field.status().ToString().c_str());
     return;
   }
+  field->set_score_kernel(kKernels[state.range(1)]);
   std::vector<float> g(w.shape.size());
   tg::StepRecord rec;
   for (auto _ : state) {
@@ -109,7 +120,7 @@ void BM_ReadWindowsOnce(benchmark::State& state) {
   Workload& w = Get(static_cast<int>(state.range(0)));
   const std::size_t n = w.shape.size();
   const bool flat = w.shape.robot_dim == w.shape.dim;
-  auto sum_all = [&](const std::vector<float>& windows, int count) {
+  auto sum_all = [&](const tg::AlignedFloats& windows, int count) {
     if (flat) return StreamSum(windows.data(), static_cast<std::size_t>(count) * n);
     float total = 0.0f;
     for (int i = 0; i < count; ++i) {
@@ -128,8 +139,40 @@ void BM_ReadWindowsOnce(benchmark::State& state) {
   state.SetBytesProcessed(static_cast<int64_t>(state.iterations() * w.window_bytes()));
 }
 
-BENCHMARK(BM_GuidedStep)->Arg(0)->Arg(1)->ArgName("shape");
+// The L1 probe: the score of one density of kProbeWindows success windows at pi0 shape
+// (25.6 kB, which stay in L1 between iterations) against a sum over the same windows. With
+// no L2 traffic left, what remains is the arithmetic and the loads from L1 of the dot
+// products and the weighted sum, per window element, against one load and add: a floor for
+// the ratio of the full step, which also reads its windows from L2 and runs the per-step
+// passes. range(0): the kernel as in BM_GuidedStep.
+constexpr int kProbeWindows = 4;
+
+void BM_ScoreInL1(benchmark::State& state) {
+  Workload& w = Get(0);
+  std::vector<float> log_prior(kProbeWindows, 0.0f);
+  tg::KernelDensity density(w.shape, w.pos.data(), log_prior.data(), kProbeWindows, 0.3f);
+  density.set_score_kernel(kKernels[state.range(0)]);
+  std::vector<float> score(w.shape.size());
+  for (auto _ : state) {
+    float norm = density.Score(w.a.data(), -0.2f, score.data());
+    benchmark::DoNotOptimize(norm);
+    benchmark::DoNotOptimize(score.data());
+    benchmark::ClobberMemory();
+  }
+}
+
+void BM_ReadInL1(benchmark::State& state) {
+  Workload& w = Get(0);
+  for (auto _ : state) {
+    float total = StreamSum(w.pos.data(), static_cast<std::size_t>(kProbeWindows) * w.shape.size());
+    benchmark::DoNotOptimize(total);
+  }
+}
+
+BENCHMARK(BM_GuidedStep)->ArgsProduct({{0, 1}, {0, 1, 2}})->ArgNames({"shape", "kernel"});
 BENCHMARK(BM_ReadWindowsOnce)->Arg(0)->Arg(1)->ArgName("shape");
+BENCHMARK(BM_ScoreInL1)->Arg(0)->Arg(2)->ArgName("kernel");
+BENCHMARK(BM_ReadInL1);
 
 // Collects per-iteration times so that the ratio is printed from the same run.
 class RatioReporter : public benchmark::ConsoleReporter {
@@ -137,26 +180,71 @@ class RatioReporter : public benchmark::ConsoleReporter {
   void ReportRuns(const std::vector<Run>& runs) override {
     for (const Run& r : runs) {
       if (r.run_type == Run::RT_Iteration && r.iterations > 0) {
-        times_[r.benchmark_name()] = r.GetAdjustedRealTime();
+        // Keyed without the repetition: repetitions add up to a mean and a minimum.
+        const std::string key = r.run_name.function_name + "/" + r.run_name.args;
+        real_[key].Add(r.GetAdjustedRealTime());
+        cpu_[key].Add(r.GetAdjustedCPUTime());
       }
     }
     ConsoleReporter::ReportRuns(runs);
   }
+
+  // One line per shape and kernel, from the same run: the mean over repetitions and in
+  // brackets the fastest repetition, in real time (what Google Benchmark's table shows) and
+  // in CPU time (which leaves out the time a shared VM kept the thread waiting); ratios are
+  // of means [of the fastest runs].
   void PrintRatios() const {
     const char* names[] = {"H=50 d=32 K+=16 K-=8", "H=10 d=7 K+=16 K-=8"};
-    std::printf("\nguided step / single pass over the windows (target <= 3.0):\n");
+    std::printf("\nguided step / single pass over the windows (target <= 2.0 at pi0 shape), mean [fastest]:\n");
     for (int shape = 0; shape < 2; ++shape) {
-      const std::string suffix = "/shape:" + std::to_string(shape);
-      auto step = times_.find("BM_GuidedStep" + suffix);
-      auto pass = times_.find("BM_ReadWindowsOnce" + suffix);
-      if (step == times_.end() || pass == times_.end()) continue;
-      std::printf("  %-22s step %9.1f ns  pass %9.1f ns  ratio %.2f  (%.0f window bytes)\n", names[shape],
-                  step->second, pass->second, step->second / pass->second, Get(shape).window_bytes());
+      const std::string pass = "BM_ReadWindowsOnce/shape:" + std::to_string(shape);
+      if (!real_.count(pass)) continue;
+      std::printf("  %s (%.0f window bytes)\n", names[shape], Get(shape).window_bytes());
+      std::printf("    %-20s real %8.1f [%8.1f] ns              cpu %8.1f [%8.1f] ns\n", "single pass",
+                  real_.at(pass).Mean(), real_.at(pass).min, cpu_.at(pass).Mean(), cpu_.at(pass).min);
+      const std::string step = "BM_GuidedStep/shape:" + std::to_string(shape) + "/kernel:";
+      const std::string old = step + std::to_string(kNumKernels - 1);
+      for (int kernel = 0; kernel < kNumKernels; ++kernel) {
+        const std::string name = step + std::to_string(kernel);
+        if (!real_.count(name)) continue;
+        const Stat& r = real_.at(name);
+        const Stat& c = cpu_.at(name);
+        std::printf("    %-20s real %8.1f [%8.1f] ns  ratio %5.2f [%5.2f]  cpu %8.1f [%8.1f] ns  ratio %5.2f [%5.2f]",
+                    kKernelNames[kernel], r.Mean(), r.min, r.Mean() / real_.at(pass).Mean(),
+                    r.min / real_.at(pass).min, c.Mean(), c.min, c.Mean() / cpu_.at(pass).Mean(),
+                    c.min / cpu_.at(pass).min);
+        if (kernel != kNumKernels - 1 && cpu_.count(old)) {
+          std::printf("  cpu time vs two-pass %.2f [%.2f]", c.Mean() / cpu_.at(old).Mean(), c.min / cpu_.at(old).min);
+        }
+        std::printf("\n");
+      }
+    }
+    if (!cpu_.count("BM_ReadInL1/")) return;
+    const Stat& pass = cpu_.at("BM_ReadInL1/");
+    std::printf("  L1 probe: one density of %d windows at pi0 shape (%.1f kB, in L1), cpu time:"
+                " single pass %.1f [%.1f] ns\n",
+                kProbeWindows, kProbeWindows * 6.4, pass.Mean(), pass.min);
+    for (int kernel : {0, 2}) {
+      const std::string name = "BM_ScoreInL1/kernel:" + std::to_string(kernel);
+      if (!cpu_.count(name)) continue;
+      const Stat& c = cpu_.at(name);
+      std::printf("    %-20s score %8.1f [%8.1f] ns  ratio %5.2f [%5.2f]\n", kKernelNames[kernel], c.Mean(), c.min,
+                  c.Mean() / pass.Mean(), c.min / pass.min);
     }
   }
 
  private:
-  std::map<std::string, double> times_;
+  struct Stat {
+    double total = 0.0, min = 0.0;
+    int count = 0;
+    void Add(double t) {
+      total += t;
+      min = count == 0 ? t : std::min(min, t);
+      ++count;
+    }
+    double Mean() const { return count == 0 ? 0.0 : total / count; }
+  };
+  std::map<std::string, Stat> real_, cpu_;
 };
 
 }  // namespace
