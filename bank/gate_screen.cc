@@ -1,9 +1,25 @@
 #include "bank/gate_screen.h"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
 #include <limits>
+#include <string_view>
+#include <utility>
+#ifndef TF_PF_HINT
+#define TF_PF_HINT 3
+#endif
+#ifndef TF_PF_ON
+#define TF_PF_ON 1
+#endif
+
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && \
+    !defined(TRACEFLOW_NO_MULTIVERSION)
+#define TF_SCREEN_X86_DISPATCH 1
+#include <immintrin.h>
+#endif
 
 // Clones: AVX-512 (x86-64-v4: 16 lanes, FMA), AVX2 + FMA (x86-64-v3), SSE2 baseline; the
 // loader picks the best the CPU has. Their scores differ in the last bits, which the bound
@@ -136,6 +152,405 @@ void ScreenBlock(const std::uint16_t* keys, int d, const std::int32_t* idx, int 
       for (int t = t0; t < t1; ++t) out[static_cast<std::ptrdiff_t>(t) * nq + j] = Row1(row_of(t), q[j], d);
     }
   }
+}
+
+// ---------------------------------------------------------------- blocked screen (issue 14)
+
+namespace {
+
+// GCC vectors of W floats, W bf16 values and W 32-bit integers.
+template <int W>
+struct VT;
+template <>
+struct VT<4> {
+  typedef float F __attribute__((vector_size(16)));
+  typedef std::uint16_t H __attribute__((vector_size(8)));
+  typedef std::uint32_t U __attribute__((vector_size(16)));
+  typedef std::int32_t I __attribute__((vector_size(16)));
+};
+template <>
+struct VT<8> {
+  typedef float F __attribute__((vector_size(32)));
+  typedef std::uint16_t H __attribute__((vector_size(16)));
+  typedef std::uint32_t U __attribute__((vector_size(32)));
+  typedef std::int32_t I __attribute__((vector_size(32)));
+};
+template <>
+struct VT<16> {
+  typedef float F __attribute__((vector_size(64)));
+  typedef std::uint16_t H __attribute__((vector_size(32)));
+  typedef std::uint32_t U __attribute__((vector_size(64)));
+  typedef std::int32_t I __attribute__((vector_size(64)));
+};
+
+template <int W>
+[[gnu::always_inline]] inline void LoadWide(const std::uint16_t* p, typename VT<W>::F* out) {
+  typename VT<W>::H h;
+  std::memcpy(&h, p, sizeof h);
+  const typename VT<W>::U w = __builtin_convertvector(h, typename VT<W>::U) << 16;
+  std::memcpy(out, &w, sizeof *out);
+}
+
+// One level of a transposing reduction: x and y hold groups of G lanes (the partial sums of
+// one accumulator each); *out gets groups of G/2, x's groups then y's, each the sum of its
+// group's two halves. (Through a pointer: a vector return value would change the ABI.)
+template <int W, int G, int... L>
+[[gnu::always_inline]] inline void CombineHalves(const typename VT<W>::F& x,
+                                                 const typename VT<W>::F& y,
+                                                 typename VT<W>::F* out,
+                                                 std::integer_sequence<int, L...>) {
+  constexpr int h = G / 2;
+  using I = typename VT<W>::I;
+  *out = __builtin_shuffle(x, y, I{((L / h) * G + L % h)...}) +
+         __builtin_shuffle(x, y, I{((L / h) * G + h + L % h)...});
+}
+
+// N vectors (N >= W) to N/W: lane l of result vector i is the sum of input vector W·i + l.
+// log2(W) levels of shuffles and adds instead of a scalar sum per accumulator.
+template <int W, int G, int N>
+[[gnu::always_inline]] inline void ReduceLevels(typename VT<W>::F* v) {
+  if constexpr (G > 1) {
+    using Seq = std::make_integer_sequence<int, W>;
+    for (int i = 0; i < N / 2; ++i) {
+      const typename VT<W>::F x = v[2 * i];
+      const typename VT<W>::F y = v[2 * i + 1];
+      CombineHalves<W, G>(x, y, &v[i], Seq{});
+    }
+    ReduceLevels<W, G / 2, N / 2>(v);
+  }
+}
+
+// Portable micro-tile: R bf16 rows × QB float queries, one W-lane accumulator per pair.
+// Per chunk of W values: R widened row loads and QB query loads feed R·QB multiply-adds.
+// out[r·QB + j] = screened score of row r against query j.
+// Software prefetch of the next tile's rows, spread over the query groups of the current
+// tile: group `phase` of `period` prefetches the cache lines (32 bf16 values each) whose
+// index ≡ phase (mod period). Spread evenly over the tile's compute, the memory system has
+// the whole tile's time to deliver the next one; issued all at once, it would not (and a
+// lone core cannot keep enough misses in flight to catch up). rows == null: none.
+struct Prefetch {
+  const std::uint16_t* const* rows = nullptr;
+  int phase = 0;
+  int period = 1;
+  // The first line counter of a tile call: prefetch when it is 0; -1 = never.
+  int Start() const { return rows == nullptr ? -1 : (period - phase) % period; }
+};
+
+template <int W, int R, int QB>
+[[gnu::always_inline]] inline void TilePortable(const std::uint16_t* const* rows,
+                                                const float* const* qs,
+                                                Prefetch pf, int d, float* out) {
+  using F = typename VT<W>::F;
+  constexpr int kP = R * QB;
+  constexpr int kN = kP > W ? kP : W;
+  F acc[kN];
+  for (int p = 0; p < kN; ++p) acc[p] = F{};
+  int i = 0;
+  int line = pf.Start();
+  for (; i + W <= d; i += W) {
+    if (line >= 0 && i % 32 == 0) {
+      if (line == 0) {
+        for (int r = 0; r < R; ++r) __builtin_prefetch(pf.rows[r] + i, 0, TF_PF_HINT);
+      }
+      if (++line == pf.period) line = 0;
+    }
+    F kr[R];
+    for (int r = 0; r < R; ++r) LoadWide<W>(rows[r] + i, &kr[r]);
+    for (int j = 0; j < QB; ++j) {
+      F qv;
+      std::memcpy(&qv, qs[j] + i, sizeof qv);
+      for (int r = 0; r < R; ++r) acc[r * QB + j] += kr[r] * qv;
+    }
+  }
+  ReduceLevels<W, W, kN>(acc);
+  float sums[kN];
+  std::memcpy(sums, acc, sizeof(F) * (kN / W));
+  for (int p = 0; p < kP; ++p) out[p] = sums[p];
+  for (; i < d; ++i) {
+    for (int r = 0; r < R; ++r) {
+      const float k = Widen(rows[r][i]);
+      for (int j = 0; j < QB; ++j) out[r * QB + j] += k * qs[j][i];
+    }
+  }
+}
+
+// Walks the m × nq scores in tiles of R rows × QB queries. A tile short of rows or
+// queries repeats its last row or query and drops the extra scores, so every tile runs the
+// same fully unrolled code. The R rows of a tile (R·2·d bytes, 8 KB at R = 4, D = 1024)
+// stay in L1 while every query group passes over them: each row is read from memory once.
+// While a tile computes, its query groups prefetch the next tile's rows (Prefetch): with
+// many queries a tile computes long enough that the hardware prefetcher alone lets the
+// next tile's loads stall (measured: 16 queries over 400 MB of keys took 1.5–2x longer).
+template <int R, int QB, typename TileFn>
+[[gnu::always_inline]] inline void WalkTiles(const std::uint16_t* keys, int d,
+                                             const std::int32_t* idx, int m, int nq, int ld,
+                                             TileFn tile, float* out) {
+  const std::uint16_t* rows[R];
+  const std::uint16_t* next[R];
+  float part[R * QB];
+  auto row_ptrs = [&](int t0, const std::uint16_t** p) {
+    const int tr = std::min(R, m - t0);
+    for (int r = 0; r < R; ++r) {
+      const int t = t0 + std::min(r, tr - 1);
+      const std::int64_t row = idx != nullptr ? idx[t] : t;
+      p[r] = keys + row * d;
+    }
+  };
+  if (m > 0) row_ptrs(0, next);
+  for (int t0 = 0; t0 < m; t0 += R) {
+    const int tr = std::min(R, m - t0);
+    for (int r = 0; r < R; ++r) rows[r] = next[r];
+    const bool has_next = t0 + R < m;
+    if (has_next) row_ptrs(t0 + R, next);
+    for (int j0 = 0; j0 < nq; j0 += QB) {
+      const int tq = std::min(QB, nq - j0);
+      Prefetch pf;
+      if (TF_PF_ON && has_next) {
+        pf.rows = next;
+        pf.phase = j0 / QB;
+        pf.period = (nq + QB - 1) / QB;
+      }
+      tile(rows, j0, tq, pf, part);
+      for (int r = 0; r < tr; ++r) {
+        for (int j = 0; j < tq; ++j) {
+          out[static_cast<std::ptrdiff_t>(t0 + r) * ld + j0 + j] = part[r * QB + j];
+        }
+      }
+    }
+  }
+}
+
+template <int W, int R, int QB>
+[[gnu::always_inline]] inline void BlockPortableShape(const std::uint16_t* keys, int d,
+                                                      const std::int32_t* idx, int m,
+                                                      const BlockQueries& q, float* out) {
+  WalkTiles<R, QB>(
+      keys, d, idx, m, q.nq, q.ld > 0 ? q.ld : q.nq,
+      [&](const std::uint16_t* const* rows, int j0, int tq, Prefetch pf,
+          float* part) {
+        const float* qs[QB];
+        for (int j = 0; j < QB; ++j) qs[j] = q.q[j0 + std::min(j, tq - 1)];
+        TilePortable<W, R, QB>(rows, qs, pf, d, part);
+      },
+      out);
+}
+
+// Shapes per lane width: 4 × 4 pairs for 16 lanes (16 of 32 zmm registers), 2 × 4 for 8
+// and 4 lanes (8 of 16 registers); one or two queries take taller tiles instead.
+template <int W>
+[[gnu::always_inline]] inline void BlockPortable(const std::uint16_t* keys, int d,
+                                                 const std::int32_t* idx, int m,
+                                                 const BlockQueries& q, float* out) {
+  constexpr int kR = W == 16 ? 4 : 2;
+  if (q.nq == 1) {
+    BlockPortableShape<W, 2 * kR, 1>(keys, d, idx, m, q, out);
+  } else if (q.nq == 2) {
+    BlockPortableShape<W, kR, 2>(keys, d, idx, m, q, out);
+  } else {
+    BlockPortableShape<W, kR, 4>(keys, d, idx, m, q, out);
+  }
+}
+
+void BlockBaseline(const std::uint16_t* keys, int d, const std::int32_t* idx, int m,
+                   const BlockQueries& q, float* out) {
+  BlockPortable<4>(keys, d, idx, m, q, out);
+}
+
+#if defined(TF_SCREEN_X86_DISPATCH)
+__attribute__((target("arch=x86-64-v3"))) void BlockV3(const std::uint16_t* keys, int d,
+                                                        const std::int32_t* idx, int m,
+                                                        const BlockQueries& q, float* out) {
+  BlockPortable<8>(keys, d, idx, m, q, out);
+}
+
+__attribute__((target("arch=x86-64-v4"))) void BlockV4(const std::uint16_t* keys, int d,
+                                                        const std::int32_t* idx, int m,
+                                                        const BlockQueries& q, float* out) {
+  BlockPortable<16>(keys, d, idx, m, q, out);
+}
+
+#define TF_BF16_TARGET __attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16")))
+
+// Unmasked shuffles through the masked intrinsics: GCC 12's unmasked ones pass an
+// undefined vector that -Wmaybe-uninitialized reports; an all-ones mask compiles the same.
+TF_BF16_TARGET [[gnu::always_inline]] inline __m512 UnpackLo(__m512 a, __m512 b) {
+  return _mm512_mask_unpacklo_ps(_mm512_setzero_ps(), 0xFFFF, a, b);
+}
+TF_BF16_TARGET [[gnu::always_inline]] inline __m512 UnpackHi(__m512 a, __m512 b) {
+  return _mm512_mask_unpackhi_ps(_mm512_setzero_ps(), 0xFFFF, a, b);
+}
+TF_BF16_TARGET [[gnu::always_inline]] inline __m512 UnpackLo64(__m512 a, __m512 b) {
+  return _mm512_castpd_ps(_mm512_mask_unpacklo_pd(_mm512_setzero_pd(), 0xFF,
+                                                  _mm512_castps_pd(a), _mm512_castps_pd(b)));
+}
+TF_BF16_TARGET [[gnu::always_inline]] inline __m512 UnpackHi64(__m512 a, __m512 b) {
+  return _mm512_castpd_ps(_mm512_mask_unpackhi_pd(_mm512_setzero_pd(), 0xFF,
+                                                  _mm512_castps_pd(a), _mm512_castps_pd(b)));
+}
+// Chunks (128-bit) 0 and 2 of a, then 0 and 2 of b; Odd: chunks 1 and 3.
+TF_BF16_TARGET [[gnu::always_inline]] inline __m512 EvenChunks(__m512 a, __m512 b) {
+  return _mm512_mask_shuffle_f32x4(_mm512_setzero_ps(), 0xFFFF, a, b, _MM_SHUFFLE(2, 0, 2, 0));
+}
+TF_BF16_TARGET [[gnu::always_inline]] inline __m512 OddChunks(__m512 a, __m512 b) {
+  return _mm512_mask_shuffle_f32x4(_mm512_setzero_ps(), 0xFFFF, a, b, _MM_SHUFFLE(3, 1, 3, 1));
+}
+
+// Sixteen vectors to one: lane p of the result is the sum of v[p]'s 16 lanes (45
+// instructions for 16 sums, where 16 separate reductions take about 128).
+TF_BF16_TARGET [[gnu::always_inline]] inline __m512 Reduce16(const __m512* v) {
+  __m512 w[8];
+  for (int i = 0; i < 8; ++i) {
+    // per 128-bit chunk: (a0+a2, b0+b2, a1+a3, b1+b3) for a = v[2i], b = v[2i+1]
+    w[i] = _mm512_add_ps(UnpackLo(v[2 * i], v[2 * i + 1]), UnpackHi(v[2 * i], v[2 * i + 1]));
+  }
+  __m512 x[4];
+  for (int i = 0; i < 4; ++i) {
+    // per chunk: that chunk's partial sums of v[4i], v[4i+1], v[4i+2], v[4i+3]
+    x[i] = _mm512_add_ps(UnpackLo64(w[2 * i], w[2 * i + 1]), UnpackHi64(w[2 * i], w[2 * i + 1]));
+  }
+  // Chunk c of the result: the sum over the four chunks of x[c].
+  const __m512 z01 = _mm512_add_ps(EvenChunks(x[0], x[1]), OddChunks(x[0], x[1]));
+  const __m512 z23 = _mm512_add_ps(EvenChunks(x[2], x[3]), OddChunks(x[2], x[3]));
+  return _mm512_add_ps(EvenChunks(z01, z23), OddChunks(z01, z23));
+}
+
+TF_BF16_TARGET [[gnu::always_inline]] inline __m512bh AsBf16(__m512i x) {
+  __m512bh b;
+  std::memcpy(&b, &x, sizeof b);
+  return b;
+}
+
+// bf16 micro-tile: R rows × QB queries, both bf16. Per 32 values: R row loads and QB query
+// loads feed R·QB `vdpbf16ps` (each 32 products into 16 float lanes).
+template <int R, int QB>
+TF_BF16_TARGET [[gnu::always_inline]] inline void TileBf16(const std::uint16_t* const* rows,
+                                                           const std::uint16_t* const* qs,
+                                                           Prefetch pf, int d, float* out) {
+  static_assert(R * QB <= 16, "one Reduce16 per tile");
+  __m512 acc[16];
+  for (int p = 0; p < 16; ++p) acc[p] = _mm512_setzero_ps();
+  int i = 0;
+  int line = pf.Start();
+  for (; i + 32 <= d; i += 32) {
+    if (line == 0) {
+      for (int r = 0; r < R; ++r) __builtin_prefetch(pf.rows[r] + i, 0, TF_PF_HINT);
+    }
+    if (line >= 0 && ++line == pf.period) line = 0;
+    __m512i kr[R];
+    for (int r = 0; r < R; ++r) kr[r] = _mm512_loadu_si512(rows[r] + i);
+    for (int j = 0; j < QB; ++j) {
+      const __m512i qv = _mm512_loadu_si512(qs[j] + i);
+      for (int r = 0; r < R; ++r) {
+        acc[r * QB + j] = _mm512_dpbf16_ps(acc[r * QB + j], AsBf16(kr[r]), AsBf16(qv));
+      }
+    }
+  }
+  if (i < d) {
+    // The key rows end at d; the query copies are zero-padded to a multiple of 32.
+    const __mmask32 mask = static_cast<__mmask32>((1ull << (d - i)) - 1);
+    __m512i kr[R];
+    for (int r = 0; r < R; ++r) kr[r] = _mm512_maskz_loadu_epi16(mask, rows[r] + i);
+    for (int j = 0; j < QB; ++j) {
+      const __m512i qv = _mm512_loadu_si512(qs[j] + i);
+      for (int r = 0; r < R; ++r) {
+        acc[r * QB + j] = _mm512_dpbf16_ps(acc[r * QB + j], AsBf16(kr[r]), AsBf16(qv));
+      }
+    }
+  }
+  alignas(64) float sums[16];
+  _mm512_store_ps(sums, Reduce16(acc));
+  for (int p = 0; p < R * QB; ++p) out[p] = sums[p];
+}
+
+template <int R, int QB>
+TF_BF16_TARGET [[gnu::always_inline]] inline void BlockBf16Shape(const std::uint16_t* keys, int d,
+                                                                 const std::int32_t* idx, int m,
+                                                                 const BlockQueries& q,
+                                                                 float* out) {
+  WalkTiles<R, QB>(
+      keys, d, idx, m, q.nq, q.ld > 0 ? q.ld : q.nq,
+      [&](const std::uint16_t* const* rows, int j0, int tq, Prefetch pf,
+          float* part) TF_BF16_TARGET {
+        const std::uint16_t* qs[QB];
+        for (int j = 0; j < QB; ++j) qs[j] = q.q16[j0 + std::min(j, tq - 1)];
+        TileBf16<R, QB>(rows, qs, pf, d, part);
+      },
+      out);
+}
+
+// Tiles of 4 rows × 4 queries (16 accumulators, 8 loads per 16 dot instructions); 8 rows
+// for one or two queries.
+TF_BF16_TARGET void BlockBf16(const std::uint16_t* keys, int d, const std::int32_t* idx, int m,
+                              const BlockQueries& q, float* out) {
+  if (q.nq == 1) {
+    BlockBf16Shape<8, 1>(keys, d, idx, m, q, out);
+  } else if (q.nq == 2) {
+    BlockBf16Shape<8, 2>(keys, d, idx, m, q, out);
+  } else {
+    BlockBf16Shape<4, 4>(keys, d, idx, m, q, out);
+  }
+}
+#endif  // TF_SCREEN_X86_DISPATCH
+
+std::atomic<int> g_screen_path{-1};  // -1: not yet read from the environment
+
+}  // namespace
+
+void SetScreenPath(ScreenPath path) {
+  g_screen_path.store(static_cast<int>(path), std::memory_order_relaxed);
+}
+
+ScreenPath screen_path() {
+  int p = g_screen_path.load(std::memory_order_relaxed);
+  if (p < 0) {
+    const char* env = std::getenv("TRACEFLOW_GATE_SCREEN");
+    const std::string_view v = env != nullptr ? env : "";
+    p = static_cast<int>(v == "portable" ? ScreenPath::kPortable
+                         : v == "baseline" ? ScreenPath::kBaseline
+                                           : ScreenPath::kAuto);
+    int expected = -1;
+    if (!g_screen_path.compare_exchange_strong(expected, p, std::memory_order_relaxed)) p = expected;
+  }
+  return static_cast<ScreenPath>(p);
+}
+
+BlockedKernel ActiveBlockedKernel(int nq) {
+  const ScreenPath path = screen_path();
+  BlockedKernel k;
+  k.name = "portable baseline";
+  k.block = &BlockBaseline;
+#if defined(TF_SCREEN_X86_DISPATCH)
+  struct Cpu {
+    bool bf16 = false;
+    bool v4 = false;
+    bool v3 = false;
+  };
+  static const Cpu cpu = [] {
+    __builtin_cpu_init();
+    Cpu c;
+    c.bf16 = __builtin_cpu_supports("avx512bf16") && __builtin_cpu_supports("avx512bw") &&
+             __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512f");
+    c.v4 = __builtin_cpu_supports("x86-64-v4");
+    c.v3 = __builtin_cpu_supports("x86-64-v3");
+    return c;
+  }();
+  if (path == ScreenPath::kBaseline) return k;
+  if (path == ScreenPath::kAuto && cpu.bf16 && nq >= kBf16MinQueries) {
+    k.name = "avx512_bf16 vdpbf16ps";
+    k.bf16_queries = true;
+    k.block = &BlockBf16;
+  } else if (cpu.v4) {
+    k.name = "portable x86-64-v4";
+    k.block = &BlockV4;
+  } else if (cpu.v3) {
+    k.name = "portable x86-64-v3";
+    k.block = &BlockV3;
+  }
+#else
+  (void)path;
+  (void)nq;
+#endif
+  return k;
 }
 
 }  // namespace traceflow::bank::screen

@@ -24,4 +24,61 @@ float NormUp(const float* x, int d);
 void ScreenBlock(const std::uint16_t* keys, int d, const std::int32_t* idx, int m,
                  const float* const* q, int nq, float* out);
 
+// ---------------------------------------------------------------- blocked screen (issue 14)
+//
+// The kernels behind the gate's default scan (GateKernel::kBlocked): m rows × nq queries
+// scored like a small GEMM. A micro-tile of a few rows × a few queries keeps one
+// accumulator per (row, query) pair in registers, so every chunk of a row is loaded once
+// for the whole tile and every chunk of a query once per tile; the tile's rows are read
+// from memory once for all nq queries (the queries, 2–4 KB each, stay in L1/L2).
+//
+// Two arithmetic paths, chosen at run time:
+//  - bf16 dot (AVX512_BF16 `vdpbf16ps`, where the CPU has it): the queries are rounded to
+//    bfloat16 too, and each instruction multiplies 32 bf16 pairs and accumulates them into
+//    16 float lanes. Its error bound is SimilarityGate::ScreenErrorFactorBf16Dot (both
+//    operands rounded, denormals flushed);
+//  - portable: float queries against widened bf16 keys, in clones for x86-64-v4 (16 lanes,
+//    FMA), x86-64-v3 (8 lanes, FMA) and a baseline (4 lanes); bound ScreenErrorFactor,
+//    the same as the legacy screen's.
+
+// Which blocked kernel runs. kAuto: the bf16 dot where the CPU has AVX512_BF16 and the
+// group has at least kBf16MinQueries queries, else the best portable clone (one or two
+// queries are bound by memory, where the portable kernel is as fast and its bound, with
+// the query unrounded, half as wide). kPortable: the best portable clone. kBaseline: the
+// baseline clone.
+enum class ScreenPath : int { kAuto = 0, kPortable = 1, kBaseline = 2 };
+
+// Overrides the dispatch for the whole process (tests and benchmarks; thread-safe, takes
+// effect at the next search). Without a call, the environment variable
+// TRACEFLOW_GATE_SCREEN=auto|portable|baseline decides (read once), default kAuto.
+void SetScreenPath(ScreenPath path);
+ScreenPath screen_path();
+
+// Queries of one group, as the blocked kernels take them: q[j] (d floats) and, when the
+// kernel rounds queries (bf16_queries), q16[j] with q16_stride bf16 values each, the
+// d rounded values followed by zeros.
+struct BlockQueries {
+  const float* const* q = nullptr;
+  const std::uint16_t* const* q16 = nullptr;
+  int nq = 0;
+  int ld = 0;  // row stride of the output (>= nq); 0 = nq
+};
+
+struct BlockedKernel {
+  const char* name = "";       // "avx512_bf16", "portable x86-64-v4", ...
+  bool bf16_queries = false;   // queries rounded to bf16 (use the bf16-dot bound)
+  // Screened scores of m bf16 rows against the queries into out (m × ld, row-major;
+  // columns nq..ld-1 are left as they are);
+  // row t is keys + r·d with r = idx[t], or r = t when idx is null.
+  void (*block)(const std::uint16_t* keys, int d, const std::int32_t* idx, int m,
+                const BlockQueries& q, float* out) = nullptr;
+};
+
+// The kernel the current dispatch (CPU, override, group size) selects for nq queries.
+inline constexpr int kBf16MinQueries = 3;
+BlockedKernel ActiveBlockedKernel(int nq);
+
+// Values per bf16 query copy for the bf16 kernel: d rounded up to a multiple of 32.
+inline int Bf16QueryStride(int d) { return (d + 31) / 32 * 32; }
+
 }  // namespace traceflow::bank::screen

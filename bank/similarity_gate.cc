@@ -54,6 +54,7 @@ class TopK {
     e_.clear();
     if (e_.capacity() < k_) e_.reserve(k_);
   }
+  bool full() const { return e_.size() == k_; }
   // False when a candidate with this score cannot enter (cheap pre-check).
   bool MayEnter(float sim) const { return e_.size() < k_ || sim >= e_.back().sim; }
 
@@ -215,6 +216,26 @@ void ScoreBlock(const float* keys, int d, const std::int32_t* idx, std::int64_t 
 TF_GATE_MULTIVERSION
 float ExactScore(const float* row, const float* q, int d) { return DotRow1(row, q, d); }
 
+typedef float F4 __attribute__((vector_size(16)));
+typedef std::int32_t I4 __attribute__((vector_size(16)));
+
+// Blocked screen: whether any query j of a row (screened scores sc[j], bound factors qb[j],
+// running lower bounds low[j], over `cols` columns, a multiple of 4; unused columns have
+// qb = 0 and low = +inf) has its ceiling sc[j] + qb[j]·norm + slack at or above low[j]. Most rows of
+// a scan fail this for every query, so they cost one vector pass and no per-query work.
+inline bool AnyCeilingReaches(const float* sc, const float* qb, const float* low, float norm,
+                              float slack, int cols) {
+  I4 ge{};
+  for (int c = 0; c < cols; c += 4) {
+    F4 s, q, l;
+    std::memcpy(&s, sc + c, sizeof s);
+    std::memcpy(&q, qb + c, sizeof q);
+    std::memcpy(&l, low + c, sizeof l);
+    ge |= (s + (q * norm + slack)) >= l;
+  }
+  return (ge[0] | ge[1] | ge[2] | ge[3]) != 0;
+}
+
 Status CheckVector(const float* x, std::int32_t d, const std::string& what) {
   TF_RETURN_IF_ERROR(CheckFinite(x, static_cast<std::size_t>(d), what));
   double sq = 0.0;
@@ -247,6 +268,16 @@ struct GateScratch::Impl {
   std::vector<std::uint32_t> cand_masks;
   std::vector<float> cand_scores;  // candidates × group size, screened
   TopK floor_top;                  // K-th best lower bound, per query in turn
+  // Blocked kernel: bf16 copies of the group's queries (bf16 dot kernel only); per query the
+  // top-K of the floors seen so far, its K-th (the running lower bound) and the rows kept
+  // for exact rescoring with their screened ceilings.
+  struct Kept {
+    std::int64_t row;
+    float ceiling;
+  };
+  std::vector<std::uint16_t> q16;
+  std::vector<TopK> floor_tops;
+  std::vector<std::vector<Kept>> kept;
 };
 
 GateScratch::GateScratch() : impl_(std::make_unique<Impl>()) {}
@@ -303,6 +334,49 @@ float SimilarityGate::ScreenErrorFactor(std::int32_t key_dim) {
   const double gamma = du / (1.0 - du);
   const double c = (1.0 / 256.0 + gamma * (2.0 + 1.0 / 256.0) + 4.0 * u) * 1.001;
   return static_cast<float>(c) * (1.0f + 1e-6f);
+}
+
+float SimilarityGate::ScreenErrorFactorBf16Dot(std::int32_t key_dim) {
+  // The bf16 dot kernel scores k'·q' where k' and q' are the bf16 roundings of k and q with
+  // bf16 denormals read as zero (vdpbf16ps: DAZ, FTZ, round to nearest even), so
+  // |k'_i − k_i| <= ε|k_i| + η with ε = 2^-8, η = 2^-126, and likewise for q. Per term,
+  //   |k'_i q'_i − k_i q_i| <= (2ε + ε²)|k_i q_i| + η(1 + ε)(|k_i| + |q_i|) + η².
+  // A bf16 × bf16 product is exact in float (8 + 8 significand bits); the float sums of the
+  // kernel (lanes, pairs, the reduction: each term in at most D − 1 additions) err by at
+  // most γ_D·Σ|k'_i q'_i| <= γ_D(1 + ε)²Σ|k_i q_i| + (η terms), the exact kernel by
+  // γ_D·Σ|k_i q_i|. With Σ|k_i q_i| <= ‖k‖‖q‖ the relative part is
+  //   2ε + ε² + γ_D(1 + (1 + ε)²),
+  // plus 4u for rounding s̃ ± B and ×1.001 for the float products forming B, as in
+  // ScreenErrorFactor. The η terms go to ScreenAbsSlackBf16Dot.
+  constexpr double u = 1.0 / 16777216.0;
+  constexpr double eps = 1.0 / 256.0;
+  const double du = static_cast<double>(key_dim) * u;
+  if (key_dim <= 0 || du >= 0.01) return std::numeric_limits<float>::infinity();
+  const double gamma = du / (1.0 - du);
+  const double c = (2.0 * eps + eps * eps + gamma * (1.0 + (1.0 + eps) * (1.0 + eps)) + 4.0 * u) * 1.001;
+  return static_cast<float>(c) * (1.0f + 1e-6f);
+}
+
+float SimilarityGate::ScreenAbsSlackBf16Dot(std::int32_t key_dim) {
+  // The absolute part: η(1 + ε)·(Σ|k_i| + Σ|q_i|) + D·η² from the operands (Σ|x_i| <=
+  // √D·‖x‖ <= √D·10^6 under kMaxSquaredNorm), times 1 + γ_D for the kernel's sums; flushed
+  // partial sums, at most 2^-126 each over at most 2D operations; gradual underflow in the
+  // exact kernel, at most 2^-150 per operation over 2D. Doubled for the float arithmetic
+  // that applies it. At D = 1024 this is about 1.5e-30: it only matters for keys or
+  // queries with values near FLT_MIN.
+  if (key_dim <= 0) return std::numeric_limits<float>::infinity();
+  constexpr double eps = 1.0 / 256.0;
+  const double eta = std::ldexp(1.0, -126);
+  const double d = static_cast<double>(key_dim);
+  const double max_norm = std::sqrt(kMaxSquaredNorm);
+  const double du = d / 16777216.0;
+  const double gamma = du < 0.5 ? du / (1.0 - du) : 1.0;
+  const double operands = eta * (1.0 + eps) * 2.0 * std::sqrt(d) * max_norm + d * eta * eta;
+  const double a =
+      2.0 * (operands * (1.0 + gamma) + 2.0 * d * eta + 2.0 * d * std::ldexp(1.0, -150));
+  float f = static_cast<float>(a);
+  if (static_cast<double>(f) < a) f = std::nextafter(f, std::numeric_limits<float>::infinity());
+  return f;
 }
 
 Status SimilarityGate::CheckRow(const float* key, const AnchorRef& ref) const {
@@ -449,26 +523,50 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
 
   const float* keys = p.keys.data();
   const AnchorRef* refs = p.refs.data();
-  // Screened when the copy is there and the bound is finite (it is for any real dim).
-  const float screen_factor = ScreenErrorFactor(dim);
+  const bool legacy = kernel_ == GateKernel::kLegacy;
+  // Screened when the copy is there and the bound is finite (it is for any real dim; both
+  // kernels' bounds are finite for the same dims).
   const bool screened = screening_ && p.keys16.size() == p.keys.size() &&
-                        std::isfinite(screen_factor);
+                        std::isfinite(ScreenErrorFactor(dim));
   const std::uint16_t* keys16 = p.keys16.data();
   const float* norms = p.norms.data();
   if (s.tops.size() < static_cast<std::size_t>(kBatchGroup)) s.tops.resize(kBatchGroup);
+  if (screened && !legacy) {
+    if (s.floor_tops.size() < static_cast<std::size_t>(kBatchGroup)) s.floor_tops.resize(kBatchGroup);
+    if (s.kept.size() < static_cast<std::size_t>(kBatchGroup)) s.kept.resize(kBatchGroup);
+  }
+  const int q16_stride = screen::Bf16QueryStride(dim);
 
   alignas(64) float scores[kBlockRows * kBatchGroup];
+  // The blocked kernel writes kBatchGroup columns per row, of which the unused stay 0.
+  if (screened && !legacy) std::fill(std::begin(scores), std::end(scores), 0.0f);
+  static_assert(kBatchGroup % 4 == 0, "AnyCeilingReaches takes 4 columns at a time");
   std::int32_t idx[kBlockRows];
   std::uint32_t qmask[kBlockRows];
   static_assert(kBatchGroup <= 32, "qmask holds one bit per query of a group");
 
   for (std::int32_t g0 = 0; g0 < nq; g0 += kBatchGroup) {
     const int gn = std::min<std::int32_t>(kBatchGroup, nq - g0);
+    // The blocked screen's kernel for this CPU, override and group size; the bf16 dot
+    // kernel rounds the queries too, so its bound is the wider one.
+    const screen::BlockedKernel bk =
+        screened && !legacy ? screen::ActiveBlockedKernel(gn) : screen::BlockedKernel{};
+    const bool bf16_dot = bk.bf16_queries;
+    const float screen_factor = bf16_dot ? ScreenErrorFactorBf16Dot(dim) : ScreenErrorFactor(dim);
+    const float screen_slack = bf16_dot ? ScreenAbsSlackBf16Dot(dim) : kScreenAbsSlack;
     const float* qp[kBatchGroup];
     float centre[kBatchGroup];
     float halfw[kBatchGroup];
     bool banded[kBatchGroup];
     float qbound[kBatchGroup];
+    // Blocked: running lower bound of query j's K-th score, and qbound padded for the
+    // kBatchGroup columns (unused columns can never pass).
+    alignas(16) float low_bound[kBatchGroup];
+    alignas(16) float qb_cols[kBatchGroup];
+    const std::uint16_t* q16p[kBatchGroup];
+    if (bf16_dot && screened) {
+      s.q16.assign(static_cast<std::size_t>(gn) * static_cast<std::size_t>(q16_stride), 0);
+    }
     for (int j = 0; j < gn; ++j) {
       qp[j] = z + static_cast<std::ptrdiff_t>(g0 + j) * dim;
       const std::optional<ProgressBand>* b = bands.empty() ? nullptr : &bands[g0 + j];
@@ -478,7 +576,25 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
       s.tops[j].Reset(k, per_trace);
       // bound of query j's screened scores = qbound[j]·‖k_row‖ (+ slack)
       qbound[j] = screened ? screen_factor * screen::NormUp(qp[j], dim) : 0.0f;
+      low_bound[j] = -std::numeric_limits<float>::infinity();
+      qb_cols[j] = qbound[j];
+      q16p[j] = nullptr;
+      if (screened && !legacy) {
+        s.floor_tops[j].Reset(k, per_trace);
+        s.kept[j].clear();
+        if (bf16_dot) {
+          std::uint16_t* h = s.q16.data() + static_cast<std::ptrdiff_t>(j) * q16_stride;
+          screen::ToBf16Row(qp[j], static_cast<std::size_t>(dim), h);
+          q16p[j] = h;
+        }
+      }
     }
+    for (int j = gn; j < kBatchGroup; ++j) {
+      low_bound[j] = std::numeric_limits<float>::infinity();
+      qb_cols[j] = 0.0f;
+    }
+    const screen::BlockQueries bq{qp, q16p, gn, kBatchGroup};
+    const int check_cols = (gn + 3) / 4 * 4;
     const std::uint32_t all_mask = gn == 32 ? ~0u : ((1u << gn) - 1u);
 
     // Per-trace verdict cache: rows of a trace are contiguous in practice, so the task and
@@ -487,7 +603,7 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
     std::int64_t last_task = 0;
     bool last_valid = false;
     bool last_ok = false;
-    if (screened) {
+    if (screened && legacy) {
       s.cand_rows.clear();
       s.cand_masks.clear();
       s.cand_scores.clear();
@@ -543,6 +659,37 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
         }
         continue;
       }
+      if (!legacy) {
+        // Blocked: the block's screened scores for all the group's queries in one pass over
+        // its rows, then per query: a row whose ceiling (screened + bound) is below the
+        // running lower bound cannot enter the top-K and is dropped; any other row offers
+        // its floor (screened − bound) to the floors' top-K, whose K-th is that lower bound
+        // (K rows, or K traces for success, score at least their floors, so the final K-th
+        // is at least it, and it only rises), and is kept for the exact pass.
+        bk.block(keys16 + b0 * dim, dim, dense ? nullptr : idx, m, bq, scores);
+        for (int t = 0; t < m; ++t) {
+          const std::int64_t r = b0 + (dense ? t : idx[t]);
+          const float* sc = scores + static_cast<std::ptrdiff_t>(t) * kBatchGroup;
+          const float norm = norms[r];
+          if (!AnyCeilingReaches(sc, qb_cols, low_bound, norm, screen_slack, check_cols)) continue;
+          const std::uint32_t mask = dense ? all_mask : qmask[t];
+          for (int j = 0; j < gn; ++j) {
+            if ((mask & (1u << j)) == 0) continue;
+            const float bound = qb_cols[j] * norm + screen_slack;
+            const float ceiling = sc[j] + bound;
+            if (ceiling < low_bound[j]) continue;
+            const float floor = sc[j] - bound;
+            TopK& floors = s.floor_tops[j];
+            if (floors.MayEnter(floor)) {
+              const AnchorRef& a = refs[r];
+              floors.Offer(Cand{floor, a.step, a.trace_id, r, a.progress});
+              if (floors.full()) low_bound[j] = floors.entries().back().sim;
+            }
+            s.kept[j].push_back({r, ceiling});
+          }
+        }
+        continue;
+      }
       // Screened, pass 1: screened scores of every candidate (half the bytes of the keys).
       screen::ScreenBlock(keys16 + b0 * dim, dim, dense ? nullptr : idx, m, qp, gn, scores);
       for (int t = 0; t < m; ++t) {
@@ -552,7 +699,31 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
       s.cand_scores.insert(s.cand_scores.end(), scores, scores + static_cast<std::ptrdiff_t>(m) * gn);
     }
 
-    if (screened) {
+    if (screened && !legacy) {
+      // Blocked, exact pass: the kept rows whose ceiling reaches the final lower bound, best
+      // ceiling first, so that once the top-K is full the first ceiling below its K-th
+      // ends the pass (every later one is lower). The result does not depend on the order
+      // of offers (the order of results is total), so it equals the unscreened scan's.
+      for (int j = 0; j < gn; ++j) {
+        std::vector<GateScratch::Impl::Kept>& kept = s.kept[j];
+        const float low = low_bound[j];
+        kept.erase(std::remove_if(kept.begin(), kept.end(),
+                                  [low](const GateScratch::Impl::Kept& c) { return c.ceiling < low; }),
+                   kept.end());
+        std::sort(kept.begin(), kept.end(),
+                  [](const GateScratch::Impl::Kept& a, const GateScratch::Impl::Kept& b) {
+                    return a.ceiling > b.ceiling;
+                  });
+        TopK& top = s.tops[j];
+        for (const GateScratch::Impl::Kept& c : kept) {
+          if (!top.MayEnter(c.ceiling)) break;
+          const float sim = ExactScore(keys + c.row * dim, qp[j], dim);
+          const AnchorRef& a = refs[c.row];
+          top.Offer(Cand{sim, a.step, a.trace_id, c.row, a.progress});
+        }
+      }
+    }
+    if (screened && legacy) {
       // Pass 2: a lower bound of each query's final K-th score, from the screened scores
       // minus their bounds (every row's exact score is at least that, so the K-th best of
       // these floors, per trace for success, is at most the final K-th). Pass 3: only rows

@@ -86,6 +86,19 @@ class GateScratch {
   std::unique_ptr<Impl> impl_;
 };
 
+// Which scan a gate runs. Results are bitwise the same with either; only speed differs.
+enum class GateKernel {
+  // The default (issue 14): the screen scores a block of rows × the group's queries like a
+  // small GEMM (gate_screen.h, "blocked screen"; bf16 dot instructions where the CPU has
+  // them), and prunes online: each query's lower bound of its K-th score rises during the
+  // scan, and only rows whose screened ceiling reaches it are kept for exact rescoring.
+  kBlocked,
+  // The screen as it was before: pairs of queries over float queries, every screened
+  // score of the whole scan buffered, then the lower bound and the exact pass. Kept so that
+  // the bench can run old and new side by side.
+  kLegacy,
+};
+
 class SimilarityGate {
  public:
   // Queries and rows must have exactly key_dim (> 0) floats. Screening starts on.
@@ -95,11 +108,19 @@ class SimilarityGate {
   // Results are the same either way; only speed and memory differ. Mutation.
   void SetScreening(bool on);
   bool screening() const { return screening_; }
+  // Selects the scan (default kBlocked). Mutation: not while a search runs.
+  void SetKernel(GateKernel kernel) { kernel_ = kernel; }
+  GateKernel kernel() const { return kernel_; }
 
   // Relative error bound of a screened score: |exact − screened| <= factor·‖k‖·‖q‖
   // (plus kScreenAbsSlack), for key_dim terms. Exposed for the tests.
   static float ScreenErrorFactor(std::int32_t key_dim);
   static constexpr float kScreenAbsSlack = 1e-30f;
+  // The same for the bf16 dot kernel (AVX512_BF16), which rounds the query to bf16 as well
+  // and flushes denormals: |exact − screened| <= factor·‖k‖·‖q‖ + ScreenAbsSlackBf16Dot
+  // (docs/bank.md derives both). About twice ScreenErrorFactor.
+  static float ScreenErrorFactorBf16Dot(std::int32_t key_dim);
+  static float ScreenAbsSlackBf16Dot(std::int32_t key_dim);
 
   // Floats per key and per query.
   std::int32_t key_dim() const { return key_dim_; }
@@ -196,6 +217,7 @@ class SimilarityGate {
 
   std::int32_t key_dim_;
   bool screening_ = true;
+  GateKernel kernel_ = GateKernel::kBlocked;
   Part success_;
   Part failure_;
 };

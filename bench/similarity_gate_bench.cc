@@ -3,8 +3,11 @@
 // brute-force scan (plain loop + full sort), at N = 10k, 100k, 300k anchors per outcome,
 // D = 1024, with the bf16 screen on (the default) and off, side by side. The keys are
 // random directions, where the screen skips nearly every row (the best case);
-// tracebank_loadgen_bench measures it on demonstration-like keys. Prints one table; the
-// whole run takes about two minutes.
+// tracebank_loadgen_bench measures it on demonstration-like keys. Batched searches (Q = 1,
+// 4, 16 queries in one pass) run with the old kernel (GateKernel::kLegacy) and the new
+// blocked one (bf16 dot where the CPU has it, and the portable one forced) side by side,
+// with the issue-14 target (Q = 16 per query <= 0.2x Q = 1) as a line. Prints one table;
+// the whole run takes a few minutes.
 //
 //   similarity_gate_bench [--quick]     (--quick: N = 10k, 30k only, fewer repetitions)
 
@@ -19,6 +22,7 @@
 #include <thread>
 #include <vector>
 
+#include "bank/gate_screen.h"
 #include "bank/similarity_gate.h"
 
 namespace tb = traceflow::bank;
@@ -312,24 +316,105 @@ int main(int argc, char** argv) {
                 ns_per_row, ns_per_row / base_ns_per_row, static_cast<long long>(sizes.front()),
                 stream_ns_per_row);
 
-    for (int screen = 1; screen >= 0; --screen) {
-      gate.SetScreening(screen == 1);
-      for (int nq : {1, 4, 16}) {
-        std::vector<double> tq;
-        for (int i = 0; i < std::max(5, reps / 4); ++i) {
-          const float* q = queries.data() + (i % 4) * kDim;
+    // Batched success, OLD (GateKernel::kLegacy) and NEW (kBlocked, with the dispatch's
+    // kernel and with the portable one forced) side by side: per repetition every variant
+    // runs Q = 1, 4, 16 back to back, so all see the same machine state; the ratio is the
+    // median over repetitions of (Q = 16 time / 16) / (Q = 1 time) of the same variant.
+    {
+      struct Variant {
+        const char* label;
+        tb::GateKernel kernel;
+        tb::screen::ScreenPath path;
+      };
+      const tb::screen::ScreenPath saved = tb::screen::screen_path();
+      tb::screen::SetScreenPath(tb::screen::ScreenPath::kAuto);
+      const std::string auto_name = std::string("Q=1: ") + tb::screen::ActiveBlockedKernel(1).name +
+                                    ", Q>=" + std::to_string(tb::screen::kBf16MinQueries) + ": " +
+                                    tb::screen::ActiveBlockedKernel(16).name;
+      tb::screen::SetScreenPath(tb::screen::ScreenPath::kPortable);
+      const std::string portable_name = tb::screen::ActiveBlockedKernel(16).name;
+      const Variant variants[] = {
+          {"OLD legacy screen", tb::GateKernel::kLegacy, tb::screen::ScreenPath::kAuto},
+          {"NEW blocked, dispatch", tb::GateKernel::kBlocked, tb::screen::ScreenPath::kAuto},
+          {"NEW blocked, portable forced", tb::GateKernel::kBlocked, tb::screen::ScreenPath::kPortable},
+      };
+      constexpr int kNv = 3;
+      const int nqs[] = {1, 4, 16};
+      std::vector<double> tq[kNv][3];
+      std::vector<double> r16[kNv];
+      std::vector<double> r4[kNv];
+      bool same = true;
+      const int breps = std::max(9, reps / 3);
+      for (int i = 0; i < breps; ++i) {
+        const float* q = queries.data() + (i % 4) * kDim;
+        std::vector<std::vector<tb::GateHit>> ref16;
+        // The order of the variants rotates per repetition, so that none always runs right
+        // after another's largest batch (what that leaves in the caches differs).
+        for (int vi = 0; vi < kNv; ++vi) {
+          const int v = (vi + i) % kNv;
+          gate.SetKernel(variants[v].kernel);
+          tb::screen::SetScreenPath(variants[v].path);
+          for (int a = 0; a < 3; ++a) {
+            const auto t0 = Clock::now();
+            auto r = gate.SearchSuccessBatch(q, nqs[a], kDim, kPos, all, &scratch);
+            tq[v][a].push_back(Seconds(t0, Clock::now()));
+            g_sink = g_sink + (*r)[0].front().similarity;
+            if (nqs[a] == 16) {
+              if (vi == 0) ref16 = *r;
+              same = same && *r == ref16;
+            }
+          }
+          const std::size_t last = tq[v][0].size() - 1;
+          r4[v].push_back(tq[v][1][last] / 4.0 / tq[v][0][last]);
+          r16[v].push_back(tq[v][2][last] / 16.0 / tq[v][0][last]);
+        }
+      }
+      gate.SetKernel(tb::GateKernel::kBlocked);
+      tb::screen::SetScreenPath(saved);
+      std::printf("  batched success K+=16, screened, per query (median of %d repetitions; x = per-query "
+                  "time / Q=1 time of the same variant)\n  NEW kernels: dispatch %s; portable forced: "
+                  "%s\n", breps, auto_name.c_str(), portable_name.c_str());
+      for (int v = 0; v < kNv; ++v) {
+        const std::string label = variants[v].label;
+        std::printf("    %-28s Q=1 %7.3f ms  Q=4 %7.3f ms (x%.3f)  Q=16 %7.3f ms (x%.3f)\n", label.c_str(),
+                    Summarize(tq[v][0]).median * 1e3, Summarize(tq[v][1]).median * 1e3 / 4,
+                    Summarize(r4[v]).median, Summarize(tq[v][2]).median * 1e3 / 16,
+                    Summarize(r16[v]).median);
+      }
+      const double old16 = Summarize(r16[0]).median;
+      const double new16 = Summarize(r16[1]).median;
+      const double port16 = Summarize(r16[2]).median;
+      std::printf("  target Q=16 per query <= x0.2 of Q=1:  OLD x%.3f  NEW x%.3f (%s)  NEW portable x%.3f "
+                  "(%s)\n",
+                  old16, new16, new16 <= 0.2 ? "met" : "NOT met", port16, port16 <= 0.2 ? "met" : "NOT met");
+      std::printf("  NEW Q=16 per query vs OLD Q=16 per query: x%.3f; NEW Q=1 vs OLD Q=1: x%.3f\n",
+                  Summarize(tq[1][2]).median / Summarize(tq[0][2]).median,
+                  Summarize(tq[1][0]).median / Summarize(tq[0][0]).median);
+      std::printf("  OLD == NEW == NEW portable on every Q=16 batch: %s\n", same ? "yes" : "NO");
+    }
+    {
+      // Unscreened: the exact kernel (the same under both GateKernels), for reference.
+      gate.SetScreening(false);
+      std::vector<double> tq[3];
+      std::vector<double> r16;
+      const int nqs[] = {1, 4, 16};
+      for (int i = 0; i < std::max(5, reps / 4); ++i) {
+        const float* q = queries.data() + (i % 4) * kDim;
+        for (int a = 0; a < 3; ++a) {
           const auto t0 = Clock::now();
-          auto r = gate.SearchSuccessBatch(q, nq, kDim, kPos, all, &scratch);
-          tq.push_back(Seconds(t0, Clock::now()));
+          auto r = gate.SearchSuccessBatch(q, nqs[a], kDim, kPos, all, &scratch);
+          tq[a].push_back(Seconds(t0, Clock::now()));
           g_sink = g_sink + (*r)[0].front().similarity;
         }
-        const Stats sq = Summarize(tq);
-        std::printf("  batched success Q=%-2d %-10s per query median %8.3f ms (x%.2f of one screened "
-                    "single search)\n",
-                    nq, screen == 1 ? "screened" : "unscreened", sq.median * 1e3 / nq,
-                    sq.median / nq / succ.median);
+        r16.push_back(tq[2].back() / 16.0 / tq[0].back());
       }
+      gate.SetScreening(true);
+      std::printf("  batched success, unscreened (exact kernel, unchanged): Q=1 %.3f ms  Q=4 %.3f ms  "
+                  "Q=16 %.3f ms per query (x%.3f)\n",
+                  Summarize(tq[0]).median * 1e3, Summarize(tq[1]).median * 1e3 / 4,
+                  Summarize(tq[2]).median * 1e3 / 16, Summarize(r16).median);
     }
+    std::printf("  loadavg after N = %lld: %s\n", static_cast<long long>(n), LoadAvg().c_str());
     gate.Clear();
     gate.ShrinkToFit();
   }
