@@ -505,8 +505,9 @@ ScreenPath screen_path() {
   if (p < 0) {
     const char* env = std::getenv("TRACEFLOW_GATE_SCREEN");
     const std::string_view v = env != nullptr ? env : "";
-    p = static_cast<int>(v == "portable" ? ScreenPath::kPortable
+    p = static_cast<int>(v == "portable"   ? ScreenPath::kPortable
                          : v == "baseline" ? ScreenPath::kBaseline
+                         : v == "bf16"     ? ScreenPath::kBf16
                                            : ScreenPath::kAuto);
     int expected = -1;
     if (!g_screen_path.compare_exchange_strong(expected, p, std::memory_order_relaxed)) p = expected;
@@ -514,28 +515,44 @@ ScreenPath screen_path() {
   return static_cast<ScreenPath>(p);
 }
 
+namespace {
+
+struct Cpu {
+  bool bf16 = false;
+  bool v4 = false;
+  bool v3 = false;
+};
+
+const Cpu& DetectCpu() {
+  static const Cpu cpu = [] {
+    Cpu c;
+#if defined(TF_SCREEN_X86_DISPATCH)
+    __builtin_cpu_init();
+    c.bf16 = __builtin_cpu_supports("avx512bf16") && __builtin_cpu_supports("avx512bw") &&
+             __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512f");
+    c.v4 = __builtin_cpu_supports("x86-64-v4");
+    c.v3 = __builtin_cpu_supports("x86-64-v3");
+#endif
+    return c;
+  }();
+  return cpu;
+}
+
+}  // namespace
+
+bool CpuHasBf16Dot() { return DetectCpu().bf16; }
+
 BlockedKernel ActiveBlockedKernel(int nq) {
   const ScreenPath path = screen_path();
   BlockedKernel k;
   k.name = "portable baseline";
   k.block = &BlockBaseline;
-#if defined(TF_SCREEN_X86_DISPATCH)
-  struct Cpu {
-    bool bf16 = false;
-    bool v4 = false;
-    bool v3 = false;
-  };
-  static const Cpu cpu = [] {
-    __builtin_cpu_init();
-    Cpu c;
-    c.bf16 = __builtin_cpu_supports("avx512bf16") && __builtin_cpu_supports("avx512bw") &&
-             __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512f");
-    c.v4 = __builtin_cpu_supports("x86-64-v4");
-    c.v3 = __builtin_cpu_supports("x86-64-v3");
-    return c;
-  }();
   if (path == ScreenPath::kBaseline) return k;
-  if (path == ScreenPath::kAuto && cpu.bf16 && nq >= kBf16MinQueries) {
+#if defined(TF_SCREEN_X86_DISPATCH)
+  const Cpu& cpu = DetectCpu();
+  const bool bf16 = cpu.bf16 && ((path == ScreenPath::kAuto && nq >= kBf16MinQueries) ||
+                                 path == ScreenPath::kBf16);
+  if (bf16) {
     k.name = "avx512_bf16 vdpbf16ps";
     k.bf16_queries = true;
     k.block = &BlockBf16;
@@ -547,7 +564,6 @@ BlockedKernel ActiveBlockedKernel(int nq) {
     k.block = &BlockV3;
   }
 #else
-  (void)path;
   (void)nq;
 #endif
   return k;

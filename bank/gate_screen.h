@@ -44,13 +44,14 @@ void ScreenBlock(const std::uint16_t* keys, int d, const std::int32_t* idx, int 
 // Which blocked kernel runs. kAuto: the bf16 dot where the CPU has AVX512_BF16 and the
 // group has at least kBf16MinQueries queries, else the best portable clone (one or two
 // queries are bound by memory, where the portable kernel is as fast and its bound, with
-// the query unrounded, half as wide). kPortable: the best portable clone. kBaseline: the
-// baseline clone.
-enum class ScreenPath : int { kAuto = 0, kPortable = 1, kBaseline = 2 };
+// the query unrounded, half as wide). kBf16: the bf16 dot for every group size (where the
+// CPU lacks it, as kPortable). kPortable: the best portable clone. kBaseline: the baseline
+// clone.
+enum class ScreenPath : int { kAuto = 0, kPortable = 1, kBaseline = 2, kBf16 = 3 };
 
 // Overrides the dispatch for the whole process (tests and benchmarks; thread-safe, takes
 // effect at the next search). Without a call, the environment variable
-// TRACEFLOW_GATE_SCREEN=auto|portable|baseline decides (read once), default kAuto.
+// TRACEFLOW_GATE_SCREEN=auto|bf16|portable|baseline decides (read once), default kAuto.
 void SetScreenPath(ScreenPath path);
 ScreenPath screen_path();
 
@@ -74,6 +75,8 @@ struct BlockedKernel {
                 const BlockQueries& q, float* out) = nullptr;
 };
 
+// Whether this CPU (and OS) has the bf16 dot kernel's instructions.
+bool CpuHasBf16Dot();
 // The kernel the current dispatch (CPU, override, group size) selects for nq queries.
 inline constexpr int kBf16MinQueries = 3;
 BlockedKernel ActiveBlockedKernel(int nq);

@@ -1,10 +1,14 @@
 // SimilarityGate against a brute-force reference written here with plain loops (score every
 // row, filter, sort everything, group by trace): the gate must return exactly what the
-// reference returns, in the same order.
+// reference returns, in the same order. The randomized tests run once per scan variant
+// (GateDispatchTest): the legacy kernel, and the blocked kernel with each dispatch path
+// (auto, bf16 dot forced, portable forced, baseline forced).
 
 #include "bank/similarity_gate.h"
 
 #include <gtest/gtest.h>
+
+#include "bank/gate_screen.h"
 
 #include <algorithm>
 #include <cmath>
@@ -14,6 +18,7 @@
 #include <optional>
 #include <random>
 #include <set>
+#include <string>
 #include <thread>
 #include <vector>
 
@@ -147,8 +152,12 @@ Bank MakeBank(std::mt19937_64& rng, int n_per_outcome, int d, bool grid) {
 
 Outcome OutcomeOf(int o) { return o == 1 ? Outcome::kSuccess : Outcome::kFailure; }
 
+// The scan the current GateDispatchTest variant runs (BuildGate applies it).
+GateKernel g_kernel = GateKernel::kBlocked;
+
 SimilarityGate BuildGate(const Bank& b) {
   SimilarityGate gate(b.d);
+  gate.SetKernel(g_kernel);
   for (int o = 0; o < 2; ++o) {
     gate.Reserve(OutcomeOf(o), static_cast<std::int64_t>(b.rows[o].size()));
     for (const RefRow& r : b.rows[o]) {
@@ -210,9 +219,38 @@ void ExpectSameExact(const std::vector<GateHit>& got, const std::vector<RefHit>&
   }
 }
 
+// ---------------------------------------------------------------- scan variants
+
+struct Variant {
+  GateKernel kernel;
+  screen::ScreenPath path;
+  const char* name;
+};
+
+class GateDispatchTest : public ::testing::TestWithParam<Variant> {
+ protected:
+  void SetUp() override {
+    g_kernel = GetParam().kernel;
+    screen::SetScreenPath(GetParam().path);
+  }
+  void TearDown() override {
+    g_kernel = GateKernel::kBlocked;
+    screen::SetScreenPath(screen::ScreenPath::kAuto);
+  }
+};
+
+INSTANTIATE_TEST_SUITE_P(
+    Scans, GateDispatchTest,
+    ::testing::Values(Variant{GateKernel::kBlocked, screen::ScreenPath::kAuto, "BlockedAuto"},
+                      Variant{GateKernel::kBlocked, screen::ScreenPath::kBf16, "BlockedBf16"},
+                      Variant{GateKernel::kBlocked, screen::ScreenPath::kPortable, "BlockedPortable"},
+                      Variant{GateKernel::kBlocked, screen::ScreenPath::kBaseline, "BlockedBaseline"},
+                      Variant{GateKernel::kLegacy, screen::ScreenPath::kAuto, "Legacy"}),
+    [](const ::testing::TestParamInfo<Variant>& p) { return std::string(p.param.name); });
+
 // ---------------------------------------------------------------- randomized equivalence
 
-TEST(SimilarityGateTest, RandomizedEqualsBruteForceExactly) {
+TEST_P(GateDispatchTest, RandomizedEqualsBruteForceExactly) {
   std::mt19937_64 rng(20240601);
   const int sizes[] = {0, 1, 2, 7, 40, 255, 256, 257, 600, 2000};
   const int dims[] = {4, 5, 16, 17, 31, 64, 100};
@@ -247,7 +285,7 @@ TEST(SimilarityGateTest, RandomizedEqualsBruteForceExactly) {
   EXPECT_GE(searches, 6000);
 }
 
-TEST(SimilarityGateTest, RandomFloatKeysMatchBruteForce) {
+TEST_P(GateDispatchTest, RandomFloatKeysMatchBruteForce) {
   // Generic float keys: summation order differs from the reference, so near-ties (within
   // 1e-5) may swap; everything else must be identical.
   std::mt19937_64 rng(77);
@@ -295,7 +333,7 @@ TEST(SimilarityGateTest, RandomFloatKeysMatchBruteForce) {
   EXPECT_GE(identical, total * 95 / 100);
 }
 
-TEST(SimilarityGateTest, BatchedEqualsSingleCalls) {
+TEST_P(GateDispatchTest, BatchedEqualsSingleCalls) {
   std::mt19937_64 rng(5);
   for (int cfg = 0; cfg < 30; ++cfg) {
     const int d = cfg % 3 == 0 ? 1024 : static_cast<int>(4 + rng() % 90);
@@ -612,7 +650,7 @@ Bank AdversarialBank(std::mt19937_64& rng, int n, int d) {
   return b;
 }
 
-TEST(SimilarityGateTest, ScreenedEqualsUnscreenedBitwise) {
+TEST_P(GateDispatchTest, ScreenedEqualsUnscreenedBitwise) {
   std::mt19937_64 rng(424242);
   int compared = 0;
   for (int cfg = 0; cfg < 24; ++cfg) {
@@ -700,6 +738,127 @@ TEST(SimilarityGateTest, ScreenBoundCoversWorstCaseRounding) {
     EXPECT_GT(gap, 0.0);
     EXPECT_LE(gap, c * std::sqrt(nk) * std::sqrt(nq));
   }
+}
+
+// ---------------------------------------------------------------- the blocked kernels
+
+// Screened scores of the blocked kernel the current dispatch selects for nq queries.
+std::vector<float> BlockedScores(const std::vector<std::vector<float>>& keys,
+                                 const std::vector<std::vector<float>>& queries, int d,
+                                 screen::BlockedKernel* used) {
+  const int nq = static_cast<int>(queries.size());
+  const int m = static_cast<int>(keys.size());
+  std::vector<std::uint16_t> k16(static_cast<std::size_t>(m) * d);
+  for (int t = 0; t < m; ++t) screen::ToBf16Row(keys[t].data(), d, k16.data() + static_cast<std::ptrdiff_t>(t) * d);
+  const int stride = screen::Bf16QueryStride(d);
+  std::vector<std::uint16_t> q16(static_cast<std::size_t>(nq) * stride, 0);
+  std::vector<const float*> qp;
+  std::vector<const std::uint16_t*> qp16;
+  for (int j = 0; j < nq; ++j) {
+    screen::ToBf16Row(queries[j].data(), d, q16.data() + static_cast<std::ptrdiff_t>(j) * stride);
+    qp.push_back(queries[j].data());
+    qp16.push_back(q16.data() + static_cast<std::ptrdiff_t>(j) * stride);
+  }
+  *used = screen::ActiveBlockedKernel(nq);
+  std::vector<float> out(static_cast<std::size_t>(m) * nq, std::nanf(""));
+  used->block(k16.data(), d, nullptr, m, screen::BlockQueries{qp.data(), qp16.data(), nq, 0}, out.data());
+  return out;
+}
+
+// A value whose bf16 rounding errs by almost the full bound 2^-8·|x|: significand
+// 1 + 0x7FFF·2^-23 rounds down to 1 (relative error just under 2^-8).
+float WorstRelativeBf16(int exponent, bool negative) {
+  const float x = std::ldexp(1.0f + 32767.0f / 8388608.0f, exponent);
+  return negative ? -x : x;
+}
+
+TEST_P(GateDispatchTest, BlockedKernelWithinItsBoundAndTight) {
+  // Keys and queries whose every value rounds by almost 2^-8 toward zero, with the query's
+  // signs matching the key's: every rounding error adds up. Against the double-precision
+  // reference the screened score must stay within the kernel's bound, and for the bf16 dot
+  // (both operands rounded) the gap must exceed the key-only bound: the wider bound is
+  // needed, not merely safe.
+  if (GetParam().kernel == GateKernel::kLegacy) GTEST_SKIP() << "the legacy screen is tested below";
+  std::mt19937_64 rng(11);
+  for (int d : {1024, 33, 7, 64}) {
+    for (int nq : {1, 2, 3, 4, 5, 16}) {
+      SCOPED_TRACE(::testing::Message() << "d " << d << " nq " << nq);
+      std::vector<std::vector<float>> keys;
+      std::vector<std::vector<float>> queries;
+      for (int t = 0; t < 13; ++t) {
+        std::vector<float> k(d);
+        for (int i = 0; i < d; ++i) k[i] = WorstRelativeBf16(-6 - static_cast<int>(rng() % 3), rng() % 2 == 0);
+        if (t == 5) {
+          for (float& v : k) v = std::copysign(1e-39f, v);  // subnormal: flushed by vdpbf16ps
+        }
+        keys.push_back(k);
+      }
+      for (int j = 0; j < nq; ++j) {
+        // Query 0 is key 0 itself (Cauchy–Schwarz is tight); others other keys (the
+        // subnormal one among them), other magnitudes, or a fresh direction.
+        std::vector<float> q = keys[j == 0 ? 0 : rng() % keys.size()];
+        if (j % 2 == 1) {
+          for (float& v : q) v = WorstRelativeBf16(-5, v < 0);  // other magnitudes, same signs
+        }
+        if (j == 2) q = GaussianUnit(rng, d);
+        queries.push_back(q);
+      }
+      screen::BlockedKernel used;
+      const std::vector<float> got = BlockedScores(keys, queries, d, &used);
+      const float factor = used.bf16_queries ? SimilarityGate::ScreenErrorFactorBf16Dot(d)
+                                             : SimilarityGate::ScreenErrorFactor(d);
+      const float slack = used.bf16_queries ? SimilarityGate::ScreenAbsSlackBf16Dot(d)
+                                            : SimilarityGate::kScreenAbsSlack;
+      double worst_ratio = 0.0;  // gap / (‖k‖‖q‖), over pairs away from the subnormals
+      for (std::size_t t = 0; t < keys.size(); ++t) {
+        for (int j = 0; j < nq; ++j) {
+          double exact = 0, nk = 0, nqq = 0;
+          for (int i = 0; i < d; ++i) {
+            exact += static_cast<double>(keys[t][i]) * queries[j][i];
+            nk += static_cast<double>(keys[t][i]) * keys[t][i];
+            nqq += static_cast<double>(queries[j][i]) * queries[j][i];
+          }
+          const double norms = std::sqrt(nk) * std::sqrt(nqq);
+          const double gap = std::fabs(exact - got[t * nq + j]);
+          ASSERT_LE(gap, factor * norms + slack) << used.name << " row " << t << " query " << j;
+          if (norms > 1e-20) worst_ratio = std::max(worst_ratio, gap / norms);
+        }
+      }
+      // Aligned errors reach most of the rounding term of the bound: 2·2^-8 with both
+      // operands rounded, 2^-8 with the key alone.
+      const double rounding = used.bf16_queries ? 2.0 / 256.0 : 1.0 / 256.0;
+      EXPECT_GT(worst_ratio, 0.9 * rounding) << used.name;
+      EXPECT_LE(worst_ratio, factor) << used.name;
+    }
+  }
+}
+
+TEST(GateDispatch, PathsSelectTheExpectedKernels) {
+  screen::SetScreenPath(screen::ScreenPath::kBaseline);
+  EXPECT_FALSE(screen::ActiveBlockedKernel(16).bf16_queries);
+  EXPECT_EQ(std::string(screen::ActiveBlockedKernel(16).name), "portable baseline");
+  screen::SetScreenPath(screen::ScreenPath::kPortable);
+  EXPECT_FALSE(screen::ActiveBlockedKernel(16).bf16_queries);
+  screen::SetScreenPath(screen::ScreenPath::kBf16);
+  EXPECT_EQ(screen::ActiveBlockedKernel(1).bf16_queries, screen::CpuHasBf16Dot());
+  screen::SetScreenPath(screen::ScreenPath::kAuto);
+  EXPECT_FALSE(screen::ActiveBlockedKernel(1).bf16_queries);  // memory-bound: portable
+  EXPECT_EQ(screen::ActiveBlockedKernel(16).bf16_queries, screen::CpuHasBf16Dot());
+  std::printf("[ info ] this CPU: bf16 dot %s; kAuto at 16 queries: %s\n",
+              screen::CpuHasBf16Dot() ? "yes" : "no", screen::ActiveBlockedKernel(16).name);
+}
+
+TEST(GateDispatch, Bf16DotBoundInClosedForm) {
+  // 2·2^-8 + 2^-16 + γ_1024·(1 + (1 + 2^-8)²) + 4u, ×1.001 ≈ 0.00796; the absolute slack
+  // is negligible next to any score of unit vectors.
+  const float c = SimilarityGate::ScreenErrorFactorBf16Dot(1024);
+  EXPECT_GT(c, 2.0f / 256.0f);
+  EXPECT_LT(c, 0.0080f);
+  EXPECT_GT(c, SimilarityGate::ScreenErrorFactor(1024));
+  EXPECT_LT(SimilarityGate::ScreenAbsSlackBf16Dot(1024), 1e-29f);
+  EXPECT_GT(SimilarityGate::ScreenAbsSlackBf16Dot(1024), 0.0f);
+  EXPECT_TRUE(std::isinf(SimilarityGate::ScreenErrorFactorBf16Dot(0)));
+  EXPECT_TRUE(std::isinf(SimilarityGate::ScreenErrorFactorBf16Dot(200000)));
 }
 
 }  // namespace
