@@ -742,10 +742,11 @@ TEST(SimilarityGateTest, ScreenBoundCoversWorstCaseRounding) {
 
 // ---------------------------------------------------------------- the blocked kernels
 
-// Screened scores of the blocked kernel the current dispatch selects for nq queries.
+// Screened scores of the blocked kernel the current dispatch selects for nq queries, or of
+// the legacy screen (screen::ScreenBlock) when `legacy`.
 std::vector<float> BlockedScores(const std::vector<std::vector<float>>& keys,
                                  const std::vector<std::vector<float>>& queries, int d,
-                                 screen::BlockedKernel* used) {
+                                 bool legacy, screen::BlockedKernel* used) {
   const int nq = static_cast<int>(queries.size());
   const int m = static_cast<int>(keys.size());
   std::vector<std::uint16_t> k16(static_cast<std::size_t>(m) * d);
@@ -759,8 +760,14 @@ std::vector<float> BlockedScores(const std::vector<std::vector<float>>& keys,
     qp.push_back(queries[j].data());
     qp16.push_back(q16.data() + static_cast<std::ptrdiff_t>(j) * stride);
   }
-  *used = screen::ActiveBlockedKernel(nq);
   std::vector<float> out(static_cast<std::size_t>(m) * nq, std::nanf(""));
+  if (legacy) {
+    *used = screen::BlockedKernel{};
+    used->name = "legacy ScreenBlock";
+    screen::ScreenBlock(k16.data(), d, nullptr, m, qp.data(), nq, out.data());
+    return out;
+  }
+  *used = screen::ActiveBlockedKernel(nq);
   used->block(k16.data(), d, nullptr, m, screen::BlockQueries{qp.data(), qp16.data(), nq, 0}, out.data());
   return out;
 }
@@ -772,13 +779,12 @@ float WorstRelativeBf16(int exponent, bool negative) {
   return negative ? -x : x;
 }
 
-TEST_P(GateDispatchTest, BlockedKernelWithinItsBoundAndTight) {
+TEST_P(GateDispatchTest, ScreenKernelWithinItsBoundAndTight) {
   // Keys and queries whose every value rounds by almost 2^-8 toward zero, with the query's
   // signs matching the key's: every rounding error adds up. Against the double-precision
   // reference the screened score must stay within the kernel's bound, and for the bf16 dot
   // (both operands rounded) the gap must exceed the key-only bound: the wider bound is
   // needed, not merely safe.
-  if (GetParam().kernel == GateKernel::kLegacy) GTEST_SKIP() << "the legacy screen is tested below";
   std::mt19937_64 rng(11);
   for (int d : {1024, 33, 7, 64}) {
     for (int nq : {1, 2, 3, 4, 5, 16}) {
@@ -804,7 +810,8 @@ TEST_P(GateDispatchTest, BlockedKernelWithinItsBoundAndTight) {
         queries.push_back(q);
       }
       screen::BlockedKernel used;
-      const std::vector<float> got = BlockedScores(keys, queries, d, &used);
+      const std::vector<float> got =
+          BlockedScores(keys, queries, d, GetParam().kernel == GateKernel::kLegacy, &used);
       const float factor = used.bf16_queries ? SimilarityGate::ScreenErrorFactorBf16Dot(d)
                                              : SimilarityGate::ScreenErrorFactor(d);
       const float slack = used.bf16_queries ? SimilarityGate::ScreenAbsSlackBf16Dot(d)
