@@ -8,12 +8,6 @@
 #include <limits>
 #include <string_view>
 #include <utility>
-#ifndef TF_PF_HINT
-#define TF_PF_HINT 3
-#endif
-#ifndef TF_PF_ON
-#define TF_PF_ON 1
-#endif
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && \
     !defined(TRACEFLOW_NO_MULTIVERSION)
@@ -110,6 +104,15 @@ typedef std::uint32_t U32x16 __attribute__((vector_size(64)));
 
 }  // namespace
 
+void SplitPairs(const float* q, int d, float* out) {
+  for (int c = 0; c + 32 <= d; c += 32) {
+    for (int l = 0; l < 16; ++l) {
+      out[c + l] = q[c + 2 * l];
+      out[c + 16 + l] = q[c + 2 * l + 1];
+    }
+  }
+}
+
 std::uint16_t ToBf16(float x) {
   std::uint32_t u;
   std::memcpy(&u, &x, sizeof u);
@@ -158,38 +161,27 @@ void ScreenBlock(const std::uint16_t* keys, int d, const std::int32_t* idx, int 
 
 namespace {
 
-// GCC vectors of W floats, W bf16 values and W 32-bit integers.
+// GCC vectors of W floats and W 32-bit integers.
 template <int W>
 struct VT;
 template <>
 struct VT<4> {
   typedef float F __attribute__((vector_size(16)));
-  typedef std::uint16_t H __attribute__((vector_size(8)));
   typedef std::uint32_t U __attribute__((vector_size(16)));
   typedef std::int32_t I __attribute__((vector_size(16)));
 };
 template <>
 struct VT<8> {
   typedef float F __attribute__((vector_size(32)));
-  typedef std::uint16_t H __attribute__((vector_size(16)));
   typedef std::uint32_t U __attribute__((vector_size(32)));
   typedef std::int32_t I __attribute__((vector_size(32)));
 };
 template <>
 struct VT<16> {
   typedef float F __attribute__((vector_size(64)));
-  typedef std::uint16_t H __attribute__((vector_size(32)));
   typedef std::uint32_t U __attribute__((vector_size(64)));
   typedef std::int32_t I __attribute__((vector_size(64)));
 };
-
-template <int W>
-[[gnu::always_inline]] inline void LoadWide(const std::uint16_t* p, typename VT<W>::F* out) {
-  typename VT<W>::H h;
-  std::memcpy(&h, p, sizeof h);
-  const typename VT<W>::U w = __builtin_convertvector(h, typename VT<W>::U) << 16;
-  std::memcpy(out, &w, sizeof *out);
-}
 
 // One level of a transposing reduction: x and y hold groups of G lanes (the partial sums of
 // one accumulator each); *out gets groups of G/2, x's groups then y's, each the sum of its
@@ -236,30 +228,49 @@ struct Prefetch {
   int Start() const { return rows == nullptr ? -1 : (period - phase) % period; }
 };
 
+// The rows' bf16 values are widened in pairs: a 32-bit lane holding values 2l and 2l+1
+// gives float(2l) = lane << 16 and float(2l+1) = lane & 0xFFFF0000, two plain ALU
+// operations per 2W values (GCC 12 turns a 16-to-32-bit vector conversion into several
+// shuffles). The queries come split to match (SplitPairs): per 32 values, the 16 of even
+// index, then the 16 of odd index. Values past the last full 32 go through a scalar tail.
 template <int W, int R, int QB>
 [[gnu::always_inline]] inline void TilePortable(const std::uint16_t* const* rows,
                                                 const float* const* qs,
-                                                Prefetch pf, int d, float* out) {
+                                                const float* const* qsplit, Prefetch pf,
+                                                int d, float* out) {
   using F = typename VT<W>::F;
+  using U = typename VT<W>::U;
   constexpr int kP = R * QB;
   constexpr int kN = kP > W ? kP : W;
   F acc[kN];
   for (int p = 0; p < kN; ++p) acc[p] = F{};
+  const int dv = d / 32 * 32;
   int i = 0;
   int line = pf.Start();
-  for (; i + W <= d; i += W) {
+  for (; i < dv; i += 2 * W) {
     if (line >= 0 && i % 32 == 0) {
       if (line == 0) {
-        for (int r = 0; r < R; ++r) __builtin_prefetch(pf.rows[r] + i, 0, TF_PF_HINT);
+        for (int r = 0; r < R; ++r) __builtin_prefetch(pf.rows[r] + i);
       }
       if (++line == pf.period) line = 0;
     }
-    F kr[R];
-    for (int r = 0; r < R; ++r) LoadWide<W>(rows[r] + i, &kr[r]);
+    F lo[R];
+    F hi[R];
+    for (int r = 0; r < R; ++r) {
+      U u;
+      std::memcpy(&u, rows[r] + i, sizeof u);
+      const U a = u << 16;
+      const U b = u & 0xFFFF0000u;
+      std::memcpy(&lo[r], &a, sizeof a);
+      std::memcpy(&hi[r], &b, sizeof b);
+    }
+    const int even = i / 32 * 32 + (i % 32) / 2;
     for (int j = 0; j < QB; ++j) {
-      F qv;
-      std::memcpy(&qv, qs[j] + i, sizeof qv);
-      for (int r = 0; r < R; ++r) acc[r * QB + j] += kr[r] * qv;
+      F qe;
+      F qo;
+      std::memcpy(&qe, qsplit[j] + even, sizeof qe);
+      std::memcpy(&qo, qsplit[j] + even + 16, sizeof qo);
+      for (int r = 0; r < R; ++r) acc[r * QB + j] += lo[r] * qe + hi[r] * qo;
     }
   }
   ReduceLevels<W, W, kN>(acc);
@@ -305,7 +316,7 @@ template <int R, int QB, typename TileFn>
     for (int j0 = 0; j0 < nq; j0 += QB) {
       const int tq = std::min(QB, nq - j0);
       Prefetch pf;
-      if (TF_PF_ON && has_next) {
+      if (has_next) {
         pf.rows = next;
         pf.phase = j0 / QB;
         pf.period = (nq + QB - 1) / QB;
@@ -329,8 +340,12 @@ template <int W, int R, int QB>
       [&](const std::uint16_t* const* rows, int j0, int tq, Prefetch pf,
           float* part) {
         const float* qs[QB];
-        for (int j = 0; j < QB; ++j) qs[j] = q.q[j0 + std::min(j, tq - 1)];
-        TilePortable<W, R, QB>(rows, qs, pf, d, part);
+        const float* qsplit[QB];
+        for (int j = 0; j < QB; ++j) {
+          qs[j] = q.q[j0 + std::min(j, tq - 1)];
+          qsplit[j] = q.qsplit[j0 + std::min(j, tq - 1)];
+        }
+        TilePortable<W, R, QB>(rows, qs, qsplit, pf, d, part);
       },
       out);
 }
@@ -433,7 +448,7 @@ TF_BF16_TARGET [[gnu::always_inline]] inline void TileBf16(const std::uint16_t* 
   int line = pf.Start();
   for (; i + 32 <= d; i += 32) {
     if (line == 0) {
-      for (int r = 0; r < R; ++r) __builtin_prefetch(pf.rows[r] + i, 0, TF_PF_HINT);
+      for (int r = 0; r < R; ++r) __builtin_prefetch(pf.rows[r] + i);
     }
     if (line >= 0 && ++line == pf.period) line = 0;
     __m512i kr[R];

@@ -55,11 +55,13 @@ enum class ScreenPath : int { kAuto = 0, kPortable = 1, kBaseline = 2, kBf16 = 3
 void SetScreenPath(ScreenPath path);
 ScreenPath screen_path();
 
-// Queries of one group, as the blocked kernels take them: q[j] (d floats) and, when the
-// kernel rounds queries (bf16_queries), q16[j] with q16_stride bf16 values each, the
-// d rounded values followed by zeros.
+// Queries of one group, as the blocked kernels take them: q[j] (d floats); for the
+// portable kernels qsplit[j], SplitPairs of q[j]; when the kernel rounds queries
+// (bf16_queries), q16[j] with Bf16QueryStride(d) bf16 values each, the d rounded values
+// followed by zeros.
 struct BlockQueries {
   const float* const* q = nullptr;
+  const float* const* qsplit = nullptr;  // portable kernels: SplitPairs(q[j])
   const std::uint16_t* const* q16 = nullptr;
   int nq = 0;
   int ld = 0;  // row stride of the output (>= nq); 0 = nq
@@ -80,6 +82,10 @@ bool CpuHasBf16Dot();
 // The kernel the current dispatch (CPU, override, group size) selects for nq queries.
 inline constexpr int kBf16MinQueries = 3;
 BlockedKernel ActiveBlockedKernel(int nq);
+
+// The portable kernels' query layout: per full 32 values of q, the 16 of even index then
+// the 16 of odd index (d / 32 · 32 floats written; the rest of q is read from q itself).
+void SplitPairs(const float* q, int d, float* out);
 
 // Values per bf16 query copy for the bf16 kernel: d rounded up to a multiple of 32.
 inline int Bf16QueryStride(int d) { return (d + 31) / 32 * 32; }

@@ -268,7 +268,8 @@ struct GateScratch::Impl {
   std::vector<std::uint32_t> cand_masks;
   std::vector<float> cand_scores;  // candidates × group size, screened
   TopK floor_top;                  // K-th best lower bound, per query in turn
-  // Blocked kernel: bf16 copies of the group's queries (bf16 dot kernel only); per query the
+  // Blocked kernel: the group's queries as the kernel takes them (bf16 copies for the bf16
+  // dot, SplitPairs for the portable kernels); per query the
   // top-K of the floors seen so far, its K-th (the running lower bound) and the rows kept
   // for exact rescoring with their screened ceilings.
   struct Kept {
@@ -276,6 +277,7 @@ struct GateScratch::Impl {
     float ceiling;
   };
   std::vector<std::uint16_t> q16;
+  std::vector<float> qsplit;
   std::vector<TopK> floor_tops;
   std::vector<std::vector<Kept>> kept;
 };
@@ -564,8 +566,11 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
     alignas(16) float low_bound[kBatchGroup];
     alignas(16) float qb_cols[kBatchGroup];
     const std::uint16_t* q16p[kBatchGroup];
+    const float* qsplitp[kBatchGroup];
     if (bf16_dot && screened) {
       s.q16.assign(static_cast<std::size_t>(gn) * static_cast<std::size_t>(q16_stride), 0);
+    } else if (screened && !legacy) {
+      s.qsplit.resize(static_cast<std::size_t>(gn) * static_cast<std::size_t>(dim));
     }
     for (int j = 0; j < gn; ++j) {
       qp[j] = z + static_cast<std::ptrdiff_t>(g0 + j) * dim;
@@ -579,6 +584,7 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
       low_bound[j] = -std::numeric_limits<float>::infinity();
       qb_cols[j] = qbound[j];
       q16p[j] = nullptr;
+      qsplitp[j] = nullptr;
       if (screened && !legacy) {
         s.floor_tops[j].Reset(k, per_trace);
         s.kept[j].clear();
@@ -586,6 +592,10 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
           std::uint16_t* h = s.q16.data() + static_cast<std::ptrdiff_t>(j) * q16_stride;
           screen::ToBf16Row(qp[j], static_cast<std::size_t>(dim), h);
           q16p[j] = h;
+        } else {
+          float* f = s.qsplit.data() + static_cast<std::ptrdiff_t>(j) * dim;
+          screen::SplitPairs(qp[j], dim, f);
+          qsplitp[j] = f;
         }
       }
     }
@@ -593,7 +603,7 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
       low_bound[j] = std::numeric_limits<float>::infinity();
       qb_cols[j] = 0.0f;
     }
-    const screen::BlockQueries bq{qp, q16p, gn, kBatchGroup};
+    const screen::BlockQueries bq{qp, qsplitp, q16p, gn, kBatchGroup};
     const int check_cols = (gn + 3) / 4 * 4;
     const std::uint32_t all_mask = gn == 32 ? ~0u : ((1u << gn) - 1u);
 

@@ -15,6 +15,14 @@
 // Cost: 2 bytes per key value more memory; in the worst case (every score within the
 // bound of the K-th) a row is read twice, 1.5x the bytes of the unscreened scan.
 //
+// Batched scans (GateKernel::kBlocked, the default): the screen of a group of up to
+// kBatchGroup queries runs like a small GEMM over the bf16 keys (gate_screen.h, "blocked
+// screen"): every row is read once for the group, with AVX512_BF16 dot instructions where
+// the CPU has them (the query then rounded to bf16 too, under a wider proven bound) and
+// portable clones elsewhere, chosen at run time. Pruning is online: each query's lower
+// bound of its K-th score rises during the scan, so only the few rows that can still
+// enter are kept for the exact pass. Results stay bitwise equal to the unscreened scan.
+//
 // Thread safety: const methods (searches, accessors) may run concurrently with each other;
 // mutation (Reserve, Append*, Clear, ShrinkToFit) needs exclusive access. Searches keep
 // their scratch in a GateScratch: pass one per thread, or pass none and a thread_local one

@@ -755,7 +755,11 @@ std::vector<float> BlockedScores(const std::vector<std::vector<float>>& keys,
   std::vector<std::uint16_t> q16(static_cast<std::size_t>(nq) * stride, 0);
   std::vector<const float*> qp;
   std::vector<const std::uint16_t*> qp16;
+  std::vector<float> split(static_cast<std::size_t>(nq) * d);
+  std::vector<const float*> qps;
   for (int j = 0; j < nq; ++j) {
+    screen::SplitPairs(queries[j].data(), d, split.data() + static_cast<std::ptrdiff_t>(j) * d);
+    qps.push_back(split.data() + static_cast<std::ptrdiff_t>(j) * d);
     screen::ToBf16Row(queries[j].data(), d, q16.data() + static_cast<std::ptrdiff_t>(j) * stride);
     qp.push_back(queries[j].data());
     qp16.push_back(q16.data() + static_cast<std::ptrdiff_t>(j) * stride);
@@ -768,7 +772,7 @@ std::vector<float> BlockedScores(const std::vector<std::vector<float>>& keys,
     return out;
   }
   *used = screen::ActiveBlockedKernel(nq);
-  used->block(k16.data(), d, nullptr, m, screen::BlockQueries{qp.data(), qp16.data(), nq, 0}, out.data());
+  used->block(k16.data(), d, nullptr, m, screen::BlockQueries{qp.data(), qps.data(), qp16.data(), nq, 0}, out.data());
   return out;
 }
 
