@@ -175,6 +175,11 @@ int main(int argc, char** argv) {
   std::vector<float> queries(static_cast<std::size_t>(64) * kDim);
   for (int q = 0; q < 64; ++q) RandomUnit(rng, queries.data() + q * kDim, kDim);
 
+  // Read before every timed batched search, so that each starts from the same cache state:
+  // 64 MB evicts what the previous search left (OLD leaves a buffer of every screened
+  // score of its scan, whose dirty lines would otherwise be written back during the next
+  // search and bill it).
+  std::vector<float> flush(static_cast<std::size_t>(16) << 20, 1.0f);
   double base_ns_per_row = 0.0;
   for (const std::int64_t n : sizes) {
     const long rss0 = VmRssKb();
@@ -320,6 +325,7 @@ int main(int argc, char** argv) {
     // kernel and with the portable one forced) side by side: per repetition every variant
     // runs Q = 1, 4, 16 back to back, so all see the same machine state; the ratio is the
     // median over repetitions of (Q = 16 time / 16) / (Q = 1 time) of the same variant.
+    // Each timed search starts after a 64 MB read (`flush`).
     {
       struct Variant {
         const char* label;
@@ -355,6 +361,7 @@ int main(int argc, char** argv) {
           gate.SetKernel(variants[v].kernel);
           tb::screen::SetScreenPath(variants[v].path);
           for (int a = 0; a < 3; ++a) {
+            g_sink = g_sink + StreamSum(flush.data(), flush.size());
             const auto t0 = Clock::now();
             auto r = gate.SearchSuccessBatch(q, nqs[a], kDim, kPos, all, &scratch);
             tq[v][a].push_back(Seconds(t0, Clock::now()));
@@ -401,6 +408,7 @@ int main(int argc, char** argv) {
       for (int i = 0; i < std::max(5, reps / 4); ++i) {
         const float* q = queries.data() + (i % 4) * kDim;
         for (int a = 0; a < 3; ++a) {
+          g_sink = g_sink + StreamSum(flush.data(), flush.size());
           const auto t0 = Clock::now();
           auto r = gate.SearchSuccessBatch(q, nqs[a], kDim, kPos, all, &scratch);
           tq[a].push_back(Seconds(t0, Clock::now()));
