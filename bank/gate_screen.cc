@@ -557,6 +557,35 @@ const Cpu& DetectCpu() {
 
 bool CpuHasBf16Dot() { return DetectCpu().bf16; }
 
+namespace {
+
+// One or two queries: the legacy screen's kernel (one row at a time, queries in pairs), to
+// the blocked kernels' output layout. Both are bound by memory there, and it measured
+// about 10% faster than the 8-row blocked tiles at 300k rows.
+void BlockRowwise(const std::uint16_t* keys, int d, const std::int32_t* idx, int m,
+                  const BlockQueries& q, float* out) {
+  const int ld = q.ld > 0 ? q.ld : q.nq;
+  if (ld == q.nq) {
+    ScreenBlock(keys, d, idx, m, q.q, q.nq, out);
+    return;
+  }
+  constexpr int kChunk = 64;
+  float part[kChunk * 2];
+  for (int t0 = 0; t0 < m; t0 += kChunk) {
+    const int tm = std::min(kChunk, m - t0);
+    if (idx != nullptr) {
+      ScreenBlock(keys, d, idx + t0, tm, q.q, q.nq, part);
+    } else {
+      ScreenBlock(keys + static_cast<std::ptrdiff_t>(t0) * d, d, nullptr, tm, q.q, q.nq, part);
+    }
+    for (int t = 0; t < tm; ++t) {
+      for (int j = 0; j < q.nq; ++j) out[static_cast<std::ptrdiff_t>(t0 + t) * ld + j] = part[t * q.nq + j];
+    }
+  }
+}
+
+}  // namespace
+
 BlockedKernel ActiveBlockedKernel(int nq) {
   const ScreenPath path = screen_path();
   BlockedKernel k;
@@ -567,7 +596,10 @@ BlockedKernel ActiveBlockedKernel(int nq) {
   const Cpu& cpu = DetectCpu();
   const bool bf16 = cpu.bf16 && ((path == ScreenPath::kAuto && nq >= kBf16MinQueries) ||
                                  path == ScreenPath::kBf16);
-  if (bf16) {
+  if (!bf16 && nq < kBf16MinQueries && path != ScreenPath::kBf16) {
+    k.name = "rowwise (legacy screen kernel)";
+    k.block = &BlockRowwise;
+  } else if (bf16) {
     k.name = "avx512_bf16 vdpbf16ps";
     k.bf16_queries = true;
     k.block = &BlockBf16;
@@ -579,7 +611,10 @@ BlockedKernel ActiveBlockedKernel(int nq) {
     k.block = &BlockV3;
   }
 #else
-  (void)nq;
+  if (nq < kBf16MinQueries) {
+    k.name = "rowwise (legacy screen kernel)";
+    k.block = &BlockRowwise;
+  }
 #endif
   return k;
 }

@@ -41,12 +41,12 @@ void ScreenBlock(const std::uint16_t* keys, int d, const std::int32_t* idx, int 
 //    FMA), x86-64-v3 (8 lanes, FMA) and a baseline (4 lanes); bound ScreenErrorFactor,
 //    the same as the legacy screen's.
 
-// Which blocked kernel runs. kAuto: the bf16 dot where the CPU has AVX512_BF16 and the
-// group has at least kBf16MinQueries queries, else the best portable clone (one or two
-// queries are bound by memory, where the portable kernel is as fast and its bound, with
-// the query unrounded, half as wide). kBf16: the bf16 dot for every group size (where the
-// CPU lacks it, as kPortable). kPortable: the best portable clone. kBaseline: the baseline
-// clone.
+// Which kernel runs. kAuto: for groups of at least kBf16MinQueries queries the bf16 dot
+// where the CPU has AVX512_BF16, else the best portable clone; for one or two queries the
+// legacy screen's row-at-a-time kernel (ScreenBlock: bound by memory there, where it is the
+// fastest, and its bound, the query unrounded, is half the bf16 dot's). kPortable: the
+// same without the bf16 dot. kBf16: the bf16 dot for every group size (where the CPU lacks
+// it, as kPortable). kBaseline: the baseline blocked clone for every group size.
 enum class ScreenPath : int { kAuto = 0, kPortable = 1, kBaseline = 2, kBf16 = 3 };
 
 // Overrides the dispatch for the whole process (tests and benchmarks; thread-safe, takes
