@@ -101,9 +101,11 @@ enum class GateKernel {
   // them), and prunes online: each query's lower bound of its K-th score rises during the
   // scan, and only rows whose screened ceiling reaches it are kept for exact rescoring.
   kBlocked,
-  // The screen as it was before: pairs of queries over float queries, every screened
-  // score of the whole scan buffered, then the lower bound and the exact pass. Kept so that
-  // the bench can run old and new side by side.
+  // The scans as they were before: the screen runs pairs of float queries, buffers every
+  // screened score of the whole scan, then computes the lower bound and the exact pass;
+  // unscreened batches use the narrow (AVX2/SSE2) exact kernel only, where kBlocked takes
+  // AVX-512 tiles of 4 rows × 2 queries (same bits). Kept so that the bench can run old and
+  // new side by side.
   kLegacy,
 };
 

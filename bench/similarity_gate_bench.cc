@@ -400,27 +400,44 @@ int main(int argc, char** argv) {
       std::printf("  OLD == NEW == NEW portable on every Q=16 batch: %s\n", same ? "yes" : "NO");
     }
     {
-      // Unscreened: the exact kernel (the same under both GateKernels), for reference.
+      // Unscreened (the exact kernel): OLD (narrow clones, pairs of queries over 16-row
+      // tiles) and NEW (AVX-512 tiles of 4 rows × 2 queries where the CPU has them; the
+      // same bits), interleaved per repetition like the screened variants.
       gate.SetScreening(false);
-      std::vector<double> tq[3];
-      std::vector<double> r16;
+      std::vector<double> tq[2][3];
+      std::vector<double> r16[2];
+      bool same = true;
       const int nqs[] = {1, 4, 16};
       for (int i = 0; i < std::max(5, reps / 4); ++i) {
         const float* q = queries.data() + (i % 4) * kDim;
-        for (int a = 0; a < 3; ++a) {
-          g_sink = g_sink + StreamSum(flush.data(), flush.size());
-          const auto t0 = Clock::now();
-          auto r = gate.SearchSuccessBatch(q, nqs[a], kDim, kPos, all, &scratch);
-          tq[a].push_back(Seconds(t0, Clock::now()));
-          g_sink = g_sink + (*r)[0].front().similarity;
+        std::vector<std::vector<tb::GateHit>> ref16;
+        for (int vi = 0; vi < 2; ++vi) {
+          const int v = (vi + i) % 2;
+          gate.SetKernel(v == 0 ? tb::GateKernel::kLegacy : tb::GateKernel::kBlocked);
+          for (int a = 0; a < 3; ++a) {
+            g_sink = g_sink + StreamSum(flush.data(), flush.size());
+            const auto t0 = Clock::now();
+            auto r = gate.SearchSuccessBatch(q, nqs[a], kDim, kPos, all, &scratch);
+            tq[v][a].push_back(Seconds(t0, Clock::now()));
+            g_sink = g_sink + (*r)[0].front().similarity;
+            if (nqs[a] == 16) {
+              if (vi == 0) ref16 = *r;
+              same = same && *r == ref16;
+            }
+          }
+          r16[v].push_back(tq[v][2].back() / 16.0 / tq[v][0].back());
         }
-        r16.push_back(tq[2].back() / 16.0 / tq[0].back());
       }
+      gate.SetKernel(tb::GateKernel::kBlocked);
       gate.SetScreening(true);
-      std::printf("  batched success, unscreened (exact kernel, unchanged): Q=1 %.3f ms  Q=4 %.3f ms  "
-                  "Q=16 %.3f ms per query (x%.3f)\n",
-                  Summarize(tq[0]).median * 1e3, Summarize(tq[1]).median * 1e3 / 4,
-                  Summarize(tq[2]).median * 1e3 / 16, Summarize(r16).median);
+      for (int v = 0; v < 2; ++v) {
+        std::printf("  batched success, unscreened, %s Q=1 %7.3f ms  Q=4 %7.3f ms  Q=16 %7.3f ms per query "
+                    "(x%.3f)\n",
+                    v == 0 ? "OLD narrow kernel " : "NEW AVX-512 tiles ", Summarize(tq[v][0]).median * 1e3,
+                    Summarize(tq[v][1]).median * 1e3 / 4, Summarize(tq[v][2]).median * 1e3 / 16,
+                    Summarize(r16[v]).median);
+      }
+      std::printf("  unscreened OLD == NEW on every Q=16 batch: %s\n", same ? "yes" : "NO");
     }
     std::printf("  loadavg after N = %lld: %s\n", static_cast<long long>(n), LoadAvg().c_str());
     gate.Clear();
