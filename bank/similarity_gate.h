@@ -15,6 +15,14 @@
 // Cost: 2 bytes per key value more memory; in the worst case (every score within the
 // bound of the K-th) a row is read twice, 1.5x the bytes of the unscreened scan.
 //
+// Batched scans (GateKernel::kBlocked, the default): the screen of a group of up to
+// kBatchGroup queries runs like a small GEMM over the bf16 keys (gate_screen.h, "blocked
+// screen"): every row is read once for the group, with AVX512_BF16 dot instructions where
+// the CPU has them (the query then rounded to bf16 too, under a wider proven bound) and
+// portable clones elsewhere, chosen at run time. Pruning is online: each query's lower
+// bound of its K-th score rises during the scan, so only the few rows that can still
+// enter are kept for the exact pass. Results stay bitwise equal to the unscreened scan.
+//
 // Thread safety: const methods (searches, accessors) may run concurrently with each other;
 // mutation (Reserve, Append*, Clear, ShrinkToFit) needs exclusive access. Searches keep
 // their scratch in a GateScratch: pass one per thread, or pass none and a thread_local one
@@ -86,6 +94,21 @@ class GateScratch {
   std::unique_ptr<Impl> impl_;
 };
 
+// Which scan a gate runs. Results are bitwise the same with either; only speed differs.
+enum class GateKernel {
+  // The default (issue 14): the screen scores a block of rows × the group's queries like a
+  // small GEMM (gate_screen.h, "blocked screen"; bf16 dot instructions where the CPU has
+  // them), and prunes online: each query's lower bound of its K-th score rises during the
+  // scan, and only rows whose screened ceiling reaches it are kept for exact rescoring.
+  kBlocked,
+  // The scans as they were before: the screen runs pairs of float queries, buffers every
+  // screened score of the whole scan, then computes the lower bound and the exact pass;
+  // unscreened batches use the narrow (AVX2/SSE2) exact kernel only, where kBlocked takes
+  // AVX-512 tiles of 4 rows × 2 queries (same bits). Kept so that the bench can run old and
+  // new side by side.
+  kLegacy,
+};
+
 class SimilarityGate {
  public:
   // Queries and rows must have exactly key_dim (> 0) floats. Screening starts on.
@@ -95,11 +118,19 @@ class SimilarityGate {
   // Results are the same either way; only speed and memory differ. Mutation.
   void SetScreening(bool on);
   bool screening() const { return screening_; }
+  // Selects the scan (default kBlocked). Mutation: not while a search runs.
+  void SetKernel(GateKernel kernel) { kernel_ = kernel; }
+  GateKernel kernel() const { return kernel_; }
 
   // Relative error bound of a screened score: |exact − screened| <= factor·‖k‖·‖q‖
   // (plus kScreenAbsSlack), for key_dim terms. Exposed for the tests.
   static float ScreenErrorFactor(std::int32_t key_dim);
   static constexpr float kScreenAbsSlack = 1e-30f;
+  // The same for the bf16 dot kernel (AVX512_BF16), which rounds the query to bf16 as well
+  // and flushes denormals: |exact − screened| <= factor·‖k‖·‖q‖ + ScreenAbsSlackBf16Dot
+  // (docs/bank.md derives both). About twice ScreenErrorFactor.
+  static float ScreenErrorFactorBf16Dot(std::int32_t key_dim);
+  static float ScreenAbsSlackBf16Dot(std::int32_t key_dim);
 
   // Floats per key and per query.
   std::int32_t key_dim() const { return key_dim_; }
@@ -196,6 +227,7 @@ class SimilarityGate {
 
   std::int32_t key_dim_;
   bool screening_ = true;
+  GateKernel kernel_ = GateKernel::kBlocked;
   Part success_;
   Part failure_;
 };
