@@ -126,7 +126,12 @@ void Server::WorkerLoop() {
       ++idle_;
       work_cv_.wait(lock, [this] { return !queue_.empty() || !waiting_role_taken_ || stop_requested_.load(); });
       --idle_;
-      if (!queue_.empty()) {
+      // Nobody reads and no other thread is free to: read rather than run, so that requests
+      // are still received, timed and refused while every other thread is busy (at most
+      // threads - 1 run at once); the queued ones go to the next thread that comes free.
+      const bool must_read =
+          !waiting_role_taken_ && idle_ == 0 && options_.threads > 1 && !stop_requested_.load();
+      if (!queue_.empty() && !must_read) {
         job = std::move(queue_.front());
         queue_.pop_front();
         queued_bytes_ -= job.request.size();
@@ -137,6 +142,7 @@ void Server::WorkerLoop() {
         continue;
       }
       if (stop_requested_.load()) return;  // nothing queued is left behind: reads stop with the flag
+      if (waiting_role_taken_) continue;    // a job went to another thread first
       waiting_role_taken_ = true;
     }
     // The waiting role, until this thread has a request of its own to run.

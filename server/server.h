@@ -4,7 +4,10 @@
 // and the queue limit, and each message's role from its Curve User-Id), hands the waiting
 // role to another thread, and runs the first request itself; further requests go to a
 // queue that the other threads take from. A thread that finishes a request sends its reply
-// on the socket itself. So a lone request costs no hand-off between threads of the server:
+// on the socket itself; while every other thread is busy, one thread keeps reading rather
+// than running (at most threads - 1 requests run at once, so requests are still received,
+// timed from receipt and refused past the queue limit). So a lone request costs no hand-off
+// between threads of the server:
 // the thread that read it runs it and replies (docs/operations.md §7, "The round trip").
 // The socket is used by one thread at a time (`socket_mu_`); the waiting thread polls the
 // socket's ZMQ_FD without touching the socket, and every thread that used the socket reads
