@@ -321,6 +321,25 @@ int main(int argc, char** argv) {
                 ns_per_row, ns_per_row / base_ns_per_row, static_cast<long long>(sizes.front()),
                 stream_ns_per_row);
 
+    // One repetition of one variant (kernel and screen path set by the caller): Q = 1, 4, 16
+    // back to back, each after the 64 MB read; the times go to tq[0..2], and the Q = 16
+    // result is compared with the repetition's first variant's (`ref16`).
+    auto TimeQ1To16 = [&](const float* q, std::vector<double> (&tq)[3], bool first_variant,
+                          std::vector<std::vector<tb::GateHit>>* ref16, bool* same) {
+      const int nqs[] = {1, 4, 16};
+      for (int a = 0; a < 3; ++a) {
+        g_sink = g_sink + StreamSum(flush.data(), flush.size());
+        const auto t0 = Clock::now();
+        auto r = gate.SearchSuccessBatch(q, nqs[a], kDim, kPos, all, &scratch);
+        tq[a].push_back(Seconds(t0, Clock::now()));
+        g_sink = g_sink + (*r)[0].front().similarity;
+        if (nqs[a] == 16) {
+          if (first_variant) *ref16 = *r;
+          *same = *same && *r == *ref16;
+        }
+      }
+    };
+
     // Batched success, OLD (GateKernel::kLegacy) and NEW (kBlocked, with the dispatch's
     // kernel and with the portable one forced) side by side: per repetition every variant
     // runs Q = 1, 4, 16 back to back, so all see the same machine state; the ratio is the
@@ -345,7 +364,6 @@ int main(int argc, char** argv) {
           {"NEW blocked, portable forced", tb::GateKernel::kBlocked, tb::screen::ScreenPath::kPortable},
       };
       constexpr int kNv = 3;
-      const int nqs[] = {1, 4, 16};
       std::vector<double> tq[kNv][3];
       std::vector<double> r16[kNv];
       std::vector<double> r4[kNv];
@@ -360,17 +378,7 @@ int main(int argc, char** argv) {
           const int v = (vi + i) % kNv;
           gate.SetKernel(variants[v].kernel);
           tb::screen::SetScreenPath(variants[v].path);
-          for (int a = 0; a < 3; ++a) {
-            g_sink = g_sink + StreamSum(flush.data(), flush.size());
-            const auto t0 = Clock::now();
-            auto r = gate.SearchSuccessBatch(q, nqs[a], kDim, kPos, all, &scratch);
-            tq[v][a].push_back(Seconds(t0, Clock::now()));
-            g_sink = g_sink + (*r)[0].front().similarity;
-            if (nqs[a] == 16) {
-              if (vi == 0) ref16 = *r;
-              same = same && *r == ref16;
-            }
-          }
+          TimeQ1To16(q, tq[v], vi == 0, &ref16, &same);
           const std::size_t last = tq[v][0].size() - 1;
           r4[v].push_back(tq[v][1][last] / 4.0 / tq[v][0][last]);
           r16[v].push_back(tq[v][2][last] / 16.0 / tq[v][0][last]);
@@ -407,24 +415,13 @@ int main(int argc, char** argv) {
       std::vector<double> tq[2][3];
       std::vector<double> r16[2];
       bool same = true;
-      const int nqs[] = {1, 4, 16};
       for (int i = 0; i < std::max(5, reps / 4); ++i) {
         const float* q = queries.data() + (i % 4) * kDim;
         std::vector<std::vector<tb::GateHit>> ref16;
         for (int vi = 0; vi < 2; ++vi) {
           const int v = (vi + i) % 2;
           gate.SetKernel(v == 0 ? tb::GateKernel::kLegacy : tb::GateKernel::kBlocked);
-          for (int a = 0; a < 3; ++a) {
-            g_sink = g_sink + StreamSum(flush.data(), flush.size());
-            const auto t0 = Clock::now();
-            auto r = gate.SearchSuccessBatch(q, nqs[a], kDim, kPos, all, &scratch);
-            tq[v][a].push_back(Seconds(t0, Clock::now()));
-            g_sink = g_sink + (*r)[0].front().similarity;
-            if (nqs[a] == 16) {
-              if (vi == 0) ref16 = *r;
-              same = same && *r == ref16;
-            }
-          }
+          TimeQ1To16(q, tq[v], vi == 0, &ref16, &same);
           r16[v].push_back(tq[v][2].back() / 16.0 / tq[v][0].back());
         }
       }

@@ -127,18 +127,22 @@ StageTotals FetchStages(Connection& admin) {
   return out;
 }
 
+// The mean time (ms) of `method`.`stage` between two scrapes of the counters; 0 if none ran.
+double StageMean(const StageTotals& before, const StageTotals& after, const std::string& method,
+                 const std::string& stage) {
+  const std::string key = method + "." + stage;
+  const auto a = after.find(key);
+  if (a == after.end()) return 0.0;
+  const auto b = before.find(key);
+  const double n = a->second.first - (b == before.end() ? 0.0 : b->second.first);
+  const double t = a->second.second - (b == before.end() ? 0.0 : b->second.second);
+  return n > 0 ? t / n : 0.0;
+}
+
 // Where a level's mean round trip went: the server's stages (means over the level, from the
 // counters' differences) and the rest, outside the server (the client's measured wire time).
 void PrintStages(const char* method, const StageTotals& before, const StageTotals& after, const Level& l) {
-  auto mean = [&](const std::string& stage) {
-    const std::string key = std::string(method) + "." + stage;
-    const auto a = after.find(key);
-    if (a == after.end()) return 0.0;
-    const auto b = before.find(key);
-    const double n = a->second.first - (b == before.end() ? 0.0 : b->second.first);
-    const double t = a->second.second - (b == before.end() ? 0.0 : b->second.second);
-    return n > 0 ? t / n : 0.0;
-  };
+  auto mean = [&](const std::string& stage) { return StageMean(before, after, method, stage); };
   double wire = 0, rtt = 0;
   for (double v : l.s.wire_us) wire += v;
   for (double v : l.s.rtt_us) rtt += v;
@@ -410,12 +414,7 @@ int Run(const Options& o) {
       const auto st = level_stages.find(1);
       if (st != level_stages.end()) {
         auto mean = [&](const std::string& stage) {
-          const auto a = st->second.second.find("Retrieve." + stage);
-          const auto b = st->second.first.find("Retrieve." + stage);
-          if (a == st->second.second.end()) return 0.0;
-          const double n = a->second.first - (b == st->second.first.end() ? 0.0 : b->second.first);
-          const double t = a->second.second - (b == st->second.first.end() ? 0.0 : b->second.second);
-          return n > 0 ? t / n : 0.0;
+          return StageMean(st->second.first, st->second.second, "Retrieve", stage);
         };
         const double total = mean("engine.total"), scan = mean("engine.success_search");
         if (scan > 0) {

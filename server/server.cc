@@ -114,6 +114,13 @@ void Server::Stop() {
   context_.close();
 }
 
+Server::Job Server::PopLocked() {
+  Job job = std::move(queue_.front());
+  queue_.pop_front();
+  queued_bytes_ -= job.request.size();
+  return job;
+}
+
 void Server::Wake(std::size_t n) {
   for (std::size_t i = 0; i < n; ++i) work_cv_.notify_one();
 }
@@ -132,9 +139,7 @@ void Server::WorkerLoop() {
       const bool must_read =
           !waiting_role_taken_ && idle_ == 0 && options_.threads > 1 && !stop_requested_.load();
       if (!queue_.empty() && !must_read) {
-        job = std::move(queue_.front());
-        queue_.pop_front();
-        queued_bytes_ -= job.request.size();
+        job = PopLocked();
         // Nobody may be polling while every thread was busy: let an idle one take the role.
         if (!waiting_role_taken_ || !queue_.empty()) work_cv_.notify_one();
         lock.unlock();
@@ -156,9 +161,7 @@ void Server::WorkerLoop() {
       // reader, so that requests are still received, timed and, past the queue limit,
       // refused; the queued ones go to the first thread that comes free.
       if (queue_.empty() || (idle_ == 0 && options_.threads > 1)) continue;
-      job = std::move(queue_.front());
-      queue_.pop_front();
-      queued_bytes_ -= job.request.size();
+      job = PopLocked();
       left = queue_.size();
       have_job = true;
     }

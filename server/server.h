@@ -84,6 +84,8 @@ class Server {
   std::size_t ReadRequestsLocked();
   // With socket_mu_ held: sends route + reply on the ROUTER.
   void SendLocked(std::vector<zmq::message_t>& route, zmq::message_t& reply);
+  // With mu_ held and queue_ not empty: takes the oldest queued request.
+  Job PopLocked();
   // Wakes up to `n` threads waiting for work (or for the waiting role).
   void Wake(std::size_t n);
 

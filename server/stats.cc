@@ -55,13 +55,18 @@ void ServerStats::Record(std::string_view method, StatusCode code, std::int64_t 
   ++e.requests;
   const auto c = static_cast<std::size_t>(code);
   if (code != StatusCode::kOk) ++e.errors[c < e.errors.size() ? c : static_cast<std::size_t>(StatusCode::kUnknown)];
-  if (e.ring.size() < reservoir_) {
-    e.ring.push_back(latency_us);
+  e.AddLocked(latency_us, reservoir_);
+}
+
+void ServerStats::Entry::AddLocked(std::int64_t us, std::size_t reservoir) {
+  if (ring.size() < reservoir) {
+    ring.push_back(us);
   } else {
-    e.ring[e.next] = latency_us;
+    ring[next] = us;
   }
-  e.next = (e.next + 1) % reservoir_;
-  e.max_us = std::max(e.max_us, latency_us);
+  next = (next + 1) % reservoir;
+  max_us = std::max(max_us, us);
+  sum_us += us;
 }
 
 std::vector<MethodSnapshot> ServerStats::Snapshot() const {
@@ -103,14 +108,7 @@ void ServerStats::RecordStage(std::string_view method, std::string_view stage, s
   us = std::max<std::int64_t>(us, 0);
   std::lock_guard<std::mutex> lock(e.mu);
   ++e.requests;
-  if (e.ring.size() < reservoir_) {
-    e.ring.push_back(us);
-  } else {
-    e.ring[e.next] = us;
-  }
-  e.next = (e.next + 1) % reservoir_;
-  e.max_us = std::max(e.max_us, us);
-  e.sum_us += us;
+  e.AddLocked(us, reservoir_);
 }
 
 std::vector<StageSnapshot> ServerStats::StageSnapshots() const {

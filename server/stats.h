@@ -87,7 +87,9 @@ class ServerStats {
     std::vector<std::int64_t> ring;           // latencies, microseconds
     std::size_t next = 0;                     // ring slot written next
     std::int64_t max_us = 0;
-    std::int64_t sum_us = 0;  // stages only
+    std::int64_t sum_us = 0;  // read for stages only
+    // With mu held: one timing (>= 0) into the ring of `reservoir` slots, max and sum.
+    void AddLocked(std::int64_t us, std::size_t reservoir);
   };
   Entry& Find(std::string_view method);
 
