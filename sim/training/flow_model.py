@@ -148,3 +148,141 @@ def load(path):
     model.load_state_dict(state)
     model.eval()
     return model, meta, sha
+
+
+# ---------------------------------------------------------------------------------------
+# flow_objects: an object-centric flow network for the packing task's 32-float observation
+# (docs/mujoco-policy.md, "The object-centric network"). Every object is a token in the
+# gripper's and the target's frame, encoded by shared weights together with the context
+# (gripper, box, noisy chunk, time); an attention over the tokens picks the object the chunk
+# is about and passes its features (and its raw relative position) to the output layers, so
+# "go to object k" is the same function for every k and every layout.
+
+OBJECTS_ARCH = "flow_objects"
+OBS_LAYOUT = "packing32"
+NUM_OBJECTS = 4
+GLOBAL_DIM = 16
+TOKEN_DIM = 15
+
+
+def packing_features(obs):
+    """obs: raw (B, 32) packing observations (policy_obs layout). Returns (global (B, 16),
+    tokens (B, 4, 15)); float32 subtractions only, in the same order as the C++ net.
+      global: ee(3), target(3), target-ee(3), gap, g, box-ee (xy), box-target (xy), step
+      token k: obj-ee(3), obj-target(3), obj-box (xy), obj z, in_box, visible, one-hot k(4)"""
+    ee, tgt = obs[:, 0:3], obs[:, 3:6]
+    box = obs[:, 8:10]
+    glob = torch.cat([ee, tgt, tgt - ee, obs[:, 6:8], box - ee[:, :2], box - tgt[:, :2], obs[:, 30:31]], 1)
+    toks = []
+    for k in range(NUM_OBJECTS):
+        o = obs[:, 10 + 5 * k:13 + 5 * k]
+        onehot = torch.zeros(obs.shape[0], NUM_OBJECTS, dtype=obs.dtype)
+        onehot[:, k] = 1.0
+        toks.append(torch.cat([o - ee, o - tgt, o[:, :2] - box, o[:, 2:3], obs[:, 13 + 5 * k:15 + 5 * k], onehot], 1))
+    return glob, torch.stack(toks, 1)
+
+
+class FlowObjects(nn.Module):
+    """v(obs, A_t, t):
+        c   = GELU(ctx.1(GELU(ctx.0([zg, vec(A_t), temb(t)]))))
+        e_k = GELU(tok.1(GELU(tok.0([zt_k, c]))))            k = 0..3, shared weights
+        a   = softmax_k(attn(e_k))
+        v   = out.1(GELU(out.0([c, sum_k a_k e_k, mean_k e_k, sum_k a_k zt_k])))
+    zg, zt_k: the features of packing_features z-scored with the training data's statistics
+    (token statistics shared by the four objects)."""
+
+    def __init__(self, horizon, action_dim, hidden_dim=128, time_dim=32, time_min_period=4e-3,
+                 time_max_period=4.0):
+        super().__init__()
+        if time_dim % 2:
+            raise ValueError("time_dim must be even")
+        self.obs_dim, self.horizon, self.action_dim = 32, horizon, action_dim
+        self.hidden_dim, self.time_dim = hidden_dim, time_dim
+        self.time_min_period, self.time_max_period = time_min_period, time_max_period
+        h, chunk = hidden_dim, horizon * action_dim
+        self.ctx = nn.ModuleList([nn.Linear(GLOBAL_DIM + chunk + time_dim, h), nn.Linear(h, h)])
+        self.tok = nn.ModuleList([nn.Linear(TOKEN_DIM + h, h), nn.Linear(h, h)])
+        self.attn = nn.Linear(h, 1)
+        self.out = nn.ModuleList([nn.Linear(3 * h + TOKEN_DIM, h), nn.Linear(h, chunk)])
+        self.act = nn.GELU()
+        self.register_buffer("global_mean", torch.zeros(GLOBAL_DIM))
+        self.register_buffer("global_std", torch.ones(GLOBAL_DIM))
+        self.register_buffer("token_mean", torch.zeros(TOKEN_DIM))
+        self.register_buffer("token_std", torch.ones(TOKEN_DIM))
+        # Raw observation statistics (for the file's openpi "state" entry; not used here).
+        self.register_buffer("obs_mean", torch.zeros(32))
+        self.register_buffer("obs_std", torch.ones(32))
+
+    def set_feature_stats(self, obs):
+        glob, toks = packing_features(obs)
+        self.global_mean.copy_(glob.mean(0))
+        self.global_std.copy_(torch.clamp(glob.std(0, unbiased=False), min=1e-3))
+        flat = toks.reshape(-1, TOKEN_DIM)
+        self.token_mean.copy_(flat.mean(0))
+        self.token_std.copy_(torch.clamp(flat.std(0, unbiased=False), min=1e-3))
+
+    def forward(self, obs, a_t, t, fast=False):
+        b = obs.shape[0]
+        glob, toks = packing_features(obs)
+        zg = (glob - self.global_mean) / (self.global_std + EPS)
+        zt = (toks - self.token_mean) / (self.token_std + EPS)
+        temb = time_embedding(t, self.time_dim, self.time_min_period, self.time_max_period)
+        c = self.act(linear(torch.cat([zg, a_t.reshape(b, -1), temb], 1), self.ctx[0], fast))
+        c = self.act(linear(c, self.ctx[1], fast))
+        h = self.hidden_dim
+        x = torch.cat([zt, c[:, None, :].expand(b, NUM_OBJECTS, h)], 2).reshape(b * NUM_OBJECTS, -1)
+        e = self.act(linear(self.act(linear(x, self.tok[0], fast)), self.tok[1], fast))
+        logits = linear(e, self.attn, fast).reshape(b, NUM_OBJECTS)
+        a = torch.softmax(logits, 1)
+        e = e.reshape(b, NUM_OBJECTS, h)
+        pooled = (a[:, :, None] * e).sum(1)
+        mean = e.mean(1)
+        picked = (a[:, :, None] * zt).sum(1)
+        y = self.act(linear(torch.cat([c, pooled, mean, picked], 1), self.out[0], fast))
+        return linear(y, self.out[1], fast).reshape(b, self.horizon, self.action_dim)
+
+    sample = FlowMLP.sample
+
+
+def save_objects(path, model, action_norm, stats_json, extra_metadata=None):
+    tensors = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()
+               if k.split(".")[0] in ("ctx", "tok", "attn", "out")}
+    for k in ("global_mean", "global_std", "token_mean", "token_std"):
+        tensors["features." + k] = getattr(model, k).detach().cpu().numpy()
+    meta = {
+        "traceflow.arch": OBJECTS_ARCH,
+        "traceflow.obs_layout": OBS_LAYOUT,
+        "traceflow.obs_dim": "32",
+        "traceflow.horizon": str(model.horizon),
+        "traceflow.action_dim": str(model.action_dim),
+        "traceflow.hidden_dim": str(model.hidden_dim),
+        "traceflow.time_dim": str(model.time_dim),
+        "traceflow.time_min_period": repr(float(model.time_min_period)),
+        "traceflow.time_max_period": repr(float(model.time_max_period)),
+        "traceflow.gelu": "erf",
+        "traceflow.action_norm": action_norm,
+        "traceflow.norm_stats": stats_json,
+    }
+    meta.update(extra_metadata or {})
+    return safetensors_io.write(path, tensors, meta)
+
+
+def load_any(path):
+    """Returns (model, metadata, sha256) for a flow_mlp or a flow_objects file."""
+    tensors, meta, sha = safetensors_io.read(path)
+    if meta.get("traceflow.arch") == ARCH:
+        return load(path)
+    if meta.get("traceflow.arch") != OBJECTS_ARCH:
+        raise ValueError(f"{path}: traceflow.arch is {meta.get('traceflow.arch')!r}")
+    model = FlowObjects(int(meta["traceflow.horizon"]), int(meta["traceflow.action_dim"]),
+                        int(meta["traceflow.hidden_dim"]), int(meta["traceflow.time_dim"]),
+                        float(meta["traceflow.time_min_period"]), float(meta["traceflow.time_max_period"]))
+    stats = json.loads(meta["traceflow.norm_stats"])["norm_stats"]
+    state = {k: torch.from_numpy(v.copy()) for k, v in tensors.items() if not k.startswith("features.")}
+    for k in ("global_mean", "global_std", "token_mean", "token_std"):
+        state[k] = torch.from_numpy(tensors["features." + k].copy())
+    state["obs_mean"] = torch.tensor(stats["state"]["mean"], dtype=torch.float32)
+    state["obs_std"] = torch.tensor(stats["state"]["std"], dtype=torch.float32)
+    model.load_state_dict(state)
+    model.eval()
+    return model, meta, sha

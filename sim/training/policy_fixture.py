@@ -18,6 +18,26 @@ import head_model  # noqa: E402
 import safetensors_io  # noqa: E402
 
 
+def objects_observations(model, rng, rows):
+    """Packing observations whose flow_objects features lie around the training data's:
+    independent raw floats would put target − fingertip etc. tens of stds out (|v| ~ 100)."""
+    gm, gs = model.global_mean.numpy(), model.global_std.numpy()
+    tm, ts = model.token_mean.numpy(), model.token_std.numpy()
+    normal = lambda m, s: m + s * rng.normal(size=(rows, len(m)))  # noqa: E731
+    obs = np.zeros((rows, 32))
+    ee = normal(gm[0:3], gs[0:3])
+    obs[:, 0:3] = ee
+    obs[:, 3:6] = ee + normal(gm[6:9], gs[6:9])
+    obs[:, 6:8] = normal(gm[9:11], gs[9:11])
+    obs[:, 8:10] = ee[:, :2] + normal(gm[11:13], gs[11:13])
+    for k in range(4):
+        obs[:, 10 + 5 * k:13 + 5 * k] = ee + normal(tm[0:3], ts[0:3])
+        obs[:, 13 + 5 * k:15 + 5 * k] = (rng.uniform(size=(rows, 2)) < tm[9:11]).astype(float)
+    obs[:, 30] = normal(gm[15:16], gs[15:16])[:, 0]
+    obs[:, 31] = 1.0
+    return obs.astype(np.float32)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights", required=True, help="policy or head .safetensors")
@@ -28,10 +48,13 @@ def main(argv=None):
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
     _, meta, sha = safetensors_io.read(args.weights)
-    if meta.get("traceflow.arch") == flow_model.ARCH:
-        model, _, _ = flow_model.load(args.weights)
-        # Observations around the data's scale: mean + std * N(0, 1).
-        obs = (model.obs_mean.numpy() + model.obs_std.numpy() * rng.normal(size=(args.rows, model.obs_dim))).astype(np.float32)
+    if meta.get("traceflow.arch") in (flow_model.ARCH, flow_model.OBJECTS_ARCH):
+        model, _, _ = flow_model.load_any(args.weights)
+        if isinstance(model, flow_model.FlowObjects):
+            obs = objects_observations(model, rng, args.rows)
+        else:
+            # Observations around the data's scale: mean + std * N(0, 1).
+            obs = (model.obs_mean.numpy() + model.obs_std.numpy() * rng.normal(size=(args.rows, model.obs_dim))).astype(np.float32)
         a_t = rng.normal(size=(args.rows, model.horizon, model.action_dim)).astype(np.float32)
         t = rng.uniform(0, 1, size=args.rows).astype(np.float32)
         t[:2] = [1.0, 0.0]  # the ends of the path

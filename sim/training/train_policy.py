@@ -73,6 +73,9 @@ def main(argv=None):
     ap.add_argument("--lr", type=float, default=1e-3, help="peak AdamW learning rate (cosine decay)")
     ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--horizon", type=int, default=10, help="chunk horizon H")
+    ap.add_argument("--arch", choices=("mlp", "objects"), default="mlp",
+                    help="mlp: flow_mlp over the observation; objects: flow_objects, the object-centric "
+                         "network over the 32-float packing observation (docs/mujoco-policy.md)")
     ap.add_argument("--hidden", type=int, default=256, help="hidden width")
     ap.add_argument("--depth", type=int, default=4, help="number of Linear layers")
     ap.add_argument("--time-dim", type=int, default=32, help="sin-cos time embedding size")
@@ -110,7 +113,14 @@ def main(argv=None):
     norm = flow_model.ActionNormalizer(args.norm, act_stats)
     target = norm.normalize(chunks).astype(np.float32)
 
-    model = flow_model.FlowMLP(obs.shape[1], horizon, dim, args.hidden, args.depth, args.time_dim)
+    if args.arch == "objects":
+        if obs.shape[1] != 32:
+            raise SystemExit("train_policy: --arch objects reads the 32-float packing observation "
+                             "(no --prev-action / --rel-objects)")
+        model = flow_model.FlowObjects(horizon, dim, args.hidden, args.time_dim)
+        model.set_feature_stats(torch.from_numpy(obs))
+    else:
+        model = flow_model.FlowMLP(obs.shape[1], horizon, dim, args.hidden, args.depth, args.time_dim)
     model.obs_mean.copy_(torch.from_numpy(obs_mean.astype(np.float32)))
     model.obs_std.copy_(torch.from_numpy(obs_std.astype(np.float32)))
     params = sum(p.numel() for p in model.parameters())
@@ -171,7 +181,8 @@ def main(argv=None):
         "training.val_loss": f"{final_val:.6f}",
         "training.torch": torch.__version__,
     }
-    sha = flow_model.save(args.out, model, args.norm, stats_json, provenance)
+    save = flow_model.save_objects if args.arch == "objects" else flow_model.save
+    sha = save(args.out, model, args.norm, stats_json, provenance)
     print(json.dumps({"out": args.out, "sha256": sha, "parameters": params, "steps": args.steps,
                       "train_loss_ema": ema, "val_loss": final_val, "seconds": round(elapsed, 1),
                       "train_demos": len(train_demos), "val_demos": len(val_demos), "samples": n}), flush=True)

@@ -22,6 +22,9 @@ namespace {
 const std::string kData = std::string(TRACEFLOW_SOURCE_DIR) + "/tests/policy/data/";
 const std::string kTinyPolicy = kData + "tiny_policy.safetensors";
 const std::string kTinyFixture = kData + "tiny_policy_fixture.safetensors";
+// flow_objects (the object-centric net), trained a few steps on demos.synthetic.
+const std::string kTinyObjects = kData + "tiny_objects_policy.safetensors";
+const std::string kTinyObjectsFixture = kData + "tiny_objects_policy_fixture.safetensors";
 
 bank::SafetensorsFile ReadOrDie(const std::string& path) {
   Result<bank::SafetensorsFile> f = bank::ReadSafetensors(path);
@@ -87,6 +90,46 @@ TEST(FlowPolicy, ReadsArchitectureAndNormalizer) {
   Result<std::string> sha = bank::Sha256File(kTinyPolicy);
   ASSERT_TRUE(sha.ok());
   EXPECT_EQ(policy->fingerprint(), *sha);
+}
+
+TEST(FlowPolicy, ObjectCentricNetMatchesTorchOnRandomInputs) {
+  Result<FlowPolicy> policy = FlowPolicy::Load(kTinyObjects);
+  ASSERT_TRUE(policy.ok()) << policy.status().ToString();
+  const FlowPolicyArch& a = policy->arch();
+  EXPECT_EQ(a.kind, FlowArchKind::kObjects);
+  EXPECT_EQ(a.obs_dim, 32);
+  EXPECT_EQ(a.hidden_dim, 16);
+  EXPECT_EQ(a.depth, 0);
+  // ctx (16 + 40 + 16 -> 16, 16 -> 16), tok (15 + 16 -> 16, 16 -> 16), attn (16 -> 1),
+  // out (3·16 + 15 -> 16, 16 -> 40): the parameter count torch reports.
+  EXPECT_EQ(policy->parameter_count(),
+            72 * 16 + 16 + 16 * 16 + 16 + 31 * 16 + 16 + 16 * 16 + 16 + 16 + 1 + 63 * 16 + 16 + 16 * 40 + 40);
+  const bank::SafetensorsFile fx = ReadOrDie(kTinyObjectsFixture);
+  ASSERT_EQ(fx.metadata.at("fixture.weights_sha256"), policy->fingerprint());
+  double v_norm = 0.0;
+  for (float x : fx.tensors.at("v").values) v_norm = std::max(v_norm, std::abs(static_cast<double>(x)));
+  EXPECT_GT(v_norm, 0.1);
+  EXPECT_LE(MaxFixtureError(*policy, fx, false), 1e-5);
+  EXPECT_LE(MaxFixtureError(*policy, fx, true), 1e-5);
+}
+
+// The object-centric net reads its objects from the packing32 slots: moving one object
+// changes the velocity, moving a float outside the layout's slots (index 31, the bias
+// feature) does not.
+TEST(FlowPolicy, ObjectCentricNetReadsTheObjectSlots) {
+  Result<FlowPolicy> policy = FlowPolicy::Load(kTinyObjects);
+  ASSERT_TRUE(policy.ok()) << policy.status().ToString();
+  const bank::SafetensorsFile fx = ReadOrDie(kTinyObjectsFixture);
+  std::vector<float> obs(fx.tensors.at("obs").values.begin(), fx.tensors.at("obs").values.begin() + 32);
+  const std::vector<float> a(fx.tensors.at("a_t").values.begin(), fx.tensors.at("a_t").values.begin() + 40);
+  std::vector<float> v0(40), v1(40);
+  ASSERT_TRUE(policy->Velocity(obs.data(), a.data(), 0.5f, v0.data()).ok());
+  obs[31] += 5.0f;
+  ASSERT_TRUE(policy->Velocity(obs.data(), a.data(), 0.5f, v1.data()).ok());
+  EXPECT_EQ(v0, v1);
+  obs[10 + 5 * 2] += 0.1f;  // object 2's x
+  ASSERT_TRUE(policy->Velocity(obs.data(), a.data(), 0.5f, v1.data()).ok());
+  EXPECT_NE(v0, v1);
 }
 
 TEST(FlowPolicy, TimeEmbeddingIsOpenpiSinCos) {
@@ -167,6 +210,7 @@ TEST_F(FlowPolicyRejects, MissingKey) {
 TEST_F(FlowPolicyRejects, OtherArch) {
   file_.metadata["traceflow.arch"] = "mlp3";
   ExpectRejected("flow_mlp");
+  ExpectRejected("flow_objects");
 }
 
 TEST_F(FlowPolicyRejects, MalformedInteger) {
@@ -200,6 +244,54 @@ TEST_F(FlowPolicyRejects, NormStatsWithoutState) {
   file_.metadata["traceflow.norm_stats"] =
       R"({"norm_stats":{"actions":{"mean":[0,0,0,0],"std":[1,1,1,1],"q01":[0,0,0,0],"q99":[1,1,1,1]}}})";
   ExpectRejected("state");
+}
+
+class ObjectsPolicyRejects : public FlowPolicyRejects {
+ protected:
+  void SetUp() override { file_ = ReadOrDie(kTinyObjects); }
+};
+
+TEST_F(ObjectsPolicyRejects, TheUnmodifiedFileLoads) { EXPECT_TRUE(FlowPolicy::FromFile(file_).ok()); }
+
+TEST_F(ObjectsPolicyRejects, AnMlpKey) {
+  file_.metadata["traceflow.depth"] = "4";
+  ExpectRejected("traceflow.depth");
+}
+
+TEST_F(ObjectsPolicyRejects, AnotherObservationLayout) {
+  file_.metadata["traceflow.obs_layout"] = "packing48";
+  ExpectRejected("packing32");
+  file_.metadata.erase("traceflow.obs_layout");
+  ExpectRejected("traceflow.obs_layout");
+}
+
+TEST_F(ObjectsPolicyRejects, ObservationDimOtherThan32) {
+  file_.metadata["traceflow.obs_dim"] = "36";
+  ExpectRejected("32 floats");
+}
+
+TEST_F(ObjectsPolicyRejects, MissingExtraOrMisshapenTensor) {
+  file_.tensors.erase("attn.bias");
+  ExpectRejected("attn.bias");
+  file_ = ReadOrDie(kTinyObjects);
+  file_.tensors["layers.0.weight"] = file_.tensors.at("ctx.1.weight");
+  ExpectRejected("layers.0.weight");
+  file_ = ReadOrDie(kTinyObjects);
+  file_.tensors.at("tok.0.weight").shape = {31, 16};
+  ExpectRejected("tok.0.weight");
+}
+
+TEST_F(ObjectsPolicyRejects, NonFiniteOrNonPositiveFeatureStats) {
+  file_.tensors.at("features.token_std").values[2] = std::numeric_limits<float>::quiet_NaN();
+  ExpectRejected("features.token_std");
+  file_ = ReadOrDie(kTinyObjects);
+  file_.tensors.at("features.global_std").values[0] = 0.0f;
+  ExpectRejected("positive");
+}
+
+TEST_F(FlowPolicyRejects, AnObjectsKeyOnAnMlp) {
+  file_.metadata["traceflow.obs_layout"] = "packing32";
+  ExpectRejected("traceflow.obs_layout");
 }
 
 TEST(FlowPolicy, TruncatedFileIsDataLoss) {

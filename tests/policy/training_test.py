@@ -36,10 +36,10 @@ def data(tmp_path_factory):
     return path
 
 
-def train_policy(data, out, seed=0):
+def train_policy(data, out, seed=0, arch="mlp"):
     stdout = run(os.path.join(TRAINING, "train_policy.py"), "--data", data, "--out", out, "--steps", "25",
                  "--batch-size", "64", "--hidden", "32", "--depth", "3", "--time-dim", "16",
-                 "--seed", str(seed), "--log-every", "0")
+                 "--seed", str(seed), "--log-every", "0", "--arch", arch)
     return json.loads(stdout.strip().splitlines()[-1])
 
 
@@ -65,6 +65,26 @@ def test_train_policy_is_deterministic_and_matches_cpp(data, tmp_path):
     assert report["sha256"] == a["sha256"]
     assert report["max_abs_error"] <= 1e-5
     # The comparison can fail: another policy's fixture does not match.
+    rc, out, _ = tool("--weights", str(tmp_path / "c.safetensors"), "--fixture", fixture)
+    assert rc == 1 and json.loads(out)["max_abs_error"] > 1e-3
+
+
+def test_train_object_centric_policy_is_deterministic_and_matches_cpp(data, tmp_path):
+    a = train_policy(data, str(tmp_path / "a.safetensors"), arch="objects")
+    b = train_policy(data, str(tmp_path / "b.safetensors"), arch="objects")
+    c = train_policy(data, str(tmp_path / "c.safetensors"), seed=1, arch="objects")
+    assert a["sha256"] == b["sha256"] and a["sha256"] != c["sha256"]
+    _, meta, _ = safetensors_io.read(str(tmp_path / "a.safetensors"))
+    assert meta["traceflow.arch"] == "flow_objects" and meta["traceflow.obs_layout"] == "packing32"
+    assert "traceflow.depth" not in meta
+    fixture = str(tmp_path / "fixture.safetensors")
+    run(os.path.join(TRAINING, "policy_fixture.py"), "--weights", str(tmp_path / "a.safetensors"),
+        "--out", fixture, "--rows", "16")
+    rc, out, err = tool("--weights", str(tmp_path / "a.safetensors"), "--fixture", fixture)
+    assert rc == 0, err
+    report = json.loads(out)
+    assert report["sha256"] == a["sha256"] and report["parameters"] == a["parameters"]
+    assert report["max_abs_error"] <= 1e-5
     rc, out, _ = tool("--weights", str(tmp_path / "c.safetensors"), "--fixture", fixture)
     assert rc == 1 and json.loads(out)["max_abs_error"] > 1e-3
 
