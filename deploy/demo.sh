@@ -5,19 +5,21 @@
 # bank, imports scripted expert demonstrations as round 0, and runs paired arms
 # (docs/evaluation.md), then prints the Table III-like summary.
 #
-# Two tasks (pick with TRACEFLOW_DEMO_TASK or a first argument --task mock|mujoco):
-#   mock    (default) the ordered-packing mock: Base, TraceFlow bounded, TraceFlow direct,
-#           TraceFlow after one joint stacking round of its own rollouts; 400 episodes, ~30 s.
-#   mujoco  the MuJoCo packing benchmark with the shipped frozen policy and trained head:
-#           Base, bounded, direct on 30 DEV episodes (run seed 3001) with 30 expert demos
-#           from a slightly different embodiment; a few minutes on 2 cores after the build.
+# Two tasks (pick with TRACEFLOW_DEMO_TASK or a first argument --task mujoco|mock):
+#   mujoco  (default) the MuJoCo packing benchmark with the shipped frozen policy and trained
+#           head: Base, TraceFlow bounded, TraceFlow direct, TraceFlow after one joint
+#           stacking round of its own rollouts, on 100 DEV episodes (run seeds 3001..3005)
+#           with 50 expert demos from a slightly different embodiment; about 2 minutes on
+#           2 cores after the build.
+#   mock    the ordered-packing mock (the fast integration-test task): the same arms on 400
+#           episodes, ~30 s.
 # Extra arguments go to traceflow-demo (try --help; e.g. --out-dir demo-results).
-#   TRACEFLOW_DEMO_TASK=mujoco bash deploy/demo.sh
-#   bash deploy/demo.sh --task mujoco --out-dir demo-results
+#   TRACEFLOW_DEMO_TASK=mock bash deploy/demo.sh
+#   bash deploy/demo.sh --task mock --out-dir demo-results
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-task="${TRACEFLOW_DEMO_TASK:-mock}"
+task="${TRACEFLOW_DEMO_TASK:-mujoco}"
 if [[ "${1:-}" == "--task" && -n "${2:-}" ]]; then
   task="$2"
   shift 2

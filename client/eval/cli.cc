@@ -6,17 +6,21 @@
 namespace traceflow::eval {
 
 void AddEvalFlags(CLI::App& app, EvalOptions* o, CliExtras* x) {
-  app.add_option("--task", o->task, "Benchmark task: mock (the fast packing mock) or mujoco (the MuJoCo packing scene)")
+  app.add_option("--task", o->task,
+                 "Benchmark task: mock (the fast packing mock) or mujoco (the MuJoCo packing scene)")
       ->check(CLI::IsMember({"mock", "mujoco"}))
       ->capture_default_str();
-  app.add_option("--seed", o->seed, "Mock task: seed of every layout and noise (paired across arms) and of the demos")
+  app.add_option("--seed", o->seed,
+                 "Mock task: seed of every layout and noise (paired across arms) and of the demos")
       ->capture_default_str();
-  app.add_option("--split", o->split,
-                 "Seed split: dev (run seeds 3001..3099, for choosing settings) or test (4001..4099, for reported "
-                 "figures); the MuJoCo task defaults to dev")
+  app.add_option(
+         "--split", o->split,
+         "Seed split: dev (run seeds 3001..3099, for choosing settings) or test (4001..4099, for reported "
+         "figures); the MuJoCo task defaults to dev")
       ->check(CLI::IsMember({"", "dev", "test"}));
-  app.add_option("--seeds", x->seeds,
-                 "Run seeds of the paired episodes, e.g. 3001, 3001-3005 or 3001,3004 (default: the split's first)");
+  app.add_option(
+      "--seeds", x->seeds,
+      "Run seeds of the paired episodes, e.g. 3001, 3001-3005 or 3001,3004 (default: the split's first)");
   app.add_option("--episodes", o->episodes, "Paired episodes per arm and run seed")->capture_default_str();
   app.add_option("--demos", o->demos, "Demonstrations imported as round 0 (0 = stack from an empty bank)")
       ->capture_default_str();
@@ -24,26 +28,39 @@ void AddEvalFlags(CLI::App& app, EvalOptions* o, CliExtras* x) {
   app.add_option("--rounds", o->rounds,
                  "Stacking rounds: 1 = one joint round; R > 1 = R rounds of each admission rule")
       ->capture_default_str();
-  app.add_option("--admission", o->admission, "Only this admission rule for the stacking arm (success, failure, joint)")
+  app.add_option("--admission", o->admission,
+                 "Only this admission rule for the stacking arm (success, failure, joint)")
       ->check(CLI::IsMember({"", "success", "failure", "joint"}));
-  app.add_option("--workdir", o->workdir,
-                 "Directory for the server's database, the head file and logs (default: a temporary one, removed)");
+  app.add_option(
+      "--workdir", o->workdir,
+      "Directory for the server's database, the head file and logs (default: a temporary one, removed)");
   app.add_option("--server-binary", o->server_binary,
                  "tracebank-server to start (default: next to this program, then ../server/, ../../server/)");
   app.add_option("--connect", o->connect,
                  "Use the server at this endpoint instead of starting one (it must read --workdir)");
-  app.add_option("--out-dir", o->out_dir, "Write results.csv, results.json, rounds.csv and tsr_rounds.png here");
+  app.add_option("--out-dir", o->out_dir,
+                 "Write results.csv, results.json, rounds.csv and tsr_rounds.png here");
   app.add_option("--threads", o->threads, "Worker threads, one Sidecar each (results do not depend on it)")
       ->capture_default_str();
   app.add_option_function<int>(
          "--deadline-ms", [o](int ms) { o->deadline = std::chrono::milliseconds(ms); },
          "Per-query retrieval budget of the Sidecar (generous, so timing never changes results)")
       ->default_val(o->deadline.count());
+  app.add_option(
+         "--k-pos", x->k_pos,
+         "Success windows K+ of every TraceFlow arm (default: the paper's 16; for exploring settings on DEV)")
+      ->check(CLI::Range(0, 256));
+  app.add_option(
+         "--k-neg", x->k_neg,
+         "Failure windows K- of every TraceFlow arm (default: the paper's 8; for exploring settings on DEV)")
+      ->check(CLI::Range(0, 256));
 
   MujocoTaskOptions* m = &o->mujoco;
-  app.add_option("--order", m->order, "MuJoCo: the task's order, e.g. 0123 or pack-2031 (the bank's task scope)")
+  app.add_option("--order", m->order,
+                 "MuJoCo: the task's order, e.g. 0123 or pack-2031 (the bank's task scope)")
       ->capture_default_str();
-  app.add_option("--policy", m->policy_path, "MuJoCo: base policy safetensors (default: the shipped weights)");
+  app.add_option("--policy", m->policy_path,
+                 "MuJoCo: base policy safetensors (default: the shipped weights)");
   app.add_option("--head", m->head, "MuJoCo: retrieval head, trained (the shipped head) or random (ablation)")
       ->check(CLI::IsMember({"trained", "random"}))
       ->capture_default_str();
@@ -57,7 +74,8 @@ void AddEvalFlags(CLI::App& app, EvalOptions* o, CliExtras* x) {
   app.add_option("--bank-gain", m->bank_gain,
                  "MuJoCo: the demonstrators' action-map gain (1 = the robot's own embodiment)")
       ->capture_default_str();
-  app.add_option("--bank-offset", m->bank_offset, "MuJoCo: the demonstrators' action-map offset, x y z in m per step")
+  app.add_option("--bank-offset", m->bank_offset,
+                 "MuJoCo: the demonstrators' action-map offset, x y z in m per step")
       ->capture_default_str();
   app.add_option("--bank-mismatch", m->bank_mismatch,
                  "MuJoCo: windows that do not fit the scene on purpose: none, order (demos of --bank-order), "
@@ -108,8 +126,8 @@ Status ResolveCommandLine(const CliExtras& x, EvalOptions* o) {
     const std::uint64_t lo = dev ? kDevSeedFirst : kTestSeedFirst, hi = dev ? kDevSeedLast : kTestSeedLast;
     for (const std::uint64_t s : o->run_seeds) {
       if (s < lo || s > hi) {
-        return Status::InvalidArgument("run seed " + std::to_string(s) + " is not in the " + o->split + " split (" +
-                                       std::to_string(lo) + ".." + std::to_string(hi) + ")");
+        return Status::InvalidArgument("run seed " + std::to_string(s) + " is not in the " + o->split +
+                                       " split (" + std::to_string(lo) + ".." + std::to_string(hi) + ")");
       }
     }
   }
@@ -132,9 +150,19 @@ Status ResolveCommandLine(const CliExtras& x, EvalOptions* o) {
           found = true;
         }
       }
-      if (!found) return Status::InvalidArgument("--arms: unknown arm '" + name + "' (base, bounded, direct, stacking)");
+      if (!found)
+        return Status::InvalidArgument("--arms: unknown arm '" + name +
+                                       "' (base, bounded, direct, stacking)");
     }
     o->arms = std::move(chosen);
+  }
+  if (x.k_pos >= 0 || x.k_neg >= 0) {
+    if (o->arms.empty()) o->arms = DefaultArms(o->rounds, o->admission);
+    for (ArmSpec& a : o->arms) {
+      if (a.kind == ArmKind::kBase) continue;
+      if (x.k_pos >= 0) a.guidance.k_pos = x.k_pos;
+      if (x.k_neg >= 0) a.guidance.k_neg = x.k_neg;
+    }
   }
   return Status::Ok();
 }

@@ -23,6 +23,10 @@ inline constexpr std::uint64_t kTestSeedFirst = 4001, kTestSeedLast = 4099;
 struct CliExtras {
   std::string seeds;  // "3001", "3001-3005" or "3001,3004"; "" = the split's first seed
   std::string arms;   // comma-separated subset of base,bounded,direct,stacking; "" = all
+  // Guidance overrides for every TraceFlow arm (bounded, direct, stacking); -1 = the paper's
+  // default (SPEC §2). For exploring settings on the DEV split; reported runs keep defaults.
+  int k_pos = -1;
+  int k_neg = -1;
 };
 
 // Adds the evaluator's flags bound to `options` and `extras`; the current values are the

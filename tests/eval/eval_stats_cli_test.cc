@@ -101,5 +101,30 @@ TEST(ArmSelection, PicksArmsByShortNameInTheGivenOrder) {
   EXPECT_EQ(rule.arms[0].rounds, 3);
 }
 
+TEST(ArmSelection, KPosAndKNegOverrideEveryTraceFlowArmButNotBase) {
+  EvalOptions o;
+  CliExtras x;
+  x.arms = "base,bounded,direct";
+  x.k_pos = 1;
+  ASSERT_TRUE(ResolveCommandLine(x, &o).ok());
+  ASSERT_EQ(o.arms.size(), 3u);
+  EXPECT_EQ(o.arms[0].guidance.k_pos, 0);  // Base retrieves nothing
+  EXPECT_EQ(o.arms[1].guidance.k_pos, 1);
+  EXPECT_EQ(o.arms[2].guidance.k_pos, 1);
+  EXPECT_EQ(o.arms[1].guidance.k_neg, guidance::GuidanceConfig{}.k_neg);  // untouched
+  // Without --arms the default arms get the override too.
+  EvalOptions all;
+  CliExtras y;
+  y.k_neg = 0;
+  ASSERT_TRUE(ResolveCommandLine(y, &all).ok());
+  ASSERT_FALSE(all.arms.empty());
+  for (const ArmSpec& a : all.arms) {
+    if (a.kind != ArmKind::kBase) {
+      EXPECT_EQ(a.guidance.k_neg, 0) << a.name;
+      EXPECT_EQ(a.guidance.k_pos, guidance::GuidanceConfig{}.k_pos) << a.name;
+    }
+  }
+}
+
 }  // namespace
 }  // namespace traceflow::eval
