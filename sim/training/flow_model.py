@@ -114,13 +114,18 @@ class ActionNormalizer:
 
 def save(path, model, action_norm, stats_json, extra_metadata=None):
     tensors = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items() if k.startswith("layers.")}
+    meta = policy_metadata(model, {"traceflow.arch": ARCH, "traceflow.depth": str(model.depth)}, action_norm,
+                           stats_json, extra_metadata)
+    return safetensors_io.write(path, tensors, meta)
+
+
+def policy_metadata(model, arch_keys, action_norm, stats_json, extra_metadata=None):
+    """The metadata every policy file has, plus the architecture's own keys and provenance."""
     meta = {
-        "traceflow.arch": ARCH,
         "traceflow.obs_dim": str(model.obs_dim),
         "traceflow.horizon": str(model.horizon),
         "traceflow.action_dim": str(model.action_dim),
         "traceflow.hidden_dim": str(model.hidden_dim),
-        "traceflow.depth": str(model.depth),
         "traceflow.time_dim": str(model.time_dim),
         "traceflow.time_min_period": repr(float(model.time_min_period)),
         "traceflow.time_max_period": repr(float(model.time_max_period)),
@@ -128,8 +133,9 @@ def save(path, model, action_norm, stats_json, extra_metadata=None):
         "traceflow.action_norm": action_norm,
         "traceflow.norm_stats": stats_json,
     }
+    meta.update(arch_keys)
     meta.update(extra_metadata or {})
-    return safetensors_io.write(path, tensors, meta)
+    return meta
 
 
 def load(path):
@@ -249,21 +255,8 @@ def save_objects(path, model, action_norm, stats_json, extra_metadata=None):
                if k.split(".")[0] in ("ctx", "tok", "attn", "out")}
     for k in ("global_mean", "global_std", "token_mean", "token_std"):
         tensors["features." + k] = getattr(model, k).detach().cpu().numpy()
-    meta = {
-        "traceflow.arch": OBJECTS_ARCH,
-        "traceflow.obs_layout": OBS_LAYOUT,
-        "traceflow.obs_dim": "32",
-        "traceflow.horizon": str(model.horizon),
-        "traceflow.action_dim": str(model.action_dim),
-        "traceflow.hidden_dim": str(model.hidden_dim),
-        "traceflow.time_dim": str(model.time_dim),
-        "traceflow.time_min_period": repr(float(model.time_min_period)),
-        "traceflow.time_max_period": repr(float(model.time_max_period)),
-        "traceflow.gelu": "erf",
-        "traceflow.action_norm": action_norm,
-        "traceflow.norm_stats": stats_json,
-    }
-    meta.update(extra_metadata or {})
+    meta = policy_metadata(model, {"traceflow.arch": OBJECTS_ARCH, "traceflow.obs_layout": OBS_LAYOUT}, action_norm,
+                           stats_json, extra_metadata)
     return safetensors_io.write(path, tensors, meta)
 
 

@@ -59,18 +59,23 @@ double MaxFixtureError(const FlowPolicy& policy, const bank::SafetensorsFile& fx
   return max_err;
 }
 
-TEST(FlowPolicy, MatchesTorchOnRandomInputs) {
-  Result<FlowPolicy> policy = FlowPolicy::Load(kTinyPolicy);
-  ASSERT_TRUE(policy.ok()) << policy.status().ToString();
-  const bank::SafetensorsFile fx = ReadOrDie(kTinyFixture);
-  ASSERT_EQ(fx.metadata.at("fixture.weights_sha256"), policy->fingerprint());
+// The policy equals torch on the fixture written from it, through Velocity and VelocityAt.
+void ExpectMatchesTorch(const FlowPolicy& policy, const std::string& fixture) {
+  const bank::SafetensorsFile fx = ReadOrDie(fixture);
+  ASSERT_EQ(fx.metadata.at("fixture.weights_sha256"), policy.fingerprint());
   ASSERT_GE(fx.tensors.at("t").values.size(), 8u);
   // The fixture's velocities are far from zero, so agreement is not trivial.
   double v_norm = 0.0;
   for (float x : fx.tensors.at("v").values) v_norm = std::max(v_norm, std::abs(static_cast<double>(x)));
   EXPECT_GT(v_norm, 0.1);
-  EXPECT_LE(MaxFixtureError(*policy, fx, false), 1e-5);
-  EXPECT_LE(MaxFixtureError(*policy, fx, true), 1e-5);
+  EXPECT_LE(MaxFixtureError(policy, fx, false), 1e-5);
+  EXPECT_LE(MaxFixtureError(policy, fx, true), 1e-5);
+}
+
+TEST(FlowPolicy, MatchesTorchOnRandomInputs) {
+  Result<FlowPolicy> policy = FlowPolicy::Load(kTinyPolicy);
+  ASSERT_TRUE(policy.ok()) << policy.status().ToString();
+  ExpectMatchesTorch(*policy, kTinyFixture);
 }
 
 TEST(FlowPolicy, ReadsArchitectureAndNormalizer) {
@@ -104,13 +109,7 @@ TEST(FlowPolicy, ObjectCentricNetMatchesTorchOnRandomInputs) {
   // out (3·16 + 15 -> 16, 16 -> 40): the parameter count torch reports.
   EXPECT_EQ(policy->parameter_count(),
             72 * 16 + 16 + 16 * 16 + 16 + 31 * 16 + 16 + 16 * 16 + 16 + 16 + 1 + 63 * 16 + 16 + 16 * 40 + 40);
-  const bank::SafetensorsFile fx = ReadOrDie(kTinyObjectsFixture);
-  ASSERT_EQ(fx.metadata.at("fixture.weights_sha256"), policy->fingerprint());
-  double v_norm = 0.0;
-  for (float x : fx.tensors.at("v").values) v_norm = std::max(v_norm, std::abs(static_cast<double>(x)));
-  EXPECT_GT(v_norm, 0.1);
-  EXPECT_LE(MaxFixtureError(*policy, fx, false), 1e-5);
-  EXPECT_LE(MaxFixtureError(*policy, fx, true), 1e-5);
+  ExpectMatchesTorch(*policy, kTinyObjectsFixture);
 }
 
 // The object-centric net reads its objects from the packing32 slots: moving one object

@@ -56,15 +56,20 @@ def test_train_policy_is_deterministic_and_matches_cpp(data, tmp_path):
     stats = json.loads(meta["traceflow.norm_stats"])["norm_stats"]
     assert len(stats["actions"]["mean"]) == 4 and len(stats["state"]["std"]) == 32
 
+    check_cpp_matches_torch(tmp_path, a)
+
+
+def check_cpp_matches_torch(tmp_path, a):
+    """a.safetensors (trained as `a`) agrees with torch in C++ on a fresh fixture, and
+    c.safetensors (another seed) does not: the comparison can fail."""
     fixture = str(tmp_path / "fixture.safetensors")
     run(os.path.join(TRAINING, "policy_fixture.py"), "--weights", str(tmp_path / "a.safetensors"),
         "--out", fixture, "--rows", "16")
     rc, out, err = tool("--weights", str(tmp_path / "a.safetensors"), "--fixture", fixture)
     assert rc == 0, err
     report = json.loads(out)
-    assert report["sha256"] == a["sha256"]
+    assert report["sha256"] == a["sha256"] and report["parameters"] == a["parameters"]
     assert report["max_abs_error"] <= 1e-5
-    # The comparison can fail: another policy's fixture does not match.
     rc, out, _ = tool("--weights", str(tmp_path / "c.safetensors"), "--fixture", fixture)
     assert rc == 1 and json.loads(out)["max_abs_error"] > 1e-3
 
@@ -77,16 +82,7 @@ def test_train_object_centric_policy_is_deterministic_and_matches_cpp(data, tmp_
     _, meta, _ = safetensors_io.read(str(tmp_path / "a.safetensors"))
     assert meta["traceflow.arch"] == "flow_objects" and meta["traceflow.obs_layout"] == "packing32"
     assert "traceflow.depth" not in meta
-    fixture = str(tmp_path / "fixture.safetensors")
-    run(os.path.join(TRAINING, "policy_fixture.py"), "--weights", str(tmp_path / "a.safetensors"),
-        "--out", fixture, "--rows", "16")
-    rc, out, err = tool("--weights", str(tmp_path / "a.safetensors"), "--fixture", fixture)
-    assert rc == 0, err
-    report = json.loads(out)
-    assert report["sha256"] == a["sha256"] and report["parameters"] == a["parameters"]
-    assert report["max_abs_error"] <= 1e-5
-    rc, out, _ = tool("--weights", str(tmp_path / "c.safetensors"), "--fixture", fixture)
-    assert rc == 1 and json.loads(out)["max_abs_error"] > 1e-3
+    check_cpp_matches_torch(tmp_path, a)
 
 
 def test_policy_with_nan_weight_is_refused(data, tmp_path):
