@@ -29,9 +29,9 @@ namespace traceflow::eval {
 struct ChunkRequest {
   const float* head_input = nullptr;  // the retrieval head's input (the VLM state)
   std::size_t head_input_size = 0;
-  int n_exec = 0;                     // rows of the previous chunk executed (0 at the first query)
+  int n_exec = 0;  // rows of the previous chunk executed (0 at the first query)
   const guidance::VelocityFn* velocity = nullptr;  // the frozen policy's velocity (normalized)
-  const float* noise = nullptr;       // H*d floats of N(0,1), paired across arms
+  const float* noise = nullptr;                    // H*d floats of N(0,1), paired across arms
 };
 
 // Writes H*d NORMALIZED floats (the flow's coordinates) into `chunk`.
@@ -39,12 +39,12 @@ using ChunkFn = std::function<Status(const ChunkRequest&, float* chunk)>;
 
 // The task's score of one episode (the paper's Table III metrics).
 struct TaskOutcome {
-  bool success = false;        // TSR
-  bool wrong_order = false;    // WS
-  int placed = 0;              // stages done, any order (CSR numerator; 0..stages())
-  int steps = 0;               // control steps used
+  bool success = false;          // TSR
+  bool wrong_order = false;      // WS
+  int placed = 0;                // stages done, any order (CSR numerator; 0..stages())
+  int steps = 0;                 // control steps used
   std::vector<int> entry_order;  // objects in the order they were placed
-  int executed_last = 0;       // rows of the last chunk executed (Sidecar::EndEpisode)
+  int executed_last = 0;         // rows of the last chunk executed (Sidecar::EndEpisode)
 };
 
 // One round-0 trace, ready for ImportTraces.
@@ -54,7 +54,7 @@ struct TaskDemo {
   std::vector<float> gripper;      // length
   std::vector<float> head_inputs;  // length x head_input_dim
   bool success = false;
-  std::string metadata_json;       // e.g. {"source":"scripted_expert","demo":3}
+  std::string metadata_json;  // e.g. {"source":"scripted_expert","demo":3}
 };
 
 // Runs paired episodes; one per thread.
@@ -92,6 +92,9 @@ class EvalTask {
   virtual Result<std::unique_ptr<EpisodeRunner>> NewRunner() const = 0;
   // A line for the log and the report describing the task's setup (weights, head, bank).
   virtual std::string Describe() const = 0;
+  // A short label of what differs from the task's default setup (head, bank), for the plot
+  // titles; "" when nothing does.
+  virtual std::string SetupLabel() const { return ""; }
 };
 
 }  // namespace traceflow::eval

@@ -65,8 +65,8 @@ Status ImportDemonstrations(const EvalContext& ctx, client::TraceBankClient& cli
     }
   }
   if (log != nullptr) {
-    *log << "imported " << ctx.options.demos << " demonstrations (" << report->demo_successes << " successful, "
-         << report->demo_steps << " steps) into bank " << ctx.bank << "\n";
+    *log << "imported " << ctx.options.demos << " demonstrations (" << report->demo_successes
+         << " successful, " << report->demo_steps << " steps) into bank " << ctx.bank << "\n";
   }
   return Status::Ok();
 }
@@ -207,12 +207,13 @@ std::vector<ArmSpec> DefaultArms(int rounds, const std::string& admission) {
   direct.guidance.mode = guidance::GuidanceMode::kDirect;
   arms.push_back(direct);
   // One joint round (Table III); with more rounds, every admission rule (Fig. 3).
-  std::vector<std::string> rules =
-      rounds == 1 ? std::vector<std::string>{"joint"} : std::vector<std::string>{"success", "failure", "joint"};
+  std::vector<std::string> rules = rounds == 1 ? std::vector<std::string>{"joint"}
+                                               : std::vector<std::string>{"success", "failure", "joint"};
   if (!admission.empty()) rules = {admission};
   for (const std::string& rule : rules) {
     ArmSpec stacking = bounded;
-    stacking.name = "TraceFlow + " + std::to_string(rounds) + " " + rule + " round" + (rounds == 1 ? "" : "s");
+    stacking.name =
+        "TraceFlow + " + std::to_string(rounds) + " " + rule + " round" + (rounds == 1 ? "" : "s");
     stacking.kind = ArmKind::kStacking;
     stacking.admission = rule;
     stacking.rounds = rounds;
@@ -259,7 +260,8 @@ Result<std::unique_ptr<EvalTask>> MakeTask(const EvalOptions& options) {
 #ifdef TRACEFLOW_EVAL_MUJOCO
     return MakeMujocoTask(options.mujoco);
 #else
-    return Status::FailedPrecondition("this build has no MuJoCo task (MuJoCo or sim/policy/packing_rollout missing)");
+    return Status::FailedPrecondition(
+        "this build has no MuJoCo task (MuJoCo or sim/policy/packing_rollout missing)");
 #endif
   }
   return Status::InvalidArgument("unknown task '" + options.task + "' (mock, mujoco)");
@@ -322,6 +324,7 @@ Result<EvalReport> RunEvaluation(const EvalOptions& options_in, const EvalTask& 
   report.task = options.task;
   report.title = task.title();
   report.description = task.Describe();
+  report.setup_label = task.SetupLabel();
   report.bank_task = task.bank_task();
   report.stages = task.stages();
   report.split = options.split;

@@ -24,10 +24,10 @@
 #include <string>
 #include <vector>
 
-#include "common/status.h"
 #include "client/eval/eval_task.h"
 #include "client/eval/mock_task.h"
 #include "client/eval/mujoco_options.h"
+#include "common/status.h"
 #include "guidance/guidance_config.h"
 
 namespace traceflow::eval {
@@ -73,9 +73,9 @@ struct EvalOptions {
   std::chrono::milliseconds deadline{200};           // the Sidecar's per-query retrieval budget
   std::chrono::milliseconds session_deadline{2000};  // Open/CloseSession
   int server_threads = 2;                            // --threads of a started server
-  MockTaskConfig mock;        // task = "mock" (demo_seed is set from `seed`)
-  MujocoTaskOptions mujoco;   // task = "mujoco"
-  std::vector<ArmSpec> arms;  // empty = DefaultArms(rounds)
+  MockTaskConfig mock;                               // task = "mock" (demo_seed is set from `seed`)
+  MujocoTaskOptions mujoco;                          // task = "mujoco"
+  std::vector<ArmSpec> arms;                         // empty = DefaultArms(rounds)
 
   // The run seeds in effect (run_seeds, or {seed}).
   std::vector<std::uint64_t> EffectiveRunSeeds() const;
@@ -98,7 +98,7 @@ struct RoundPoint {
 struct ArmResult {
   ArmSpec spec;
   bool ran = false;
-  std::string not_run_reason;                  // when !ran
+  std::string not_run_reason;         // when !ran
   std::vector<TaskOutcome> episodes;  // by paired episode index: paired across arms
   int n = 0;
   int tsr = 0;           // episodes with every stage in order
@@ -139,15 +139,16 @@ struct ArmResult {
 };
 
 struct EvalReport {
-  std::string task;          // options.task
-  std::string title;         // EvalTask::title()
-  std::string description;   // EvalTask::Describe()
-  std::string bank_task;     // the bank's task id
-  int stages = 0;            // stages per episode
+  std::string task;         // options.task
+  std::string title;        // EvalTask::title()
+  std::string description;  // EvalTask::Describe()
+  std::string setup_label;  // EvalTask::SetupLabel() (plot titles)
+  std::string bank_task;    // the bank's task id
+  int stages = 0;           // stages per episode
   std::string split;
   std::vector<std::uint64_t> run_seeds;
   std::uint64_t seed = 0;
-  int episodes = 0;          // paired episodes per arm (all run seeds)
+  int episodes = 0;  // paired episodes per arm (all run seeds)
   int demos = 0;
   int demo_successes = 0;  // expert demonstrations that packed in order (all of them, normally)
   int demo_steps = 0;      // steps over all demonstrations

@@ -14,7 +14,6 @@
 #include "client/eval/mcnemar.h"
 #include "common/process/child_process.h"
 
-
 namespace traceflow::eval {
 namespace {
 
@@ -22,8 +21,8 @@ namespace {
 std::string RateCell(int k, int n) {
   const Interval ci = WilsonInterval(k, n);
   char buf[96];
-  std::snprintf(buf, sizeof buf, "%d/%d %5.1f%% [%.1f,%.1f]", k, n, n > 0 ? 100.0 * k / n : 0.0, 100.0 * ci.low,
-                100.0 * ci.high);
+  std::snprintf(buf, sizeof buf, "%d/%d %5.1f%% [%.1f,%.1f]", k, n, n > 0 ? 100.0 * k / n : 0.0,
+                100.0 * ci.low, 100.0 * ci.high);
   return buf;
 }
 
@@ -74,7 +73,10 @@ std::string SeedsText(const EvalReport& report) {
 
 nlohmann::json RateJson(int k, int n) {
   const Interval ci = WilsonInterval(k, n);
-  return {{"k", k}, {"n", n}, {"rate", n > 0 ? static_cast<double>(k) / n : 0.0}, {"wilson95", {ci.low, ci.high}}};
+  return {{"k", k},
+          {"n", n},
+          {"rate", n > 0 ? static_cast<double>(k) / n : 0.0},
+          {"wilson95", {ci.low, ci.high}}};
 }
 
 }  // namespace
@@ -86,8 +88,8 @@ std::string FormatTable(const EvalReport& report) {
       << " paired episodes per arm, " << report.demos << " demos in round 0\n";
   char line[640];
 #define TRACEFLOW_EVAL_ROW "%-28s %-28s %-28s %-30s %-9s %-9s %-9s %-13s %-7s %s\n"
-  std::snprintf(line, sizeof line, TRACEFLOW_EVAL_ROW, "Arm", "TSR (up) [95% Wilson]", "WS (down)", "CSR (up)", "p TSR", "p WS",
-                "p CSR", "guided", "misses", "ms/query");
+  std::snprintf(line, sizeof line, TRACEFLOW_EVAL_ROW, "Arm", "TSR (up) [95% Wilson]", "WS (down)",
+                "CSR (up)", "p TSR", "p WS", "p CSR", "guided", "misses", "ms/query");
   out << line;
   out << std::string(172, '-') << "\n";
   for (const ArmResult& r : report.arms) {
@@ -120,7 +122,8 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
   if (ec) return Status::Unavailable("cannot create " + out_dir + ": " + ec.message());
 
   std::ofstream csv(out_dir + "/results.csv");
-  csv << "arm,kind,ran,n,tsr,ws,stages,stages_total,complete,tsr_rate,tsr_lo,tsr_hi,ws_rate,ws_lo,ws_hi,csr_rate,"
+  csv << "arm,kind,ran,n,tsr,ws,stages,stages_total,complete,tsr_rate,tsr_lo,tsr_hi,ws_rate,ws_lo,ws_hi,csr_"
+         "rate,"
          "csr_lo,csr_hi,tsr_b,tsr_c,p_tsr,ws_b,ws_c,p_ws,csr_b,csr_c,p_csr,complete_b,complete_c,p_complete,"
          "queries,guided,misses,ms_per_query,seconds,note\n";
   nlohmann::json j;
@@ -146,11 +149,11 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
     const double st = std::max(r.stages_total, 1);
     csv << CsvEscape(r.spec.name) << "," << ArmKindName(r.spec.kind) << "," << (r.ran ? 1 : 0) << "," << r.n
         << "," << r.tsr << "," << r.ws << "," << r.stages << "," << r.stages_total << "," << r.complete << ","
-        << r.tsr / n << "," << t.low << "," << t.high << "," << r.ws / n << "," << w.low << "," << w.high << ","
-        << r.stages / st << "," << c.low << "," << c.high << "," << r.tsr_b << "," << r.tsr_c << "," << r.p_tsr
-        << "," << r.ws_b << "," << r.ws_c << "," << r.p_ws << "," << r.csr_b << "," << r.csr_c << "," << r.p_csr
-        << "," << r.complete_b << "," << r.complete_c << "," << r.p_complete << "," << r.queries << ","
-        << r.guided << "," << r.misses << "," << MsPerQuery(r) << "," << r.seconds << ","
+        << r.tsr / n << "," << t.low << "," << t.high << "," << r.ws / n << "," << w.low << "," << w.high
+        << "," << r.stages / st << "," << c.low << "," << c.high << "," << r.tsr_b << "," << r.tsr_c << ","
+        << r.p_tsr << "," << r.ws_b << "," << r.ws_c << "," << r.p_ws << "," << r.csr_b << "," << r.csr_c
+        << "," << r.p_csr << "," << r.complete_b << "," << r.complete_c << "," << r.p_complete << ","
+        << r.queries << "," << r.guided << "," << r.misses << "," << MsPerQuery(r) << "," << r.seconds << ","
         << CsvEscape(r.not_run_reason) << "\n";
     nlohmann::json a;
     a["name"] = r.spec.name;
@@ -187,7 +190,8 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
     a["rounds"] = rounds;
     nlohmann::json stacked = nlohmann::json::array();
     for (const ArmResult::StackedRound& s : r.stacked)
-      stacked.push_back({{"round", s.round}, {"collected", s.collected}, {"labeled", s.labeled}, {"admitted", s.admitted}});
+      stacked.push_back(
+          {{"round", s.round}, {"collected", s.collected}, {"labeled", s.labeled}, {"admitted", s.admitted}});
     a["stacked"] = stacked;
     j["arms"].push_back(a);
   }
@@ -213,7 +217,8 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
     dat << "# " << r.spec.name << "\n";
     const auto point = [&dat](double x, int k, int n) {
       const Interval ci = WilsonInterval(k, n);
-      dat << x << " " << 100.0 * k / std::max(n, 1) << " " << 100.0 * ci.low << " " << 100.0 * ci.high << "\n";
+      dat << x << " " << 100.0 * k / std::max(n, 1) << " " << 100.0 * ci.low << " " << 100.0 * ci.high
+          << "\n";
     };
     if (r.spec.kind == ArmKind::kStacking) {
       for (const RoundPoint& p : r.rounds) point(p.round, p.success, p.episodes);
@@ -239,8 +244,12 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
   // with 95 % Wilson intervals.
   std::string title = report.title;
   std::replace(title.begin(), title.end(), '\'', ' ');
-  const std::string subtitle = "seeds " + SeedsText(report) + ", n = " + std::to_string(report.episodes) +
-                               " paired episodes, 95% Wilson intervals";
+  // Line 2: what was run; line 3 (when the setup differs from the task's default): how.
+  std::string subtitle = "seeds " + SeedsText(report) + ", n = " + std::to_string(report.episodes) +
+                         " paired episodes, " + std::to_string(report.demos) + " demos, 95% Wilson intervals";
+  if (!report.setup_label.empty()) subtitle += "\\n" + report.setup_label;
+  std::replace(subtitle.begin(), subtitle.end(), '\'', ' ');
+  std::replace(subtitle.begin(), subtitle.end(), '"', ' ');
   {
     std::ofstream arms(out_dir + "/arms.dat");
     int i = 0;
@@ -261,7 +270,8 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
     std::ofstream gp(script);
     gp << "set terminal pngcairo size 900,520\n"
        << "set output '" << out_dir << "/tsr_rounds.png'\n"
-       << "set title \"" << title << ": TSR per round\\n" << subtitle << "\"\n"
+       << "set title \"" << title << ": TSR per round\\n"
+       << subtitle << "\"\n"
        << "set xlabel 'round'\nset ylabel 'TSR (%)'\nset yrange [0:100]\nset xrange [-0.2:" << max_round + 0.2
        << "]\nset xtics 1\nset key outside right\nset grid\nset bars 2\n"
        << "plot ";
@@ -274,10 +284,13 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
     gp << "\n";
     gp << "reset\nset terminal pngcairo size 900,520\n"
        << "set output '" << out_dir << "/arms.png'\n"
-       << "set title \"" << title << ": TSR, WS, CSR per arm\\n" << subtitle << "\"\n"
-       << "set ylabel '%'\nset yrange [0:100]\nset xrange [-0.5:" << std::max<std::size_t>(series.size(), 1) - 0.5
+       << "set title \"" << title << ": TSR, WS, CSR per arm\\n"
+       << subtitle << "\"\n"
+       << "set ylabel '%'\nset yrange [0:100]\nset xrange [-0.5:"
+       << std::max<std::size_t>(series.size(), 1) - 0.5
        << "]\nset grid ytics\nset key outside right\nset bars 3\nset xtics rotate by -15\n"
-       << "plot '" << out_dir << "/arms.dat' using ($1-0.2):3:4:5:xtic(2) with yerrorbars pt 7 ps 1.5 lw 2 title 'TSR (up)', "
+       << "plot '" << out_dir
+       << "/arms.dat' using ($1-0.2):3:4:5:xtic(2) with yerrorbars pt 7 ps 1.5 lw 2 title 'TSR (up)', "
        << "'' using 1:6:7:8 with yerrorbars pt 5 ps 1.5 lw 2 title 'WS (down)', "
        << "'' using ($1+0.2):9:10:11 with yerrorbars pt 9 ps 1.5 lw 2 title 'CSR (up)'\n";
   }

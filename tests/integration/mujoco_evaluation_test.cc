@@ -1,8 +1,8 @@
 // The evaluator on the MuJoCo packing task (client/eval/mujoco/, docs/evaluation.md),
 // through the REAL tracebank-server and the Sidecar: the same options give the same table
 // and the same episodes twice (determinism, issue 13), with a thin round-0 bank of expert
-// demonstrations, and the stacking arm grows a bank from EMPTY with the robot's own rollouts. Lean: 2 episodes x 2 arms
-// with a short step limit. Built when the evaluator has its MuJoCo task.
+// demonstrations, and the stacking arm grows a bank from EMPTY with the robot's own rollouts. Lean: 2
+// episodes x 2 arms with a short step limit. Built when the evaluator has its MuJoCo task.
 #include <algorithm>
 #include <memory>
 #include <sstream>
@@ -149,6 +149,15 @@ TEST(MujocoEvaluation, MismatchedBanksHoldWhatTheirOptionsSay) {
   Result<TaskDemo> f = (*ft)->Demonstration(0);
   ASSERT_TRUE(f.ok());
   EXPECT_NE(f->actions, d0->actions);
+
+  // The plot titles name what differs from the default setup, and nothing when nothing does.
+  Result<std::unique_ptr<EvalTask>> defaults = MakeMujocoTask(MujocoTaskOptions{});
+  ASSERT_TRUE(defaults.ok());
+  EXPECT_EQ((*defaults)->SetupLabel(), "");
+  EXPECT_EQ((*ot)->SetupLabel(),
+            "bank: demos of pack-3210, bank embodiment gain 1.00 offset (0.0, 0.0, 0.0) mm/step");
+  EXPECT_EQ((*lt)->SetupLabel(),
+            "bank: actions of another layout, bank embodiment gain 1.00 offset (0.0, 0.0, 0.0) mm/step");
 
   MujocoTaskOptions bad = own;
   bad.bank_mismatch = "scene";

@@ -38,7 +38,8 @@ class MujocoRunner final : public EpisodeRunner {
   Result<TaskOutcome> Run(std::uint64_t run_seed, std::uint64_t e, const ChunkFn& chunk) override {
     const sim::ChunkSource source = [&chunk](const sim::RolloutQuery& q, float* out) -> Status {
       if (q.observation == nullptr) return Status::Internal("rollout query without an observation");
-      const ChunkRequest r{q.observation->vlm.data(), q.observation->vlm.size(), q.executed, &q.velocity, q.noise};
+      const ChunkRequest r{q.observation->vlm.data(), q.observation->vlm.size(), q.executed, &q.velocity,
+                           q.noise};
       return chunk(r, out);
     };
     TF_ASSIGN_OR_RETURN(const sim::RolloutResult r, rollout_.Run(run_seed, e, s_->order, source));
@@ -85,7 +86,9 @@ class MujocoTask final : public EvalTask {
     const std::string from = HeadPath();
     std::error_code ec;
     std::filesystem::copy_file(from, path, std::filesystem::copy_options::overwrite_existing, ec);
-    if (ec) return Status::Unavailable("cannot copy the retrieval head " + from + " to " + path + ": " + ec.message());
+    if (ec)
+      return Status::Unavailable("cannot copy the retrieval head " + from + " to " + path + ": " +
+                                 ec.message());
     return Status::Ok();
   }
 
@@ -101,7 +104,8 @@ class MujocoTask final : public EvalTask {
     const auto record = [&](int k) {
       const auto kk = static_cast<std::uint64_t>(k);
       return sim::RunExpertEpisode(*env, observer, sim::ExpertConfig{},
-                                   sim::SampleLayout(sim::LayoutSeed(o.bank_seed, kk)), order, o.bank_seed, kk);
+                                   sim::SampleLayout(sim::LayoutSeed(o.bank_seed, kk)), order, o.bank_seed,
+                                   kk);
     };
     TF_ASSIGN_OR_RETURN(sim::EpisodeRecord keys, record(i));
     TaskDemo out;
@@ -114,7 +118,8 @@ class MujocoTask final : public EvalTask {
       const auto d = static_cast<std::size_t>(sim::kActionDim);
       const auto v = static_cast<std::size_t>(head_input_dim());
       out.length = length;
-      out.actions.assign(moves.actions.begin(), moves.actions.begin() + static_cast<std::ptrdiff_t>(length * d));
+      out.actions.assign(moves.actions.begin(),
+                         moves.actions.begin() + static_cast<std::ptrdiff_t>(length * d));
       out.gripper.assign(moves.gripper.begin(), moves.gripper.begin() + length);
       out.head_inputs.assign(keys.vlm.begin(), keys.vlm.begin() + static_cast<std::ptrdiff_t>(length * v));
       out.success = keys.score.success && moves.score.success;
@@ -125,10 +130,10 @@ class MujocoTask final : public EvalTask {
       out.head_inputs = std::move(keys.vlm);
     }
     std::ostringstream meta;
-    meta << "{\"source\":\"scripted_expert\",\"demo\":" << i << ",\"seed\":" << o.bank_seed
-         << ",\"order\":\"" << sim::TaskName(order) << "\",\"gain\":" << o.bank_gain << ",\"offset\":["
-         << o.bank_offset[0] << "," << o.bank_offset[1] << "," << o.bank_offset[2] << "],\"mismatch\":\""
-         << o.bank_mismatch << "\"}";
+    meta << "{\"source\":\"scripted_expert\",\"demo\":" << i << ",\"seed\":" << o.bank_seed << ",\"order\":\""
+         << sim::TaskName(order) << "\",\"gain\":" << o.bank_gain << ",\"offset\":[" << o.bank_offset[0]
+         << "," << o.bank_offset[1] << "," << o.bank_offset[2] << "],\"mismatch\":\"" << o.bank_mismatch
+         << "\"}";
     out.metadata_json = meta.str();
     return out;
   }
@@ -141,24 +146,45 @@ class MujocoTask final : public EvalTask {
   std::string Describe() const override {
     const MujocoTaskOptions& o = s_->options;
     char line[512];
-    std::snprintf(line, sizeof line,
-                  "MuJoCo task %s: policy %s (sha256 %s), n_exec %d, max_steps %d; head %s%s; bank demos from seed "
-                  "%llu, embodiment gain %.3f offset (%.4f, %.4f, %.4f) m/step, mismatch %s%s",
-                  bank_task().c_str(), PolicyPath().c_str(), Short(s_->policy.fingerprint()).c_str(),
-                  s_->rollout.n_exec, s_->rollout.env.max_steps, o.head.c_str(),
-                  o.head == "random" ? "" : (" (" + HeadPath() + ")").c_str(),
-                  static_cast<unsigned long long>(o.bank_seed), o.bank_gain, o.bank_offset[0], o.bank_offset[1],
-                  o.bank_offset[2], o.bank_mismatch.c_str(),
-                  o.bank_mismatch == "order" ? (" (" + sim::TaskName(s_->bank_order) + ")").c_str() : "");
+    std::snprintf(
+        line, sizeof line,
+        "MuJoCo task %s: policy %s (sha256 %s), n_exec %d, max_steps %d; head %s%s; bank demos from seed "
+        "%llu, embodiment gain %.3f offset (%.4f, %.4f, %.4f) m/step, mismatch %s%s",
+        bank_task().c_str(), PolicyPath().c_str(), Short(s_->policy.fingerprint()).c_str(),
+        s_->rollout.n_exec, s_->rollout.env.max_steps, o.head.c_str(),
+        o.head == "random" ? "" : (" (" + HeadPath() + ")").c_str(),
+        static_cast<unsigned long long>(o.bank_seed), o.bank_gain, o.bank_offset[0], o.bank_offset[1],
+        o.bank_offset[2], o.bank_mismatch.c_str(),
+        o.bank_mismatch == "order" ? (" (" + sim::TaskName(s_->bank_order) + ")").c_str() : "");
     return line;
+  }
+
+  std::string SetupLabel() const override {
+    const MujocoTaskOptions& o = s_->options;
+    const MujocoTaskOptions defaults;
+    std::string label;
+    const auto add = [&label](const std::string& part) { label += (label.empty() ? "" : ", ") + part; };
+    if (o.head != defaults.head) add("head " + o.head);
+    if (o.bank_mismatch == "order") add("bank: demos of " + sim::TaskName(s_->bank_order));
+    if (o.bank_mismatch == "layout") add("bank: actions of another layout");
+    if (o.bank_gain != defaults.bank_gain || o.bank_offset != defaults.bank_offset) {
+      char text[128];
+      std::snprintf(text, sizeof text, "bank embodiment gain %.2f offset (%.1f, %.1f, %.1f) mm/step",
+                    o.bank_gain, 1000.0 * o.bank_offset[0], 1000.0 * o.bank_offset[1],
+                    1000.0 * o.bank_offset[2]);
+      add(text);
+    }
+    return label;
   }
 
  private:
   std::string PolicyPath() const {
-    return s_->options.policy_path.empty() ? ShippedWeight("base_policy.safetensors") : s_->options.policy_path;
+    return s_->options.policy_path.empty() ? ShippedWeight("base_policy.safetensors")
+                                           : s_->options.policy_path;
   }
   std::string HeadPath() const {
-    return s_->options.head_path.empty() ? ShippedWeight("retrieval_head.safetensors") : s_->options.head_path;
+    return s_->options.head_path.empty() ? ShippedWeight("retrieval_head.safetensors")
+                                         : s_->options.head_path;
   }
 
   std::shared_ptr<const Shared> s_;
@@ -170,14 +196,16 @@ Result<std::unique_ptr<EvalTask>> MakeMujocoTask(const MujocoTaskOptions& option
   if (options.head != "trained" && options.head != "random") {
     return Status::InvalidArgument("--head must be trained or random");
   }
-  if (options.bank_mismatch != "none" && options.bank_mismatch != "order" && options.bank_mismatch != "layout") {
+  if (options.bank_mismatch != "none" && options.bank_mismatch != "order" &&
+      options.bank_mismatch != "layout") {
     return Status::InvalidArgument("--bank-mismatch must be none, order or layout");
   }
   if (!(options.bank_gain > 0.0) || options.bank_gain > 10.0) {
     return Status::InvalidArgument("--bank-gain must be in (0, 10]");
   }
   for (double x : options.bank_offset) {
-    if (!std::isfinite(x) || std::abs(x) > 0.03) return Status::InvalidArgument("--bank-offset must be within 0.03 m");
+    if (!std::isfinite(x) || std::abs(x) > 0.03)
+      return Status::InvalidArgument("--bank-offset must be within 0.03 m");
   }
   if (options.n_exec < 0 || options.max_steps < 0) {
     return Status::InvalidArgument("--n-exec and --max-steps must be >= 0");
