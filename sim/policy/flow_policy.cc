@@ -252,7 +252,9 @@ Result<FlowPolicy> FlowPolicy::FromFile(const bank::SafetensorsFile& file) {
 
 struct FlowPolicy::ObjectsNet {
   int hidden = 0;
-  Eigen::VectorXf global_mean, global_std, token_mean, token_std;
+  // z-scores of the global and the token features (features.*_mean / *_std).
+  guidance::Normalizer global_norm = guidance::Normalizer::Identity(1);
+  guidance::Normalizer token_norm = guidance::Normalizer::Identity(1);
   RowMatrix ctx0_g, ctx0_a, ctx0_t, ctx1, tok0_z, tok0_c, tok1, attn, out0, out1;
   Eigen::VectorXf ctx0_b, ctx1_b, tok0_b, tok1_b, out0_b, out1_b;
   float attn_b = 0.0f;
@@ -284,11 +286,6 @@ void PackingFeatures(const float* o, float* global, float* tokens /* 4 x 15, tok
     t[10] = ob[4];
     for (int j = 0; j < kPackingObjects; ++j) t[11 + j] = j == k ? 1.0f : 0.0f;
   }
-}
-
-// (x − mean) / (std + 1e-6), as torch computes it in float32.
-void ZScoreInPlace(float* x, const Eigen::VectorXf& mean, const Eigen::VectorXf& std_dev) {
-  for (Eigen::Index i = 0; i < mean.size(); ++i) x[i] = (x[i] - mean[i]) / (std_dev[i] + 1e-6f);
 }
 
 }  // namespace
@@ -337,6 +334,7 @@ Status FlowPolicy::LoadObjects(const bank::SafetensorsFile& file, FlowPolicy* p)
     const bank::FloatTensor* x = t.at(name);
     return Eigen::VectorXf(Eigen::Map<const Eigen::VectorXf>(x->values.data(), x->shape[0]));
   };
+  auto values = [&](const char* name) { return t.at(name)->values; };
   auto net = std::make_shared<ObjectsNet>();
   net->hidden = a.hidden_dim;
   const RowMatrix ctx0 = matrix("ctx.0.weight");
@@ -358,13 +356,16 @@ Status FlowPolicy::LoadObjects(const bank::SafetensorsFile& file, FlowPolicy* p)
   net->out0_b = vec("out.0.bias");
   net->out1 = matrix("out.1.weight");
   net->out1_b = vec("out.1.bias");
-  net->global_mean = vec("features.global_mean");
-  net->global_std = vec("features.global_std");
-  net->token_mean = vec("features.token_mean");
-  net->token_std = vec("features.token_std");
-  if ((net->global_std.array() <= 0.0f).any() || (net->token_std.array() <= 0.0f).any()) {
-    return Status::InvalidArgument("features.global_std / features.token_std must be positive");
+  for (const char* name : {"features.global_std", "features.token_std"}) {
+    for (float x : t.at(name)->values) {
+      if (x <= 0.0f)
+        return Status::InvalidArgument("features.global_std / features.token_std must be positive");
+    }
   }
+  TF_ASSIGN_OR_RETURN(net->global_norm, guidance::Normalizer::ZScore(values("features.global_mean"),
+                                                                     values("features.global_std"), gdim));
+  TF_ASSIGN_OR_RETURN(net->token_norm, guidance::Normalizer::ZScore(values("features.token_mean"),
+                                                                    values("features.token_std"), tdim));
   p->objects_ = std::move(net);
   return Status::Ok();
 }
@@ -437,13 +438,15 @@ Status FlowPolicy::ObservationTerm(const float* obs, ObservationTerms* out) cons
   TF_RETURN_IF_ERROR(CheckFinite(obs, static_cast<std::size_t>(arch_.obs_dim), "policy observation"));
   if (objects_ != nullptr) {
     const ObjectsNet& n = *objects_;
-    float global[kPackingGlobalDim];
+    Eigen::VectorXf zg(kPackingGlobalDim);
     Eigen::MatrixXf zt(kPackingTokenDim, kPackingObjects);  // column k = token k (column-major)
-    PackingFeatures(obs, global, zt.data());
-    ZScoreInPlace(global, n.global_mean, n.global_std);
-    for (int k = 0; k < kPackingObjects; ++k) ZScoreInPlace(zt.col(k).data(), n.token_mean, n.token_std);
+    PackingFeatures(obs, zg.data(), zt.data());
+    // z-scored in place (the normalizer reads each float before it writes it); the tokens
+    // are 4 rows of 15 floats, contiguous.
+    TF_RETURN_IF_ERROR(n.global_norm.Normalize(zg.data(), 1, zg.data()));
+    TF_RETURN_IF_ERROR(n.token_norm.Normalize(zt.data(), kPackingObjects, zt.data()));
     out->first = n.ctx0_b;
-    out->first.noalias() += n.ctx0_g * Eigen::Map<const Eigen::VectorXf>(global, kPackingGlobalDim);
+    out->first.noalias() += n.ctx0_g * zg;
     out->tokens = n.tok0_z * zt;
     out->tokens.colwise() += n.tok0_b;
     out->zt = std::move(zt);
