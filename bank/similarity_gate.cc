@@ -416,7 +416,32 @@ struct GateScratch::Impl {
 GateScratch::GateScratch() : impl_(std::make_unique<Impl>()) {}
 GateScratch::~GateScratch() = default;
 
-SimilarityGate::SimilarityGate(std::int32_t key_dim) : key_dim_(key_dim) {}
+SimilarityGate::SimilarityGate(std::int32_t key_dim) : key_dim_(key_dim) { failure_.bucketed = true; }
+
+int SimilarityGate::BucketOf(float progress) {
+  const float f = std::floor(progress * static_cast<float>(kProgressBuckets));
+  if (!(f >= 0.0f)) return 0;
+  if (f >= static_cast<float>(kProgressBuckets - 1)) return kProgressBuckets - 1;
+  return static_cast<int>(f);
+}
+
+void SimilarityGate::ClearScreen(Part* p, bool release) {
+  p->keys16.clear();
+  p->norms.clear();
+  p->buckets.clear();
+  p->screen_rows = 0;
+  if (release) {
+    p->keys16.shrink_to_fit();
+    p->norms.shrink_to_fit();
+    p->buckets.shrink_to_fit();
+  }
+}
+
+void SimilarityGate::SetFailureBuckets(bool on) {
+  failure_.bucketed = on;
+  ClearScreen(&failure_, true);
+  if (screening_) ExtendScreen(&failure_, 0);
+}
 
 void SimilarityGate::Reserve(Outcome outcome, std::int64_t rows) {
   if (rows <= 0 || key_dim_ <= 0) return;
@@ -424,7 +449,9 @@ void SimilarityGate::Reserve(Outcome outcome, std::int64_t rows) {
   p.keys.reserve(static_cast<std::size_t>(rows) * static_cast<std::size_t>(key_dim_));
   p.refs.reserve(static_cast<std::size_t>(rows));
   if (screening_) {
-    p.keys16.reserve(static_cast<std::size_t>(rows) * static_cast<std::size_t>(key_dim_));
+    if (!p.bucketed) {
+      p.keys16.reserve(static_cast<std::size_t>(rows) * static_cast<std::size_t>(key_dim_));
+    }
     p.norms.reserve(static_cast<std::size_t>(rows));
   }
 }
@@ -432,28 +459,35 @@ void SimilarityGate::Reserve(Outcome outcome, std::int64_t rows) {
 void SimilarityGate::SetScreening(bool on) {
   screening_ = on;
   for (Part* p : {&success_, &failure_}) {
-    p->keys16.clear();
-    p->norms.clear();
-    if (on) {
-      ExtendScreen(p, 0);
-    } else {
-      p->keys16.shrink_to_fit();
-      p->norms.shrink_to_fit();
-    }
+    ClearScreen(p, !on);
+    if (on) ExtendScreen(p, 0);
   }
 }
 
 void SimilarityGate::ExtendScreen(Part* p, std::size_t from) const {
   const std::size_t d = static_cast<std::size_t>(key_dim_);
   const std::size_t n = p->refs.size();
-  p->keys16.resize(n * d);
   p->norms.resize(n);
+  if (p->bucketed) {
+    if (p->buckets.empty()) p->buckets.resize(kProgressBuckets);
+  } else {
+    p->keys16.resize(n * d);
+  }
   for (std::size_t r = from; r < n; ++r) {
     const float* k = p->keys.data() + r * d;
-    std::uint16_t* h = p->keys16.data() + r * d;
+    std::uint16_t* h;
+    if (p->bucketed) {
+      Part::Bucket& b = p->buckets[static_cast<std::size_t>(BucketOf(p->refs[r].progress))];
+      b.rows.push_back(static_cast<std::int64_t>(r));
+      b.keys16.resize(b.keys16.size() + d);
+      h = b.keys16.data() + b.keys16.size() - d;
+    } else {
+      h = p->keys16.data() + r * d;
+    }
     screen::ToBf16Row(k, d, h);
     p->norms[r] = screen::NormUp(k, key_dim_);
   }
+  p->screen_rows = static_cast<std::int64_t>(n);
 }
 
 float SimilarityGate::ScreenErrorFactor(std::int32_t key_dim) {
@@ -556,8 +590,7 @@ void SimilarityGate::Clear() {
   for (Part* p : {&success_, &failure_}) {
     p->keys.clear();
     p->refs.clear();
-    p->keys16.clear();
-    p->norms.clear();
+    ClearScreen(p, false);
     p->max_round = std::numeric_limits<std::int64_t>::min();
   }
 }
@@ -568,6 +601,10 @@ void SimilarityGate::ShrinkToFit() {
     p->refs.shrink_to_fit();
     p->keys16.shrink_to_fit();
     p->norms.shrink_to_fit();
+    for (Part::Bucket& b : p->buckets) {
+      b.keys16.shrink_to_fit();
+      b.rows.shrink_to_fit();
+    }
   }
 }
 
@@ -575,7 +612,11 @@ std::size_t SimilarityGate::MemoryBytes() const {
   std::size_t b = sizeof(*this);
   for (const Part* p : {&success_, &failure_}) {
     b += p->keys.capacity() * sizeof(float) + p->refs.capacity() * sizeof(AnchorRef) +
-         p->keys16.capacity() * sizeof(std::uint16_t) + p->norms.capacity() * sizeof(float);
+         p->keys16.capacity() * sizeof(std::uint16_t) + p->norms.capacity() * sizeof(float) +
+         p->buckets.capacity() * sizeof(Part::Bucket);
+    for (const Part::Bucket& bk : p->buckets) {
+      b += bk.keys16.capacity() * sizeof(std::uint16_t) + bk.rows.capacity() * sizeof(std::int64_t);
+    }
   }
   return b;
 }
@@ -659,9 +700,7 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
   const bool legacy = kernel_ == GateKernel::kLegacy;
   // Screened when the copy is there and the bound is finite (it is for any real dim; both
   // kernels' bounds are finite for the same dims).
-  const bool screened = screening_ && p.keys16.size() == p.keys.size() &&
-                        std::isfinite(ScreenErrorFactor(dim));
-  const std::uint16_t* keys16 = p.keys16.data();
+  const bool screened = screening_ && p.screen_rows == n && std::isfinite(ScreenErrorFactor(dim));
   const float* norms = p.norms.data();
   if (s.tops.size() < static_cast<std::size_t>(kBatchGroup)) s.tops.resize(kBatchGroup);
   if (screened && !legacy) {
@@ -750,95 +789,137 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
       s.cand_scores.clear();
     }
 
-    for (std::int64_t b0 = 0; b0 < n; b0 += kBlockRows) {
-      const int bn = static_cast<int>(std::min<std::int64_t>(kBlockRows, n - b0));
-      int m = 0;
-      if (dense) {
-        m = bn;
-      } else {
-        for (int t = 0; t < bn; ++t) {
-          const AnchorRef& a = refs[b0 + t];
-          if (a.round > filter.as_of_round) continue;
-          if (by_task || by_trace) {
-            if (!last_valid || a.trace_id != last_trace || a.task_id != last_task) {
-              last_ok = (!by_task || SortedContains(s.tasks, a.task_id)) &&
-                        (!by_trace || !SortedContains(s.excluded, a.trace_id));
-              last_trace = a.trace_id;
-              last_task = a.task_id;
-              last_valid = true;
-            }
-            if (!last_ok) continue;
-          }
-          std::uint32_t mask = all_mask;
-          if (any_band) {
-            for (int j = 0; j < gn; ++j) {
-              if (banded[j] && !(std::fabs(a.progress - centre[j]) <= halfw[j])) {
-                mask &= ~(1u << j);
-              }
-            }
-            if (mask == 0) continue;
-          }
-          idx[m] = t;
-          qmask[m] = mask;
-          ++m;
-        }
-        if (m == 0) continue;
+    // What the scan reads: the rows in order (one segment), or with the bucketed screen
+    // the buckets that meet the union of the group's bands (every bucket if a query has
+    // none), each a segment whose position t is gate row rows[t].
+    struct Segment {
+      const std::uint16_t* keys16;  // the segment's bf16 rows (screened), else null
+      const std::int64_t* rows;     // gate row of each position; null = position is the row
+      std::int64_t n;
+    };
+    Segment segs[kProgressBuckets];
+    int nseg = 0;
+    if (screened && p.bucketed) {
+      int lo = 0;
+      int hi = kProgressBuckets - 1;
+      bool all_banded = true;
+      float band_lo = std::numeric_limits<float>::infinity();
+      float band_hi = -std::numeric_limits<float>::infinity();
+      for (int j = 0; j < gn; ++j) {
+        all_banded = all_banded && banded[j];
+        band_lo = std::min(band_lo, centre[j] - halfw[j]);
+        band_hi = std::max(band_hi, centre[j] + halfw[j]);
       }
-      if (!screened) {
-        ScoreBlock(keys + b0 * dim, dim, dense ? nullptr : idx, 0, m, qp, gn, scores, !legacy);
-        for (int j = 0; j < gn; ++j) {
-          TopK& top = s.tops[j];
-          const std::uint32_t bit = 1u << j;
-          for (int t = 0; t < m; ++t) {
-            const float sim = scores[t * gn + j];
-            if (!top.MayEnter(sim)) continue;
-            if (!dense && (qmask[t] & bit) == 0) continue;
-            const std::int64_t r = b0 + (dense ? t : idx[t]);
-            const AnchorRef& a = refs[r];
-            top.Offer(Cand{sim, a.step, a.trace_id, r, a.progress});
-          }
-        }
-        continue;
+      if (all_banded) {
+        // One bucket more on each side: the band's ends are rounded floats, and a row whose
+        // progress passes the exact check could lie just across a bucket edge from them.
+        lo = std::max(0, BucketOf(band_lo) - 1);
+        hi = std::min(kProgressBuckets - 1, BucketOf(band_hi) + 1);
       }
-      if (!legacy) {
-        // Blocked: the block's screened scores for all the group's queries in one pass over
-        // its rows, then per query: a row whose ceiling (screened + bound) is below the
-        // running lower bound cannot enter the top-K and is dropped; any other row offers
-        // its floor (screened − bound) to the floors' top-K, whose K-th is that lower bound
-        // (K rows, or K traces for success, score at least their floors, so the final K-th
-        // is at least it, and it only rises), and is kept for the exact pass.
-        bk.block(keys16 + b0 * dim, dim, dense ? nullptr : idx, m, bq, scores);
-        for (int t = 0; t < m; ++t) {
-          const std::int64_t r = b0 + (dense ? t : idx[t]);
-          const float* sc = scores + static_cast<std::ptrdiff_t>(t) * kBatchGroup;
-          const float norm = norms[r];
-          if (!AnyCeilingReaches(sc, qb_cols, low_bound, norm, screen_slack, check_cols)) continue;
-          const std::uint32_t mask = dense ? all_mask : qmask[t];
-          for (int j = 0; j < gn; ++j) {
-            if ((mask & (1u << j)) == 0) continue;
-            const float bound = qb_cols[j] * norm + screen_slack;
-            const float ceiling = sc[j] + bound;
-            if (ceiling < low_bound[j]) continue;
-            const float floor = sc[j] - bound;
-            TopK& floors = s.floor_tops[j];
-            if (floors.MayEnter(floor)) {
-              const AnchorRef& a = refs[r];
-              floors.Offer(Cand{floor, a.step, a.trace_id, r, a.progress});
-              if (floors.full()) low_bound[j] = floors.entries().back().sim;
-            }
-            s.kept[j].push_back({r, ceiling});
-          }
-        }
-        continue;
+      for (int b = lo; b <= hi; ++b) {
+        const Part::Bucket& bk_rows = p.buckets[static_cast<std::size_t>(b)];
+        if (bk_rows.rows.empty()) continue;
+        segs[nseg++] = Segment{bk_rows.keys16.data(), bk_rows.rows.data(),
+                               static_cast<std::int64_t>(bk_rows.rows.size())};
       }
-      // Screened, pass 1: screened scores of every candidate (half the bytes of the keys).
-      screen::ScreenBlock(keys16 + b0 * dim, dim, dense ? nullptr : idx, m, qp, gn, scores);
-      for (int t = 0; t < m; ++t) {
-        s.cand_rows.push_back(b0 + (dense ? t : idx[t]));
-        s.cand_masks.push_back(dense ? all_mask : qmask[t]);
-      }
-      s.cand_scores.insert(s.cand_scores.end(), scores, scores + static_cast<std::ptrdiff_t>(m) * gn);
+    } else {
+      segs[nseg++] = Segment{screened ? p.keys16.data() : nullptr, nullptr, n};
     }
+
+    for (int sg = 0; sg < nseg; ++sg) {
+      const Segment& seg = segs[sg];
+      const std::uint16_t* keys16 = seg.keys16;
+      auto row_at = [&seg](std::int64_t pos) { return seg.rows != nullptr ? seg.rows[pos] : pos; };
+      for (std::int64_t b0 = 0; b0 < seg.n; b0 += kBlockRows) {
+        const int bn = static_cast<int>(std::min<std::int64_t>(kBlockRows, seg.n - b0));
+        int m = 0;
+        if (dense) {
+          m = bn;
+        } else {
+          for (int t = 0; t < bn; ++t) {
+            const AnchorRef& a = refs[row_at(b0 + t)];
+            if (a.round > filter.as_of_round) continue;
+            if (by_task || by_trace) {
+              if (!last_valid || a.trace_id != last_trace || a.task_id != last_task) {
+                last_ok = (!by_task || SortedContains(s.tasks, a.task_id)) &&
+                          (!by_trace || !SortedContains(s.excluded, a.trace_id));
+                last_trace = a.trace_id;
+                last_task = a.task_id;
+                last_valid = true;
+              }
+              if (!last_ok) continue;
+            }
+            std::uint32_t mask = all_mask;
+            if (any_band) {
+              for (int j = 0; j < gn; ++j) {
+                if (banded[j] && !(std::fabs(a.progress - centre[j]) <= halfw[j])) {
+                  mask &= ~(1u << j);
+                }
+              }
+              if (mask == 0) continue;
+            }
+            idx[m] = t;
+            qmask[m] = mask;
+            ++m;
+          }
+          if (m == 0) continue;
+        }
+        if (!screened) {
+          ScoreBlock(keys + b0 * dim, dim, dense ? nullptr : idx, 0, m, qp, gn, scores, !legacy);
+          for (int j = 0; j < gn; ++j) {
+            TopK& top = s.tops[j];
+            const std::uint32_t bit = 1u << j;
+            for (int t = 0; t < m; ++t) {
+              const float sim = scores[t * gn + j];
+              if (!top.MayEnter(sim)) continue;
+              if (!dense && (qmask[t] & bit) == 0) continue;
+              const std::int64_t r = row_at(b0 + (dense ? t : idx[t]));
+              const AnchorRef& a = refs[r];
+              top.Offer(Cand{sim, a.step, a.trace_id, r, a.progress});
+            }
+          }
+          continue;
+        }
+        if (!legacy) {
+          // Blocked: the block's screened scores for all the group's queries in one pass over
+          // its rows, then per query: a row whose ceiling (screened + bound) is below the
+          // running lower bound cannot enter the top-K and is dropped; any other row offers
+          // its floor (screened − bound) to the floors' top-K, whose K-th is that lower bound
+          // (K rows, or K traces for success, score at least their floors, so the final K-th
+          // is at least it, and it only rises), and is kept for the exact pass.
+          bk.block(keys16 + b0 * dim, dim, dense ? nullptr : idx, m, bq, scores);
+          for (int t = 0; t < m; ++t) {
+            const std::int64_t r = row_at(b0 + (dense ? t : idx[t]));
+            const float* sc = scores + static_cast<std::ptrdiff_t>(t) * kBatchGroup;
+            const float norm = norms[r];
+            if (!AnyCeilingReaches(sc, qb_cols, low_bound, norm, screen_slack, check_cols)) continue;
+            const std::uint32_t mask = dense ? all_mask : qmask[t];
+            for (int j = 0; j < gn; ++j) {
+              if ((mask & (1u << j)) == 0) continue;
+              const float bound = qb_cols[j] * norm + screen_slack;
+              const float ceiling = sc[j] + bound;
+              if (ceiling < low_bound[j]) continue;
+              const float floor = sc[j] - bound;
+              TopK& floors = s.floor_tops[j];
+              if (floors.MayEnter(floor)) {
+                const AnchorRef& a = refs[r];
+                floors.Offer(Cand{floor, a.step, a.trace_id, r, a.progress});
+                if (floors.full()) low_bound[j] = floors.entries().back().sim;
+              }
+              s.kept[j].push_back({r, ceiling});
+            }
+          }
+          continue;
+        }
+        // Screened, pass 1: screened scores of every candidate (half the bytes of the keys).
+        screen::ScreenBlock(keys16 + b0 * dim, dim, dense ? nullptr : idx, m, qp, gn, scores);
+        for (int t = 0; t < m; ++t) {
+          s.cand_rows.push_back(row_at(b0 + (dense ? t : idx[t])));
+          s.cand_masks.push_back(dense ? all_mask : qmask[t]);
+        }
+        s.cand_scores.insert(s.cand_scores.end(), scores, scores + static_cast<std::ptrdiff_t>(m) * gn);
+      }
+    }  // segments
 
     if (screened && !legacy) {
       // Blocked, exact pass: the kept rows whose ceiling reaches the final lower bound, best

@@ -23,6 +23,16 @@
 // bound of its K-th score rises during the scan, so only the few rows that can still
 // enter are kept for the exact pass. Results stay bitwise equal to the unscreened scan.
 //
+// Failure screen in progress buckets (on by default): a failure search keeps only anchors
+// within a progress band of the session (about a third of them at the default ±0.15), and
+// a trace's anchors are stored together, so in row order its candidates are runs of ~20
+// rows with gaps between, which this VM reads at about a third of the speed of the same
+// bytes in a row (the hardware prefetcher restarts at every run). The bf16 copy of the
+// failure keys is therefore kept in kProgressBuckets buckets by progress, each contiguous,
+// and a banded search screens only the buckets that meet its band (every row still checked
+// against the band exactly). Rows, float keys and results are unchanged; SetFailureBuckets
+// (false) keeps the copy in row order instead (for the bench's side-by-side runs).
+//
 // Thread safety: const methods (searches, accessors) may run concurrently with each other;
 // mutation (Reserve, Append*, Clear, ShrinkToFit) needs exclusive access. Searches keep
 // their scratch in a GateScratch: pass one per thread, or pass none and a thread_local one
@@ -121,6 +131,9 @@ class SimilarityGate {
   // Selects the scan (default kBlocked). Mutation: not while a search runs.
   void SetKernel(GateKernel kernel) { kernel_ = kernel; }
   GateKernel kernel() const { return kernel_; }
+  // Failure screen in progress buckets (default) or in row order; same results. Mutation.
+  void SetFailureBuckets(bool on);
+  bool failure_buckets() const { return failure_.bucketed; }
 
   // Relative error bound of a screened score: |exact − screened| <= factor·‖k‖·‖q‖
   // (plus kScreenAbsSlack), for key_dim terms. Exposed for the tests.
@@ -188,6 +201,9 @@ class SimilarityGate {
   static constexpr std::int32_t kBatchGroup = 16;
   // Rows scored into the on-stack score buffer before selection runs over them.
   static constexpr std::int32_t kBlockRows = 256;
+  // Progress buckets of the failure screen: [i/k, (i+1)/k), progress below 0 in the first,
+  // at or above 1 in the last.
+  static constexpr std::int32_t kProgressBuckets = 32;
 
  private:
   template <typename T>
@@ -212,6 +228,15 @@ class SimilarityGate {
     std::vector<std::uint16_t, AlignedAllocator<std::uint16_t>> keys16;
     std::vector<float> norms;
     std::int64_t max_round = std::numeric_limits<std::int64_t>::min();
+    // Bucketed screen (failure part, when on): keys16 stays empty and each bucket holds the
+    // bf16 keys of its rows (in row order) and their row indices.
+    struct Bucket {
+      std::vector<std::uint16_t, AlignedAllocator<std::uint16_t>> keys16;
+      std::vector<std::int64_t> rows;
+    };
+    bool bucketed = false;
+    std::vector<Bucket> buckets;   // kProgressBuckets while bucketed and screening
+    std::int64_t screen_rows = 0;  // rows in the screen (either layout)
   };
 
   const Part& part(Outcome o) const { return o == Outcome::kSuccess ? success_ : failure_; }
@@ -220,6 +245,9 @@ class SimilarityGate {
   Status CheckRow(const float* key, const AnchorRef& ref) const;
   // Appends rows [from, size) of a part to its screen.
   void ExtendScreen(Part* p, std::size_t from) const;
+  // Drops a part's screen (both layouts); release = also free the memory.
+  static void ClearScreen(Part* p, bool release);
+  static int BucketOf(float progress);
   Result<std::vector<std::vector<GateHit>>> Search(
       Outcome outcome, const float* z, std::int32_t nq, std::int32_t dim, std::int32_t k,
       const GateFilter& filter, std::span<const std::optional<ProgressBand>> bands,

@@ -9,15 +9,21 @@
 // with the issue-14 target (Q = 16 per query <= 0.2x Q = 1) as a line. Prints one table;
 // the whole run takes a few minutes.
 //
+// Last, the gate's share of a Retrieve at paper scale, with the failure screen in progress
+// buckets and in row order (PaperLayout).
+//
 //   similarity_gate_bench [--quick]     (--quick: N = 10k, 30k only, fewer repetitions)
+//   similarity_gate_bench --paper-layout   (only the paper-scale layout)
 
 #include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <fstream>
+#include <optional>
 #include <string>
 #include <thread>
 #include <vector>
@@ -159,10 +165,128 @@ std::vector<NaiveHit> NaiveSuccess(const tb::SimilarityGate& gate, const float* 
 
 volatile float g_sink = 0.0f;
 
+// The gate's share of one Retrieve at paper scale, laid out as the server holds it
+// (docs/operations.md §7): 600 success and 200 failure traces of 63 anchors (313 steps,
+// D = 5), one task, 1024 dims. Per repetition, as the engine runs them: the success search
+// (the task filter, the session's own trace excluded: every success anchor a candidate),
+// then the failure search with the progress band ±0.15 around a random centre (about 30 %
+// of the failure anchors, in runs of about 19 per trace). Both with the failure screen in
+// progress buckets (the default) and in row order (as before): two gates with the same
+// rows, interleaved per repetition, the order alternating. The issue-14 line: success + failure <= 1.25x the
+// success search alone leaves the cursors and windows a margin; the failure search's cost per candidate row
+// against the success search's says whether the band costs more than its rows.
+void PaperLayout(Rng& rng, bool quick) {
+  constexpr int kSucc = 600;
+  constexpr int kFailTraces = 200;
+  constexpr int kPerTrace = 63;
+  constexpr float kBand = 0.15f;
+  // Two gates with the same rows: [0] the failure screen in progress buckets (the default),
+  // [1] in row order (as before).
+  tb::SimilarityGate gates[2] = {tb::SimilarityGate(kDim), tb::SimilarityGate(kDim)};
+  gates[1].SetFailureBuckets(false);
+  std::vector<float> row(kDim);
+  for (tb::Outcome o : {tb::Outcome::kSuccess, tb::Outcome::kFailure}) {
+    const int traces = o == tb::Outcome::kSuccess ? kSucc : kFailTraces;
+    for (tb::SimilarityGate& g : gates) g.Reserve(o, static_cast<std::int64_t>(traces) * kPerTrace);
+    for (int tr = 0; tr < traces; ++tr) {
+      for (int st = 0; st < kPerTrace; ++st) {
+        RandomUnit(rng, row.data(), kDim);
+        tb::AnchorRef a;
+        a.trace_id = (o == tb::Outcome::kSuccess ? 1 : 100001) + tr;
+        a.step = st * 5;
+        a.progress = static_cast<float>(st) / static_cast<float>(kPerTrace - 1);
+        a.task_id = 7;
+        a.round = 0;
+        for (tb::SimilarityGate& g : gates) {
+          if (!g.Append(o, row.data(), kDim, a).ok()) std::abort();
+        }
+      }
+    }
+  }
+  std::vector<float> queries(static_cast<std::size_t>(16) * kDim);
+  for (int q = 0; q < 16; ++q) RandomUnit(rng, queries.data() + q * kDim, kDim);
+  const std::int64_t task[] = {7};
+  tb::GateScratch scratch;
+  const int reps = quick ? 40 : 200;
+  // [buckets, row order][success, failure]
+  std::vector<double> t[2][2];
+  std::vector<double> band_rows;
+  bool same = true;
+  for (int i = 0; i < reps; ++i) {
+    const float* q = queries.data() + (i % 16) * kDim;
+    const std::int64_t own[] = {1 + (i * 37) % kSucc};
+    tb::GateFilter filter;
+    filter.task_ids = task;
+    filter.exclude_trace_ids = own;
+    const float centre = static_cast<float>((i * 0.618034) - std::floor(i * 0.618034));
+    const std::optional<tb::ProgressBand> band = tb::ProgressBand{centre, kBand};
+    int in_band = 0;
+    for (int st = 0; st < kPerTrace; ++st) {
+      const float p = static_cast<float>(st) / static_cast<float>(kPerTrace - 1);
+      in_band += std::fabs(p - centre) <= kBand ? 1 : 0;
+    }
+    band_rows.push_back(static_cast<double>(in_band) * kFailTraces);
+    std::vector<tb::GateHit> ref_s, ref_f;
+    for (int vi = 0; vi < 2; ++vi) {
+      const int v = (vi + i) % 2;
+      const tb::SimilarityGate& gate = gates[v];
+      const auto t0 = Clock::now();
+      auto rs = gate.SearchSuccess(q, kDim, kPos, filter, &scratch);
+      const auto t1 = Clock::now();
+      auto rf = gate.SearchFailure(q, kDim, kNeg, filter, band, &scratch);
+      const auto t2 = Clock::now();
+      t[v][0].push_back(Seconds(t0, t1));
+      t[v][1].push_back(Seconds(t1, t2));
+      if (vi == 0) {
+        ref_s = *rs;
+        ref_f = *rf;
+      } else {
+        same = same && *rs == ref_s && *rf == ref_f;
+      }
+    }
+  }
+  const tb::SimilarityGate& gate = gates[0];
+  std::printf(
+      "\npaper layout: %d success + %d failure traces x %d anchors (%lld + %lld), one task, own trace "
+      "excluded, failure band +-%.2f (mean %.0f rows in band); %d repetitions, loadavg %s\n",
+      kSucc, kFailTraces, kPerTrace, static_cast<long long>(gate.size(tb::Outcome::kSuccess)),
+      static_cast<long long>(gate.size(tb::Outcome::kFailure)), kBand,
+      [&] {
+        double a = 0;
+        for (double b : band_rows) a += b;
+        return a / static_cast<double>(band_rows.size());
+      }(),
+      reps, LoadAvg().c_str());
+  double sum_ratio[2] = {0, 0};
+  for (int v = 0; v < 2; ++v) {
+    std::vector<double> total, row_ratio;
+    for (std::size_t i = 0; i < t[v][0].size(); ++i) {
+      total.push_back((t[v][0][i] + t[v][1][i]) / t[v][0][i]);
+      const double per_succ_row =
+          t[v][0][i] / static_cast<double>(gate.size(tb::Outcome::kSuccess) - kPerTrace);
+      row_ratio.push_back(t[v][1][i] / band_rows[i] / per_succ_row);
+    }
+    sum_ratio[v] = Summarize(total).median;
+    std::printf(
+        "  %-28s success %6.3f ms  failure %6.3f ms  (success + failure) / success x%.3f  failure "
+        "per band row / success per row x%.2f\n",
+        v == 0 ? "NEW progress buckets" : "OLD row-order screen", Summarize(t[v][0]).median * 1e3,
+        Summarize(t[v][1]).median * 1e3, sum_ratio[v], Summarize(row_ratio).median);
+  }
+  std::printf("  target (success + failure) <= x1.25 of success: OLD x%.3f  NEW x%.3f (%s)\n", sum_ratio[1],
+              sum_ratio[0], sum_ratio[0] <= 1.25 ? "met" : "NOT met");
+  std::printf("  NEW == OLD on every search: %s\n", same ? "yes" : "NO");
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   const bool quick = argc > 1 && std::strcmp(argv[1], "--quick") == 0;
+  if (argc > 1 && std::strcmp(argv[1], "--paper-layout") == 0) {
+    Rng rng{0x2545F4914F6CDD1Dull};
+    PaperLayout(rng, false);
+    return 0;
+  }
   const std::vector<std::int64_t> sizes =
       quick ? std::vector<std::int64_t>{10000, 30000} : std::vector<std::int64_t>{10000, 100000, 300000};
 
@@ -440,5 +564,6 @@ int main(int argc, char** argv) {
     gate.Clear();
     gate.ShrinkToFit();
   }
+  PaperLayout(rng, quick);
   return g_sink == 12345.0f ? 2 : 0;
 }

@@ -373,6 +373,92 @@ TEST_P(GateDispatchTest, BatchedEqualsSingleCalls) {
   }
 }
 
+// The failure screen in progress buckets (the default) against the row-order screen and
+// the reference: continuous progress (some outside [0, 1], some far outside, some exactly on
+// bucket edges), bands of every width at any centre, batches whose queries have different
+// bands or none, rows appended in several batches, and the layout switched while rows are
+// held. Grid keys, so every result is exact.
+TEST_P(GateDispatchTest, FailureBucketsEqualRowOrderAndReference) {
+  std::mt19937_64 rng(909);
+  int compared = 0;
+  for (int cfg = 0; cfg < 40; ++cfg) {
+    const int d = cfg % 4 == 0 ? 64 : static_cast<int>(4 + rng() % 40);
+    Bank b = MakeBank(rng, static_cast<int>(rng() % 1500), d, /*grid=*/true);
+    for (RefRow& r : b.rows[0]) {
+      const int kind = static_cast<int>(rng() % 10);
+      if (kind == 0) {
+        r.ref.progress = static_cast<float>(rng() % 33) / 32.0f;  // on a bucket edge
+      } else if (kind == 1) {
+        const float far[] = {-1e6f, -1.5f, 1.5f, 3e7f};
+        r.ref.progress = far[rng() % 4];
+      } else {
+        r.ref.progress = std::uniform_real_distribution<float>(-0.2f, 1.2f)(rng);
+      }
+    }
+    SimilarityGate bucketed(d);
+    SimilarityGate row_order(d);
+    bucketed.SetKernel(g_kernel);
+    row_order.SetKernel(g_kernel);
+    row_order.SetFailureBuckets(false);
+    ASSERT_TRUE(bucketed.failure_buckets());
+    ASSERT_FALSE(row_order.failure_buckets());
+    // Appended in a few batches, so that buckets grow between searches' layouts.
+    const std::size_t n0 = b.rows[0].size();
+    std::size_t done = 0;
+    while (done < n0) {
+      const std::size_t take = std::min<std::size_t>(n0 - done, 1 + rng() % 400);
+      for (std::size_t i = done; i < done + take; ++i) {
+        for (SimilarityGate* g : {&bucketed, &row_order}) {
+          ASSERT_TRUE(g->Append(Outcome::kFailure, b.rows[0][i].key.data(), d, b.rows[0][i].ref).ok());
+        }
+      }
+      done += take;
+    }
+    if (cfg % 5 == 4) {  // switched while rows are held: rebuilt, the same results
+      bucketed.SetFailureBuckets(false);
+      bucketed.SetFailureBuckets(true);
+    }
+    for (int qi = 0; qi < 12; ++qi) {
+      const int nq = 1 + static_cast<int>(rng() % 20);
+      std::vector<float> z;
+      std::vector<std::optional<ProgressBand>> bands;
+      std::vector<RefFilter> refs;
+      const FilterPair f = RandomFilter(rng, b);
+      for (int i = 0; i < nq; ++i) {
+        const auto q = n0 > 0 && rng() % 2 == 0 ? b.rows[0][rng() % n0].key : GridUnit(rng, d);
+        z.insert(z.end(), q.begin(), q.end());
+        RefFilter rf = f.ref;
+        rf.has_band = rng() % 6 != 0;
+        if (rf.has_band) {
+          const float widths[] = {0.0f, 1e-7f, 0.01f, 0.15f, 0.5f, 5.0f};
+          rf.centre = rng() % 8 == 0 ? static_cast<float>(rng() % 33) / 32.0f
+                                     : std::uniform_real_distribution<float>(-0.4f, 1.4f)(rng);
+          rf.band = widths[rng() % 6];
+          bands.push_back(ProgressBand{rf.centre, rf.band});
+        } else {
+          bands.push_back(std::nullopt);
+        }
+        refs.push_back(rf);
+      }
+      const int k = 1 + static_cast<int>(rng() % 12);
+      auto got = bucketed.SearchFailureBatch(z.data(), nq, d, k, f.gate, bands);
+      auto want_rows = row_order.SearchFailureBatch(z.data(), nq, d, k, f.gate, bands);
+      ASSERT_TRUE(got.ok() && want_rows.ok());
+      for (int i = 0; i < nq; ++i) {
+        SCOPED_TRACE(::testing::Message() << "cfg " << cfg << " query " << i);
+        EXPECT_EQ((*got)[i], (*want_rows)[i]);
+        ExpectSameExact(
+            (*got)[i],
+            Reference(b.rows[0], z.data() + static_cast<std::ptrdiff_t>(i) * d, d, k, refs[i], false),
+            "bucketed failure");
+        ++compared;
+      }
+      if (::testing::Test::HasFailure()) return;
+    }
+  }
+  EXPECT_GE(compared, 2000);
+}
+
 // ---------------------------------------------------------------- handcrafted cases
 
 AnchorRef Ref(std::int64_t trace, std::int32_t step, float p = 0.0f, std::int64_t task = 0,
