@@ -26,8 +26,8 @@
 // Failure screen in progress buckets (on by default): a failure search keeps only anchors
 // within a progress band of the session (about a third of them at the default ±0.15), and
 // a trace's anchors are stored together, so in row order its candidates are runs of ~20
-// rows with gaps between, which this VM reads at about a third of the speed of the same
-// bytes in a row (the hardware prefetcher restarts at every run). The bf16 copy of the
+// rows with gaps between, which the development VM read at about a third of the speed of
+// the same bytes in a row (the hardware prefetcher restarts at every run; docs/bank.md). The bf16 copy of the
 // failure keys is therefore kept in kProgressBuckets buckets by progress, each contiguous,
 // and a banded search screens only the buckets that meet its band (every row still checked
 // against the band exactly). Rows, float keys and results are unchanged; SetFailureBuckets

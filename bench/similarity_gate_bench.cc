@@ -23,6 +23,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <fstream>
+#include <numeric>
 #include <optional>
 #include <string>
 #include <thread>
@@ -251,12 +252,8 @@ void PaperLayout(Rng& rng, bool quick) {
       "excluded, failure band +-%.2f (mean %.0f rows in band); %d repetitions, loadavg %s\n",
       kSucc, kFailTraces, kPerTrace, static_cast<long long>(gate.size(tb::Outcome::kSuccess)),
       static_cast<long long>(gate.size(tb::Outcome::kFailure)), kBand,
-      [&] {
-        double a = 0;
-        for (double b : band_rows) a += b;
-        return a / static_cast<double>(band_rows.size());
-      }(),
-      reps, LoadAvg().c_str());
+      std::accumulate(band_rows.begin(), band_rows.end(), 0.0) / static_cast<double>(band_rows.size()), reps,
+      LoadAvg().c_str());
   double sum_ratio[2] = {0, 0};
   for (int v = 0; v < 2; ++v) {
     std::vector<double> total, row_ratio;
