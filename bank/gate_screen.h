@@ -90,4 +90,63 @@ void SplitPairs(const float* q, int d, float* out);
 // Values per bf16 query copy for the bf16 kernel: d rounded up to a multiple of 32.
 inline int Bf16QueryStride(int d) { return (d + 31) / 32 * 32; }
 
+// ---------------------------------------------------------------- int8 screen (issue 14)
+//
+// A narrower screen copy (SimilarityGate::ScreenFormat::kInt8): one byte per key value,
+// half the bf16 copy's bytes, so a scan bound by memory reads half as much. Each row is
+// quantized on its own, symmetrically: s = max|k_i| / 127, q_i = round(k_i / s), clamped to
+// [-127, 127]; the query likewise (into unsigned bytes q_i + 128, the form the AVX-512 VNNI
+// `vpdpbusd` takes). The integer dot product is exact (int32, d <= kInt8MaxDim), and the
+// screened score is (s_query · s_row) · float(dot). Its error is bounded from two
+// quantization residues that are computed exactly at conversion time (docs/bank.md derives
+// the bound, SimilarityGate::Int8ScreenBound applies it):
+//   |z·k − s_z s_k (q_z·q_k)| <= ‖z − s_z q_z‖·‖k‖ + s_z‖q_z‖·‖k − s_k q_k‖.
+// Two paths, bitwise the same (integer sums, then the same float products): AVX-512 VNNI
+// where the CPU has it, and a portable loop elsewhere (or when forced).
+
+// Rows and queries are padded with zeros (keys) or 128 (queries) to a multiple of 64 values.
+inline int Int8Stride(int d) { return (d + 63) / 64 * 64; }
+// Largest key_dim for which the int32 dot product cannot overflow (255 · 127 · d < 2^31).
+inline constexpr int kInt8MaxDim = 65536;
+
+// One quantized row: its scale s, the sum of its q_i (the kernels subtract 128·sum to undo
+// the query's offset) and ‖k − s·q‖ (computed in double, rounded up).
+struct Int8Row {
+  float scale = 0.0f;
+  std::int32_t sum = 0;
+  float residue = 0.0f;
+};
+// Quantizes d finite floats into out (Int8Stride(d) values, the padding zero).
+Int8Row ToInt8Row(const float* x, int d, std::int8_t* out);
+
+// One quantized query: scale s_z, ‖q_z‖ of the integers and ‖z − s_z q_z‖ (both rounded up).
+struct Int8Query {
+  float scale = 0.0f;
+  float qnorm = 0.0f;
+  float residue = 0.0f;
+};
+// Quantizes d finite floats into out (Int8Stride(d) bytes q_i + 128, the padding 128).
+Int8Query ToInt8Query(const float* z, int d, std::uint8_t* out);
+struct Int8Queries {
+  const std::uint8_t* const* q = nullptr;  // ToInt8Query output per query
+  const float* scale = nullptr;            // s_z per query
+  int nq = 0;
+  int ld = 0;  // row stride of the output (>= nq); 0 = nq
+};
+
+struct Int8Kernel {
+  const char* name = "";
+  // Screened scores of m int8 rows against the queries into out (m × ld, row-major; columns
+  // nq..ld-1 are left as they are). Row t is keys + r·Int8Stride(d) with scale scales[r] and
+  // sum sums[r], where r = idx[t], or r = t when idx is null.
+  void (*block)(const std::int8_t* keys, int d, const float* scales, const std::int32_t* sums,
+                const std::int32_t* idx, int m, const Int8Queries& q, float* out) = nullptr;
+};
+
+// Whether this CPU (and OS) has the VNNI kernel's instructions (AVX512_VNNI, AVX512BW).
+bool CpuHasInt8Dot();
+// The int8 kernel the dispatch selects: VNNI where the CPU has it and the path is kAuto or
+// kBf16 (the "fastest" paths); the portable loop for kPortable and kBaseline.
+Int8Kernel ActiveInt8Kernel();
+
 }  // namespace traceflow::bank::screen

@@ -350,19 +350,22 @@ float ExactScore(const float* row, const float* q, int d) { return DotRow1(row, 
 typedef float F4 __attribute__((vector_size(16)));
 typedef std::int32_t I4 __attribute__((vector_size(16)));
 
-// Blocked screen: whether any query j of a row (screened scores sc[j], bound factors qb[j],
-// running lower bounds low[j], over `cols` columns, a multiple of 4; unused columns have
-// qb = 0 and low = +inf) has its ceiling sc[j] + qb[j]·norm + slack at or above low[j]. Most rows of
-// a scan fail this for every query, so they cost one vector pass and no per-query work.
-inline bool AnyCeilingReaches(const float* sc, const float* qb, const float* low, float norm,
-                              float slack, int cols) {
+// Blocked screen: whether any query j of a row (screened scores sc[j], bound factors qb[j]
+// and qb8[j], running lower bounds low[j], over `cols` columns, a multiple of 4; unused
+// columns have qb = qb8 = 0 and low = +inf) has its ceiling
+// sc[j] + qb[j]·norm + qb8[j]·residue + slack at or above low[j] (qb8 and residue are 0 for
+// the bf16 screen). Most rows of a scan fail this for every query, so they cost one vector
+// pass and no per-query work.
+inline bool AnyCeilingReaches(const float* sc, const float* qb, const float* qb8, const float* low,
+                              float norm, float residue, float slack, int cols) {
   I4 ge{};
   for (int c = 0; c < cols; c += 4) {
-    F4 s, q, l;
+    F4 s, q, q8, l;
     std::memcpy(&s, sc + c, sizeof s);
     std::memcpy(&q, qb + c, sizeof q);
+    std::memcpy(&q8, qb8 + c, sizeof q8);
     std::memcpy(&l, low + c, sizeof l);
-    ge |= (s + (q * norm + slack)) >= l;
+    ge |= (s + (q * norm + q8 * residue + slack)) >= l;
   }
   return (ge[0] | ge[1] | ge[2] | ge[3]) != 0;
 }
@@ -409,6 +412,7 @@ struct GateScratch::Impl {
   };
   std::vector<std::uint16_t> q16;
   std::vector<float> qsplit;
+  std::vector<std::uint8_t> q8;  // int8 screen: the group's quantized queries
   std::vector<TopK> floor_tops;
   std::vector<std::vector<Kept>> kept;
 };
@@ -428,12 +432,34 @@ int SimilarityGate::BucketOf(float progress) {
 void SimilarityGate::ClearScreen(Part* p, bool release) {
   p->keys16.clear();
   p->norms.clear();
+  p->keys8.clear();
+  p->scales8.clear();
+  p->sums8.clear();
+  p->residues8.clear();
   p->buckets.clear();
   p->screen_rows = 0;
   if (release) {
     p->keys16.shrink_to_fit();
     p->norms.shrink_to_fit();
+    p->keys8.shrink_to_fit();
+    p->scales8.shrink_to_fit();
+    p->sums8.shrink_to_fit();
+    p->residues8.shrink_to_fit();
     p->buckets.shrink_to_fit();
+  }
+}
+
+bool SimilarityGate::int8_screen() const {
+  const bool wanted =
+      format_ == ScreenFormat::kInt8 || (format_ == ScreenFormat::kAuto && screen::CpuHasInt8Dot());
+  return wanted && key_dim_ > 0 && key_dim_ <= screen::kInt8MaxDim;
+}
+
+void SimilarityGate::SetScreenFormat(ScreenFormat format) {
+  format_ = format;
+  for (Part* p : {&success_, &failure_}) {
+    ClearScreen(p, true);
+    if (screening_) ExtendScreen(p, 0);
   }
 }
 
@@ -449,10 +475,18 @@ void SimilarityGate::Reserve(Outcome outcome, std::int64_t rows) {
   p.keys.reserve(static_cast<std::size_t>(rows) * static_cast<std::size_t>(key_dim_));
   p.refs.reserve(static_cast<std::size_t>(rows));
   if (screening_) {
-    if (!p.bucketed) {
-      p.keys16.reserve(static_cast<std::size_t>(rows) * static_cast<std::size_t>(key_dim_));
+    const std::size_t n = static_cast<std::size_t>(rows);
+    if (int8_screen()) {
+      p.residues8.reserve(n);
+      if (!p.bucketed) {
+        p.keys8.reserve(n * static_cast<std::size_t>(screen::Int8Stride(key_dim_)));
+        p.scales8.reserve(n);
+        p.sums8.reserve(n);
+      }
+    } else if (!p.bucketed) {
+      p.keys16.reserve(n * static_cast<std::size_t>(key_dim_));
     }
-    p.norms.reserve(static_cast<std::size_t>(rows));
+    p.norms.reserve(n);
   }
 }
 
@@ -468,11 +502,37 @@ void SimilarityGate::ExtendScreen(Part* p, std::size_t from) const {
   const std::size_t d = static_cast<std::size_t>(key_dim_);
   const std::size_t n = p->refs.size();
   p->norms.resize(n);
-  if (p->bucketed) {
-    if (p->buckets.empty()) p->buckets.resize(kProgressBuckets);
-  } else {
-    p->keys16.resize(n * d);
+  if (p->bucketed && p->buckets.empty()) p->buckets.resize(kProgressBuckets);
+  if (int8_screen()) {
+    const std::size_t stride = static_cast<std::size_t>(screen::Int8Stride(key_dim_));
+    p->residues8.resize(n);
+    if (!p->bucketed) {
+      p->keys8.resize(n * stride);
+      p->scales8.resize(n);
+      p->sums8.resize(n);
+    }
+    for (std::size_t r = from; r < n; ++r) {
+      const float* k = p->keys.data() + r * d;
+      screen::Int8Row row;
+      if (p->bucketed) {
+        Part::Bucket& b = p->buckets[static_cast<std::size_t>(BucketOf(p->refs[r].progress))];
+        b.rows.push_back(static_cast<std::int64_t>(r));
+        b.keys8.resize(b.keys8.size() + stride);
+        row = screen::ToInt8Row(k, key_dim_, b.keys8.data() + b.keys8.size() - stride);
+        b.scales8.push_back(row.scale);
+        b.sums8.push_back(row.sum);
+      } else {
+        row = screen::ToInt8Row(k, key_dim_, p->keys8.data() + r * stride);
+        p->scales8[r] = row.scale;
+        p->sums8[r] = row.sum;
+      }
+      p->residues8[r] = row.residue;
+      p->norms[r] = screen::NormUp(k, key_dim_);
+    }
+    p->screen_rows = static_cast<std::int64_t>(n);
+    return;
   }
+  if (!p->bucketed) p->keys16.resize(n * d);
   for (std::size_t r = from; r < n; ++r) {
     const float* k = p->keys.data() + r * d;
     std::uint16_t* h;
@@ -546,6 +606,34 @@ float SimilarityGate::ScreenAbsSlackBf16Dot(std::int32_t key_dim) {
   return f;
 }
 
+SimilarityGate::Int8Bound SimilarityGate::Int8ScreenBound(std::int32_t key_dim, float query_norm,
+                                                          float query_scale, float query_qnorm,
+                                                          float query_residue) {
+  // With e_z = z − s_z q_z and e_k = k − s_k q_k (real arithmetic),
+  //   z·k = s_z s_k (q_z·q_k) + e_z·k + s_z q_z·e_k,
+  // so |z·k − s_z s_k (q_z·q_k)| <= ‖e_z‖‖k‖ + s_z‖q_z‖‖e_k‖ (Cauchy–Schwarz). The integer
+  // dot is exact; the screened score (s_z·s_k)·float(dot) rounds three times (<= 3u of
+  // ‖s_z q_z‖‖s_k q_k‖ <= 4‖z‖‖k‖, as |e_i| <= |x_i| per value); the exact kernel errs by
+  // γ_D‖z‖‖k‖; rounding s̃ ± B by u(|s̃| + B) <= 7u‖z‖‖k‖. So a = ‖e_z‖ + (γ_D + 40u)‖z‖
+  // and b = s_z‖q_z‖, each ×1.001 for the float products and sums forming B. Underflow
+  // (subnormal scales or products) errs by far less than kScreenAbsSlack for D <=
+  // kInt8MaxDim.
+  constexpr double u = 1.0 / 16777216.0;
+  const double du = static_cast<double>(key_dim) * u;
+  Int8Bound out;
+  if (key_dim <= 0 || key_dim > screen::kInt8MaxDim || du >= 0.01) {
+    out.a = std::numeric_limits<float>::infinity();
+    out.b = std::numeric_limits<float>::infinity();
+    return out;
+  }
+  const double gamma = du / (1.0 - du);
+  const double a = (static_cast<double>(query_residue) + (gamma + 40.0 * u) * query_norm) * 1.001;
+  const double b = static_cast<double>(query_scale) * query_qnorm * 1.001;
+  out.a = static_cast<float>(a) * (1.0f + 1e-6f);
+  out.b = static_cast<float>(b) * (1.0f + 1e-6f);
+  return out;
+}
+
 Status SimilarityGate::CheckRow(const float* key, const AnchorRef& ref) const {
   if (key == nullptr) return Status::InvalidArgument("gate row: null key");
   TF_RETURN_IF_ERROR(CheckVector(key, key_dim_, "gate row key"));
@@ -601,8 +689,16 @@ void SimilarityGate::ShrinkToFit() {
     p->refs.shrink_to_fit();
     p->keys16.shrink_to_fit();
     p->norms.shrink_to_fit();
+    p->keys8.shrink_to_fit();
+    p->scales8.shrink_to_fit();
+    p->sums8.shrink_to_fit();
+    p->residues8.shrink_to_fit();
+    p->buckets.shrink_to_fit();
     for (Part::Bucket& b : p->buckets) {
       b.keys16.shrink_to_fit();
+      b.keys8.shrink_to_fit();
+      b.scales8.shrink_to_fit();
+      b.sums8.shrink_to_fit();
       b.rows.shrink_to_fit();
     }
   }
@@ -613,9 +709,13 @@ std::size_t SimilarityGate::MemoryBytes() const {
   for (const Part* p : {&success_, &failure_}) {
     b += p->keys.capacity() * sizeof(float) + p->refs.capacity() * sizeof(AnchorRef) +
          p->keys16.capacity() * sizeof(std::uint16_t) + p->norms.capacity() * sizeof(float) +
-         p->buckets.capacity() * sizeof(Part::Bucket);
+         p->buckets.capacity() * sizeof(Part::Bucket) + p->keys8.capacity() +
+         p->scales8.capacity() * sizeof(float) + p->sums8.capacity() * sizeof(std::int32_t) +
+         p->residues8.capacity() * sizeof(float);
     for (const Part::Bucket& bk : p->buckets) {
-      b += bk.keys16.capacity() * sizeof(std::uint16_t) + bk.rows.capacity() * sizeof(std::int64_t);
+      b += bk.keys16.capacity() * sizeof(std::uint16_t) + bk.rows.capacity() * sizeof(std::int64_t) +
+           bk.keys8.capacity() + bk.scales8.capacity() * sizeof(float) +
+           bk.sums8.capacity() * sizeof(std::int32_t);
     }
   }
   return b;
@@ -700,8 +800,13 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
   const bool legacy = kernel_ == GateKernel::kLegacy;
   // Screened when the copy is there and the bound is finite (it is for any real dim; both
   // kernels' bounds are finite for the same dims).
-  const bool screened = screening_ && p.screen_rows == n && std::isfinite(ScreenErrorFactor(dim));
+  // The legacy kernel reads only the bf16 copy: on an int8 gate it runs unscreened.
+  const bool screened =
+      screening_ && p.screen_rows == n && std::isfinite(ScreenErrorFactor(dim)) && !(legacy && int8_screen());
+  const bool int8 = screened && !legacy && int8_screen();
+  const int stride8 = screen::Int8Stride(dim);
   const float* norms = p.norms.data();
+  const float* residues8 = p.residues8.data();
   if (s.tops.size() < static_cast<std::size_t>(kBatchGroup)) s.tops.resize(kBatchGroup);
   if (screened && !legacy) {
     if (s.floor_tops.size() < static_cast<std::size_t>(kBatchGroup)) s.floor_tops.resize(kBatchGroup);
@@ -721,8 +826,11 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
     const int gn = std::min<std::int32_t>(kBatchGroup, nq - g0);
     // The blocked screen's kernel for this CPU, override and group size; the bf16 dot
     // kernel rounds the queries too, so its bound is the wider one.
+    // The int8 screen has its own kernel and a per-query bound in two terms (qb_cols on the
+    // row's norm, qb8_cols on its quantization residue).
     const screen::BlockedKernel bk =
-        screened && !legacy ? screen::ActiveBlockedKernel(gn) : screen::BlockedKernel{};
+        screened && !legacy && !int8 ? screen::ActiveBlockedKernel(gn) : screen::BlockedKernel{};
+    const screen::Int8Kernel ik = int8 ? screen::ActiveInt8Kernel() : screen::Int8Kernel{};
     const bool bf16_dot = bk.bf16_queries;
     const float screen_factor = bf16_dot ? ScreenErrorFactorBf16Dot(dim) : ScreenErrorFactor(dim);
     const float screen_slack = bf16_dot ? ScreenAbsSlackBf16Dot(dim) : kScreenAbsSlack;
@@ -735,9 +843,14 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
     // kBatchGroup columns (unused columns can never pass).
     alignas(16) float low_bound[kBatchGroup];
     alignas(16) float qb_cols[kBatchGroup];
+    alignas(16) float qb8_cols[kBatchGroup];
     const std::uint16_t* q16p[kBatchGroup];
     const float* qsplitp[kBatchGroup];
-    if (bf16_dot && screened) {
+    const std::uint8_t* q8p[kBatchGroup];
+    float q8scale[kBatchGroup];
+    if (int8) {
+      s.q8.resize(static_cast<std::size_t>(gn) * static_cast<std::size_t>(stride8));
+    } else if (bf16_dot && screened) {
       s.q16.assign(static_cast<std::size_t>(gn) * static_cast<std::size_t>(q16_stride), 0);
     } else if (screened && !legacy) {
       s.qsplit.resize(static_cast<std::size_t>(gn) * static_cast<std::size_t>(dim));
@@ -753,12 +866,24 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
       qbound[j] = screened ? screen_factor * screen::NormUp(qp[j], dim) : 0.0f;
       low_bound[j] = -std::numeric_limits<float>::infinity();
       qb_cols[j] = qbound[j];
+      qb8_cols[j] = 0.0f;
       q16p[j] = nullptr;
       qsplitp[j] = nullptr;
+      q8p[j] = nullptr;
+      q8scale[j] = 0.0f;
       if (screened && !legacy) {
         s.floor_tops[j].Reset(k, per_trace);
         s.kept[j].clear();
-        if (bf16_dot) {
+        if (int8) {
+          std::uint8_t* u = s.q8.data() + static_cast<std::ptrdiff_t>(j) * stride8;
+          const screen::Int8Query iq = screen::ToInt8Query(qp[j], dim, u);
+          q8p[j] = u;
+          const Int8Bound ib =
+              Int8ScreenBound(dim, screen::NormUp(qp[j], dim), iq.scale, iq.qnorm, iq.residue);
+          q8scale[j] = iq.scale;
+          qb_cols[j] = ib.a;
+          qb8_cols[j] = ib.b;
+        } else if (bf16_dot) {
           std::uint16_t* h = s.q16.data() + static_cast<std::ptrdiff_t>(j) * q16_stride;
           screen::ToBf16Row(qp[j], static_cast<std::size_t>(dim), h);
           q16p[j] = h;
@@ -772,8 +897,10 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
     for (int j = gn; j < kBatchGroup; ++j) {
       low_bound[j] = std::numeric_limits<float>::infinity();
       qb_cols[j] = 0.0f;
+      qb8_cols[j] = 0.0f;
     }
     const screen::BlockQueries bq{qp, qsplitp, q16p, gn, kBatchGroup};
+    const screen::Int8Queries iq8{q8p, q8scale, gn, kBatchGroup};
     const int check_cols = (gn + 3) / 4 * 4;
     const std::uint32_t all_mask = gn == 32 ? ~0u : ((1u << gn) - 1u);
 
@@ -793,9 +920,13 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
     // the buckets that meet the union of the group's bands (every bucket if a query has
     // none), each a segment whose position t is gate row rows[t].
     struct Segment {
-      const std::uint16_t* keys16;  // the segment's bf16 rows (screened), else null
+      const std::uint16_t* keys16;  // the segment's bf16 rows (bf16 screen), else null
       const std::int64_t* rows;     // gate row of each position; null = position is the row
       std::int64_t n;
+      // int8 screen: rows, scales and sums by position
+      const std::int8_t* keys8 = nullptr;
+      const float* scales8 = nullptr;
+      const std::int32_t* sums8 = nullptr;
     };
     Segment segs[kProgressBuckets];
     int nseg = 0;
@@ -819,11 +950,13 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
       for (int b = lo; b <= hi; ++b) {
         const Part::Bucket& bk_rows = p.buckets[static_cast<std::size_t>(b)];
         if (bk_rows.rows.empty()) continue;
-        segs[nseg++] = Segment{bk_rows.keys16.data(), bk_rows.rows.data(),
-                               static_cast<std::int64_t>(bk_rows.rows.size())};
+        segs[nseg++] = Segment{
+            bk_rows.keys16.data(), bk_rows.rows.data(),    static_cast<std::int64_t>(bk_rows.rows.size()),
+            bk_rows.keys8.data(),  bk_rows.scales8.data(), bk_rows.sums8.data()};
       }
     } else {
-      segs[nseg++] = Segment{screened ? p.keys16.data() : nullptr, nullptr, n};
+      segs[nseg++] = Segment{
+          screened ? p.keys16.data() : nullptr, nullptr, n, p.keys8.data(), p.scales8.data(), p.sums8.data()};
     }
 
     for (int sg = 0; sg < nseg; ++sg) {
@@ -887,16 +1020,25 @@ Result<std::vector<std::vector<GateHit>>> SimilarityGate::Search(
           // its floor (screened − bound) to the floors' top-K, whose K-th is that lower bound
           // (K rows, or K traces for success, score at least their floors, so the final K-th
           // is at least it, and it only rises), and is kept for the exact pass.
-          bk.block(keys16 + b0 * dim, dim, dense ? nullptr : idx, m, bq, scores);
+          if (int8) {
+            ik.block(seg.keys8 + b0 * stride8, dim, seg.scales8 + b0, seg.sums8 + b0, dense ? nullptr : idx,
+                     m, iq8, scores);
+          } else {
+            bk.block(keys16 + b0 * dim, dim, dense ? nullptr : idx, m, bq, scores);
+          }
           for (int t = 0; t < m; ++t) {
             const std::int64_t r = row_at(b0 + (dense ? t : idx[t]));
             const float* sc = scores + static_cast<std::ptrdiff_t>(t) * kBatchGroup;
             const float norm = norms[r];
-            if (!AnyCeilingReaches(sc, qb_cols, low_bound, norm, screen_slack, check_cols)) continue;
+            const float residue = int8 ? residues8[r] : 0.0f;
+            if (!AnyCeilingReaches(sc, qb_cols, qb8_cols, low_bound, norm, residue, screen_slack,
+                                   check_cols)) {
+              continue;
+            }
             const std::uint32_t mask = dense ? all_mask : qmask[t];
             for (int j = 0; j < gn; ++j) {
               if ((mask & (1u << j)) == 0) continue;
-              const float bound = qb_cols[j] * norm + screen_slack;
+              const float bound = qb_cols[j] * norm + qb8_cols[j] * residue + screen_slack;
               const float ceiling = sc[j] + bound;
               if (ceiling < low_bound[j]) continue;
               const float floor = sc[j] - bound;

@@ -104,6 +104,21 @@ class GateScratch {
   std::unique_ptr<Impl> impl_;
 };
 
+// The screen copy's format. Results are the same with either; speed and memory differ.
+enum class ScreenFormat {
+  // The default: kInt8 where the CPU has the int8 dot instructions (AVX512_VNNI), else
+  // kBf16 (the portable int8 loop is slower than the bf16 kernels for batches).
+  kAuto,
+  // bfloat16 keys (2 bytes per value), the bound ~2^-8 relative (ScreenErrorFactor).
+  kBf16,
+  // int8 keys quantized per row (1 byte per value and 12 bytes per row; gate_screen.h,
+  // "int8 screen"): half the bf16 copy's bytes per scan, under a wider bound built from
+  // each row's and each query's exact quantization residue (Int8ScreenBound). Only the
+  // blocked kernel reads it: the legacy kernel runs unscreened on such a gate. Above
+  // screen::kInt8MaxDim the gate keeps a bf16 copy instead.
+  kInt8,
+};
+
 // Which scan a gate runs. Results are bitwise the same with either; only speed differs.
 enum class GateKernel {
   // The default (issue 14): the screen scores a block of rows × the group's queries like a
@@ -134,6 +149,12 @@ class SimilarityGate {
   // Failure screen in progress buckets (default) or in row order; same results. Mutation.
   void SetFailureBuckets(bool on);
   bool failure_buckets() const { return failure_.bucketed; }
+  // Selects the screen copy's format (default kAuto) and rebuilds the copy. Mutation.
+  void SetScreenFormat(ScreenFormat format);
+  ScreenFormat screen_format() const { return format_; }
+  // Whether the screen in use is the int8 one (kInt8, or kAuto on a CPU with VNNI, and
+  // key_dim within reach).
+  bool int8_screen() const;
 
   // Relative error bound of a screened score: |exact − screened| <= factor·‖k‖·‖q‖
   // (plus kScreenAbsSlack), for key_dim terms. Exposed for the tests.
@@ -144,6 +165,17 @@ class SimilarityGate {
   // (docs/bank.md derives both). About twice ScreenErrorFactor.
   static float ScreenErrorFactorBf16Dot(std::int32_t key_dim);
   static float ScreenAbsSlackBf16Dot(std::int32_t key_dim);
+
+  // The int8 screen's bound for one query: |exact − screened| <= a·‖k‖ + b·r_k +
+  // kScreenAbsSlack for a row of norm ‖k‖ and quantization residue r_k (both rounded up),
+  // given the query's norm (rounded up) and its screen::Int8Query values (docs/bank.md
+  // derives it). Infinite a for a key_dim the int8 screen does not take.
+  struct Int8Bound {
+    float a = 0.0f;
+    float b = 0.0f;
+  };
+  static Int8Bound Int8ScreenBound(std::int32_t key_dim, float query_norm, float query_scale,
+                                   float query_qnorm, float query_residue);
 
   // Floats per key and per query.
   std::int32_t key_dim() const { return key_dim_; }
@@ -227,11 +259,20 @@ class SimilarityGate {
     // and each row's L2 norm, rounded up.
     std::vector<std::uint16_t, AlignedAllocator<std::uint16_t>> keys16;
     std::vector<float> norms;
+    // int8 screen (instead of keys16 when int8_screen()): n × Int8Stride rows, each row's
+    // scale and sum of levels by position, and its quantization residue by row (as norms).
+    std::vector<std::int8_t, AlignedAllocator<std::int8_t>> keys8;
+    std::vector<float> scales8;
+    std::vector<std::int32_t> sums8;
+    std::vector<float> residues8;
     std::int64_t max_round = std::numeric_limits<std::int64_t>::min();
     // Bucketed screen (failure part, when on): keys16 stays empty and each bucket holds the
     // bf16 keys of its rows (in row order) and their row indices.
     struct Bucket {
       std::vector<std::uint16_t, AlignedAllocator<std::uint16_t>> keys16;
+      std::vector<std::int8_t, AlignedAllocator<std::int8_t>> keys8;  // int8 screen
+      std::vector<float> scales8;
+      std::vector<std::int32_t> sums8;
       std::vector<std::int64_t> rows;
     };
     bool bucketed = false;
@@ -256,6 +297,7 @@ class SimilarityGate {
   std::int32_t key_dim_;
   bool screening_ = true;
   GateKernel kernel_ = GateKernel::kBlocked;
+  ScreenFormat format_ = ScreenFormat::kAuto;
   Part success_;
   Part failure_;
 };

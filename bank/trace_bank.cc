@@ -76,7 +76,8 @@ Status TraceBank::CreateBank(BankInfo info, const std::string& head_path) {
   std::unique_lock lock(impl_->banks_mu);
   TF_RETURN_IF_ERROR(impl_->store->CreateBank(info));
   TF_ASSIGN_OR_RETURN(BankInfo stored, impl_->store->GetBank(info.name));
-  auto state = std::make_shared<BankState>(stored, impl_->options.gate_screening);
+  auto state =
+      std::make_shared<BankState>(stored, impl_->options.gate_screening, impl_->options.gate_screen_format);
   state->head = head;
   impl_->banks[stored.name] = std::move(state);
   return Status::Ok();

@@ -35,7 +35,10 @@ struct TraceBankOptions {
   std::int64_t session_ttl_ms = 10 * 60 * 1000;    // idle sessions expire (SPEC §5: 10 min)
   std::size_t trace_cache_bytes = 512u << 20;       // per-step trace data kept in memory
   std::size_t max_sessions = 10000;                 // open sessions at once; then RESOURCE_EXHAUSTED
-  bool gate_screening = true;  // bf16 screen in the gate: same results, ~half the bytes read
+  bool gate_screening = true;                       // screen copy in the gate: same results, fewer bytes read
+  // The screen copy's format: kAuto = int8 where the CPU has AVX512_VNNI (a quarter of the
+  // float keys' bytes), else bf16 (half); same results either way (SimilarityGate).
+  ScreenFormat gate_screen_format = ScreenFormat::kAuto;
   // Combining (GateCombiner): concurrent Retrieves of a bank share one batched pass over
   // the keys. search_slots = batched passes that may run at once (the cores given to
   // retrieval; 0 = no combining), search_batch = most searches per pass (1..16).

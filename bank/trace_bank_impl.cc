@@ -73,7 +73,7 @@ std::shared_ptr<const RetrievalHead> TraceBank::Impl::LoadHead(const BankInfo& i
 }
 
 Result<std::shared_ptr<BankState>> TraceBank::Impl::LoadBank(const BankInfo& info) {
-  auto state = std::make_shared<BankState>(info, options.gate_screening);
+  auto state = std::make_shared<BankState>(info, options.gate_screening, options.gate_screen_format);
   TF_ASSIGN_OR_RETURN(BankStats stats, store->Stats(info.name));
   state->gate.Reserve(Outcome::kSuccess, stats.anchors.success);
   state->gate.Reserve(Outcome::kFailure, stats.anchors.failure);

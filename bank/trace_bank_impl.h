@@ -28,8 +28,10 @@ using Clock = std::chrono::steady_clock;
 // One bank's in-memory state. The gate is appended to under an exclusive lock and searched
 // under shared locks.
 struct BankState {
-  BankState(BankInfo bank_info, bool screening) : info(std::move(bank_info)), gate(info.key_dim) {
+  BankState(BankInfo bank_info, bool screening, ScreenFormat format)
+      : info(std::move(bank_info)), gate(info.key_dim) {
     gate.SetScreening(screening);
+    gate.SetScreenFormat(format);
   }
   const BankInfo info;  // as loaded; pinned_round lives in `pinned_round` below
   mutable std::shared_mutex mu;

@@ -171,9 +171,10 @@ volatile float g_sink = 0.0f;
 // D = 5), one task, 1024 dims. Per repetition, as the engine runs them: the success search
 // (the task filter, the session's own trace excluded: every success anchor a candidate),
 // then the failure search with the progress band ±0.15 around a random centre (about 30 %
-// of the failure anchors, in runs of about 19 per trace). Both with the failure screen in
-// progress buckets (the default) and in row order (as before): two gates with the same
-// rows, interleaved per repetition, the order alternating. The issue-14 line: success + failure <= 1.25x the
+// of the failure anchors, in runs of about 19 per trace). Three gates with the same rows,
+// interleaved per repetition, the order rotating: the int8 screen in progress buckets (the
+// default), the bf16 screen in progress buckets (stop 20), and the bf16 screen in row order
+// (before that). The issue-14 line: success + failure <= 1.25x the
 // success search alone leaves the cursors and windows a margin; the failure search's cost per candidate row
 // against the success search's says whether the band costs more than its rows.
 void PaperLayout(Rng& rng, bool quick) {
@@ -181,10 +182,14 @@ void PaperLayout(Rng& rng, bool quick) {
   constexpr int kFailTraces = 200;
   constexpr int kPerTrace = 63;
   constexpr float kBand = 0.15f;
-  // Two gates with the same rows: [0] the failure screen in progress buckets (the default),
-  // [1] in row order (as before).
-  tb::SimilarityGate gates[2] = {tb::SimilarityGate(kDim), tb::SimilarityGate(kDim)};
-  gates[1].SetFailureBuckets(false);
+  constexpr int kV = 3;
+  const char* names[kV] = {"NEW int8 screen, buckets", "bf16 screen, buckets", "OLD bf16, row order"};
+  tb::SimilarityGate gates[kV] = {tb::SimilarityGate(kDim), tb::SimilarityGate(kDim),
+                                  tb::SimilarityGate(kDim)};
+  gates[0].SetScreenFormat(tb::ScreenFormat::kInt8);
+  gates[1].SetScreenFormat(tb::ScreenFormat::kBf16);
+  gates[2].SetScreenFormat(tb::ScreenFormat::kBf16);
+  gates[2].SetFailureBuckets(false);
   std::vector<float> row(kDim);
   for (tb::Outcome o : {tb::Outcome::kSuccess, tb::Outcome::kFailure}) {
     const int traces = o == tb::Outcome::kSuccess ? kSucc : kFailTraces;
@@ -209,8 +214,8 @@ void PaperLayout(Rng& rng, bool quick) {
   const std::int64_t task[] = {7};
   tb::GateScratch scratch;
   const int reps = quick ? 40 : 200;
-  // [buckets, row order][success, failure]
-  std::vector<double> t[2][2];
+  // [variant][success, failure]
+  std::vector<double> t[kV][2];
   std::vector<double> band_rows;
   bool same = true;
   for (int i = 0; i < reps; ++i) {
@@ -228,8 +233,8 @@ void PaperLayout(Rng& rng, bool quick) {
     }
     band_rows.push_back(static_cast<double>(in_band) * kFailTraces);
     std::vector<tb::GateHit> ref_s, ref_f;
-    for (int vi = 0; vi < 2; ++vi) {
-      const int v = (vi + i) % 2;
+    for (int vi = 0; vi < kV; ++vi) {
+      const int v = (vi + i) % kV;
       const tb::SimilarityGate& gate = gates[v];
       const auto t0 = Clock::now();
       auto rs = gate.SearchSuccess(q, kDim, kPos, filter, &scratch);
@@ -254,8 +259,9 @@ void PaperLayout(Rng& rng, bool quick) {
       static_cast<long long>(gate.size(tb::Outcome::kFailure)), kBand,
       std::accumulate(band_rows.begin(), band_rows.end(), 0.0) / static_cast<double>(band_rows.size()), reps,
       LoadAvg().c_str());
-  double sum_ratio[2] = {0, 0};
-  for (int v = 0; v < 2; ++v) {
+  double sum_ratio[kV] = {0, 0, 0};
+  double succ_ms[kV] = {0, 0, 0};
+  for (int v = 0; v < kV; ++v) {
     std::vector<double> total, row_ratio;
     for (std::size_t i = 0; i < t[v][0].size(); ++i) {
       total.push_back((t[v][0][i] + t[v][1][i]) / t[v][0][i]);
@@ -264,15 +270,17 @@ void PaperLayout(Rng& rng, bool quick) {
       row_ratio.push_back(t[v][1][i] / band_rows[i] / per_succ_row);
     }
     sum_ratio[v] = Summarize(total).median;
+    succ_ms[v] = Summarize(t[v][0]).median * 1e3;
     std::printf(
-        "  %-28s success %6.3f ms  failure %6.3f ms  (success + failure) / success x%.3f  failure "
+        "  %-26s success %6.3f ms  failure %6.3f ms  (success + failure) / success x%.3f  failure "
         "per band row / success per row x%.2f\n",
-        v == 0 ? "NEW progress buckets" : "OLD row-order screen", Summarize(t[v][0]).median * 1e3,
-        Summarize(t[v][1]).median * 1e3, sum_ratio[v], Summarize(row_ratio).median);
+        names[v], succ_ms[v], Summarize(t[v][1]).median * 1e3, sum_ratio[v], Summarize(row_ratio).median);
   }
-  std::printf("  target (success + failure) <= x1.25 of success: OLD x%.3f  NEW x%.3f (%s)\n", sum_ratio[1],
-              sum_ratio[0], sum_ratio[0] <= 1.25 ? "met" : "NOT met");
-  std::printf("  NEW == OLD on every search: %s\n", same ? "yes" : "NO");
+  std::printf(
+      "  target (success + failure) <= x1.25 of success: OLD x%.3f  bf16 buckets x%.3f  NEW x%.3f (%s)\n",
+      sum_ratio[2], sum_ratio[1], sum_ratio[0], sum_ratio[0] <= 1.25 ? "met" : "NOT met");
+  std::printf("  success search, int8 / bf16 screen: x%.3f\n", succ_ms[0] / succ_ms[1]);
+  std::printf("  all three equal on every search: %s\n", same ? "yes" : "NO");
 }
 
 }  // namespace
@@ -304,7 +312,10 @@ int main(int argc, char** argv) {
   double base_ns_per_row = 0.0;
   for (const std::int64_t n : sizes) {
     const long rss0 = VmRssKb();
+    // The bf16 screen for the sections up to the batched ones, which then run the int8
+    // screen too (the gate's default; SetScreenFormat rebuilds the copy).
     tb::SimilarityGate gate(kDim);
+    gate.SetScreenFormat(tb::ScreenFormat::kBf16);
     std::vector<float> row(kDim);
     const std::int64_t per_trace = std::max<std::int64_t>(1, n / kTraces);
     for (tb::Outcome o : {tb::Outcome::kSuccess, tb::Outcome::kFailure}) {
@@ -471,6 +482,7 @@ int main(int argc, char** argv) {
         const char* label;
         tb::GateKernel kernel;
         tb::screen::ScreenPath path;
+        tb::ScreenFormat format;
       };
       const tb::screen::ScreenPath saved = tb::screen::screen_path();
       tb::screen::SetScreenPath(tb::screen::ScreenPath::kAuto);
@@ -479,32 +491,46 @@ int main(int argc, char** argv) {
                                     tb::screen::ActiveBlockedKernel(16).name;
       tb::screen::SetScreenPath(tb::screen::ScreenPath::kPortable);
       const std::string portable_name = tb::screen::ActiveBlockedKernel(16).name;
+      // bf16 screen: variants 0-2 interleaved; then int8 screen (the copy rebuilt once):
+      // variants 3-4 interleaved, each batch checked against the bf16 one's results.
       const Variant variants[] = {
-          {"OLD legacy screen", tb::GateKernel::kLegacy, tb::screen::ScreenPath::kAuto},
-          {"NEW blocked, dispatch", tb::GateKernel::kBlocked, tb::screen::ScreenPath::kAuto},
-          {"NEW blocked, portable forced", tb::GateKernel::kBlocked, tb::screen::ScreenPath::kPortable},
+          {"OLD legacy screen", tb::GateKernel::kLegacy, tb::screen::ScreenPath::kAuto,
+           tb::ScreenFormat::kBf16},
+          {"NEW blocked, dispatch", tb::GateKernel::kBlocked, tb::screen::ScreenPath::kAuto,
+           tb::ScreenFormat::kBf16},
+          {"NEW blocked, portable forced", tb::GateKernel::kBlocked, tb::screen::ScreenPath::kPortable,
+           tb::ScreenFormat::kBf16},
+          {"int8 screen, VNNI dispatch", tb::GateKernel::kBlocked, tb::screen::ScreenPath::kAuto,
+           tb::ScreenFormat::kInt8},
+          {"int8 screen, portable forced", tb::GateKernel::kBlocked, tb::screen::ScreenPath::kPortable,
+           tb::ScreenFormat::kInt8},
       };
-      constexpr int kNv = 3;
+      constexpr int kNv = 5;
       std::vector<double> tq[kNv][3];
       std::vector<double> r16[kNv];
       std::vector<double> r4[kNv];
       bool same = true;
       const int breps = std::max(9, reps / 3);
-      for (int i = 0; i < breps; ++i) {
-        const float* q = queries.data() + (i % 4) * kDim;
-        std::vector<std::vector<tb::GateHit>> ref16;
-        // The order of the variants rotates per repetition, so that none always runs right
-        // after another's largest batch (what that leaves in the caches differs).
-        for (int vi = 0; vi < kNv; ++vi) {
-          const int v = (vi + i) % kNv;
-          gate.SetKernel(variants[v].kernel);
-          tb::screen::SetScreenPath(variants[v].path);
-          TimeQ1To16(q, tq[v], vi == 0, &ref16, &same);
-          const std::size_t last = tq[v][0].size() - 1;
-          r4[v].push_back(tq[v][1][last] / 4.0 / tq[v][0][last]);
-          r16[v].push_back(tq[v][2][last] / 16.0 / tq[v][0][last]);
+      std::vector<std::vector<std::vector<tb::GateHit>>> refs(static_cast<std::size_t>(breps));
+      for (const auto& [v0, nv] : {std::pair{0, 3}, std::pair{3, 2}}) {
+        gate.SetScreenFormat(variants[v0].format);
+        for (int i = 0; i < breps; ++i) {
+          const float* q = queries.data() + (i % 4) * kDim;
+          std::vector<std::vector<tb::GateHit>>& ref16 = refs[static_cast<std::size_t>(i)];
+          // The order of the variants rotates per repetition, so that none always runs right
+          // after another's largest batch (what that leaves in the caches differs).
+          for (int vi = 0; vi < nv; ++vi) {
+            const int v = v0 + (vi + i) % nv;
+            gate.SetKernel(variants[v].kernel);
+            tb::screen::SetScreenPath(variants[v].path);
+            TimeQ1To16(q, tq[v], v0 == 0 && vi == 0, &ref16, &same);
+            const std::size_t last = tq[v][0].size() - 1;
+            r4[v].push_back(tq[v][1][last] / 4.0 / tq[v][0][last]);
+            r16[v].push_back(tq[v][2][last] / 16.0 / tq[v][0][last]);
+          }
         }
       }
+      gate.SetScreenFormat(tb::ScreenFormat::kBf16);
       gate.SetKernel(tb::GateKernel::kBlocked);
       tb::screen::SetScreenPath(saved);
       std::printf("  batched success K+=16, screened, per query (median of %d repetitions; x = per-query "
@@ -523,10 +549,20 @@ int main(int argc, char** argv) {
       std::printf("  target Q=16 per query <= x0.2 of Q=1:  OLD x%.3f  NEW x%.3f (%s)  NEW portable x%.3f "
                   "(%s)\n",
                   old16, new16, new16 <= 0.2 ? "met" : "NOT met", port16, port16 <= 0.2 ? "met" : "NOT met");
+      const double int8_16 = Summarize(r16[3]).median;
+      const double int8p_16 = Summarize(r16[4]).median;
+      std::printf(
+          "  target Q=16 per query <= x0.2 of Q=1, int8 screen: VNNI x%.3f (%s)  portable x%.3f (%s)\n",
+          int8_16, int8_16 <= 0.2 ? "met" : "NOT met", int8p_16, int8p_16 <= 0.2 ? "met" : "NOT met");
       std::printf("  NEW Q=16 per query vs OLD Q=16 per query: x%.3f; NEW Q=1 vs OLD Q=1: x%.3f\n",
                   Summarize(tq[1][2]).median / Summarize(tq[0][2]).median,
                   Summarize(tq[1][0]).median / Summarize(tq[0][0]).median);
-      std::printf("  OLD == NEW == NEW portable on every Q=16 batch: %s\n", same ? "yes" : "NO");
+      std::printf(
+          "  int8 screen (VNNI) vs bf16 NEW dispatch, per query (int8 ran after the bf16 variants): "
+          "Q=1 x%.3f  Q=16 x%.3f\n",
+          Summarize(tq[3][0]).median / Summarize(tq[1][0]).median,
+          Summarize(tq[3][2]).median / Summarize(tq[1][2]).median);
+      std::printf("  all five kernels equal on every Q=16 batch: %s\n", same ? "yes" : "NO");
     }
     {
       // Unscreened (the exact kernel): OLD (narrow clones, pairs of queries over 16-row

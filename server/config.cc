@@ -19,6 +19,7 @@ namespace {
 
 const std::vector<std::string> kLogLevels = {"trace", "debug", "info", "warn", "error", "critical", "off"};
 const std::vector<std::string> kSynchronous = {"off", "normal", "full"};
+const std::vector<std::string> kScreenFormats = {"auto", "int8", "bf16"};
 
 bool Contains(const std::vector<std::string>& set, const std::string& v) {
   for (const std::string& s : set) {
@@ -82,6 +83,9 @@ bank::TraceBankOptions ServerConfig::bank_options() const {
   o.max_sessions = max_sessions;
   o.trace_cache_bytes = trace_cache_mib > 0 ? trace_cache_mib << 20 : AutoTraceCacheBytes();
   o.gate_screening = gate_screening;
+  o.gate_screen_format = gate_screen_format == "int8"   ? bank::ScreenFormat::kInt8
+                         : gate_screen_format == "bf16" ? bank::ScreenFormat::kBf16
+                                                        : bank::ScreenFormat::kAuto;
   o.search_slots = search_slots > 0 ? search_slots : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
   o.search_batch = search_batch;
   o.warm_trace_cache = warm_trace_cache;
@@ -135,6 +139,10 @@ Status ValidateConfig(const ServerConfig& c) {
   if (!Contains(kLogLevels, c.log_level)) return Status::InvalidArgument("unknown --log-level '" + c.log_level + "'");
   if (!Contains(kSynchronous, c.synchronous)) {
     return Status::InvalidArgument("unknown --synchronous '" + c.synchronous + "' (off, normal, full)");
+  }
+  if (!Contains(kScreenFormats, c.gate_screen_format)) {
+    return Status::InvalidArgument("unknown --gate-screen-format '" + c.gate_screen_format +
+                                   "' (auto, int8, bf16)");
   }
   if (c.curve_secret_key_file.empty() != c.curve_authorized_keys_file.empty()) {
     return Status::InvalidArgument(
@@ -192,9 +200,15 @@ Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, s
   app.add_option("--synchronous", c.synchronous, "SQLite durability of commits: off, normal, full")
       ->check(CLI::IsMember(kSynchronous))
       ->capture_default_str();
-  app.add_option("--gate-screening", c.gate_screening,
-                 "Screen rows with a bf16 copy of the keys before scoring them exactly: the same results, "
-                 "about half the bytes read per search, 1.5x the key memory (true or false)")
+  app.add_option(
+         "--gate-screening", c.gate_screening,
+         "Screen rows with a narrower copy of the keys before scoring them exactly: the same results, "
+         "a half (bf16) or a quarter (int8) of the bytes read per search (true or false)")
+      ->capture_default_str();
+  app.add_option("--gate-screen-format", c.gate_screen_format,
+                 "The screen copy's format: auto (int8 where the CPU has AVX512_VNNI, else bf16), int8 "
+                 "(1.25x the key memory) or bf16 (1.5x); the same results with each")
+      ->check(CLI::IsMember(kScreenFormats))
       ->capture_default_str();
   app.add_option("--warm-trace-cache", c.warm_trace_cache,
                  "Load traces into the trace cache in the background (low priority) while it has room, at start "

@@ -35,7 +35,8 @@ struct ServerConfig {
   std::size_t max_sessions = 10000;             // open sessions at once
   std::size_t trace_cache_mib = 0;              // per-step trace data kept in memory; 0 = AutoTraceCacheBytes()
   std::string synchronous = "full";             // SQLite durability of commits: off, normal, full
-  bool gate_screening = true;                   // bf16 screen in the gate (same results, faster)
+  bool gate_screening = true;                   // screen copy in the gate (same results, faster)
+  std::string gate_screen_format = "auto";      // auto | int8 | bf16 (auto: int8 where AVX512_VNNI)
   int search_slots = 0;                         // batched search passes at once; 0 = the machine's cores
   int search_batch = 4;                         // searches per combined pass; 1 = never combine
   bool warm_trace_cache = true;                 // fill the trace cache in the background while it has room

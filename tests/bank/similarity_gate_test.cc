@@ -152,12 +152,15 @@ Bank MakeBank(std::mt19937_64& rng, int n_per_outcome, int d, bool grid) {
 
 Outcome OutcomeOf(int o) { return o == 1 ? Outcome::kSuccess : Outcome::kFailure; }
 
-// The scan the current GateDispatchTest variant runs (BuildGate applies it).
+// The scan and screen format the current GateDispatchTest variant runs (BuildGate applies
+// them).
 GateKernel g_kernel = GateKernel::kBlocked;
+ScreenFormat g_format = ScreenFormat::kAuto;
 
 SimilarityGate BuildGate(const Bank& b) {
   SimilarityGate gate(b.d);
   gate.SetKernel(g_kernel);
+  gate.SetScreenFormat(g_format);
   for (int o = 0; o < 2; ++o) {
     gate.Reserve(OutcomeOf(o), static_cast<std::int64_t>(b.rows[o].size()));
     for (const RefRow& r : b.rows[o]) {
@@ -225,27 +228,34 @@ struct Variant {
   GateKernel kernel;
   screen::ScreenPath path;
   const char* name;
+  ScreenFormat format = ScreenFormat::kBf16;
 };
 
 class GateDispatchTest : public ::testing::TestWithParam<Variant> {
  protected:
   void SetUp() override {
     g_kernel = GetParam().kernel;
+    g_format = GetParam().format;
     screen::SetScreenPath(GetParam().path);
   }
   void TearDown() override {
     g_kernel = GateKernel::kBlocked;
+    g_format = ScreenFormat::kAuto;
     screen::SetScreenPath(screen::ScreenPath::kAuto);
   }
 };
 
 INSTANTIATE_TEST_SUITE_P(
     Scans, GateDispatchTest,
-    ::testing::Values(Variant{GateKernel::kBlocked, screen::ScreenPath::kAuto, "BlockedAuto"},
-                      Variant{GateKernel::kBlocked, screen::ScreenPath::kBf16, "BlockedBf16"},
-                      Variant{GateKernel::kBlocked, screen::ScreenPath::kPortable, "BlockedPortable"},
-                      Variant{GateKernel::kBlocked, screen::ScreenPath::kBaseline, "BlockedBaseline"},
-                      Variant{GateKernel::kLegacy, screen::ScreenPath::kAuto, "Legacy"}),
+    ::testing::Values(
+        Variant{GateKernel::kBlocked, screen::ScreenPath::kAuto, "BlockedAuto"},
+        Variant{GateKernel::kBlocked, screen::ScreenPath::kBf16, "BlockedBf16"},
+        Variant{GateKernel::kBlocked, screen::ScreenPath::kPortable, "BlockedPortable"},
+        Variant{GateKernel::kBlocked, screen::ScreenPath::kBaseline, "BlockedBaseline"},
+        Variant{GateKernel::kLegacy, screen::ScreenPath::kAuto, "Legacy"},
+        // int8 screen: VNNI where the CPU has it, and the portable loop forced
+        Variant{GateKernel::kBlocked, screen::ScreenPath::kAuto, "Int8Auto", ScreenFormat::kInt8},
+        Variant{GateKernel::kBlocked, screen::ScreenPath::kPortable, "Int8Portable", ScreenFormat::kInt8}),
     [](const ::testing::TestParamInfo<Variant>& p) { return std::string(p.param.name); });
 
 // ---------------------------------------------------------------- randomized equivalence
@@ -399,6 +409,8 @@ TEST_P(GateDispatchTest, FailureBucketsEqualRowOrderAndReference) {
     SimilarityGate row_order(d);
     bucketed.SetKernel(g_kernel);
     row_order.SetKernel(g_kernel);
+    bucketed.SetScreenFormat(g_format);
+    row_order.SetScreenFormat(g_format);
     row_order.SetFailureBuckets(false);
     ASSERT_TRUE(bucketed.failure_buckets());
     ASSERT_FALSE(row_order.failure_buckets());
@@ -641,6 +653,7 @@ TEST(SimilarityGateTest, RejectsBadInput) {
 TEST(SimilarityGateTest, LayoutMemoryAndClear) {
   constexpr int d = 1024;
   SimilarityGate gate(d);
+  gate.SetScreenFormat(ScreenFormat::kBf16);
   gate.Reserve(Outcome::kSuccess, 500);
   std::vector<float> key(d, 0.0f);
   key[0] = 1.0f;
@@ -654,6 +667,11 @@ TEST(SimilarityGateTest, LayoutMemoryAndClear) {
   EXPECT_LE(static_cast<double>(gate.MemoryBytes()), 1.2 * raw);
   EXPECT_GE(static_cast<double>(gate.MemoryBytes()), raw);
   gate.SetScreening(true);
+  // The int8 screen: a quarter of the float keys, plus 12 bytes per row.
+  gate.SetScreenFormat(ScreenFormat::kInt8);
+  EXPECT_TRUE(gate.int8_screen());
+  EXPECT_LE(static_cast<double>(gate.MemoryBytes()), 1.45 * raw);
+  EXPECT_GE(static_cast<double>(gate.MemoryBytes()), 1.25 * raw);
   EXPECT_EQ(gate.anchor(Outcome::kSuccess, 42).trace_id, 42);
   EXPECT_EQ(gate.keys(Outcome::kSuccess)[42 * d], 1.0f);
   gate.Clear();
@@ -862,6 +880,223 @@ std::vector<float> BlockedScores(const std::vector<std::vector<float>>& keys,
   return out;
 }
 
+// ---------------------------------------------------------------- the int8 screen
+
+// Screened int8 scores (m × nq) of the kernel the current dispatch selects, with each
+// query's bound terms; rows quantized as the gate does.
+struct Int8Scores {
+  std::vector<float> scores;
+  std::vector<screen::Int8Row> rows;
+  std::vector<screen::Int8Query> queries;
+  const char* name = "";
+};
+
+Int8Scores ScreenInt8(const std::vector<std::vector<float>>& keys,
+                      const std::vector<std::vector<float>>& queries, int d,
+                      const std::int32_t* idx = nullptr, int m_idx = -1) {
+  const int stride = screen::Int8Stride(d);
+  const int n = static_cast<int>(keys.size());
+  const int nq = static_cast<int>(queries.size());
+  Int8Scores out;
+  std::vector<std::int8_t> k8(static_cast<std::size_t>(n) * stride, 99);
+  std::vector<float> scales;
+  std::vector<std::int32_t> sums;
+  for (int t = 0; t < n; ++t) {
+    out.rows.push_back(
+        screen::ToInt8Row(keys[t].data(), d, k8.data() + static_cast<std::ptrdiff_t>(t) * stride));
+    scales.push_back(out.rows.back().scale);
+    sums.push_back(out.rows.back().sum);
+  }
+  std::vector<std::uint8_t> q8(static_cast<std::size_t>(nq) * stride, 7);
+  std::vector<const std::uint8_t*> qp;
+  std::vector<float> qs;
+  for (int j = 0; j < nq; ++j) {
+    std::uint8_t* u = q8.data() + static_cast<std::ptrdiff_t>(j) * stride;
+    out.queries.push_back(screen::ToInt8Query(queries[j].data(), d, u));
+    qp.push_back(u);
+    qs.push_back(out.queries.back().scale);
+  }
+  const int m = idx != nullptr ? m_idx : n;
+  out.scores.assign(static_cast<std::size_t>(m) * nq, std::nanf(""));
+  const screen::Int8Kernel kernel = screen::ActiveInt8Kernel();
+  out.name = kernel.name;
+  kernel.block(k8.data(), d, scales.data(), sums.data(), idx, m,
+               screen::Int8Queries{qp.data(), qs.data(), nq, 0}, out.scores.data());
+  return out;
+}
+
+void ExpectInt8KernelWithinItsBound() {
+  // Keys whose quantization residue lines up with the key (one value at level 127, the
+  // rest 0.49 of a step below it, so every residue points against its value), queries the keys themselves,
+  // other keys, or fresh directions; a zero key, a subnormal one, one far from unit norm. Every screened
+  // score must lie within the bound of the exact (double) score, and for the aligned pairs the gap must reach
+  // a real share of it: the bound is needed, and not vacuous.
+  std::mt19937_64 rng(12);
+  for (int d : {1024, 33, 7, 64, 65}) {
+    for (int nq : {1, 2, 3, 4, 5, 16}) {
+      SCOPED_TRACE(::testing::Message() << "d " << d << " nq " << nq);
+      std::vector<std::vector<float>> keys;
+      for (int t = 0; t < 13; ++t) {
+        std::vector<float> k(d);
+        const float step = std::ldexp(1.0f, -10 - static_cast<int>(rng() % 3));
+        for (int i = 0; i < d; ++i)
+          k[i] = (i == 0 ? 127.0f : 126.51f) * step * (rng() % 2 == 0 ? 1.0f : -1.0f);
+        if (t == 4) k = GaussianUnit(rng, d);
+        if (t == 5) std::fill(k.begin(), k.end(), 0.0f);
+        if (t == 6)
+          for (float& v : k) v = std::copysign(1e-39f, v);
+        if (t == 7)
+          for (float& v : k) v *= 900.0f;
+        keys.push_back(k);
+      }
+      std::vector<std::vector<float>> queries;
+      for (int j = 0; j < nq; ++j) {
+        std::vector<float> q = keys[j == 0 ? 0 : rng() % keys.size()];
+        if (j == 2) q = GaussianUnit(rng, d);
+        queries.push_back(q);
+      }
+      const Int8Scores got = ScreenInt8(keys, queries, d);
+      double worst = 0.0;  // gap / bound over the aligned pairs
+      for (std::size_t t = 0; t < keys.size(); ++t) {
+        for (int j = 0; j < nq; ++j) {
+          double exact = 0.0;
+          for (int i = 0; i < d; ++i) exact += static_cast<double>(keys[t][i]) * queries[j][i];
+          const screen::Int8Query& iq = got.queries[static_cast<std::size_t>(j)];
+          const SimilarityGate::Int8Bound b = SimilarityGate::Int8ScreenBound(
+              d, screen::NormUp(queries[j].data(), d), iq.scale, iq.qnorm, iq.residue);
+          const double bound = static_cast<double>(b.a) * screen::NormUp(keys[t].data(), d) +
+                               static_cast<double>(b.b) * got.rows[t].residue +
+                               SimilarityGate::kScreenAbsSlack;
+          const double gap = std::fabs(exact - got.scores[t * nq + j]);
+          ASSERT_LE(gap, bound) << got.name << " row " << t << " query " << j;
+          if (t == 0 && queries[j] == keys[0]) worst = std::max(worst, gap / bound);
+        }
+      }
+      EXPECT_GT(worst, 0.5) << got.name;
+    }
+  }
+}
+
+TEST(GateInt8, QuantizationLevelsSumsAndResidues) {
+  std::mt19937_64 rng(31);
+  for (int d : {1, 7, 63, 64, 65, 1024}) {
+    for (int rep = 0; rep < 20; ++rep) {
+      std::vector<float> x = GaussianUnit(rng, d);
+      if (rep == 1) std::fill(x.begin(), x.end(), 0.0f);
+      if (rep == 2)
+        for (float& v : x) v *= 1e-38f;
+      const int stride = screen::Int8Stride(d);
+      ASSERT_EQ(stride % 64, 0);
+      ASSERT_GE(stride, d);
+      std::vector<std::int8_t> k8(stride, 55);
+      const screen::Int8Row row = screen::ToInt8Row(x.data(), d, k8.data());
+      std::vector<std::uint8_t> q8(stride, 3);
+      const screen::Int8Query q = screen::ToInt8Query(x.data(), d, q8.data());
+      EXPECT_EQ(row.scale, q.scale);
+      std::int64_t sum = 0;
+      double res = 0.0, qsq = 0.0;
+      for (int i = 0; i < stride; ++i) {
+        if (i >= d) {
+          EXPECT_EQ(k8[i], 0);
+          EXPECT_EQ(q8[i], 128);
+          continue;
+        }
+        ASSERT_GE(k8[i], -127);
+        EXPECT_EQ(static_cast<int>(q8[i]) - 128, k8[i]);
+        sum += k8[i];
+        qsq += static_cast<double>(k8[i]) * k8[i];
+        const double e = static_cast<double>(x[i]) - static_cast<double>(row.scale) * k8[i];
+        EXPECT_LE(std::fabs(e), static_cast<double>(row.scale) * 0.5000001 + 1e-45);  // nearest level
+        res += e * e;
+      }
+      EXPECT_EQ(row.sum, sum);
+      EXPECT_GE(static_cast<double>(row.residue), std::sqrt(res));
+      EXPECT_LE(static_cast<double>(row.residue), std::sqrt(res) * 1.0001 + 1e-44);
+      EXPECT_GE(static_cast<double>(q.qnorm), std::sqrt(qsq));
+      EXPECT_EQ(q.residue, row.residue);
+    }
+  }
+}
+
+TEST(GateInt8, VnniAndPortableKernelsAgreeBitwise) {
+  // Both kernels sum the same integers exactly and round the same two float products, so
+  // every score is the same bits, for any row subset (idx) and query count; both equal the
+  // integer definition (s_z·s_k)·float(Σ q_z q_k).
+  std::mt19937_64 rng(32);
+  for (int d : {1, 7, 64, 65, 130, 1024}) {
+    std::vector<std::vector<float>> keys;
+    for (int t = 0; t < 37; ++t) keys.push_back(GaussianUnit(rng, d));
+    std::vector<std::int32_t> idx;
+    for (int t = 36; t >= 0; t -= 1 + static_cast<int>(rng() % 3)) idx.push_back(t);
+    for (int nq : {1, 2, 3, 4, 5, 7, 16}) {
+      SCOPED_TRACE(::testing::Message() << "d " << d << " nq " << nq);
+      std::vector<std::vector<float>> queries;
+      for (int j = 0; j < nq; ++j) queries.push_back(GaussianUnit(rng, d));
+      for (bool sub : {false, true}) {
+        const std::int32_t* ip = sub ? idx.data() : nullptr;
+        const int m = sub ? static_cast<int>(idx.size()) : -1;
+        screen::SetScreenPath(screen::ScreenPath::kPortable);
+        const Int8Scores portable = ScreenInt8(keys, queries, d, ip, m);
+        screen::SetScreenPath(screen::ScreenPath::kAuto);
+        const Int8Scores fast = ScreenInt8(keys, queries, d, ip, m);
+        ASSERT_EQ(portable.scores.size(), fast.scores.size());
+        const int rows = sub ? m : static_cast<int>(keys.size());
+        for (int t = 0; t < rows; ++t) {
+          const int r = sub ? idx[t] : t;
+          std::vector<std::int8_t> kq(screen::Int8Stride(d));
+          std::vector<std::uint8_t> qq(screen::Int8Stride(d));
+          screen::ToInt8Row(keys[r].data(), d, kq.data());
+          for (int j = 0; j < nq; ++j) {
+            screen::ToInt8Query(queries[j].data(), d, qq.data());
+            std::int64_t dot = 0;
+            for (int i = 0; i < d; ++i) {
+              dot += static_cast<std::int64_t>(static_cast<int>(qq[i]) - 128) * kq[i];
+            }
+            const float want = (fast.queries[j].scale * fast.rows[r].scale) * static_cast<float>(dot);
+            const float a = portable.scores[static_cast<std::size_t>(t) * nq + j];
+            const float b = fast.scores[static_cast<std::size_t>(t) * nq + j];
+            ASSERT_EQ(std::memcmp(&a, &want, sizeof a), 0)
+                << "portable row " << t << " query " << j << " sub " << sub;
+            ASSERT_EQ(std::memcmp(&b, &want, sizeof b), 0) << fast.name << " row " << t << " query " << j;
+          }
+        }
+      }
+    }
+  }
+  std::printf("[ info ] int8 kernels: %s (VNNI on this CPU: %s)\n", screen::ActiveInt8Kernel().name,
+              screen::CpuHasInt8Dot() ? "yes" : "no");
+}
+
+TEST(GateInt8, BoundNarrowEnoughToScreen) {
+  // For unit Gaussian vectors at D = 1024 the bound is about 0.015 (twice the bf16 dot's
+  // 0.008): wide enough to be proven, narrow enough to drop nearly every row of a scan.
+  std::mt19937_64 rng(33);
+  const int d = 1024;
+  double worst = 0.0;
+  for (int rep = 0; rep < 50; ++rep) {
+    const std::vector<float> k = GaussianUnit(rng, d);
+    const std::vector<float> z = GaussianUnit(rng, d);
+    std::vector<std::int8_t> k8(screen::Int8Stride(d));
+    std::vector<std::uint8_t> q8(screen::Int8Stride(d));
+    const screen::Int8Row row = screen::ToInt8Row(k.data(), d, k8.data());
+    const screen::Int8Query q = screen::ToInt8Query(z.data(), d, q8.data());
+    const auto b =
+        SimilarityGate::Int8ScreenBound(d, screen::NormUp(z.data(), d), q.scale, q.qnorm, q.residue);
+    worst = std::max(worst, static_cast<double>(b.a) * screen::NormUp(k.data(), d) +
+                                static_cast<double>(b.b) * row.residue);
+  }
+  EXPECT_LT(worst, 0.03);
+  EXPECT_GT(worst, SimilarityGate::ScreenErrorFactorBf16Dot(d));
+  EXPECT_TRUE(std::isinf(SimilarityGate::Int8ScreenBound(screen::kInt8MaxDim + 1, 1, 1, 1, 1).a));
+  // Above kInt8MaxDim a gate asked for int8 keeps the bf16 screen.
+  SimilarityGate wide(screen::kInt8MaxDim + 1);
+  wide.SetScreenFormat(ScreenFormat::kInt8);
+  EXPECT_FALSE(wide.int8_screen());
+  SimilarityGate narrow(64);
+  narrow.SetScreenFormat(ScreenFormat::kInt8);
+  EXPECT_TRUE(narrow.int8_screen());
+}
+
 // A value whose bf16 rounding errs by almost the full bound 2^-8·|x|: significand
 // 1 + 0x7FFF·2^-23 rounds down to 1 (relative error just under 2^-8).
 float WorstRelativeBf16(int exponent, bool negative) {
@@ -874,7 +1109,11 @@ TEST_P(GateDispatchTest, ScreenKernelWithinItsBoundAndTight) {
   // signs matching the key's: every rounding error adds up. Against the double-precision
   // reference the screened score must stay within the kernel's bound, and for the bf16 dot
   // (both operands rounded) the gap must exceed the key-only bound: the wider bound is
-  // needed, not merely safe.
+  // needed, not merely safe. The int8 variants check the int8 kernel's bound instead.
+  if (GetParam().format == ScreenFormat::kInt8) {
+    ExpectInt8KernelWithinItsBound();
+    return;
+  }
   std::mt19937_64 rng(11);
   for (int d : {1024, 33, 7, 64}) {
     for (int nq : {1, 2, 3, 4, 5, 16}) {

@@ -86,6 +86,13 @@ TEST(ConfigTest, SearchOptionsReachTheEngine) {
   EXPECT_EQ(o.search_slots, 3);
   EXPECT_EQ(o.search_batch, 8);
 
+  EXPECT_EQ(bank::TraceBankOptions{}.gate_screen_format, bank::ScreenFormat::kAuto);
+  EXPECT_EQ(Parse({"--db", "x.db"}).config.bank_options().gate_screen_format, bank::ScreenFormat::kAuto);
+  EXPECT_EQ(Parse({"--db", "x.db", "--gate-screen-format", "int8"}).config.bank_options().gate_screen_format,
+            bank::ScreenFormat::kInt8);
+  EXPECT_EQ(Parse({"--db", "x.db", "--gate-screen-format", "bf16"}).config.bank_options().gate_screen_format,
+            bank::ScreenFormat::kBf16);
+  EXPECT_EQ(Parse({"--db", "x.db", "--gate-screen-format", "fp8"}).exit_code, 2);
   EXPECT_EQ(Parse({"--db", "x.db", "--search-batch", "0"}).exit_code, 2);
   EXPECT_EQ(Parse({"--db", "x.db", "--search-batch", "17"}).exit_code, 2);
   EXPECT_EQ(Parse({"--db", "x.db", "--search-slots", "-1"}).exit_code, 2);
