@@ -106,8 +106,42 @@ TF_VNNI_TARGET [[gnu::always_inline]] inline void TileVnni(const std::int8_t* co
       for (int r = 0; r < R; ++r) acc[r][j] = _mm512_dpbusd_epi32(acc[r][j], u, k[r]);
     }
   }
-  for (int r = 0; r < R; ++r) {
-    for (int j = 0; j < Q; ++j) dots[r * Q + j] = SumLanes(acc[r][j]);
+  if constexpr (R * Q == 16) {
+    // Sixteen sums at once: lane p of the result is the sum of accumulator p's lanes
+    // (four halving steps, 15 shuffle pairs, against 16 separate reductions).
+    I32x16 v[16];
+    for (int r = 0; r < R; ++r) {
+      for (int j = 0; j < Q; ++j) std::memcpy(&v[r * Q + j], &acc[r][j], sizeof(I32x16));
+    }
+    I32x16 w[8];
+    for (int i = 0; i < 8; ++i) {
+      w[i] = __builtin_shufflevector(v[2 * i], v[2 * i + 1], 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21,
+                                     22, 23) +
+             __builtin_shufflevector(v[2 * i], v[2 * i + 1], 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28,
+                                     29, 30, 31);
+    }
+    I32x16 x[4];
+    for (int i = 0; i < 4; ++i) {
+      x[i] = __builtin_shufflevector(w[2 * i], w[2 * i + 1], 0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25,
+                                     26, 27) +
+             __builtin_shufflevector(w[2 * i], w[2 * i + 1], 4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28,
+                                     29, 30, 31);
+    }
+    I32x16 y[2];
+    for (int i = 0; i < 2; ++i) {
+      y[i] = __builtin_shufflevector(x[2 * i], x[2 * i + 1], 0, 1, 4, 5, 8, 9, 12, 13, 16, 17, 20, 21, 24, 25,
+                                     28, 29) +
+             __builtin_shufflevector(x[2 * i], x[2 * i + 1], 2, 3, 6, 7, 10, 11, 14, 15, 18, 19, 22, 23, 26,
+                                     27, 30, 31);
+    }
+    const I32x16 z =
+        __builtin_shufflevector(y[0], y[1], 0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30) +
+        __builtin_shufflevector(y[0], y[1], 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    std::memcpy(dots, &z, sizeof z);
+  } else {
+    for (int r = 0; r < R; ++r) {
+      for (int j = 0; j < Q; ++j) dots[r * Q + j] = SumLanes(acc[r][j]);
+    }
   }
 }
 

@@ -31,6 +31,7 @@
 
 #include "bank/gate_screen.h"
 #include "bank/similarity_gate.h"
+#include "bench/loadgen/key_model.h"
 
 namespace tb = traceflow::bank;
 using Clock = std::chrono::steady_clock;
@@ -177,7 +178,15 @@ volatile float g_sink = 0.0f;
 // (before that). The issue-14 line: success + failure <= 1.25x the
 // success search alone leaves the cursors and windows a margin; the failure search's cost per candidate row
 // against the success search's says whether the band costs more than its rows.
-void PaperLayout(Rng& rng, bool quick) {
+//
+// Two sets of keys: random unit vectors (every score near 0 but the best few: the screen
+// drops almost every row), and the load generator's synthetic demonstrations
+// (loadgen::KeyModel: one task, traces alike at the same progress; each query the key of its
+// own trace at the band's centre plus noise 0.25, as a session's), where many rows score
+// within the screen's bound of the K-th and go to the exact pass.
+enum class PaperKeys { kRandom, kDemonstrations };
+
+void PaperLayout(Rng& rng, bool quick, PaperKeys keys) {
   constexpr int kSucc = 600;
   constexpr int kFailTraces = 200;
   constexpr int kPerTrace = 63;
@@ -190,13 +199,21 @@ void PaperLayout(Rng& rng, bool quick) {
   gates[1].SetScreenFormat(tb::ScreenFormat::kBf16);
   gates[2].SetScreenFormat(tb::ScreenFormat::kBf16);
   gates[2].SetFailureBuckets(false);
-  std::vector<float> row(kDim);
+  constexpr int kSteps = 313;  // anchors every 5th step
+  const traceflow::loadgen::KeyModel km{0x5EED5EEDull, kDim, kSteps, 1};
+  std::vector<float> row(kDim), base, dir;
   for (tb::Outcome o : {tb::Outcome::kSuccess, tb::Outcome::kFailure}) {
     const int traces = o == tb::Outcome::kSuccess ? kSucc : kFailTraces;
     for (tb::SimilarityGate& g : gates) g.Reserve(o, static_cast<std::int64_t>(traces) * kPerTrace);
     for (int tr = 0; tr < traces; ++tr) {
+      const int model_trace = (o == tb::Outcome::kSuccess ? 0 : kSucc) + tr;
+      if (keys == PaperKeys::kDemonstrations) km.Base(model_trace, &base, &dir);
       for (int st = 0; st < kPerTrace; ++st) {
-        RandomUnit(rng, row.data(), kDim);
+        if (keys == PaperKeys::kDemonstrations) {
+          km.Key(base, dir, st * 5, km.StepSeed(model_trace, st * 5), 0.25f, row.data());
+        } else {
+          RandomUnit(rng, row.data(), kDim);
+        }
         tb::AnchorRef a;
         a.trace_id = (o == tb::Outcome::kSuccess ? 1 : 100001) + tr;
         a.step = st * 5;
@@ -218,6 +235,7 @@ void PaperLayout(Rng& rng, bool quick) {
   std::vector<double> t[kV][2];
   std::vector<double> band_rows;
   bool same = true;
+  std::vector<float> qd(kDim);
   for (int i = 0; i < reps; ++i) {
     const float* q = queries.data() + (i % 16) * kDim;
     const std::int64_t own[] = {1 + (i * 37) % kSucc};
@@ -225,6 +243,12 @@ void PaperLayout(Rng& rng, bool quick) {
     filter.task_ids = task;
     filter.exclude_trace_ids = own;
     const float centre = static_cast<float>((i * 0.618034) - std::floor(i * 0.618034));
+    if (keys == PaperKeys::kDemonstrations) {
+      km.Base(static_cast<int>(own[0] - 1), &base, &dir);
+      km.Key(base, dir, static_cast<int>(std::lround(centre * (kSteps - 1))),
+             0xA11CEull + static_cast<std::uint64_t>(i), 0.25f, qd.data());
+      q = qd.data();
+    }
     const std::optional<tb::ProgressBand> band = tb::ProgressBand{centre, kBand};
     int in_band = 0;
     for (int st = 0; st < kPerTrace; ++st) {
@@ -253,8 +277,10 @@ void PaperLayout(Rng& rng, bool quick) {
   }
   const tb::SimilarityGate& gate = gates[0];
   std::printf(
-      "\npaper layout: %d success + %d failure traces x %d anchors (%lld + %lld), one task, own trace "
+      "\npaper layout, %s: %d success + %d failure traces x %d anchors (%lld + %lld), one task, own trace "
       "excluded, failure band +-%.2f (mean %.0f rows in band); %d repetitions, loadavg %s\n",
+      keys == PaperKeys::kRandom ? "random unit keys"
+                                 : "demonstrations' keys (loadgen::KeyModel, query noise 0.25)",
       kSucc, kFailTraces, kPerTrace, static_cast<long long>(gate.size(tb::Outcome::kSuccess)),
       static_cast<long long>(gate.size(tb::Outcome::kFailure)), kBand,
       std::accumulate(band_rows.begin(), band_rows.end(), 0.0) / static_cast<double>(band_rows.size()), reps,
@@ -289,7 +315,8 @@ int main(int argc, char** argv) {
   const bool quick = argc > 1 && std::strcmp(argv[1], "--quick") == 0;
   if (argc > 1 && std::strcmp(argv[1], "--paper-layout") == 0) {
     Rng rng{0x2545F4914F6CDD1Dull};
-    PaperLayout(rng, false);
+    PaperLayout(rng, false, PaperKeys::kRandom);
+    PaperLayout(rng, false, PaperKeys::kDemonstrations);
     return 0;
   }
   const std::vector<std::int64_t> sizes =
@@ -597,6 +624,7 @@ int main(int argc, char** argv) {
     gate.Clear();
     gate.ShrinkToFit();
   }
-  PaperLayout(rng, quick);
+  PaperLayout(rng, quick, PaperKeys::kRandom);
+  PaperLayout(rng, quick, PaperKeys::kDemonstrations);
   return g_sink == 12345.0f ? 2 : 0;
 }

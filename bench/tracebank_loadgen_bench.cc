@@ -302,6 +302,7 @@ int Run(const Options& o) {
     PrintStages("Retrieve", stages_before, stages_after, ab);
     PrintStages("Health", stages_before, stages_after, ab_health);
     std::map<int, std::pair<StageTotals, StageTotals>> level_stages;  // sessions -> before, after
+    std::map<int, Level> health_floor;                                // sessions -> Health alone
     for (int c : o.levels) {
       stages_before = FetchStages(admin);
       levels.push_back(RunLevel(lc, c, o.rate_hz, o.duration_s));
@@ -309,6 +310,13 @@ int Run(const Options& o) {
       stages_after = FetchStages(admin);
       PrintStages("Retrieve", stages_before, stages_after, levels.back());
       level_stages[c] = {stages_before, stages_after};
+      if (c > 1) {
+        // The same sessions and cadence with empty Health calls: what this machine and the
+        // transport alone miss at this rate (the floor under the level's misses).
+        health_floor[c] = RunLevel(lc, c, o.rate_hz, o.duration_s, /*health_only=*/true);
+        std::printf("(Health alone, paced, %d sessions: the floor at this rate)\n", c);
+        PrintLevel(health_floor[c]);
+      }
     }
     for (const Level& l : levels) {
       if (l.sessions == 1 || l.sessions == 16) PrintComputeByPlace(l);
@@ -432,6 +440,17 @@ int Run(const Options& o) {
         std::printf("  [%s] 16 sessions x %.0f Hz: %llu errors/misses, p99 %.3f ms <= 3 x %.3f ms = %.3f ms\n",
                     ok16 ? "PASS" : "FAIL", sixteen->rate_hz, static_cast<unsigned long long>(sixteen->s.Misses()),
                     p99 / 1e3, service / 1e3, 3 * service / 1e3);
+        if (const auto f = health_floor.find(16); f != health_floor.end() && !f->second.s.rtt_us.empty()) {
+          const Samples& h = f->second.s;
+          std::uint64_t slow = 0;
+          for (double v : h.rtt_us) slow += v > o.deadline_ms * 1e3 ? 1 : 0;
+          std::printf(
+              "  [info] the floor at 16 sessions x %.0f Hz, empty Health at the same cadence: %llu of %llu "
+              "missed or over %d ms, p99 %.3f ms, max %.3f ms\n",
+              sixteen->rate_hz, static_cast<unsigned long long>(h.Misses() + slow),
+              static_cast<unsigned long long>(h.sent), o.deadline_ms, Percentile(h.rtt_us, 0.99) / 1e3,
+              *std::max_element(h.rtt_us.begin(), h.rtt_us.end()) / 1e3);
+        }
       }
     }
     if (o.saturation) {
