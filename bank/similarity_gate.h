@@ -13,7 +13,9 @@
 // the key and the float rounding of both dot products, so a skipped row could never have
 // entered: results stay bitwise equal to the unscreened scan (docs/bank.md derives it).
 // Cost: 2 bytes per key value more memory; in the worst case (every score within the
-// bound of the K-th) a row is read twice, 1.5x the bytes of the unscreened scan.
+// bound of the K-th) a row is read twice, 1.5x the bytes of the unscreened scan. Where the
+// CPU has AVX512_VNNI the copy is int8 instead (ScreenFormat, below): 1 byte per value,
+// a wider bound from each row's and query's quantization residue, the same results.
 //
 // Batched scans (GateKernel::kBlocked, the default): the screen of a group of up to
 // kBatchGroup queries runs like a small GEMM over the bf16 keys (gate_screen.h, "blocked
