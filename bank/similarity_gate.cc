@@ -438,14 +438,23 @@ void SimilarityGate::ClearScreen(Part* p, bool release) {
   p->residues8.clear();
   p->buckets.clear();
   p->screen_rows = 0;
-  if (release) {
-    p->keys16.shrink_to_fit();
-    p->norms.shrink_to_fit();
-    p->keys8.shrink_to_fit();
-    p->scales8.shrink_to_fit();
-    p->sums8.shrink_to_fit();
-    p->residues8.shrink_to_fit();
-    p->buckets.shrink_to_fit();
+  if (release) ShrinkScreen(p);
+}
+
+void SimilarityGate::ShrinkScreen(Part* p) {
+  p->keys16.shrink_to_fit();
+  p->norms.shrink_to_fit();
+  p->keys8.shrink_to_fit();
+  p->scales8.shrink_to_fit();
+  p->sums8.shrink_to_fit();
+  p->residues8.shrink_to_fit();
+  p->buckets.shrink_to_fit();
+  for (Part::Bucket& b : p->buckets) {
+    b.keys16.shrink_to_fit();
+    b.keys8.shrink_to_fit();
+    b.scales8.shrink_to_fit();
+    b.sums8.shrink_to_fit();
+    b.rows.shrink_to_fit();
   }
 }
 
@@ -501,50 +510,54 @@ void SimilarityGate::SetScreening(bool on) {
 void SimilarityGate::ExtendScreen(Part* p, std::size_t from) const {
   const std::size_t d = static_cast<std::size_t>(key_dim_);
   const std::size_t n = p->refs.size();
+  const bool int8 = int8_screen();
+  const std::size_t stride = int8 ? static_cast<std::size_t>(screen::Int8Stride(key_dim_)) : d;
   p->norms.resize(n);
+  if (int8) p->residues8.resize(n);
   if (p->bucketed && p->buckets.empty()) p->buckets.resize(kProgressBuckets);
-  if (int8_screen()) {
-    const std::size_t stride = static_cast<std::size_t>(screen::Int8Stride(key_dim_));
-    p->residues8.resize(n);
-    if (!p->bucketed) {
+  if (!p->bucketed) {
+    if (int8) {
       p->keys8.resize(n * stride);
       p->scales8.resize(n);
       p->sums8.resize(n);
+    } else {
+      p->keys16.resize(n * stride);
     }
-    for (std::size_t r = from; r < n; ++r) {
-      const float* k = p->keys.data() + r * d;
-      screen::Int8Row row;
-      if (p->bucketed) {
-        Part::Bucket& b = p->buckets[static_cast<std::size_t>(BucketOf(p->refs[r].progress))];
-        b.rows.push_back(static_cast<std::int64_t>(r));
-        b.keys8.resize(b.keys8.size() + stride);
-        row = screen::ToInt8Row(k, key_dim_, b.keys8.data() + b.keys8.size() - stride);
-        b.scales8.push_back(row.scale);
-        b.sums8.push_back(row.sum);
+  }
+  for (std::size_t r = from; r < n; ++r) {
+    const float* k = p->keys.data() + r * d;
+    Part::Bucket* b = nullptr;
+    if (p->bucketed) {
+      b = &p->buckets[static_cast<std::size_t>(BucketOf(p->refs[r].progress))];
+      b->rows.push_back(static_cast<std::int64_t>(r));
+    }
+    if (int8) {
+      std::int8_t* out;
+      if (b != nullptr) {
+        b->keys8.resize(b->keys8.size() + stride);
+        out = b->keys8.data() + b->keys8.size() - stride;
       } else {
-        row = screen::ToInt8Row(k, key_dim_, p->keys8.data() + r * stride);
+        out = p->keys8.data() + r * stride;
+      }
+      const screen::Int8Row row = screen::ToInt8Row(k, key_dim_, out);
+      if (b != nullptr) {
+        b->scales8.push_back(row.scale);
+        b->sums8.push_back(row.sum);
+      } else {
         p->scales8[r] = row.scale;
         p->sums8[r] = row.sum;
       }
       p->residues8[r] = row.residue;
-      p->norms[r] = screen::NormUp(k, key_dim_);
-    }
-    p->screen_rows = static_cast<std::int64_t>(n);
-    return;
-  }
-  if (!p->bucketed) p->keys16.resize(n * d);
-  for (std::size_t r = from; r < n; ++r) {
-    const float* k = p->keys.data() + r * d;
-    std::uint16_t* h;
-    if (p->bucketed) {
-      Part::Bucket& b = p->buckets[static_cast<std::size_t>(BucketOf(p->refs[r].progress))];
-      b.rows.push_back(static_cast<std::int64_t>(r));
-      b.keys16.resize(b.keys16.size() + d);
-      h = b.keys16.data() + b.keys16.size() - d;
     } else {
-      h = p->keys16.data() + r * d;
+      std::uint16_t* h;
+      if (b != nullptr) {
+        b->keys16.resize(b->keys16.size() + stride);
+        h = b->keys16.data() + b->keys16.size() - stride;
+      } else {
+        h = p->keys16.data() + r * stride;
+      }
+      screen::ToBf16Row(k, d, h);
     }
-    screen::ToBf16Row(k, d, h);
     p->norms[r] = screen::NormUp(k, key_dim_);
   }
   p->screen_rows = static_cast<std::int64_t>(n);
@@ -687,20 +700,7 @@ void SimilarityGate::ShrinkToFit() {
   for (Part* p : {&success_, &failure_}) {
     p->keys.shrink_to_fit();
     p->refs.shrink_to_fit();
-    p->keys16.shrink_to_fit();
-    p->norms.shrink_to_fit();
-    p->keys8.shrink_to_fit();
-    p->scales8.shrink_to_fit();
-    p->sums8.shrink_to_fit();
-    p->residues8.shrink_to_fit();
-    p->buckets.shrink_to_fit();
-    for (Part::Bucket& b : p->buckets) {
-      b.keys16.shrink_to_fit();
-      b.keys8.shrink_to_fit();
-      b.scales8.shrink_to_fit();
-      b.sums8.shrink_to_fit();
-      b.rows.shrink_to_fit();
-    }
+    ShrinkScreen(p);
   }
 }
 

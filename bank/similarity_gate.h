@@ -290,6 +290,8 @@ class SimilarityGate {
   void ExtendScreen(Part* p, std::size_t from) const;
   // Drops a part's screen (both layouts); release = also free the memory.
   static void ClearScreen(Part* p, bool release);
+  // Releases the spare capacity of a part's screen (both layouts, both formats).
+  static void ShrinkScreen(Part* p);
   static int BucketOf(float progress);
   Result<std::vector<std::vector<GateHit>>> Search(
       Outcome outcome, const float* z, std::int32_t nq, std::int32_t dim, std::int32_t k,
