@@ -4,6 +4,7 @@
 // equal; the bound (SimilarityGate::Int8ScreenBound) does not depend on either.
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <cstring>
 #include <limits>
 
@@ -90,8 +91,11 @@ TF_VNNI_TARGET [[gnu::always_inline]] inline std::int32_t SumLanes(__m512i v) {
 
 // Micro-tile: R rows × Q queries, one int32 accumulator vector per pair; per 64 values R
 // row loads and Q query loads feed R·Q `vpdpbusd` (64 byte products into 16 int32 lanes).
+// With each row load goes a prefetch of the same line of the row `ahead[r]` (an address
+// only: a prefetch never faults, so it may point past the keys).
 template <int R, int Q>
 TF_VNNI_TARGET [[gnu::always_inline]] inline void TileVnni(const std::int8_t* const* rows,
+                                                           const std::uintptr_t* ahead,
                                                            const std::uint8_t* const* qs, int stride,
                                                            std::int32_t* dots) {
   __m512i acc[R][Q];
@@ -100,60 +104,27 @@ TF_VNNI_TARGET [[gnu::always_inline]] inline void TileVnni(const std::int8_t* co
   }
   for (int i = 0; i < stride; i += 64) {
     __m512i k[R];
-    for (int r = 0; r < R; ++r) k[r] = _mm512_loadu_si512(rows[r] + i);
+    for (int r = 0; r < R; ++r) {
+      __builtin_prefetch(reinterpret_cast<const void*>(ahead[r] + static_cast<std::uintptr_t>(i)));
+      k[r] = _mm512_loadu_si512(rows[r] + i);
+    }
     for (int j = 0; j < Q; ++j) {
       const __m512i u = _mm512_loadu_si512(qs[j] + i);
       for (int r = 0; r < R; ++r) acc[r][j] = _mm512_dpbusd_epi32(acc[r][j], u, k[r]);
     }
   }
-  if constexpr (R * Q == 16) {
-    // Sixteen sums at once: lane p of the result is the sum of accumulator p's lanes
-    // (four halving steps, 15 shuffle pairs, against 16 separate reductions).
-    I32x16 v[16];
-    for (int r = 0; r < R; ++r) {
-      for (int j = 0; j < Q; ++j) std::memcpy(&v[r * Q + j], &acc[r][j], sizeof(I32x16));
-    }
-    I32x16 w[8];
-    for (int i = 0; i < 8; ++i) {
-      w[i] = __builtin_shufflevector(v[2 * i], v[2 * i + 1], 0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21,
-                                     22, 23) +
-             __builtin_shufflevector(v[2 * i], v[2 * i + 1], 8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28,
-                                     29, 30, 31);
-    }
-    I32x16 x[4];
-    for (int i = 0; i < 4; ++i) {
-      x[i] = __builtin_shufflevector(w[2 * i], w[2 * i + 1], 0, 1, 2, 3, 8, 9, 10, 11, 16, 17, 18, 19, 24, 25,
-                                     26, 27) +
-             __builtin_shufflevector(w[2 * i], w[2 * i + 1], 4, 5, 6, 7, 12, 13, 14, 15, 20, 21, 22, 23, 28,
-                                     29, 30, 31);
-    }
-    I32x16 y[2];
-    for (int i = 0; i < 2; ++i) {
-      y[i] = __builtin_shufflevector(x[2 * i], x[2 * i + 1], 0, 1, 4, 5, 8, 9, 12, 13, 16, 17, 20, 21, 24, 25,
-                                     28, 29) +
-             __builtin_shufflevector(x[2 * i], x[2 * i + 1], 2, 3, 6, 7, 10, 11, 14, 15, 18, 19, 22, 23, 26,
-                                     27, 30, 31);
-    }
-    const I32x16 z =
-        __builtin_shufflevector(y[0], y[1], 0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30) +
-        __builtin_shufflevector(y[0], y[1], 1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
-    std::memcpy(dots, &z, sizeof z);
-  } else {
-    for (int r = 0; r < R; ++r) {
-      for (int j = 0; j < Q; ++j) dots[r * Q + j] = SumLanes(acc[r][j]);
-    }
+  for (int r = 0; r < R; ++r) {
+    for (int j = 0; j < Q; ++j) dots[r * Q + j] = SumLanes(acc[r][j]);
   }
 }
 
 template <int R, int Q>
-TF_VNNI_TARGET [[gnu::always_inline]] inline void TileOut(const std::int8_t* const* rows,
-                                                          const std::int64_t* rix, int tr,
-                                                          const std::uint8_t* const* qs, const float* qscale,
-                                                          int j0, int stride, const float* scales,
-                                                          const std::int32_t* sums, int t0, int ld,
-                                                          float* out) {
+TF_VNNI_TARGET [[gnu::always_inline]] inline void TileOut(
+    const std::int8_t* const* rows, const std::uintptr_t* ahead, const std::int64_t* rix, int tr,
+    const std::uint8_t* const* qs, const float* qscale, int j0, int stride, const float* scales,
+    const std::int32_t* sums, int t0, int ld, float* out) {
   std::int32_t dots[R * Q];
-  TileVnni<R, Q>(rows, qs, stride, dots);
+  TileVnni<R, Q>(rows, ahead, qs, stride, dots);
   for (int r = 0; r < tr; ++r) {
     for (int j = 0; j < Q; ++j) {
       out[static_cast<std::ptrdiff_t>(t0 + r) * ld + j0 + j] =
@@ -162,36 +133,50 @@ TF_VNNI_TARGET [[gnu::always_inline]] inline void TileOut(const std::int8_t* con
   }
 }
 
+// How far ahead of the rows being scored their prefetches reach, in bytes of rows.
+constexpr int kPrefetchBytes = 8192;
+
 // Rows R at a time (a short last tile repeats its last row), queries 4 at a time (then the
-// 1–3 left), so one or two queries still keep R independent chains in flight.
+// 1–3 left). Few rows per tile keep the loads close to one stream in address order: on the
+// development VM (Zen 5) eight rows read side by side, 1 kB apart, streamed at half the rate
+// of one row after another. Each tile prefetches the rows about kPrefetchBytes ahead (the
+// listed rows while there are any, then the rows that follow the last one: the next block
+// usually does), which the hardware prefetcher alone does not reach at every 4 kB page.
 template <int R>
 TF_VNNI_TARGET void BlockVnniRows(const std::int8_t* keys, int d, const float* scales,
                                   const std::int32_t* sums, const std::int32_t* idx, int m,
                                   const Int8Queries& q, float* out) {
   const int stride = Int8Stride(d);
   const int ld = q.ld > 0 ? q.ld : q.nq;
+  const int lead = std::max(R, kPrefetchBytes / stride / R * R);  // rows ahead, whole tiles
   const std::int8_t* rows[R];
+  std::uintptr_t ahead[R];
   std::int64_t rix[R];
+  auto row_index = [&](int t) -> std::int64_t { return idx != nullptr ? idx[t] : t; };
   for (int t0 = 0; t0 < m; t0 += R) {
     const int tr = std::min(R, m - t0);
     for (int r = 0; r < R; ++r) {
       const int t = t0 + std::min(r, tr - 1);
-      rix[r] = idx != nullptr ? idx[t] : t;
+      rix[r] = row_index(t);
       rows[r] = keys + rix[r] * stride;
+      const int ta = t0 + lead + r;
+      const std::int64_t ra = ta < m ? row_index(ta) : row_index(m - 1) + (ta - m + 1);
+      ahead[r] = reinterpret_cast<std::uintptr_t>(keys) +
+                 static_cast<std::uintptr_t>(ra) * static_cast<std::uintptr_t>(stride);
     }
     int j = 0;
     for (; j + 4 <= q.nq; j += 4) {
-      TileOut<R, 4>(rows, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
+      TileOut<R, 4>(rows, ahead, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
     }
     switch (q.nq - j) {
       case 3:
-        TileOut<R, 3>(rows, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
+        TileOut<R, 3>(rows, ahead, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
         break;
       case 2:
-        TileOut<R, 2>(rows, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
+        TileOut<R, 2>(rows, ahead, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
         break;
       case 1:
-        TileOut<R, 1>(rows, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
+        TileOut<R, 1>(rows, ahead, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
         break;
       default:
         break;
@@ -199,13 +184,20 @@ TF_VNNI_TARGET void BlockVnniRows(const std::int8_t* keys, int d, const float* s
   }
 }
 
+// One row at a time for one or two queries (the rows' chains are independent, so the core
+// overlaps consecutive rows by itself), two rows at a time for more: per 64 values two row
+// loads and four query loads (from L1) feed eight `vpdpbusd`. Against the previous tiles (8
+// rows for one or two queries, 4 × 4 for more) on 37,800 rows × 1024, the same process
+// alternating the two, a success search took ×0.60–0.74 of the time for one query, ×0.69
+// per query for two, ×0.78 for four and ×0.87 for sixteen (against 4 × 4 tiles summed lane by
+// lane); a failure search in a band of 12,600 rows ×0.64–0.74 (docs/bank.md).
 TF_VNNI_TARGET void BlockInt8Vnni(const std::int8_t* keys, int d, const float* scales,
                                   const std::int32_t* sums, const std::int32_t* idx, int m,
                                   const Int8Queries& q, float* out) {
   if (q.nq <= 2) {
-    BlockVnniRows<8>(keys, d, scales, sums, idx, m, q, out);
+    BlockVnniRows<1>(keys, d, scales, sums, idx, m, q, out);
   } else {
-    BlockVnniRows<4>(keys, d, scales, sums, idx, m, q, out);
+    BlockVnniRows<2>(keys, d, scales, sums, idx, m, q, out);
   }
 }
 #endif  // TF_INT8_X86
