@@ -84,19 +84,38 @@ int main(int argc, char** argv) {
   int demos = 20;
   int lead_ticks = -1;
   bool breaker = true;
+  const char* usage =
+      "usage: bridge_loop_bench [--build DIR] [--episodes N] [--demos M] [--lead-ticks L] [--no-breaker]\n"
+      "  the bridge's 50 Hz loop against a guided policy server and the bank on loopback, then\n"
+      "  with the bank killed (docs/bridge.md). --build: the build tree with the binaries\n"
+      "  (default build); --lead-ticks 0 requests after the last row; --no-breaker turns the\n"
+      "  sidecar's circuit breaker off.\n";
   for (int i = 1; i < argc; ++i) {
-    if (std::string(argv[i]) == "--no-breaker") breaker = false;
-  }
-  for (int i = 1; i + 1 < argc; i += 2) {
     const std::string flag = argv[i];
+    if (flag == "--help" || flag == "-h") {
+      std::fputs(usage, stdout);
+      return 0;
+    }
     if (flag == "--no-breaker") {
-      --i;
+      breaker = false;
       continue;
     }
-    if (flag == "--build") build = argv[i + 1];
-    else if (flag == "--episodes") episodes = std::atoi(argv[i + 1]);
-    else if (flag == "--demos") demos = std::atoi(argv[i + 1]);
-    else if (flag == "--lead-ticks") lead_ticks = std::atoi(argv[i + 1]);
+    const bool takes_value =
+        flag == "--build" || flag == "--episodes" || flag == "--demos" || flag == "--lead-ticks";
+    if (!takes_value || i + 1 >= argc) {
+      std::fprintf(stderr, "bridge_loop_bench: %s %s\n%s",
+                   takes_value ? "missing value after" : "unknown flag", flag.c_str(), usage);
+      return 2;
+    }
+    const char* value = argv[++i];
+    if (flag == "--build")
+      build = value;
+    else if (flag == "--episodes")
+      episodes = std::atoi(value);
+    else if (flag == "--demos")
+      demos = std::atoi(value);
+    else
+      lead_ticks = std::atoi(value);
   }
   build = std::filesystem::absolute(build).string();
   const std::string work =

@@ -312,6 +312,16 @@ void PaperLayout(Rng& rng, bool quick, PaperKeys keys) {
 }  // namespace
 
 int main(int argc, char** argv) {
+  if (argc > 2 ||
+      (argc == 2 && std::strcmp(argv[1], "--quick") != 0 && std::strcmp(argv[1], "--paper-layout") != 0)) {
+    const bool help = std::strcmp(argv[1], "--help") == 0 || std::strcmp(argv[1], "-h") == 0;
+    std::fprintf(help ? stdout : stderr,
+                 "usage: similarity_gate_bench [--quick | --paper-layout]\n"
+                 "  (no flag)       N = 10k, 100k, 300k anchors per outcome, then the paper layout\n"
+                 "  --quick         N = 10k, 30k only, fewer repetitions\n"
+                 "  --paper-layout  only the paper-scale layout (int8 and bf16 screens side by side)\n");
+    return help ? 0 : 2;
+  }
   const bool quick = argc > 1 && std::strcmp(argv[1], "--quick") == 0;
   if (argc > 1 && std::strcmp(argv[1], "--paper-layout") == 0) {
     Rng rng{0x2545F4914F6CDD1Dull};
