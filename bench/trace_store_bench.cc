@@ -7,7 +7,7 @@
 //
 // Prints one line per measurement (median of --repeat runs). Every timed section starts
 // after sync(2), so writeback of an earlier phase does not bleed into it; reads run on a
-// warm OS page cache. Figures in docs/bank-store.md.
+// warm OS page cache. Figures in docs/bank.md ("Store", "Figures").
 #include <sqlite3.h>
 #include <unistd.h>
 
