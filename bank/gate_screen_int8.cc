@@ -92,7 +92,7 @@ TF_VNNI_TARGET [[gnu::always_inline]] inline std::int32_t SumLanes(__m512i v) {
 // Micro-tile: R rows × Q queries, one int32 accumulator vector per pair; per 64 values R
 // row loads and Q query loads feed R·Q `vpdpbusd` (64 byte products into 16 int32 lanes).
 // With each row load goes a prefetch of the same line of the row `ahead[r]` (an address
-// only: a prefetch never faults, so it may point past the keys).
+// only: a prefetch never faults, so it may point past the keys); none when ahead is null.
 template <int R, int Q>
 TF_VNNI_TARGET [[gnu::always_inline]] inline void TileVnni(const std::int8_t* const* rows,
                                                            const std::uintptr_t* ahead,
@@ -105,7 +105,9 @@ TF_VNNI_TARGET [[gnu::always_inline]] inline void TileVnni(const std::int8_t* co
   for (int i = 0; i < stride; i += 64) {
     __m512i k[R];
     for (int r = 0; r < R; ++r) {
-      __builtin_prefetch(reinterpret_cast<const void*>(ahead[r] + static_cast<std::uintptr_t>(i)));
+      if (ahead != nullptr) {
+        __builtin_prefetch(reinterpret_cast<const void*>(ahead[r] + static_cast<std::uintptr_t>(i)));
+      }
       k[r] = _mm512_loadu_si512(rows[r] + i);
     }
     for (int j = 0; j < Q; ++j) {
@@ -164,19 +166,22 @@ TF_VNNI_TARGET void BlockVnniRows(const std::int8_t* keys, int d, const float* s
       ahead[r] = reinterpret_cast<std::uintptr_t>(keys) +
                  static_cast<std::uintptr_t>(ra) * static_cast<std::uintptr_t>(stride);
     }
+    // Only the tile's first group of queries prefetches: the later ones read the same rows.
     int j = 0;
     for (; j + 4 <= q.nq; j += 4) {
-      TileOut<R, 4>(rows, ahead, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
+      TileOut<R, 4>(rows, j == 0 ? ahead : nullptr, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0,
+                    ld, out);
     }
+    const std::uintptr_t* rest_ahead = j == 0 ? ahead : nullptr;
     switch (q.nq - j) {
       case 3:
-        TileOut<R, 3>(rows, ahead, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
+        TileOut<R, 3>(rows, rest_ahead, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
         break;
       case 2:
-        TileOut<R, 2>(rows, ahead, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
+        TileOut<R, 2>(rows, rest_ahead, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
         break;
       case 1:
-        TileOut<R, 1>(rows, ahead, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
+        TileOut<R, 1>(rows, rest_ahead, rix, tr, q.q + j, q.scale, j, stride, scales, sums, t0, ld, out);
         break;
       default:
         break;

@@ -507,6 +507,17 @@ void SimilarityGate::SetScreening(bool on) {
   }
 }
 
+namespace {
+// Where row r's screen copy goes: appended to its bucket's copy (bucket != nullptr), or at
+// its place in the part's own copy, sized beforehand.
+template <class Vec>
+typename Vec::value_type* ScreenRowSlot(Vec* bucket, Vec* flat, std::size_t r, std::size_t stride) {
+  if (bucket == nullptr) return flat->data() + r * stride;
+  bucket->resize(bucket->size() + stride);
+  return bucket->data() + bucket->size() - stride;
+}
+}  // namespace
+
 void SimilarityGate::ExtendScreen(Part* p, std::size_t from) const {
   const std::size_t d = static_cast<std::size_t>(key_dim_);
   const std::size_t n = p->refs.size();
@@ -532,14 +543,8 @@ void SimilarityGate::ExtendScreen(Part* p, std::size_t from) const {
       b->rows.push_back(static_cast<std::int64_t>(r));
     }
     if (int8) {
-      std::int8_t* out;
-      if (b != nullptr) {
-        b->keys8.resize(b->keys8.size() + stride);
-        out = b->keys8.data() + b->keys8.size() - stride;
-      } else {
-        out = p->keys8.data() + r * stride;
-      }
-      const screen::Int8Row row = screen::ToInt8Row(k, key_dim_, out);
+      const screen::Int8Row row = screen::ToInt8Row(
+          k, key_dim_, ScreenRowSlot(b != nullptr ? &b->keys8 : nullptr, &p->keys8, r, stride));
       if (b != nullptr) {
         b->scales8.push_back(row.scale);
         b->sums8.push_back(row.sum);
@@ -549,14 +554,7 @@ void SimilarityGate::ExtendScreen(Part* p, std::size_t from) const {
       }
       p->residues8[r] = row.residue;
     } else {
-      std::uint16_t* h;
-      if (b != nullptr) {
-        b->keys16.resize(b->keys16.size() + stride);
-        h = b->keys16.data() + b->keys16.size() - stride;
-      } else {
-        h = p->keys16.data() + r * stride;
-      }
-      screen::ToBf16Row(k, d, h);
+      screen::ToBf16Row(k, d, ScreenRowSlot(b != nullptr ? &b->keys16 : nullptr, &p->keys16, r, stride));
     }
     p->norms[r] = screen::NormUp(k, key_dim_);
   }

@@ -286,6 +286,15 @@ int main(int argc, char** argv) {
   Config c;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
+    if (a == "--help" || a == "-h") {
+      std::printf(
+          "usage: trace_store_bench [--traces 200] [--steps 300] [--dim 1024] [--action-dim 14]\n"
+          "                         [--stride 5] [--repeat 3] [--dir /tmp] [--no-layouts] [--no-store]\n"
+          "  TraceStore import, anchor streaming and trace reads; one line per measurement\n"
+          "  (median of --repeat runs). --no-layouts skips the raw-SQLite layout prototype,\n"
+          "  --no-store the TraceStore sections.\n");
+      return 0;
+    }
     auto next = [&]() -> std::string {
       if (i + 1 >= argc) Die("missing value after " + a);
       return argv[++i];
@@ -299,16 +308,7 @@ int main(int argc, char** argv) {
     else if (a == "--dir") c.dir = next();
     else if (a == "--no-layouts") c.layouts = false;
     else if (a == "--no-store") c.store = false;
-    else if (a == "--help" || a == "-h") {
-      std::printf(
-          "usage: trace_store_bench [--traces 200] [--steps 300] [--dim 1024] [--action-dim 14]\n"
-          "                         [--stride 5] [--repeat 3] [--dir /tmp] [--no-layouts] [--no-store]\n"
-          "  TraceStore import, anchor streaming and trace reads; one line per measurement\n"
-          "  (median of --repeat runs). --no-layouts skips the raw-SQLite layout prototype,\n"
-          "  --no-store the TraceStore sections.\n");
-      return 0;
-    } else
-      Die("unknown flag " + a);
+    else Die("unknown flag " + a);
   }
   if (c.traces < 1 || c.steps < 2 || c.dim < 1 || c.action_dim < 1 || c.stride < 1) Die("sizes must be positive");
   std::printf("trace_store_bench: %d traces x %d steps, key_dim %d, action_dim %d, stride %d, median of %d, "
