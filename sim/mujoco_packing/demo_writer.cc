@@ -110,8 +110,21 @@ Result<EpisodeRecord> RunExpertEpisode(PackingEnv& env, ObservationModel& observ
   return rec;
 }
 
+Order DemoOrder(const DemoOptions& o, std::uint64_t episode) {
+  if (o.random_order) return RandomOrder(OrderSeed(o.seed, episode));
+  Order order = o.order;
+  if (o.swap_fraction > 0.0 && mock::Rng(OrderSeed(o.seed, episode)).Uniform() < o.swap_fraction) {
+    std::swap(order[1], order[2]);
+  }
+  return order;
+}
+
 Result<DemoSummary> WriteDemoFile(const std::string& path, const DemoOptions& o) {
   if (o.episodes < 1) return Status::InvalidArgument("episodes must be >= 1");
+  if (!(o.swap_fraction >= 0.0 && o.swap_fraction <= 1.0)) {
+    return Status::InvalidArgument("swap fraction must be in [0, 1]");
+  }
+  TF_RETURN_IF_ERROR(ValidateLayoutConfig(o.layout));
   std::error_code ec;
   if (!o.overwrite && fs::exists(path, ec)) return Status::AlreadyExists(path + ": exists (use --overwrite)");
   TF_ASSIGN_OR_RETURN(std::unique_ptr<PackingEnv> env, PackingEnv::Create(o.env));
@@ -126,7 +139,7 @@ Result<DemoSummary> WriteDemoFile(const std::string& path, const DemoOptions& o)
   for (int e = 0; e < o.episodes; ++e) {
     const auto ee = static_cast<std::uint64_t>(e);
     const Layout layout = SampleLayout(LayoutSeed(o.seed, ee), o.layout);
-    const Order order = o.random_order ? RandomOrder(OrderSeed(o.seed, ee)) : o.order;
+    const Order order = DemoOrder(o, ee);
     TF_ASSIGN_OR_RETURN(EpisodeRecord rec, RunExpertEpisode(*env, observer, o.expert, layout, order, o.seed, ee, o.perturb));
     summary.episodes += 1;
     summary.successes += rec.score.success ? 1 : 0;
@@ -153,6 +166,10 @@ Result<DemoSummary> WriteDemoFile(const std::string& path, const DemoOptions& o)
         {"layout_seed", LayoutSeed(o.seed, e)},
         {"order", std::vector<int>(r.order.begin(), r.order.end())},
         {"mode", o.random_order ? "random" : "task"},
+        {"task_order", std::vector<int>(o.order.begin(), o.order.end())},
+        {"swapped", !o.random_order && r.order != o.order},
+        {"layout", LayoutRegimeName(o.layout.regime)},
+        {"region_jitter", o.layout.regime == LayoutRegime::kRegions ? o.layout.region_jitter : 0.0},
         {"entry_order", r.final_state.entry_order},
         {"placed", r.score.placed},
         {"wrong_order", r.score.wrong_order},

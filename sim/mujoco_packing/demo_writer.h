@@ -63,6 +63,10 @@ struct DemoOptions {
   std::uint64_t seed = 1;
   bool random_order = true;   // true: a uniformly random order per episode; false: `order`
   Order order{0, 1, 2, 3};    // the task's order when !random_order
+  // !random_order: the share of episodes (drawn per episode from OrderSeed) whose
+  // demonstrator swaps stages 2 and 3 of `order` (order[1] and order[2]), as inconsistent
+  // teleoperation would; 0 = none.
+  double swap_fraction = 0.0;
   PackingEnvConfig env;       // includes the embodiment's action map
   ExpertConfig expert;
   ExecutionNoise perturb;     // DART noise on the executed actions (labels stay clean)
@@ -79,8 +83,12 @@ struct DemoSummary {
   double seconds = 0.0;   // wall time of the simulation (not the file)
 };
 
-// Runs options.episodes episodes (episode e: SampleLayout(LayoutSeed(seed, e)), order
-// RandomOrder(OrderSeed(seed, e)) or options.order) and writes them to `path` as demo_0 ..
+// The order episode `episode` of a run is packed in: RandomOrder(OrderSeed(seed, e)), or
+// options.order with stages 2 and 3 swapped in a swap_fraction share of the episodes.
+Order DemoOrder(const DemoOptions& options, std::uint64_t episode);
+
+// Runs options.episodes episodes (episode e: SampleLayout(LayoutSeed(seed, e), layout), order
+// DemoOrder(options, e)) and writes them to `path` as demo_0 ..
 // demo_{N-1}. Failed episodes are written too, with success = 0. Beside the labels
 // (`actions`) each demo holds `executed_actions` (what ran; equal without options.perturb).
 Result<DemoSummary> WriteDemoFile(const std::string& path, const DemoOptions& options);

@@ -74,8 +74,88 @@ Order RandomOrder(std::uint64_t seed) {
   return order;
 }
 
+const char* LayoutRegimeName(LayoutRegime regime) {
+  return regime == LayoutRegime::kRegions ? "regions" : "continuous";
+}
+
+Result<LayoutRegime> ParseLayoutRegime(const std::string& name) {
+  if (name == "continuous") return LayoutRegime::kContinuous;
+  if (name == "regions") return LayoutRegime::kRegions;
+  return Status::InvalidArgument("layout regime '" + name + "': expected continuous or regions");
+}
+
+Layout NominalLayout(const Order& task_order) {
+  constexpr double kSlotX[kNumObjects] = {-0.21, -0.07, 0.07, 0.21};
+  constexpr double kSlotY[kNumObjects] = {-0.12, -0.16, -0.12, -0.16};
+  // The slot of each object: a permutation fixed by the task's name (its digits).
+  std::uint64_t name = 0;
+  for (int k : task_order) name = name * 10 + static_cast<std::uint64_t>(k);
+  const Order slot = RandomOrder(mock::DeriveSeed({0x4E4F4D494E414CULL /* "NOMINAL" */, name}));
+  Layout layout;
+  layout.box = {0.0, 0.22};
+  for (int k = 0; k < kNumObjects; ++k) {
+    const int s = slot[static_cast<std::size_t>(k)];
+    layout.objects[static_cast<std::size_t>(k)] = {kSlotX[s], kSlotY[s]};
+  }
+  return layout;
+}
+
+LayoutConfig RegionsLayout(const Order& task_order, double jitter) {
+  LayoutConfig c;
+  c.regime = LayoutRegime::kRegions;
+  c.region_jitter = jitter;
+  c.nominal = NominalLayout(task_order);
+  return c;
+}
+
+Status ValidateLayoutConfig(const LayoutConfig& c) {
+  const auto in_range = [](double v) { return std::isfinite(v) && v >= 0.0 && v <= 0.1; };
+  if (!in_range(c.region_jitter) || !in_range(c.region_box_jitter) || !in_range(c.box_jitter)) {
+    return Status::InvalidArgument("layout: jitters must be finite and in [0, 0.1] m (region jitter " +
+                                   std::to_string(c.region_jitter) + ")");
+  }
+  if (!(c.min_separation > 0.0) || !std::isfinite(c.min_separation)) {
+    return Status::InvalidArgument("layout: min_separation must be positive");
+  }
+  return Status::Ok();
+}
+
+namespace {
+
+// Regions: the nominal scene with each object moved by +-J per axis, redrawn while it is
+// closer than the separation to an object already placed (the bound shrinks as in the
+// continuous search, for jitters the slots cannot hold).
+Layout SampleRegions(mock::Rng& rng, const LayoutConfig& c) {
+  Layout layout;
+  const double bj = c.region_box_jitter, j = c.region_jitter;
+  layout.box = {c.nominal.box[0] + rng.Uniform(-bj, bj), c.nominal.box[1] + rng.Uniform(-bj, bj)};
+  double separation = c.min_separation;
+  for (int k = 0; k < kNumObjects; ++k) {
+    const auto& centre = c.nominal.objects[static_cast<std::size_t>(k)];
+    for (int attempt = 0;; ++attempt) {
+      if (attempt > 0 && attempt % 1000 == 0) separation *= 0.9;
+      const double x = centre[0] + rng.Uniform(-j, j);
+      const double y = centre[1] + rng.Uniform(-j, j);
+      bool ok = true;
+      for (int i = 0; i < k && ok; ++i) {
+        const auto& o = layout.objects[static_cast<std::size_t>(i)];
+        ok = std::hypot(x - o[0], y - o[1]) >= separation;
+      }
+      if (ok) {
+        layout.objects[static_cast<std::size_t>(k)] = {x, y};
+        break;
+      }
+    }
+    layout.yaw[static_cast<std::size_t>(k)] = rng.Uniform(-std::numbers::pi, std::numbers::pi);
+  }
+  return layout;
+}
+
+}  // namespace
+
 Layout SampleLayout(std::uint64_t seed, const LayoutConfig& c) {
   mock::Rng rng(seed);
+  if (c.regime == LayoutRegime::kRegions) return SampleRegions(rng, c);
   Layout layout;
   layout.box = {c.box_x + rng.Uniform(-c.box_jitter, c.box_jitter),
                 c.box_y + rng.Uniform(-c.box_jitter, c.box_jitter)};

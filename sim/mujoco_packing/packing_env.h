@@ -43,24 +43,55 @@ Result<Order> ParseOrder(const std::string& text);
 // A uniformly random permutation of 0..3 from `seed`.
 Order RandomOrder(std::uint64_t seed);
 
-// Where things start: continuous random positions, rejection-sampled without overlap.
-struct LayoutConfig {
-  double box_x = 0.0, box_y = 0.22;  // nominal box centre, m
-  double box_jitter = 0.04;          // uniform +- per axis, m
-  double obj_x_min = -0.26, obj_x_max = 0.26;   // object region on the table, m
-  double obj_y_min = -0.26, obj_y_max = 0.06;
-  double min_separation = 0.09;      // between object centres, m
-  double box_clearance = 0.17;       // object centre to box centre (Chebyshev), m
-};
-
 struct Layout {
   std::array<std::array<double, 2>, kNumObjects> objects{};  // x, y
   std::array<double, kNumObjects> yaw{};                     // rad
   std::array<double, 2> box{};                               // box centre x, y
 };
 
+// How scenes vary between episodes (docs/mujoco-packing.md, "Layout regimes").
+enum class LayoutRegime {
+  kContinuous,  // every episode a fresh scene: objects anywhere in the object region
+  kRegions,     // one nominal scene per task, each object jittered by +-J (LIBERO's init
+                // regions, a real tabletop reset by hand): the bank's scenes repeat
+};
+// "continuous" / "regions".
+const char* LayoutRegimeName(LayoutRegime regime);
+// Parses "continuous" / "regions"; INVALID_ARGUMENT otherwise.
+Result<LayoutRegime> ParseLayoutRegime(const std::string& name);
+
+// Where things start. Continuous: random positions, rejection-sampled without overlap.
+// Regions: `nominal`'s positions, each object moved uniformly by +-region_jitter per axis
+// and the box by +-region_box_jitter (rejection-sampled to keep min_separation), every yaw
+// uniformly random.
+struct LayoutConfig {
+  LayoutRegime regime = LayoutRegime::kContinuous;
+  double box_x = 0.0, box_y = 0.22;  // nominal box centre, m
+  double box_jitter = 0.04;          // continuous: uniform +- per axis, m
+  double obj_x_min = -0.26, obj_x_max = 0.26;   // continuous: object region on the table, m
+  double obj_y_min = -0.26, obj_y_max = 0.06;
+  double min_separation = 0.09;      // between object centres, m
+  double box_clearance = 0.17;       // continuous: object centre to box centre (Chebyshev), m
+  double region_jitter = 0.03;       // regions: J, uniform +- per axis on each object, m
+  double region_box_jitter = 0.01;   // regions: uniform +- per axis on the box, m
+  Layout nominal;                    // regions: the task's nominal scene (NominalLayout)
+};
+
+// The nominal scene of the task packed in `task_order` (regions regime): the box at
+// (0, 0.22) and the objects on four fixed slots, x = -0.21, -0.07, 0.07, 0.21 and
+// y = -0.12, -0.16, -0.12, -0.16, object k on the slot a permutation derived from the task
+// name gives (chosen once per task, the same in every process; yaw 0).
+Layout NominalLayout(const Order& task_order);
+
+// The layout config of the regions regime with jitter J (m) around `task_order`'s nominal
+// scene.
+LayoutConfig RegionsLayout(const Order& task_order, double jitter);
+
+// INVALID_ARGUMENT unless the jitters are finite, in [0, 0.1] m, and the separation positive.
+Status ValidateLayoutConfig(const LayoutConfig& config);
+
 // A layout from `seed` (deterministic). Falls back to a larger search if needed; never fails
-// for the default config.
+// for a config that ValidateLayoutConfig accepts.
 Layout SampleLayout(std::uint64_t seed, const LayoutConfig& config = {});
 
 // The embodiment's action map: the target moves by gain * (dx, dy, dz) + offset per step.

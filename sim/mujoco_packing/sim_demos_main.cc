@@ -24,6 +24,22 @@ int main(int argc, char** argv) {
   app.add_option("--order", order,
                  "'random' (a uniformly random order per episode) or the task's order, e.g. 0213 or pack-0213")
       ->capture_default_str();
+  std::string layout = "continuous", nominal;
+  double jitter = 0.03;
+  app.add_option("--layout", layout,
+                 "layout regime: continuous (a fresh scene per episode) or regions (the task's nominal scene, "
+                 "each object jittered by +-J)")
+      ->check(CLI::IsMember({"continuous", "regions"}))
+      ->capture_default_str();
+  app.add_option("--jitter", jitter, "regions: J, uniform +- per axis on each object, m")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 0.1));
+  app.add_option("--nominal", nominal,
+                 "regions: the task whose nominal scene is used (default: --order; required with --order random)");
+  app.add_option("--swap-fraction", o.swap_fraction,
+                 "share of episodes whose demonstrator swaps stages 2 and 3 of --order (inconsistent teleoperation)")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 1.0));
   app.add_option("--gain", o.env.action_map.gain, "embodiment action map: target += gain*delta + offset")
       ->capture_default_str();
   app.add_option("--offset", offset, "embodiment offset per step, 3 floats in metres (e.g. 0.001,0,0)")
@@ -51,6 +67,22 @@ int main(int argc, char** argv) {
     }
     o.random_order = false;
     o.order = *parsed;
+  }
+  if (layout == "regions") {
+    if (nominal.empty() && order == "random") {
+      std::fprintf(stderr, "traceflow-sim-demos: --layout regions with --order random needs --nominal ORDER\n");
+      return 2;
+    }
+    auto task = ParseOrder(nominal.empty() ? order : nominal);
+    if (!task.ok()) {
+      std::fprintf(stderr, "traceflow-sim-demos: --nominal: %s\n", task.status().ToString().c_str());
+      return 2;
+    }
+    o.layout = RegionsLayout(*task, jitter);
+  }
+  if (o.swap_fraction > 0.0 && o.random_order) {
+    std::fprintf(stderr, "traceflow-sim-demos: --swap-fraction needs the task's --order\n");
+    return 2;
   }
   if (!offset.empty()) o.env.action_map.offset = {offset[0], offset[1], offset[2]};
   auto summary = WriteDemoFile(out, o);

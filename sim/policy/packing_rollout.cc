@@ -40,6 +40,7 @@ Result<PackingRollout> PackingRollout::Create(const FlowPolicy& policy, const Ro
                                    std::to_string(arch.horizon));
   }
   if (config.euler_steps < 1) return Status::InvalidArgument("euler_steps must be >= 1");
+  TF_RETURN_IF_ERROR(ValidateLayoutConfig(config.layout));
   TF_ASSIGN_OR_RETURN(std::unique_ptr<PackingEnv> env, PackingEnv::Create(config.env));
   return PackingRollout(policy, config, layout, std::move(env));
 }
@@ -80,7 +81,7 @@ void PackingRollout::BuildInput(const Observation& obs) {
 
 Result<RolloutResult> PackingRollout::Run(std::uint64_t run_seed, std::uint64_t e, const Order& order,
                                           const ChunkSource& source) {
-  return RunLayout(SampleLayout(LayoutSeed(run_seed, e)), run_seed, e, order, source);
+  return RunLayout(SampleLayout(LayoutSeed(run_seed, e), config_.layout), run_seed, e, order, source);
 }
 
 Result<RolloutResult> PackingRollout::RunLayout(const Layout& layout, std::uint64_t run_seed, std::uint64_t e,

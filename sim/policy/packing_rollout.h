@@ -4,7 +4,7 @@
 // sidecar). traceflow-policy-rollout and the evaluator both run episodes through it, so they
 // cannot disagree (docs/mujoco-policy.md, "Rollouts").
 //
-// Pairing: episode e of run seed S uses layout SampleLayout(LayoutSeed(S, e)), observation
+// Pairing: episode e of run seed S uses layout SampleLayout(LayoutSeed(S, e), config.layout), observation
 // noise ObservationSeed(S, e, step) and flow noise DeriveSeed({S, "POLN", e, query}), so two
 // arms that run the same (S, e) see the same scene and noise until their actions differ.
 //
@@ -34,6 +34,7 @@ struct RolloutConfig {
   int n_exec = 5;                 // rows executed per query (1..H)
   PackingEnvConfig env;           // max_steps etc.
   ObservationConfig observation;  // noise model (its max_steps is set from env.max_steps)
+  LayoutConfig layout;            // the scenes of Run (continuous, or the task's regions)
   bool binarize_gripper = false;  // execute g > 0.5 as 1, else 0
   int euler_steps = 10;           // Euler steps of BaseChunkSource's sampler (MakeBaseSampler)
 };
@@ -81,7 +82,7 @@ class PackingRollout {
   // layout, 1 <= n_exec <= H); builds the PackingEnv (its errors) and ObservationModel.
   static Result<PackingRollout> Create(const FlowPolicy& policy, const RolloutConfig& config = {});
 
-  // One episode on SampleLayout(LayoutSeed(run_seed, e)), scored against `order`.
+  // One episode on SampleLayout(LayoutSeed(run_seed, e), config.layout), scored against `order`.
   Result<RolloutResult> Run(std::uint64_t run_seed, std::uint64_t e, const Order& order,
                             const ChunkSource& source);
   // The same on an explicit layout.

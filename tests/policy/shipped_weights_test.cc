@@ -32,8 +32,10 @@ bank::SafetensorsFile ReadOrDie(const std::string& path) {
   return f.ok() ? *f : bank::SafetensorsFile{};
 }
 
-TEST(ShippedWeights, PolicySha256MatchesAndAgreesWithTorch) {
-  const std::string path = kWeights + "base_policy.safetensors";
+// The policy file `name` and its fixture `<stem>_fixture.safetensors`.
+void ExpectPolicyMatchesItsRecordAndTorch(const std::string& name) {
+  const std::string path = kWeights + name;
+  const std::string stem = name.substr(0, name.size() - std::string(".safetensors").size());
   const std::string recorded = RecordedSha(path + ".sha256");
   ASSERT_EQ(recorded.size(), 64u);
   Result<std::string> sha = bank::Sha256File(path);
@@ -46,7 +48,7 @@ TEST(ShippedWeights, PolicySha256MatchesAndAgreesWithTorch) {
   EXPECT_EQ(policy->arch().horizon, 10);
   EXPECT_EQ(policy->arch().action_dim, 4);
 
-  const bank::SafetensorsFile fx = ReadOrDie(kWeights + "base_policy_fixture.safetensors");
+  const bank::SafetensorsFile fx = ReadOrDie(kWeights + stem + "_fixture.safetensors");
   ASSERT_EQ(fx.metadata.at("fixture.weights_sha256"), recorded);
   const auto& obs = fx.tensors.at("obs").values;
   const auto& a_t = fx.tensors.at("a_t").values;
@@ -67,15 +69,26 @@ TEST(ShippedWeights, PolicySha256MatchesAndAgreesWithTorch) {
   EXPECT_LE(max_err, 1e-5);
 }
 
-TEST(ShippedWeights, HeadSha256MatchesAndTheBankLoadsIt) {
-  const std::string path = kWeights + "retrieval_head.safetensors";
+TEST(ShippedWeights, PolicySha256MatchesAndAgreesWithTorch) {
+  ExpectPolicyMatchesItsRecordAndTorch("base_policy.safetensors");
+}
+
+TEST(ShippedWeights, OrderedPolicySha256MatchesAndAgreesWithTorch) {
+  ExpectPolicyMatchesItsRecordAndTorch("ordered_policy.safetensors");
+}
+
+// The head file `name` (S input: `states` = 1; T: 3 causal states) and its fixture.
+void ExpectHeadMatchesItsRecordAndTorch(const std::string& name, int states) {
+  const std::string path = kWeights + name;
+  const std::string stem = name.substr(0, name.size() - std::string(".safetensors").size());
   const std::string recorded = RecordedSha(path + ".sha256");
   Result<bank::RetrievalHead> head = bank::RetrievalHead::Load(path);
   ASSERT_TRUE(head.ok()) << head.status().ToString();
   EXPECT_EQ(head->fingerprint(), recorded);
   EXPECT_EQ(head->arch().state_dim, 128);
+  EXPECT_EQ(head->input_dim(), 128 * states);
 
-  const bank::SafetensorsFile fx = ReadOrDie(kWeights + "retrieval_head_fixture.safetensors");
+  const bank::SafetensorsFile fx = ReadOrDie(kWeights + stem + "_fixture.safetensors");
   const auto& x = fx.tensors.at("input").values;
   const auto& z = fx.tensors.at("z").values;
   const auto in = static_cast<std::size_t>(head->input_dim()), out = static_cast<std::size_t>(head->output_dim());
@@ -86,6 +99,12 @@ TEST(ShippedWeights, HeadSha256MatchesAndTheBankLoadsIt) {
   double max_err = 0.0;
   for (std::size_t i = 0; i < got.size(); ++i) max_err = std::max(max_err, std::abs(static_cast<double>(got[i]) - z[i]));
   EXPECT_LE(max_err, 1e-5);
+}
+
+TEST(ShippedWeights, HeadSha256MatchesAndTheBankLoadsIt) { ExpectHeadMatchesItsRecordAndTorch("retrieval_head.safetensors", 1); }
+
+TEST(ShippedWeights, TDense5HeadSha256MatchesAndTheBankLoadsIt) {
+  ExpectHeadMatchesItsRecordAndTorch("retrieval_head_t5.safetensors", 3);
 }
 
 }  // namespace

@@ -151,6 +151,84 @@ TEST(MujocoPacking, LayoutsAreContinuousAndDoNotOverlap) {
   EXPECT_EQ(a.box, b.box);
 }
 
+TEST(MujocoPacking, RegionsJitterEveryObjectAroundTheTasksNominalScene) {
+  const Order task{0, 1, 2, 3};
+  const Layout nominal = NominalLayout(task);
+  // The nominal scene is the task's: the same in every call, another task's differs.
+  EXPECT_EQ(nominal.objects, NominalLayout(task).objects);
+  EXPECT_NE(nominal.objects, NominalLayout(Order{3, 2, 1, 0}).objects);
+  for (const double jitter : {0.01, 0.03, 0.06}) {
+    const LayoutConfig c = RegionsLayout(task, jitter);
+    ASSERT_TRUE(ValidateLayoutConfig(c).ok());
+    std::array<double, kNumObjects> max_dx{}, min_dx{};
+    std::set<double> xs;
+    for (std::uint64_t seed = 0; seed < 300; ++seed) {
+      const Layout l = SampleLayout(seed, c);
+      EXPECT_LE(std::abs(l.box[0] - nominal.box[0]), c.region_box_jitter);
+      EXPECT_LE(std::abs(l.box[1] - nominal.box[1]), c.region_box_jitter);
+      for (int k = 0; k < kNumObjects; ++k) {
+        const auto ku = static_cast<std::size_t>(k);
+        const double dx = l.objects[ku][0] - nominal.objects[ku][0];
+        const double dy = l.objects[ku][1] - nominal.objects[ku][1];
+        EXPECT_LE(std::abs(dx), jitter);
+        EXPECT_LE(std::abs(dy), jitter);
+        max_dx[ku] = std::max(max_dx[ku], dx);
+        min_dx[ku] = std::min(min_dx[ku], dx);
+        xs.insert(l.objects[ku][0]);
+        for (int j = 0; j < k; ++j) {
+          const auto& p = l.objects[static_cast<std::size_t>(j)];
+          EXPECT_GE(std::hypot(l.objects[ku][0] - p[0], l.objects[ku][1] - p[1]), c.min_separation);
+        }
+      }
+    }
+    // The jitter fills its range (uniform), and no scene repeats exactly.
+    for (int k = 0; k < kNumObjects; ++k) {
+      EXPECT_GT(max_dx[static_cast<std::size_t>(k)], 0.8 * jitter) << jitter;
+      EXPECT_LT(min_dx[static_cast<std::size_t>(k)], -0.8 * jitter) << jitter;
+    }
+    EXPECT_EQ(xs.size(), 1200u);
+  }
+  // Continuous layouts are not around one scene: their spread is the whole region.
+  double spread = 0.0;
+  for (std::uint64_t seed = 0; seed < 100; ++seed) {
+    spread = std::max(spread, std::abs(SampleLayout(seed).objects[0][0] - nominal.objects[0][0]));
+  }
+  EXPECT_GT(spread, 0.1);
+}
+
+TEST(MujocoPacking, LayoutRegimeNamesAndBadJitterAreChecked) {
+  EXPECT_EQ(*ParseLayoutRegime("regions"), LayoutRegime::kRegions);
+  EXPECT_EQ(*ParseLayoutRegime("continuous"), LayoutRegime::kContinuous);
+  EXPECT_EQ(ParseLayoutRegime("grid").status().code(), StatusCode::kInvalidArgument);
+  EXPECT_STREQ(LayoutRegimeName(LayoutRegime::kRegions), "regions");
+  LayoutConfig c = RegionsLayout(Order{0, 1, 2, 3}, 0.03);
+  c.region_jitter = std::numeric_limits<double>::quiet_NaN();
+  EXPECT_EQ(ValidateLayoutConfig(c).code(), StatusCode::kInvalidArgument);
+  c.region_jitter = 0.5;
+  EXPECT_EQ(ValidateLayoutConfig(c).code(), StatusCode::kInvalidArgument);
+}
+
+TEST(MujocoPacking, SwapFractionSwapsStagesTwoAndThreeOfTheTaskOrder) {
+  DemoOptions o;
+  o.random_order = false;
+  o.order = Order{0, 1, 2, 3};
+  o.swap_fraction = 0.4;
+  o.seed = 7;
+  int swapped = 0;
+  for (std::uint64_t e = 0; e < 500; ++e) {
+    const Order order = DemoOrder(o, e);
+    EXPECT_EQ(order, DemoOrder(o, e));  // deterministic
+    if (order == Order{0, 2, 1, 3}) {
+      ++swapped;
+    } else {
+      EXPECT_EQ(order, o.order);
+    }
+  }
+  EXPECT_NEAR(swapped, 200, 40);
+  o.swap_fraction = 0.0;
+  for (std::uint64_t e = 0; e < 50; ++e) EXPECT_EQ(DemoOrder(o, e), o.order);
+}
+
 // Episodes cut at max_steps keep these tests short; the trajectory is checked step by step.
 PackingEnvConfig ShortEpisodes(int max_steps) {
   PackingEnvConfig c;
