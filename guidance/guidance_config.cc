@@ -1,6 +1,9 @@
 #include "guidance/guidance_config.h"
 
 #include <cmath>
+#include <exception>
+#include <iterator>
+#include <string>
 
 namespace traceflow::guidance {
 namespace {
@@ -66,6 +69,13 @@ Status GuidanceConfig::Validate() const {
   TF_RETURN_IF_ERROR(RequireAtLeast("c_total", c_total, 0.0f, false));
   TF_RETURN_IF_ERROR(RequireAtLeast("temperature", temperature, 0.0f, false));
   TF_RETURN_IF_ERROR(RequireAtMost("temperature", temperature, kMaxGain));
+  TF_RETURN_IF_ERROR(RequireAtLeast("trust_gain", trust_gain, 0.0f, false));
+  TF_RETURN_IF_ERROR(RequireAtMost("trust_gain", trust_gain, kMaxGain));
+  TF_RETURN_IF_ERROR(RequireAtLeast("trust_similarity", trust_similarity, -1.0f, false));
+  if (!(trust_similarity < 1.0f)) {
+    return Status::InvalidArgument("guidance config: trust_similarity must be < 1, got " +
+                                   std::to_string(trust_similarity));
+  }
   if (mode != GuidanceMode::kBounded && mode != GuidanceMode::kDirect) {
     return Status::InvalidArgument("guidance config: unknown mode");
   }
@@ -75,6 +85,67 @@ Status GuidanceConfig::Validate() const {
 float GuidanceConfig::Lambda(float t) const {
   if (!(t > t_cut)) return 0.0f;
   return lambda_max * (t - t_cut) / (1.0f - t_cut);
+}
+
+Result<GuidanceConfig> GuidancePreset(std::string_view name) {
+  GuidanceConfig c;
+  if (name == "reference") return c;
+  if (name == "realworld") {
+    c.k_pos = 8;
+    c.k_neg = 8;
+    c.c_total = 0.10f;
+    return c;
+  }
+  return Status::InvalidArgument("guidance preset must be 'reference' or 'realworld', got '" + std::string(name) +
+                                 "'");
+}
+
+Status ApplyGuidanceSetting(std::string_view key_value, GuidanceConfig* c) {
+  const std::size_t eq = key_value.find('=');
+  const auto bad = [&](const std::string& why) {
+    return Status::InvalidArgument("guidance setting '" + std::string(key_value) + "': " + why);
+  };
+  if (eq == std::string_view::npos) return bad("expected key=value");
+  const std::string key(key_value.substr(0, eq)), value(key_value.substr(eq + 1));
+  if (key == "mode") {
+    const Result<GuidanceMode> mode = ParseGuidanceMode(value);
+    if (!mode.ok()) return bad("mode must be bounded or direct");
+    c->mode = *mode;
+    return Status::Ok();
+  }
+  int* ints[] = {&c->steps, &c->k_pos, &c->k_neg};
+  const char* int_names[] = {"steps", "k_pos", "k_neg"};
+  float* floats[] = {&c->sigma_pos, &c->sigma_neg, &c->lambda_max,  &c->beta_neg,        &c->t_cut, &c->c_pos,
+                     &c->c_neg,     &c->c_total,   &c->temperature, &c->trust_gain, &c->trust_similarity};
+  const char* float_names[] = {"sigma_pos", "sigma_neg",   "lambda_max", "beta_neg",        "t_cut", "c_pos",
+                               "c_neg",     "c_total",     "temperature", "trust_gain", "trust_similarity"};
+  std::size_t used = 0;
+  for (std::size_t i = 0; i < std::size(ints); ++i) {
+    if (key != int_names[i]) continue;
+    long v = 0;
+    try {
+      v = std::stol(value, &used);
+    } catch (const std::exception&) {
+      used = 0;
+    }
+    if (value.empty() || used != value.size() || v < -1000000 || v > 1000000) return bad("not a whole number");
+    *ints[i] = static_cast<int>(v);
+    return Status::Ok();
+  }
+  for (std::size_t i = 0; i < std::size(floats); ++i) {
+    if (key != float_names[i]) continue;
+    double v = 0.0;
+    try {
+      v = std::stod(value, &used);
+    } catch (const std::exception&) {
+      used = 0;
+    }
+    if (value.empty() || used != value.size() || !std::isfinite(v)) return bad("not a finite number");
+    *floats[i] = static_cast<float>(v);
+    return Status::Ok();
+  }
+  return bad("unknown key (steps, k_pos, k_neg, sigma_pos, sigma_neg, lambda_max, beta_neg, t_cut, c_pos, "
+             "c_neg, c_total, temperature, trust_gain, trust_similarity, mode)");
 }
 
 Status ChunkShape::Validate() const {

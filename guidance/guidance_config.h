@@ -42,15 +42,36 @@ struct GuidanceConfig {
   float c_total = 0.20f;       // cap of ‖g+ + g−‖ relative to ‖v_base‖
   float temperature = 10.0f;   // success prior w_i = softmax_i(temperature · a_i)
   GuidanceMode mode = GuidanceMode::kBounded;
+  // Beyond the paper (docs/guidance.md, "Similarity-scaled caps"; 0 = the paper's fixed
+  // caps): per query, c_pos and c_total are multiplied by
+  //   1 + trust_gain · clip((ā − trust_similarity) / (1 − trust_similarity), 0, 1),
+  // ā the prior-weighted mean cosine similarity of the success windows: the caps open only
+  // when the bank's successes match the query closely (scenes that repeat). c_neg stays.
+  float trust_gain = 0.0f;        // dimensionless, >= 0
+  float trust_similarity = 0.9f;  // similarity below which the caps stay the paper's, [-1, 1)
 
   // OK when every field is in range: steps >= 1, k >= 0, σ in [1e-6, 1e6],
-  // 0 <= λ_max, β−, temperature <= 1e6, 0 <= t_cut < 1, caps >= 0, all finite. INVALID_ARGUMENT otherwise,
+  // 0 <= λ_max, β−, temperature, trust_gain <= 1e6, 0 <= t_cut < 1, caps >= 0,
+  // -1 <= trust_similarity < 1, all finite. INVALID_ARGUMENT otherwise,
   // naming the field and its value.
   Status Validate() const;
 
   // λ(t) = λ_max (t − t_cut)/(1 − t_cut) for t > t_cut, else exactly 0.
   float Lambda(float t) const;
 };
+
+// Named configurations, each written once (docs/guidance.md, "Presets"):
+//   "reference"  the paper's reference bounded configuration (the defaults above);
+//   "realworld"  the paper's real-world setting: K+/K− = 8/8 and total cap c = 0.10, all
+//                else as reference (used there with a T-Dense5 head).
+// INVALID_ARGUMENT for another name.
+Result<GuidanceConfig> GuidancePreset(std::string_view name);
+
+// Sets one field from "key=value", the key a GuidanceConfig field name (steps, k_pos, k_neg,
+// sigma_pos, sigma_neg, lambda_max, beta_neg, t_cut, c_pos, c_neg, c_total, temperature,
+// trust_gain, trust_similarity, mode). INVALID_ARGUMENT, naming the text, for an unknown key or a value that is not a whole
+// number / finite number / mode name; ranges are checked by Validate().
+Status ApplyGuidanceSetting(std::string_view key_value, GuidanceConfig* config);
 
 // The layout of an action chunk A ∈ R^{H×d}, row-major; guidance acts on the first
 // d_robot columns (the "active block"), padded columns get none.

@@ -65,6 +65,14 @@ GuidanceField::GuidanceField(const GuidanceConfig& config, ChunkShape shape, Win
     : config_(config), shape_(shape), g_pos_(shape.size()), g_neg_(shape.size()) {
   std::vector<float> log_prior(std::max(success.count, failure.count));
   LogSoftmaxPrior(success.similarities, success.count, config.temperature, log_prior.data());
+  double mean = 0.0;
+  for (std::size_t i = 0; i < success.count; ++i) mean += std::exp(static_cast<double>(log_prior[i])) * success.similarities[i];
+  similarity_ = static_cast<float>(mean);
+  if (config.trust_gain > 0.0f && success.count > 0) {
+    const float s0 = config.trust_similarity;
+    const float trust = std::clamp((similarity_ - s0) / (1.0f - s0), 0.0f, 1.0f);
+    cap_scale_ = 1.0f + config.trust_gain * trust;
+  }
   success_ = KernelDensity(shape, success.windows, log_prior.data(), success.count, config.sigma_pos);
   LogUniformPrior(failure.count, log_prior.data());
   failure_ = KernelDensity(shape, failure.windows, log_prior.data(), failure.count, config.sigma_neg);
@@ -131,8 +139,10 @@ Status GuidanceField::Compute(const float* a_t, float t, const float* v, float* 
     *norm = limit;
     return true;
   };
+  rec.similarity = similarity_;
+  rec.cap_scale = cap_scale_;
   if (bounded) {
-    rec.cap_pos = cap(&rec.g_pos_norm, config_.c_pos * rec.v_norm, &scale_pos);
+    rec.cap_pos = cap(&rec.g_pos_norm, cap_scale_ * config_.c_pos * rec.v_norm, &scale_pos);
     rec.cap_neg = cap(&rec.g_neg_norm, config_.c_neg * rec.v_norm, &scale_neg);
   }
   float g_sq = detail::AddScaledSquaredNorm(isa, g_pos_.data(), scale_pos, g_neg_.data(), scale_neg, g, n);
@@ -142,9 +152,28 @@ Status GuidanceField::Compute(const float* a_t, float t, const float* v, float* 
     g_sq = static_cast<float>(std::min(sum, static_cast<double>(std::numeric_limits<float>::max())));
   }
   rec.g_norm = std::sqrt(g_sq);
-  if (bounded) rec.cap_total = CapNorm(g, n, &rec.g_norm, config_.c_total * rec.v_norm);
-  if (record != nullptr) *record = rec;
+  if (bounded) rec.cap_total = CapNorm(g, n, &rec.g_norm, cap_scale_ * config_.c_total * rec.v_norm);
+  if (record != nullptr) {
+    RecordEffectiveWindows(a_t, &rec);
+    *record = rec;
+  }
   return Status::Ok();
+}
+
+void GuidanceField::RecordEffectiveWindows(const float* a_t, StepRecord* rec) {
+  if (!effective_windows_) return;
+  const auto effective = [&](KernelDensity& density) {
+    if (density.empty()) return 0.0f;
+    responsibilities_.resize(density.count());
+    density.Responsibilities(a_t, responsibilities_.data());
+    double entropy = 0.0;
+    for (float r : responsibilities_) {
+      if (r > 0.0f) entropy -= static_cast<double>(r) * std::log(static_cast<double>(r));
+    }
+    return static_cast<float>(std::exp(entropy));
+  };
+  rec->eff_pos = effective(success_);
+  rec->eff_neg = effective(failure_);
 }
 
 Status GuidanceField::ComputeTwoPass(const float* a_t, float t, const float* v, float* g, StepRecord* record) {
@@ -178,13 +207,18 @@ Status GuidanceField::ComputeTwoPass(const float* a_t, float t, const float* v, 
   rec.g_neg_norm = rec.g_neg_raw_norm;
 
   const bool bounded = config_.mode == GuidanceMode::kBounded;
+  rec.similarity = similarity_;
+  rec.cap_scale = cap_scale_;
   if (bounded) {
-    rec.cap_pos = CapNorm(g_pos_.data(), n, &rec.g_pos_norm, config_.c_pos * rec.v_norm);
+    rec.cap_pos = CapNorm(g_pos_.data(), n, &rec.g_pos_norm, cap_scale_ * config_.c_pos * rec.v_norm);
     rec.cap_neg = CapNorm(g_neg_.data(), n, &rec.g_neg_norm, config_.c_neg * rec.v_norm);
   }
   rec.g_norm = std::sqrt(AddSquaredNorm(g_pos_.data(), g_neg_.data(), g, n));
-  if (bounded) rec.cap_total = CapNorm(g, n, &rec.g_norm, config_.c_total * rec.v_norm);
-  if (record != nullptr) *record = rec;
+  if (bounded) rec.cap_total = CapNorm(g, n, &rec.g_norm, cap_scale_ * config_.c_total * rec.v_norm);
+  if (record != nullptr) {
+    RecordEffectiveWindows(a_t, &rec);
+    *record = rec;
+  }
   return Status::Ok();
 }
 

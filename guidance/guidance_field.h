@@ -46,6 +46,15 @@ struct StepRecord {
   bool cap_pos = false;      // g+ was shortened by c_pos
   bool cap_neg = false;      // g− was shortened by c_neg
   bool cap_total = false;    // g was shortened by c_total
+  // The kernels' effective number of windows at A_t, exp(entropy of the responsibilities r_i)
+  // (1 = one window takes all the weight, K = spread evenly); 0 when not recorded
+  // (GuidanceField::set_record_effective_windows) or at an inactive step.
+  float eff_pos = 0.0f;
+  float eff_neg = 0.0f;
+  // The query's prior-weighted mean success similarity ā and the factor it put on c_pos and
+  // c_total (GuidanceConfig::trust_gain; 1 = the paper's caps). Set at active steps.
+  float similarity = 0.0f;
+  float cap_scale = 1.0f;
 };
 
 class GuidanceField {
@@ -65,6 +74,10 @@ class GuidanceField {
   // (default ScoreKernel::kFused; kTwoPass runs the step as it was before issue 14).
   void set_score_kernel(ScoreKernel kernel);
 
+  // When on, Compute also fills StepRecord::eff_pos / eff_neg at every active step: one more
+  // pass over the windows per step, for diagnostics (the evaluator), off by default.
+  void set_record_effective_windows(bool on) { effective_windows_ = on; }
+
   const GuidanceConfig& config() const { return config_; }
   const ChunkShape& shape() const { return shape_; }
   // The success and failure densities, for tests and diagnostics.
@@ -79,12 +92,18 @@ class GuidanceField {
   Status ComputeTwoPass(const float* a_t, float t, const float* v, float* g, StepRecord* record);
   // Names the first bad entry of a_t or v (the fast check found one).
   Status InputError(const float* a_t, const float* v) const;
+  // Fills rec->eff_pos / eff_neg at a_t when effective_windows_ is on and rec is non-null.
+  void RecordEffectiveWindows(const float* a_t, StepRecord* rec);
 
   GuidanceConfig config_;
   ChunkShape shape_;
   KernelDensity success_;
   KernelDensity failure_;
   ScoreKernel kernel_ = ScoreKernel::kFused;
+  bool effective_windows_ = false;
+  float similarity_ = 0.0f;  // ā: the success prior's mean similarity (0 without successes)
+  float cap_scale_ = 1.0f;   // the similarity-scaled caps' factor on c_pos and c_total
+  std::vector<float> responsibilities_;  // scratch of RecordEffectiveWindows
   // Scratch reused at every step: no allocation in the Euler loop; cache-line aligned, as
   // the fused pass writes the scores straight into them.
   AlignedFloats g_pos_;

@@ -526,6 +526,9 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
     ++counters_.bad_replies;
     return UnguidedReason::kBadReply;
   }
+  if (reply->success().progress_size() == diag->success_count) {
+    diag->success_progress.assign(reply->success().progress().begin(), reply->success().progress().end());
+  }
   if (diag->success_count == 0 && diag->failure_count == 0) return UnguidedReason::kNoWindows;
   return UnguidedReason::kNone;
 }
@@ -540,6 +543,7 @@ UnguidedReason Sidecar::RetrieveForQuery(const QueryInput& input, Clock::time_po
   diag.server_compute_us = 0;
   diag.success_count = diag.failure_count = 0;
   diag.progress_estimate.reset();
+  diag.success_progress.clear();
   diag.round = -1;
   diag.n_exec_sent = 0;
   diag.token.clear();
@@ -572,6 +576,7 @@ UnguidedReason Sidecar::RetrieveForQuery(const QueryInput& input, Clock::time_po
         {failure_windows_.data(), nullptr, static_cast<std::size_t>(diag.failure_count)});
     if (built.ok()) {
       field->emplace(std::move(built).value());
+      (*field)->set_record_effective_windows(config_.record_effective_windows);
     } else {
       diag.retrieval_status = built.status();
       reason = UnguidedReason::kBadReply;

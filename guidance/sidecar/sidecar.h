@@ -78,6 +78,7 @@ struct QueryDiagnostics {
   int success_count = 0;                           // windows used, per outcome
   int failure_count = 0;
   std::optional<float> progress_estimate;   // p_session from the bank
+  std::vector<float> success_progress;      // stored progress at each success window's start
   std::int64_t round = -1;                  // newest round the bank saw, -1 if no reply
   int n_exec_sent = 0;                      // n_exec in the request (misses accumulate)
   std::vector<float> token;                 // the query token the bank used (for recording)

@@ -90,9 +90,16 @@ std::string Resolve(const std::string& base_dir, const std::string& path) {
 Status ParseGuidance(const json& g, guidance::GuidanceConfig* c) {
   if (!g.is_object()) return Status::InvalidArgument("sidecar config: guidance must be an object");
   TF_RETURN_IF_ERROR(CheckKeys(g, "guidance.",
-                               {"steps", "k_pos", "k_neg", "sigma_pos", "sigma_neg", "lambda_max", "beta_neg",
-                                "t_cut", "c_pos", "c_neg", "c_total", "temperature", "mode"}));
+                               {"preset", "steps", "k_pos", "k_neg", "sigma_pos", "sigma_neg", "lambda_max",
+                                "beta_neg", "t_cut", "c_pos", "c_neg", "c_total", "temperature", "trust_gain",
+                                "trust_similarity", "mode"}));
   const std::string w = "guidance.";
+  // A named preset first (guidance_config.h), then the fields given beside it override it.
+  std::string preset;
+  TF_RETURN_IF_ERROR(GetString(g, "preset", w, &preset));
+  if (!preset.empty()) {
+    TF_ASSIGN_OR_RETURN(*c, guidance::GuidancePreset(preset));
+  }
   TF_RETURN_IF_ERROR(GetInt(g, "steps", w, &c->steps));
   TF_RETURN_IF_ERROR(GetInt(g, "k_pos", w, &c->k_pos));
   TF_RETURN_IF_ERROR(GetInt(g, "k_neg", w, &c->k_neg));
@@ -105,6 +112,8 @@ Status ParseGuidance(const json& g, guidance::GuidanceConfig* c) {
   TF_RETURN_IF_ERROR(GetFloat(g, "c_neg", w, &c->c_neg));
   TF_RETURN_IF_ERROR(GetFloat(g, "c_total", w, &c->c_total));
   TF_RETURN_IF_ERROR(GetFloat(g, "temperature", w, &c->temperature));
+  TF_RETURN_IF_ERROR(GetFloat(g, "trust_gain", w, &c->trust_gain));
+  TF_RETURN_IF_ERROR(GetFloat(g, "trust_similarity", w, &c->trust_similarity));
   std::string mode(guidance::GuidanceModeName(c->mode));
   TF_RETURN_IF_ERROR(GetString(g, "mode", w, &mode));
   TF_ASSIGN_OR_RETURN(c->mode, guidance::ParseGuidanceMode(mode));

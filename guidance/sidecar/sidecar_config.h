@@ -62,6 +62,9 @@ struct SidecarConfig {
   guidance::GuidanceConfig guidance;  // paper defaults; k_pos = k_neg = 0 disables retrieval
   guidance::NormalizationKind normalization = guidance::NormalizationKind::kIdentity;
   guidance::NormStats norm_stats;  // for z-score / quantile (openpi's norm_stats.json entry)
+  // Diagnostics: also record each active Euler step's effective number of windows
+  // (guidance::StepRecord::eff_pos / eff_neg): one more pass over the windows per step.
+  bool record_effective_windows = false;
 
   // OK when the fields are usable together (bank named, shape and guidance valid, deadlines
   // > 0, scope same_task needs use_session, scope tasks needs tasks, the normalizer builds

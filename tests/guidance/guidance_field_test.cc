@@ -231,6 +231,145 @@ TEST(GuidanceConfig, DefaultsAreThePapersReferenceConfiguration) {
   EXPECT_EQ(cfg.mode, GuidanceMode::kBounded);
 }
 
+TEST(GuidanceConfig, PresetsAreThePapersTwoConfigurations) {
+  const GuidanceConfig reference;
+  const Result<GuidanceConfig> ref = GuidancePreset("reference");
+  ASSERT_TRUE(ref.ok());
+  EXPECT_EQ(ref->k_pos, reference.k_pos);
+  EXPECT_FLOAT_EQ(ref->c_total, reference.c_total);
+  const Result<GuidanceConfig> real = GuidancePreset("realworld");
+  ASSERT_TRUE(real.ok());
+  EXPECT_TRUE(real->Validate().ok());
+  EXPECT_EQ(real->k_pos, 8);
+  EXPECT_EQ(real->k_neg, 8);
+  EXPECT_FLOAT_EQ(real->c_total, 0.10f);
+  // Everything else as the reference configuration.
+  EXPECT_FLOAT_EQ(real->c_pos, reference.c_pos);
+  EXPECT_FLOAT_EQ(real->c_neg, reference.c_neg);
+  EXPECT_FLOAT_EQ(real->lambda_max, reference.lambda_max);
+  EXPECT_FLOAT_EQ(real->sigma_pos, reference.sigma_pos);
+  EXPECT_EQ(real->mode, reference.mode);
+  EXPECT_EQ(GuidancePreset("paper").status().code(), StatusCode::kInvalidArgument);
+}
+
+TEST(GuidanceConfig, KeyValueSettingsSetOneFieldOrNameTheirError) {
+  GuidanceConfig c;
+  ASSERT_TRUE(ApplyGuidanceSetting("c_total=0.5", &c).ok());
+  EXPECT_FLOAT_EQ(c.c_total, 0.5f);
+  ASSERT_TRUE(ApplyGuidanceSetting("k_pos=1", &c).ok());
+  EXPECT_EQ(c.k_pos, 1);
+  ASSERT_TRUE(ApplyGuidanceSetting("mode=direct", &c).ok());
+  EXPECT_EQ(c.mode, GuidanceMode::kDirect);
+  ASSERT_TRUE(ApplyGuidanceSetting("sigma_pos=1e-1", &c).ok());
+  EXPECT_FLOAT_EQ(c.sigma_pos, 0.1f);
+  const GuidanceConfig before = c;
+  for (const char* bad : {"c_total", "c_total=", "c_total=abc", "c_total=0.5x", "c_total=nan", "c_total=inf",
+                          "k_pos=1.5", "k_pos=", "unknown=1", "mode=soft", "=1"}) {
+    const Status s = ApplyGuidanceSetting(bad, &c);
+    EXPECT_EQ(s.code(), StatusCode::kInvalidArgument) << bad;
+    EXPECT_NE(s.message().find(bad), std::string::npos) << s.ToString();
+  }
+  EXPECT_FLOAT_EQ(c.c_total, before.c_total);
+  EXPECT_EQ(c.k_pos, before.k_pos);
+  // Ranges are Validate's: a setting may parse and still be refused there.
+  ASSERT_TRUE(ApplyGuidanceSetting("t_cut=2", &c).ok());
+  EXPECT_EQ(c.Validate().code(), StatusCode::kInvalidArgument);
+}
+
+TEST(GuidanceField, RecordsTheKernelsEffectiveWindowsWhenAsked) {
+  std::mt19937 rng(5);
+  const ChunkShape shape{10, 7, 7};
+  RandomQuery q = MakeQuery(rng, shape, 6, 3);
+  GuidanceConfig cfg;
+  auto field = GuidanceField::Create(cfg, shape, Pos(q), Neg(q));
+  ASSERT_TRUE(field.ok());
+  std::vector<float> g(shape.size());
+  StepRecord off, on;
+  ASSERT_TRUE(field->Compute(q.a.data(), 0.9f, q.v.data(), g.data(), &off).ok());
+  EXPECT_EQ(off.eff_pos, 0.0f);  // not recorded unless asked
+  field->set_record_effective_windows(true);
+  ASSERT_TRUE(field->Compute(q.a.data(), 0.9f, q.v.data(), g.data(), &on).ok());
+  // exp(entropy) of the responsibilities, recomputed here from the density.
+  std::vector<float> r(6);
+  auto density = field->success_density();
+  density.Responsibilities(q.a.data(), r.data());
+  double h = 0.0;
+  for (float x : r) h -= x > 0.0f ? x * std::log(static_cast<double>(x)) : 0.0;
+  EXPECT_NEAR(on.eff_pos, std::exp(h), 1e-4);
+  EXPECT_GE(on.eff_pos, 1.0f - 1e-5f);
+  EXPECT_LE(on.eff_pos, 6.0f + 1e-4f);
+  EXPECT_GE(on.eff_neg, 1.0f - 1e-5f);
+  EXPECT_LE(on.eff_neg, 3.0f + 1e-4f);
+  // The guidance itself does not change.
+  std::vector<float> g_off(shape.size());
+  field->set_record_effective_windows(false);
+  ASSERT_TRUE(field->Compute(q.a.data(), 0.9f, q.v.data(), g_off.data(), nullptr).ok());
+  EXPECT_EQ(g, g_off);
+  // Identical windows share the weight evenly: K effective windows.
+  std::vector<float> same(3 * shape.size());
+  for (std::size_t j = 0; j < same.size(); ++j) same[j] = q.a[j % shape.size()] + 0.1f;
+  const std::vector<float> sims(3, 0.5f);
+  auto even = GuidanceField::Create(cfg, shape, {same.data(), sims.data(), 3}, {});
+  ASSERT_TRUE(even.ok());
+  even->set_record_effective_windows(true);
+  StepRecord rec;
+  ASSERT_TRUE(even->Compute(q.a.data(), 0.9f, q.v.data(), g.data(), &rec).ok());
+  EXPECT_NEAR(rec.eff_pos, 3.0f, 1e-4);
+  EXPECT_EQ(rec.eff_neg, 0.0f);
+}
+
+TEST(GuidanceField, SimilarityScaledCapsOpenOnlyForCloseSuccesses) {
+  std::mt19937 rng(9);
+  const ChunkShape shape{10, 7, 7};
+  RandomQuery q = MakeQuery(rng, shape, 4, 2);
+  // Windows far from A_t, so that every cap binds.
+  for (float& x : q.pos) x = 5.0f * x;
+  for (float& x : q.neg) x = 5.0f * x;
+  GuidanceConfig paper;
+  GuidanceConfig trust = paper;
+  trust.trust_gain = 4.0f;
+  trust.trust_similarity = 0.5f;
+  ASSERT_TRUE(trust.Validate().ok());
+  const auto step = [&](const GuidanceConfig& cfg, std::vector<float> sims, StepRecord* rec) {
+    q.pos_sims = std::move(sims);
+    return ComputeG(cfg, q, Pos(q), Neg(q), 0.9f, rec);
+  };
+  // Similar successes (a = 1): the caps open by 1 + 4 = 5, the success term is longer.
+  StepRecord open, fixed;
+  const std::vector<float> g_open = step(trust, {1.0f, 1.0f, 1.0f, 1.0f}, &open);
+  const std::vector<float> g_fixed = step(paper, {1.0f, 1.0f, 1.0f, 1.0f}, &fixed);
+  EXPECT_FLOAT_EQ(open.cap_scale, 5.0f);
+  EXPECT_FLOAT_EQ(open.similarity, 1.0f);
+  EXPECT_FLOAT_EQ(fixed.cap_scale, 1.0f);
+  EXPECT_TRUE(fixed.cap_total);
+  EXPECT_LE(open.g_norm, 5.0f * paper.c_total * open.v_norm * (1.0f + 1e-5f));
+  EXPECT_GT(open.g_norm, 1.5f * fixed.g_norm);
+  EXPECT_NEAR(ActiveNorm(shape, g_open), open.g_norm, 1e-4f * open.g_norm);
+  // Half way between the threshold and 1 (a = 0.75): x3.
+  StepRecord half;
+  (void)step(trust, {0.75f, 0.75f, 0.75f, 0.75f}, &half);
+  EXPECT_NEAR(half.cap_scale, 3.0f, 1e-5f);
+  // At or below the threshold the field is the paper's, bit for bit.
+  StepRecord low;
+  const std::vector<float> g_low = step(trust, {0.5f, 0.2f, -0.3f, 0.4f}, &low);
+  const std::vector<float> g_paper = step(paper, {0.5f, 0.2f, -0.3f, 0.4f}, nullptr);
+  EXPECT_FLOAT_EQ(low.cap_scale, 1.0f);
+  EXPECT_EQ(g_low, g_paper);
+  // Direct mode has no cap to scale.
+  GuidanceConfig direct = trust;
+  direct.mode = GuidanceMode::kDirect;
+  GuidanceConfig direct_paper = paper;
+  direct_paper.mode = GuidanceMode::kDirect;
+  EXPECT_EQ(step(direct, {1.0f, 1.0f, 1.0f, 1.0f}, nullptr), step(direct_paper, {1.0f, 1.0f, 1.0f, 1.0f}, nullptr));
+  // Out-of-range settings are refused.
+  GuidanceConfig bad = trust;
+  bad.trust_similarity = 1.0f;
+  EXPECT_EQ(bad.Validate().code(), StatusCode::kInvalidArgument);
+  bad = trust;
+  bad.trust_gain = -1.0f;
+  EXPECT_EQ(bad.Validate().code(), StatusCode::kInvalidArgument);
+}
+
 TEST(GuidanceConfig, RejectsOutOfRangeFields) {
   const float nan = std::numeric_limits<float>::quiet_NaN();
   std::vector<std::pair<const char*, GuidanceConfig>> bad;

@@ -604,6 +604,19 @@ TEST(SidecarConfig, DefaultsAndErrors) {
   EXPECT_EQ(LoadSidecarConfig("/nonexistent/sidecar.json").status().code(), StatusCode::kNotFound);
 }
 
+TEST(SidecarConfig, GuidancePresetThenFieldsOverIt) {
+  auto real = ParseSidecarConfig(R"({"bank": "b", "task": "t", "chunk": {"horizon": 1, "dim": 1, "robot_dim": 1},
+                                     "guidance": {"preset": "realworld", "k_neg": 4}})");
+  ASSERT_TRUE(real.ok()) << real.status().ToString();
+  EXPECT_EQ(real->guidance.k_pos, 8);
+  EXPECT_EQ(real->guidance.k_neg, 4);  // the field beside the preset wins
+  EXPECT_FLOAT_EQ(real->guidance.c_total, 0.10f);
+  auto bad = ParseSidecarConfig(R"({"bank": "b", "task": "t", "chunk": {"horizon": 1, "dim": 1, "robot_dim": 1},
+                                    "guidance": {"preset": "lab"}})");
+  EXPECT_EQ(bad.status().code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(bad.status().message().find("lab"), std::string::npos);
+}
+
 TEST(SidecarConfig, StatsShorterThanTheRobotAreRejected) {
   TempDir dir;
   dir.Write("ns.json", R"({"norm_stats": {"actions": {"mean": [0, 0], "std": [1, 1]}}})");
