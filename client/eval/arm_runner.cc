@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <atomic>
 #include <chrono>
+#include <cmath>
 #include <memory>
 #include <mutex>
 #include <optional>
@@ -28,7 +29,45 @@ struct Worker {
   double query_seconds = 0.0;
   std::uint64_t chunk_queries = 0;
   std::optional<guidance::Normalizer> unnormalize;  // capture mode: the flow's coordinates -> robot units
+  // Diagnostics (EvalOptions::diagnostics) of a TraceFlow arm: the unguided sampler of the
+  // same noise, its chunk, and the sums over this worker's guided queries.
+  std::optional<guidance::EulerSampler> reference;
+  std::vector<float> reference_chunk;
+  sidecar::QueryDiagnostics query;
+  ArmResult::Diagnostics diagnostics;
 };
+
+// Adds one guided query's step records and progress to `d`.
+void AddQueryDiagnostics(const sidecar::QueryDiagnostics& q, ArmResult::Diagnostics* d) {
+  for (const guidance::StepRecord& st : q.steps) {
+    if (!(st.lambda > 0.0f)) continue;
+    ++d->active_steps;
+    if (st.cap_pos || st.cap_neg || st.cap_total) ++d->capped_steps;
+    if (st.v_norm > 0.0f) d->g_over_v += static_cast<double>(st.g_norm) / st.v_norm;
+    d->eff_pos += st.eff_pos;
+    d->similarity += st.similarity;
+    d->cap_scale += st.cap_scale;
+  }
+  if (q.progress_estimate && !q.success_progress.empty()) {
+    double sum = 0.0;
+    for (float p : q.success_progress) sum += std::abs(static_cast<double>(p) - *q.progress_estimate);
+    d->progress_spread += sum / static_cast<double>(q.success_progress.size());
+    ++d->progress_queries;
+  }
+}
+
+// The relative distance of two chunks over the active block (H x d_robot).
+double ChunkShift(const guidance::ChunkShape& shape, const float* guided, const float* unguided) {
+  double diff = 0.0, norm = 0.0;
+  for (int h = 0; h < shape.horizon; ++h) {
+    for (int c = 0; c < shape.robot_dim; ++c) {
+      const std::size_t i = static_cast<std::size_t>(h) * static_cast<std::size_t>(shape.dim) + static_cast<std::size_t>(c);
+      diff += (static_cast<double>(guided[i]) - unguided[i]) * (static_cast<double>(guided[i]) - unguided[i]);
+      norm += static_cast<double>(unguided[i]) * unguided[i];
+    }
+  }
+  return norm > 0.0 ? std::sqrt(diff / norm) : 0.0;
+}
 
 // Capture mode's per-episode state: the previous chunk in robot units and its head input.
 struct Capture {
@@ -76,8 +115,15 @@ Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool reco
   config.norm_stats = ctx.task->norm_stats();
   config.record = record;  // only the stacking arm's collection rollouts are recorded
   config.gripper_column = ctx.task->gripper_column();
+  config.record_effective_windows = o.diagnostics;
   TF_ASSIGN_OR_RETURN(sidecar::Sidecar sc, sidecar::Sidecar::Create(std::move(config)));
   w.sidecar.emplace(std::move(sc));
+  if (o.diagnostics) {
+    TF_ASSIGN_OR_RETURN(guidance::EulerSampler sampler,
+                        guidance::EulerSampler::Create(spec.guidance, ctx.task->shape()));
+    w.reference.emplace(std::move(sampler));
+    w.reference_chunk.resize(ctx.task->shape().size());
+  }
   return w;
 }
 
@@ -98,12 +144,27 @@ Result<TaskOutcome> RunEpisode(const EvalContext& ctx, const EpisodeKey& key, Wo
       in.head_input = r.head_input;
       in.head_input_size = r.head_input_size;
       in.n_exec = r.n_exec;
-      s = w.sidecar->Query(in, *r.velocity, r.noise, chunk);
+      s = w.sidecar->Query(in, *r.velocity, r.noise, chunk, w.reference ? &w.query : nullptr);
     } else {
       s = w.sampler->Sample(*r.velocity, r.noise, nullptr, chunk, nullptr);
     }
     w.query_seconds += std::chrono::duration<double>(Clock::now() - start).count();
     ++w.chunk_queries;
+    if (s.ok() && w.reference && w.query.guided) {
+      // Diagnostics, outside the timed query: what guidance changed against the unguided
+      // chunk of the same noise.
+      AddQueryDiagnostics(w.query, &w.diagnostics);
+      TF_RETURN_IF_ERROR(w.reference->Sample(*r.velocity, r.noise, nullptr, w.reference_chunk.data(), nullptr));
+      ++w.diagnostics.compared;
+      w.diagnostics.chunk_shift += ChunkShift(shape, chunk, w.reference_chunk.data());
+      if (r.target) {
+        const int guided = r.target(chunk), unguided = r.target(w.reference_chunk.data());
+        if (guided >= 0 && unguided >= 0) {
+          ++w.diagnostics.targets;
+          if (guided != unguided) ++w.diagnostics.target_changed;
+        }
+      }
+    }
     if (captured != nullptr && s.ok()) {
       cap.chunk.resize(static_cast<std::size_t>(shape.horizon) * static_cast<std::size_t>(shape.robot_dim));
       TF_RETURN_IF_ERROR(w.unnormalize->Unnormalize(chunk, static_cast<std::size_t>(shape.horizon), cap.chunk.data(),
@@ -183,6 +244,20 @@ Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* resul
     result->guided += c.guided;
     result->misses += c.misses();
     result->max_retrieval_latency = std::max(result->max_retrieval_latency, c.max_retrieval_latency);
+    ArmResult::Diagnostics& d = result->diagnostics;
+    const ArmResult::Diagnostics& x = w.diagnostics;
+    d.active_steps += x.active_steps;
+    d.capped_steps += x.capped_steps;
+    d.g_over_v += x.g_over_v;
+    d.eff_pos += x.eff_pos;
+    d.similarity += x.similarity;
+    d.cap_scale += x.cap_scale;
+    d.progress_queries += x.progress_queries;
+    d.progress_spread += x.progress_spread;
+    d.compared += x.compared;
+    d.chunk_shift += x.chunk_shift;
+    d.targets += x.targets;
+    d.target_changed += x.target_changed;
   }
   return Status::Ok();
 }
@@ -313,6 +388,7 @@ Status RunStackingArm(const ArmSpec& spec, EvalContext& context, ArmResult* resu
     result->query_seconds += at_round.query_seconds;
     result->chunk_queries += at_round.chunk_queries;
     result->max_retrieval_latency = std::max(result->max_retrieval_latency, at_round.max_retrieval_latency);
+    result->diagnostics = at_round.diagnostics;  // the evaluation at the latest round
   }
   return Status::Ok();
 }

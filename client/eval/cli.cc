@@ -55,14 +55,44 @@ void AddEvalFlags(CLI::App& app, EvalOptions* o, CliExtras* x) {
          "Failure windows K- of every TraceFlow arm (default: the paper's 8; for exploring settings on DEV)")
       ->check(CLI::Range(0, 256));
 
+  app.add_option("--preset", x->preset,
+                 "Guidance preset of every TraceFlow arm: reference (the paper's reference bounded configuration, "
+                 "the default) or realworld (K+/K- 8/8, total cap 0.10; use with --head t-dense5)")
+      ->check(CLI::IsMember({"", "reference", "realworld"}));
+  app.add_option("--guidance", x->guidance,
+                 "key=value over the preset for every TraceFlow arm, repeatable (any GuidanceConfig field, e.g. "
+                 "c_total=0.5; for exploring settings on DEV)");
+
+  app.add_option_function<std::string>(
+         "--diagnostics", [o](const std::string& v) { o->diagnostics = v == "on"; },
+         "Guidance diagnostics of the TraceFlow arms (on: effective windows per step and the unguided chunk of "
+         "the same noise per query; results do not depend on it)")
+      ->check(CLI::IsMember({"on", "off"}))
+      ->default_str("on");
+
   MujocoTaskOptions* m = &o->mujoco;
+  app.add_option("--base", m->base,
+                 "MuJoCo: the frozen base policy: indifferent (trained in random order) or ordered (trained on "
+                 "pack-0123's demos in regions, mostly in order, some with stages 2 and 3 swapped)")
+      ->check(CLI::IsMember({"indifferent", "ordered"}))
+      ->capture_default_str();
+  app.add_option("--layout", m->layout,
+                 "MuJoCo: layout regime of the demos and the episodes: continuous (a fresh scene each) or regions "
+                 "(the task's nominal scene, each object jittered by +-J)")
+      ->check(CLI::IsMember({"continuous", "regions"}))
+      ->capture_default_str();
+  app.add_option("--jitter", m->jitter, "MuJoCo: regions: J, uniform +- per axis on each object, m")
+      ->check(CLI::Range(0.0, 0.1))
+      ->capture_default_str();
   app.add_option("--order", m->order,
                  "MuJoCo: the task's order, e.g. 0123 or pack-2031 (the bank's task scope)")
       ->capture_default_str();
   app.add_option("--policy", m->policy_path,
                  "MuJoCo: base policy safetensors (default: the shipped weights)");
-  app.add_option("--head", m->head, "MuJoCo: retrieval head, trained (the shipped head) or random (ablation)")
-      ->check(CLI::IsMember({"trained", "random"}))
+  app.add_option("--head", m->head,
+                 "MuJoCo: retrieval head: trained (the shipped S head), t-dense5 (the shipped T head for pack-0123, "
+                 "three causal states) or random (ablation)")
+      ->check(CLI::IsMember({"trained", "t-dense5", "random"}))
       ->capture_default_str();
   app.add_option("--head-path", m->head_path, "MuJoCo: trained head safetensors (default: the shipped head)");
   app.add_option("--n-exec", m->n_exec, "MuJoCo: rows executed per query (0 = the rollout's default)")
@@ -156,34 +186,45 @@ Status ResolveCommandLine(const CliExtras& x, EvalOptions* o) {
     }
     o->arms = std::move(chosen);
   }
-  if (x.k_pos >= 0 || x.k_neg >= 0) {
+  if (!x.preset.empty() || !x.guidance.empty() || x.k_pos >= 0 || x.k_neg >= 0) {
     if (o->arms.empty()) o->arms = DefaultArms(o->rounds, o->admission);
     for (ArmSpec& a : o->arms) {
       if (a.kind == ArmKind::kBase) continue;
+      if (!x.preset.empty()) {
+        const guidance::GuidanceMode mode = a.guidance.mode;
+        TF_ASSIGN_OR_RETURN(a.guidance, guidance::GuidancePreset(x.preset));
+        a.guidance.mode = mode;
+      }
+      for (const std::string& setting : x.guidance) {
+        TF_RETURN_IF_ERROR(guidance::ApplyGuidanceSetting(setting, &a.guidance).WithContext("--guidance"));
+      }
       if (x.k_pos >= 0) a.guidance.k_pos = x.k_pos;
       if (x.k_neg >= 0) a.guidance.k_neg = x.k_neg;
+      TF_RETURN_IF_ERROR(a.guidance.Validate().WithContext("--guidance"));
     }
   }
   return Status::Ok();
 }
 
-int RunFromCommandLine(const EvalOptions& options) {
+Result<EvalReport> RunAndPrint(const EvalOptions& options) {
   Result<EvalReport> report = RunEvaluation(options, &std::cerr);
   if (!report.ok()) {
     std::cerr << "evaluation failed: " << report.status().ToString() << "\n";
-    return 1;
+    return report.status();
   }
   std::cout << FormatTable(*report);
-  std::cout << "total " << report->seconds << " s\n";
+  std::cout << "total " << report->seconds << " s\n" << std::flush;
   if (!options.out_dir.empty()) {
     const Status s = WriteReportFiles(*report, options.out_dir, &std::cerr);
     if (!s.ok()) {
       std::cerr << "writing results failed: " << s.ToString() << "\n";
-      return 1;
+      return s;
     }
     std::cerr << "results in " << options.out_dir << "\n";
   }
-  return 0;
+  return report;
 }
+
+int RunFromCommandLine(const EvalOptions& options) { return RunAndPrint(options).ok() ? 0 : 1; }
 
 }  // namespace traceflow::eval

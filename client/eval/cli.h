@@ -27,6 +27,11 @@ struct CliExtras {
   // default (SPEC §2). For exploring settings on the DEV split; reported runs keep defaults.
   int k_pos = -1;
   int k_neg = -1;
+  // A named guidance preset for every TraceFlow arm (guidance::GuidancePreset: reference,
+  // realworld; each arm keeps its mode), then `guidance` key=value settings over it
+  // (guidance::ApplyGuidanceSetting), then k_pos / k_neg. "" / empty = the paper's defaults.
+  std::string preset{};
+  std::vector<std::string> guidance{};
 };
 
 // Adds the evaluator's flags bound to `options` and `extras`; the current values are the
@@ -44,5 +49,7 @@ Status ResolveCommandLine(const CliExtras& extras, EvalOptions* options);
 // Runs the evaluation, prints progress to stderr and the table to stdout, writes the files
 // when out_dir is set. Returns the process exit code: 0, or 1 on an error (printed).
 int RunFromCommandLine(const EvalOptions& options);
+// The same, returning the report (the error, already printed, when it failed).
+Result<EvalReport> RunAndPrint(const EvalOptions& options);
 
 }  // namespace traceflow::eval

@@ -32,6 +32,10 @@ struct ChunkRequest {
   int n_exec = 0;  // rows of the previous chunk executed (0 at the first query)
   const guidance::VelocityFn* velocity = nullptr;  // the frozen policy's velocity (normalized)
   const float* noise = nullptr;                    // H*d floats of N(0,1), paired across arms
+  // Optional (diagnostics): where a NORMALIZED H*d chunk would take the robot from the
+  // current true state, as a task-defined target index (MuJoCo: the object, or the box, the
+  // chunk heads for); -1 when none. Empty when the task has no such notion.
+  std::function<int(const float* chunk)> target;
 };
 
 // Writes H*d NORMALIZED floats (the flow's coordinates) into `chunk`.

@@ -72,6 +72,10 @@ struct EvalOptions {
   std::string out_dir;        // CSV, JSON and PNG go here; "" = no files
   std::chrono::milliseconds deadline{200};           // the Sidecar's per-query retrieval budget
   std::chrono::milliseconds session_deadline{2000};  // Open/CloseSession
+  // Guidance diagnostics of the TraceFlow arms (ArmResult::diagnostics): per active step the
+  // effective windows (one more pass over the windows), and per guided query the unguided
+  // chunk of the same noise sampled beside it. Results do not depend on it.
+  bool diagnostics = true;
   int server_threads = 2;                            // --threads of a started server
   MockTaskConfig mock;                               // task = "mock" (demo_seed is set from `seed`)
   MujocoTaskOptions mujoco;                          // task = "mujoco"
@@ -127,6 +131,22 @@ struct ArmResult {
   std::uint64_t misses = 0;
   std::uint64_t session_errors = 0;  // BeginEpisode/EndEpisode that failed
   std::chrono::microseconds max_retrieval_latency{0};
+  // Guidance diagnostics over the arm's guided queries (docs/evaluation.md, "Diagnostics"):
+  // sums, so that workers add up; the means divide by the counts.
+  struct Diagnostics {
+    std::uint64_t active_steps = 0;   // Euler steps with lambda > 0 of guided queries
+    std::uint64_t capped_steps = 0;   // of them: a cap shortened g+, g- or g
+    double g_over_v = 0.0;            // sum of |g| / |v| over active steps
+    double eff_pos = 0.0;             // sum of the success kernel's effective windows over active steps
+    double similarity = 0.0;          // sum of the success prior's mean similarity over active steps
+    double cap_scale = 0.0;           // sum of the caps' similarity factor over active steps
+    std::uint64_t progress_queries = 0;  // guided queries with a progress estimate
+    double progress_spread = 0.0;     // sum of mean |p_i - p_session| over the success windows
+    std::uint64_t compared = 0;       // guided queries with the unguided chunk of the same noise beside
+    double chunk_shift = 0.0;         // sum of |A_guided - A_unguided| / |A_unguided| (flow coordinates)
+    std::uint64_t targets = 0;        // compared queries where the task names both chunks' targets
+    std::uint64_t target_changed = 0; // of them: the guided chunk heads for another target
+  } diagnostics;
   std::vector<RoundPoint> rounds;  // TSR per round (round 0 for arms without stacking)
   struct StackedRound {
     int round = 0;
@@ -170,6 +190,10 @@ Result<EvalReport> RunEvaluation(const EvalOptions& options, const EvalTask& tas
 // The Table III-style text table (one row per arm; "not run" rows say why), with 95 %
 // Wilson intervals. Defined in report.cc.
 std::string FormatTable(const EvalReport& report);
+
+// One line of an arm's guidance diagnostics (ArmResult::diagnostics' means), "" for Base or
+// an arm without guided steps. Defined in report.cc.
+std::string DiagnosticsLine(const ArmResult& arm);
 
 // Writes results.csv, results.json, rounds.csv and (if gnuplot is on PATH) tsr_rounds.png and
 // arms.png (TSR / WS / CSR per arm with intervals)

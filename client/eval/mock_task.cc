@@ -44,7 +44,7 @@ class MockRunner final : public EpisodeRunner {
       mock::Rng rng(mock::DeriveSeed({seed, kNoiseStream, e, q}));
       for (float& x : noise_) x = static_cast<float>(rng.Normal());
       const guidance::VelocityFn velocity = policy.AsVelocityFn();
-      const ChunkRequest request{state_.data(), state_.size(), executed, &velocity, noise_.data()};
+      const ChunkRequest request{state_.data(), state_.size(), executed, &velocity, noise_.data(), {}};
       TF_RETURN_IF_ERROR(source(request, chunk_.data()));
       TF_RETURN_IF_ERROR(
           s_->normalizer.Unnormalize(chunk_.data(), static_cast<std::size_t>(task.horizon), robot_.data()));

@@ -10,9 +10,22 @@
 namespace traceflow::eval {
 
 struct MujocoTaskOptions {
-  std::string policy_path;        // "" = the shipped sim/policy/weights/base_policy.safetensors
-  std::string head_path;          // "" = the shipped sim/policy/weights/retrieval_head.safetensors
-  std::string head = "trained";   // "trained" (head_path) or "random" (ablation: a frozen random MLP)
+  // The frozen base policy when policy_path is "": "indifferent" (the shipped
+  // base_policy.safetensors: trained on demos in random order, indifferent to order) or
+  // "ordered" (ordered_policy.safetensors: trained on pack-0123's own demos in regions, a share
+  // of which swap stages 2 and 3: mostly ordered, errs by that swap; docs/mujoco-policy.md).
+  std::string base = "indifferent";
+  std::string policy_path;        // a policy file instead of `base`'s shipped one
+  std::string head_path;          // "" = the shipped head of `head`
+  // "trained" (the shipped S head: one VLM state), "t-dense5" (the shipped T head for
+  // pack-0123: the states at frame offsets -20, -10, 0; the paper's real-world head) or
+  // "random" (ablation: a frozen random MLP on one state).
+  std::string head = "trained";
+  // Where the scenes come from (sim::LayoutRegime): "continuous" (a fresh scene per episode)
+  // or "regions" (the task's nominal scene, each object jittered by +-jitter, the box by
+  // +-1 cm), for the round-0 demos and the evaluation episodes alike.
+  std::string layout = "continuous";
+  double jitter = 0.03;           // regions: J, m
   std::string order = "0123";     // the task's order; the bank's task id is pack-<order>
   int n_exec = 0;                 // rows executed per query; 0 = the rollout's validated default
   int max_steps = 0;              // control steps per episode; 0 = the rollout's default

@@ -79,7 +79,44 @@ nlohmann::json RateJson(int k, int n) {
           {"wilson95", {ci.low, ci.high}}};
 }
 
+// The means of an arm's guidance diagnostics, as JSON (empty object when it had none).
+nlohmann::json DiagnosticsJson(const ArmResult::Diagnostics& d) {
+  nlohmann::json j = nlohmann::json::object();
+  const auto mean = [](double sum, std::uint64_t n) { return n > 0 ? sum / static_cast<double>(n) : 0.0; };
+  j["active_steps"] = d.active_steps;
+  j["cap_binding_share"] = mean(static_cast<double>(d.capped_steps), d.active_steps);
+  j["g_over_v_mean"] = mean(d.g_over_v, d.active_steps);
+  j["effective_success_windows_mean"] = mean(d.eff_pos, d.active_steps);
+  j["success_similarity_mean"] = mean(d.similarity, d.active_steps);
+  j["cap_scale_mean"] = mean(d.cap_scale, d.active_steps);
+  j["progress_queries"] = d.progress_queries;
+  j["progress_spread_mean"] = mean(d.progress_spread, d.progress_queries);
+  j["compared_queries"] = d.compared;
+  j["chunk_shift_mean"] = mean(d.chunk_shift, d.compared);
+  j["target_queries"] = d.targets;
+  j["target_changed_share"] = mean(static_cast<double>(d.target_changed), d.targets);
+  return j;
+}
+
 }  // namespace
+
+std::string DiagnosticsLine(const ArmResult& r) {
+  const ArmResult::Diagnostics& d = r.diagnostics;
+  if (r.spec.kind == ArmKind::kBase || d.active_steps == 0) return "";
+  const nlohmann::json j = DiagnosticsJson(d);
+  char line[512];
+  std::snprintf(line, sizeof line,
+                "  %-26s caps bind %5.1f %% of %llu active steps (cap x%.2f), |g|/|v| %.3f, effective success "
+                "windows %.1f, similarity %.3f, |p_i - p| %.3f, chunk moved %.3f, target changed %.1f %% of %llu "
+                "queries\n",
+                r.spec.name.c_str(), 100.0 * j["cap_binding_share"].get<double>(),
+                static_cast<unsigned long long>(d.active_steps), j["cap_scale_mean"].get<double>(),
+                j["g_over_v_mean"].get<double>(), j["effective_success_windows_mean"].get<double>(),
+                j["success_similarity_mean"].get<double>(), j["progress_spread_mean"].get<double>(),
+                j["chunk_shift_mean"].get<double>(), 100.0 * j["target_changed_share"].get<double>(),
+                static_cast<unsigned long long>(d.targets));
+  return line;
+}
 
 std::string FormatTable(const EvalReport& report) {
   std::ostringstream out;
@@ -113,6 +150,13 @@ std::string FormatTable(const EvalReport& report) {
 #undef TRACEFLOW_EVAL_ROW
   out << "p: exact two-sided paired tests vs Base (TSR, WS: McNemar; CSR: sign test on the stages placed per "
          "episode). CSR counts stages done, any order.\n";
+  std::string diagnostics;
+  for (const ArmResult& r : report.arms) diagnostics += DiagnosticsLine(r);
+  if (!diagnostics.empty()) {
+    out << "Diagnostics (means over the guided queries' active Euler steps; chunk moved: |A - A_unguided| / "
+           "|A_unguided| at the same noise; target: what the chunk heads for):\n"
+        << diagnostics;
+  }
   return out.str();
 }
 
@@ -125,7 +169,9 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
   csv << "arm,kind,ran,n,tsr,ws,stages,stages_total,complete,tsr_rate,tsr_lo,tsr_hi,ws_rate,ws_lo,ws_hi,csr_"
          "rate,"
          "csr_lo,csr_hi,tsr_b,tsr_c,p_tsr,ws_b,ws_c,p_ws,csr_b,csr_c,p_csr,complete_b,complete_c,p_complete,"
-         "queries,guided,misses,ms_per_query,seconds,note\n";
+         "queries,guided,misses,ms_per_query,seconds,note,cap_binding_share,g_over_v_mean,"
+         "effective_success_windows_mean,progress_spread_mean,chunk_shift_mean,target_changed_share,"
+         "success_similarity_mean,cap_scale_mean\n";
   nlohmann::json j;
   j["task"] = report.task;
   j["title"] = report.title;
@@ -154,7 +200,14 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
         << r.p_tsr << "," << r.ws_b << "," << r.ws_c << "," << r.p_ws << "," << r.csr_b << "," << r.csr_c
         << "," << r.p_csr << "," << r.complete_b << "," << r.complete_c << "," << r.p_complete << ","
         << r.queries << "," << r.guided << "," << r.misses << "," << MsPerQuery(r) << "," << r.seconds << ","
-        << CsvEscape(r.not_run_reason) << "\n";
+        << CsvEscape(r.not_run_reason);
+    const nlohmann::json diag = DiagnosticsJson(r.diagnostics);
+    for (const char* key : {"cap_binding_share", "g_over_v_mean", "effective_success_windows_mean",
+                            "progress_spread_mean", "chunk_shift_mean", "target_changed_share",
+                            "success_similarity_mean", "cap_scale_mean"}) {
+      csv << "," << diag[key].get<double>();
+    }
+    csv << "\n";
     nlohmann::json a;
     a["name"] = r.spec.name;
     a["kind"] = ArmKindName(r.spec.kind);
@@ -184,6 +237,21 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
     a["seconds"] = r.seconds;
     a["episodes_per_second"] = r.seconds > 0.0 ? r.n / r.seconds : 0.0;
     a["guidance_mode"] = std::string(guidance::GuidanceModeName(r.spec.guidance.mode));
+    a["guidance"] = {{"k_pos", r.spec.guidance.k_pos},     {"k_neg", r.spec.guidance.k_neg},
+                     {"c_pos", r.spec.guidance.c_pos},     {"c_neg", r.spec.guidance.c_neg},
+                     {"c_total", r.spec.guidance.c_total}, {"lambda_max", r.spec.guidance.lambda_max},
+                     {"sigma_pos", r.spec.guidance.sigma_pos}, {"t_cut", r.spec.guidance.t_cut},
+                     {"trust_gain", r.spec.guidance.trust_gain},
+                     {"trust_similarity", r.spec.guidance.trust_similarity}};
+    a["diagnostics"] = diag;
+    // How the arm's episodes entered the box, as a histogram of entry orders ("0213": 12).
+    nlohmann::json orders = nlohmann::json::object();
+    for (const TaskOutcome& e : r.episodes) {
+      std::string key;
+      for (int k : e.entry_order) key += std::to_string(k);
+      orders[key.empty() ? "-" : key] = orders.value(key.empty() ? "-" : key, 0) + 1;
+    }
+    a["entry_orders"] = orders;
     nlohmann::json rounds = nlohmann::json::array();
     for (const RoundPoint& p : r.rounds)
       rounds.push_back({{"round", p.round}, {"tsr", p.success}, {"n", p.episodes}});

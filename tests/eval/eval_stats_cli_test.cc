@@ -3,6 +3,7 @@
 // The Wilson reference values are computed here from the closed form with long double.
 #include <cmath>
 #include <cstdint>
+#include <iterator>
 #include <vector>
 
 #include <gtest/gtest.h>
@@ -124,6 +125,61 @@ TEST(ArmSelection, KPosAndKNegOverrideEveryTraceFlowArmButNotBase) {
       EXPECT_EQ(a.guidance.k_pos, guidance::GuidanceConfig{}.k_pos) << a.name;
     }
   }
+}
+
+TEST(ArmSelection, PresetAndGuidanceSettingsApplyToTraceFlowArmsKeepingTheirMode) {
+  EvalOptions o;
+  CliExtras x;
+  x.arms = "base,bounded,direct";
+  x.preset = "realworld";
+  x.guidance = {"c_pos=0.5", "lambda_max=0.3"};
+  ASSERT_TRUE(ResolveCommandLine(x, &o).ok());
+  ASSERT_EQ(o.arms.size(), 3u);
+  EXPECT_EQ(o.arms[0].guidance.k_pos, 0);  // Base untouched
+  for (std::size_t i = 1; i < 3; ++i) {
+    EXPECT_EQ(o.arms[i].guidance.k_pos, 8);
+    EXPECT_EQ(o.arms[i].guidance.k_neg, 8);
+    EXPECT_FLOAT_EQ(o.arms[i].guidance.c_total, 0.10f);
+    EXPECT_FLOAT_EQ(o.arms[i].guidance.c_pos, 0.5f);
+    EXPECT_FLOAT_EQ(o.arms[i].guidance.lambda_max, 0.3f);
+  }
+  EXPECT_EQ(o.arms[1].guidance.mode, guidance::GuidanceMode::kBounded);
+  EXPECT_EQ(o.arms[2].guidance.mode, guidance::GuidanceMode::kDirect);
+  // A bad key or an out-of-range value is an error naming it.
+  EvalOptions bad;
+  CliExtras y;
+  y.guidance = {"c_toal=1"};
+  const Status s = ResolveCommandLine(y, &bad);
+  EXPECT_EQ(s.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("c_toal"), std::string::npos) << s.ToString();
+  EvalOptions range;
+  CliExtras z;
+  z.guidance = {"t_cut=1.5"};
+  EXPECT_EQ(ResolveCommandLine(z, &range).code(), StatusCode::kInvalidArgument);
+}
+
+TEST(EvalFlags, LayoutBaseAndHeadFlagsReachTheTaskOptions) {
+  EvalOptions o;
+  CliExtras x;
+  CLI::App app;
+  AddEvalFlags(app, &o, &x);
+  const char* argv[] = {"eval", "--task", "mujoco", "--layout", "regions", "--jitter", "0.01", "--base",
+                        "ordered", "--head", "t-dense5", "--preset", "realworld", "--guidance", "c_total=0.3",
+                        "--diagnostics", "off"};
+  ASSERT_NO_THROW(app.parse(static_cast<int>(std::size(argv)), argv));
+  EXPECT_EQ(o.mujoco.layout, "regions");
+  EXPECT_DOUBLE_EQ(o.mujoco.jitter, 0.01);
+  EXPECT_EQ(o.mujoco.base, "ordered");
+  EXPECT_EQ(o.mujoco.head, "t-dense5");
+  EXPECT_EQ(x.preset, "realworld");
+  ASSERT_EQ(x.guidance.size(), 1u);
+  EXPECT_FALSE(o.diagnostics);
+  CLI::App strict;
+  EvalOptions p;
+  CliExtras q;
+  AddEvalFlags(strict, &p, &q);
+  const char* wrong[] = {"eval", "--layout", "grid"};
+  EXPECT_THROW(strict.parse(3, wrong), CLI::ValidationError);
 }
 
 }  // namespace

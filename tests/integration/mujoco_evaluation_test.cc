@@ -11,6 +11,7 @@
 #include <gtest/gtest.h>
 
 #include "client/eval/evaluation.h"
+#include "guidance/guidance_config.h"
 
 #ifdef TRACEFLOW_EVAL_MUJOCO
 #include "client/eval/mujoco/mujoco_task.h"
@@ -101,6 +102,85 @@ TEST(MujocoEvaluation, StacksTheRobotsOwnRolloutsFromAnEmptyBank) {
   ASSERT_EQ(stacking.rounds.size(), 2u);
   EXPECT_EQ(stacking.misses, 0u);
   EXPECT_EQ(stacking.session_errors, 0u);
+}
+
+TEST(MujocoEvaluation, ThePapersRegimeRunsWithItsDiagnostics) {
+  // Regions, the mostly-ordered base, the realworld preset with the T-Dense5 head.
+  EvalOptions o = Lean();
+  o.mujoco.layout = "regions";
+  o.mujoco.base = "ordered";
+  o.mujoco.head = "t-dense5";
+  for (ArmSpec& a : o.arms) {
+    if (a.kind == ArmKind::kBase) continue;
+    Result<guidance::GuidanceConfig> real = guidance::GuidancePreset("realworld");
+    ASSERT_TRUE(real.ok());
+    a.guidance = *real;
+  }
+  std::ostringstream log;
+  Result<EvalReport> r = RunEvaluation(o, &log);
+  ASSERT_TRUE(r.ok()) << r.status().ToString() << "\n" << log.str();
+  const std::string table = FormatTable(*r);
+  std::printf("%s%s", log.str().c_str(), table.c_str());
+  EXPECT_NE(r->description.find("regions J = 30 mm"), std::string::npos) << r->description;
+  EXPECT_NE(r->description.find("ordered_policy"), std::string::npos) << r->description;
+  const ArmResult& bounded = r->arms[1];
+  ASSERT_TRUE(bounded.ran);
+  EXPECT_EQ(bounded.misses, 0u);
+  const ArmResult::Diagnostics& d = bounded.diagnostics;
+  // Every guided query was compared with its unguided chunk; the active steps are the
+  // steps above t_cut (7 of 10) of each.
+  EXPECT_EQ(d.compared, bounded.guided);
+  EXPECT_EQ(d.active_steps, 7u * bounded.guided);
+  EXPECT_GT(d.targets, 0u);
+  EXPECT_LE(d.target_changed, d.targets);
+  // Bounded: |g| never exceeds c_total |v| (0.10), so neither does its mean.
+  EXPECT_GT(d.g_over_v, 0.0);
+  EXPECT_LE(d.g_over_v / static_cast<double>(d.active_steps), 0.10 + 1e-6);
+  // The effective windows lie between 1 and K+ = 8.
+  EXPECT_GE(d.eff_pos / static_cast<double>(d.active_steps), 1.0 - 1e-6);
+  EXPECT_LE(d.eff_pos / static_cast<double>(d.active_steps), 8.0 + 1e-4);
+  EXPECT_GT(d.chunk_shift, 0.0);
+  EXPECT_NE(table.find("caps bind"), std::string::npos);
+  EXPECT_EQ(DiagnosticsLine(r->arms[0]), "");  // Base has none
+}
+
+TEST(MujocoEvaluation, TheTHeadReadsThreeCausalStatesAndRegionsDemosRepeatTheScene) {
+  MujocoTaskOptions s_opts;
+  s_opts.layout = "regions";
+  MujocoTaskOptions t_opts = s_opts;
+  t_opts.head = "t-dense5";
+  Result<std::unique_ptr<EvalTask>> s_task = MakeMujocoTask(s_opts);
+  Result<std::unique_ptr<EvalTask>> t_task = MakeMujocoTask(t_opts);
+  ASSERT_TRUE(s_task.ok() && t_task.ok()) << t_task.status().ToString();
+  EXPECT_EQ((*t_task)->head_input_dim(), 3 * 128);
+  Result<TaskDemo> s = (*s_task)->Demonstration(0);
+  Result<TaskDemo> t = (*t_task)->Demonstration(0);
+  ASSERT_TRUE(s.ok() && t.ok());
+  ASSERT_EQ(s->length, t->length);
+  ASSERT_EQ(t->head_inputs.size(), static_cast<std::size_t>(t->length) * 384u);
+  // Step j's T input is [state(j - 20), state(j - 10), state(j)], clipped at the start.
+  for (int j : {0, 5, 15, 40, s->length - 1}) {
+    const int src[3] = {std::max(j - 20, 0), std::max(j - 10, 0), j};
+    for (int part = 0; part < 3; ++part) {
+      for (int i = 0; i < 128; ++i) {
+        ASSERT_EQ(t->head_inputs[static_cast<std::size_t>(j) * 384 + static_cast<std::size_t>(part) * 128 + i],
+                  s->head_inputs[static_cast<std::size_t>(src[part]) * 128 + i])
+            << "step " << j << " part " << part;
+      }
+    }
+  }
+  EXPECT_NE(s->metadata_json.find("\"layout\":\"regions\""), std::string::npos) << s->metadata_json;
+  EXPECT_NE((*t_task)->SetupLabel().find("regions J = 30 mm"), std::string::npos) << (*t_task)->SetupLabel();
+  // Bad options are refused by name.
+  MujocoTaskOptions bad = s_opts;
+  bad.layout = "grid";
+  EXPECT_EQ(MakeMujocoTask(bad).status().code(), StatusCode::kInvalidArgument);
+  bad = s_opts;
+  bad.jitter = -0.01;
+  EXPECT_EQ(MakeMujocoTask(bad).status().code(), StatusCode::kInvalidArgument);
+  bad = s_opts;
+  bad.base = "clever";
+  EXPECT_EQ(MakeMujocoTask(bad).status().code(), StatusCode::kInvalidArgument);
 }
 
 TEST(MujocoEvaluation, MismatchedBanksHoldWhatTheirOptionsSay) {

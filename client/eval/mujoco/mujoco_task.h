@@ -9,6 +9,7 @@
 #pragma once
 
 #include <memory>
+#include <string>
 
 #include "client/eval/eval_task.h"
 #include "client/eval/mujoco_options.h"
@@ -18,5 +19,8 @@ namespace traceflow::eval {
 // Loads the policy and checks the options. NOT_FOUND / INVALID_ARGUMENT from the weights
 // file or the scene; INVALID_ARGUMENT for a bad order, head or mismatch option.
 Result<std::unique_ptr<EvalTask>> MakeMujocoTask(const MujocoTaskOptions& options);
+
+// The base policy file the options name: policy_path, else the shipped weights of `base`.
+std::string MujocoPolicyPath(const MujocoTaskOptions& options);
 
 }  // namespace traceflow::eval
