@@ -24,7 +24,9 @@ void AddEvalFlags(CLI::App& app, EvalOptions* o, CliExtras* x) {
   app.add_option("--episodes", o->episodes, "Paired episodes per arm and run seed")->capture_default_str();
   app.add_option("--demos", o->demos, "Demonstrations imported as round 0 (0 = stack from an empty bank)")
       ->capture_default_str();
-  app.add_option("--arms", x->arms, "Arms to run, a subset of base,bounded,direct,stacking (default: all)");
+  app.add_option("--arms", x->arms,
+                 "Arms to run, a subset of base,bounded,direct,stacking,simcaps (default: the paper's four; simcaps: "
+                 "bounded with the similarity-scaled caps, beyond the paper)");
   app.add_option("--rounds", o->rounds,
                  "Stacking rounds: 1 = one joint round; R > 1 = R rounds of each admission rule")
       ->capture_default_str();
@@ -167,6 +169,10 @@ Status ResolveCommandLine(const CliExtras& x, EvalOptions* o) {
     std::stringstream ss(x.arms);
     std::string name;
     while (std::getline(ss, name, ',')) {
+      if (name == "simcaps") {
+        chosen.push_back(SimilarityCapsArm());
+        continue;
+      }
       bool found = false;
       for (const ArmSpec& a : all) {
         const bool match = (name == "base" && a.kind == ArmKind::kBase) ||
@@ -182,7 +188,7 @@ Status ResolveCommandLine(const CliExtras& x, EvalOptions* o) {
       }
       if (!found)
         return Status::InvalidArgument("--arms: unknown arm '" + name +
-                                       "' (base, bounded, direct, stacking)");
+                                       "' (base, bounded, direct, stacking, simcaps)");
     }
     o->arms = std::move(chosen);
   }
@@ -194,6 +200,10 @@ Status ResolveCommandLine(const CliExtras& x, EvalOptions* o) {
         const guidance::GuidanceMode mode = a.guidance.mode;
         TF_ASSIGN_OR_RETURN(a.guidance, guidance::GuidancePreset(x.preset));
         a.guidance.mode = mode;
+      }
+      if (a.similarity_caps) {
+        a.guidance.trust_gain = kSimilarityCapsGain;
+        a.guidance.trust_similarity = kSimilarityCapsThreshold;
       }
       for (const std::string& setting : x.guidance) {
         TF_RETURN_IF_ERROR(guidance::ApplyGuidanceSetting(setting, &a.guidance).WithContext("--guidance"));

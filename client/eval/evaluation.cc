@@ -190,6 +190,16 @@ Status Evaluate(EvalContext& ctx, const std::string& workdir, EvalReport* report
 
 }  // namespace
 
+ArmSpec SimilarityCapsArm() {
+  ArmSpec arm;
+  arm.name = "TraceFlow (bounded, sim. caps)";
+  arm.kind = ArmKind::kTraceFlow;
+  arm.similarity_caps = true;
+  arm.guidance.trust_gain = kSimilarityCapsGain;
+  arm.guidance.trust_similarity = kSimilarityCapsThreshold;
+  return arm;
+}
+
 std::vector<ArmSpec> DefaultArms(int rounds, const std::string& admission) {
   std::vector<ArmSpec> arms;
   ArmSpec base;

@@ -46,7 +46,19 @@ struct ArmSpec {
   guidance::GuidanceConfig guidance;  // kTraceFlow / kStacking: paper defaults unless changed
   std::string admission = "joint";    // kStacking: the admission rule (success, failure, joint)
   int rounds = 1;                     // kStacking: rounds of stacking before the evaluation
+  // Beyond the paper: the similarity-scaled caps (GuidanceConfig::trust_gain) with the
+  // settings chosen on DEV (kSimilarityCapsGain / kSimilarityCapsThreshold), applied over
+  // any preset (docs/evaluation.md, "Beyond the paper").
+  bool similarity_caps = false;
 };
+
+// The similarity-scaled caps' settings, chosen on the DEV split (docs/evaluation.md): the
+// caps may open up to 10x when the success windows' mean similarity approaches 1, from 0.9.
+inline constexpr float kSimilarityCapsGain = 9.0f;
+inline constexpr float kSimilarityCapsThreshold = 0.9f;
+
+// A bounded TraceFlow arm with the similarity-scaled caps ("TraceFlow (bounded, sim. caps)").
+ArmSpec SimilarityCapsArm();
 
 // The paper's arms: Base, TraceFlow (bounded), TraceFlow (direct), and TraceFlow after
 // stacking: one joint round (rounds = 1), or `rounds` rounds of each admission rule.

@@ -5,7 +5,8 @@
 //   paper       the regime of the paper's gains: scenes that repeat (regions, J = 3 cm) and a
 //               base that errs on order (the mostly-ordered base), the paper's real-world
 //               settings (realworld preset, T-Dense5 head); Base / bounded / direct / one
-//               joint stacking round;
+//               joint stacking round, and bounded with the similarity-scaled caps (beyond the
+//               paper, settings chosen on DEV);
 //   continuous  today's benchmark: a fresh layout per episode, the order-indifferent base,
 //               the reference settings; Base / bounded.
 // Then two sentences computed from the two tables: where TraceFlow helped and where not.
@@ -39,9 +40,9 @@ struct Regime {
   CliExtras extras;
 };
 
-const ArmResult* FindArm(const EvalReport& r, ArmKind kind, bool direct = false) {
+const ArmResult* FindArm(const EvalReport& r, ArmKind kind, bool direct = false, bool similarity_caps = false) {
   for (const ArmResult& a : r.arms) {
-    if (!a.ran || a.spec.kind != kind) continue;
+    if (!a.ran || a.spec.kind != kind || a.spec.similarity_caps != similarity_caps) continue;
     if (kind == ArmKind::kTraceFlow &&
         (a.spec.guidance.mode == traceflow::guidance::GuidanceMode::kDirect) != direct) {
       continue;
@@ -69,6 +70,11 @@ std::string Sentence(const Regime& regime, const EvalReport& report) {
                   Change("WS", base->ws, bounded->ws, bounded->n, bounded->p_ws);
   if (const ArmResult* stacked = FindArm(report, ArmKind::kStacking); stacked != nullptr) {
     s += "; after one joint stacking round it " + Change("TSR", base->tsr, stacked->tsr, stacked->n, stacked->p_tsr);
+  }
+  if (const ArmResult* caps = FindArm(report, ArmKind::kTraceFlow, false, true); caps != nullptr) {
+    s += "; with the similarity-scaled caps (beyond the paper) it " +
+         Change("TSR", base->tsr, caps->tsr, caps->n, caps->p_tsr) + " and " +
+         Change("WS", base->ws, caps->ws, caps->n, caps->p_ws);
   }
   return s + ".";
 }
@@ -112,7 +118,7 @@ int main(int argc, char** argv) {
       if (!given("--base")) r.options.mujoco.base = "ordered";
       if (!given("--head")) r.options.mujoco.head = "t-dense5";
       if (!given("--preset")) r.extras.preset = "realworld";
-      if (!given("--arms")) r.extras.arms = "base,bounded,direct,stacking";
+      if (!given("--arms")) r.extras.arms = "base,bounded,direct,stacking,simcaps";
       regimes.push_back(std::move(r));
     }
     if (regime_flag != "paper") {

@@ -158,6 +158,32 @@ TEST(ArmSelection, PresetAndGuidanceSettingsApplyToTraceFlowArmsKeepingTheirMode
   EXPECT_EQ(ResolveCommandLine(z, &range).code(), StatusCode::kInvalidArgument);
 }
 
+TEST(ArmSelection, TheSimilarityCapsArmKeepsItsCapsOverAPreset) {
+  EvalOptions o;
+  CliExtras x;
+  x.arms = "base,simcaps";
+  x.preset = "realworld";
+  ASSERT_TRUE(ResolveCommandLine(x, &o).ok());
+  ASSERT_EQ(o.arms.size(), 2u);
+  const ArmSpec& caps = o.arms[1];
+  EXPECT_TRUE(caps.similarity_caps);
+  EXPECT_EQ(caps.guidance.mode, guidance::GuidanceMode::kBounded);
+  EXPECT_EQ(caps.guidance.k_pos, 8);  // the preset
+  EXPECT_FLOAT_EQ(caps.guidance.trust_gain, kSimilarityCapsGain);
+  EXPECT_FLOAT_EQ(caps.guidance.trust_similarity, kSimilarityCapsThreshold);
+  // The paper's arms never get them.
+  EvalOptions d;
+  ASSERT_TRUE(ResolveCommandLine({}, &d).ok());
+  for (const ArmSpec& a : DefaultArms(1)) EXPECT_FLOAT_EQ(a.guidance.trust_gain, 0.0f) << a.name;
+  // --guidance still wins over the arm's own settings.
+  EvalOptions w;
+  CliExtras y;
+  y.arms = "simcaps";
+  y.guidance = {"trust_gain=2"};
+  ASSERT_TRUE(ResolveCommandLine(y, &w).ok());
+  EXPECT_FLOAT_EQ(w.arms[0].guidance.trust_gain, 2.0f);
+}
+
 TEST(EvalFlags, LayoutBaseAndHeadFlagsReachTheTaskOptions) {
   EvalOptions o;
   CliExtras x;

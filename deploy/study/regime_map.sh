@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# The regime map of issue 24 (docs/evaluation.md, "Where TraceFlow helps"): the MuJoCo
+# benchmark on the TEST split, settings chosen beforehand on DEV (never changed here).
+#   1. t2      the paper's T2 row: regions J = 3 cm, the mostly-ordered base, realworld preset
+#              with the T-Dense5 head; Base, bounded, direct, one joint stacking round, and
+#              bounded with the similarity-scaled caps (beyond the paper); 200 paired episodes.
+#   2. harm    the same regime with a bank that teaches the base's own failure (demos packed
+#              0213, imported as pack-0123): does bounded keep CSR, does direct lower it?
+#   3. map     reference preset, the shipped S head: {continuous, regions J = 1, 3, 6 cm} x
+#              {order-indifferent, mostly-ordered base}; Base, bounded, direct, sim. caps;
+#              200 paired episodes a cell.
+#   4. realmap realworld preset + T-Dense5 head for the mostly-ordered base at J = 1, 6 cm and
+#              continuous (J = 3 is the t2 row).
+# Each cell writes CSV / JSON / PNG under OUT/<cell>/; summarize with
+#   /usr/bin/python3 deploy/study/summarize_regimes.py OUT
+# Usage: deploy/study/regime_map.sh [BUILD_DIR] [OUT] [STAGES]   (from the repository root;
+#   STAGES: a comma list of t2,harm,map,realmap; default all). Prints one line per cell.
+set -euo pipefail
+BUILD=${1:-build/release}
+OUT=${2:-docs/results/regime-test}
+STAGES=${3:-t2,harm,map,realmap}
+EVAL=$BUILD/client/eval/traceflow-eval
+[ -x "$EVAL" ] || { echo "regime_map: $EVAL not found (build first, or pass BUILD_DIR)" >&2; exit 2; }
+mkdir -p "$OUT"
+run() {  # run NAME ARGS...: one cell, its table in OUT/NAME.txt
+  local name=$1; shift
+  local t0; t0=$(date +%s)
+  "$EVAL" --task mujoco --split test --demos 50 --threads 2 --out-dir "$OUT/$name" "$@" > "$OUT/$name.txt" 2> "$OUT/$name.log"
+  echo "regime_map: $name done in $(( $(date +%s) - t0 )) s"
+}
+has() { [[ ",$STAGES," == *",$1,"* ]]; }
+REAL=(--base ordered --head t-dense5 --preset realworld)
+if has t2; then
+  run t2 --seeds 4001-4020 --episodes 10 --layout regions --jitter 0.03 "${REAL[@]}" \
+    --arms base,bounded,direct,stacking,simcaps
+fi
+if has harm; then
+  run harm-0213 --seeds 4001-4020 --episodes 10 --layout regions --jitter 0.03 "${REAL[@]}" \
+    --bank-mismatch order --bank-order 0213 --arms base,bounded,direct,simcaps
+fi
+if has map; then
+  for base in ordered indifferent; do
+    run "map-$base-continuous" --seeds 4001-4020 --episodes 10 --base $base --layout continuous \
+      --arms base,bounded,direct,simcaps
+    for j in 0.01 0.03 0.06; do
+      run "map-$base-J${j#0.0}" --seeds 4001-4020 --episodes 10 --base $base --layout regions --jitter $j \
+        --arms base,bounded,direct,simcaps
+    done
+  done
+fi
+if has realmap; then
+  run "real-ordered-continuous" --seeds 4001-4020 --episodes 10 --layout continuous "${REAL[@]}" \
+    --arms base,bounded,direct,simcaps
+  for j in 0.01 0.06; do
+    run "real-ordered-J${j#0.0}" --seeds 4001-4020 --episodes 10 --layout regions --jitter $j "${REAL[@]}" \
+      --arms base,bounded,direct,simcaps
+  done
+fi
