@@ -160,6 +160,27 @@ Status GuidanceField::Compute(const float* a_t, float t, const float* v, float* 
   return Status::Ok();
 }
 
+StepSummary SummarizeSteps(const std::vector<StepRecord>& steps) {
+  StepSummary s;
+  for (const StepRecord& st : steps) {
+    if (!(st.lambda > 0.0f)) continue;
+    ++s.active_steps;
+    if (st.cap_pos || st.cap_neg || st.cap_total) ++s.capped_steps;
+    if (st.v_norm > 0.0f) s.g_over_v += static_cast<double>(st.g_norm) / st.v_norm;
+    s.eff_pos += st.eff_pos;
+    s.similarity += st.similarity;
+    s.cap_scale += st.cap_scale;
+  }
+  if (s.active_steps > 0) {
+    const double n = s.active_steps;
+    s.g_over_v /= n;
+    s.eff_pos /= n;
+    s.similarity /= n;
+    s.cap_scale /= n;
+  }
+  return s;
+}
+
 void GuidanceField::RecordEffectiveWindows(const float* a_t, StepRecord* rec) {
   if (!effective_windows_) return;
   const auto effective = [&](KernelDensity& density) {

@@ -57,6 +57,19 @@ struct StepRecord {
   float cap_scale = 1.0f;
 };
 
+// One query's steps in a few figures (diagnostics): over the active steps (λ > 0), how often a
+// cap bound and the means of ‖g‖/‖v‖, the success kernel's effective windows, the success
+// similarity ā and the caps' factor. All 0 when no step was active.
+struct StepSummary {
+  int active_steps = 0;
+  int capped_steps = 0;       // a cap shortened g+, g− or g
+  double g_over_v = 0.0;      // mean ‖g‖ / ‖v‖ (steps with ‖v‖ = 0 count 0)
+  double eff_pos = 0.0;       // mean effective success windows (0 unless recorded)
+  double similarity = 0.0;    // mean ā
+  double cap_scale = 0.0;     // mean cap factor
+};
+StepSummary SummarizeSteps(const std::vector<StepRecord>& steps);
+
 class GuidanceField {
  public:
   // Validates `config` and `shape`, checks every window and similarity for NaN/Inf, and

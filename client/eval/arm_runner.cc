@@ -39,15 +39,14 @@ struct Worker {
 
 // Adds one guided query's step records and progress to `d`.
 void AddQueryDiagnostics(const sidecar::QueryDiagnostics& q, ArmResult::Diagnostics* d) {
-  for (const guidance::StepRecord& st : q.steps) {
-    if (!(st.lambda > 0.0f)) continue;
-    ++d->active_steps;
-    if (st.cap_pos || st.cap_neg || st.cap_total) ++d->capped_steps;
-    if (st.v_norm > 0.0f) d->g_over_v += static_cast<double>(st.g_norm) / st.v_norm;
-    d->eff_pos += st.eff_pos;
-    d->similarity += st.similarity;
-    d->cap_scale += st.cap_scale;
-  }
+  const guidance::StepSummary s = guidance::SummarizeSteps(q.steps);
+  const double n = s.active_steps;  // the sums over this query's active steps
+  d->active_steps += static_cast<std::uint64_t>(s.active_steps);
+  d->capped_steps += static_cast<std::uint64_t>(s.capped_steps);
+  d->g_over_v += n * s.g_over_v;
+  d->eff_pos += n * s.eff_pos;
+  d->similarity += n * s.similarity;
+  d->cap_scale += n * s.cap_scale;
   if (q.progress_estimate && !q.success_progress.empty()) {
     double sum = 0.0;
     for (float p : q.success_progress) sum += std::abs(static_cast<double>(p) - *q.progress_estimate);
@@ -55,6 +54,25 @@ void AddQueryDiagnostics(const sidecar::QueryDiagnostics& q, ArmResult::Diagnost
     ++d->progress_queries;
   }
 }
+
+}  // namespace
+
+void ArmResult::Diagnostics::Add(const Diagnostics& o) {
+  active_steps += o.active_steps;
+  capped_steps += o.capped_steps;
+  g_over_v += o.g_over_v;
+  eff_pos += o.eff_pos;
+  similarity += o.similarity;
+  cap_scale += o.cap_scale;
+  progress_queries += o.progress_queries;
+  progress_spread += o.progress_spread;
+  compared += o.compared;
+  chunk_shift += o.chunk_shift;
+  targets += o.targets;
+  target_changed += o.target_changed;
+}
+
+namespace {
 
 // The relative distance of two chunks over the active block (H x d_robot).
 double ChunkShift(const guidance::ChunkShape& shape, const float* guided, const float* unguided) {
@@ -244,20 +262,7 @@ Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* resul
     result->guided += c.guided;
     result->misses += c.misses();
     result->max_retrieval_latency = std::max(result->max_retrieval_latency, c.max_retrieval_latency);
-    ArmResult::Diagnostics& d = result->diagnostics;
-    const ArmResult::Diagnostics& x = w.diagnostics;
-    d.active_steps += x.active_steps;
-    d.capped_steps += x.capped_steps;
-    d.g_over_v += x.g_over_v;
-    d.eff_pos += x.eff_pos;
-    d.similarity += x.similarity;
-    d.cap_scale += x.cap_scale;
-    d.progress_queries += x.progress_queries;
-    d.progress_spread += x.progress_spread;
-    d.compared += x.compared;
-    d.chunk_shift += x.chunk_shift;
-    d.targets += x.targets;
-    d.target_changed += x.target_changed;
+    result->diagnostics.Add(w.diagnostics);
   }
   return Status::Ok();
 }

@@ -158,6 +158,8 @@ struct ArmResult {
     double chunk_shift = 0.0;         // sum of |A_guided - A_unguided| / |A_unguided| (flow coordinates)
     std::uint64_t targets = 0;        // compared queries where the task names both chunks' targets
     std::uint64_t target_changed = 0; // of them: the guided chunk heads for another target
+    // Adds another worker's sums.
+    void Add(const Diagnostics& o);
   } diagnostics;
   std::vector<RoundPoint> rounds;  // TSR per round (round 0 for arms without stacking)
   struct StackedRound {

@@ -122,61 +122,58 @@ Status ValidateLayoutConfig(const LayoutConfig& c) {
 
 namespace {
 
-// Regions: the nominal scene with each object moved by +-J per axis, redrawn while it is
-// closer than the separation to an object already placed (the bound shrinks as in the
-// continuous search, for jitters the slots cannot hold).
-Layout SampleRegions(mock::Rng& rng, const LayoutConfig& c) {
-  Layout layout;
-  const double bj = c.region_box_jitter, j = c.region_jitter;
-  layout.box = {c.nominal.box[0] + rng.Uniform(-bj, bj), c.nominal.box[1] + rng.Uniform(-bj, bj)};
-  double separation = c.min_separation;
+// Places the objects one by one: `draw(k)` proposes object k's centre (from `rng`), kept when
+// `accept(x, y)` holds and it is at least the separation from the objects already placed;
+// every 1000 refused proposals the separation shrinks by 10 % (only for configs the region
+// cannot hold). Each object then gets a uniform yaw.
+template <class Draw, class Accept>
+void PlaceObjects(mock::Rng& rng, double min_separation, Draw draw, Accept accept, Layout* layout) {
+  double separation = min_separation;
   for (int k = 0; k < kNumObjects; ++k) {
-    const auto& centre = c.nominal.objects[static_cast<std::size_t>(k)];
     for (int attempt = 0;; ++attempt) {
       if (attempt > 0 && attempt % 1000 == 0) separation *= 0.9;
-      const double x = centre[0] + rng.Uniform(-j, j);
-      const double y = centre[1] + rng.Uniform(-j, j);
-      bool ok = true;
-      for (int i = 0; i < k && ok; ++i) {
-        const auto& o = layout.objects[static_cast<std::size_t>(i)];
-        ok = std::hypot(x - o[0], y - o[1]) >= separation;
+      const std::array<double, 2> p = draw(k);
+      bool ok = accept(p[0], p[1]);
+      for (int j = 0; j < k && ok; ++j) {
+        const auto& o = layout->objects[static_cast<std::size_t>(j)];
+        ok = std::hypot(p[0] - o[0], p[1] - o[1]) >= separation;
       }
       if (ok) {
-        layout.objects[static_cast<std::size_t>(k)] = {x, y};
+        layout->objects[static_cast<std::size_t>(k)] = p;
         break;
       }
     }
-    layout.yaw[static_cast<std::size_t>(k)] = rng.Uniform(-std::numbers::pi, std::numbers::pi);
+    layout->yaw[static_cast<std::size_t>(k)] = rng.Uniform(-std::numbers::pi, std::numbers::pi);
   }
-  return layout;
 }
 
 }  // namespace
 
 Layout SampleLayout(std::uint64_t seed, const LayoutConfig& c) {
   mock::Rng rng(seed);
-  if (c.regime == LayoutRegime::kRegions) return SampleRegions(rng, c);
   Layout layout;
+  if (c.regime == LayoutRegime::kRegions) {
+    // The nominal scene with each object moved by +-J per axis.
+    const double bj = c.region_box_jitter, j = c.region_jitter;
+    layout.box = {c.nominal.box[0] + rng.Uniform(-bj, bj), c.nominal.box[1] + rng.Uniform(-bj, bj)};
+    const auto draw = [&](int k) -> std::array<double, 2> {
+      const auto& centre = c.nominal.objects[static_cast<std::size_t>(k)];
+      const double x = centre[0] + rng.Uniform(-j, j);
+      return {x, centre[1] + rng.Uniform(-j, j)};
+    };
+    PlaceObjects(rng, c.min_separation, draw, [](double, double) { return true; }, &layout);
+    return layout;
+  }
   layout.box = {c.box_x + rng.Uniform(-c.box_jitter, c.box_jitter),
                 c.box_y + rng.Uniform(-c.box_jitter, c.box_jitter)};
-  double separation = c.min_separation;
-  for (int k = 0; k < kNumObjects; ++k) {
-    for (int attempt = 0;; ++attempt) {
-      if (attempt > 0 && attempt % 1000 == 0) separation *= 0.9;  // only for odd configs
-      const double x = rng.Uniform(c.obj_x_min, c.obj_x_max);
-      const double y = rng.Uniform(c.obj_y_min, c.obj_y_max);
-      bool ok = std::max(std::abs(x - layout.box[0]), std::abs(y - layout.box[1])) >= c.box_clearance;
-      for (int j = 0; j < k && ok; ++j) {
-        const auto& o = layout.objects[static_cast<std::size_t>(j)];
-        ok = std::hypot(x - o[0], y - o[1]) >= separation;
-      }
-      if (ok) {
-        layout.objects[static_cast<std::size_t>(k)] = {x, y};
-        break;
-      }
-    }
-    layout.yaw[static_cast<std::size_t>(k)] = rng.Uniform(-std::numbers::pi, std::numbers::pi);
-  }
+  const auto draw = [&](int) -> std::array<double, 2> {
+    const double x = rng.Uniform(c.obj_x_min, c.obj_x_max);
+    return {x, rng.Uniform(c.obj_y_min, c.obj_y_max)};
+  };
+  const auto clear_of_box = [&](double x, double y) {
+    return std::max(std::abs(x - layout.box[0]), std::abs(y - layout.box[1])) >= c.box_clearance;
+  };
+  PlaceObjects(rng, c.min_separation, draw, clear_of_box, &layout);
   return layout;
 }
 
