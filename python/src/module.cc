@@ -129,6 +129,10 @@ py::dict StepRecordDict(const guidance::StepRecord& r) {
   d["cap_pos"] = r.cap_pos;
   d["cap_neg"] = r.cap_neg;
   d["cap_total"] = r.cap_total;
+  d["eff_pos"] = r.eff_pos;
+  d["eff_neg"] = r.eff_neg;
+  d["similarity"] = r.similarity;
+  d["cap_scale"] = r.cap_scale;
   return d;
 }
 

@@ -71,6 +71,17 @@ void FillDiagnostics(const QueryDiagnostics& d, py::dict& out) {
   out["progress_estimate"] = d.progress_estimate ? py::object(py::float_(*d.progress_estimate)) : py::object(py::none());
   out["round"] = d.round;
   out["n_exec_sent"] = d.n_exec_sent;
+  out["success_progress"] = d.success_progress;
+  // The guided steps in a few figures (guidance::SummarizeSteps; docs/evaluation.md, "Diagnostics").
+  const guidance::StepSummary s = guidance::SummarizeSteps(d.steps);
+  py::dict summary;
+  summary["active_steps"] = s.active_steps;
+  summary["cap_binding_share"] = s.active_steps > 0 ? static_cast<double>(s.capped_steps) / s.active_steps : 0.0;
+  summary["g_over_v"] = s.g_over_v;
+  summary["effective_success_windows"] = s.eff_pos;
+  summary["success_similarity"] = s.similarity;
+  summary["cap_scale"] = s.cap_scale;
+  out["guidance_summary"] = summary;
 }
 
 // One retrieval's result; its numpy arrays are read-only views that keep this object alive.
@@ -326,6 +337,10 @@ void BindSidecar(py::module_& m) {
               st["cap_pos"] = r.cap_pos;
               st["cap_neg"] = r.cap_neg;
               st["cap_total"] = r.cap_total;
+              st["eff_pos"] = r.eff_pos;
+              st["eff_neg"] = r.eff_neg;
+              st["similarity"] = r.similarity;
+              st["cap_scale"] = r.cap_scale;
               steps.append(st);
             }
             info["steps"] = steps;

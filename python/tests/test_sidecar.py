@@ -242,6 +242,15 @@ def test_query_runs_the_cpp_loop_around_a_python_velocity(server, bank):
     steps = whole.guidance_config.steps
     assert info["guided"] and len(info["steps"]) == steps and len(calls) == steps
     assert any(s["g_norm"] > 0 for s in info["steps"])
+    # The per-query summary is the steps' own figures (guidance::SummarizeSteps).
+    active = [s for s in info["steps"] if s["lambda"] > 0]
+    summary = info["guidance_summary"]
+    assert summary["active_steps"] == len(active) > 0
+    capped = sum(1 for s in active if s["cap_pos"] or s["cap_neg"] or s["cap_total"])
+    assert summary["cap_binding_share"] == pytest.approx(capped / len(active))
+    assert summary["g_over_v"] == pytest.approx(np.mean([s["g_norm"] / s["v_norm"] for s in active]), rel=1e-6)
+    assert summary["cap_scale"] == pytest.approx(1.0)  # the paper's caps
+    assert len(info["success_progress"]) == info["success_count"]
 
     # The same from Python: retrieve, the C++ field, an Euler loop (t: 1 -> 0).
     r = split.retrieve(token=token)
