@@ -37,6 +37,8 @@ if(TRACEFLOW_SANITIZE)
   add_link_options(-fsanitize=address,undefined)
 endif()
 
+# The server's dependencies (deploy/install-deps.sh --server). Those of the other parts are
+# found below, only when their folders are there (the container's build copies the server's).
 find_package(Threads REQUIRED)
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
 find_package(spdlog REQUIRED)
@@ -46,52 +48,78 @@ find_package(OpenSSL REQUIRED)
 find_package(cppzmq REQUIRED)
 find_package(Protobuf REQUIRED)
 find_package(CLI11 REQUIRED)
-# HDF5 (C API) and libzip read and write trace files in the admin CLI (client/admin/).
-find_package(HDF5 REQUIRED COMPONENTS C)
-find_package(PkgConfig REQUIRED)
-pkg_check_modules(LIBZIP REQUIRED IMPORTED_TARGET libzip)
-if(TRACEFLOW_BUILD_TESTS)
+# HDF5 (C API) and libzip read and write trace files in the admin CLI (client/admin/); found
+# here (not in client/admin/) so that their imported targets are visible to the tests too.
+if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/client/admin/CMakeLists.txt)
+  find_package(HDF5 REQUIRED COMPONENTS C)
+  find_package(PkgConfig REQUIRED)
+  pkg_check_modules(LIBZIP REQUIRED IMPORTED_TARGET libzip)
+endif()
+if(TRACEFLOW_BUILD_TESTS AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/tests/CMakeLists.txt)
   find_package(GTest REQUIRED)
 endif()
-if(TRACEFLOW_BUILD_BENCH)
+if(TRACEFLOW_BUILD_BENCH AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/bench/CMakeLists.txt)
   find_package(benchmark REQUIRED)
 endif()
 
 # Every module's headers are included as "module/file.h" from the repository root.
 set(TRACEFLOW_INCLUDE_ROOT ${CMAKE_CURRENT_SOURCE_DIR})
 
+# traceflow_add_part(<folder> [NEEDS <target>...]): adds a part beyond the server's own when
+# its folder is there and the parts it builds on were added; otherwise one status line says
+# why it is skipped. A part that is there finds its own packages as REQUIRED, so a missing
+# package is a configure error rather than tests quietly left out. (A function: no part
+# sets variables in its parent's scope.)
+function(traceflow_add_part dir)
+  cmake_parse_arguments(PART "" "" "NEEDS" ${ARGN})
+  if(NOT EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${dir}/CMakeLists.txt)
+    message(STATUS "TraceFlow: ${dir} not present, skipped")
+    return()
+  endif()
+  foreach(target IN LISTS PART_NEEDS)
+    if(NOT TARGET ${target})
+      message(STATUS "TraceFlow: ${dir} skipped (needs ${target}, which is not built)")
+      return()
+    endif()
+  endforeach()
+  add_subdirectory(${dir})
+endfunction()
+
+# The server and what it is built from: always there (deploy/Dockerfile copies exactly these;
+# tests/deploy/dockerfile_context_test.py checks that they suffice).
 add_subdirectory(common)
 add_subdirectory(proto)
-# The openpi serving wire codec (policy server and robot bridge).
-add_subdirectory(proto/openpi)
-add_subdirectory(guidance)
 add_subdirectory(bank)
 add_subdirectory(client)
 add_subdirectory(server)
-add_subdirectory(guidance/sidecar)
+
+# The openpi serving wire codec (policy server and robot bridge).
+traceflow_add_part(proto/openpi)
+traceflow_add_part(guidance)
+traceflow_add_part(guidance/sidecar NEEDS traceflow_guidance)
+# The mock policy and packing task: a test support library the demo and the policy server run.
+traceflow_add_part(tests/support/mock NEEDS traceflow_guidance)
 # The policy server: openpi's serving protocol with the sidecar inside.
-add_subdirectory(guidance/serving)
-# The mock policy and packing task: a test support library the demo also runs.
-add_subdirectory(tests/support/mock)
-add_subdirectory(client/admin)
-add_subdirectory(client/eval)
+traceflow_add_part(guidance/serving NEEDS traceflow_sidecar traceflow_openpi_wire traceflow_mock)
+traceflow_add_part(client/admin)
+traceflow_add_part(client/eval NEEDS traceflow_sidecar traceflow_mock)
 # The robot bridge (docs/bridge.md): RobotArm adapters, SafetyStage, control loop, traceflow-bridge.
-add_subdirectory(client/bridge)
+traceflow_add_part(client/bridge NEEDS traceflow_mock traceflow_openpi_wire)
 # The MuJoCo ordered-packing task (docs/mujoco-packing.md), built when MuJoCo is found.
-add_subdirectory(sim/mujoco_packing)
+traceflow_add_part(sim/mujoco_packing NEEDS traceflow_admin)
 # The MuJoCo task's frozen flow-matching policy (docs/mujoco-policy.md).
-add_subdirectory(sim/policy)
+traceflow_add_part(sim/policy NEEDS traceflow_guidance)
 # The evaluator's MuJoCo task (needs sim/ above; docs/evaluation.md).
-add_subdirectory(client/eval/mujoco)
-add_subdirectory(examples)
+traceflow_add_part(client/eval/mujoco NEEDS traceflow_eval)
+traceflow_add_part(examples NEEDS traceflow_guidance)
 if(TRACEFLOW_BUILD_PYTHON AND NOT TRACEFLOW_SANITIZE)
-  add_subdirectory(python)
+  traceflow_add_part(python NEEDS traceflow_sidecar)
 endif()
 
 if(TRACEFLOW_BUILD_TESTS)
   enable_testing()
-  add_subdirectory(tests)
+  traceflow_add_part(tests NEEDS traceflow_guidance traceflow_mock)
 endif()
 if(TRACEFLOW_BUILD_BENCH)
-  add_subdirectory(bench)
+  traceflow_add_part(bench NEEDS traceflow_guidance)
 endif()

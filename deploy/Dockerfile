@@ -4,7 +4,8 @@
 #   docker run -d -p 127.0.0.1:5555:5555 -v tracebank-data:/var/lib/tracebank traceflow/tracebank-server:0.1.0
 #
 # Two stages on Debian 12 (bookworm). The build stage installs the toolchain with
-# deploy/install-deps.sh (the one place dependencies are named) and builds only the server.
+# deploy/install-deps.sh --server (the one place dependencies are named) and builds only the
+# server, from only the folders it reads.
 # The runtime stage gets the server binary, the Debian packages of the shared libraries that
 # binary actually loads (worked out from its `ldd` in the build stage, so the list cannot
 # drift from the code); its health check is the server binary's own `health` subcommand. It
@@ -25,20 +26,21 @@ ARG DEBIAN_IMAGE=debian:bookworm-slim
 # ---- build ---------------------------------------------------------------------------------
 FROM ${DEBIAN_IMAGE} AS build
 WORKDIR /src
-# Dependencies first, so that the layer is cached across source changes.
+# Dependencies first, so that the layer is cached across source changes: the server's
+# selection only (no Python, torch, MuJoCo, HDF5, ...).
 COPY deploy/install-deps.sh deploy/install-deps.sh
-RUN bash deploy/install-deps.sh && rm -rf /var/lib/apt/lists/*
-# Only what the server's build reads (BuildKit then sends no build trees or test data).
+RUN bash deploy/install-deps.sh --server && rm -rf /var/lib/apt/lists/*
+# Only what the server's build reads: the top-level CMakeLists.txt adds every other part
+# only when its folder is there (one "not present, skipped" line each). The ctest
+# dockerfile_context (tests/deploy/dockerfile_context_test.py) configures exactly these
+# COPY lines and follows the server's includes, so a missing folder fails the fast tests.
 COPY CMakeLists.txt ./
 COPY common common
-COPY proto proto
-COPY guidance guidance
+COPY proto/CMakeLists.txt proto/*.cc proto/*.h proto/
+COPY proto/traceflow proto/traceflow
 COPY bank bank
-COPY client client
+COPY client/CMakeLists.txt client/*.cc client/*.h client/
 COPY server server
-COPY examples examples
-# The mock policy library is added by the top-level CMakeLists.txt (the demo runs it).
-COPY tests/support/mock tests/support/mock
 RUN cmake -S . -B /build -DCMAKE_BUILD_TYPE=Release -DTRACEFLOW_WERROR=OFF \
           -DTRACEFLOW_BUILD_TESTS=OFF -DTRACEFLOW_BUILD_BENCH=OFF \
  && cmake --build /build -j"$(nproc)" --target tracebank-server \

@@ -1,17 +1,32 @@
 #!/usr/bin/env bash
-# Installs every Debian package TraceFlow needs to build, test and run.
-# The one place dependencies are named: the README, .ci/run and deploy/Dockerfile call it.
+# Installs the Debian packages TraceFlow needs to build, test and run.
+# The one place dependencies are named: the README, .ci/run, deploy/Dockerfile and
+# deploy/container-check.sh call it.
+#
+#   deploy/install-deps.sh              everything: build, test and run the whole project
+#   deploy/install-deps.sh --server     only what building tracebank-server needs (the container's build stage)
+#   deploy/install-deps.sh --docker     Debian's Docker engine (docker.io), for deploy/container-check.sh
+#   deploy/install-deps.sh --debootstrap  debootstrap, for container-check's offline base image
+#   deploy/install-deps.sh --list [--server|...]  print a selection's packages, install nothing
+#
 # Idempotent: packages already present are left as they are; apt runs only when needed.
 set -euo pipefail
 
-packages=(
-  build-essential cmake pkg-config git
+# tracebank-server alone (server/, bank/, client/, proto/, common/): the container's build stage.
+server=(
+  build-essential cmake pkg-config
   libzmq3-dev cppzmq-dev
   libprotobuf-dev protobuf-compiler
   libeigen3-dev libspdlog-dev libfmt-dev
-  libsqlite3-dev sqlite3
+  libsqlite3-dev
+  nlohmann-json3-dev libcli11-dev libssl-dev
+)
+# The rest of the project, its tests and benchmarks.
+rest=(
+  git sqlite3
   libgtest-dev libgmock-dev libbenchmark-dev
-  nlohmann-json3-dev libcli11-dev libssl-dev libhdf5-dev libzip-dev gnuplot-nox
+  # The admin CLI's trace files (client/admin/); the evaluator's plots.
+  libhdf5-dev libzip-dev gnuplot-nox
   python3 python3-zmq python3-protobuf python3-numpy python3-h5py
   # Policy serving and the robot bridge (SPEC section 11): WebSocket + msgpack in C++.
   libwebsocketpp-dev libasio-dev libmsgpack-cxx-dev
@@ -21,6 +36,31 @@ packages=(
   # The MuJoCo benchmark (sim/).
   libmujoco-dev
 )
+# deploy/container-check.sh, only where no Docker daemon runs (docker.io conflicts with
+# Docker's own docker-ce packages) and where no registry serves debian:bookworm-slim.
+docker=(docker.io)
+debootstrap=(debootstrap)
+
+list=0
+selection=all
+for arg in "$@"; do
+  case "$arg" in
+    --list) list=1 ;;
+    --server|--docker|--debootstrap) selection=${arg#--} ;;
+    -h|--help) sed -n '2,/^set -euo/p' "$0" | sed '$d; s/^# \{0,1\}//'; exit 0 ;;
+    *) echo "install-deps: unknown argument $arg (see --help)" >&2; exit 2 ;;
+  esac
+done
+case "$selection" in
+  all) packages=("${server[@]}" "${rest[@]}") ;;
+  server) packages=("${server[@]}") ;;
+  docker) packages=("${docker[@]}") ;;
+  debootstrap) packages=("${debootstrap[@]}") ;;
+esac
+if [ $list -eq 1 ]; then
+  printf '%s\n' "${packages[@]}"
+  exit 0
+fi
 
 missing=()
 for p in "${packages[@]}"; do
@@ -30,7 +70,7 @@ for p in "${packages[@]}"; do
 done
 
 if [ ${#missing[@]} -eq 0 ]; then
-  echo "install-deps: all ${#packages[@]} packages present"
+  echo "install-deps: all ${#packages[@]} packages present ($selection)"
   exit 0
 fi
 

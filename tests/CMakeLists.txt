@@ -85,6 +85,24 @@ if(TARGET tracebank-server)
   set_tests_properties(python_interop PROPERTIES LABELS "integration;python" TIMEOUT 120)
 endif()
 
+# The container's build context (tests/deploy/dockerfile_context_test.py): deploy/Dockerfile's
+# build stage, recreated from its COPY lines in a temporary folder and configured, must
+# define tracebank-server, and every quoted #include of its sources must be in the copy. A
+# few seconds, so label "unit"; not in the sanitizer tree (it builds nothing).
+if(NOT TRACEFLOW_SANITIZE)
+  if(NOT TRACEFLOW_PYTHON3)
+    find_program(TRACEFLOW_PYTHON3 NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+  endif()
+  if(NOT TRACEFLOW_PYTHON3)
+    find_program(TRACEFLOW_PYTHON3 NAMES python3 REQUIRED)
+  endif()
+  add_test(NAME dockerfile_context
+    COMMAND ${TRACEFLOW_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/deploy/dockerfile_context_test.py
+            --source-dir ${PROJECT_SOURCE_DIR} --cmake ${CMAKE_COMMAND})
+  set_tests_properties(dockerfile_context PROPERTIES LABELS unit TIMEOUT 120
+    ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
+endif()
+
 # One traceflow-bridge episode against the Python traceflow.serve (tests/bridge/
 # bridge_python_serve_test.py): the packing policy of traceflow.packing, two cameras.
 if(TARGET traceflow-bridge AND TARGET traceflow_python AND NOT TRACEFLOW_SANITIZE)
