@@ -3,7 +3,7 @@
 // Screened scores need not match the exact ones bit for bit: the gate adds a proven error
 // bound (SimilarityGate::ScreenErrorFactor) that holds for any summation order and with or
 // without fused multiply-add, so this file is built with -ffp-contract=fast and has an
-// AVX-512 clone. The exact kernel lives in similarity_gate.cc, which never fuses.
+// AVX-512 clone. The exact kernel lives in gate_exact.cc, which never fuses.
 #pragma once
 
 #include <cstddef>

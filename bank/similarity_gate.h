@@ -53,6 +53,7 @@
 #include <new>
 #include <optional>
 #include <span>
+#include <string>
 #include <vector>
 
 #include "bank/types.h"
@@ -285,6 +286,8 @@ class SimilarityGate {
   const Part& part(Outcome o) const { return o == Outcome::kSuccess ? success_ : failure_; }
   Part& part(Outcome o) { return o == Outcome::kSuccess ? success_ : failure_; }
 
+  // INVALID_ARGUMENT naming `what` for a NaN/Inf value or a squared norm above kMaxSquaredNorm.
+  static Status CheckVector(const float* x, std::int32_t d, const std::string& what);
   Status CheckRow(const float* key, const AnchorRef& ref) const;
   // Appends rows [from, size) of a part to its screen.
   void ExtendScreen(Part* p, std::size_t from) const;
