@@ -71,8 +71,11 @@ add_subdirectory(server)
 add_subdirectory(guidance/sidecar)
 # The policy server: openpi's serving protocol with the sidecar inside.
 add_subdirectory(guidance/serving)
-# The mock policy and packing task: a test support library the demo also runs.
-add_subdirectory(tests/support/mock)
+# The packing mock (mock policy, ordered-packing task, VLM states, the simulations' random
+# numbers): a simulated world like sim/mujoco_packing, run by the evaluator, the policy
+# server, the bridge and the tests. Nothing outside tests/ builds from tests/
+# (tests/source_layout_check.cmake checks it).
+add_subdirectory(sim/packing_mock)
 add_subdirectory(client/admin)
 add_subdirectory(client/eval)
 # The robot bridge (docs/bridge.md): RobotArm adapters, SafetyStage, control loop, traceflow-bridge.

@@ -37,8 +37,9 @@ COPY bank bank
 COPY client client
 COPY server server
 COPY examples examples
-# The mock policy library is added by the top-level CMakeLists.txt (the demo runs it).
-COPY tests/support/mock tests/support/mock
+# The simulated worlds (sim/: the packing mock, the MuJoCo task) are added by the top-level
+# CMakeLists.txt (the demo runs them).
+COPY sim sim
 RUN cmake -S . -B /build -DCMAKE_BUILD_TYPE=Release -DTRACEFLOW_WERROR=OFF \
           -DTRACEFLOW_BUILD_TESTS=OFF -DTRACEFLOW_BUILD_BENCH=OFF \
  && cmake --build /build -j"$(nproc)" --target tracebank-server \

@@ -7,6 +7,15 @@ include(GoogleTest)
 add_library(traceflow_test_main INTERFACE)
 target_link_libraries(traceflow_test_main INTERFACE GTest::gtest GTest::gmock GTest::gtest_main)
 
+# Arx5Arm (client/bridge/arx5_arm.cc) built against the arx5-sdk test double in
+# tests/arx5_double/sdk, for tests/arx5_double/: test code, so it is defined here.
+if(TARGET traceflow_bridge)
+  add_library(traceflow_arx5_double ${PROJECT_SOURCE_DIR}/client/bridge/arx5_arm.cc)
+  target_include_directories(traceflow_arx5_double PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/arx5_double/sdk)
+  target_include_directories(traceflow_arx5_double INTERFACE ${CMAKE_CURRENT_SOURCE_DIR}/arx5_double/sdk)
+  target_link_libraries(traceflow_arx5_double PUBLIC traceflow_bridge Eigen3::Eigen PRIVATE traceflow_warnings)
+endif()
+
 file(GLOB_RECURSE TRACEFLOW_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_test.cc)
 foreach(src IN LISTS TRACEFLOW_TEST_SOURCES)
   get_filename_component(name ${src} NAME_WE)
@@ -108,3 +117,12 @@ if(TARGET flow-policy-tool AND NOT TRACEFLOW_SANITIZE)
   set_tests_properties(policy_training PROPERTIES LABELS "integration;python" TIMEOUT 300
     ENVIRONMENT "FLOW_POLICY_TOOL=$<TARGET_FILE:flow-policy-tool>")
 endif()
+
+# The layout rules (tests/source_layout_check.cmake): nothing outside tests/ builds from
+# tests/, and no source outside tests/ and bench/ passes 1,000 lines. A script, no build;
+# the self-test plants one break of each rule in a scratch tree and expects all of them.
+add_test(NAME source_layout
+  COMMAND ${CMAKE_COMMAND} -DROOT=${PROJECT_SOURCE_DIR} -P ${CMAKE_CURRENT_SOURCE_DIR}/source_layout_check.cmake)
+add_test(NAME source_layout_self_test
+  COMMAND ${CMAKE_COMMAND} -DSELF_TEST=${CMAKE_CURRENT_BINARY_DIR} -P ${CMAKE_CURRENT_SOURCE_DIR}/source_layout_check.cmake)
+set_tests_properties(source_layout source_layout_self_test PROPERTIES LABELS unit TIMEOUT 30)

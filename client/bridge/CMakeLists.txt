@@ -34,7 +34,7 @@ endif()
 
 # Arx5Arm. With the real SDK: -DTRACEFLOW_WITH_ARX5=ON -DARX5_SDK_DIR=<arx5-sdk checkout,
 # built>; traceflow-bridge then offers --arm arx5. The tests build the same adapter against
-# an SDK test double (tests/arx5_double/sdk) as traceflow_arx5_double.
+# an SDK test double as traceflow_arx5_double (tests/CMakeLists.txt).
 option(TRACEFLOW_WITH_ARX5 "Build the ARX5 robot adapter against arx5-sdk (needs ARX5_SDK_DIR)" OFF)
 set(ARX5_SDK_DIR "" CACHE PATH "arx5-sdk checkout (include/, lib/<arch>/, build/libArxJointController.so)")
 if(TRACEFLOW_WITH_ARX5)
@@ -46,12 +46,6 @@ if(TRACEFLOW_WITH_ARX5)
   target_include_directories(traceflow_arx5 PRIVATE ${ARX5_SDK_DIR}/include)
   target_link_libraries(traceflow_arx5 PUBLIC traceflow_bridge PRIVATE ${ARX5_JOINT_CONTROLLER} Eigen3::Eigen spdlog::spdlog)
   target_compile_definitions(traceflow_arx5 PUBLIC TRACEFLOW_HAVE_ARX5=1)
-endif()
-if(TRACEFLOW_BUILD_TESTS)
-  add_library(traceflow_arx5_double arx5_arm.cc)
-  target_include_directories(traceflow_arx5_double PRIVATE ${TRACEFLOW_INCLUDE_ROOT}/tests/arx5_double/sdk)
-  target_include_directories(traceflow_arx5_double INTERFACE ${TRACEFLOW_INCLUDE_ROOT}/tests/arx5_double/sdk)
-  target_link_libraries(traceflow_arx5_double PUBLIC traceflow_bridge Eigen3::Eigen PRIVATE traceflow_warnings)
 endif()
 
 # traceflow-bridge (docs/bridge.md). The trace-file writer comes from the admin CLI's library.

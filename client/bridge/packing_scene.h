@@ -1,4 +1,4 @@
-// PackingScene: the packing mock task (tests/support/mock/packing_task.h) played on a
+// PackingScene: the packing mock task (sim/packing_mock/packing_task.h) played on a
 // SimArm, so that the bridge's simulated episodes are scored by the task's own success
 // check (docs/bridge.md). The arm is a 2-joint gantry whose joints are the end effector's
 // x and y (table units); the policy's rows (dx, dy, gripper) are deltas (ActionMode::kDelta).
@@ -24,8 +24,8 @@
 #include "client/bridge/observation.h"
 #include "client/bridge/safety_stage.h"
 #include "client/bridge/sim_arm.h"
-#include "tests/support/mock/packing_task.h"
-#include "tests/support/mock/vlm_features.h"
+#include "sim/packing_mock/packing_task.h"
+#include "sim/packing_mock/vlm_features.h"
 
 namespace traceflow::bridge {
 

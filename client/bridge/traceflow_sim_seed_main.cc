@@ -12,9 +12,9 @@
 #include <vector>
 
 #include "client/admin/trace_files.h"
-#include "tests/support/mock/packing_policy.h"
-#include "tests/support/mock/random.h"
-#include "tests/support/mock/vlm_features.h"
+#include "sim/packing_mock/packing_policy.h"
+#include "sim/packing_mock/random.h"
+#include "sim/packing_mock/vlm_features.h"
 
 int main(int argc, char** argv) {
   using namespace traceflow;

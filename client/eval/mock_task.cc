@@ -3,7 +3,7 @@
 #include <utility>
 #include <vector>
 
-#include "tests/support/mock/random.h"
+#include "sim/packing_mock/random.h"
 
 namespace traceflow::eval {
 namespace {

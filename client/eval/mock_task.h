@@ -1,4 +1,4 @@
-// The ordered-packing mock (tests/support/mock/, docs/mock-policy.md) as an EvalTask: three
+// The ordered-packing mock (sim/packing_mock/, docs/mock-policy.md) as an EvalTask: three
 // fruits, a Gaussian-mixture base policy good at geometry and bad at order, a random VLM
 // projection as the head input and a random retrieval head. The fast integration-test task.
 //
@@ -10,9 +10,9 @@
 #include <string>
 
 #include "client/eval/eval_task.h"
-#include "tests/support/mock/packing_policy.h"
-#include "tests/support/mock/packing_task.h"
-#include "tests/support/mock/vlm_features.h"
+#include "sim/packing_mock/packing_policy.h"
+#include "sim/packing_mock/packing_task.h"
+#include "sim/packing_mock/vlm_features.h"
 
 namespace traceflow::eval {
 

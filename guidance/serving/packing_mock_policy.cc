@@ -3,7 +3,7 @@
 #include <cmath>
 #include <utility>
 
-#include "tests/support/mock/random.h"
+#include "sim/packing_mock/random.h"
 
 namespace traceflow::serving {
 

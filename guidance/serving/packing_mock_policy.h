@@ -1,4 +1,4 @@
-// PackingMockPolicy: the packing task's mock base policy (tests/support/mock,
+// PackingMockPolicy: the packing task's mock base policy (sim/packing_mock,
 // docs/mock-policy.md) as a ServedPolicy, the default policy of traceflow-policy-server
 // (demos and tests). It reads the task's observation from the request (keys below, the
 // fields of mock::Observation), makes the VLM state with the mock's fixed encoder (the
@@ -19,9 +19,9 @@
 #include <memory>
 
 #include "guidance/serving/served_policy.h"
-#include "tests/support/mock/packing_policy.h"
-#include "tests/support/mock/packing_task.h"
-#include "tests/support/mock/vlm_features.h"
+#include "sim/packing_mock/packing_policy.h"
+#include "sim/packing_mock/packing_task.h"
+#include "sim/packing_mock/vlm_features.h"
 
 namespace traceflow::serving {
 

@@ -1,5 +1,5 @@
 """The ordered-packing mock in Python, for the paired evaluation through the Python path
-(test_packing_eval.py): a transcription of tests/support/mock/{random.h, packing_task.cc,
+(test_packing_eval.py): a transcription of sim/packing_mock/{random.h, packing_task.cc,
 vlm_features.cc} and of the expert in packing_policy.cc, with the same random streams
 (SplitMix64, Box-Muller) and the same double/float32 roundings, so that a seed gives the
 layouts, expert demonstrations, VLM states, head weights and flow noise of the C++

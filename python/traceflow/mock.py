@@ -1,6 +1,6 @@
 """A torch flow-matching mock policy with an exact Gaussian-mixture velocity (docs/mock-policy.md).
 
-The same field as tests/support/mock/mixture_policy.{h,cc}: the chunk A_0 ∈ R^D (D = H·d)
+The same field as sim/packing_mock/mixture_policy.{h,cc}: the chunk A_0 ∈ R^D (D = H·d)
 follows Σ_k w_k N(μ_k, s_k² I), the flow is openpi's linear path A_t = t·ε + (1−t)·A_0, and
 
     v(A_t, t) = Σ_k r_k (E[ε | A_t, k] − E[A_0 | A_t, k]),   var_k = (1−t)² s_k² + t²,
@@ -24,7 +24,7 @@ Observations: a mapping with "mock/mixture" (a `Mixture`), or with "mock/mixture
 (K); without either the model's default mixture is used. "mock/noise" (H × d) fixes the
 flow's A_1 of one call (MockPolicy).
 `packing_mixture` builds the packing task's base-policy mixture from an observation, as
-tests/support/mock/packing_policy.cc does.
+sim/packing_mock/packing_policy.cc does.
 
 Thread safety: the model is immutable after construction; calls may run concurrently.
 """
@@ -230,7 +230,7 @@ def _denominator(std) -> np.ndarray:
     return (np.asarray(std, np.float32).astype(np.float64) + 1e-6).astype(np.float32)
 
 
-# --- The packing task's base policy (tests/support/mock/packing_policy.cc) ---------------
+# --- The packing task's base policy (sim/packing_mock/packing_policy.cc) ---------------
 
 @dataclasses.dataclass(frozen=True)
 class PackingConfig:

@@ -10,7 +10,7 @@ observation"):
     observation/last_move [2], observation/step int, prompt str
 
 PackingPolicy turns them into the packing base policy's mixture (traceflow.mock.packing_mixture,
-the Python mirror of tests/support/mock/packing_policy.cc) and samples it with the torch
+the Python mirror of sim/packing_mock/packing_policy.cc) and samples it with the torch
 mixture mock (MockPolicy, z-score normalization mean [0, 0, 0.5], std [max_speed, max_speed,
 0.5]). When every fruit is packed it holds still with the gripper open, as the C++ mock does.
 Images (keys containing "image", as openpi's clients send them) are checked: uint8

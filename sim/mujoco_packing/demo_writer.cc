@@ -12,7 +12,7 @@
 #include <nlohmann/json.hpp>
 
 #include "client/admin/trace_files.h"
-#include "tests/support/mock/random.h"
+#include "sim/packing_mock/random.h"
 
 namespace traceflow::sim {
 namespace {

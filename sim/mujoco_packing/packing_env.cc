@@ -10,7 +10,7 @@
 #include <numbers>
 
 #include "common/finite.h"
-#include "tests/support/mock/random.h"
+#include "sim/packing_mock/random.h"
 
 namespace traceflow::sim {
 namespace {

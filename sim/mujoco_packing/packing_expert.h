@@ -10,7 +10,7 @@
 #include <cstdint>
 
 #include "sim/mujoco_packing/packing_env.h"
-#include "tests/support/mock/random.h"
+#include "sim/packing_mock/random.h"
 
 namespace traceflow::sim {
 

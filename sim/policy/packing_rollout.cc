@@ -7,7 +7,7 @@
 #include <utility>
 
 #include "sim/mujoco_packing/demo_writer.h"
-#include "tests/support/mock/random.h"
+#include "sim/packing_mock/random.h"
 
 namespace traceflow::sim {
 namespace {

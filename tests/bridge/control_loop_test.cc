@@ -15,8 +15,8 @@
 #include <thread>
 
 #include "client/bridge/packing_scene.h"
+#include "sim/packing_mock/packing_policy.h"
 #include "tests/bridge/bridge_test_util.h"
-#include "tests/support/mock/packing_policy.h"
 
 namespace traceflow::bridge {
 namespace {

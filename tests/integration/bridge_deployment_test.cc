@@ -27,10 +27,10 @@
 #include "client/bridge/websocket_policy_connection.h"
 #include "client/trace_bank_client.h"
 #include "proto/tensor_codec.h"
+#include "sim/packing_mock/packing_policy.h"
+#include "sim/packing_mock/random.h"
+#include "sim/packing_mock/vlm_features.h"
 #include "tests/server/server_process.h"
-#include "tests/support/mock/packing_policy.h"
-#include "tests/support/mock/random.h"
-#include "tests/support/mock/vlm_features.h"
 #include "tests/support/temp_dir.h"
 
 #if defined(TRACEFLOW_POLICY_SERVER_BINARY)

@@ -10,8 +10,8 @@
 #include <gtest/gtest.h>
 
 #include "guidance/euler_sampler.h"
-#include "tests/support/mock/mixture_policy.h"
-#include "tests/support/mock/random.h"
+#include "sim/packing_mock/mixture_policy.h"
+#include "sim/packing_mock/random.h"
 
 namespace traceflow::mock {
 namespace {

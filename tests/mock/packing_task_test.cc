@@ -1,7 +1,7 @@
 // Tests of the simulated ordered-packing task: the scripted expert, the base policy's
 // order errors, determinism, and that retrieval over the expert's keys finds traces of the
 // same stage and target slot.
-#include "tests/support/mock/packing_task.h"
+#include "sim/packing_mock/packing_task.h"
 
 #include <algorithm>
 #include <cmath>
@@ -16,9 +16,9 @@
 
 #include "bank/retrieval_head.h"
 #include "guidance/euler_sampler.h"
-#include "tests/support/mock/packing_policy.h"
-#include "tests/support/mock/random.h"
-#include "tests/support/mock/vlm_features.h"
+#include "sim/packing_mock/packing_policy.h"
+#include "sim/packing_mock/random.h"
+#include "sim/packing_mock/vlm_features.h"
 
 namespace traceflow::mock {
 namespace {

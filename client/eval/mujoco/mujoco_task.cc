@@ -11,9 +11,9 @@
 #include "sim/mujoco_packing/observation_model.h"
 #include "sim/mujoco_packing/packing_env.h"
 #include "sim/mujoco_packing/packing_expert.h"
+#include "sim/packing_mock/vlm_features.h"
 #include "sim/policy/flow_policy.h"
 #include "sim/policy/packing_rollout.h"
-#include "tests/support/mock/vlm_features.h"
 
 namespace traceflow::eval {
 namespace {

@@ -1,10 +1,10 @@
-#include "tests/support/mock/packing_task.h"
+#include "sim/packing_mock/packing_task.h"
 
 #include <algorithm>
 #include <cmath>
 #include <numbers>
 
-#include "tests/support/mock/random.h"
+#include "sim/packing_mock/random.h"
 
 namespace traceflow::mock {
 namespace {

@@ -1,4 +1,4 @@
-#include "tests/support/mock/vlm_features.h"
+#include "sim/packing_mock/vlm_features.h"
 
 #include <cmath>
 #include <map>
@@ -6,7 +6,7 @@
 
 #include "bank/retrieval_head.h"
 #include "bank/safetensors.h"
-#include "tests/support/mock/random.h"
+#include "sim/packing_mock/random.h"
 
 namespace traceflow::mock {
 namespace {

@@ -1,9 +1,9 @@
-#include "tests/support/mock/packing_policy.h"
+#include "sim/packing_mock/packing_policy.h"
 
 #include <algorithm>
 #include <cmath>
 
-#include "tests/support/mock/random.h"
+#include "sim/packing_mock/random.h"
 
 namespace traceflow::mock {
 

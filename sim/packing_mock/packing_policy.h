@@ -20,9 +20,9 @@
 
 #include "common/status.h"
 #include "guidance/normalizer.h"
-#include "tests/support/mock/mixture_policy.h"
-#include "tests/support/mock/packing_task.h"
-#include "tests/support/mock/vlm_features.h"
+#include "sim/packing_mock/mixture_policy.h"
+#include "sim/packing_mock/packing_task.h"
+#include "sim/packing_mock/vlm_features.h"
 
 namespace traceflow::mock {
 

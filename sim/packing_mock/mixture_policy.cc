@@ -1,4 +1,4 @@
-#include "tests/support/mock/mixture_policy.h"
+#include "sim/packing_mock/mixture_policy.h"
 
 #include <algorithm>
 #include <cmath>

@@ -17,7 +17,7 @@
 #include <vector>
 
 #include "common/status.h"
-#include "tests/support/mock/packing_task.h"
+#include "sim/packing_mock/packing_task.h"
 
 namespace traceflow::mock {
 
