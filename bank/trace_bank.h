@@ -225,11 +225,13 @@ class TraceBank {
                                                 std::vector<std::int64_t>* unfinished = nullptr);
 
   // Stacks round r+1 from the labeled episodes collected under round r (the latest): the
-  // rule admits, Align_[0,1] normalizes the admitted ones against the task's round-0 traces,
-  // and the round with every admission decision commits in one transaction. Episodes of a
-  // task without round-0 traces, or empty ones, are rejected with a reason. One stack per
-  // bank at a time; retrievals continue meanwhile and see the new round's traces only in
-  // sessions opened afterwards.
+  // rule admits, Align_[0,1] normalizes the admitted ones against the task's traces of the
+  // reference round (round 0; in a bank that started empty, its first round with traces),
+  // and the round with every admission decision commits in one transaction. While the bank
+  // holds no trace at all, admitted episodes enter as recorded with progress step/(L−1).
+  // Episodes of a task without reference traces, or empty ones, are rejected with a
+  // reason. One stack per bank at a time; retrievals continue meanwhile and see the new
+  // round's traces only in sessions opened afterwards.
   Result<StackReport> StackRound(const std::string& bank, const StackOptions& options);
 
   // Pins the bank to a committed round (nullopt: unpins). Sessions opened afterwards and

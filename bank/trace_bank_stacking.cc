@@ -4,6 +4,9 @@
 
 #include <algorithm>
 #include <map>
+#include <optional>
+#include <string>
+#include <vector>
 
 #include <nlohmann/json.hpp>
 #include <spdlog/spdlog.h>
@@ -103,6 +106,17 @@ std::string AdmittedMetadata(const EpisodeInfo& e) {
   return j.dump();
 }
 
+// The round-0 rule p_j = j/(L−1), rounded to float as the store rounds it for imported
+// traces (0 for L = 1).
+std::vector<float> RoundZeroProgress(std::int64_t length) {
+  std::vector<float> p(static_cast<std::size_t>(length), 0.0f);
+  for (std::int64_t j = 0; j < length && length > 1; ++j) {
+    p[static_cast<std::size_t>(j)] =
+        static_cast<float>(static_cast<double>(j) / static_cast<double>(length - 1));
+  }
+  return p;
+}
+
 }  // namespace
 
 Result<StackReport> TraceBank::StackRound(const std::string& bank_name, const StackOptions& options) {
@@ -123,22 +137,36 @@ Result<StackReport> TraceBank::StackRound(const std::string& bank_name, const St
   TF_ASSIGN_OR_RETURN(std::vector<EpisodeInfo> episodes,
                       impl_->store->ListEpisodes(bank_name, {{EpisodeState::kRecording, EpisodeState::kLabeled}, {}}));
 
-  // Round-0 references, built once per task on first use.
+  // The reference round: round 0 for a bank with demonstrations; for one that started
+  // empty, the first round (over the lineage, up to from_round) holding any trace. With
+  // none yet, the episodes the rule admits enter as recorded, on the round-0 rule
+  // step/(L−1), and their round becomes the reference (docs/stacking.md, "Empty banks").
+  TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> visible, impl_->store->ListTraces(bank_name, 0));
+  if (visible.empty() && report.from_round > 0) {
+    TF_ASSIGN_OR_RETURN(visible, impl_->store->ListTraces(bank_name, report.from_round));
+  }
+  std::optional<std::int64_t> reference_round;
+  for (const TraceSummary& t : visible) {
+    if (!reference_round || t.round < *reference_round) reference_round = t.round;
+  }
+
+  // References from the reference round, built once per task on first use.
   std::map<std::string, Result<AlignmentReference>> references;
   auto reference_of = [&](const std::string& task) -> const Result<AlignmentReference>& {
     auto it = references.find(task);
     if (it != references.end()) return it->second;
     auto build = [&]() -> Result<AlignmentReference> {
+      const std::string none =
+          "task '" + task + "' has no round-" + std::to_string(*reference_round) + " traces to align against";
       TF_ASSIGN_OR_RETURN(auto id, impl_->LookupTask(task));
-      if (!id) return Status::FailedPrecondition("task '" + task + "' has no round-0 traces to align against");
-      TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> round0, impl_->store->ListTraces(bank_name, 0));
+      if (!id) return Status::FailedPrecondition(none);
       std::vector<StoredTrace> stored;
-      for (const TraceSummary& t : round0) {
-        if (t.task_id != *id) continue;
+      for (const TraceSummary& t : visible) {
+        if (t.task_id != *id || t.round != *reference_round) continue;
         TF_ASSIGN_OR_RETURN(StoredTrace trace, impl_->store->ReadTrace(t.trace_id));
         stored.push_back(std::move(trace));
       }
-      if (stored.empty()) return Status::FailedPrecondition("task '" + task + "' has no round-0 traces to align against");
+      if (stored.empty()) return Status::FailedPrecondition(none);
       std::vector<ReferenceTrace> refs;
       for (const StoredTrace& t : stored) {
         refs.push_back({t.data.length, t.data.keys.data(), t.data.progress.data(),
@@ -176,6 +204,25 @@ Result<StackReport> TraceBank::StackRound(const std::string& bank_name, const St
              (out.outcome == Outcome::kSuccess ? "successes" : "failures"));
     } else if (e.length == 0) {
       reject("no steps were recorded");
+    } else if (!reference_round) {
+      // Nothing to align to: admitted as recorded (every step, p = step/(L−1)).
+      TF_ASSIGN_OR_RETURN(EpisodeData data, impl_->store->ReadEpisode(e.episode_id));
+      TraceData t;
+      t.task = e.task;
+      t.outcome = out.outcome;
+      t.source = Source::kRollout;
+      t.metadata_json = AdmittedMetadata(e);
+      t.length = data.info.length;
+      t.keys = std::move(data.keys);
+      t.actions = std::move(data.actions);
+      t.progress = RoundZeroProgress(t.length);
+      t.gripper = std::move(data.gripper);
+      t.head_inputs = std::move(data.head_inputs);
+      out.admitted = true;
+      out.normalized_length = t.length;
+      out.final_progress = t.progress.back();
+      decision.trace_index = static_cast<int>(traces.size());
+      traces.push_back(std::move(t));
     } else if (const auto& ref = reference_of(e.task); !ref.ok()) {
       reject(ref.status().message());
     } else {

@@ -236,67 +236,38 @@ Status RunStackingArm(const ArmSpec& spec, EvalContext& context, ArmResult* resu
   copts.deadline = std::chrono::milliseconds(120000);
   TF_ASSIGN_OR_RETURN(client::TraceBankClient admin, client::TraceBankClient::Create(copts));
   // Each stacking arm grows its own branch of the round-0 bank (SPEC §6: fork), so arms
-  // never see each other's rounds.
+  // never see each other's rounds. From an empty round 0 (--demos 0) as well: the branch's
+  // first stack admits the rollouts as recorded, on the round-0 rule, and later rounds
+  // align against them (docs/stacking.md, "Empty banks").
   EvalContext ctx = context;
   static std::atomic<int> branches{0};
   ctx.bank = context.bank + "-" + spec.admission + "-" + std::to_string(branches.fetch_add(1));
-  if (context.options.demos > 0) {
-    v1::ForkBankRequest fork;
-    fork.set_bank(context.bank);
-    fork.set_round(0);
-    fork.set_new_name(ctx.bank);
-    TF_RETURN_IF_ERROR(admin.ForkBank(fork).status().WithContext("forking the round-0 bank"));
-  } else {
-    // An empty round 0: a fork could not take the first traces (its round 0 is the parent's),
-    // so the branch is a new empty bank with the same head and layout.
-    v1::CreateBankRequest create;
-    create.set_name(ctx.bank);
-    create.set_key_dim(0);
-    create.set_action_dim(ctx.task->shape().robot_dim);
-    create.set_anchor_stride(5);
-    create.set_head_path(context.head_path);
-    TF_RETURN_IF_ERROR(admin.CreateBank(create).status().WithContext("creating the empty branch"));
-  }
-  std::int64_t bank_round = 0;              // the branch's latest round
-  std::int64_t traces = context.options.demos;  // traces of the task in the branch
+  v1::ForkBankRequest fork;
+  fork.set_bank(context.bank);
+  fork.set_round(0);
+  fork.set_new_name(ctx.bank);
+  TF_RETURN_IF_ERROR(admin.ForkBank(fork).status().WithContext("forking the round-0 bank"));
+  std::int64_t bank_round = 0;  // the branch's latest round
   for (int round = 1; round <= spec.rounds; ++round) {
     // 1-2. One round of TraceFlow rollouts at the branch's latest round, recorded by the
-    //      Sidecar (or captured, from an empty bank) and labeled by the task's success check.
+    //      Sidecar and labeled by the task's success check.
     ArmResult collected;
-    std::vector<TaskDemo> captured;
-    const bool bootstrap = traces == 0;
-    TF_RETURN_IF_ERROR(RunEpisodes(ctx, spec, &collected, round, bootstrap ? &captured : nullptr)
-                           .WithContext("collecting round " + std::to_string(round)));
+    TF_RETURN_IF_ERROR(
+        RunEpisodes(ctx, spec, &collected, round).WithContext("collecting round " + std::to_string(round)));
     result->session_errors += collected.session_errors;
+    // 3. Stack a new round under the arm's admission rule.
+    v1::StackRoundRequest stack;
+    stack.set_bank(ctx.bank);
+    stack.set_rule(rule);
+    stack.set_expected_round(bank_round);
+    TF_ASSIGN_OR_RETURN(v1::StackRoundReply stacked, admin.StackRound(stack));
     int admitted = 0;
-    int labeled = 0;
-    if (bootstrap) {
-      // 3'. Nothing to align to yet: the rollouts the rule admits become the first traces.
-      std::vector<TaskDemo> admit;
-      for (TaskDemo& t : captured) {
-        ++labeled;
-        const bool ok = spec.admission == "joint" || (spec.admission == "success") == t.success;
-        if (ok && t.length > 0) admit.push_back(std::move(t));
-      }
-      TF_RETURN_IF_ERROR(ImportTaskTraces(admin, ctx.bank, *ctx.task, admit, /*rollout=*/true)
-                             .WithContext("importing round " + std::to_string(round) + " into the empty bank"));
-      admitted = static_cast<int>(admit.size());
-      traces += admitted;
-    } else {
-      // 3. Stack a new round under the arm's admission rule.
-      v1::StackRoundRequest stack;
-      stack.set_bank(ctx.bank);
-      stack.set_rule(rule);
-      stack.set_expected_round(bank_round);
-      TF_ASSIGN_OR_RETURN(v1::StackRoundReply stacked, admin.StackRound(stack));
-      for (const v1::StackedEpisode& e : stacked.episodes()) admitted += e.admitted() ? 1 : 0;
-      labeled = stacked.episodes_size();
-      if (stacked.round() != bank_round + 1) {
-        return Status::Internal("stacked round " + std::to_string(stacked.round()));
-      }
-      bank_round = stacked.round();
-      traces += admitted;
+    for (const v1::StackedEpisode& e : stacked.episodes()) admitted += e.admitted() ? 1 : 0;
+    const int labeled = stacked.episodes_size();
+    if (stacked.round() != bank_round + 1) {
+      return Status::Internal("stacked round " + std::to_string(stacked.round()));
     }
+    bank_round = stacked.round();
     // 4. The paired evaluation episodes at this round.
     ArmResult at_round;
     at_round.spec = spec;

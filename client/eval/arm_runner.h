@@ -55,9 +55,8 @@ void Summarize(int stages_per_episode, ArmResult* result);
 // evaluation's), recorded by the Sidecar and labeled by the task's success check, stacks
 // them into round r by spec.admission, and evaluates the paired episodes at round r,
 // filling result->rounds, result->stacked and, after the last round, result->episodes.
-// From an EMPTY bank (no traces yet: StackRound has nothing to align to), the round's
-// rollouts admitted by the rule are imported as the bank's first traces instead (progress
-// step/(L-1), as for demonstrations); later rounds stack against them.
+// From an empty round 0 the same calls apply: the bank's first stack admits the rollouts on
+// the round-0 rule (docs/stacking.md, "Empty banks").
 Status RunStackingArm(const ArmSpec& spec, EvalContext& context, ArmResult* result);
 
 }  // namespace traceflow::eval

@@ -705,6 +705,168 @@ TEST_F(StackingTest, StackRoundRefusalsChangeNothing) {
             StatusCode::kFailedPrecondition);
 }
 
+// ---- Empty banks: the first admitted round is the reference ---------------------------
+
+// The round-0 rule as the store applies it to imported traces: p_j = j/(L−1) rounded to
+// float, 0 for L = 1.
+std::vector<float> RoundZeroRule(std::int64_t L) {
+  std::vector<float> p;
+  for (std::int64_t j = 0; j < L; ++j) {
+    p.push_back(L > 1 ? static_cast<float>(static_cast<double>(j) / static_cast<double>(L - 1)) : 0.0f);
+  }
+  return p;
+}
+
+TEST_F(StackingTest, AnEmptyBankAdmitsItsFirstRoundOnTheRoundZeroRuleAndAlignsLaterRoundsToIt) {
+  ASSERT_TRUE(bank_->CreateBank(Info("e")).ok());
+  const std::int64_t slow = Recorded("e", Linspace(0.0, 1.0, 36), 41, Outcome::kSuccess);
+  const std::int64_t half = Recorded("e", Linspace(0.0, 0.5, 17), 42, Outcome::kFailure);
+  const std::int64_t place = Recorded("e", Linspace(0.0, 1.0, 12), 43, Outcome::kSuccess, "place");
+  auto empty = bank_->OpenSession("e", "pick", {.record = true, .as_of_round = std::nullopt});
+  ASSERT_TRUE(empty.ok());
+  ASSERT_TRUE(bank_->FinishEpisode(empty->episode_id, Outcome::kSuccess).ok());
+
+  // The success rule still filters; with nothing to align to, its successes enter as recorded.
+  auto dry = bank_->StackRound(
+      "e", {.rule = AdmissionRule::kSuccess, .aligner = {}, .dry_run = true, .expected_round = 0});
+  ASSERT_TRUE(dry.ok()) << dry.status().ToString();
+  std::map<std::int64_t, StackedEpisode> by_id;
+  for (const StackedEpisode& e : dry->episodes) by_id[e.episode_id] = e;
+  ASSERT_EQ(by_id.size(), 4u);
+  EXPECT_TRUE(by_id[slow].admitted) << by_id[slow].reason;
+  EXPECT_TRUE(by_id[place].admitted) << by_id[place].reason;
+  EXPECT_FALSE(by_id[half].admitted);
+  EXPECT_NE(by_id[half].reason.find("success"), std::string::npos) << by_id[half].reason;
+  EXPECT_FALSE(by_id[empty->episode_id].admitted);
+  EXPECT_NE(by_id[empty->episode_id].reason.find("no steps"), std::string::npos);
+
+  auto first = bank_->StackRound(
+      "e", {.rule = AdmissionRule::kJoint, .aligner = {}, .dry_run = false, .expected_round = 0});
+  ASSERT_TRUE(first.ok()) << first.status().ToString();
+  EXPECT_TRUE(first->committed);
+  EXPECT_EQ(first->round, 1);
+  std::set<std::int64_t> admitted;
+  for (const StackedEpisode& e : first->episodes) {
+    if (!e.admitted) continue;
+    admitted.insert(e.episode_id);
+    // Admitted as recorded: every step kept, keys and actions unchanged, p = step/(L−1).
+    EXPECT_EQ(e.normalized_length, e.length) << e.episode_id;
+    EXPECT_EQ(e.holds_removed, 0);
+    EXPECT_EQ(e.final_progress, 1.0f);
+    auto t = bank_->store().ReadTrace(e.trace_id);
+    auto recorded = bank_->store().ReadEpisode(e.episode_id);
+    ASSERT_TRUE(t.ok() && recorded.ok());
+    EXPECT_EQ(t->round, 1);
+    EXPECT_EQ(t->data.source, Source::kRollout);
+    EXPECT_EQ(t->data.outcome, e.outcome);
+    EXPECT_EQ(t->data.task, e.task);
+    EXPECT_EQ(t->data.length, e.length);
+    EXPECT_EQ(t->data.keys, recorded->keys);
+    EXPECT_EQ(t->data.actions, recorded->actions);
+    EXPECT_EQ(t->data.progress, RoundZeroRule(e.length)) << "episode " << e.episode_id;
+  }
+  EXPECT_EQ(admitted, (std::set<std::int64_t>{slow, half, place}));
+  EXPECT_EQ(TraceIdsOfRound(*bank_, "e", 1).size(), 3u);
+  ExpectVerified(*bank_);
+
+  // A rollout opened now retrieves them.
+  auto r1 = bank_->store().ReadTrace(first->episodes[0].trace_id);
+  ASSERT_TRUE(r1.ok());
+  auto c = bank_->OpenSession("e", "pick");
+  ASSERT_TRUE(c.ok());
+  EXPECT_EQ(c->as_of_round, 1);
+  const std::vector<float> z(r1->data.keys.begin(), r1->data.keys.begin() + kKeyDim);
+  EXPECT_EQ(RetrievedIds(Retrieve("e", c->session_id, z)).count(first->episodes[0].trace_id), 1u);
+  ASSERT_TRUE(bank_->CloseSession(c->session_id).ok());
+
+  // Round 2 aligns against round 1, the bank's first round with traces: a slowed success
+  // comes out on round 1's clock (shorter than recorded, 0 → 1), and a task without
+  // round-1 traces is rejected with the reason.
+  const std::int64_t slower = Recorded("e", Linspace(0.0, 1.0, 80), 44, Outcome::kSuccess);
+  const std::int64_t quarter = Recorded("e", Linspace(0.0, 0.25, 15), 45, Outcome::kFailure);
+  const std::int64_t other = Recorded("e", Linspace(0.0, 1.0, 20), 46, Outcome::kSuccess, "other");
+  auto second = bank_->StackRound(
+      "e", {.rule = AdmissionRule::kJoint, .aligner = {}, .dry_run = false, .expected_round = 1});
+  ASSERT_TRUE(second.ok()) << second.status().ToString();
+  EXPECT_EQ(second->round, 2);
+  by_id.clear();
+  for (const StackedEpisode& e : second->episodes) by_id[e.episode_id] = e;
+  ASSERT_EQ(by_id.size(), 3u);
+  ASSERT_TRUE(by_id[slower].admitted) << by_id[slower].reason;
+  EXPECT_LT(by_id[slower].normalized_length, 80) << "aligned, not admitted as recorded";
+  auto aligned = bank_->store().ReadTrace(by_id[slower].trace_id);
+  ASSERT_TRUE(aligned.ok());
+  const std::vector<float>& p = aligned->data.progress;
+  ASSERT_FALSE(p.empty());
+  EXPECT_EQ(p.front(), 0.0f);
+  EXPECT_EQ(p.back(), 1.0f);
+  EXPECT_TRUE(std::is_sorted(p.begin(), p.end()));
+  // (Round 1's failure carries step/(L−1) too, as an imported failure would, so the
+  // failure's endpoint is not pinned down here.)
+  EXPECT_TRUE(by_id[quarter].admitted) << by_id[quarter].reason;
+  EXPECT_FALSE(by_id[other].admitted);
+  EXPECT_NE(by_id[other].reason.find("round-1"), std::string::npos) << by_id[other].reason;
+  ExpectVerified(*bank_);
+
+  // Everything survives a reopen.
+  bank_.reset();
+  bank_ = OpenBank();
+  ASSERT_NE(bank_, nullptr);
+  EXPECT_EQ(bank_->store().ListRounds("e")->size(), 3u);
+  ExpectVerified(*bank_);
+}
+
+TEST_F(StackingTest, AForkOfAnEmptyBankStacksItsOwnFirstRound) {
+  ASSERT_TRUE(bank_->CreateBank(Info("e")).ok());
+  ASSERT_TRUE(bank_->ForkBank("e", 0, "f").ok());
+  ASSERT_TRUE(bank_->ForkBank("e", 0, "g").ok());
+  EXPECT_EQ(bank_->GetBank("f")->parent, "e");
+  EXPECT_EQ(bank_->GetBank("f")->fork_round, 0);
+  const std::int64_t in_f = Recorded("f", Linspace(0.0, 1.0, 30), 51, Outcome::kSuccess);
+  const std::int64_t in_g = Recorded("g", Linspace(0.0, 0.6, 18), 52, Outcome::kFailure);
+
+  auto f1 = bank_->StackRound(
+      "f", {.rule = AdmissionRule::kJoint, .aligner = {}, .dry_run = false, .expected_round = 0});
+  ASSERT_TRUE(f1.ok()) << f1.status().ToString();
+  ASSERT_EQ(f1->episodes.size(), 1u) << "a fork stacks only its own episodes";
+  EXPECT_EQ(f1->episodes[0].episode_id, in_f);
+  ASSERT_TRUE(f1->episodes[0].admitted) << f1->episodes[0].reason;
+  EXPECT_EQ(f1->round, 1);
+  auto g1 = bank_->StackRound(
+      "g", {.rule = AdmissionRule::kFailure, .aligner = {}, .dry_run = false, .expected_round = 0});
+  ASSERT_TRUE(g1.ok()) << g1.status().ToString();
+  ASSERT_EQ(g1->episodes.size(), 1u);
+  EXPECT_EQ(g1->episodes[0].episode_id, in_g);
+  ASSERT_TRUE(g1->episodes[0].admitted) << g1->episodes[0].reason;
+  auto g_trace = bank_->store().ReadTrace(g1->episodes[0].trace_id);
+  ASSERT_TRUE(g_trace.ok());
+  EXPECT_EQ(g_trace->data.progress, RoundZeroRule(18));
+
+  // Each branch sees its own round 1 only; the parent stays empty at round 0.
+  EXPECT_EQ(TraceIdsOfRound(*bank_, "f", 1), std::set<std::int64_t>{f1->episodes[0].trace_id});
+  EXPECT_EQ(TraceIdsOfRound(*bank_, "g", 1), std::set<std::int64_t>{g1->episodes[0].trace_id});
+  EXPECT_TRUE(bank_->store().ListTraces("e")->empty());
+  EXPECT_EQ(bank_->store().ListRounds("e")->size(), 1u);
+  EXPECT_EQ(bank_->store().ListRounds("f")->size(), 2u);
+  auto f_trace = bank_->store().ReadTrace(f1->episodes[0].trace_id);
+  ASSERT_TRUE(f_trace.ok());
+  const std::vector<float> z(f_trace->data.keys.begin(), f_trace->data.keys.begin() + kKeyDim);
+  EXPECT_EQ(RetrievedIds(Retrieve("f", 0, z)), std::set<std::int64_t>{f1->episodes[0].trace_id});
+  EXPECT_EQ(RetrievedIds(Retrieve("g", 0, z)), std::set<std::int64_t>{g1->episodes[0].trace_id});
+  EXPECT_TRUE(RetrievedIds(Retrieve("e", 0, z)).empty());
+
+  // The fork's round 2 aligns against its own round 1.
+  const std::int64_t next = Recorded("f", Linspace(0.0, 1.0, 60), 53, Outcome::kSuccess);
+  auto f2 = bank_->StackRound(
+      "f", {.rule = AdmissionRule::kSuccess, .aligner = {}, .dry_run = false, .expected_round = 1});
+  ASSERT_TRUE(f2.ok()) << f2.status().ToString();
+  ASSERT_EQ(f2->episodes.size(), 1u);
+  EXPECT_EQ(f2->episodes[0].episode_id, next);
+  ASSERT_TRUE(f2->episodes[0].admitted) << f2->episodes[0].reason;
+  EXPECT_EQ(f2->episodes[0].normalized_length, 30) << "on the clock of the fork's round 1 (one trace of 30)";
+  ExpectVerified(*bank_);
+}
+
 // ---- Which rounds a rollout sees --------------------------------------------------------
 
 TEST_F(StackingTest, ARolloutNeverRetrievesItsOwnEpisodeOrItsOwnRound) {

@@ -423,6 +423,72 @@ TEST_F(ServiceTest, HandleBytesCountsMalformedAndOversizedRequests) {
   EXPECT_GE(by_name[kPrefix + "Health"].max_ms(), by_name[kPrefix + "Health"].p50_ms());
 }
 
+// An empty bank forked at round 0 (a study starting from `--demos 0`): a rollout recorded
+// in the fork is admitted by the fork's first stack as recorded (progress step/(L−1)) and
+// retrieved from the fork alone (docs/stacking.md, "Empty banks").
+TEST_F(ServiceTest, AForkOfAnEmptyBankIsStackedThroughTheService) {
+  v1::CreateBankReply created;
+  CallOk("CreateBank", CreateBankRequest("e"), &created);
+  v1::ForkBankRequest fork;
+  fork.set_bank("e");
+  fork.set_round(0);
+  fork.set_new_name("f");
+  v1::ForkBankReply forked;
+  CallOk("ForkBank", fork, &forked);
+  EXPECT_EQ(forked.bank().parent(), "e");
+
+  v1::OpenSessionRequest open;
+  open.set_bank("f");
+  open.set_task("pick");
+  open.set_record(true);
+  v1::OpenSessionReply session;
+  CallOk("OpenSession", open, &session, Role::kReader);
+  ASSERT_NE(session.episode_id(), 0);
+  std::mt19937 rng(5);
+  const bank::TraceData rollout = RandomTrace(rng, "pick", true, 12);
+  v1::RecordStepsRequest record;
+  record.set_episode_id(session.episode_id());
+  proto::EncodeTensor(rollout.keys, {12, kKeyDim}, record.mutable_keys());
+  proto::EncodeTensor(rollout.actions, {12, kActionDim}, record.mutable_actions());
+  v1::RecordStepsReply recorded;
+  CallOk("RecordSteps", record, &recorded, Role::kReader);
+  EXPECT_EQ(recorded.length(), 12);
+  v1::FinishEpisodeRequest finish;
+  finish.set_episode_id(session.episode_id());
+  finish.set_success(true);
+  v1::FinishEpisodeReply finished;
+  CallOk("FinishEpisode", finish, &finished, Role::kReader);
+
+  v1::StackRoundRequest stack;
+  stack.set_bank("f");
+  stack.set_rule(v1::ADMISSION_RULE_JOINT);
+  stack.set_expected_round(0);
+  v1::StackRoundReply stacked;
+  CallOk("StackRound", stack, &stacked);
+  EXPECT_TRUE(stacked.committed());
+  EXPECT_EQ(stacked.round(), 1);
+  ASSERT_EQ(stacked.episodes_size(), 1);
+  const v1::StackedEpisode& e = stacked.episodes(0);
+  ASSERT_TRUE(e.admitted()) << e.reason();
+  EXPECT_EQ(e.normalized_length(), 12);
+  EXPECT_EQ(e.final_progress(), 1.0f);
+  EXPECT_NE(e.trace_id(), 0);
+
+  const std::vector<float> first(rollout.keys.begin(), rollout.keys.begin() + kKeyDim);
+  v1::RetrieveRequest in_fork = RetrieveRequest(first);
+  in_fork.set_bank("f");
+  v1::RetrieveReply got;
+  CallOk("Retrieve", in_fork, &got, Role::kReader);
+  EXPECT_EQ(got.round(), 1);
+  ASSERT_EQ(got.success().trace_id_size(), 1);
+  EXPECT_EQ(got.success().trace_id(0), e.trace_id());
+  EXPECT_EQ(got.success().progress(0), 0.0f) << "the first step, on the round-0 rule";
+  v1::RetrieveRequest in_parent = RetrieveRequest(first);
+  in_parent.set_bank("e");
+  CallOk("Retrieve", in_parent, &got, Role::kReader);
+  EXPECT_EQ(got.success().trace_id_size(), 0) << "the parent stays empty";
+}
+
 TEST(PeekEnvelopeHeaderTest, ReadsIdAndMethodWithoutParsingThePayload) {
   v1::RequestEnvelope e = Envelope("Retrieve", v1::HealthRequest(), 0x1234567890ull, 10);
   e.set_payload(std::string(100000, '\xff'));  // not a valid payload: never parsed
