@@ -27,36 +27,12 @@ struct Worker {
   std::uint64_t session_errors = 0;
   double query_seconds = 0.0;
   std::uint64_t chunk_queries = 0;
-  std::optional<guidance::Normalizer> unnormalize;  // capture mode: the flow's coordinates -> robot units
 };
 
-// Capture mode's per-episode state: the previous chunk in robot units and its head input.
-struct Capture {
-  TaskDemo trace;
-  std::vector<float> chunk;
-  std::vector<float> head;
-  // Appends the first `rows` rows of the previous chunk as executed steps.
-  void Executed(int rows, int d, int gripper_column) {
-    for (int i = 0; i < rows; ++i) {
-      const float* a = chunk.data() + static_cast<std::size_t>(i) * static_cast<std::size_t>(d);
-      trace.actions.insert(trace.actions.end(), a, a + d);
-      trace.gripper.push_back(a[gripper_column]);
-      trace.head_inputs.insert(trace.head_inputs.end(), head.begin(), head.end());
-      ++trace.length;
-    }
-  }
-};
-
-Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool record, bool capture) {
+Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool record) {
   Worker w;
   const EvalOptions& o = ctx.options;
   TF_ASSIGN_OR_RETURN(w.runner, ctx.task->NewRunner());
-  if (capture) {
-    TF_ASSIGN_OR_RETURN(guidance::Normalizer n,
-                        guidance::Normalizer::FromStats(ctx.task->normalization(), ctx.task->norm_stats(),
-                                                        ctx.task->shape().robot_dim));
-    w.unnormalize.emplace(std::move(n));
-  }
   if (spec.kind == ArmKind::kBase) {
     TF_ASSIGN_OR_RETURN(guidance::EulerSampler sampler,
                         guidance::EulerSampler::Create(spec.guidance, ctx.task->shape()));
@@ -83,14 +59,9 @@ Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool reco
 
 // One paired episode of one arm. With `label`, the recorded episode gets its terminal bit
 // from the task's own success check (the evaluator's role in SPEC §6).
-Result<TaskOutcome> RunEpisode(const EvalContext& ctx, const EpisodeKey& key, Worker& w, bool label,
-                               TaskDemo* captured) {
+Result<TaskOutcome> RunEpisode(const EpisodeKey& key, Worker& w, bool label) {
   if (w.sidecar && !w.sidecar->BeginEpisode().ok()) ++w.session_errors;  // the first query retries
-  const guidance::ChunkShape shape = ctx.task->shape();
-  const int gripper = ctx.task->gripper_column();
-  Capture cap;
   const ChunkFn source = [&](const ChunkRequest& r, float* chunk) -> Status {
-    if (captured != nullptr) cap.Executed(r.n_exec, shape.robot_dim, gripper);
     const Clock::time_point start = Clock::now();
     Status s;
     if (w.sidecar) {
@@ -104,44 +75,27 @@ Result<TaskOutcome> RunEpisode(const EvalContext& ctx, const EpisodeKey& key, Wo
     }
     w.query_seconds += std::chrono::duration<double>(Clock::now() - start).count();
     ++w.chunk_queries;
-    if (captured != nullptr && s.ok()) {
-      cap.chunk.resize(static_cast<std::size_t>(shape.horizon) * static_cast<std::size_t>(shape.robot_dim));
-      TF_RETURN_IF_ERROR(w.unnormalize->Unnormalize(chunk, static_cast<std::size_t>(shape.horizon), cap.chunk.data(),
-                                                    static_cast<std::size_t>(shape.dim)));
-      cap.head.assign(r.head_input, r.head_input + r.head_input_size);
-    }
     return s;
   };
   TF_ASSIGN_OR_RETURN(TaskOutcome outcome, w.runner->Run(key.first, key.second, source));
   if (w.sidecar && !w.sidecar->EndEpisode(outcome.executed_last).ok()) ++w.session_errors;
-  if (label && captured == nullptr && w.sidecar && !w.sidecar->LabelEpisode(outcome.success).ok()) {
-    ++w.session_errors;
-  }
-  if (captured != nullptr) {
-    cap.Executed(outcome.executed_last, shape.robot_dim, gripper);
-    cap.trace.success = outcome.success;
-    cap.trace.metadata_json = "{\"source\":\"rollout\",\"run_seed\":" + std::to_string(key.first) +
-                              ",\"episode\":" + std::to_string(key.second) + "}";
-    *captured = std::move(cap.trace);
-  }
+  if (label && w.sidecar && !w.sidecar->LabelEpisode(outcome.success).ok()) ++w.session_errors;
   return outcome;
 }
 
 }  // namespace
 
-Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round,
-                   std::vector<TaskDemo>* captured) {
+Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round) {
   const int count = static_cast<int>(ctx.episodes.size());
   const int threads = std::max(1, std::min(ctx.options.threads, count));
   const bool collect = collect_round > 0;
   const std::uint64_t first = collect ? static_cast<std::uint64_t>(collect_round) * kCollectOffset : 0;
   std::vector<Worker> workers;
   for (int i = 0; i < threads; ++i) {
-    TF_ASSIGN_OR_RETURN(Worker w, MakeWorker(ctx, spec, collect && captured == nullptr, captured != nullptr));
+    TF_ASSIGN_OR_RETURN(Worker w, MakeWorker(ctx, spec, collect));
     workers.push_back(std::move(w));
   }
   std::vector<std::optional<TaskOutcome>> outcomes(static_cast<std::size_t>(count));
-  if (captured != nullptr) captured->assign(static_cast<std::size_t>(count), TaskDemo{});
   std::atomic<int> next{0};
   std::atomic<bool> failed{false};
   std::mutex mu;
@@ -152,8 +106,7 @@ Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* resul
       if (e >= count) return;
       EpisodeKey key = ctx.episodes[static_cast<std::size_t>(e)];
       key.second += first;
-      Result<TaskOutcome> r =
-          RunEpisode(ctx, key, w, collect, captured != nullptr ? &(*captured)[static_cast<std::size_t>(e)] : nullptr);
+      Result<TaskOutcome> r = RunEpisode(key, w, collect);
       if (!r.ok()) {
         std::lock_guard<std::mutex> lock(mu);
         if (first_error.ok()) {

@@ -27,7 +27,6 @@ struct EvalContext {
   std::string endpoint;
   std::string bank;
   std::string head_fingerprint;
-  std::string head_path;  // the bank's head file (for banks the stacking arm creates)
 };
 
 // Collection rollouts of stacking round r use episode indices from r * kCollectOffset on,
@@ -36,11 +35,8 @@ inline constexpr std::uint64_t kCollectOffset = 10'000'000;
 
 // Runs the paired episodes of `spec` on options.threads workers; fills episodes, counters
 // and timing. `collect_round` > 0: instead, the collection rollouts of that stacking round,
-// recorded into the bank and labeled by the task's success check; with `captured`, they are
-// not recorded by the Sidecar but returned as traces (by episode index): per executed step
-// the robot-unit action, its gripper column and the head input of the query that made it.
-Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round = 0,
-                   std::vector<TaskDemo>* captured = nullptr);
+// recorded into the bank by the Sidecar and labeled by the task's success check.
+Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round = 0);
 
 // Imports `traces` of the task into `bank` with ImportTraces (rollout flags the robot's
 // own rollouts). INTERNAL if the server returns fewer ids than traces.

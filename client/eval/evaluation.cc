@@ -120,7 +120,6 @@ Status Evaluate(EvalContext& ctx, const std::string& workdir, EvalReport* report
   const EvalOptions& o = ctx.options;
   const std::string head_path = std::filesystem::absolute(workdir + "/retrieval_head.safetensors").string();
   TF_RETURN_IF_ERROR(ctx.task->WriteHead(head_path));
-  ctx.head_path = head_path;
 
   client::ClientOptions copts;
   copts.endpoint = ctx.endpoint;
