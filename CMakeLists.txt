@@ -97,8 +97,11 @@ add_subdirectory(server)
 traceflow_add_part(proto/openpi)
 traceflow_add_part(guidance)
 traceflow_add_part(guidance/sidecar NEEDS traceflow_guidance)
-# The mock policy and packing task: a test support library the demo and the policy server run.
-traceflow_add_part(tests/support/mock NEEDS traceflow_guidance)
+# The packing mock (mock policy, ordered-packing task, VLM states, the simulations' random
+# numbers): a simulated world like sim/mujoco_packing, run by the evaluator, the policy
+# server, the bridge and the tests. Nothing outside tests/ builds from tests/
+# (tests/source_layout_check.cmake checks it).
+traceflow_add_part(sim/packing_mock NEEDS traceflow_guidance)
 # The policy server: openpi's serving protocol with the sidecar inside.
 traceflow_add_part(guidance/serving NEEDS traceflow_sidecar traceflow_openpi_wire traceflow_mock)
 traceflow_add_part(client/admin)

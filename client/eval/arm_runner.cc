@@ -28,11 +28,11 @@ struct Worker {
   std::uint64_t session_errors = 0;
   double query_seconds = 0.0;
   std::uint64_t chunk_queries = 0;
-  std::optional<guidance::Normalizer> unnormalize;  // capture mode: the flow's coordinates -> robot units
   // Diagnostics (EvalOptions::diagnostics) of a TraceFlow arm: the unguided sampler of the
   // same noise, its chunk, and the sums over this worker's guided queries.
   std::optional<guidance::EulerSampler> reference;
   std::vector<float> reference_chunk;
+  guidance::ChunkShape shape;
   sidecar::QueryDiagnostics query;
   ArmResult::Diagnostics diagnostics;
 };
@@ -87,33 +87,10 @@ double ChunkShift(const guidance::ChunkShape& shape, const float* guided, const 
   return norm > 0.0 ? std::sqrt(diff / norm) : 0.0;
 }
 
-// Capture mode's per-episode state: the previous chunk in robot units and its head input.
-struct Capture {
-  TaskDemo trace;
-  std::vector<float> chunk;
-  std::vector<float> head;
-  // Appends the first `rows` rows of the previous chunk as executed steps.
-  void Executed(int rows, int d, int gripper_column) {
-    for (int i = 0; i < rows; ++i) {
-      const float* a = chunk.data() + static_cast<std::size_t>(i) * static_cast<std::size_t>(d);
-      trace.actions.insert(trace.actions.end(), a, a + d);
-      trace.gripper.push_back(a[gripper_column]);
-      trace.head_inputs.insert(trace.head_inputs.end(), head.begin(), head.end());
-      ++trace.length;
-    }
-  }
-};
-
-Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool record, bool capture) {
+Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool record) {
   Worker w;
   const EvalOptions& o = ctx.options;
   TF_ASSIGN_OR_RETURN(w.runner, ctx.task->NewRunner());
-  if (capture) {
-    TF_ASSIGN_OR_RETURN(guidance::Normalizer n,
-                        guidance::Normalizer::FromStats(ctx.task->normalization(), ctx.task->norm_stats(),
-                                                        ctx.task->shape().robot_dim));
-    w.unnormalize.emplace(std::move(n));
-  }
   if (spec.kind == ArmKind::kBase) {
     TF_ASSIGN_OR_RETURN(guidance::EulerSampler sampler,
                         guidance::EulerSampler::Create(spec.guidance, ctx.task->shape()));
@@ -140,21 +117,17 @@ Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool reco
     TF_ASSIGN_OR_RETURN(guidance::EulerSampler sampler,
                         guidance::EulerSampler::Create(spec.guidance, ctx.task->shape()));
     w.reference.emplace(std::move(sampler));
-    w.reference_chunk.resize(ctx.task->shape().size());
+    w.shape = ctx.task->shape();
+    w.reference_chunk.resize(w.shape.size());
   }
   return w;
 }
 
 // One paired episode of one arm. With `label`, the recorded episode gets its terminal bit
 // from the task's own success check (the evaluator's role in SPEC §6).
-Result<TaskOutcome> RunEpisode(const EvalContext& ctx, const EpisodeKey& key, Worker& w, bool label,
-                               TaskDemo* captured) {
+Result<TaskOutcome> RunEpisode(const EpisodeKey& key, Worker& w, bool label) {
   if (w.sidecar && !w.sidecar->BeginEpisode().ok()) ++w.session_errors;  // the first query retries
-  const guidance::ChunkShape shape = ctx.task->shape();
-  const int gripper = ctx.task->gripper_column();
-  Capture cap;
   const ChunkFn source = [&](const ChunkRequest& r, float* chunk) -> Status {
-    if (captured != nullptr) cap.Executed(r.n_exec, shape.robot_dim, gripper);
     const Clock::time_point start = Clock::now();
     Status s;
     if (w.sidecar) {
@@ -174,7 +147,7 @@ Result<TaskOutcome> RunEpisode(const EvalContext& ctx, const EpisodeKey& key, Wo
       AddQueryDiagnostics(w.query, &w.diagnostics);
       TF_RETURN_IF_ERROR(w.reference->Sample(*r.velocity, r.noise, nullptr, w.reference_chunk.data(), nullptr));
       ++w.diagnostics.compared;
-      w.diagnostics.chunk_shift += ChunkShift(shape, chunk, w.reference_chunk.data());
+      w.diagnostics.chunk_shift += ChunkShift(w.shape, chunk, w.reference_chunk.data());
       if (r.target) {
         const int guided = r.target(chunk), unguided = r.target(w.reference_chunk.data());
         if (guided >= 0 && unguided >= 0) {
@@ -183,44 +156,27 @@ Result<TaskOutcome> RunEpisode(const EvalContext& ctx, const EpisodeKey& key, Wo
         }
       }
     }
-    if (captured != nullptr && s.ok()) {
-      cap.chunk.resize(static_cast<std::size_t>(shape.horizon) * static_cast<std::size_t>(shape.robot_dim));
-      TF_RETURN_IF_ERROR(w.unnormalize->Unnormalize(chunk, static_cast<std::size_t>(shape.horizon), cap.chunk.data(),
-                                                    static_cast<std::size_t>(shape.dim)));
-      cap.head.assign(r.head_input, r.head_input + r.head_input_size);
-    }
     return s;
   };
   TF_ASSIGN_OR_RETURN(TaskOutcome outcome, w.runner->Run(key.first, key.second, source));
   if (w.sidecar && !w.sidecar->EndEpisode(outcome.executed_last).ok()) ++w.session_errors;
-  if (label && captured == nullptr && w.sidecar && !w.sidecar->LabelEpisode(outcome.success).ok()) {
-    ++w.session_errors;
-  }
-  if (captured != nullptr) {
-    cap.Executed(outcome.executed_last, shape.robot_dim, gripper);
-    cap.trace.success = outcome.success;
-    cap.trace.metadata_json = "{\"source\":\"rollout\",\"run_seed\":" + std::to_string(key.first) +
-                              ",\"episode\":" + std::to_string(key.second) + "}";
-    *captured = std::move(cap.trace);
-  }
+  if (label && w.sidecar && !w.sidecar->LabelEpisode(outcome.success).ok()) ++w.session_errors;
   return outcome;
 }
 
 }  // namespace
 
-Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round,
-                   std::vector<TaskDemo>* captured) {
+Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round) {
   const int count = static_cast<int>(ctx.episodes.size());
   const int threads = std::max(1, std::min(ctx.options.threads, count));
   const bool collect = collect_round > 0;
   const std::uint64_t first = collect ? static_cast<std::uint64_t>(collect_round) * kCollectOffset : 0;
   std::vector<Worker> workers;
   for (int i = 0; i < threads; ++i) {
-    TF_ASSIGN_OR_RETURN(Worker w, MakeWorker(ctx, spec, collect && captured == nullptr, captured != nullptr));
+    TF_ASSIGN_OR_RETURN(Worker w, MakeWorker(ctx, spec, collect));
     workers.push_back(std::move(w));
   }
   std::vector<std::optional<TaskOutcome>> outcomes(static_cast<std::size_t>(count));
-  if (captured != nullptr) captured->assign(static_cast<std::size_t>(count), TaskDemo{});
   std::atomic<int> next{0};
   std::atomic<bool> failed{false};
   std::mutex mu;
@@ -231,8 +187,7 @@ Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* resul
       if (e >= count) return;
       EpisodeKey key = ctx.episodes[static_cast<std::size_t>(e)];
       key.second += first;
-      Result<TaskOutcome> r =
-          RunEpisode(ctx, key, w, collect, captured != nullptr ? &(*captured)[static_cast<std::size_t>(e)] : nullptr);
+      Result<TaskOutcome> r = RunEpisode(key, w, collect);
       if (!r.ok()) {
         std::lock_guard<std::mutex> lock(mu);
         if (first_error.ok()) {
@@ -316,67 +271,38 @@ Status RunStackingArm(const ArmSpec& spec, EvalContext& context, ArmResult* resu
   copts.deadline = std::chrono::milliseconds(120000);
   TF_ASSIGN_OR_RETURN(client::TraceBankClient admin, client::TraceBankClient::Create(copts));
   // Each stacking arm grows its own branch of the round-0 bank (SPEC §6: fork), so arms
-  // never see each other's rounds.
+  // never see each other's rounds. From an empty round 0 (--demos 0) as well: the branch's
+  // first stack admits the rollouts as recorded, on the round-0 rule, and later rounds
+  // align against them (docs/stacking.md, "Empty banks").
   EvalContext ctx = context;
   static std::atomic<int> branches{0};
   ctx.bank = context.bank + "-" + spec.admission + "-" + std::to_string(branches.fetch_add(1));
-  if (context.options.demos > 0) {
-    v1::ForkBankRequest fork;
-    fork.set_bank(context.bank);
-    fork.set_round(0);
-    fork.set_new_name(ctx.bank);
-    TF_RETURN_IF_ERROR(admin.ForkBank(fork).status().WithContext("forking the round-0 bank"));
-  } else {
-    // An empty round 0: a fork could not take the first traces (its round 0 is the parent's),
-    // so the branch is a new empty bank with the same head and layout.
-    v1::CreateBankRequest create;
-    create.set_name(ctx.bank);
-    create.set_key_dim(0);
-    create.set_action_dim(ctx.task->shape().robot_dim);
-    create.set_anchor_stride(5);
-    create.set_head_path(context.head_path);
-    TF_RETURN_IF_ERROR(admin.CreateBank(create).status().WithContext("creating the empty branch"));
-  }
-  std::int64_t bank_round = 0;              // the branch's latest round
-  std::int64_t traces = context.options.demos;  // traces of the task in the branch
+  v1::ForkBankRequest fork;
+  fork.set_bank(context.bank);
+  fork.set_round(0);
+  fork.set_new_name(ctx.bank);
+  TF_RETURN_IF_ERROR(admin.ForkBank(fork).status().WithContext("forking the round-0 bank"));
+  std::int64_t bank_round = 0;  // the branch's latest round
   for (int round = 1; round <= spec.rounds; ++round) {
     // 1-2. One round of TraceFlow rollouts at the branch's latest round, recorded by the
-    //      Sidecar (or captured, from an empty bank) and labeled by the task's success check.
+    //      Sidecar and labeled by the task's success check.
     ArmResult collected;
-    std::vector<TaskDemo> captured;
-    const bool bootstrap = traces == 0;
-    TF_RETURN_IF_ERROR(RunEpisodes(ctx, spec, &collected, round, bootstrap ? &captured : nullptr)
-                           .WithContext("collecting round " + std::to_string(round)));
+    TF_RETURN_IF_ERROR(
+        RunEpisodes(ctx, spec, &collected, round).WithContext("collecting round " + std::to_string(round)));
     result->session_errors += collected.session_errors;
+    // 3. Stack a new round under the arm's admission rule.
+    v1::StackRoundRequest stack;
+    stack.set_bank(ctx.bank);
+    stack.set_rule(rule);
+    stack.set_expected_round(bank_round);
+    TF_ASSIGN_OR_RETURN(v1::StackRoundReply stacked, admin.StackRound(stack));
     int admitted = 0;
-    int labeled = 0;
-    if (bootstrap) {
-      // 3'. Nothing to align to yet: the rollouts the rule admits become the first traces.
-      std::vector<TaskDemo> admit;
-      for (TaskDemo& t : captured) {
-        ++labeled;
-        const bool ok = spec.admission == "joint" || (spec.admission == "success") == t.success;
-        if (ok && t.length > 0) admit.push_back(std::move(t));
-      }
-      TF_RETURN_IF_ERROR(ImportTaskTraces(admin, ctx.bank, *ctx.task, admit, /*rollout=*/true)
-                             .WithContext("importing round " + std::to_string(round) + " into the empty bank"));
-      admitted = static_cast<int>(admit.size());
-      traces += admitted;
-    } else {
-      // 3. Stack a new round under the arm's admission rule.
-      v1::StackRoundRequest stack;
-      stack.set_bank(ctx.bank);
-      stack.set_rule(rule);
-      stack.set_expected_round(bank_round);
-      TF_ASSIGN_OR_RETURN(v1::StackRoundReply stacked, admin.StackRound(stack));
-      for (const v1::StackedEpisode& e : stacked.episodes()) admitted += e.admitted() ? 1 : 0;
-      labeled = stacked.episodes_size();
-      if (stacked.round() != bank_round + 1) {
-        return Status::Internal("stacked round " + std::to_string(stacked.round()));
-      }
-      bank_round = stacked.round();
-      traces += admitted;
+    for (const v1::StackedEpisode& e : stacked.episodes()) admitted += e.admitted() ? 1 : 0;
+    const int labeled = stacked.episodes_size();
+    if (stacked.round() != bank_round + 1) {
+      return Status::Internal("stacked round " + std::to_string(stacked.round()));
     }
+    bank_round = stacked.round();
     // 4. The paired evaluation episodes at this round.
     ArmResult at_round;
     at_round.spec = spec;
