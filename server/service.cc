@@ -241,7 +241,12 @@ Status DoOpenSession(Env& env, const v1::OpenSessionRequest& req, v1::OpenSessio
   reply->set_episode_id(s.episode_id);
   TF_ASSIGN_OR_RETURN(const bank::BankInfo info, env.bank.GetBank(s.bank));
   reply->set_head_fingerprint(info.head_fingerprint);
-  reply->set_head_input_dim(env.bank.Head(s.bank) != nullptr ? static_cast<std::uint32_t>(info.head_input_dim) : 0u);
+  const std::shared_ptr<const bank::RetrievalHead> head = env.bank.Head(s.bank);
+  reply->set_head_input_dim(head != nullptr ? static_cast<std::uint32_t>(info.head_input_dim) : 0u);
+  reply->set_key_dim(static_cast<std::uint32_t>(info.key_dim));
+  if (head != nullptr && head->arch().input == bank::HeadInputKind::kT) {
+    reply->set_head_state_dim(static_cast<std::uint32_t>(head->arch().state_dim));
+  }
   return Status::Ok();
 }
 

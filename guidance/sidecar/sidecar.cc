@@ -160,6 +160,74 @@ Result<Sidecar> Sidecar::Create(SidecarConfig config) {
   return Sidecar(std::move(config), std::move(client), std::move(normalizer), std::move(sampler));
 }
 
+Status Sidecar::CheckKeySize(bool token, std::size_t size) const {
+  const char* what = token ? "query token" : "query head input";
+  if (size > kMaxKeyFloats) {
+    return Status::InvalidArgument(std::string(what) + " has " + std::to_string(size) + " floats, more than the " +
+                                   std::to_string(kMaxKeyFloats) + " a key may have");
+  }
+  if (!bank_known_) return Status::Ok();  // no session has told the bank's sizes yet: the bank judges
+  if (token) {
+    if (bank_key_dim_ > 0 && size != bank_key_dim_) {
+      return Status::InvalidArgument("query token has " + std::to_string(size) + " floats; bank '" + config_.bank +
+                                     "' has key_dim " + std::to_string(bank_key_dim_));
+    }
+    return Status::Ok();
+  }
+  if (bank_head_input_dim_ == 0) {
+    return Status::InvalidArgument("query head input: bank '" + config_.bank +
+                                   "' has no loaded retrieval head; send a token made by its head instead");
+  }
+  if (size == bank_head_input_dim_ || bank_key_dim_ == 0) return Status::Ok();  // (0: an older server: the bank judges)
+  if (bank_head_state_dim_ > 0 && size == bank_head_state_dim_ && config_.use_session) return Status::Ok();
+  return Status::InvalidArgument(
+      "query head input has " + std::to_string(size) + " floats; the head of bank '" + config_.bank + "' takes " +
+      std::to_string(bank_head_input_dim_) +
+      (bank_head_state_dim_ > 0 ? " (or, within a session, one state of " + std::to_string(bank_head_state_dim_) + ")"
+                                : std::string()));
+}
+
+Status Sidecar::CheckKey(const QueryInput& input) const {
+  const bool has_token = input.token != nullptr && input.token_size > 0;
+  const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
+  if (has_token == has_head) return Status::InvalidArgument("query needs exactly one of a token and a head input");
+  const float* key = has_token ? input.token : input.head_input;
+  const std::size_t n = has_token ? input.token_size : input.head_input_size;
+  const char* what = has_token ? "query token" : "query head input";
+  TF_RETURN_IF_ERROR(CheckKeySize(has_token, n));
+  TF_RETURN_IF_ERROR(CheckFinite(key, n, what));
+  double sq = 0.0;
+  for (std::size_t i = 0; i < n; ++i) sq += static_cast<double>(key[i]) * key[i];
+  if (sq == 0.0) return Status::InvalidArgument(std::string(what) + " is all zeros");
+  if (has_token) {
+    const double norm = std::sqrt(sq);
+    if (std::fabs(norm - 1.0) > kTokenNormTolerance) {
+      return Status::InvalidArgument("query token is not a unit vector (norm " + std::to_string(norm) +
+                                     ", tolerance " + std::to_string(kTokenNormTolerance) +
+                                     "); tokens come L2-normalized from the retrieval head");
+    }
+    if (bank_known_ && config_.token_fingerprint != bank_fingerprint_) {
+      return Status::InvalidArgument(
+          "query token names retrieval head '" + config_.token_fingerprint + "' but bank '" + config_.bank +
+          "' keys with head '" + bank_fingerprint_ +
+          "'; set token_fingerprint to the bank's head, or send the head input (the bank applies its head)");
+    }
+  }
+  return Status::Ok();
+}
+
+Status Sidecar::CheckInput(const QueryInput& input) const {
+  if (input.n_exec < 0) return Status::InvalidArgument("n_exec must be >= 0, got " + std::to_string(input.n_exec));
+  TF_RETURN_IF_ERROR(CheckKey(input));
+  if (input.executed_actions != nullptr) {
+    TF_RETURN_IF_ERROR(CheckFinite(input.executed_actions,
+                                   static_cast<std::size_t>(input.n_exec) *
+                                       static_cast<std::size_t>(config_.shape.robot_dim),
+                                   "executed actions"));
+  }
+  return Status::Ok();
+}
+
 Status Sidecar::OpenSession(milliseconds deadline) {
   v1::OpenSessionRequest req;
   req.set_bank(config_.bank);
@@ -190,6 +258,9 @@ Status Sidecar::OpenSession(milliseconds deadline) {
   session_round_ = reply->as_of_round();
   bank_fingerprint_ = reply->head_fingerprint();
   bank_head_input_dim_ = reply->head_input_dim();
+  bank_key_dim_ = reply->key_dim();
+  bank_head_state_dim_ = reply->head_state_dim();
+  bank_known_ = true;  // kept across episodes: a bank's sizes outlive its sessions
   if (episode_round_ < 0) episode_round_ = reply->as_of_round();
   if (req.record()) episode_id_ = reply->episode_id();
   ++counters_.sessions_opened;
@@ -205,6 +276,9 @@ void Sidecar::ResetRecording() {
   last_key_.clear();
   last_query_unusable_ = false;
   awaiting_chunk_ = false;
+  last_key_deferred_ = false;
+  good_key_.clear();
+  good_key_fingerprint_.clear();
   buffered_steps_ = 0;
   segments_.clear();
 }
@@ -239,10 +313,11 @@ void Sidecar::BufferExecuted(int n, const float* executed_actions) {
   }
   // One call's keys share one width: a key of another size (a bank whose token size
   // changed, a caller's head input that did) starts a new segment, which the bank judges.
-  if (segments_.empty() || segments_.back().is_token != last_key_is_token_ ||
-      segments_.back().fingerprint != last_key_fingerprint_ ||
+  // Rows waiting for a good key are a segment of their own (their keys are replaced alone).
+  if (segments_.empty() || last_key_deferred_ || segments_.back().deferred ||
+      segments_.back().is_token != last_key_is_token_ || segments_.back().fingerprint != last_key_fingerprint_ ||
       (segments_.back().steps > 0 && segments_.back().keys.size() != segments_.back().steps * last_key_.size())) {
-    segments_.push_back(RecordSegment{last_key_is_token_, last_key_fingerprint_, 0, {}, {}, {}});
+    segments_.push_back(RecordSegment{last_key_is_token_, last_key_fingerprint_, 0, {}, {}, {}, last_key_deferred_});
   }
   RecordSegment& seg = segments_.back();
   const std::size_t at = seg.actions.size();
@@ -265,6 +340,7 @@ void Sidecar::BufferExecuted(int n, const float* executed_actions) {
 
 Status Sidecar::FlushRecording(Clock::time_point end) {
   while (!segments_.empty() && episode_id_ != 0 && !recording_abandoned_) {
+    if (segments_.front().deferred) return Status::Ok();  // waits for a good key (KeepChunkKey, EndEpisode)
     const auto left = std::chrono::duration_cast<milliseconds>(end - Clock::now());
     if (left.count() < 1) return Status::DeadlineExceeded("no time left to record steps");
     if (breaker_open_) return SkippedStatus();  // the steps stay buffered
@@ -313,12 +389,12 @@ Status Sidecar::FlushRecording(Clock::time_point end) {
   return Status::Ok();
 }
 
-Status Sidecar::BeginEpisode(std::string_view task) {
+Status Sidecar::BeginEpisode(std::string_view task, bool open_session) {
   if (session_id_ != 0 || buffered_steps_ != 0) (void)EndEpisode();  // the old session expires on its own
   ResetRecording();
   episode_task_ = task.empty() ? config_.task : std::string(task);
   pending_n_exec_ = 0;
-  if (!config_.use_session) return Status::Ok();
+  if (!config_.use_session || !open_session) return Status::Ok();
   if (BankSkipped(/*force=*/true)) return SkippedStatus();  // the first query after the breaker closes opens it
   const Status opened = OpenSession(config_.session_deadline);
   NoteBankCall(opened, /*counts_deadline=*/false);
@@ -326,9 +402,28 @@ Status Sidecar::BeginEpisode(std::string_view task) {
 }
 
 Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
+  // Checked as Retrieve checks them, before anything changes.
+  if (final_n_exec < 0) return Status::InvalidArgument("final_n_exec must be >= 0, got " + std::to_string(final_n_exec));
+  if (executed_actions != nullptr) {
+    TF_RETURN_IF_ERROR(CheckFinite(executed_actions,
+                                   static_cast<std::size_t>(final_n_exec) *
+                                       static_cast<std::size_t>(config_.shape.robot_dim),
+                                   "executed actions"));
+  }
   pending_n_exec_ = 0;
   Status first = Status::Ok();
   BufferExecuted(final_n_exec, executed_actions);
+  // Rows still waiting for a good key: no query of the episode had one. Those whose key only
+  // the bank refused go under it (the bank judges); those whose key the check refused cannot
+  // be keyed, and the episode would have a hole.
+  for (RecordSegment& seg : segments_) {
+    if (!seg.deferred) continue;
+    if (seg.keys.empty()) {
+      AbandonRecording();
+      break;
+    }
+    seg.deferred = false;
+  }
   last_chunk_.clear();
   last_key_.clear();
   awaiting_chunk_ = false;
@@ -416,19 +511,8 @@ Status Sidecar::DecodeWindows(const v1::WindowSet& set, bool success, std::vecto
 }
 
 UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end, QueryDiagnostics* diag) {
-  // The caller's input.
+  // The caller's input passed CheckKey (RetrieveForQuery).
   const bool has_token = input.token != nullptr && input.token_size > 0;
-  const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
-  if (has_token == has_head) {
-    diag->retrieval_status = Status::InvalidArgument("query needs exactly one of a token and a head input");
-    return UnguidedReason::kInvalidInput;
-  }
-  const Status finite = has_token ? CheckFinite(input.token, input.token_size, "query token")
-                                  : CheckFinite(input.head_input, input.head_input_size, "query head input");
-  if (!finite.ok()) {
-    diag->retrieval_status = finite;
-    return UnguidedReason::kInvalidInput;
-  }
   if (BankSkipped()) {  // the breaker is open: unguided at once, n_exec accumulates as for a miss
     ++counters_.breaker_skips;
     diag->retrieval_status = SkippedStatus();
@@ -453,6 +537,12 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
       account();
       diag->retrieval_status = opened;
       return counters_.bad_replies != bad_before ? UnguidedReason::kBadReply : Classify(opened);
+    }
+    // The session told the bank's sizes: a key the check could not judge before is judged now.
+    if (Status fits = CheckKey(input); !fits.ok()) {
+      account();
+      diag->retrieval_status = fits;
+      return UnguidedReason::kInvalidInput;
     }
   }
 
@@ -501,7 +591,11 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
   }
   if (!reply.ok()) {
     diag->retrieval_status = reply.status();
-    if (reply.status().code() == StatusCode::kNotFound && config_.use_session) {
+    const StatusCode code = reply.status().code();
+    // A refusal of the request itself, for a reason the key check could not see: this key
+    // is not recorded (KeepChunkKey).
+    key_refused_ = code == StatusCode::kInvalidArgument || code == StatusCode::kFailedPrecondition;
+    if (code == StatusCode::kNotFound && config_.use_session) {
       session_id_ = 0;  // reopened at the next query; its n_exec still accumulates
       session_round_ = -1;
       return UnguidedReason::kSessionLost;
@@ -549,19 +643,27 @@ UnguidedReason Sidecar::RetrieveForQuery(const QueryInput& input, Clock::time_po
   ++counters_.queries;
 
   UnguidedReason reason;
+  bool key_ok = false;  // this query's key may key its chunk's rows
+  key_refused_ = false;
   if (input.n_exec < 0) {
     diag.retrieval_status =
         Status::InvalidArgument("n_exec must be >= 0, got " + std::to_string(input.n_exec));
     reason = UnguidedReason::kInvalidInput;
   } else {
+    // The previous chunk's executed rows are keyed by the previous query: recorded whatever
+    // this query's key is.
     pending_n_exec_ = static_cast<int>(std::min<std::int64_t>(std::int64_t{pending_n_exec_} + input.n_exec,
                                                               std::numeric_limits<std::int32_t>::max()));
     BufferExecuted(input.n_exec, input.executed_actions);
-    if (config_.guidance.k_pos == 0 && config_.guidance.k_neg == 0) {
+    if (Status key = CheckKey(input); !key.ok()) {
+      diag.retrieval_status = key;  // nothing of this key is sent; the query runs unguided
+      reason = UnguidedReason::kInvalidInput;
+    } else if (config_.guidance.k_pos == 0 && config_.guidance.k_neg == 0) {
       reason = UnguidedReason::kDisabled;
     } else {
       reason = Retrieve(input, end, &diag);
     }
+    key_ok = reason != UnguidedReason::kInvalidInput && !key_refused_;
   }
 
   field->reset();
@@ -585,42 +687,73 @@ UnguidedReason Sidecar::RetrieveForQuery(const QueryInput& input, Clock::time_po
     ++counters_.unguided[static_cast<int>(reason)];
   }
 
+  // This query's key keys the first n_exec rows of the chunk it produces (CommitChunk), the
+  // next query's steps; rows that waited for a good key take it now.
+  awaiting_chunk_ = input.n_exec >= 0;
+  KeepChunkKey(input, key_ok, diag);
+
   // Recording rides on what is left of this query's budget; what does not fit stays
   // buffered for the next query (RecordSteps is idempotent per first step).
-  if (Recording() && reason != UnguidedReason::kInvalidInput) (void)FlushRecording(end);
-
-  // This query's key: the first n_exec rows of the chunk it produces (CommitChunk) are the
-  // next query's steps. Keys: the caller's token; or a head input as it is when it is the
-  // head's full input, whether the bank answered or not, so that every step of an episode
-  // is keyed the same way (the bank stores head inputs on every step of an episode or on
-  // none, and keys them with its head); or, for one state of a T-input head (which the bank
-  // cannot key again alone), the token the bank made from it, else the raw state.
-  const bool has_token = input.token != nullptr && input.token_size > 0;
-  const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
-  awaiting_chunk_ = has_token != has_head && reason != UnguidedReason::kInvalidInput;
-  if (Recording()) {
-    last_chunk_.clear();
-    last_key_.clear();
-    last_query_unusable_ = true;  // until the chunk comes
-    if (awaiting_chunk_) {
-      const bool full_head_input =
-          has_head && bank_head_input_dim_ > 0 && input.head_input_size == bank_head_input_dim_;
-      if (has_token) {
-        last_key_is_token_ = true;
-        last_key_fingerprint_ = config_.token_fingerprint;
-        last_key_.assign(input.token, input.token + input.token_size);
-      } else if (!full_head_input && !diag.token.empty() && !bank_fingerprint_.empty()) {
-        last_key_is_token_ = true;
-        last_key_fingerprint_ = bank_fingerprint_;
-        last_key_ = diag.token;
-      } else {
-        last_key_is_token_ = false;
-        last_key_fingerprint_.clear();
-        last_key_.assign(input.head_input, input.head_input + input.head_input_size);
-      }
-    }
-  }
+  if (Recording() && input.n_exec >= 0) (void)FlushRecording(end);
   return reason;
+}
+
+void Sidecar::KeepChunkKey(const QueryInput& input, bool key_ok, const QueryDiagnostics& diag) {
+  if (!Recording()) return;
+  last_chunk_.clear();
+  last_key_.clear();
+  last_key_deferred_ = false;
+  last_query_unusable_ = true;  // until the chunk comes
+  if (!awaiting_chunk_) return;
+  // The query's own key: the caller's token; or a head input as it is when it is the head's
+  // full input, whether the bank answered or not, so that every step of an episode is keyed
+  // the same way (the bank stores head inputs on every step of an episode or on none, and
+  // keys them with its head); or, for one state of a T-input head (which the bank cannot key
+  // again alone), the token the bank made from it, else the raw state.
+  auto own_key = [&] {
+    const bool has_token = input.token != nullptr && input.token_size > 0;
+    const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
+    if (has_token == has_head) return;  // no key of its own (the check refused it)
+    const bool full_head_input = has_head && bank_head_input_dim_ > 0 && input.head_input_size == bank_head_input_dim_;
+    if (has_token) {
+      last_key_is_token_ = true;
+      last_key_fingerprint_ = config_.token_fingerprint;
+      last_key_.assign(input.token, input.token + input.token_size);
+    } else if (!full_head_input && !diag.token.empty() && !bank_fingerprint_.empty()) {
+      last_key_is_token_ = true;
+      last_key_fingerprint_ = bank_fingerprint_;
+      last_key_ = diag.token;
+    } else {
+      last_key_is_token_ = false;
+      last_key_fingerprint_.clear();
+      last_key_.assign(input.head_input, input.head_input + input.head_input_size);
+    }
+  };
+  if (key_ok) {
+    own_key();
+    good_key_ = last_key_;
+    good_key_is_token_ = last_key_is_token_;
+    good_key_fingerprint_ = last_key_fingerprint_;
+    for (RecordSegment& seg : segments_) {
+      if (!seg.deferred) continue;
+      seg.deferred = false;
+      seg.is_token = good_key_is_token_;
+      seg.fingerprint = good_key_fingerprint_;
+      seg.keys.clear();
+      for (std::size_t i = 0; i < seg.steps; ++i) seg.keys.insert(seg.keys.end(), good_key_.begin(), good_key_.end());
+    }
+  } else if (!good_key_.empty()) {
+    // Refused (by the check or by the bank): the rows are recorded under the episode's last
+    // good key, that of the chunk before (docs/sidecar.md, "Key checks").
+    last_key_ = good_key_;
+    last_key_is_token_ = good_key_is_token_;
+    last_key_fingerprint_ = good_key_fingerprint_;
+  } else {
+    // No good key yet in this episode: the rows wait for the next one. A key the bank refused
+    // is kept as their key of last resort (EndEpisode); one the check refused is not.
+    last_key_deferred_ = true;
+    if (key_refused_) own_key();
+  }
 }
 
 Status Sidecar::CommitChunk(const float* chunk) {
@@ -652,18 +785,7 @@ Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& veloc
 
 Status Sidecar::Retrieve(const QueryInput& input, RetrievalResult* out) {
   // Unusable input is refused before anything changes (Query instead runs it unguided).
-  if (input.n_exec < 0) return Status::InvalidArgument("n_exec must be >= 0, got " + std::to_string(input.n_exec));
-  const bool has_token = input.token != nullptr && input.token_size > 0;
-  const bool has_head = input.head_input != nullptr && input.head_input_size > 0;
-  if (has_token == has_head) return Status::InvalidArgument("query needs exactly one of a token and a head input");
-  TF_RETURN_IF_ERROR(has_token ? CheckFinite(input.token, input.token_size, "query token")
-                               : CheckFinite(input.head_input, input.head_input_size, "query head input"));
-  if (input.executed_actions != nullptr) {
-    TF_RETURN_IF_ERROR(CheckFinite(input.executed_actions,
-                                   static_cast<std::size_t>(input.n_exec) *
-                                       static_cast<std::size_t>(config_.shape.robot_dim),
-                                   "executed actions"));
-  }
+  TF_RETURN_IF_ERROR(CheckInput(input));
   const auto t0 = Clock::now();
   std::optional<guidance::GuidanceField> field;
   QueryDiagnostics& diag = out->diagnostics;

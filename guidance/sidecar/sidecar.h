@@ -44,7 +44,7 @@ enum class UnguidedReason : int {
   kBankError,     // the bank answered with an error status
   kSessionLost,   // the bank no longer knows the session (expired, server restarted): reopened next query
   kBadReply,      // the reply did not fit the request or the chunk (docs/sidecar.md, "Reply checks")
-  kInvalidInput,  // the caller's token / head input was unusable (empty, both set, non-finite)
+  kInvalidInput,  // the caller's input failed the key check (docs/sidecar.md, "Key checks")
 };
 inline constexpr int kUnguidedReasonCount = 9;
 
@@ -97,6 +97,12 @@ struct RetrievalResult {
   std::vector<float> failure_log_weights;   // failure_count
 };
 
+// The largest key (token or head input) a query may carry, in floats: a bank's key_dim is at
+// most this (server/service.cc). Larger keys are refused before any conversion or I/O.
+inline constexpr std::size_t kMaxKeyFloats = std::size_t{1} << 20;
+// How far a token's L2 norm may be from 1 (the bank's own tolerance, bank/trace_bank_impl.cc).
+inline constexpr double kTokenNormTolerance = 1e-3;
+
 // Counters since the sidecar was created.
 struct SidecarCounters {
   std::uint64_t queries = 0;
@@ -128,12 +134,17 @@ class Sidecar {
   // Starts an episode: closes a session still open, then opens one for `task` (empty: the
   // config's task) within session_deadline. On failure the error is returned and the
   // sidecar stays usable: the next query tries to open the session inside its own budget.
-  Status BeginEpisode(std::string_view task = {});
+  // With `open_session` false nothing waits on the bank: the episode's first query opens the
+  // session inside its own deadline (and runs unguided if it cannot), so a runtime that
+  // begins episodes inside a query keeps that query's deadline (docs/sidecar.md, "Timing").
+  Status BeginEpisode(std::string_view task = {}, bool open_session = true);
   // Ends the episode: records the last chunk's executed steps (`final_n_exec` rows of it, or
   // `executed_actions`), flushes what is still buffered and closes the session, each within
   // session_deadline. The session is forgotten whatever the answer (it would expire on the
   // server after its idle TTL anyway); the episode stays pending on the bank until labeled.
   // Returns the first error (a flush that failed means steps are missing from the episode).
+  // Unusable input (final_n_exec < 0, NaN/Inf in executed_actions) is INVALID_ARGUMENT and
+  // changes nothing, as for Retrieve: the episode stays open.
   Status EndEpisode(int final_n_exec = 0, const float* executed_actions = nullptr);
 
   // Labels the last episode with its terminal bit (FinishEpisode, within session_deadline).
@@ -159,10 +170,19 @@ class Sidecar {
   // everything Query does before sampling, through the same code (n_exec reported, the
   // previous chunk's executed rows recorded, retrieval and recording within the deadline,
   // counters); an unguided query is OK with its reason in the diagnostics. Unusable input
-  // (n_exec < 0, none or both of token and head input, NaN/Inf in them or in
-  // executed_actions) is INVALID_ARGUMENT and changes nothing: nothing counted, sent or
-  // recorded.
+  // (CheckInput) is INVALID_ARGUMENT and changes nothing: nothing counted, sent or recorded.
   Status Retrieve(const QueryInput& input, RetrievalResult* out);
+  // The check every query's input passes before anything is sent or recorded (docs/sidecar.md,
+  // "Key checks"): n_exec >= 0; exactly one of a token and a head input; its size (at most
+  // kMaxKeyFloats; once a session has told the bank's sizes, the bank's key_dim for a token,
+  // its head's full input or, in a session, one state of a T-input head); finite; not all
+  // zero; a token of unit norm (|‖z‖ − 1| <= kTokenNormTolerance) naming the bank's head
+  // fingerprint; a head input only to a bank whose head is loaded; executed_actions finite.
+  // INVALID_ARGUMENT naming the field. Reads no socket.
+  Status CheckInput(const QueryInput& input) const;
+  // The size part of the key check alone, for a binding that refuses an oversized array
+  // before it converts it.
+  Status CheckKeySize(bool token, std::size_t size) const;
   // Hands back the chunk (H×d, normalized) the caller produced for the last Retrieve: its
   // first n_exec rows are the steps the next query records, as Query does with its own
   // chunk. A Retrieve left without one makes the next query's executed steps unknown (the
@@ -229,6 +249,12 @@ class Sidecar {
   bool Recording() const { return config_.record && config_.use_session; }
   // Appends n executed steps of the previous chunk to the buffer.
   void BufferExecuted(int n, const float* executed_actions);
+  // The key check without n_exec and executed_actions.
+  Status CheckKey(const QueryInput& input) const;
+  // Picks the key the chunk of this query is recorded under (docs/sidecar.md, "Key checks"):
+  // its own, the episode's last good key when the sidecar or the bank refused it, or none
+  // yet (the rows wait for the next good key).
+  void KeepChunkKey(const QueryInput& input, bool key_ok, const QueryDiagnostics& diag);
   // Sends the buffered steps if an episode exists and time remains before `end`.
   Status FlushRecording(std::chrono::steady_clock::time_point end);
   void ResetRecording();
@@ -241,12 +267,20 @@ class Sidecar {
     std::vector<float> actions;  // steps × d_robot, robot units
     std::vector<float> keys;     // steps × (token or head-input size)
     std::vector<float> gripper;  // steps values when gripper_column >= 0, else empty
+    // The key of these rows was refused and the episode had no good key yet: they wait for
+    // the next good key (keys then replaced). `keys` holds their own key when the bank refused
+    // it (recorded as is if none comes), and is empty when the sidecar did.
+    bool deferred = false;
   };
   std::int64_t episode_id_ = 0;
   std::int64_t episode_round_ = -1;     // the round the episode's first session saw
   std::int64_t session_round_ = -1;     // the round the open session sees; -1 when none
   std::string bank_fingerprint_;        // the bank's head, from OpenSession
   std::uint32_t bank_head_input_dim_ = 0;  // its full input's floats (0: no head loaded), from OpenSession
+  std::uint32_t bank_key_dim_ = 0;         // its token size (0: a server that does not say)
+  std::uint32_t bank_head_state_dim_ = 0;  // one state of its T-input head (0: none or S input)
+  bool bank_known_ = false;                // an OpenSession has answered: the key check is complete
+  bool key_refused_ = false;               // the bank refused this query's key (INVALID_ARGUMENT, FAILED_PRECONDITION)
   std::int64_t recorded_steps_ = 0;
   bool recording_abandoned_ = false;
   std::vector<float> last_chunk_;       // H × d, normalized; empty: the next steps cannot be keyed
@@ -255,6 +289,11 @@ class Sidecar {
   bool awaiting_chunk_ = false;         // a usable query's key is kept; CommitChunk takes its chunk
   bool last_key_is_token_ = true;
   std::string last_key_fingerprint_;
+  bool last_key_deferred_ = false;      // last_key_ is not a good key: the rows wait (RecordSegment::deferred)
+  // The episode's last key that passed the check and that the bank did not refuse.
+  std::vector<float> good_key_;
+  bool good_key_is_token_ = true;
+  std::string good_key_fingerprint_;
   std::size_t buffered_steps_ = 0;
   std::vector<RecordSegment> segments_;
 };

@@ -344,6 +344,58 @@ TEST_F(SidecarRecordingTest, EveryExecutedStepIsRecordedUnnormalizedAndKeyedByIt
   EXPECT_EQ(EpisodeById(episode)->length(), total) << "the old episode is untouched";
 }
 
+// Issue 25: a bad key (norm 2, a unit token of the wrong size) mid-episode was sent, refused
+// by the bank, its chunk's rows recorded under it, refused again, and the recording
+// abandoned (3 of 8 rows stored). Now the key check refuses it before anything is sent
+// (invalid_input, not a miss), the query runs unguided, and its chunk's rows are recorded
+// under the episode's last good key. EndEpisode with NaN executed actions changes nothing.
+TEST_F(SidecarRecordingTest, ABadKeyMidEpisodeCostsNoExecutedStep) {
+  ASSERT_TRUE(sqlite_.ok()) << "libsqlite3.so.0: " << dlerror();
+  Sidecar sidecar = Make(Config(server_->endpoint()));
+  ASSERT_TRUE(sidecar.BeginEpisode().ok());
+  const std::int64_t episode = sidecar.episode_id();
+  ASSERT_NE(episode, 0);
+  const std::vector<float> norm2 = {2.0f, 0.0f, 0.0f, 0.0f};
+  const std::vector<float> short_unit = {0.6f, 0.8f, 0.0f};  // the bank's key_dim is 4
+  std::vector<float> chunk(kShape.size());
+  const std::vector<float> noise = Noise(7);
+  for (int k = 0; k < 5; ++k) {
+    const std::vector<float> good = Key(k);
+    const std::vector<float>& token = k == 2 ? norm2 : k == 3 ? short_unit : good;
+    QueryInput in;
+    in.token = token.data();
+    in.token_size = token.size();
+    in.n_exec = k == 0 ? 0 : 2;
+    QueryDiagnostics diag;
+    ASSERT_TRUE(sidecar.Query(in, PointMass(0.1f), noise.data(), chunk.data(), &diag).ok());
+    const bool bad = k == 2 || k == 3;
+    EXPECT_EQ(diag.guided, !bad) << "query " << k << ": " << diag.retrieval_status.ToString();
+    if (bad) {
+      EXPECT_EQ(diag.reason, UnguidedReason::kInvalidInput) << "query " << k;
+      EXPECT_EQ(diag.retrieval_status.code(), StatusCode::kInvalidArgument) << "query " << k;
+    }
+  }
+  EXPECT_EQ(sidecar.counters().misses(), 0u) << "a bad key is not the bank's fault";
+  EXPECT_EQ(sidecar.counters().count(UnguidedReason::kInvalidInput), 2u);
+  std::vector<float> nan_rows(2 * static_cast<std::size_t>(kShape.robot_dim), 0.1f);
+  nan_rows[3] = NAN;
+  EXPECT_EQ(sidecar.EndEpisode(2, nan_rows.data()).code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(sidecar.session_id(), 0u) << "a refused EndEpisode leaves the episode open";
+  ASSERT_TRUE(sidecar.EndEpisode(2).ok());
+  EXPECT_EQ(sidecar.counters().episodes_abandoned, 0u);
+  EXPECT_EQ(sidecar.recorded_steps(), 10);
+  const StoredSteps stored = sqlite_.ReadEpisode(server_->db(), episode);
+  ASSERT_TRUE(stored.error.empty()) << stored.error;
+  ASSERT_EQ(stored.steps.size(), 10u) << "every executed row is stored";
+  // Rows of chunks 0, 1 are keyed by their queries; those of the refused queries 2 and 3 by
+  // the last good key, query 1's; those of chunk 4 by query 4.
+  const int key_of_chunk[] = {0, 1, 1, 1, 4};
+  for (std::size_t j = 0; j < stored.steps.size(); ++j) {
+    EXPECT_EQ(stored.keys[j], Key(key_of_chunk[j / 2])) << "step " << j;
+  }
+  EXPECT_TRUE(sidecar.LabelEpisode(true).ok());
+}
+
 TEST_F(SidecarRecordingTest, ExecutedActionsAreRecordedExactlyAsTheRobotReportsThem) {
   ASSERT_TRUE(sqlite_.ok());
   Sidecar sidecar = Make(Config(server_->endpoint()));

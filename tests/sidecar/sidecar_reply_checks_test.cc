@@ -96,6 +96,7 @@ SidecarConfig Config(const std::string& endpoint) {
   c.shape = kShape;
   c.guidance.k_pos = 2;
   c.guidance.k_neg = 1;
+  c.token_fingerprint = "head-a";  // the bank's head (OpenSession): its tokens must name it (SPEC §8)
   return c;
 }
 

@@ -3,7 +3,10 @@
 // with (a field built from them and the same sampler give Query's chunk bit for bit), the
 // prior log-weights follow SPEC §2, unusable input is refused with nothing sent, counted or
 // recorded, and a committed chunk's first n_exec rows are recorded exactly as Query's own.
+#include <chrono>
 #include <cmath>
+#include <string>
+#include <string_view>
 #include <vector>
 
 #include <gtest/gtest.h>
@@ -235,6 +238,173 @@ TEST(SidecarSplit, CommittedChunksAreRecordedLikeQueryChunks) {
   ASSERT_TRUE(split.Retrieve(Token(2), &r).ok());
   EXPECT_EQ(split.counters().episodes_abandoned, 1u);
   EXPECT_EQ(split.recorded_steps(), 3);
+}
+
+}  // namespace
+}  // namespace traceflow::sidecar
+
+namespace traceflow::sidecar {
+namespace {
+
+// A bank whose OpenSession tells its sizes and head (key_dim 3, a loaded S-input head of 6
+// inputs), as the real server does: the sidecar's key check refuses what the bank would.
+const std::string kHeadFingerprint(64, 'a');
+
+FakeAction BankWithHead(const v1::RequestEnvelope& req) {
+  if (req.method().ends_with("/OpenSession")) {
+    v1::OpenSessionReply r;
+    r.set_session_id(42);
+    r.set_episode_id(5);
+    r.set_as_of_round(3);
+    r.set_head_fingerprint(kHeadFingerprint);
+    r.set_head_input_dim(6);
+    r.set_key_dim(3);
+    return Answer(req, r);
+  }
+  return Bank(req);
+}
+
+TEST(SidecarKeyCheck, KeysTheBankWouldRefuseAreRefusedBeforeAnythingIsSent) {
+  FakeServer server([](const v1::RequestEnvelope& r, int) { return BankWithHead(r); });
+  SidecarConfig c = Config(server.endpoint());
+  c.token_fingerprint = kHeadFingerprint;
+  Sidecar sidecar = MakeSidecar(c);
+  ASSERT_TRUE(sidecar.BeginEpisode().ok());
+  RetrievalResult r;
+  ASSERT_TRUE(sidecar.Retrieve(Token(0), &r).ok());
+  ASSERT_TRUE(r.diagnostics.guided);
+  std::vector<float> chunk(kShape.size(), 0.5f);
+  ASSERT_TRUE(sidecar.CommitChunk(chunk.data()).ok());
+  const std::size_t sent = server.requests().size();
+
+  auto refused = [&](std::vector<float> key, bool token, const std::string& what) {
+    QueryInput in;
+    (token ? in.token : in.head_input) = key.data();
+    (token ? in.token_size : in.head_input_size) = key.size();
+    in.n_exec = 2;
+    const Status s = sidecar.Retrieve(in, &r);
+    EXPECT_EQ(s.code(), StatusCode::kInvalidArgument) << what << ": " << s.ToString();
+  };
+  refused({0.606f, 0.808f, 0.0f}, true, "norm 1.01");
+  refused({1.2f, 1.6f, 0.0f}, true, "norm 2");
+  refused({0.0f, 0.0f, 0.0f}, true, "zero token");
+  refused({0.6f, 0.8f}, true, "token of 2 floats, key_dim 3");
+  refused({0.6f, 0.0f, 0.8f, 0.0f}, true, "unit token of 4 floats");
+  refused({1, 2, 3, 4, 5}, false, "head input of 5 floats, the head takes 6");
+  refused({0, 0, 0, 0, 0, 0}, false, "zero head input");
+  refused(std::vector<float>(std::size_t{1} << 20, 1e-3f), true, "1M floats");
+  refused(std::vector<float>(kMaxKeyFloats + 1, 1.0f), false, "above kMaxKeyFloats");
+  EXPECT_EQ(server.requests().size(), sent) << "nothing is sent for a refused key";
+  EXPECT_EQ(sidecar.counters().queries, 1u) << "nothing is counted";
+  EXPECT_EQ(sidecar.counters().misses(), 0u);
+
+  // A token that names no head (or another) is refused by a bank with a head (SPEC §8).
+  c.token_fingerprint.clear();
+  Sidecar unnamed = MakeSidecar(c);
+  ASSERT_TRUE(unnamed.BeginEpisode().ok());
+  EXPECT_EQ(unnamed.Retrieve(Token(0), &r).code(), StatusCode::kInvalidArgument);
+  // ... which takes the head input it applies itself.
+  const std::vector<float> head = {1, 2, 3, 4, 5, 6};
+  QueryInput h;
+  h.head_input = head.data();
+  h.head_input_size = head.size();
+  ASSERT_TRUE(unnamed.Retrieve(h, &r).ok());
+  EXPECT_TRUE(r.diagnostics.guided);
+
+  // The recording went on: the committed chunk's rows are recorded by the next good query.
+  ASSERT_TRUE(sidecar.Retrieve(Token(2), &r).ok());
+  EXPECT_EQ(sidecar.recorded_steps(), 2);
+  EXPECT_EQ(sidecar.counters().episodes_abandoned, 0u);
+}
+
+TEST(SidecarKeyCheck, AnOversizedKeyIsRefusedInMicroseconds) {
+  FakeServer server([](const v1::RequestEnvelope& r, int) { return BankWithHead(r); });
+  SidecarConfig c = Config(server.endpoint());
+  c.token_fingerprint = kHeadFingerprint;
+  Sidecar sidecar = MakeSidecar(c);
+  ASSERT_TRUE(sidecar.BeginEpisode().ok());
+  std::vector<float> big(2 * kMaxKeyFloats, 1e-3f);
+  RetrievalResult r;
+  for (std::size_t size : {std::size_t{1} << 20, big.size()}) {
+    QueryInput in;
+    in.token = big.data();
+    in.token_size = size;
+    const auto t0 = std::chrono::steady_clock::now();
+    EXPECT_EQ(sidecar.Retrieve(in, &r).code(), StatusCode::kInvalidArgument);
+    const auto us = std::chrono::duration_cast<std::chrono::microseconds>(std::chrono::steady_clock::now() - t0);
+    EXPECT_LT(us.count(), 1000) << size << " floats: checked before any conversion or I/O";
+  }
+}
+
+// A bank that refuses the key {0.8, 0.6, 0} for a reason the sidecar cannot see (its
+// Retrieve and RecordSteps answer INVALID_ARGUMENT for it), and records what it is sent.
+FakeAction PickyBank(const v1::RequestEnvelope& req) {
+  auto holds_refused = [](const v1::Tensor& t) {
+    auto v = proto::DecodeTensor(t, "keys");
+    if (!v.ok()) return false;
+    for (std::size_t i = 0; i + 2 < v->values.size(); i += 3) {
+      if (v->values[i] == 0.8f && v->values[i + 1] == 0.6f) return true;
+    }
+    return false;
+  };
+  if (req.method().ends_with("/Retrieve")) {
+    v1::RetrieveRequest in;
+    in.ParseFromString(req.payload());
+    if (holds_refused(in.token())) return ErrorReply(req, v1::INVALID_ARGUMENT, "fake: this key is refused");
+  }
+  if (req.method().ends_with("/RecordSteps")) {
+    v1::RecordStepsRequest in;
+    in.ParseFromString(req.payload());
+    if (holds_refused(in.keys())) return ErrorReply(req, v1::INVALID_ARGUMENT, "fake: this key is refused");
+  }
+  return Bank(req);
+}
+
+// The keys of every step the fake bank was sent, in order (one key per row).
+std::vector<std::vector<float>> RecordedKeys(const FakeServer& server) {
+  std::vector<std::vector<float>> out;
+  for (const auto& req : server.requests()) {
+    if (!req.envelope.method().ends_with("/RecordSteps")) continue;
+    v1::RecordStepsRequest in;
+    if (!in.ParseFromString(req.envelope.payload())) continue;
+    auto keys = proto::DecodeTensor(in.keys(), "keys");
+    if (!keys.ok()) continue;
+    const std::size_t n = static_cast<std::size_t>(in.actions().shape(0));
+    if (static_cast<std::int64_t>(out.size()) != in.first_step()) continue;  // a retry
+    for (std::size_t i = 0; i < n; ++i) {
+      out.emplace_back(keys->values.begin() + static_cast<std::ptrdiff_t>(i * 3),
+                       keys->values.begin() + static_cast<std::ptrdiff_t>(i * 3 + 3));
+    }
+  }
+  return out;
+}
+
+TEST(SidecarKeyCheck, AKeyTheBankRefusesCostsNoExecutedStep) {
+  const std::vector<float> refused = {0.8f, 0.6f, 0.0f};
+  QueryInput bad = Token(2);
+  bad.token = refused.data();
+  for (bool refused_first : {false, true}) {
+    SCOPED_TRACE(refused_first ? "the episode's first key is refused" : "a key mid-episode is refused");
+    FakeServer server([](const v1::RequestEnvelope& r, int) { return PickyBank(r); });
+    Sidecar sidecar = MakeSidecar(Config(server.endpoint()));
+    ASSERT_TRUE(sidecar.BeginEpisode().ok());
+    std::vector<float> chunk(kShape.size(), 0.5f);
+    RetrievalResult r;
+    // Queries: good, refused, good, good (or refused, good, good, good); 2 rows executed each.
+    for (int q = 0; q < 4; ++q) {
+      QueryInput in = (q == (refused_first ? 0 : 1)) ? bad : Token(q == 0 ? 0 : 2);
+      in.n_exec = q == 0 ? 0 : 2;
+      ASSERT_TRUE(sidecar.Retrieve(in, &r).ok());
+      EXPECT_EQ(r.diagnostics.guided, q != (refused_first ? 0 : 1)) << "query " << q;
+      ASSERT_TRUE(sidecar.CommitChunk(chunk.data()).ok());
+    }
+    ASSERT_TRUE(sidecar.EndEpisode(2).ok());
+    EXPECT_EQ(sidecar.counters().episodes_abandoned, 0u);
+    EXPECT_EQ(sidecar.recorded_steps(), 8) << "every executed row is recorded";
+    const auto keys = RecordedKeys(server);
+    ASSERT_EQ(keys.size(), 8u);
+    for (const auto& k : keys) EXPECT_EQ(k, kToken) << "no row is keyed by the refused key";
+  }
 }
 
 }  // namespace

@@ -436,14 +436,28 @@ TEST(Sidecar, BadInputRunsUnguidedAndAsksNothing) {
   EXPECT_EQ(server.requests().size(), 0u);
   EXPECT_EQ(sidecar.counters().misses(), 0u);
   EXPECT_EQ(sidecar.counters().count(UnguidedReason::kInvalidInput), 4u);
-  // A head input goes out as head_input, not token.
+  // A head input goes out as head_input, not token, to a bank whose head is loaded (a bank
+  // without one refuses head inputs: the key check refuses them first, docs/sidecar.md).
+  FakeServer with_head([](const v1::RequestEnvelope& r, int) {
+    if (!r.method().ends_with("/OpenSession")) return GoodBank(r);
+    v1::OpenSessionReply o;
+    o.set_session_id(42);
+    o.set_as_of_round(2);
+    o.set_head_fingerprint(std::string(64, 'a'));
+    o.set_head_input_dim(3);
+    o.set_key_dim(3);
+    return Answer(r, o);
+  });
+  Sidecar headed = MakeSidecar(Config(with_head.endpoint()));
   QueryInput head;
   head.head_input = kToken.data();
   head.head_input_size = kToken.size();
   ASSERT_TRUE(sidecar.Query(head, PointMass(base), noise.data(), chunk.data(), &diag).ok());
-  EXPECT_TRUE(diag.guided);
+  EXPECT_EQ(diag.reason, UnguidedReason::kInvalidInput) << "the bank has no head";
+  ASSERT_TRUE(headed.Query(head, PointMass(base), noise.data(), chunk.data(), &diag).ok());
+  EXPECT_TRUE(diag.guided) << diag.retrieval_status.ToString();
   v1::RetrieveRequest sent;
-  ASSERT_TRUE(sent.ParseFromString(server.requests().back().envelope.payload()));
+  ASSERT_TRUE(sent.ParseFromString(with_head.requests().back().envelope.payload()));
   EXPECT_FALSE(sent.has_token());
   EXPECT_EQ(sent.head_input().shape(0), 3);
 }
