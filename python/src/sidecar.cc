@@ -35,7 +35,34 @@ struct Input {
   QueryInput in;
 };
 
-Input MakeInput(const Sidecar& s, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions) {
+// Refuses a key of the wrong size before it is converted (an oversized array costs no copy):
+// the size of an array or a sequence is read without touching its elements.
+void PreCheckKeySize(PySidecar& self, py::handle key, bool token) {
+  if (key.is_none()) return;
+  py::ssize_t n = -1;
+  if (py::isinstance<py::array>(key)) {
+    n = py::reinterpret_borrow<py::array>(key).size();
+  } else if (PySequence_Check(key.ptr()) && !py::isinstance<py::str>(key) && !py::isinstance<py::bytes>(key)) {
+    n = PySequence_Size(key.ptr());
+    if (n < 0) {
+      PyErr_Clear();
+      return;  // the conversion says what is wrong
+    }
+  }
+  if (n < 0) return;
+  Status s;
+  {
+    py::gil_scoped_release release;  // the lock may be held by a call waiting on the bank
+    std::lock_guard<std::mutex> lock(self.mu);
+    s = self.sidecar->CheckKeySize(token, static_cast<std::size_t>(n));
+  }
+  ThrowIfError(s);
+}
+
+Input MakeInput(PySidecar& self, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions) {
+  const Sidecar& s = *self.sidecar;
+  PreCheckKeySize(self, token, true);
+  PreCheckKeySize(self, head_input, false);
   Input x;
   if (!token.is_none()) {
     x.token = ShapedArray(token, {-1}, "token");
@@ -179,16 +206,16 @@ void BindSidecar(py::module_& m) {
           py::arg("text"), py::arg("base_dir") = ".")
       .def(
           "begin_episode",
-          [](PySidecar& self, const std::string& task) {
+          [](PySidecar& self, const std::string& task, bool open_session) {
             Status s;
             {
               py::gil_scoped_release release;
               std::lock_guard<std::mutex> lock(self.mu);
-              s = self.sidecar->BeginEpisode(task);
+              s = self.sidecar->BeginEpisode(task, open_session);
             }
             ThrowIfError(s);
           },
-          py::arg("task") = "")
+          py::arg("task") = "", py::arg("open_session") = true)
       .def(
           "end_episode",
           [](PySidecar& self, int final_n_exec, py::handle executed_actions) {
@@ -224,7 +251,7 @@ void BindSidecar(py::module_& m) {
       .def(
           "retrieve",
           [](PySidecar& self, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions) {
-            Input x = MakeInput(*self.sidecar, token, head_input, n_exec, executed_actions);
+            Input x = MakeInput(self, token, head_input, n_exec, executed_actions);
             auto out = std::make_unique<PyRetrieval>();
             out->shape = self.sidecar->config().shape;
             out->temperature = self.sidecar->config().guidance.temperature;
@@ -240,11 +267,25 @@ void BindSidecar(py::module_& m) {
           py::arg("token") = py::none(), py::arg("head_input") = py::none(), py::arg("n_exec") = 0,
           py::arg("executed_actions") = py::none())
       .def(
+          "check_input",
+          [](PySidecar& self, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions) {
+            Input x = MakeInput(self, token, head_input, n_exec, executed_actions);
+            Status s;
+            {
+              py::gil_scoped_release release;
+              std::lock_guard<std::mutex> lock(self.mu);
+              s = self.sidecar->CheckInput(x.in);
+            }
+            ThrowIfError(s);
+          },
+          py::arg("token") = py::none(), py::arg("head_input") = py::none(), py::arg("n_exec") = 0,
+          py::arg("executed_actions") = py::none())
+      .def(
           "_cpp_retrieve_loop",
           [](PySidecar& self, py::handle token, int n) {
             // Benchmark helper (python/bench/retrieve_bench.py): n Retrieve calls timed in C++,
             // to compare with the same calls made through retrieve() from Python.
-            Input x = MakeInput(*self.sidecar, token, py::none(), 0, py::none());
+            Input x = MakeInput(self, token, py::none(), 0, py::none());
             std::vector<double> us;
             Status failed = Status::Ok();
             {
@@ -278,7 +319,7 @@ void BindSidecar(py::module_& m) {
             const guidance::ChunkShape shape = self.sidecar->config().shape;
             const py::ssize_t h = shape.horizon, d = shape.dim;
             FloatArray n = ShapedArray(noise, {h, d}, "noise");
-            Input x = MakeInput(*self.sidecar, token, head_input, n_exec, executed_actions);
+            Input x = MakeInput(self, token, head_input, n_exec, executed_actions);
             py::array_t<float> chunk({h, d});
             float* chunk_data = chunk.mutable_data();
             bool python_raised = false;

@@ -139,3 +139,65 @@ def test_config_defaults_and_validation():
             NumpyGuidance(GuidanceConfig(**bad), success_windows=w, success_similarities=[1.0])
         with pytest.raises(traceflow.TraceFlowError, match="INVALID_ARGUMENT"):
             TorchGuidance(c.replace(**bad), failure_windows=w)
+
+
+def test_torch_checks_what_numpy_and_cpp_check():
+    """Issue 25: TorchGuidance was quieter than numpy and C++ about bad input: NaN t gave
+    zeros, +Inf t NaN, NaN in A_t at t <= t_cut passed, finite 1e20 inputs gave NaN, integer
+    tensors came back truncated to zeros. Now each raises the package's one error type
+    (TraceFlowError, code INVALID_ARGUMENT) where numpy and C++ raise it too."""
+    rng = np.random.default_rng(2)
+    h, d = 4, 3
+    w = rng.normal(size=(2, h, d)).astype(np.float32)
+    kw = dict(success_windows=w, success_similarities=[0.9, 0.8], failure_windows=w[:1])
+    config = GuidanceConfig()
+    a = rng.normal(size=(h, d)).astype(np.float32)
+    v = rng.normal(size=(h, d)).astype(np.float32)
+    nan_a = a.copy()
+    nan_a[1, 1] = np.nan
+    big = np.full((h, d), 1e20, np.float32)
+    cpp = traceflow.GuidanceField(config, traceflow.ChunkShape(h, d, d), **kw)
+    numpy_field = NumpyGuidance(config, **kw)
+    torch_field = TorchGuidance(config, **kw)
+    bad_inputs = {
+        "NaN t": (a, float("nan"), v),
+        "+Inf t": (a, float("inf"), v),
+        "NaN in A_t at t <= t_cut": (nan_a, 0.2, v),
+        "1e20 A_t": (big, 0.9, v),
+        "1e30 v": (a, 0.9, np.full((h, d), 1e30, np.float32)),
+    }
+    for what, (x, t, vv) in bad_inputs.items():
+        for name, call in (("C++", lambda: cpp.guidance_record(x, t, vv)),
+                           ("numpy", lambda: numpy_field.compute(x, t, vv)),
+                           ("torch", lambda: torch_field(torch.from_numpy(x), t, torch.from_numpy(vv))),
+                           ("torch, CPU tensor t", lambda: torch_field(torch.from_numpy(x)[None],
+                                                                       torch.tensor([t]), torch.from_numpy(vv)[None]))):
+            with pytest.raises(traceflow.TraceFlowError) as e:
+                call()
+            assert e.value.code() == "INVALID_ARGUMENT", (what, name)
+    # Integer (and half) tensors are refused, not truncated; float64 works.
+    for dtype in (torch.int64, torch.int32, torch.float16):
+        with pytest.raises(traceflow.TraceFlowError) as e:
+            torch_field(torch.ones(h, d, dtype=dtype), 0.9, torch.ones(h, d, dtype=dtype))
+        assert e.value.code() == "INVALID_ARGUMENT" and isinstance(e.value, ValueError)
+    g64 = torch_field(torch.from_numpy(a).double(), 0.9, torch.from_numpy(v).double())
+    assert g64.dtype == torch.float64 and torch.isfinite(g64).all() and g64.abs().max() > 0
+    with pytest.raises(traceflow.TraceFlowError):
+        TorchGuidance(config, success_windows=np.full((1, h, d), 1e20, np.float32), success_similarities=[1.0])
+    with pytest.raises(traceflow.TraceFlowError):
+        TorchGuidance(config, **kw, dtype=torch.int32)
+
+
+def test_torch_on_a_device_poisons_a_bad_step_without_a_host_sync():
+    """Off the CPU the value checks run on the device: a bad t, A_t or v makes g NaN (caught
+    in the final chunk by TraceFlowPolicy). The meta device stands in for an accelerator: a
+    host read of any value (a sync) raises there, so this step reading none is shown."""
+    rng = np.random.default_rng(3)
+    h, d = 4, 3
+    w = rng.normal(size=(2, h, d)).astype(np.float32)
+    kw = dict(success_windows=w, success_similarities=[0.9, 0.8], failure_windows=w[:1])
+    a = torch.from_numpy(rng.normal(size=(3, h, d)).astype(np.float32))
+    v = torch.from_numpy(rng.normal(size=(3, h, d)).astype(np.float32))
+    meta = TorchGuidance(GuidanceConfig(), **kw, device="meta")
+    g_meta = meta(a.to("meta"), torch.full((3,), 0.9, device="meta"), v.to("meta"))  # no sync: no error
+    assert g_meta.device.type == "meta" and g_meta.shape == (3, h, d)

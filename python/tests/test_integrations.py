@@ -217,9 +217,95 @@ def test_traceflow_policy_with_the_bank_down_runs_unguided_within_the_deadline()
         reply = guided.infer(obs)
         retrieval_ms = reply["traceflow"]["retrieval_ms"]
         assert reply["traceflow"]["guided"] is False and reply["traceflow"]["reason"] in ("unavailable", "deadline")
-        assert retrieval_ms <= 20 + 5, retrieval_ms
+        # The first query opens the session inside its own deadline (the episode began without
+        # waiting, docs/python.md): it waits the deadline, in wall time on shared CI cores.
+        assert retrieval_ms <= 20 + (15 if q == 0 else 5), (q, retrieval_ms)
         assert time.monotonic() - start < 5.0
         base = plain.infer({k: v for k, v in obs.items() if not k.startswith("traceflow/")})
         assert np.array_equal(reply["actions"], base["actions"])
     end = guided.infer({"traceflow/control": "end_episode", "traceflow/n_exec": 5})
     assert end["traceflow"]["ended"] is True
+
+
+def _policy_on(endpoint, deadline_ms=20, session_deadline_ms=1000):
+    import traceflow
+    from traceflow.integrations import TraceFlowPolicy
+    from traceflow.mock import MockPolicy
+
+    sidecar = traceflow.Sidecar.from_json({
+        "endpoint": endpoint, "bank": "b", "task": "t", "deadline_ms": deadline_ms,
+        "session_deadline_ms": session_deadline_ms, "chunk": {"horizon": H, "dim": D, "robot_dim": DR}})
+    policy = TraceFlowPolicy(MockPolicy.demo(horizon=H, dim=D, robot_dim=DR), sidecar,
+                             token_fn=lambda obs: obs["key"])
+    return sidecar, policy
+
+
+def _obs(key, episode, n_exec, **extra):
+    obs = {"key": np.asarray(key, np.float32), "mock/noise": np.zeros((H, D), np.float32),
+           "traceflow/episode": episode, "traceflow/n_exec": n_exec}
+    obs.update(extra)
+    return obs
+
+
+def test_the_first_infer_of_an_episode_keeps_the_query_deadline_with_the_bank_unreachable():
+    """Issue 25: the first infer of an episode opened the session inside the call and waited
+    the session deadline when the bank was unreachable (1003 ms with a 1 s session deadline
+    at a 20 ms query deadline), also for the next episode. Now the session opens inside the
+    first query's own deadline."""
+    import time
+
+    from conftest import free_port
+
+    sidecar, policy = _policy_on(f"tcp://127.0.0.1:{free_port()}")
+    key = np.array([1.0, 0.0, 0.0, 0.0], np.float32)
+    for episode in ("e1", "e2"):
+        for q in range(2):
+            start = time.monotonic()
+            reply = policy.infer(_obs(key, episode, 0 if q == 0 else 3))
+            took_ms = (time.monotonic() - start) * 1000.0
+            assert reply["traceflow"]["guided"] is False
+            assert took_ms < 20 + 150, (episode, q, took_ms)  # the deadline, plus the policy and CI noise
+        policy.infer({"traceflow/control": "end_episode", "traceflow/n_exec": 3})
+
+
+def test_a_request_is_checked_before_it_changes_the_episode(server, client):
+    """Issue 25: TraceFlowPolicy closed the open episode or opened a new one before it found
+    that the same request was invalid, and a connection whose first request failed left a
+    0-step episode. Now every part of a request is checked first."""
+    import traceflow
+    from conftest import make_bank, unit_keys
+
+    rng = np.random.default_rng(4)
+    keys = unit_keys(rng, 20, 4)
+    make_bank(client, "b", key_dim=4, action_dim=DR, stride=2, traces=[
+        {"success": True, "keys": keys, "actions": rng.standard_normal((20, DR)).astype(np.float32)}], task="t")
+    sidecar, policy = _policy_on(server.endpoint, deadline_ms=500)
+    # A first request that fails leaves no episode on the bank.
+    for bad in (_obs(keys[0] * 2.0, "a", 0), _obs(keys[0], "a", -1), _obs(keys[0], "a", 0, **{"traceflow/guidance": "x"})):
+        with pytest.raises((ValueError, traceflow.TraceFlowError)):
+            policy.infer(bad)
+    assert sidecar.episode_id == 0 and len(client.list_episodes(bank="b").episodes) == 0
+    assert policy.infer(_obs(keys[0], "a", 0))["traceflow"]["guided"]
+    episode = sidecar.episode_id
+    assert episode != 0
+    # A request for a new episode that is invalid leaves episode "a" open and untouched.
+    bad_new = [
+        _obs(keys[1], "b", 0, **{"traceflow/guidance": "maybe"}),
+        _obs(np.zeros(4), "b", 0),
+        _obs(keys[1][:3], "b", 0),
+        _obs(keys[1], "b", 2, **{"traceflow/executed_actions": np.full((2, DR), np.nan, np.float32)}),
+    ]
+    for bad in bad_new:
+        with pytest.raises((ValueError, traceflow.TraceFlowError)):
+            policy.infer(bad)
+        assert sidecar.episode_id == episode and sidecar.session_id != 0
+    # end_episode with NaN rows is refused like retrieve: nothing changes.
+    with pytest.raises((ValueError, traceflow.TraceFlowError)):
+        policy.infer({"traceflow/control": "end_episode", "traceflow/n_exec": 2,
+                      "traceflow/executed_actions": np.full((2, DR), np.nan, np.float32)})
+    assert sidecar.session_id != 0
+    assert policy.infer(_obs(keys[1], "a", 3))["traceflow"]["guided"]
+    end = policy.infer({"traceflow/control": "end_episode", "traceflow/n_exec": 2})
+    assert end["traceflow"]["episode_id"] == episode and "error" not in end["traceflow"]
+    assert sidecar.recorded_steps == 5 and sidecar.counters()["episodes_abandoned"] == 0
+    assert [e.length for e in client.list_episodes(bank="b").episodes] == [5]

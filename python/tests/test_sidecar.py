@@ -224,6 +224,105 @@ def test_unusable_input_raises_and_records_nothing(server, client, bank):
     assert sidecar.recorded_steps == 2 and sidecar.counters()["episodes_abandoned"] == 0
 
 
+def test_keys_the_bank_would_refuse_raise_before_anything_is_sent(server, client, bank):
+    """Issue 25: a token of norm 1.01 or 2, a zero token, a token or head input of the wrong
+    size, a head input to a bank without a head went to the bank, came back unguided
+    (bank_error), and the next query recorded the executed steps under the bad key: the bank
+    refused them and the recording was abandoned (3 of 8 rows stored). Now each is refused
+    with INVALID_ARGUMENT before anything is sent, counted or recorded; an oversized key in
+    microseconds; and the episode keeps every executed row."""
+    sidecar = traceflow.Sidecar.from_json(config(server.endpoint, deadline_ms=20))
+    sidecar.begin_episode()
+    keys = bank["keys"]
+    sidecar.retrieve(token=keys[0])
+    sidecar.commit_chunk(np.zeros((H, D), np.float32))
+    before = sidecar.counters()
+    retrieves = {m.method: m.requests for m in client.get_stats().methods}["traceflow.v1.TraceBank/Retrieve"]
+    unit3 = np.array([0.6, 0.8, 0.0], np.float32)
+    bad_calls = {
+        "norm 1.01": dict(token=keys[1] * 1.01),
+        "norm 2": dict(token=keys[1] * 2.0),
+        "zero token": dict(token=np.zeros(KEY_DIM, np.float32)),
+        "unit token of 3 floats (key_dim 4)": dict(token=unit3),
+        "head input to a bank without a head": dict(head_input=np.ones(8, np.float32)),
+    }
+    for what, kwargs in bad_calls.items():
+        with pytest.raises(traceflow.TraceFlowError) as e:
+            sidecar.retrieve(n_exec=2, **kwargs)
+        assert e.value.code() == "INVALID_ARGUMENT", what
+        with pytest.raises(traceflow.TraceFlowError):
+            sidecar.check_input(n_exec=2, **kwargs)
+    named = traceflow.Sidecar.from_json(config(server.endpoint, token_fingerprint="ab" * 32, record=False))
+    named.begin_episode()
+    with pytest.raises(traceflow.TraceFlowError) as e:
+        named.retrieve(token=keys[1])
+    assert e.value.code() == "INVALID_ARGUMENT" and "head" in e.value.details()
+    def refusal_ms(big):
+        took = []
+        for _ in range(3):  # the best of 3: the shared CI cores may hold one call up
+            start = time.perf_counter()
+            with pytest.raises(traceflow.TraceFlowError) as e:
+                sidecar.retrieve(token=big, n_exec=2)
+            took.append((time.perf_counter() - start) * 1000.0)
+            assert e.value.code() == "INVALID_ARGUMENT"
+        return min(took)
+
+    for n in (1 << 20, 16 << 20):
+        big = np.full(n, 1e-3, np.float32)
+        assert refusal_ms(big) < 5.0, n  # it was 50-84 ms (1M) and 438-616 ms (16M) at a 20 ms deadline
+        assert refusal_ms(big.astype(np.float64)) < 5.0, n  # refused before its conversion
+    assert sidecar.counters() == before, "nothing counted"
+    now = {m.method: m.requests for m in client.get_stats().methods}["traceflow.v1.TraceBank/Retrieve"]
+    assert now == retrieves, "nothing was sent"
+    # The episode goes on and keeps every executed row: 2 + 3 + 3.
+    for i, n in enumerate((2, 3)):
+        assert sidecar.retrieve(token=keys[2 + i], n_exec=n).guided
+        sidecar.commit_chunk(np.zeros((H, D), np.float32))
+    sidecar.end_episode(final_n_exec=3)
+    assert sidecar.recorded_steps == 8 and sidecar.counters()["episodes_abandoned"] == 0
+    sidecar.label_episode(True)
+    assert [e.length for e in client.list_episodes(bank="b").episodes] == [8]
+
+
+def test_end_episode_with_nan_rows_is_refused_like_retrieve(server, client, bank):
+    """Issue 25: end_episode with NaN executed actions abandoned the episode where retrieve
+    with the same input changed nothing. Now it raises INVALID_ARGUMENT and the episode stays
+    open; the end with good rows records them."""
+    sidecar = traceflow.Sidecar.from_json(config(server.endpoint))
+    sidecar.begin_episode()
+    sidecar.retrieve(token=bank["keys"][0])
+    sidecar.commit_chunk(np.zeros((H, D), np.float32))
+    nan_rows = np.full((2, D_ROBOT), np.nan, np.float32)
+    for call in (lambda: sidecar.retrieve(token=bank["keys"][1], n_exec=2, executed_actions=nan_rows),
+                 lambda: sidecar.end_episode(2, nan_rows)):
+        with pytest.raises(traceflow.TraceFlowError) as e:
+            call()
+        assert e.value.code() == "INVALID_ARGUMENT"
+    assert sidecar.session_id != 0 and sidecar.counters()["episodes_abandoned"] == 0
+    sidecar.end_episode(2, np.ones((2, D_ROBOT), np.float32))
+    sidecar.label_episode(False)
+    assert [e.length for e in client.list_episodes(bank="b").episodes] == [2]
+
+
+def test_begin_episode_without_opening_waits_on_nothing(server, bank):
+    """begin_episode(open_session=False) returns at once even with the bank unreachable; the
+    first retrieve opens the session inside its own deadline."""
+    from conftest import free_port
+
+    absent = traceflow.Sidecar.from_json(config(f"tcp://127.0.0.1:{free_port()}", deadline_ms=20,
+                                                session_deadline_ms=1000))
+    start = time.monotonic()
+    absent.begin_episode("pick", open_session=False)
+    assert time.monotonic() - start < 0.05
+    r = absent.retrieve(token=bank["keys"][0])
+    assert not r.guided and (time.monotonic() - start) < 0.02 + 0.2
+    up = traceflow.Sidecar.from_json(config(server.endpoint))
+    up.begin_episode("pick", open_session=False)
+    assert up.session_id == 0 and up.episode_id == 0
+    assert up.retrieve(token=bank["keys"][0]).guided
+    assert up.session_id != 0 and up.episode_id != 0
+
+
 def test_query_runs_the_cpp_loop_around_a_python_velocity(server, bank):
     cfg = config(server.endpoint, use_session=False, scope="whole_bank", record=False)
     whole = traceflow.Sidecar.from_json(cfg)

@@ -18,3 +18,15 @@ class TraceFlowError(Exception):
 
     def __reduce__(self):
         return (type(self), (self._code, self._details))
+
+
+class InvalidArgumentError(TraceFlowError, ValueError):
+    """INVALID_ARGUMENT from the package's pure-Python parts (TorchGuidance, NumpyGuidance): a
+    TraceFlowError like every error of the package (``code()`` is "INVALID_ARGUMENT"), and a
+    ValueError, so that code catching ValueError keeps working."""
+
+    def __init__(self, details="", code="INVALID_ARGUMENT"):
+        super().__init__(code, details)
+
+    def __reduce__(self):
+        return (type(self), (self.details(), self.code()))

@@ -15,8 +15,9 @@ distances are ‖A'‖² − 2A'·C_i + ‖C_i‖² (clamped at 0), responsibili
 numpy works in float64 internally and returns float32. λ(t) is the C++ Lambda (cfg.lam).
 
 A field is immutable after construction; `compute` allocates its outputs, so one field
-may serve several threads. NaN/Inf in windows, similarities, A_t or v raises ValueError,
-and no guidance is returned.
+may serve several threads. NaN/Inf in windows, similarities, A_t, v or t, or a window, A_t or
+v beyond ±1e9 (the C++ field's range), raises traceflow.errors.InvalidArgumentError (a
+TraceFlowError "INVALID_ARGUMENT" and a ValueError), and no guidance is returned.
 """
 
 from __future__ import annotations
@@ -28,6 +29,12 @@ from typing import Any, Mapping, Optional
 import numpy as np
 
 from traceflow.config import GuidanceConfig  # the one definition of the parameters and defaults
+from traceflow.errors import InvalidArgumentError
+
+# Inputs beyond ±MAX_MAGNITUDE are refused, as the C++ field refuses them
+# (kMaxGuidanceMagnitude, guidance/guidance_field.h): within it no float32 quantity of the
+# field overflows.
+MAX_MAGNITUDE = 1e9
 
 __all__ = ["GuidanceConfig", "NumpyGuidance", "log_softmax_prior", "guidance_config_from", "config_dict"]
 
@@ -47,7 +54,7 @@ def guidance_config_from(obj: Any) -> GuidanceConfig:
     if isinstance(obj, Mapping):
         unknown = sorted(set(obj) - set(names))
         if unknown:
-            raise ValueError(f"guidance config: unknown keys {unknown}")
+            raise InvalidArgumentError(f"guidance config: unknown keys {unknown}")
         config = GuidanceConfig(**dict(obj))
         config.validate()
         return config
@@ -76,7 +83,12 @@ def log_softmax_prior(similarities: np.ndarray, temperature: float) -> np.ndarra
 def _check_finite(name: str, x: np.ndarray) -> None:
     if not np.all(np.isfinite(x)):
         bad = np.argwhere(~np.isfinite(x))[0]
-        raise ValueError(f"{name} holds a non-finite value at index {tuple(int(i) for i in bad)}")
+        raise InvalidArgumentError(f"{name} holds a non-finite value at index {tuple(int(i) for i in bad)}")
+
+
+def _check_range(name: str, x: np.ndarray) -> None:
+    if x.size and np.abs(x).max() > MAX_MAGNITUDE:
+        raise InvalidArgumentError(f"{name} holds a value beyond the guidance range ±{MAX_MAGNITUDE:g}")
 
 
 class _Density:
@@ -136,11 +148,13 @@ class NumpyGuidance:
         self.horizon, self.dim = shape
         self.robot_dim = self.dim if robot_dim is None else int(robot_dim)
         if not 1 <= self.robot_dim <= self.dim:
-            raise ValueError(f"robot_dim must be in [1, d={self.dim}], got {self.robot_dim}")
+            raise InvalidArgumentError(f"robot_dim must be in [1, d={self.dim}], got {self.robot_dim}")
         pos = pos if pos is not None else np.zeros((0,) + shape, np.float32)
         neg = neg if neg is not None else np.zeros((0,) + shape, np.float32)
         _check_finite("success windows", pos)
         _check_finite("failure windows", neg)
+        _check_range("success windows", pos)
+        _check_range("failure windows", neg)
         log_prior = _success_log_prior(pos.shape[0], success_similarities, success_log_prior,
                                        self.config.temperature)
         self.success = _Density(pos, log_prior, self.config.sigma_pos, self.robot_dim)
@@ -155,11 +169,13 @@ class NumpyGuidance:
         a_t = np.asarray(a_t)
         v = np.asarray(v)
         if a_t.shape != (h, d) or v.shape != (h, d):
-            raise ValueError(f"A_t and v must be {h}×{d}, got {a_t.shape} and {v.shape}")
+            raise InvalidArgumentError(f"A_t and v must be {h}×{d}, got {a_t.shape} and {v.shape}")
         if not math.isfinite(t):
-            raise ValueError("solver time t must be finite")
+            raise InvalidArgumentError("solver time t must be finite")
         _check_finite("A_t", a_t)
         _check_finite("v_base", v)
+        _check_range("A_t", a_t)
+        _check_range("v_base", v)
         cfg = self.config
         lam = cfg.lam(t)
         v_norm = float(np.sqrt(np.sum(v[:, :dr].astype(np.float64) ** 2)))
@@ -190,7 +206,7 @@ def _as_windows(w: Optional[np.ndarray]) -> Optional[np.ndarray]:
         return None
     w = np.asarray(w)
     if w.ndim != 3:
-        raise ValueError(f"windows must be K × H × d, got shape {w.shape}")
+        raise InvalidArgumentError(f"windows must be K × H × d, got shape {w.shape}")
     return w
 
 
@@ -201,19 +217,19 @@ def _common_shape(pos, neg, horizon, dim) -> tuple[int, int]:
     if not shapes:
         shapes = {tuple(w.shape[1:]) for w in (pos, neg) if w is not None}
     if len(shapes) != 1:
-        raise ValueError(f"windows disagree on H × d (or none is given): {sorted(shapes)}")
+        raise InvalidArgumentError(f"windows disagree on H × d (or none is given): {sorted(shapes)}")
     return shapes.pop()
 
 
 def _success_log_prior(count: int, similarities, log_prior, temperature: float) -> np.ndarray:
     if similarities is not None and log_prior is not None:
-        raise ValueError("give success_similarities or success_log_prior, not both")
+        raise InvalidArgumentError("give success_similarities or success_log_prior, not both")
     if count == 0:
         return np.zeros(0)
     if similarities is None and log_prior is None:
-        raise ValueError(f"{count} success windows need success_similarities or success_log_prior")
+        raise InvalidArgumentError(f"{count} success windows need success_similarities or success_log_prior")
     values = np.asarray(similarities if similarities is not None else log_prior, dtype=np.float64)
     if values.shape != (count,):
-        raise ValueError(f"want {count} success similarities / log-weights, got shape {values.shape}")
+        raise InvalidArgumentError(f"want {count} success similarities / log-weights, got shape {values.shape}")
     _check_finite("success similarities" if similarities is not None else "success log prior", values)
     return log_softmax_prior(values, temperature) if similarities is not None else values

@@ -39,13 +39,16 @@ class Sidecar:
     from_dict = from_json
 
     # ---- episodes ----------------------------------------------------------------------
-    def begin_episode(self, task=""):
+    def begin_episode(self, task="", open_session=True):
         """Opens the episode's session (within session_deadline_ms). Raises TraceFlowError when
-        the bank cannot open it; the sidecar stays usable (the next query retries)."""
-        self._core.begin_episode(task)
+        the bank cannot open it; the sidecar stays usable (the next query retries). With
+        open_session=False nothing waits on the bank: the first retrieve opens the session
+        within its own deadline (unguided if it cannot)."""
+        self._core.begin_episode(task, bool(open_session))
 
     def end_episode(self, final_n_exec=0, executed_actions=None):
-        """Records the last chunk's executed steps, flushes and closes the session."""
+        """Records the last chunk's executed steps, flushes and closes the session. Raises
+        TraceFlowError(INVALID_ARGUMENT) for unusable input (NaN/Inf rows), changing nothing."""
         self._core.end_episode(int(final_n_exec), executed_actions)
 
     def label_episode(self, success, metadata_json=""):
@@ -62,6 +65,12 @@ class Sidecar:
         failure_log_weights (K-,), float32, normalized and padded. Raises
         TraceFlowError(INVALID_ARGUMENT) for unusable input, recording nothing."""
         return self._core.retrieve(token, head_input, int(n_exec), executed_actions)
+
+    def check_input(self, token=None, head_input=None, n_exec=0, executed_actions=None):
+        """The check retrieve makes before anything is sent or recorded (docs/sidecar.md, "Key
+        checks"), alone: raises TraceFlowError(INVALID_ARGUMENT) where retrieve would. Reads
+        no socket."""
+        self._core.check_input(token, head_input, int(n_exec), executed_actions)
 
     def commit_chunk(self, chunk):
         """Hands back the normalized (H, d) chunk produced for the last retrieve; its first

@@ -14,9 +14,16 @@ bounded mode, none in direct mode), written for a policy's own Euler loop:
 - only the first robot_dim columns are guided; padded columns are exactly zero.
 
 This module imports torch; the rest of the package (the bank client, numpy guidance) does
-not, so client-only users never need it. NaN/Inf in the windows raises ValueError at
-construction. Per-step inputs are checked when they live on the CPU; on an accelerator a
-check would cost a sync per step, so there a non-finite A_t or v gives a non-finite g, which
+not, so client-only users never need it.
+
+Checks (the C++ GuidanceField's and NumpyGuidance's, docs/python.md): every error is
+traceflow.errors.InvalidArgumentError (a TraceFlowError with code "INVALID_ARGUMENT", also a
+ValueError). At construction: windows finite and within ±1e9. Per step, always (no data is
+read): A_t and v float32 or float64 (integer and half tensors are refused, never truncated),
+their shapes, a Python-number t finite. Per step on CPU tensors, whatever t is (also at
+t <= t_cut): t, A_t and v finite and A_t, v within ±1e9. On an accelerator those value
+checks would cost a host sync per step, so there they run on the device instead: a step
+whose t, A_t or v is non-finite or out of range returns g = NaN everywhere (no sync), which
 TraceFlowPolicy (traceflow.integrations) rejects in the final chunk before any robot sees it.
 
 A TorchGuidance is immutable after construction and keeps no scratch: one instance may
@@ -26,12 +33,14 @@ serve several threads.
 from __future__ import annotations
 
 import functools
+import math
 from typing import Optional, Union
 
 import numpy as np
 import torch
 
-from traceflow.guidance import GuidanceConfig, _as_windows, _common_shape, _success_log_prior, \
+from traceflow.errors import InvalidArgumentError
+from traceflow.guidance import MAX_MAGNITUDE, GuidanceConfig, _as_windows, _common_shape, _success_log_prior, \
     guidance_config_from
 
 __all__ = ["TorchGuidance"]
@@ -72,12 +81,16 @@ class TorchGuidance:
         shape = (self.horizon, self.dim)
         self.robot_dim = self.dim if robot_dim is None else int(robot_dim)
         if not 1 <= self.robot_dim <= self.dim:
-            raise ValueError(f"robot_dim must be in [1, d={self.dim}], got {self.robot_dim}")
+            raise InvalidArgumentError(f"robot_dim must be in [1, d={self.dim}], got {self.robot_dim}")
+        if dtype not in (torch.float32, torch.float64):
+            raise InvalidArgumentError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         pos = pos if pos is not None else np.zeros((0,) + shape, np.float32)
         neg = neg if neg is not None else np.zeros((0,) + shape, np.float32)
         for name, w in (("success windows", pos), ("failure windows", neg)):
             if not np.all(np.isfinite(w)):
-                raise ValueError(f"{name} hold a non-finite value")
+                raise InvalidArgumentError(f"{name} hold a non-finite value")
+            if w.size and np.abs(w).max() > MAX_MAGNITUDE:
+                raise InvalidArgumentError(f"{name} hold a value beyond the guidance range ±{MAX_MAGNITUDE:g}")
         log_prior = _success_log_prior(pos.shape[0], _to_numpy(success_similarities),
                                        _to_numpy(success_log_prior), self.config.temperature)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
@@ -123,21 +136,28 @@ class TorchGuidance:
         x = x_t.unsqueeze(0) if unbatched else x_t
         vb = v.unsqueeze(0) if v.dim() == 2 else v
         if x.shape[1:] != (h, d) or vb.shape != x.shape:
-            raise ValueError(f"A_t and v must be B × {h} × {d}, got {tuple(x_t.shape)} and {tuple(v.shape)}")
+            raise InvalidArgumentError(f"A_t and v must be B × {h} × {d}, got {tuple(x_t.shape)} and {tuple(v.shape)}")
+        for name, tensor in (("A_t", x), ("v", vb)):
+            if tensor.dtype not in (torch.float32, torch.float64):
+                raise InvalidArgumentError(f"{name} must be float32 or float64, got {tensor.dtype}")
         batch = x.shape[0]
         out = torch.zeros_like(x)
+        on_cpu = x.device.type == "cpu" and vb.device.type == "cpu"
         if isinstance(t, torch.Tensor) and t.device.type == "cpu":
             if not torch.isfinite(t).all():
-                raise ValueError("solver time t must be finite")
+                raise InvalidArgumentError("solver time t must be finite")
             t = float(t.reshape(-1)[0]) if t.numel() == 1 else t
+        elif not isinstance(t, torch.Tensor) and not math.isfinite(float(t)):
+            raise InvalidArgumentError("solver time t must be finite")
+        if on_cpu:  # checked at every step, λ = 0 or not, as the C++ field does
+            for name, tensor in (("A_t", x), ("v", vb)):
+                if not torch.isfinite(tensor).all():
+                    raise InvalidArgumentError(f"{name} holds a non-finite value")
+                if tensor.abs().max() > MAX_MAGNITUDE:
+                    raise InvalidArgumentError(f"{name} holds a value beyond the guidance range ±{MAX_MAGNITUDE:g}")
         lam = self.lambda_of(t, batch)
         if self.empty or (not isinstance(lam, torch.Tensor) and lam == 0.0):
             return out.squeeze(0) if unbatched else out
-        if x.device.type == "cpu":
-            if not torch.isfinite(x).all():
-                raise ValueError("A_t holds a non-finite value")
-            if not torch.isfinite(vb).all():
-                raise ValueError("v_base holds a non-finite value")
         cfg = self.config
         kp = self.k_pos
         a = x[..., :dr].to(self.dtype).reshape(batch, h * dr)
@@ -159,6 +179,14 @@ class TorchGuidance:
             g = _cap(terms.sum(1), cfg.c_total * v_norm)
         else:
             g = terms.sum(1)
+        if not on_cpu or isinstance(t, torch.Tensor):
+            # The value checks without a host sync: a bad step poisons its whole g (NaN), which
+            # the final chunk's finiteness check catches (TraceFlowPolicy).
+            ok = torch.isfinite(a).all(-1) & torch.isfinite(va).all(-1)
+            ok &= (a.abs().amax(-1) <= MAX_MAGNITUDE) & (va.abs().amax(-1) <= MAX_MAGNITUDE)
+            if isinstance(t, torch.Tensor):
+                ok &= torch.isfinite(t.to(device=self.device).reshape(-1)).all()
+            g = torch.where(ok[:, None], g, torch.full_like(g, float("nan")))
         out[..., :dr] = g.reshape(batch, h, dr).to(out.dtype)
         return out.squeeze(0) if unbatched else out
 

@@ -104,17 +104,28 @@ class TraceFlowPolicy:
             raise ValueError(f"unknown traceflow request keys {unknown}; known: {list(TRACEFLOW_KEYS)}")
         if "traceflow/control" in tf:
             return self._control(tf, obs)
+        # Validate, then act: the whole request is checked before it ends or begins an episode.
         implicit = not tf
-        self._maybe_begin(tf, obs)
-        n_exec = self._n_exec(tf, implicit)
+        key = tf.get("traceflow/episode")
+        key = None if key is None else str(key)
+        begins = not self._in_episode or (key is not None and key != self._episode_key)
+        guidance_mode = tf.get("traceflow/guidance", "on" if begins else ("on" if self._guidance_on else "off"))
+        if guidance_mode not in ("on", "off"):
+            raise ValueError(f"traceflow/guidance must be 'on' or 'off', got {guidance_mode!r}")
+        n_exec = self._n_exec(tf, implicit, 0 if begins else self._queries_in_episode)
         executed = self._executed_actions(tf, n_exec)
+        token = self._key(self._token_fn, obs)
+        head_input = self._key(self._head_input_fn, obs)
+        if self._sidecar is not None:
+            self._sidecar.check_input(token=token, head_input=head_input, n_exec=n_exec, executed_actions=executed)
+        if begins:
+            self._begin(key, tf, obs, guidance_mode)
 
         retrieval, guidance = None, None
         start = time.monotonic()
         if self._sidecar is not None:
-            retrieval = self._sidecar.retrieve(token=self._key(self._token_fn, obs),
-                                               head_input=self._key(self._head_input_fn, obs),
-                                               n_exec=n_exec, executed_actions=executed)
+            retrieval = self._sidecar.retrieve(token=token, head_input=head_input, n_exec=n_exec,
+                                               executed_actions=executed)
             if retrieval.guided and self._guidance_on:
                 guidance = self._guidance_from(retrieval)
         retrieval_ms = (time.monotonic() - start) * 1000.0
@@ -153,29 +164,24 @@ class TraceFlowPolicy:
         n_exec = int(tf.get("traceflow/n_exec", 0))
         if n_exec < 0:
             raise ValueError(f"traceflow/n_exec must be >= 0, got {n_exec}")
+        executed = self._executed_actions(tf, n_exec)  # checked before the episode is touched
         reply = {"episode_id": 0, "ended": True}
         if self._in_episode:
-            reply["episode_id"], error = self._end(n_exec, self._executed_actions(tf, n_exec))
+            reply["episode_id"], error = self._end(n_exec, executed)
             if error:
                 reply["error"] = error
         return {"traceflow": reply}
 
-    def _maybe_begin(self, tf: dict, obs: dict) -> None:
-        key = tf.get("traceflow/episode")
-        key = None if key is None else str(key)
-        if self._in_episode and (key is None or key == self._episode_key):
-            return
+    def _begin(self, key: Optional[str], tf: dict, obs: dict, guidance: str) -> None:
         if self._in_episode:
             self._end(0, None)
         task = tf.get("traceflow/task", obs.get("prompt", ""))
-        guidance = tf.get("traceflow/guidance", "on")
-        if guidance not in ("on", "off"):
-            raise ValueError(f"traceflow/guidance must be 'on' or 'off', got {guidance!r}")
         if self._sidecar is not None:
             try:
-                self._sidecar.begin_episode(str(task or ""))
+                # Nothing waits on the bank here: the first retrieve opens the session inside
+                # its own deadline (unguided if the bank is unreachable), docs/python.md.
+                self._sidecar.begin_episode(str(task or ""), open_session=False)
             except Exception as e:  # noqa: BLE001 - the bank being away never stops the policy
-                # (SPEC §10): the sidecar opens the session inside the next query's budget.
                 self.last_episode_error = f"begin_episode: {e}"
         self._in_episode, self._episode_key = True, key
         self._guidance_on = guidance == "on"
@@ -199,11 +205,11 @@ class TraceFlowPolicy:
             self.last_episode_error = error
         return episode_id, error
 
-    def _n_exec(self, tf: dict, implicit: bool) -> int:
+    def _n_exec(self, tf: dict, implicit: bool, queries_in_episode: int) -> int:
         if "traceflow/n_exec" in tf:
             n_exec = int(tf["traceflow/n_exec"])
         else:
-            n_exec = self._replan_interval if implicit and self._queries_in_episode > 0 else 0
+            n_exec = self._replan_interval if implicit and queries_in_episode > 0 else 0
         if n_exec < 0:
             raise ValueError(f"traceflow/n_exec must be >= 0, got {n_exec}")
         return n_exec
