@@ -201,3 +201,44 @@ def test_torch_on_a_device_poisons_a_bad_step_without_a_host_sync():
     meta = TorchGuidance(GuidanceConfig(), **kw, device="meta")
     g_meta = meta(a.to("meta"), torch.full((3,), 0.9, device="meta"), v.to("meta"))  # no sync: no error
     assert g_meta.device.type == "meta" and g_meta.shape == (3, h, d)
+
+
+def _tied_case(L, seed, h=50, d=32, dr=14, sigma=0.3):
+    """Windows all at ‖A_i − A_t‖²/(2σ²) = L from A_t (tied logits: the responsibilities are
+    as sensitive to a logit's rounding as they get), pi0's shape."""
+    rng = np.random.default_rng(seed)
+    base = rng.normal(size=(h, d))
+    base[:, dr:] = 0.0
+
+    def windows(k):
+        u = rng.normal(size=(k, h, d))
+        u[:, :, dr:] = 0.0
+        u /= np.linalg.norm(u.reshape(k, -1), axis=1)[:, None, None]
+        return (base + sigma * np.sqrt(2.0 * L) * u).astype(np.float32)
+
+    config = GuidanceConfig(sigma_pos=sigma, sigma_neg=sigma, mode="direct", lambda_max=1.0)
+    kw = dict(success_windows=windows(16), success_similarities=rng.uniform(0.2, 1.0, 16),
+              failure_windows=windows(8), robot_dim=dr)
+    return config, kw, base.astype(np.float32), rng.normal(size=(h, d)).astype(np.float32)
+
+
+@pytest.mark.parametrize("L", [1e2, 1e4])
+def test_float32_precision_is_within_the_documented_bound(L):
+    """docs/guidance.md, "Precision": against a float64 reference, the C++ field (float32
+    dot products) stays within 5·u32·(1 + L) relative, L the largest ‖A_t − A_i‖²/(2σ²);
+    TorchGuidance (logits, log-sum-exp and score in float64 by default) within 1e-6 at any L.
+    Issue 25: TorchGuidance reached 4.5e-4 relative with large logits (its float32 default
+    gives 3e-4 here at L = 1e4)."""
+    config, kw, a, v = _tied_case(L, seed=0)
+    dr = kw["robot_dim"]
+    ref = NumpyGuidance(config, **kw).compute(a, 0.9, v).astype(np.float64)
+    scale = np.abs(ref).max()
+    cpp = traceflow.GuidanceField(config, traceflow.ChunkShape(a.shape[0], a.shape[1], dr),
+                                  success_windows=kw["success_windows"],
+                                  success_similarities=kw["success_similarities"],
+                                  failure_windows=kw["failure_windows"])
+    g_cpp, _ = cpp.guidance_record(a, 0.9, v)
+    assert np.abs(g_cpp - ref).max() / scale <= 5 * 2.0 ** -24 * (1 + L)
+    g = TorchGuidance(config, **kw)(torch.from_numpy(a), 0.9, torch.from_numpy(v))
+    assert g.dtype == torch.float32  # returned in A_t's dtype
+    assert np.abs(g.numpy() - ref).max() / scale <= 1e-6

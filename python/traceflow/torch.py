@@ -67,14 +67,17 @@ class TorchGuidance:
     success_windows: K+ × H × d (numpy or tensor; normalized, padded to the model's d) with
     success_similarities (K+) or success_log_prior (K+); failure_windows: K- × H × d. Either
     may be empty or None. robot_dim: the guided columns (default d). device / dtype: where
-    and in what precision the steps run (default: CPU, float32; pass the policy's device).
+    and in what precision the steps run (default: CPU; pass the policy's device). dtype None
+    (the default) is float64 where the device has it (CPU, CUDA): the logits, their
+    log-sum-exp and the score then carry no float32 rounding, and g is returned in A_t's
+    dtype (docs/guidance.md, "Precision"); float32 elsewhere (e.g. MPS), or when asked.
     Call it as g = guidance(x_t, t, v).
     """
 
     def __init__(self, config: Optional[GuidanceConfig] = None, *,
                  success_windows=None, success_similarities=None, success_log_prior=None,
                  failure_windows=None, horizon: Optional[int] = None, dim: Optional[int] = None,
-                 robot_dim: Optional[int] = None, device=None, dtype: torch.dtype = torch.float32):
+                 robot_dim: Optional[int] = None, device=None, dtype: Optional[torch.dtype] = None):
         self.config = guidance_config_from(config if config is not None else GuidanceConfig())
         pos, neg = _as_windows(_to_numpy(success_windows)), _as_windows(_to_numpy(failure_windows))
         self.horizon, self.dim = _common_shape(pos, neg, horizon, dim)
@@ -82,6 +85,9 @@ class TorchGuidance:
         self.robot_dim = self.dim if robot_dim is None else int(robot_dim)
         if not 1 <= self.robot_dim <= self.dim:
             raise InvalidArgumentError(f"robot_dim must be in [1, d={self.dim}], got {self.robot_dim}")
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        if dtype is None:
+            dtype = torch.float64 if self.device.type in ("cpu", "cuda", "meta") else torch.float32
         if dtype not in (torch.float32, torch.float64):
             raise InvalidArgumentError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         pos = pos if pos is not None else np.zeros((0,) + shape, np.float32)
@@ -93,7 +99,6 @@ class TorchGuidance:
                 raise InvalidArgumentError(f"{name} hold a value beyond the guidance range ±{MAX_MAGNITUDE:g}")
         log_prior = _success_log_prior(pos.shape[0], _to_numpy(success_similarities),
                                        _to_numpy(success_log_prior), self.config.temperature)
-        self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         # Both outcomes' windows in one K × N block (K = K+ + K−), so that a step is a handful
         # of batched operations (on an accelerator: a handful of kernel launches). Squared
