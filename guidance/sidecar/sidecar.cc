@@ -660,6 +660,11 @@ UnguidedReason Sidecar::RetrieveForQuery(const QueryInput& input, Clock::time_po
       reason = UnguidedReason::kInvalidInput;
     } else if (config_.guidance.k_pos == 0 && config_.guidance.k_neg == 0) {
       reason = UnguidedReason::kDisabled;
+      // No retrieval, but the recording needs its session (BeginEpisode may have left it to
+      // the first query): opened inside this query's budget, as Retrieve would.
+      if (Recording() && session_id_ == 0 && !recording_abandoned_ && Remaining(end).count() >= 1 && !BankSkipped()) {
+        NoteBankCall(OpenSession(Remaining(end)), /*counts_deadline=*/true);
+      }
     } else {
       reason = Retrieve(input, end, &diag);
     }

@@ -396,6 +396,29 @@ TEST_F(SidecarRecordingTest, ABadKeyMidEpisodeCostsNoExecutedStep) {
   EXPECT_TRUE(sidecar.LabelEpisode(true).ok());
 }
 
+// BeginEpisode(task, /*open_session=*/false) waits on nothing; the first query opens the
+// session inside its own budget, also when it retrieves nothing (k_pos = k_neg = 0, an
+// unguided A/B arm), so the recording streams as with an eagerly opened session.
+TEST_F(SidecarRecordingTest, AnEpisodeBegunWithoutOpeningRecordsFromItsFirstQuery) {
+  for (bool disabled : {false, true}) {
+    SCOPED_TRACE(disabled ? "no retrieval" : "retrieval");
+    SidecarConfig c = Config(server_->endpoint());
+    if (disabled) c.guidance.k_pos = c.guidance.k_neg = 0;
+    Sidecar sidecar = Make(c);
+    const auto t0 = Clock::now();
+    ASSERT_TRUE(sidecar.BeginEpisode("pick", /*open_session=*/false).ok());
+    EXPECT_LT(Clock::now() - t0, milliseconds(5)) << "nothing waits on the bank";
+    EXPECT_EQ(sidecar.session_id(), 0u);
+    (void)QueryOnce(sidecar, 0, 0);
+    EXPECT_NE(sidecar.session_id(), 0u);
+    EXPECT_NE(sidecar.episode_id(), 0);
+    (void)QueryOnce(sidecar, 1, 3);
+    EXPECT_EQ(sidecar.recorded_steps(), 3) << "recorded inside the query, not at the end";
+    ASSERT_TRUE(sidecar.EndEpisode(2).ok());
+    EXPECT_EQ(EpisodeById(sidecar.episode_id())->length(), 5);
+  }
+}
+
 TEST_F(SidecarRecordingTest, ExecutedActionsAreRecordedExactlyAsTheRobotReportsThem) {
   ASSERT_TRUE(sqlite_.ok());
   Sidecar sidecar = Make(Config(server_->endpoint()));
