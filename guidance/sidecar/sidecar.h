@@ -161,8 +161,10 @@ class Sidecar {
   // One policy query: retrieve, normalize, guide, sample. Writes the chunk A_0 (H×d, the
   // policy's normalized coordinates, as the sampler produces it) to `chunk` and fills
   // `diagnostics` if non-null. `noise` is A_1 (H×d). Retrieval failures never make this
-  // fail: the chunk is then the base policy's. Errors: INVALID_ARGUMENT for NaN/Inf noise
-  // or velocity, or the velocity function's own error.
+  // fail: the chunk is then the base policy's. A key that fails the key check (CheckInput)
+  // is not sent either: the query runs unguided (invalid_input, not a miss) and its chunk's
+  // rows are recorded under the episode's last good key (docs/sidecar.md, "Key checks").
+  // Errors: INVALID_ARGUMENT for NaN/Inf noise or velocity, or the velocity function's own error.
   Status Query(const QueryInput& input, const guidance::VelocityFn& velocity, const float* noise,
                float* chunk, QueryDiagnostics* diagnostics = nullptr);
 
