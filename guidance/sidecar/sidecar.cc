@@ -344,6 +344,21 @@ Status Sidecar::FlushRecording(Clock::time_point end) {
     const auto left = std::chrono::duration_cast<milliseconds>(end - Clock::now());
     if (left.count() < 1) return Status::DeadlineExceeded("no time left to record steps");
     if (breaker_open_) return SkippedStatus();  // the steps stay buffered
+    if (!KeysFit(segments_.front())) {
+      // Keys buffered before any session told the bank's sizes, that the bank would refuse:
+      // their rows go under the episode's good key (docs/sidecar.md, "Key checks").
+      RecordSegment& bad = segments_.front();
+      const RecordSegment good{good_key_is_token_, good_key_fingerprint_, 1, {}, good_key_, {}, false};
+      if (good_key_.empty() || !KeysFit(good)) {
+        AbandonRecording();
+        return Status::FailedPrecondition("buffered steps carry keys bank '" + config_.bank +
+                                          "' refuses, and the episode has no good key to record them under");
+      }
+      bad.is_token = good.is_token;
+      bad.fingerprint = good.fingerprint;
+      bad.keys.clear();
+      for (std::size_t i = 0; i < bad.steps; ++i) bad.keys.insert(bad.keys.end(), good_key_.begin(), good_key_.end());
+    }
     const RecordSegment& seg = segments_.front();
     v1::RecordStepsRequest req;
     req.set_episode_id(episode_id_);
@@ -387,6 +402,13 @@ Status Sidecar::FlushRecording(Clock::time_point end) {
     segments_.erase(segments_.begin());
   }
   return Status::Ok();
+}
+
+bool Sidecar::KeysFit(const RecordSegment& seg) const {
+  if (!bank_known_ || seg.steps == 0) return true;  // the bank judges
+  const std::size_t width = seg.keys.size() / seg.steps;
+  if (seg.is_token) return (bank_key_dim_ == 0 || width == bank_key_dim_) && seg.fingerprint == bank_fingerprint_;
+  return bank_head_input_dim_ > 0 && (bank_key_dim_ == 0 || width == bank_head_input_dim_);
 }
 
 Status Sidecar::BeginEpisode(std::string_view task, bool open_session) {

@@ -274,6 +274,9 @@ class Sidecar {
     // it (recorded as is if none comes), and is empty when the sidecar did.
     bool deferred = false;
   };
+  // Whether the bank would take these keys, by the sizes and head OpenSession told (true
+  // while none is known: the bank judges).
+  bool KeysFit(const RecordSegment& seg) const;
   std::int64_t episode_id_ = 0;
   std::int64_t episode_round_ = -1;     // the round the episode's first session saw
   std::int64_t session_round_ = -1;     // the round the open session sees; -1 when none

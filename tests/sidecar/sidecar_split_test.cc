@@ -3,7 +3,9 @@
 // with (a field built from them and the same sampler give Query's chunk bit for bit), the
 // prior log-weights follow SPEC §2, unusable input is refused with nothing sent, counted or
 // recorded, and a committed chunk's first n_exec rows are recorded exactly as Query's own.
+#include <atomic>
 #include <chrono>
+#include <memory>
 #include <cmath>
 #include <string>
 #include <string_view>
@@ -405,6 +407,51 @@ TEST(SidecarKeyCheck, AKeyTheBankRefusesCostsNoExecutedStep) {
     ASSERT_EQ(keys.size(), 8u);
     for (const auto& k : keys) EXPECT_EQ(k, kToken) << "no row is keyed by the refused key";
   }
+}
+
+// Keys buffered while no session had told the bank's sizes (the bank unreachable from the
+// start) are judged when one does: rows under a key the bank would refuse (here a unit
+// token of 2 floats for key_dim 3) are recorded under the episode's good key instead of
+// costing the recording (the bank refused them and the recording was abandoned).
+TEST(SidecarKeyCheck, KeysBufferedBeforeTheBankWasKnownAreJudgedWhenItIs) {
+  auto up = std::make_shared<std::atomic<bool>>(false);
+  FakeServer server([up](const v1::RequestEnvelope& r, int) {
+    if (!up->load()) return testing::Drop();
+    if (r.method().ends_with("/RecordSteps")) {
+      v1::RecordStepsRequest in;
+      in.ParseFromString(r.payload());
+      if (in.keys().shape_size() != 2 || in.keys().shape(1) != 3) {
+        return ErrorReply(r, v1::INVALID_ARGUMENT, "fake: keys must be [n, 3]");
+      }
+    }
+    return BankWithHead(r);
+  });
+  SidecarConfig c = Config(server.endpoint());
+  c.deadline = milliseconds(60);
+  c.breaker = false;
+  c.token_fingerprint = kHeadFingerprint;
+  Sidecar sidecar = MakeSidecar(c);
+  ASSERT_TRUE(sidecar.BeginEpisode("pick", /*open_session=*/false).ok());
+  const std::vector<float> short_unit = {0.6f, 0.8f};
+  std::vector<float> chunk(kShape.size(), 0.5f);
+  RetrievalResult r;
+  for (int q = 0; q < 3; ++q) {
+    if (q == 2) up->store(true);
+    QueryInput in = Token(q == 0 ? 0 : 2);
+    if (q == 1) {
+      in.token = short_unit.data();  // not refusable yet: the sizes are unknown
+      in.token_size = short_unit.size();
+    }
+    ASSERT_TRUE(sidecar.Retrieve(in, &r).ok()) << "query " << q;
+    EXPECT_EQ(r.diagnostics.guided, q == 2) << "query " << q << ": " << r.diagnostics.retrieval_status.ToString();
+    ASSERT_TRUE(sidecar.CommitChunk(chunk.data()).ok());
+  }
+  ASSERT_TRUE(sidecar.EndEpisode(2).ok());
+  EXPECT_EQ(sidecar.counters().episodes_abandoned, 0u);
+  EXPECT_EQ(sidecar.recorded_steps(), 6);
+  const auto keys = RecordedKeys(server);
+  ASSERT_EQ(keys.size(), 6u);
+  for (const auto& k : keys) EXPECT_EQ(k, kToken);
 }
 
 }  // namespace
