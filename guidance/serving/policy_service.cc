@@ -1,5 +1,6 @@
 #include "guidance/serving/policy_service.h"
 
+#include <cmath>
 #include <utility>
 
 namespace traceflow::serving {
@@ -271,8 +272,9 @@ Result<Value> PolicyService::Handle(Connection& c, Value request) {
   }
   TF_ASSIGN_OR_RETURN(const Executed executed, ReadExecuted(tf, shape));
   const bool new_episode = !c.episode_open || (key && *key != c.episode_key);
+  std::string task = c.task;
   if (new_episode) {
-    std::string task = info.default_task;
+    task = info.default_task;
     if (const Value* t = tf.Find(kTaskKey)) {
       TF_ASSIGN_OR_RETURN(task, openpi::ToString(*t, kTaskKey));
     } else if (const Value* prompt = obs.Find("prompt");
@@ -283,30 +285,39 @@ Result<Value> PolicyService::Handle(Connection& c, Value request) {
       return Status::FailedPrecondition("the first query of an episode sends " + std::string(kNExecKey) +
                                         " 0 and no executed actions (got " + std::to_string(*executed.n_exec) + ")");
     }
-    // An episode left open (the client moved on without end_episode) ends here; the rows
-    // executed of its last chunk are unknown and not recorded.
-    if (c.episode_open) (void)EndEpisode(c, 0, nullptr, nullptr);
-    TF_RETURN_IF_ERROR(BeginEpisode(c, key.value_or(""), std::move(task), guided.value_or(true)));
   } else if (guided && *guided != c.episode_guided) {
     return Status::FailedPrecondition(std::string(kGuidanceKey) + " is per episode; it changed within episode \"" +
                                       c.episode_key + "\"");
   }
-  const int n_exec = executed.n_exec ? *executed.n_exec : (c.queries == 0 ? 0 : replan_interval_);
+  const int n_exec = executed.n_exec ? *executed.n_exec : (new_episode || c.queries == 0 ? 0 : replan_interval_);
 
-  // The policy: head input and velocity of this observation.
+  // The policy: head input and velocity of this observation. Validate, then act: the
+  // request is checked in full (the policy's observation included) before it ends or
+  // begins an episode, so a failing request leaves the connection's episode as it was.
   const auto t_policy = Clock::now();
-  const EpisodeContext ctx{c.episode_key, c.task, c.episode_index, c.queries};
+  const EpisodeContext ctx{new_episode ? key.value_or("") : c.episode_key, task,
+                           new_episode ? episodes_begun_ : c.episode_index, new_episode ? 0 : c.queries};
   TF_ASSIGN_OR_RETURN(PreparedQuery q, policy_->Prepare(obs, ctx));
   if (!q.velocity) return Status::Internal("policy '" + info.name + "' prepared no velocity function");
   if (q.head_input.empty() == q.token.empty()) {
     return Status::Internal("policy '" + info.name + "' must prepare exactly one of a head input and a token");
   }
+  if (!q.noise.empty() && q.noise.size() != noise_.size()) {
+    return Status::Internal("policy '" + info.name + "' prepared noise of " + std::to_string(q.noise.size()) +
+                            " floats, the chunk has " + std::to_string(noise_.size()));
+  }
+  for (float x : q.noise) {
+    if (!std::isfinite(x)) return Status::InvalidArgument("policy '" + info.name + "' prepared non-finite noise");
+  }
+  if (new_episode) {
+    // An episode left open (the client moved on without end_episode) ends here; the rows
+    // executed of its last chunk are unknown and not recorded.
+    if (c.episode_open) (void)EndEpisode(c, 0, nullptr, nullptr);
+    TF_RETURN_IF_ERROR(BeginEpisode(c, key.value_or(""), std::move(task), guided.value_or(true)));
+  }
   if (q.noise.empty()) {
     std::normal_distribution<float> normal(0.0f, 1.0f);
     for (float& x : noise_) x = normal(rng_);
-  } else if (q.noise.size() != noise_.size()) {
-    return Status::Internal("policy '" + info.name + "' prepared noise of " + std::to_string(q.noise.size()) +
-                            " floats, the chunk has " + std::to_string(noise_.size()));
   } else {
     noise_ = q.noise;
   }

@@ -94,7 +94,9 @@ class PolicyService {
   // not n_exec × d_robot or non-finite, the policy's own observation errors);
   // FAILED_PRECONDITION for protocol misuse (n_exec > 0 at an episode's first query,
   // guidance switched within an episode). Retrieval failures are never errors: the chunk is
-  // then the base policy's and `traceflow.reason` says why.
+  // then the base policy's and `traceflow.reason` says why. Validate, then act: the whole
+  // request (the policy's Prepare of the observation included) is checked before it ends
+  // the open episode or begins a new one, so a refused request changes no episode.
   Result<openpi::Value> Handle(Connection& connection, openpi::Value request);
   // Decodes one binary frame, handles it and encodes the reply.
   Result<std::string> HandleFrame(Connection& connection, std::string_view frame);

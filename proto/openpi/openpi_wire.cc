@@ -33,12 +33,24 @@ void PackBinKey(Packer& pk, std::string_view s) {
   pk.pack_bin_body(s.data(), static_cast<std::uint32_t>(s.size()));
 }
 
-void Pack(Packer& pk, const Value& v) {
+// Always the 9-byte float64 form (SPEC §11: floats are msgpack floats). msgpack-cxx 4.x's
+// pack_double writes whole numbers (0.0, 10.0) as msgpack ints, which Python then reads
+// back as int.
+void PackFloat64(StringSink& sink, double d) {
+  std::uint64_t bits = 0;
+  std::memcpy(&bits, &d, sizeof(bits));
+  char buf[9];
+  buf[0] = static_cast<char>(0xcbu);
+  for (int i = 0; i < 8; ++i) buf[1 + i] = static_cast<char>((bits >> (56 - 8 * i)) & 0xffu);
+  sink.write(buf, sizeof(buf));
+}
+
+void Pack(Packer& pk, StringSink& sink, const Value& v) {
   switch (v.kind()) {
     case Value::Kind::kNil: pk.pack_nil(); return;
     case Value::Kind::kBool: v.as_bool() ? pk.pack_true() : pk.pack_false(); return;
     case Value::Kind::kInt: pk.pack_int64(v.as_int()); return;
-    case Value::Kind::kFloat: pk.pack_double(v.as_float()); return;
+    case Value::Kind::kFloat: PackFloat64(sink, v.as_float()); return;
     case Value::Kind::kString: PackStr(pk, v.as_string()); return;
     case Value::Kind::kBytes:
       pk.pack_bin(static_cast<std::uint32_t>(v.as_string().size()));
@@ -61,13 +73,13 @@ void Pack(Packer& pk, const Value& v) {
     }
     case Value::Kind::kList:
       pk.pack_array(static_cast<std::uint32_t>(v.items().size()));
-      for (const Value& item : v.items()) Pack(pk, item);
+      for (const Value& item : v.items()) Pack(pk, sink, item);
       return;
     case Value::Kind::kMap:
       pk.pack_map(static_cast<std::uint32_t>(v.items().size()));
       for (std::size_t i = 0; i < v.items().size(); ++i) {
         PackStr(pk, v.keys()[i]);
-        Pack(pk, v.items()[i]);
+        Pack(pk, sink, v.items()[i]);
       }
       return;
   }
@@ -440,7 +452,7 @@ std::string EncodeValue(const Value& value) {
   std::string out;
   StringSink sink{&out};
   Packer pk(sink);
-  Pack(pk, value);
+  Pack(pk, sink, value);
   return out;
 }
 

@@ -113,8 +113,9 @@ struct DecodeLimits {
   std::size_t max_array_dims = 8;           // dimensions of one ndarray
 };
 
-// Serializes `value` to msgpack (floats as float64, ints in their smallest form, ndarray
-// and numpy-scalar marker keys as bin like openpi's msgpack_numpy).
+// Serializes `value` to msgpack: floats always as float64, whole ones too (SPEC §11), ints
+// in their smallest form, ndarray and numpy-scalar marker keys as bin like openpi's
+// msgpack_numpy.
 std::string EncodeValue(const Value& value);
 // Parses one msgpack message. INVALID_ARGUMENT for malformed or truncated input, trailing
 // bytes, limits exceeded, non-string map keys, duplicate keys, an ndarray map whose dtype is

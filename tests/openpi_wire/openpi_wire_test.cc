@@ -280,3 +280,31 @@ TEST(OpenpiWire, IntegerAccessors) {
 
 }  // namespace
 }  // namespace traceflow::openpi
+
+namespace traceflow::openpi {
+namespace {
+
+// SPEC §11: floats go out as msgpack float64 (0xcb) even when whole (retrieval_ms 0,
+// progress 0, temperature 10); msgpack-cxx's pack_double would write those as ints.
+TEST(OpenpiWire, WholeNumberFloatsStayFloats) {
+  for (double x : {0.0, -0.0, 1.0, 10.0, -3.0, 1e15, 4294967296.0, 0.25}) {
+    const std::string bytes = EncodeValue(Value::Float(x));
+    ASSERT_EQ(bytes.size(), 9u) << x;
+    EXPECT_EQ(static_cast<unsigned char>(bytes[0]), 0xcbu) << x;
+    Result<Value> back = DecodeValue(bytes);
+    ASSERT_TRUE(back.ok());
+    ASSERT_EQ(back->kind(), Value::Kind::kFloat) << x;
+    EXPECT_EQ(back->as_float(), x);
+    EXPECT_EQ(std::signbit(back->as_float()), std::signbit(x));
+  }
+  // Inside a map too (the reply's traceflow fields), and NaN/Inf keep their bits.
+  Value m = Value::Map();
+  m.Set("retrieval_ms", Value::Float(0.0)).Set("nan", Value::Float(std::numeric_limits<double>::quiet_NaN()));
+  Result<Value> back = DecodeValue(EncodeValue(m));
+  ASSERT_TRUE(back.ok());
+  EXPECT_EQ(back->Find("retrieval_ms")->kind(), Value::Kind::kFloat);
+  EXPECT_TRUE(std::isnan(back->Find("nan")->as_float()));
+}
+
+}  // namespace
+}  // namespace traceflow::openpi

@@ -156,6 +156,58 @@ TEST(PolicyService, MetadataCarriesTheTraceflowMap) {
   EXPECT_EQ(g->Find("k_pos")->as_int(), 16);
   EXPECT_EQ(g->Find("mode")->as_string(), "bounded");
   EXPECT_NEAR(g->Find("lambda_max")->as_float(), 0.2, 1e-6);
+  // SPEC §11: float fields stay msgpack floats when whole (temperature 10, lambda 0.2).
+  EXPECT_EQ(g->Find("temperature")->kind(), Value::Kind::kFloat);
+  EXPECT_EQ(g->Find("temperature")->as_float(), 10.0);
+}
+
+// The reply's float fields are msgpack floats on the wire even when whole (retrieval_ms
+// of an absent bank is often 0), read back from the raw reply bytes.
+TEST(PolicyService, ReplyFloatsAreMsgpackFloats) {
+  Fixture f = Make();
+  ASSERT_NE(f.service, nullptr);
+  Result<std::string> frame = f.service->HandleFrame(*f.conn, openpi::EncodeValue(Obs(0, 0)));
+  ASSERT_TRUE(frame.ok()) << frame.status().ToString();
+  Result<Value> r = openpi::DecodeValue(*frame);
+  ASSERT_TRUE(r.ok());
+  EXPECT_EQ(Tf(*r).Find("retrieval_ms")->kind(), Value::Kind::kFloat);
+  EXPECT_EQ(r->Find("policy_timing")->Find("infer_ms")->kind(), Value::Kind::kFloat);
+  // And a whole 0.0 written by the codec is the 9-byte float64, not the int 0.
+  Value m = Value::Map();
+  m.Set("progress", Value::Float(0.0));
+  const std::string bytes = openpi::EncodeValue(m);
+  ASSERT_GE(bytes.size(), 9u);
+  EXPECT_EQ(static_cast<unsigned char>(bytes[bytes.size() - 9]), 0xcbu);
+}
+
+// Validate, then act: a request that fails (here: the observation the policy refuses)
+// neither ends the open episode nor begins the one it names; a connection whose first
+// request fails has begun no episode.
+TEST(PolicyService, AFailingRequestLeavesTheEpisodeAlone) {
+  Fixture f = Make();
+  ASSERT_NE(f.service, nullptr);
+  Value bad_first = Value::Map();
+  bad_first.Set("traceflow/episode", Value::String("e0")).Set("nostate", Value::Int(1));
+  EXPECT_EQ(f.service->Handle(*f.conn, bad_first).status().code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(f.service->episodes_begun(), 0u);  // no 0-step episode for a failed first request
+  Value q = Obs(0, 0);
+  q.Set("traceflow/episode", Value::String("e1"));
+  ASSERT_TRUE(f.service->Handle(*f.conn, q).ok());
+  EXPECT_EQ(f.service->episodes_begun(), 1u);
+  Value next_bad = Obs(std::nanf(""), 0);
+  next_bad.Set("traceflow/episode", Value::String("e2"));
+  EXPECT_EQ(f.service->Handle(*f.conn, next_bad).status().code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(f.service->episodes_begun(), 1u);  // e1 is still the open episode
+  Value more = Obs(0, 0);
+  more.Set("traceflow/episode", Value::String("e1")).Set("traceflow/n_exec", Value::Int(2));
+  Result<Value> r = f.service->Handle(*f.conn, more);
+  ASSERT_TRUE(r.ok()) << r.status().ToString();
+  EXPECT_EQ(Tf(*r).Find("query")->as_int(), 1);
+  // A bad task type in a new episode's first request changes nothing either.
+  Value bad_task = Obs(0, 0);
+  bad_task.Set("traceflow/episode", Value::String("e3")).Set("traceflow/task", Value::Int(4));
+  EXPECT_EQ(f.service->Handle(*f.conn, bad_task).status().code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(f.service->episodes_begun(), 1u);
 }
 
 TEST(PolicyService, PlainOpenpiRequestsAreOneEpisode) {
