@@ -39,15 +39,23 @@ from typing import Any, Callable, Optional
 import msgpack
 import numpy as np
 
-__all__ = ["packb", "unpackb", "PolicyServer", "main"]
+__all__ = ["packb", "unpackb", "decode_request", "MAX_MESSAGE_BYTES", "PolicyServer", "main"]
 
-_REFUSED_KINDS = ("V", "O", "c")
+# The decode limits, the same as the C++ policy server's (proto/openpi/openpi_wire.h
+# DecodeLimits, docs/policy-server.md): a frame over MAX_MESSAGE_BYTES is refused by the
+# WebSocket layer from its header, before its payload is read or decoded.
+MAX_MESSAGE_BYTES = 64 << 20
+MAX_STRING_BYTES = 1 << 20
+MAX_CONTAINER = 1 << 20
+MAX_ARRAY_DIMS = 8
 
+# numpy kinds the wire carries: bool, signed and unsigned ints, floats. Object, void,
+# complex, string and datetime arrays are refused.
+_ACCEPTED_KINDS = ("b", "i", "u", "f")
 
-# --- openpi's msgpack_numpy ------------------------------------------------------------
 
 def _pack_array(obj):
-    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in _REFUSED_KINDS:
+    if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind not in _ACCEPTED_KINDS:
         raise ValueError(f"unsupported dtype: {obj.dtype}")
     if isinstance(obj, np.ndarray):
         return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
@@ -58,25 +66,92 @@ def _pack_array(obj):
 
 def _field(obj: dict, name: str):
     key = name.encode()
-    return obj[key] if key in obj else obj[name]
+    if key in obj:
+        return obj[key]
+    if name in obj:
+        return obj[name]
+    raise ValueError(f"numpy map without {name!r}")
+
+
+def _dtype(obj) -> np.dtype:
+    name = _field(obj, "dtype")
+    if isinstance(name, bytes):
+        name = name.decode("ascii", "replace")
+    if not isinstance(name, str):
+        raise ValueError(f"ndarray dtype must be a string, got {type(name).__name__}")
+    try:
+        dtype = np.dtype(name)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"unsupported dtype {name!r}") from e
+    if dtype.kind not in _ACCEPTED_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+        raise ValueError(f"unsupported dtype: {dtype}")
+    return dtype
 
 
 def _unpack_array(obj):
+    """openpi's msgpack_numpy maps, checked: numpy itself would take a shape of [-1] (it
+    infers the length) and data longer than the shape needs; both are refused here, as the
+    C++ decoder refuses them."""
     if b"__ndarray__" in obj or "__ndarray__" in obj:
-        dtype = np.dtype(_field(obj, "dtype"))
-        if dtype.kind in _REFUSED_KINDS:
-            raise ValueError(f"unsupported dtype: {dtype}")
-        return np.ndarray(buffer=_field(obj, "data"), dtype=dtype, shape=tuple(_field(obj, "shape")))
+        dtype = _dtype(obj)
+        data, shape = _field(obj, "data"), _field(obj, "shape")
+        if not isinstance(data, (bytes, bytearray)):
+            raise ValueError("ndarray 'data' must be bytes")
+        if not isinstance(shape, (list, tuple)) or len(shape) > MAX_ARRAY_DIMS:
+            raise ValueError(f"ndarray 'shape' must be a list of at most {MAX_ARRAY_DIMS} ints")
+        elements = 1
+        for d in shape:
+            if not isinstance(d, int) or isinstance(d, bool) or d < 0:
+                raise ValueError(f"ndarray shape entries must be non-negative ints, got {shape!r}")
+            elements *= d
+        if elements * dtype.itemsize != len(data):
+            raise ValueError(f"ndarray data has {len(data)} bytes, its shape {list(shape)} and dtype {dtype} "
+                             f"need {elements * dtype.itemsize}")
+        return np.ndarray(buffer=data, dtype=dtype, shape=tuple(shape))
     if b"__npgeneric__" in obj or "__npgeneric__" in obj:
-        dtype = np.dtype(_field(obj, "dtype"))
-        if dtype.kind in _REFUSED_KINDS:
-            raise ValueError(f"unsupported dtype: {dtype}")
-        return dtype.type(_field(obj, "data"))
+        dtype = _dtype(obj)
+        data = _field(obj, "data")
+        if isinstance(data, bool) or not isinstance(data, (int, float)):
+            if not (dtype.kind == "b" and isinstance(data, bool)):
+                raise ValueError("numpy scalar 'data' must be a number")
+        if dtype.kind in "iu" and not isinstance(data, int):
+            raise ValueError("numpy scalar of an integer dtype carries a non-integer")
+        try:
+            with np.errstate(over="ignore"):  # a float beyond float32 becomes Inf, as in C++
+                return dtype.type(data)
+        except (OverflowError, ValueError, TypeError) as e:
+            raise ValueError(f"numpy scalar {data!r} does not fit {dtype}") from e
     return obj
 
 
 packb = functools.partial(msgpack.packb, default=_pack_array)
-unpackb = functools.partial(msgpack.unpackb, object_hook=_unpack_array)
+# The caller checks the message size first (MAX_MESSAGE_BYTES); msgpack's own limits bound
+# each string, bin and container within it.
+unpackb = functools.partial(msgpack.unpackb, object_hook=_unpack_array, max_str_len=MAX_STRING_BYTES,
+                            max_bin_len=MAX_MESSAGE_BYTES, max_array_len=MAX_CONTAINER,
+                            max_map_len=MAX_CONTAINER, max_ext_len=0)
+
+
+def decode_request(message) -> dict:
+    """One request frame as the observation map; ValueError (naming what is wrong) for a
+    text frame, a frame over MAX_MESSAGE_BYTES, malformed msgpack, a refused array, or a
+    message that is not a map."""
+    if isinstance(message, str):
+        raise ValueError("requests are binary msgpack frames, got a text frame")
+    if len(message) > MAX_MESSAGE_BYTES:
+        raise ValueError(f"request of {len(message)} bytes exceeds the limit of {MAX_MESSAGE_BYTES}")
+    try:
+        obs = unpackb(message)
+    except ValueError:
+        raise
+    except Exception as e:  # msgpack's own errors (ExtraData, FormatError, StackError, ...)
+        raise ValueError(f"malformed msgpack request: {type(e).__name__}: {e}") from e
+    if not isinstance(obs, dict):
+        raise ValueError(f"a request is a msgpack map, got {type(obs).__name__}")
+    for key in obs:
+        if not isinstance(key, str):
+            raise ValueError(f"request keys are strings, got {type(key).__name__}")
+    return obs
 
 
 # --- the server --------------------------------------------------------------------------
@@ -119,11 +194,7 @@ class PolicyServer:
                     break
                 start = time.monotonic()
                 try:
-                    if isinstance(message, str):
-                        raise ValueError("requests are binary msgpack frames, got a text frame")
-                    obs = unpackb(message)
-                    if not isinstance(obs, dict):
-                        raise ValueError(f"a request is a msgpack map, got {type(obs).__name__}")
+                    obs = decode_request(message)
                     infer_start = time.monotonic()
                     reply = await loop.run_in_executor(worker, session.infer, obs)
                     reply["server_timing"] = {"infer_ms": (time.monotonic() - infer_start) * 1000.0}
@@ -168,7 +239,7 @@ class PolicyServer:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, lambda: stop.done() or stop.set_result(None))
         server = await websockets.serve(self._handler, self._host, self._port, process_request=self._health,
-                                        compression=None, max_size=None)
+                                        compression=None, max_size=MAX_MESSAGE_BYTES)
         self.bound_port = server.sockets[0].getsockname()[1]
         if ready is not None:
             ready(self.bound_port)
