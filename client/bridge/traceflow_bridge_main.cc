@@ -420,6 +420,7 @@ int main(int argc, char** argv) {
   g_loop.store(nullptr);
   if (summary) summary << "\n]}\n";
   std::cout << "summary: episodes " << episodes << ", success " << successes << ", wrong_sequence " << wrong
-            << ", labels sent " << labeled << ", label failures " << failed_labels << "\n";
+            << ", labels sent " << labeled << ", label failures " << failed_labels << ", policy requests failed "
+            << policy.failed_requests() << ", policy connections failed " << policy.failed_attempts() << "\n";
   return exit_code;
 }

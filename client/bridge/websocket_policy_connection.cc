@@ -187,6 +187,12 @@ void WebSocketPolicyConnection::Run() {
     std::lock_guard<std::mutex> lock(mu_);
     last_error_ = what;
   };
+  // Waits the current backoff (a Stop ends the wait) and doubles it, up to backoff_max_s.
+  auto wait_backoff = [&] {
+    std::unique_lock<std::mutex> lock(mu_);
+    cv_.wait_for(lock, std::chrono::duration<double>(backoff), [this] { return stop_; });
+    backoff = std::min(backoff * 2.0, options_.backoff_max_s);
+  };
   while (!stopped()) {
     ws::WsClient client;
     std::string error = client.Connect(options_.uri, options_.connect_timeout_s);
@@ -212,14 +218,14 @@ void WebSocketPolicyConnection::Run() {
     if (!ok) {
       failed_attempts_.fetch_add(1);
       fail(error);
-      std::unique_lock<std::mutex> lock(mu_);
-      cv_.wait_for(lock, std::chrono::duration<double>(backoff), [this] { return stop_; });
-      backoff = std::min(backoff * 2.0, options_.backoff_max_s);
+      wait_backoff();
       continue;
     }
-    backoff = options_.backoff_initial_s;
+    // The backoff is not reset here: a server that accepts connections and refuses every
+    // request must not be reconnected to once a tick. A good reply resets it.
 
     // Serve requests, one at a time, until the connection fails.
+    bool refused = false;
     while (true) {
       {
         std::unique_lock<std::mutex> lock(mu_);
@@ -255,24 +261,34 @@ void WebSocketPolicyConnection::Run() {
       bool keep = true;
       if (kind == ws::Frame::kBinary) {
         reply.status = DecodeReply(frame, &reply);
+        if (reply.status.ok()) {
+          backoff = options_.backoff_initial_s;
+        } else {
+          failed_requests_.fetch_add(1);
+        }
       } else if (kind == ws::Frame::kText) {
+        failed_requests_.fetch_add(1);
         reply.status = Status::Internal("policy server: " + frame);  // it closes the connection next
         keep = false;
       } else {
         fail(kind == ws::Frame::kTimeout ? "no reply within the request timeout" : "connection closed: " + frame);
         break;
       }
+      const bool failed = !reply.status.ok();
       {
         std::lock_guard<std::mutex> lock(mu_);
         replies_.push_back(std::move(reply));
       }
       if (!keep) {
         fail("the server refused a request");
+        refused = true;
         break;
       }
+      if (failed) wait_backoff();  // a reply that does not decode: the next request waits
     }
     connected_.store(false, std::memory_order_release);
     client.Close();
+    if (refused) wait_backoff();
   }
   connected_.store(false, std::memory_order_release);
 }

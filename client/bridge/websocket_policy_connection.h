@@ -3,7 +3,10 @@
 // Its own thread connects, reads the metadata, and sends one request at a time, handing
 // replies back to the control loop. When the server is unreachable or the connection
 // drops, it reconnects with exponential backoff; a reply slower than request_timeout_s
-// closes the connection (the loop has long been holding) and reconnects.
+// closes the connection (the loop has long been holding) and reconnects. A failed request
+// (a text frame, a reply that does not decode) backs off the same way before the next
+// request or reconnect: the backoff resets only on a good reply, not on a handshake, so a
+// server that accepts connections and refuses every request is not hammered once a tick.
 //
 // Thread safety: as PolicyConnection. Start once; the destructor stops and joins.
 #pragma once
@@ -61,6 +64,9 @@ class WebSocketPolicyConnection : public PolicyConnection {
   std::string last_error() const;
   // Connection attempts that failed so far.
   std::uint64_t failed_attempts() const { return failed_attempts_.load(); }
+  // Requests that failed so far: refused by the server (text frame) or answered with a
+  // reply that does not decode.
+  std::uint64_t failed_requests() const { return failed_requests_.load(); }
 
  private:
   void Run();
@@ -79,6 +85,7 @@ class WebSocketPolicyConnection : public PolicyConnection {
   std::atomic<bool> connected_{false};
   std::atomic<std::uint64_t> generation_{0};
   std::atomic<std::uint64_t> failed_attempts_{0};
+  std::atomic<std::uint64_t> failed_requests_{0};
   std::thread thread_;
 };
 

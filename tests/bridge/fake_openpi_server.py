@@ -7,7 +7,9 @@ bridge's encoding:
   rows 2, 3 = zeros
 A request with observation/delay_ms sleeps that long; one with observation/fail set gets a
 text frame (openpi's error reply) and the connection closes. traceflow/control
-"end_episode" answers {"traceflow": {...}} without actions.
+"end_episode" answers {"traceflow": {...}} without actions. With a second argument
+"refuse", every request gets the text frame and the close (a server that accepts
+connections and refuses each request).
 """
 import asyncio
 import sys
@@ -30,6 +32,7 @@ def pack(obj):
 
 
 EPISODES = {}
+REFUSE_ALL = len(sys.argv) > 2 and sys.argv[2] == "refuse"
 
 
 async def handler(ws, path=None):
@@ -39,6 +42,10 @@ async def handler(ws, path=None):
     episode_ids = {}
     async for message in ws:
         req = msgpack.unpackb(message, object_hook=unpack)
+        if REFUSE_ALL:
+            await ws.send("Traceback: ValueError: observation/state is missing")
+            await ws.close()
+            return
         key = req.get("traceflow/episode")
         if key not in episode_ids:
             episode_ids[key] = 100 + len(EPISODES)

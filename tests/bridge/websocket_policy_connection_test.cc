@@ -29,10 +29,12 @@ class FakeServer {
  public:
   explicit FakeServer(std::string log) : log_(std::move(log)) {}
   // Starts on `port` (0 = free); returns the port it listens on, or -1.
-  int Start(int port = 0) {
+  // `mode` "refuse" makes it refuse every request (a text frame, then close).
+  int Start(int port = 0, const std::string& mode = "") {
     process::SpawnOptions options;
     options.argv = {"/usr/bin/python3", std::string(TRACEFLOW_SOURCE_DIR) + "/tests/bridge/fake_openpi_server.py",
                     std::to_string(port)};
+    if (!mode.empty()) options.argv.push_back(mode);
     options.log_path = log_;
     options.truncate_log = true;
     if (!child_.Start(options).ok()) return -1;
@@ -192,6 +194,39 @@ TEST(WebSocketPolicyConnection, ReconnectsWithBackoffAfterTheServerRestarts) {
   ASSERT_TRUE(WaitReply(c, &reply, 5000ms));
   EXPECT_TRUE(reply.status.ok());
   EXPECT_EQ(reply.seq, 9u);
+}
+
+// A server that accepts every connection and refuses every request: the connection backs
+// off between attempts as it does for connection failures (the handshake succeeding does
+// not reset the backoff; only a good reply does) and counts the refused requests. Before,
+// it reconnected at once after each refusal: a request per tick, a reconnect per tick.
+TEST(WebSocketPolicyConnection, BacksOffOnRepeatedRequestFailures) {
+  WebSocketPolicyOptions options;
+  options.backoff_initial_s = 0.05;
+  options.backoff_max_s = 0.4;
+  TempDir dir("bridge-ws-refuse");
+  FakeServer server((dir.path() / "server.log").string());
+  const int port = server.Start(0, "refuse");
+  ASSERT_GT(port, 0);
+  options.uri = "ws://127.0.0.1:" + std::to_string(port);
+  WebSocketPolicyConnection c(options);
+  ASSERT_TRUE(c.Start().ok());
+  ASSERT_TRUE(c.WaitConnected(10.0)) << c.last_error();
+  // A control loop at 50 Hz: it submits whenever connected, for 1.5 s (75 ticks).
+  std::uint64_t seq = 0, refused = 0;
+  ChunkReply reply;
+  const auto end = std::chrono::steady_clock::now() + 1500ms;
+  while (std::chrono::steady_clock::now() < end) {
+    if (c.connected()) (void)c.Submit(MakeRequest(++seq, 0));
+    while (c.TryTakeReply(&reply)) refused += reply.status.ok() ? 0 : 1;
+    std::this_thread::sleep_for(20ms);
+  }
+  // Waits 0.05 + 0.1 + 0.2 + 0.4 + 0.4 ... s: at most ~6 connections in 1.5 s, not 75.
+  EXPECT_LE(c.generation(), 8u) << "reconnected after every refused request";
+  EXPECT_GE(c.generation(), 2u);
+  EXPECT_GE(c.failed_requests(), 2u);
+  EXPECT_EQ(c.failed_requests(), refused);
+  EXPECT_LE(seq, 12u);
 }
 
 TEST(WebSocketPolicyConnection, RefusesBadOptions) {
