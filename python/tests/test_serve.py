@@ -161,4 +161,7 @@ def test_a_connection_without_traceflow_keys_is_one_episode(stack):
         if len(stored) == 8:
             break
         time.sleep(0.05)
-    assert np.allclose(stored, np.concatenate([replies[0]["actions"][:4], replies[1]["actions"][:4]]), atol=1e-6)
+    # Exactly the actions the client got back (not the server's internal final chunk, which
+    # the sidecar would unnormalize again: up to 1.8e-7 off).
+    returned = np.concatenate([replies[0]["actions"][:4], replies[1]["actions"][:4]]).astype(np.float32)
+    assert np.array_equal(stored, returned), np.abs(stored - returned).max()

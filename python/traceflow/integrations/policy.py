@@ -10,8 +10,10 @@ Per `infer` (SPEC §10, §11):
 3. the policy's own `infer`, with the guidance of that retrieval installed in the model's
    velocity (guide_openpi_model: denoise_step returns v_t + g) for this call only; the
    guidance runs on the model's device;
-4. the loop's final normalized chunk goes back to the sidecar (commit_chunk), so that its
-   first n_exec rows are recorded at the next query when the robot does not report them;
+4. the loop's final normalized chunk goes back to the sidecar (commit_chunk); when the
+   client does not report its executed rows (plain openpi clients), the next query passes
+   the first n_exec rows of the actions this call returned as the executed actions, so the
+   bank records exactly what the client was sent;
 5. the reply is the policy's (actions in robot units, policy_timing) plus
    `"traceflow": {"episode_id", "guided", "reason", "retrieval_ms", "success_windows",
    "failure_windows", "progress"}`.
@@ -84,6 +86,7 @@ class TraceFlowPolicy:
         self._episode_key: Optional[str] = None
         self._guidance_on = True
         self._queries_in_episode = 0
+        self._last_actions = None  # the actions the last infer returned (robot units)
         self.last_episode_error = ""  # the last begin/end_episode failure, "" when none
 
     # --- openpi's Policy interface ---------------------------------------------------
@@ -108,6 +111,8 @@ class TraceFlowPolicy:
         self._maybe_begin(tf, obs)
         n_exec = self._n_exec(tf, implicit)
         executed = self._executed_actions(tf, n_exec)
+        if executed is None:
+            executed = self._returned_rows(n_exec)
 
         retrieval, guidance = None, None
         start = time.monotonic()
@@ -131,6 +136,7 @@ class TraceFlowPolicy:
         if self._sidecar is not None:
             self._sidecar.commit_chunk(np.ascontiguousarray(chunk[0].detach().cpu().numpy(), dtype=np.float32))
         self._queries_in_episode += 1
+        self._last_actions = np.array(actions, dtype=np.float32, copy=True)
         out["traceflow"] = self._reply(retrieval, retrieval_ms)
         return out
 
@@ -155,7 +161,10 @@ class TraceFlowPolicy:
             raise ValueError(f"traceflow/n_exec must be >= 0, got {n_exec}")
         reply = {"episode_id": 0, "ended": True}
         if self._in_episode:
-            reply["episode_id"], error = self._end(n_exec, self._executed_actions(tf, n_exec))
+            executed = self._executed_actions(tf, n_exec)
+            if executed is None:
+                executed = self._returned_rows(n_exec)
+            reply["episode_id"], error = self._end(n_exec, executed)
             if error:
                 reply["error"] = error
         return {"traceflow": reply}
@@ -195,6 +204,7 @@ class TraceFlowPolicy:
                 episode_id = int(self._sidecar.episode_id) or episode_id
         finally:
             self._in_episode, self._episode_key = False, None
+            self._last_actions = None
         if error:
             self.last_episode_error = error
         return episode_id, error
@@ -221,6 +231,18 @@ class TraceFlowPolicy:
         if not np.all(np.isfinite(executed)):
             raise ValueError("traceflow/executed_actions holds NaN/Inf")
         return executed
+
+    def _returned_rows(self, n_exec: int):
+        """The first n_exec rows of the actions the last infer returned, when the client does
+        not report its executed rows: the bank then records what the client was sent, not the
+        loop's final chunk unnormalized again (float32 round-off: up to ~2e-7 apart)."""
+        last = self._last_actions
+        if self._sidecar is None or last is None or n_exec <= 0 or last.ndim != 2 or n_exec > last.shape[0]:
+            return None
+        cols = self._robot_dim if self._robot_dim is not None else last.shape[1]
+        if last.shape[1] < cols:
+            return None
+        return np.ascontiguousarray(last[:n_exec, :cols], dtype=np.float32)
 
     def _key(self, fn: Optional[Callable], obs: dict):
         if fn is None:
