@@ -106,6 +106,14 @@ CREATE TABLE episode_steps (
   PRIMARY KEY (episode_id, step)
 );
 )sql",
+    // v3: truncated episodes (docs/stacking.md, "Truncated episodes"): an episode whose
+    // recording is known to be incomplete (the client executed more steps than the bank
+    // holds, or said so) keeps its label but is never admitted by any rule.
+    R"sql(
+ALTER TABLE episodes ADD COLUMN truncated INTEGER NOT NULL DEFAULT 0 CHECK (truncated IN (0, 1));
+ALTER TABLE episodes ADD COLUMN executed_steps INTEGER CHECK (executed_steps IS NULL OR executed_steps >= 0);
+ALTER TABLE episodes ADD COLUMN truncated_reason TEXT NOT NULL DEFAULT '';
+)sql",
 };
 constexpr int kLatestVersion = static_cast<int>(std::size(kMigrations));
 // PRAGMA application_id of a TraceFlow store: "TFlw" as a big-endian int32.

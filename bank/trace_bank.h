@@ -149,6 +149,7 @@ struct StackReport {
   std::vector<StackedEpisode> episodes;  // every labeled episode of round r, by id
   std::int64_t still_recording = 0;      // episodes of round r without a terminal bit (left pending)
   std::int64_t stale_labeled = 0;        // labeled episodes of older rounds (never stacked)
+  std::int64_t truncated = 0;            // labeled episodes of round r that are truncated (rejected)
 };
 
 // The result of Verify: every problem found; empty = the bank file is sound.
@@ -217,7 +218,7 @@ class TraceBank {
   // Sets an episode's terminal bit (see TraceStore::FinishEpisode). Any process may label
   // an episode by its id; the episode stays pending until the next stack.
   Result<EpisodeInfo> FinishEpisode(std::int64_t episode_id, Outcome outcome, const std::string& metadata_json = "",
-                                    bool relabel = false);
+                                    bool relabel = false, const EpisodeCompleteness& completeness = {});
 
   // The bank's episodes (see TraceStore::ListEpisodes). `unfinished` lists those still
   // recording whose session is no longer open (expired, closed, client gone).

@@ -67,8 +67,9 @@ Result<std::int64_t> TraceBank::RecordSteps(const RecordRequest& r) {
 }
 
 Result<EpisodeInfo> TraceBank::FinishEpisode(std::int64_t episode_id, Outcome outcome,
-                                             const std::string& metadata_json, bool relabel) {
-  return impl_->store->FinishEpisode(episode_id, outcome, metadata_json, relabel);
+                                             const std::string& metadata_json, bool relabel,
+                                             const EpisodeCompleteness& completeness) {
+  return impl_->store->FinishEpisode(episode_id, outcome, metadata_json, relabel, completeness);
 }
 
 Result<std::vector<EpisodeInfo>> TraceBank::ListEpisodes(const std::string& bank, const EpisodeFilter& filter,
@@ -171,7 +172,11 @@ Result<StackReport> TraceBank::StackRound(const std::string& bank_name, const St
       out.reason = std::move(why);
       decision.reason = out.reason;
     };
-    if (!Admits(options.rule, out.outcome)) {
+    if (e.truncated) {
+      // A partial trace with a terminal bit must never reach Align_[0,1] or any rule.
+      ++report.truncated;
+      reject("truncated: " + e.truncated_reason);
+    } else if (!Admits(options.rule, out.outcome)) {
       reject(std::string("rule '") + AdmissionRuleName(options.rule) + "' does not admit " +
              (out.outcome == Outcome::kSuccess ? "successes" : "failures"));
     } else if (e.length == 0) {

@@ -251,6 +251,12 @@ Result<BankStats> TraceStore::Stats(const std::string& bank, std::int64_t as_of_
       (success ? stats.anchors.success : stats.anchors.failure) += q->Int(3);
     }
   }
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlCountTruncatedEpisodes));
+    q->Bind(1, b.bank_id);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    if (row) stats.truncated_episodes = q->Int(0);
+  }
   TF_RETURN_IF_ERROR(txn.Commit());
   return stats;
 }

@@ -67,6 +67,7 @@ struct BankStats {
   OutcomeCounts traces;
   OutcomeCounts steps;
   OutcomeCounts anchors;  // every anchor_stride-th step: ceil(L / D) per trace
+  std::int64_t truncated_episodes = 0;  // the bank's own recorded episodes known to be incomplete
 };
 
 // One row of the cheap trace listing: identity and size, no per-step data.
@@ -107,6 +108,21 @@ struct EpisodeInfo {
   std::int64_t created_unix_s = 0;
   std::int64_t updated_unix_s = 0;   // last step or label: an old kRecording one is unfinished
   std::int64_t bank_row_id = 0;      // the store's internal id of the bank
+  // Truncated: the recording is known to be incomplete (steps the robot executed never
+  // reached the bank, or its end was never acknowledged). It keeps its label, is listed as
+  // truncated, and no admission rule ever admits it (a stack rejects it with the reason).
+  bool truncated = false;
+  std::optional<std::int64_t> executed_steps;  // as the labeling client reported it
+  std::string truncated_reason;
+};
+
+// What the labeling client knows about the episode's completeness (FinishEpisode).
+struct EpisodeCompleteness {
+  // Steps the robot executed in this episode; when set and different from the stored
+  // length, the episode is truncated.
+  std::optional<std::int64_t> executed_steps;
+  bool truncated = false;        // the client knows the recording is incomplete
+  std::string truncated_reason;  // why (shown by ListEpisodes); a default is written if empty
 };
 
 // An episode's steps (robot units), as recorded.
@@ -270,9 +286,12 @@ class TraceStore {
 
   // Sets the terminal bit (and replaces the metadata when metadata_json is not empty).
   // Idempotent for the same bit. FAILED_PRECONDITION for an episode already stacked, or
-  // labeled with the other bit unless `relabel`.
+  // labeled with the other bit unless `relabel`. `completeness` marks the episode truncated
+  // when the client says so or reports executed_steps other than the stored length;
+  // truncation is sticky (a later label never clears it). INVALID_ARGUMENT for a negative
+  // executed_steps.
   Result<EpisodeInfo> FinishEpisode(std::int64_t episode_id, Outcome outcome, const std::string& metadata_json,
-                                    bool relabel);
+                                    bool relabel, const EpisodeCompleteness& completeness = {});
 
   // One episode's record; NOT_FOUND if absent.
   Result<EpisodeInfo> GetEpisode(std::int64_t episode_id) const;

@@ -110,7 +110,15 @@ Result<std::int64_t> TraceStore::AppendEpisodeSteps(std::int64_t episode_id, con
 }
 
 Result<EpisodeInfo> TraceStore::FinishEpisode(std::int64_t episode_id, Outcome outcome,
-                                              const std::string& metadata_json, bool relabel) {
+                                              const std::string& metadata_json, bool relabel,
+                                              const EpisodeCompleteness& completeness) {
+  if (completeness.executed_steps && *completeness.executed_steps < 0) {
+    return Status::InvalidArgument("episode " + std::to_string(episode_id) + ": executed_steps must be >= 0, got " +
+                                   std::to_string(*completeness.executed_steps));
+  }
+  if (completeness.truncated_reason.size() > 1024) {
+    return Status::InvalidArgument("episode " + std::to_string(episode_id) + ": truncated_reason exceeds 1024 bytes");
+  }
   if (!metadata_json.empty() && !IsJsonObject(metadata_json)) {
     return Status::InvalidArgument("episode " + std::to_string(episode_id) + ": metadata is not a JSON object");
   }
@@ -128,11 +136,33 @@ Result<EpisodeInfo> TraceStore::FinishEpisode(std::int64_t episode_id, Outcome o
                                       (e.outcome == Outcome::kSuccess ? "success" : "failure") +
                                       "; pass relabel to change it");
   }
+  // Truncation is sticky: once known incomplete, an episode stays so.
+  bool truncated = e.truncated;
+  std::string reason = e.truncated_reason;
+  std::optional<std::int64_t> executed = completeness.executed_steps ? completeness.executed_steps : e.executed_steps;
+  if (!truncated && completeness.truncated) {
+    truncated = true;
+    reason = completeness.truncated_reason.empty() ? "marked truncated by the labeling client"
+                                                   : completeness.truncated_reason;
+  }
+  if (!truncated && completeness.executed_steps && *completeness.executed_steps != e.length) {
+    truncated = true;
+    reason = "the robot executed " + std::to_string(*completeness.executed_steps) + " steps, the bank holds " +
+             std::to_string(e.length);
+    if (!completeness.truncated_reason.empty()) reason += " (" + completeness.truncated_reason + ")";
+  }
   {
     TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlLabelEpisode));
     q->Bind(1, episode_id)
         .Bind(2, static_cast<std::int64_t>(outcome))
-        .Bind(3, metadata_json.empty() ? e.metadata_json : metadata_json);
+        .Bind(3, metadata_json.empty() ? e.metadata_json : metadata_json)
+        .Bind(4, static_cast<std::int64_t>(truncated ? 1 : 0));
+    if (executed) {
+      q->Bind(5, *executed);
+    } else {
+      q->BindNull(5);
+    }
+    q->Bind(6, reason);
     TF_RETURN_IF_ERROR(q->Run());
   }
   TF_ASSIGN_OR_RETURN(EpisodeInfo out, impl_->LoadEpisode(episode_id));

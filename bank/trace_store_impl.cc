@@ -93,6 +93,9 @@ EpisodeInfo ReadEpisodeRow(const Query& q) {
   e.created_unix_s = q.Int(12);
   e.updated_unix_s = q.Int(13);
   e.bank_row_id = q.Int(14);
+  e.truncated = q.Int(18) != 0;
+  if (!q.IsNull(19)) e.executed_steps = q.Int(19);
+  e.truncated_reason = q.Text(20);
   return e;
 }
 

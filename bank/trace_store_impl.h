@@ -95,7 +95,8 @@ inline constexpr char kSqlInsertEpisode[] =
 #define TRACEFLOW_EPISODE_COLUMNS                                                                        \
   "SELECT e.episode_id, b.name, tk.name, e.collected_round, e.session_id, e.state, e.outcome, e.length, " \
   "e.metadata_json, e.decided_round, COALESCE(e.trace_id, 0), e.reason, e.created_unix_s, "               \
-  "e.updated_unix_s, e.bank_id, b.key_dim, b.action_dim, b.head_input_dim "                               \
+  "e.updated_unix_s, e.bank_id, b.key_dim, b.action_dim, b.head_input_dim, e.truncated, e.executed_steps, " \
+  "e.truncated_reason "                                                                                    \
   "FROM episodes e JOIN banks b ON b.bank_id = e.bank_id JOIN tasks tk ON tk.task_id = e.task_id "
 inline constexpr char kSqlGetEpisode[] = TRACEFLOW_EPISODE_COLUMNS "WHERE e.episode_id = ?1";
 inline constexpr char kSqlListEpisodes[] = TRACEFLOW_EPISODE_COLUMNS "WHERE e.bank_id = ?1 ORDER BY e.episode_id";
@@ -107,9 +108,11 @@ inline constexpr char kSqlEpisodeFirstStep[] =
 inline constexpr char kSqlSetEpisodeLength[] =
     "UPDATE episodes SET length = ?2, updated_unix_s = CAST(strftime('%s', 'now') AS INTEGER) "
     "WHERE episode_id = ?1";
+inline constexpr char kSqlCountTruncatedEpisodes[] =
+    "SELECT COUNT(*) FROM episodes WHERE bank_id = ?1 AND truncated = 1";
 inline constexpr char kSqlLabelEpisode[] =
-    "UPDATE episodes SET state = 1, outcome = ?2, metadata_json = ?3, "
-    "updated_unix_s = CAST(strftime('%s', 'now') AS INTEGER) WHERE episode_id = ?1";
+    "UPDATE episodes SET state = 1, outcome = ?2, metadata_json = ?3, truncated = ?4, executed_steps = ?5, "
+    "truncated_reason = ?6, updated_unix_s = CAST(strftime('%s', 'now') AS INTEGER) WHERE episode_id = ?1";
 inline constexpr char kSqlDecideEpisode[] =
     "UPDATE episodes SET state = ?2, decided_round = ?3, trace_id = ?4, reason = ?5, "
     "updated_unix_s = CAST(strftime('%s', 'now') AS INTEGER) WHERE episode_id = ?1";

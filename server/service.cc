@@ -66,6 +66,7 @@ Status FillBankInfo(const bank::TraceBank& engine, const bank::BankInfo& info, v
   TF_ASSIGN_OR_RETURN(const bank::BankStats stats, engine.store().Stats(info.name));
   FillOutcomeCounts(stats.traces, out->mutable_traces());
   FillOutcomeCounts(stats.anchors, out->mutable_anchors());
+  out->set_truncated_episodes(stats.truncated_episodes);
   if (info.pinned_round.has_value()) out->set_pinned_round(*info.pinned_round);
   out->set_parent(info.parent);
   out->set_fork_round(info.fork_round);
@@ -98,6 +99,9 @@ void FillEpisode(const bank::EpisodeInfo& e, bool unfinished, v1::Episode* out) 
   out->set_created_unix_s(e.created_unix_s);
   out->set_updated_unix_s(e.updated_unix_s);
   out->set_unfinished(unfinished);
+  out->set_truncated(e.truncated);
+  if (e.executed_steps.has_value()) out->set_executed_steps(*e.executed_steps);
+  out->set_truncated_reason(e.truncated_reason);
 }
 
 void EncodeStoredTrace(const bank::StoredTrace& st, const bank::BankInfo& info, v1::StoredTrace* out) {
@@ -278,7 +282,11 @@ Status DoFinishEpisode(Env& env, const v1::FinishEpisodeRequest& req, v1::Finish
   TF_ASSIGN_OR_RETURN(const bank::EpisodeInfo e,
                       env.bank.FinishEpisode(req.episode_id(),
                                              req.success() ? bank::Outcome::kSuccess : bank::Outcome::kFailure,
-                                             req.metadata_json(), req.relabel()));
+                                             req.metadata_json(), req.relabel(),
+                                             bank::EpisodeCompleteness{
+                                                 req.has_executed_steps() ? std::optional<std::int64_t>(req.executed_steps())
+                                                                          : std::nullopt,
+                                                 req.truncated(), req.truncated_reason()}));
   FillEpisode(e, false, reply->mutable_episode());
   return Status::Ok();
 }
@@ -331,6 +339,7 @@ Status DoStackRound(Env& env, const v1::StackRoundRequest& req, v1::StackRoundRe
   reply->set_committed(r.committed);
   reply->set_still_recording(r.still_recording);
   reply->set_stale_labeled(r.stale_labeled);
+  reply->set_truncated(r.truncated);
   for (const bank::StackedEpisode& e : r.episodes) {
     v1::StackedEpisode* out = reply->add_episodes();
     out->set_episode_id(e.episode_id);

@@ -182,9 +182,10 @@ void PrintBank(const v1::BankInfo& b) {
   std::printf("  latest round %lld%s%s\n", static_cast<long long>(b.latest_round()),
               b.has_pinned_round() ? (", pinned to round " + std::to_string(b.pinned_round())).c_str() : "",
               b.parent().empty() ? "" : (", fork of '" + b.parent() + "' at round " + std::to_string(b.fork_round())).c_str());
-  std::printf("  traces: %lld success, %lld failure; anchors: %lld success, %lld failure\n",
+  std::printf("  traces: %lld success, %lld failure; anchors: %lld success, %lld failure; truncated episodes: %lld\n",
               static_cast<long long>(b.traces().success()), static_cast<long long>(b.traces().failure()),
-              static_cast<long long>(b.anchors().success()), static_cast<long long>(b.anchors().failure()));
+              static_cast<long long>(b.anchors().success()), static_cast<long long>(b.anchors().failure()),
+              static_cast<long long>(b.truncated_episodes()));
 }
 
 }  // namespace
@@ -404,12 +405,16 @@ int main(int argc, char** argv) {
     std::printf("%-8s %-28s %-6s %-10s %-8s %-7s %-8s %s\n", "episode", "task", "round", "state", "outcome", "steps",
                 "trace", "note");
     for (const v1::Episode& e : rep->episodes()) {
-      const std::string state = e.unfinished() ? "unfinished" : StateName(e.state());
+      // A truncated episode keeps its label but is never stacked: it is listed as such.
+      const std::string state = e.unfinished()                                               ? "unfinished"
+                                : e.truncated() && e.state() == v1::EPISODE_STATE_LABELED ? "truncated"
+                                                                                           : StateName(e.state());
       ++counts[state];
+      const std::string note = e.truncated() && e.reason().empty() ? "truncated: " + e.truncated_reason() : e.reason();
       std::printf("%-8lld %-28s %-6lld %-10s %-8s %-7lld %-8s %s\n", static_cast<long long>(e.episode_id()),
                   e.task().c_str(), static_cast<long long>(e.collected_round()), state.c_str(),
                   e.has_success() ? (e.success() ? "success" : "failure") : "-", static_cast<long long>(e.length()),
-                  e.trace_id() ? std::to_string(e.trace_id()).c_str() : "-", e.reason().c_str());
+                  e.trace_id() ? std::to_string(e.trace_id()).c_str() : "-", note.c_str());
     }
     std::printf("%d episodes:", rep->episodes_size());
     for (const auto& [s, n] : counts) std::printf(" %d %s", n, s.c_str());
@@ -467,9 +472,11 @@ int main(int argc, char** argv) {
                   e.admitted() ? std::to_string(e.normalized_length()).c_str() : "-",
                   e.admitted() ? (std::to_string(e.final_progress()).substr(0, 4)).c_str() : "-", e.reason().c_str());
     }
-    std::printf("%d of %d labeled episodes %s; %lld still recording (not stacked; kept); %lld labeled under older rounds\n",
+    std::printf("%d of %d labeled episodes %s; %lld truncated (never admitted); %lld still recording (not stacked; "
+                "kept); %lld labeled under older rounds\n",
                 admitted, rep->episodes_size(), rep->committed() ? "admitted" : "would be admitted",
-                static_cast<long long>(rep->still_recording()), static_cast<long long>(rep->stale_labeled()));
+                static_cast<long long>(rep->truncated()), static_cast<long long>(rep->still_recording()),
+                static_cast<long long>(rep->stale_labeled()));
     return 0;
   }
 

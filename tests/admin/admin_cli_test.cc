@@ -126,7 +126,7 @@ TEST_F(AdminCli, RoundLifeCycleInDirectMode) {
   EXPECT_NE(AdminDb({"label", "--episode", std::to_string(episode_ids[1]), "--success"}), 0);  // needs --relabel
 
   ASSERT_EQ(AdminDb({"stack", "--bank", "b", "--rule", "success", "--dry-run"}), 0) << out_;
-  EXPECT_NE(out_.find("1 of 2 labeled episodes would be admitted; 1 still recording (not stacked"), std::string::npos) << out_;
+  EXPECT_NE(out_.find("1 of 2 labeled episodes would be admitted; 0 truncated (never admitted); 1 still recording (not stacked"), std::string::npos) << out_;
   {
     bank::TraceStoreOptions ro;
     ro.read_only = true;

@@ -212,11 +212,11 @@ class EpisodeStoreTest : public ::testing::Test {
 // ---- Schema v2 ---------------------------------------------------------------------
 
 TEST_F(EpisodeStoreTest, AFreshFileIsAtSchemaV2WithTheEpisodeTables) {
-  EXPECT_EQ(TraceStore::LatestSchemaVersion(), 2);
+  EXPECT_EQ(TraceStore::LatestSchemaVersion(), 3);
   auto v = store_->SchemaVersion();
   ASSERT_TRUE(v.ok());
-  EXPECT_EQ(*v, 2);
-  EXPECT_EQ(RawInt(path_, "PRAGMA user_version"), 2);
+  EXPECT_EQ(*v, 3);
+  EXPECT_EQ(RawInt(path_, "PRAGMA user_version"), 3);
   EXPECT_EQ(RawInt(path_,
                    "SELECT COUNT(*) FROM sqlite_schema WHERE type = 'table' AND name IN "
                    "('episodes', 'episode_steps')"),
@@ -328,8 +328,8 @@ TEST(EpisodeStoreMigrationTest, AV1FileMigratesToV2AndKeepsItsTraces) {
   auto opened = TraceStore::Open(path);
   ASSERT_TRUE(opened.ok()) << opened.status().ToString();
   TraceStore& store = **opened;
-  EXPECT_EQ(*store.SchemaVersion(), 2);
-  EXPECT_EQ(RawInt(path, "PRAGMA user_version"), 2);
+  EXPECT_EQ(*store.SchemaVersion(), TraceStore::LatestSchemaVersion());
+  EXPECT_EQ(RawInt(path, "PRAGMA user_version"), TraceStore::LatestSchemaVersion());
   auto bank = store.GetBank("old");
   ASSERT_TRUE(bank.ok()) << bank.status().ToString();
   EXPECT_FALSE(bank->pinned_round.has_value());
@@ -357,7 +357,7 @@ TEST(EpisodeStoreMigrationTest, AV1FileMigratesToV2AndKeepsItsTraces) {
   // Reopening a v2 file applies nothing twice.
   auto again = TraceStore::Open(path);
   ASSERT_TRUE(again.ok()) << again.status().ToString();
-  EXPECT_EQ(*(*again)->SchemaVersion(), 2);
+  EXPECT_EQ(*(*again)->SchemaVersion(), TraceStore::LatestSchemaVersion());
   EXPECT_EQ((*again)->GetBank("old")->pinned_round, std::optional<std::int64_t>(0));
 }
 
@@ -581,6 +581,98 @@ TEST_F(EpisodeStoreTest, FinishEpisodeIsIdempotentForTheSameBitAndRelabelsOnlyWh
   got = store_->GetEpisode(id);
   EXPECT_EQ(got->state, EpisodeState::kRejected);
   EXPECT_EQ(got->outcome, std::optional<Outcome>(Outcome::kFailure));
+}
+
+EpisodeCompleteness Executed(std::int64_t n) {
+  EpisodeCompleteness c;
+  c.executed_steps = n;
+  return c;
+}
+
+// Episode integrity (docs/stacking.md, "Truncated episodes"): the labeling client's
+// executed-step count against what the bank stored; a mismatch, or the client's own mark,
+// makes the episode truncated: it keeps its label, the mark is sticky, and the stats count it.
+TEST_F(EpisodeStoreTest, FinishEpisodeMarksAnIncompleteRecordingTruncated) {
+  const std::int64_t whole = NewEpisode();
+  ASSERT_TRUE(store_->AppendEpisodeSteps(whole, Steps(0, 4, 1)).ok());
+  auto w = store_->FinishEpisode(whole, Outcome::kSuccess, "", false, Executed(4));
+  ASSERT_TRUE(w.ok()) << w.status().ToString();
+  EXPECT_FALSE(w->truncated);
+  EXPECT_EQ(w->executed_steps, std::optional<std::int64_t>(4));
+
+  // The robot executed 44 rows, the bank holds 39 (the case, scaled down: 6 vs 4).
+  const std::int64_t partial = NewEpisode();
+  ASSERT_TRUE(store_->AppendEpisodeSteps(partial, Steps(0, 4, 2)).ok());
+  auto p = store_->FinishEpisode(partial, Outcome::kSuccess, "", false, Executed(6));
+  ASSERT_TRUE(p.ok()) << p.status().ToString();
+  EXPECT_TRUE(p->truncated);
+  EXPECT_EQ(p->state, EpisodeState::kLabeled);
+  EXPECT_EQ(p->outcome, std::optional<Outcome>(Outcome::kSuccess));
+  EXPECT_NE(p->truncated_reason.find("executed 6 steps, the bank holds 4"), std::string::npos) << p->truncated_reason;
+  // Sticky: relabeling with a matching count does not clear it.
+  auto again = store_->FinishEpisode(partial, Outcome::kFailure, "", true, Executed(4));
+  ASSERT_TRUE(again.ok());
+  EXPECT_TRUE(again->truncated);
+  EXPECT_TRUE(store_->GetEpisode(partial)->truncated);
+
+  // The client's own mark (its end_episode was never acknowledged).
+  const std::int64_t marked = NewEpisode();
+  ASSERT_TRUE(store_->AppendEpisodeSteps(marked, Steps(0, 2, 3)).ok());
+  auto m = store_->FinishEpisode(marked, Outcome::kFailure, "", false,
+                                 {std::nullopt, true, "no end"});
+  ASSERT_TRUE(m.ok());
+  EXPECT_TRUE(m->truncated);
+  EXPECT_EQ(m->truncated_reason, "no end");
+  EXPECT_FALSE(m->executed_steps.has_value());
+
+  EXPECT_EQ(store_->FinishEpisode(NewEpisode(), Outcome::kSuccess, "", false, Executed(-1)).status().code(),
+            StatusCode::kInvalidArgument);
+  EXPECT_EQ(store_->Stats("bank")->truncated_episodes, 2);
+  // A legacy label (no count, no mark) is as before.
+  const std::int64_t legacy = NewEpisode();
+  ASSERT_TRUE(store_->AppendEpisodeSteps(legacy, Steps(0, 3, 4)).ok());
+  EXPECT_FALSE(store_->FinishEpisode(legacy, Outcome::kSuccess, "", false)->truncated);
+}
+
+// A v2 file (before truncation existed) migrates to v3: its episodes read as not truncated.
+TEST(EpisodeStoreMigrationTest, AV2FileMigratesToV3WithItsEpisodesNotTruncated) {
+  TempDir dir;
+  const std::string path = dir.File("v2.db");
+  std::int64_t id = 0;
+  {
+    auto fresh = TraceStore::Open(path);
+    ASSERT_TRUE(fresh.ok());
+    ASSERT_TRUE((*fresh)->CreateBank(Bank("old")).ok());
+    auto e = (*fresh)->CreateEpisode("old", "pour", 0, 1);
+    ASSERT_TRUE(e.ok()) << e.status().ToString();
+    id = *e;
+    ASSERT_TRUE((*fresh)->AppendEpisodeSteps(id, Steps(0, 3, 9)).ok());
+    ASSERT_TRUE((*fresh)->FinishEpisode(id, Outcome::kSuccess, "", false).ok());
+  }
+  {
+    // Back to v2: the columns v3 added dropped.
+    sqlite3* db = nullptr;
+    ASSERT_EQ(sqlite3_open(path.c_str(), &db), SQLITE_OK);
+    char* err = nullptr;
+    ASSERT_EQ(sqlite3_exec(db,
+                           "BEGIN; ALTER TABLE episodes DROP COLUMN truncated_reason; "
+                           "ALTER TABLE episodes DROP COLUMN executed_steps; ALTER TABLE episodes DROP COLUMN truncated; "
+                           "PRAGMA user_version = 2; COMMIT;",
+                           nullptr, nullptr, &err),
+              SQLITE_OK)
+        << (err ? err : "");
+    sqlite3_close(db);
+  }
+  ASSERT_EQ(RawInt(path, "PRAGMA user_version"), 2);
+  auto opened = TraceStore::Open(path);
+  ASSERT_TRUE(opened.ok()) << opened.status().ToString();
+  EXPECT_EQ(*(*opened)->SchemaVersion(), 3);
+  auto e = (*opened)->GetEpisode(id);
+  ASSERT_TRUE(e.ok()) << e.status().ToString();
+  EXPECT_FALSE(e->truncated);
+  EXPECT_EQ(e->length, 3);
+  EXPECT_EQ(e->state, EpisodeState::kLabeled);
+  EXPECT_TRUE((*opened)->IntegrityCheck().ok());
 }
 
 TEST_F(EpisodeStoreTest, ListEpisodesFiltersByStateAndCollectedRound) {
@@ -950,7 +1042,7 @@ TEST_F(ForkTest, BackupIsAWholeConsistentCopyAndRefusesAnExistingTarget) {
   ASSERT_TRUE(copy.ok()) << copy.status().ToString();
   TraceStore& c = **copy;
   EXPECT_TRUE(c.IntegrityCheck().ok());
-  EXPECT_EQ(*c.SchemaVersion(), 2);
+  EXPECT_EQ(*c.SchemaVersion(), TraceStore::LatestSchemaVersion());
   for (const std::string& name : {std::string("bank"), std::string("fork")}) {
     for (std::int64_t as_of : {std::int64_t{0}, std::int64_t{1}}) {
       EXPECT_EQ(Ids(c.ListTraces(name, as_of)), Ids(store_->ListTraces(name, as_of))) << name;

@@ -673,6 +673,51 @@ TEST_P(StackRulesTest, TheRuleAdmitsExactlyTheRightEpisodesAndTheDryRunWritesNot
   EXPECT_EQ(next->still_recording, 0);
 }
 
+// A truncated episode (its recording known incomplete) is never admitted, whatever the
+// rule: a partial trace with a terminal bit must never reach Align_[0,1]. Before, the bank
+// had no way to know: 39 of 44 rows stored and the episode was labeled and admitted.
+TEST_P(StackRulesTest, TruncatedEpisodesAreNeverAdmitted) {
+  const AdmissionRule rule = GetParam();
+  MakeBank("b");
+  const SessionInfo ok_s = RecordRollout("b", Linspace(0.0, 1.0, 40), 21, 0.02, "pick");
+  const SessionInfo short_s = RecordRollout("b", Linspace(0.0, 1.0, 39), 22, 0.02, "pick");
+  const SessionInfo fail_s = RecordRollout("b", Linspace(0.0, 0.5, 20), 23, 0.02, "pick");
+  for (const SessionInfo& s : {ok_s, short_s, fail_s}) ASSERT_TRUE(bank_->CloseSession(s.session_id).ok());
+  EpisodeCompleteness whole;
+  whole.executed_steps = 40;
+  ASSERT_FALSE(bank_->FinishEpisode(ok_s.episode_id, Outcome::kSuccess, "", false, whole)->truncated);
+  EpisodeCompleteness lost_rows;
+  lost_rows.executed_steps = 44;  // the robot executed 44 rows, 39 reached the bank
+  auto partial = bank_->FinishEpisode(short_s.episode_id, Outcome::kSuccess, "", false, lost_rows);
+  ASSERT_TRUE(partial.ok()) << partial.status().ToString();
+  ASSERT_TRUE(partial->truncated);
+  EpisodeCompleteness no_end;
+  no_end.truncated = true;
+  no_end.truncated_reason = "end_episode was not acknowledged";
+  ASSERT_TRUE(bank_->FinishEpisode(fail_s.episode_id, Outcome::kFailure, "", false, no_end)->truncated);
+
+  auto stacked = bank_->StackRound("b", {.rule = rule, .aligner = {}, .dry_run = false, .expected_round = 0});
+  ASSERT_TRUE(stacked.ok()) << stacked.status().ToString();
+  EXPECT_EQ(stacked->truncated, 2);
+  for (const StackedEpisode& e : stacked->episodes) {
+    if (e.episode_id == ok_s.episode_id) {
+      EXPECT_EQ(e.admitted, rule != AdmissionRule::kFailure);
+    } else {
+      EXPECT_FALSE(e.admitted) << e.episode_id;
+      EXPECT_EQ(e.reason.rfind("truncated: ", 0), 0u) << e.reason;
+    }
+  }
+  for (std::int64_t id : {short_s.episode_id, fail_s.episode_id}) {
+    auto e = bank_->store().GetEpisode(id);
+    ASSERT_TRUE(e.ok());
+    EXPECT_EQ(e->state, EpisodeState::kRejected);
+    EXPECT_TRUE(e->truncated);
+    EXPECT_EQ(e->trace_id, 0);
+  }
+  EXPECT_EQ(bank_->store().Stats("b")->truncated_episodes, 2);
+  ExpectVerified(*bank_);
+}
+
 INSTANTIATE_TEST_SUITE_P(Rules, StackRulesTest,
                          ::testing::Values(AdmissionRule::kSuccess, AdmissionRule::kFailure,
                                            AdmissionRule::kJoint),
