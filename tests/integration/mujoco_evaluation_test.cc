@@ -142,6 +142,19 @@ TEST(MujocoEvaluation, ThePapersRegimeRunsWithItsDiagnostics) {
   EXPECT_GT(d.chunk_shift, 0.0);
   EXPECT_NE(table.find("caps bind"), std::string::npos);
   EXPECT_EQ(DiagnosticsLine(r->arms[0]), "");  // Base has none
+  // Deterministic in this regime too: the same options give the same episodes and figures.
+  Result<EvalReport> again = RunEvaluation(o, nullptr);
+  ASSERT_TRUE(again.ok()) << again.status().ToString();
+  for (std::size_t i = 0; i < r->arms.size(); ++i) {
+    ASSERT_EQ(r->arms[i].episodes.size(), again->arms[i].episodes.size());
+    for (std::size_t e = 0; e < r->arms[i].episodes.size(); ++e) {
+      EXPECT_EQ(r->arms[i].episodes[e].entry_order, again->arms[i].episodes[e].entry_order);
+      EXPECT_EQ(r->arms[i].episodes[e].steps, again->arms[i].episodes[e].steps);
+    }
+  }
+  EXPECT_EQ(again->arms[1].diagnostics.capped_steps, d.capped_steps);
+  // (Sums over workers: the order of the additions may differ between runs.)
+  EXPECT_NEAR(again->arms[1].diagnostics.chunk_shift, d.chunk_shift, 1e-9 * d.chunk_shift);
 }
 
 TEST(MujocoEvaluation, TheTHeadReadsThreeCausalStatesAndRegionsDemosRepeatTheScene) {
