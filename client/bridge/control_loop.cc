@@ -117,6 +117,27 @@ std::string EpisodeReport::Summary() const {
   return buf;
 }
 
+std::vector<EpisodeLabel> LabelsForEpisode(const EpisodeReport& report, bool success) {
+  std::vector<EpisodeLabel> labels;
+  const std::size_t n = report.episode_ids.size();
+  for (std::size_t i = 0; i < n; ++i) {
+    EpisodeLabel l;
+    l.episode_id = report.episode_ids[i];
+    l.success = success;
+    l.executed_steps = i < report.rows_per_server_episode.size() ? report.rows_per_server_episode[i] : 0;
+    if (n > 1) {
+      l.truncated = true;
+      l.truncated_reason = "server episode " + std::to_string(i + 1) + " of " + std::to_string(n) +
+                           " of one rollout (split by a reconnect)";
+    } else if (!report.end_acknowledged) {
+      l.truncated = true;
+      l.truncated_reason = "its end_episode was not acknowledged (the last chunk's rows may not have reached the bank)";
+    }
+    labels.push_back(std::move(l));
+  }
+  return labels;
+}
+
 ControlLoop::ControlLoop(const ControlLoopConfig& config, const SafetyLimits& limits, RobotArm* arm,
                          PolicyConnection* policy, EpisodeTask* task)
     : config_(config), limits_(limits), arm_(arm), policy_(policy), task_(task) {}

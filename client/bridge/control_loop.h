@@ -88,6 +88,24 @@ struct EpisodeReport {
   std::string Summary() const;
 };
 
+// One FinishEpisode the bridge sends for an episode it labeled (docs/bridge.md, "Episode
+// integrity"): the server episode, the label, the rows the arm executed while it was open
+// (the bank compares them with what it stored: a mismatch marks it truncated), and
+// whether the bridge itself knows the recording is incomplete.
+struct EpisodeLabel {
+  std::int64_t episode_id = 0;
+  bool success = false;
+  std::int64_t executed_steps = 0;
+  bool truncated = false;
+  std::string truncated_reason;
+};
+
+// The FinishEpisode calls for `report` labeled `success`: one per server episode. A server
+// episode is whole only when it is the episode's only one and its end_episode was
+// acknowledged; otherwise (split by a reconnect, or its end reached no server) it is sent
+// truncated with the reason, so that it is listed as such and never stacked.
+std::vector<EpisodeLabel> LabelsForEpisode(const EpisodeReport& report, bool success);
+
 class ControlLoop {
  public:
   // The pointers must outlive the loop. `limits` must match arm->dof().

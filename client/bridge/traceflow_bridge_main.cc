@@ -341,7 +341,7 @@ int main(int argc, char** argv) {
   const bool estop_key = ::isatty(0) != 0;
   if (estop_key) std::cout << "emergency stop: Ctrl-C, or type e and Enter while an episode runs\n";
 
-  int successes = 0, wrong = 0, labeled = 0, failed_labels = 0;
+  int successes = 0, wrong = 0, labeled = 0, failed_labels = 0, truncated_episodes = 0;
   std::ofstream summary;
   if (!summary_json.empty()) summary.open(summary_json);
   if (summary) summary << "{\"episodes\": [\n";
@@ -381,23 +381,34 @@ int main(int argc, char** argv) {
     }
     successes += label == Label::kSuccess ? 1 : 0;
     wrong += wrong_sequence ? 1 : 0;
-    // The label goes to the bank for the one server episode; an episode split by a
-    // reconnect is left unlabeled there (its fragments are not whole rollouts).
+    // The label goes to the bank with the rows the arm executed per server episode: the bank
+    // compares them with what it stored (a mismatch: truncated). A fragment of a rollout
+    // split by a reconnect, or one whose end_episode reached no server, is sent truncated:
+    // listed as such, never stacked (docs/bridge.md, "Episode integrity").
     std::string sent = "not sent";
-    if (label != Label::kDiscard && bank && report->episode_ids.size() == 1) {
-      v1::FinishEpisodeRequest request;
-      request.set_episode_id(report->episode_ids[0]);
-      request.set_success(label == Label::kSuccess);
-      Result<v1::FinishEpisodeReply> finished = bank->FinishEpisode(request);
-      if (finished.ok()) {
-        sent = "sent";
-        ++labeled;
-      } else {
-        sent = "failed: " + finished.status().ToString();
-        ++failed_labels;
+    if (label != Label::kDiscard && bank && !report->episode_ids.empty()) {
+      int ok = 0, truncated = 0;
+      std::string failure;
+      for (const EpisodeLabel& l : LabelsForEpisode(*report, label == Label::kSuccess)) {
+        v1::FinishEpisodeRequest request;
+        request.set_episode_id(l.episode_id);
+        request.set_success(l.success);
+        request.set_executed_steps(l.executed_steps);
+        request.set_truncated(l.truncated);
+        request.set_truncated_reason(l.truncated_reason);
+        Result<v1::FinishEpisodeReply> finished = bank->FinishEpisode(request);
+        if (finished.ok()) {
+          ++ok;
+          truncated += finished->episode().truncated() ? 1 : 0;
+        } else {
+          failure = finished.status().ToString();
+          ++failed_labels;
+        }
       }
-    } else if (report->episode_ids.size() > 1) {
-      sent = "not sent (split by " + std::to_string(report->reconnects) + " reconnects)";
+      if (ok > 0) ++labeled;
+      truncated_episodes += truncated;
+      sent = failure.empty() ? "sent" : "failed: " + failure;
+      if (truncated > 0) sent += ", truncated: " + std::to_string(truncated) + " of " + std::to_string(ok);
     }
     std::cout << "episode " << e << ": label " << LabelName(label) << " (bank: " << sent << ")\n";
     if (!record_dir.empty() && report->rows_sent > 0) {
@@ -420,7 +431,8 @@ int main(int argc, char** argv) {
   g_loop.store(nullptr);
   if (summary) summary << "\n]}\n";
   std::cout << "summary: episodes " << episodes << ", success " << successes << ", wrong_sequence " << wrong
-            << ", labels sent " << labeled << ", label failures " << failed_labels << ", policy requests failed "
+            << ", labels sent " << labeled << ", label failures " << failed_labels << ", truncated " << truncated_episodes
+            << ", policy requests failed "
             << policy.failed_requests() << ", policy connections failed " << policy.failed_attempts() << "\n";
   return exit_code;
 }
