@@ -181,12 +181,18 @@ TEST(BridgeDeployment, AnEpisodeIsRecordedAsSentLabeledAndItsStackedRoundRetriev
   EXPECT_EQ(first->max_failure_windows, 0);  // round 0 holds no failures
   const mock::EpisodeOutcome outcome = scene.outcome();
 
-  // The label, by episode id.
+  // The label, by episode id, as the bridge sends it: with the rows the arm executed.
   const std::int64_t episode_id = first->episode_ids[0];
+  const std::vector<bridge::EpisodeLabel> labels = bridge::LabelsForEpisode(*first, outcome.success);
+  ASSERT_EQ(labels.size(), 1u);
+  EXPECT_FALSE(labels[0].truncated);
   v1::FinishEpisodeRequest finish;
-  finish.set_episode_id(episode_id);
-  finish.set_success(outcome.success);
-  ASSERT_TRUE(admin->FinishEpisode(finish).ok());
+  finish.set_episode_id(labels[0].episode_id);
+  finish.set_success(labels[0].success);
+  finish.set_executed_steps(labels[0].executed_steps);
+  Result<v1::FinishEpisodeReply> finished = admin->FinishEpisode(finish);
+  ASSERT_TRUE(finished.ok()) << finished.status().ToString();
+  EXPECT_FALSE(finished->episode().truncated()) << finished->episode().truncated_reason();
 
   // The bank holds exactly the rows the arm received: the deltas between its commands.
   ASSERT_EQ(arm.commands.size(), static_cast<std::size_t>(first->rows_sent));
@@ -314,6 +320,95 @@ TEST(BridgeDeployment, ThePolicyServerKilledMidEpisodeHoldsAndTheBridgeReconnect
   for (const auto& t : arm.command_times) after += t > restarted_at ? 1 : 0;
   EXPECT_GT(after, 5) << report->Summary();
   std::printf("%s\n", report->Summary().c_str());
+}
+
+// Issue 25's case: the policy server SIGKILLed mid-episode and not restarted. The rows of
+// the chunk in hand still ran, the last ones never reached any server, and end_episode
+// reached none: the bank holds fewer rows than the arm executed. Before, the bridge still
+// labeled the one server episode and a stack admitted it (44 rows sent, 39 stored). Now the
+// bridge's FinishEpisode carries the executed rows and the truncated mark; the bank records
+// the episode truncated, lists it so, and no rule admits it.
+TEST(BridgeDeployment, AnEpisodeCutByAPolicyServerKillIsTruncatedNeverStacked) {
+  testing::TempDir dir("bridge-truncated");
+  Servers servers(dir.path().string());
+  ASSERT_NO_FATAL_FAILURE(servers.Start());
+  bridge::WebSocketPolicyOptions ws;
+  ws.uri = "ws://127.0.0.1:" + servers.port;
+  bridge::WebSocketPolicyConnection policy(ws);
+  ASSERT_TRUE(policy.Start().ok());
+  ASSERT_TRUE(policy.WaitConnected(20.0)) << policy.last_error();
+  const mock::PackingTaskConfig task;
+  auto sim = bridge::SimArm::Create(bridge::PackingScene::ArmConfig(task));
+  ASSERT_TRUE(sim.ok());
+  bridge::PackingScene scene(sim->get(), task);
+  bridge::ControlLoopConfig config;
+  config.n_exec = task.n_exec;
+  config.max_ticks = 50;  // 1 s: the kill at 0.5 s
+  config.task = "packing";
+  config.watchdog_periods = 10.0;
+  config.end_episode_timeout_s = 0.3;
+  bridge::ControlLoop loop(config, bridge::PackingScene::Limits(task), sim->get(), &policy, &scene);
+  ASSERT_TRUE(scene.Reset(7).ok());
+  std::thread killer([&] {
+    std::this_thread::sleep_for(500ms);
+    servers.policy.Kill();
+  });
+  Result<bridge::EpisodeReport> report = loop.RunEpisode("it-cut");
+  killer.join();
+  ASSERT_TRUE(report.ok()) << report.status().ToString();
+  ASSERT_NE(report->stop, bridge::StopReason::kTaskDone) << "the episode must still run at the kill";
+  ASSERT_EQ(report->episode_ids.size(), 1u) << report->Summary();
+  EXPECT_FALSE(report->end_acknowledged);
+  const std::int64_t episode_id = report->episode_ids[0];
+
+  v1::ListEpisodesRequest list;
+  list.set_bank(kBank);
+  Result<v1::ListEpisodesReply> before = servers.admin->ListEpisodes(list);
+  ASSERT_TRUE(before.ok());
+  ASSERT_EQ(before->episodes_size(), 1);
+  EXPECT_LT(before->episodes(0).length(), report->rows_sent) << "the rows after the last query never arrived";
+
+  const std::vector<bridge::EpisodeLabel> labels = bridge::LabelsForEpisode(*report, /*success=*/true);
+  ASSERT_EQ(labels.size(), 1u);
+  EXPECT_TRUE(labels[0].truncated);
+  EXPECT_EQ(labels[0].episode_id, episode_id);
+  EXPECT_EQ(labels[0].executed_steps, report->rows_sent);
+  v1::FinishEpisodeRequest finish;
+  finish.set_episode_id(labels[0].episode_id);
+  finish.set_success(true);
+  finish.set_executed_steps(labels[0].executed_steps);
+  finish.set_truncated(labels[0].truncated);
+  finish.set_truncated_reason(labels[0].truncated_reason);
+  Result<v1::FinishEpisodeReply> finished = servers.admin->FinishEpisode(finish);
+  ASSERT_TRUE(finished.ok()) << finished.status().ToString();
+  EXPECT_TRUE(finished->episode().truncated());
+  // Even without the bridge's mark, the count alone gives it away.
+  EXPECT_EQ(finished->episode().executed_steps(), report->rows_sent);
+
+  for (v1::AdmissionRule rule : {v1::ADMISSION_RULE_SUCCESS, v1::ADMISSION_RULE_JOINT}) {
+    v1::StackRoundRequest stack;
+    stack.set_bank(kBank);
+    stack.set_rule(rule);
+    stack.set_dry_run(true);
+    Result<v1::StackRoundReply> dry = servers.admin->StackRound(stack);
+    ASSERT_TRUE(dry.ok()) << dry.status().ToString();
+    ASSERT_EQ(dry->episodes_size(), 1);
+    EXPECT_FALSE(dry->episodes(0).admitted());
+    EXPECT_EQ(dry->truncated(), 1);
+  }
+  Result<v1::ListEpisodesReply> after = servers.admin->ListEpisodes(list);
+  ASSERT_TRUE(after.ok());
+  EXPECT_TRUE(after->episodes(0).truncated());
+  v1::GetInfoRequest info_request;
+  Result<v1::GetInfoReply> info = servers.admin->GetInfo(info_request);
+  ASSERT_TRUE(info.ok());
+  for (const v1::BankInfo& b : info->banks()) {
+    if (b.name() == kBank) {
+      EXPECT_EQ(b.truncated_episodes(), 1);
+    }
+  }
+  std::printf("%s; bank length %lld\n", report->Summary().c_str(),
+              static_cast<long long>(before->episodes(0).length()));
 }
 
 #if defined(TRACEFLOW_BRIDGE_BINARY)
