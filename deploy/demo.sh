@@ -6,12 +6,14 @@
 # (docs/evaluation.md), then prints the Table III-like summary.
 #
 # Two tasks (pick with TRACEFLOW_DEMO_TASK or a first argument --task mujoco|mock):
-#   mujoco  (default) the MuJoCo packing benchmark with the shipped frozen policy and trained
-#           head: Base, TraceFlow bounded, TraceFlow direct, TraceFlow after one joint
-#           stacking round of its own rollouts, on 100 DEV episodes (run seeds 3001..3005)
-#           with 50 expert demos from a slightly different embodiment; about 2 minutes on
+#   mujoco  (default) the MuJoCo packing benchmark in two regimes side by side, 100 DEV
+#           episodes each (run seeds 3001..3005) with 50 expert demos from a slightly
+#           different embodiment: the paper's regime (regions J = 3 cm, the mostly-ordered
+#           base, realworld preset, T-Dense5 head; Base, bounded, direct, one joint stacking
+#           round, similarity-scaled caps) and continuous layouts (the order-indifferent base;
+#           Base, bounded); then two sentences on where TraceFlow helped. About 4.5 minutes on
 #           2 cores after the build.
-#   mock    the ordered-packing mock (the fast integration-test task): the same arms on 400
+#   mock    the ordered-packing mock (the fast integration-test task): the paper's arms on 400
 #           episodes, ~30 s.
 # Extra arguments go to traceflow-demo (try --help; e.g. --out-dir demo-results).
 #   TRACEFLOW_DEMO_TASK=mock bash deploy/demo.sh

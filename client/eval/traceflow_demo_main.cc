@@ -1,7 +1,7 @@
 // traceflow-demo: the README's main job. The same evaluation as traceflow-eval with
 // moderate sizes and the tables on stdout. The MuJoCo packing benchmark (default) runs two
 // regimes side by side on DEV run seeds 3001..3005, 20 episodes each, 50 demos in round 0
-// (docs/evaluation.md, "The main job"):
+// (docs/evaluation.md, "Where TraceFlow helps"):
 //   paper       the regime of the paper's gains: scenes that repeat (regions, J = 3 cm) and a
 //               base that errs on order (the mostly-ordered base), the paper's real-world
 //               settings (realworld preset, T-Dense5 head); Base / bounded / direct / one
