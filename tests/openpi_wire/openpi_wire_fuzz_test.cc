@@ -86,7 +86,7 @@ TEST(OpenpiWireFuzz, MutatedFramesDecodeOrAreRefused) {
               growth_mb);
   EXPECT_GT(refused, frames / 10);
   EXPECT_GT(decoded, 0);
-  EXPECT_LT(growth_mb, 64.0);
+  EXPECT_LT(growth_mb, testing::kFuzzRssGrowthLimitMb);
 }
 
 }  // namespace

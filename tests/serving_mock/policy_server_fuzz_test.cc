@@ -102,7 +102,7 @@ TEST(PolicyServerFuzz, HandleFrameAnswersOrRefusesEveryMutatedFrame) {
     ASSERT_TRUE(conn.ok());
   }
   EXPECT_GT(refused, 0);
-  EXPECT_LT(static_cast<double>(PeakRssKb() - rss_before) / 1024.0, 64.0);
+  EXPECT_LT(static_cast<double>(PeakRssKb() - rss_before) / 1024.0, testing::kFuzzRssGrowthLimitMb);
   std::printf("%lld frames: %lld served, %lld refused\n", static_cast<long long>(frames),
               static_cast<long long>(served), static_cast<long long>(refused));
 }

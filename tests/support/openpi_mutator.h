@@ -12,6 +12,15 @@
 
 namespace traceflow::testing {
 
+// The fuzz tests' bound on peak RSS growth, MB. AddressSanitizer keeps freed memory in its
+// quarantine (256 MB by default) and pads every allocation, so the sanitizer build allows for
+// that: there the fuzz tests check crashes and undefined behaviour, the plain build the memory.
+#if defined(__SANITIZE_ADDRESS__)
+inline constexpr double kFuzzRssGrowthLimitMb = 64.0 + 256.0;
+#else
+inline constexpr double kFuzzRssGrowthLimitMb = 64.0;
+#endif
+
 inline std::int64_t FuzzFrames(std::int64_t default_frames) {
   if (const char* env = std::getenv("TRACEFLOW_FUZZ_FRAMES"); env != nullptr && *env != '\0') {
     const long long n = std::strtoll(env, nullptr, 10);
