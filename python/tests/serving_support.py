@@ -89,6 +89,18 @@ def sidecar_config(path, endpoint, bank, **overrides):
     return path
 
 
+def stop_process(proc):
+    """SIGTERM, then SIGKILL after 10 s; returns the exit code."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+    return proc.returncode
+
+
 class ServeProcess:
     """`python3 -m traceflow.serve --port 0 ...` as a subprocess; .port once listening."""
 
@@ -112,14 +124,7 @@ class ServeProcess:
             raise RuntimeError("traceflow.serve did not start:\n" + "".join(self.lines))
 
     def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-        return self.proc.returncode
+        return stop_process(self.proc)
 
 
 # --- an openpi wire client from the format alone -------------------------------------------

@@ -23,7 +23,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from serving_support import env_with_pythonpath
+from serving_support import env_with_pythonpath, stop_process
 
 FUZZ_FRAMES = int(os.environ.get("TRACEFLOW_FUZZ_FRAMES", "100000"))
 LIVE_FRAMES = int(os.environ.get("TRACEFLOW_FUZZ_LIVE_FRAMES", "300"))
@@ -170,15 +170,9 @@ class _Serve:
         return self.log.read()
 
     def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
+        code = stop_process(self.proc)
         self.log.close()
-        return self.proc.returncode
+        return code
 
 
 @pytest.fixture(scope="module")
