@@ -16,7 +16,7 @@
 # Usage: deploy/study/regime_map.sh [BUILD_DIR] [OUT] [STAGES]   (from the repository root;
 #   STAGES: a comma list of t2,harm,map,realmap; default all). Prints one line per cell.
 set -euo pipefail
-BUILD=${1:-build/release}
+BUILD=${1:-build/ci}
 OUT=${2:-docs/results/regime-test}
 STAGES=${3:-t2,harm,map,realmap}
 EVAL=$BUILD/client/eval/traceflow-eval
