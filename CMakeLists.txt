@@ -116,7 +116,7 @@ traceflow_add_part(sim/policy NEEDS traceflow_guidance)
 traceflow_add_part(client/eval/mujoco NEEDS traceflow_eval)
 traceflow_add_part(examples NEEDS traceflow_guidance)
 if(TRACEFLOW_BUILD_PYTHON AND NOT TRACEFLOW_SANITIZE)
-  traceflow_add_part(python NEEDS traceflow_sidecar)
+  traceflow_add_part(python NEEDS traceflow_sidecar traceflow_mock_vlm)
 endif()
 
 if(TRACEFLOW_BUILD_TESTS)

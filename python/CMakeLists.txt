@@ -32,7 +32,7 @@ set(TRACEFLOW_PY_OUT ${CMAKE_CURRENT_BINARY_DIR}/traceflow)
 file(GLOB TRACEFLOW_PY_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/src/*.cc)
 pybind11_add_module(traceflow_python MODULE ${TRACEFLOW_PY_SOURCES})
 target_link_libraries(traceflow_python PRIVATE traceflow_sidecar traceflow_client traceflow_guidance
-                      traceflow_warnings)
+                      traceflow_mock_vlm traceflow_warnings)
 set_target_properties(traceflow_python PROPERTIES
   OUTPUT_NAME _core
   LIBRARY_OUTPUT_DIRECTORY ${TRACEFLOW_PY_OUT})

@@ -113,15 +113,16 @@ if(NOT TRACEFLOW_SANITIZE)
 endif()
 
 # One traceflow-bridge episode against the Python traceflow.serve (tests/bridge/
-# bridge_python_serve_test.py): the packing policy of traceflow.packing, two cameras.
-if(TARGET traceflow-bridge AND TARGET traceflow_python AND NOT TRACEFLOW_SANITIZE)
+# bridge_python_serve_test.py): the packing policy of traceflow.packing, two cameras; then
+# the same episode guided against a real bank, its rows checked in the bank.
+if(TARGET traceflow-bridge AND TARGET traceflow-sim-seed AND TARGET traceflow_python AND NOT TRACEFLOW_SANITIZE)
   if(NOT TRACEFLOW_PYTHON3)
     find_program(TRACEFLOW_PYTHON3 NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
   endif()
   add_test(NAME python_bridge_serve
     COMMAND ${TRACEFLOW_PYTHON3} -m pytest -q -p no:cacheprovider ${CMAKE_CURRENT_SOURCE_DIR}/bridge/bridge_python_serve_test.py)
   set_tests_properties(python_bridge_serve PROPERTIES LABELS "integration;python" TIMEOUT 120
-    ENVIRONMENT "PYTHONPATH=${PROJECT_SOURCE_DIR}/python:${PROJECT_BINARY_DIR}/python;TRACEFLOW_BRIDGE=$<TARGET_FILE:traceflow-bridge>;PYTHONDONTWRITEBYTECODE=1")
+    ENVIRONMENT "PYTHONPATH=${PROJECT_SOURCE_DIR}/python:${PROJECT_BINARY_DIR}/python;TRACEFLOW_BRIDGE=$<TARGET_FILE:traceflow-bridge>;TRACEFLOW_SERVER=$<TARGET_FILE:tracebank-server>;TRACEFLOW_ADMIN=$<TARGET_FILE:tracebank-admin>;TRACEFLOW_SIM_SEED=$<TARGET_FILE:traceflow-sim-seed>;PYTHONDONTWRITEBYTECODE=1")
 endif()
 
 # The MuJoCo policy's training scripts (sim/training/): a few steps each on a tiny synthetic

@@ -50,5 +50,6 @@ py::array_t<float> ViewArray(const std::vector<float>& data, const std::vector<p
 void BindGuidance(py::module_& m);
 void BindClient(py::module_& m);
 void BindSidecar(py::module_& m);
+void BindPacking(py::module_& m);
 
 }  // namespace traceflow::python

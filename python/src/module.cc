@@ -210,7 +210,7 @@ void BindGuidance(py::module_& m) {
 PYBIND11_MODULE(_core, m) {
   namespace py = pybind11;
   using traceflow::python::StatusError;
-  m.doc() = "TraceFlow C++ core: Client, Sidecar, GuidanceField (see docs/python.md)";
+  m.doc() = "TraceFlow C++ core: Client, Sidecar, GuidanceField, PackingVlmEncoder (see docs/python.md)";
   // traceflow.TraceFlowError lives in pure Python (traceflow/errors.py) so that it can be
   // caught, pickled and subclassed like any Python exception.
   static py::handle error_type = py::object(py::module_::import("traceflow.errors").attr("TraceFlowError")).release();
@@ -225,4 +225,5 @@ PYBIND11_MODULE(_core, m) {
   traceflow::python::BindGuidance(m);
   traceflow::python::BindClient(m);
   traceflow::python::BindSidecar(m);
+  traceflow::python::BindPacking(m);
 }

@@ -16,9 +16,14 @@ mixture mock (MockPolicy, z-score normalization mean [0, 0, 0.5], std [max_speed
 Images (keys containing "image", as openpi's clients send them) are checked: uint8
 [H, W, 3]; ``last_images`` keeps what the last request carried (key -> (shape, dtype)).
 
-The retrieval key: ``observation/state`` when the client sends one (the bank's head input);
-the packing scene does not (the C++ server computes the mock VLM state itself), so against
-a sidecar this policy runs unguided. Non-finite values are a ValueError naming the key.
+The retrieval key (``head_input``): ``observation/state`` when the client sends one;
+otherwise the packing mock's VLM state of the observation, made by the C++ encoder
+(traceflow._core.PackingVlmEncoder: sim/packing_mock/vlm_features.h, 256 floats, projection
+seed 17) — the head input the C++ policy server's packing mock and the bridge's local trace
+files use, so the bridge's episodes run guided behind ``traceflow.serve --policy packing``.
+The state is noise-free by default (``state_noise=0``, as the bridge's trace files; the C++
+server adds N(0, 0.05) per query); with ``state_noise > 0`` each call draws fresh noise from
+a per-policy counter. Non-finite values are a ValueError naming the key.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from typing import Mapping, Optional
 
 import numpy as np
 
+from traceflow import _core
 from traceflow.mock import MixtureFlowModel, MockPolicy, PackingConfig, packing_mixture
 
 __all__ = ["OBSERVATION_SHAPES", "PackingPolicy", "packing_observation", "make_policy"]
@@ -96,20 +102,38 @@ class PackingPolicy:
     "policy_timing"}; metadata; head_input(obs); ``_model`` (the torch module whose
     denoise_step TraceFlow guides)."""
 
-    def __init__(self, config: PackingConfig = PackingConfig(), seed: int = 0, device: str = "cpu"):
+    def __init__(self, config: PackingConfig = PackingConfig(), seed: int = 0, device: str = "cpu",
+                 state_noise: float = 0.0):
         self.config = config
         self._inner = MockPolicy(MixtureFlowModel(config.horizon, 3), robot_dim=3, norm_mean=config.norm_mean,
                                  norm_std=config.norm_std, seed=seed, device=device)
         self._model = self._inner._model
         self.robot_dim = 3
         self.last_images: dict = {}
+        # The mock VLM state's encoder (the C++ one: same projection, same features).
+        self._encoder = _core.PackingVlmEncoder(obs_noise=float(state_noise))
+        self._noise_seed = (int(seed) & 0xFFFFFFFF) << 32
+        self._encodes = 0
 
     @property
     def metadata(self) -> dict:
         return {"policy": "packing-mock-py", "action_horizon": self.config.horizon, "action_dim": 3}
 
+    @property
+    def head_input_dim(self) -> int:
+        return self._encoder.state_dim
+
     def head_input(self, obs: Mapping) -> Optional[np.ndarray]:
-        return self._inner.head_input(obs)
+        """The query's head input: ``observation/state`` if sent, else the mock VLM state of the
+        packing observation (float32 [256]). A malformed observation is a ValueError."""
+        if isinstance(obs, Mapping) and "observation/state" in obs:
+            return self._inner.head_input(obs)
+        packing = packing_observation(obs)
+        self._encodes += 1
+        return self._encoder.encode(packing["ee"], float(packing["gripper"][0]), packing["held"], packing["fruit"],
+                                    np.asarray(packing["in_box"], np.float32), packing["box"],
+                                    packing["last_move"], max(0, packing["step"]),
+                                    noise_seed=self._noise_seed + self._encodes)
 
     def infer(self, obs: Mapping) -> dict:
         self.last_images = _check_images(obs)
