@@ -167,9 +167,9 @@ Result<sidecar::Sidecar*> PolicyService::SidecarFor(Connection& c, bool guided) 
 
 Status PolicyService::BeginEpisode(Connection& c, std::string key, std::string task, bool guided) {
   TF_ASSIGN_OR_RETURN(sidecar::Sidecar* const sc, SidecarFor(c, guided));
-  // A session that cannot open now is retried inside the next query's own budget (the
-  // query then says why it ran unguided): not an error of the request.
-  (void)sc->BeginEpisode(task);
+  // Nothing waits on the bank here: the episode's first query opens the session inside its
+  // own deadline, and runs unguided (saying why) if it cannot.
+  (void)sc->BeginEpisode(task, /*open_session=*/false);
   c.active = sc;
   c.episode_open = true;
   c.episode_guided = guided;
@@ -180,8 +180,9 @@ Status PolicyService::BeginEpisode(Connection& c, std::string key, std::string t
   return Status::Ok();
 }
 
-Status PolicyService::EndEpisode(Connection& c, int n_exec, const float* executed, Value* reply_fields) {
-  Status ended = c.active->EndEpisode(n_exec, executed);
+Status PolicyService::EndEpisode(Connection& c, int n_exec, const float* executed, Value* reply_fields,
+                                 std::optional<std::chrono::milliseconds> budget) {
+  Status ended = c.active->EndEpisode(n_exec, executed, budget);
   if (reply_fields != nullptr) {
     reply_fields->Set("episode_id", Value::Int(c.active->episode_id()))
         .Set("ended", Value::Bool(true))
@@ -311,8 +312,10 @@ Result<Value> PolicyService::Handle(Connection& c, Value request) {
   }
   if (new_episode) {
     // An episode left open (the client moved on without end_episode) ends here; the rows
-    // executed of its last chunk are unknown and not recorded.
-    if (c.episode_open) (void)EndEpisode(c, 0, nullptr, nullptr);
+    // executed of its last chunk are unknown and not recorded. Inside this query's deadline:
+    // what cannot be flushed in time is missing from that episode (its label marks it
+    // truncated), and the query keeps its budget.
+    if (c.episode_open) (void)EndEpisode(c, 0, nullptr, nullptr, options_.sidecar.deadline);
     TF_RETURN_IF_ERROR(BeginEpisode(c, key.value_or(""), std::move(task), guided.value_or(true)));
   }
   if (q.noise.empty()) {

@@ -112,7 +112,9 @@ class PolicyService {
 
   Result<openpi::Value> HandleControl(Connection& c, const openpi::Value& control_fields);
   Status BeginEpisode(Connection& c, std::string key, std::string task, bool guided);
-  Status EndEpisode(Connection& c, int n_exec, const float* executed, openpi::Value* reply_fields);
+  // `budget`: see Sidecar::EndEpisode (the query deadline when a query ends the episode).
+  Status EndEpisode(Connection& c, int n_exec, const float* executed, openpi::Value* reply_fields,
+                    std::optional<std::chrono::milliseconds> budget = std::nullopt);
   Result<sidecar::Sidecar*> SidecarFor(Connection& c, bool guided);
 
   PolicyServiceOptions options_;

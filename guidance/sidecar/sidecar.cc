@@ -412,7 +412,15 @@ bool Sidecar::KeysFit(const RecordSegment& seg) const {
 }
 
 Status Sidecar::BeginEpisode(std::string_view task, bool open_session) {
-  if (session_id_ != 0 || buffered_steps_ != 0) (void)EndEpisode();  // the old session expires on its own
+  if (open_session) {
+    // The old session expires on its own; steps an earlier EndEpisode could not flush get
+    // one more try here, within session_deadline.
+    if (session_id_ != 0 || buffered_steps_ != 0) (void)EndEpisode();
+  } else if (session_id_ != 0) {
+    // Nothing may wait past a query's budget: an episode still open ends within `deadline`.
+    // Steps a finished EndEpisode could not flush are dropped (that call reported them).
+    (void)EndEpisode(0, nullptr, config_.deadline);
+  }
   ResetRecording();
   episode_task_ = task.empty() ? config_.task : std::string(task);
   pending_n_exec_ = 0;
@@ -423,7 +431,8 @@ Status Sidecar::BeginEpisode(std::string_view task, bool open_session) {
   return opened;
 }
 
-Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
+Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions,
+                           std::optional<std::chrono::milliseconds> budget) {
   // Checked as Retrieve checks them, before anything changes.
   if (final_n_exec < 0) return Status::InvalidArgument("final_n_exec must be >= 0, got " + std::to_string(final_n_exec));
   if (executed_actions != nullptr) {
@@ -433,6 +442,15 @@ Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
                                    "executed actions"));
   }
   pending_n_exec_ = 0;
+  // One end time for the whole call: session_deadline, or the caller's shorter budget.
+  const std::chrono::milliseconds wait =
+      budget && *budget < config_.session_deadline ? std::max(*budget, std::chrono::milliseconds(1))
+                                                   : config_.session_deadline;
+  const Clock::time_point end_by = Clock::now() + wait;
+  const auto remaining = [end_by] {
+    return std::max(std::chrono::milliseconds(1),
+                    std::chrono::duration_cast<std::chrono::milliseconds>(end_by - Clock::now()));
+  };
   Status first = Status::Ok();
   BufferExecuted(final_n_exec, executed_actions);
   // Rows still waiting for a good key: no query of the episode had one. Those whose key only
@@ -463,10 +481,10 @@ Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
   } else if (has_steps) {
     // A bank that was down all episode long gets its episode now, if it came back.
     if (session_id_ == 0 && !recording_abandoned_) {
-      first = OpenSession(config_.session_deadline);
+      first = OpenSession(remaining());
       NoteBankCall(first, /*counts_deadline=*/false);
     }
-    if (first.ok()) first = FlushRecording(Clock::now() + config_.session_deadline);
+    if (first.ok()) first = FlushRecording(end_by);
   }
   if (first.ok() && Recording() && recording_abandoned_) {
     first = Status::FailedPrecondition("the recording of episode " + std::to_string(episode_id_) +
@@ -476,7 +494,7 @@ Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions) {
     const std::uint64_t id = session_id_;
     session_id_ = 0;
     session_round_ = -1;
-    Status closed = client_.CloseSession(id, client::CallOptions{config_.session_deadline, std::nullopt});
+    Status closed = client_.CloseSession(id, client::CallOptions{remaining(), std::nullopt});
     NoteBankCall(closed, /*counts_deadline=*/false);
     if (first.ok()) first = closed;
   }

@@ -135,9 +135,11 @@ class Sidecar {
   // Starts an episode: closes a session still open, then opens one for `task` (empty: the
   // config's task) within session_deadline. On failure the error is returned and the
   // sidecar stays usable: the next query tries to open the session inside its own budget.
-  // With `open_session` false nothing waits on the bank: the episode's first query opens the
-  // session inside its own deadline (and runs unguided if it cannot), so a runtime that
-  // begins episodes inside a query keeps that query's deadline (docs/sidecar.md, "Timing").
+  // With `open_session` false nothing waits on the bank longer than `deadline`: an episode
+  // still open is ended within it (EndEpisode's budget), steps an earlier EndEpisode could
+  // not flush are dropped, and the episode's first query opens the session inside its own
+  // deadline (and runs unguided if it cannot), so a runtime that begins episodes inside a
+  // query keeps that query's budget (docs/sidecar.md, "Timing").
   Status BeginEpisode(std::string_view task = {}, bool open_session = true);
   // Ends the episode: records the last chunk's executed steps (`final_n_exec` rows of it, or
   // `executed_actions`), flushes what is still buffered and closes the session, each within
@@ -146,7 +148,12 @@ class Sidecar {
   // Returns the first error (a flush that failed means steps are missing from the episode).
   // Unusable input (final_n_exec < 0, NaN/Inf in executed_actions) is INVALID_ARGUMENT and
   // changes nothing, as for Retrieve: the episode stays open.
-  Status EndEpisode(int final_n_exec = 0, const float* executed_actions = nullptr);
+  // `budget` (when set, and shorter than session_deadline) bounds the whole call instead: a
+  // runtime that ends an episode inside a query (a request that begins the next one) passes
+  // the query deadline, so the query keeps it; steps that could not be flushed in time are
+  // reported in the error and the episode is incomplete (its label marks it truncated).
+  Status EndEpisode(int final_n_exec = 0, const float* executed_actions = nullptr,
+                    std::optional<std::chrono::milliseconds> budget = std::nullopt);
 
   // Labels the last episode with its terminal bit (FinishEpisode, within session_deadline).
   // Any other process may do the same by episode id. FAILED_PRECONDITION if none was

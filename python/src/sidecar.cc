@@ -5,7 +5,10 @@
 #include <pybind11/functional.h>
 #include <pybind11/stl.h>
 
+#include <algorithm>
 #include <chrono>
+#include <cmath>
+#include <cstdint>
 #include <memory>
 #include <mutex>
 #include <optional>
@@ -229,8 +232,14 @@ void BindSidecar(py::module_& m) {
           py::arg("task") = "", py::arg("open_session") = true)
       .def(
           "end_episode",
-          [](PySidecar& self, int final_n_exec, py::handle executed_actions) {
+          [](PySidecar& self, int final_n_exec, py::handle executed_actions, py::handle deadline_ms) {
             if (final_n_exec < 0) ThrowInvalid("final_n_exec must be >= 0, got " + std::to_string(final_n_exec));
+            std::optional<std::chrono::milliseconds> budget;
+            if (!deadline_ms.is_none()) {
+              const double ms = deadline_ms.cast<double>();
+              if (!std::isfinite(ms) || ms < 1.0) ThrowInvalid("deadline_ms must be a finite number >= 1");
+              budget = std::chrono::milliseconds(static_cast<std::int64_t>(std::min(ms, 3.6e6)));
+            }
             FloatArray executed;  // a default array is empty, not null: `rows` says whether one was given
             const float* rows = nullptr;
             if (!executed_actions.is_none()) {
@@ -242,11 +251,11 @@ void BindSidecar(py::module_& m) {
             {
               py::gil_scoped_release release;
               std::lock_guard<std::mutex> lock(self.mu);
-              s = self.sidecar->EndEpisode(final_n_exec, rows);
+              s = self.sidecar->EndEpisode(final_n_exec, rows, budget);
             }
             ThrowIfError(s);
           },
-          py::arg("final_n_exec") = 0, py::arg("executed_actions") = py::none())
+          py::arg("final_n_exec") = 0, py::arg("executed_actions") = py::none(), py::arg("deadline_ms") = py::none())
       .def(
           "label_episode",
           [](PySidecar& self, bool success, const std::string& metadata_json) {

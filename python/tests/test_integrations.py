@@ -268,6 +268,37 @@ def test_the_first_infer_of_an_episode_keeps_the_query_deadline_with_the_bank_un
         policy.infer({"traceflow/control": "end_episode", "traceflow/n_exec": 3})
 
 
+def test_a_query_that_begins_an_episode_ends_the_last_one_within_the_query_deadline(server, client):
+    """Issue 25: a request that begins a new episode ends the open one inside the query; that
+    end (flush and close) waited up to the session deadline (1 s here) when the bank hung.
+    Now it is bounded by the query deadline: the steps it could not flush are missing from
+    that episode (its label would mark it truncated), and the query keeps its budget."""
+    import time
+
+    from conftest import make_bank, unit_keys
+
+    rng = np.random.default_rng(6)
+    keys = unit_keys(rng, 20, 4)
+    make_bank(client, "b", key_dim=4, action_dim=DR, stride=2, traces=[
+        {"success": True, "keys": keys, "actions": rng.standard_normal((20, DR)).astype(np.float32)}], task="t")
+    sidecar, policy = _policy_on(server.endpoint, deadline_ms=20, session_deadline_ms=1000)
+    policy.infer(_obs(keys[0], "e1", 0))
+    assert sidecar.session_id != 0
+    server.pause()  # the bank hangs: connected, never answering
+    try:
+        for episode, n_exec in (("e1", 3), ("e2", 0), ("e2", 3)):
+            start = time.monotonic()
+            reply = policy.infer(_obs(keys[1], episode, n_exec))
+            took_ms = (time.monotonic() - start) * 1000.0
+            assert reply["traceflow"]["guided"] is False
+            # the ended episode's flush and close, then the new session's open: each inside
+            # the query's 20 ms, plus the policy and CI noise; never the 1 s session deadline
+            assert took_ms < 3 * 20 + 250, (episode, n_exec, took_ms)
+        assert policy.last_episode_error.startswith("end_episode:")
+    finally:
+        server.resume()
+
+
 def test_a_request_is_checked_before_it_changes_the_episode(server, client):
     """Issue 25: TraceFlowPolicy closed the open episode or opened a new one before it found
     that the same request was invalid, and a connection whose first request failed left a

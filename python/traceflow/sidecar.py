@@ -46,10 +46,13 @@ class Sidecar:
         within its own deadline (unguided if it cannot)."""
         self._core.begin_episode(task, bool(open_session))
 
-    def end_episode(self, final_n_exec=0, executed_actions=None):
-        """Records the last chunk's executed steps, flushes and closes the session. Raises
-        TraceFlowError(INVALID_ARGUMENT) for unusable input (NaN/Inf rows), changing nothing."""
-        self._core.end_episode(int(final_n_exec), executed_actions)
+    def end_episode(self, final_n_exec=0, executed_actions=None, deadline_ms=None):
+        """Records the last chunk's executed steps, flushes and closes the session, within
+        session_deadline_ms, or within deadline_ms when that is shorter (a runtime ending an
+        episode inside a query passes the query's deadline; steps not flushed in time make
+        the call raise and the episode incomplete). Raises TraceFlowError(INVALID_ARGUMENT) for
+        unusable input (NaN/Inf rows), changing nothing."""
+        self._core.end_episode(int(final_n_exec), executed_actions, deadline_ms)
 
     def label_episode(self, success, metadata_json=""):
         """FinishEpisode for the last recorded episode."""

@@ -87,6 +87,31 @@ int ClosedPort() {
   return ntohs(addr.sin_port);
 }
 
+// A loopback port that accepts TCP connections and never answers (listening, never
+// accepting): a bank that hangs. Every bank call waits its whole deadline.
+class SilentPort {
+ public:
+  SilentPort() {
+    fd_ = socket(AF_INET, SOCK_STREAM, 0);
+    sockaddr_in addr{};
+    addr.sin_family = AF_INET;
+    addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    socklen_t len = sizeof(addr);
+    EXPECT_EQ(bind(fd_, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)), 0);
+    EXPECT_EQ(listen(fd_, 16), 0);
+    EXPECT_EQ(getsockname(fd_, reinterpret_cast<sockaddr*>(&addr), &len), 0);
+    port_ = ntohs(addr.sin_port);
+  }
+  ~SilentPort() { close(fd_); }
+  SilentPort(const SilentPort&) = delete;
+  SilentPort& operator=(const SilentPort&) = delete;
+  std::string endpoint() const { return "tcp://127.0.0.1:" + std::to_string(port_); }
+
+ private:
+  int fd_ = -1;
+  int port_ = 0;
+};
+
 PolicyServiceOptions Options() {
   PolicyServiceOptions o;
   o.sidecar.client.endpoint = "tcp://127.0.0.1:" + std::to_string(ClosedPort());
@@ -270,6 +295,39 @@ TEST(PolicyService, EpisodesFollowTheEpisodeKey) {
   Result<Value> r3 = f.service->Handle(*f.conn, q3);
   ASSERT_TRUE(r3.ok()) << r3.status().ToString();
   EXPECT_EQ(Tf(*r3).Find("n_exec")->as_int(), 1);
+}
+
+// Issue 25: with a bank that hangs, the first query of an episode opened the session
+// eagerly (BeginEpisode) and waited the session deadline, and a query that began the next
+// episode flushed and closed the open one within the session deadline too. Both now stay
+// inside the query's deadline: 20 ms here against a 2 s session deadline.
+TEST(PolicyService, AHangingBankCostsAQueryItsDeadlineNotTheSessionDeadline) {
+  SilentPort silent;
+  PolicyServiceOptions o = Options();
+  o.sidecar.client.endpoint = silent.endpoint();
+  o.sidecar.deadline = std::chrono::milliseconds(20);
+  o.sidecar.session_deadline = std::chrono::milliseconds(2000);
+  o.sidecar.client.deadline = o.sidecar.session_deadline;
+  Fixture f = Make(o);
+  ASSERT_NE(f.service, nullptr);
+  struct Step {
+    const char* episode;
+    int n_exec;
+  };
+  for (const Step& step : {Step{"a", 0}, Step{"a", 2}, Step{"b", 0}, Step{"b", 2}}) {
+    Value q = Obs(0, 0);
+    q.Set("traceflow/episode", Value::String(step.episode)).Set("traceflow/n_exec", Value::Int(step.n_exec));
+    if (step.n_exec > 0) q.Set("traceflow/executed_actions", Rows(step.n_exec, 0.0f));
+    const auto start = std::chrono::steady_clock::now();
+    Result<Value> r = f.service->Handle(*f.conn, q);
+    const auto took = std::chrono::steady_clock::now() - start;
+    ASSERT_TRUE(r.ok()) << r.status().ToString();
+    EXPECT_FALSE(Tf(*r).Find("guided")->as_bool());
+    // Two bank waits at most (the ended episode's flush, the new session's open), each
+    // bounded by the 20 ms deadline; the margin is for a loaded machine, far below 2 s.
+    EXPECT_LT(took, std::chrono::milliseconds(1000)) << step.episode << " n_exec " << step.n_exec;
+  }
+  EXPECT_EQ(f.service->episodes_begun(), 2u);
 }
 
 TEST(PolicyService, RefusesMalformedTraceflowKeys) {

@@ -182,7 +182,8 @@ class TraceFlowPolicy:
 
     def _begin(self, key: Optional[str], tf: dict, obs: dict, guidance: str) -> None:
         if self._in_episode:
-            self._end(0, None)
+            # Inside this query: the previous episode ends within the query's deadline.
+            self._end(0, None, deadline_ms=self._sidecar.deadline_ms if self._sidecar is not None else None)
         task = tf.get("traceflow/task", obs.get("prompt", ""))
         if self._sidecar is not None:
             try:
@@ -195,7 +196,7 @@ class TraceFlowPolicy:
         self._guidance_on = guidance == "on"
         self._queries_in_episode = 0
 
-    def _end(self, n_exec: int, executed) -> tuple:
+    def _end(self, n_exec: int, executed, deadline_ms=None) -> tuple:
         """Ends the episode; returns (episode id, "" or the sidecar's error). The episode is
         over either way (a failed flush means steps are missing: the error says so)."""
         episode_id, error = 0, ""
@@ -203,7 +204,7 @@ class TraceFlowPolicy:
             if self._sidecar is not None:
                 episode_id = int(self._sidecar.episode_id)
                 try:
-                    self._sidecar.end_episode(n_exec, executed)
+                    self._sidecar.end_episode(n_exec, executed, deadline_ms=deadline_ms)
                 except Exception as e:  # noqa: BLE001 - reported in the reply, not a dead connection
                     error = f"end_episode: {e}"
                 episode_id = int(self._sidecar.episode_id) or episode_id
