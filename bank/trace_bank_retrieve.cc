@@ -86,10 +86,25 @@ Result<SessionInfo> TraceBank::OpenSession(const std::string& bank, const std::s
 }
 
 Status TraceBank::CloseSession(std::uint64_t session_id) {
-  std::lock_guard lock(impl_->sessions_mu);
-  if (impl_->sessions.erase(session_id) == 0) {
-    return Status::NotFound("no session " + std::to_string(session_id) + " (closed or expired)");
+  std::int64_t episode_id = 0;
+  {
+    std::lock_guard lock(impl_->sessions_mu);
+    auto it = impl_->sessions.find(session_id);
+    if (it == impl_->sessions.end()) {
+      return Status::NotFound("no session " + std::to_string(session_id) + " (closed or expired)");
+    }
+    episode_id = it->second->info.episode_id;
+    impl_->sessions.erase(it);
+    // Another session recording into the same episode (a resume) keeps it.
+    for (const auto& [id, other] : impl_->sessions) {
+      if (other->info.episode_id == episode_id) episode_id = 0;
+    }
   }
+  // A recording session closed before any step was recorded leaves no episode behind: a
+  // rollout that executed nothing is not an episode (a connection whose first request
+  // failed). The session is closed either way; a failed delete leaves a 0-step pending
+  // episode, which no rule ever admits.
+  if (episode_id != 0) (void)impl_->store->DiscardEmptyEpisode(episode_id);
   return Status::Ok();
 }
 

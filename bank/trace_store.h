@@ -277,6 +277,11 @@ class TraceStore {
   Result<std::int64_t> CreateEpisode(const std::string& bank, const std::string& task,
                                      std::int64_t collected_round, std::uint64_t session_id);
 
+  // Deletes a pending episode that has no step (a session opened for a rollout that never
+  // executed a row: a connection whose first request failed). Returns whether it was deleted;
+  // an episode with steps, labeled or stacked is left alone (false). NOT_FOUND if absent.
+  Result<bool> DiscardEmptyEpisode(std::int64_t episode_id);
+
   // Appends steps in one transaction and returns the episode's new length. Idempotent: a
   // range that is already stored (a retried call) writes nothing, and a range that overlaps
   // the stored end (a retry extended by newer steps) appends only its new rows.

@@ -38,6 +38,19 @@ Result<std::int64_t> TraceStore::CreateEpisode(const std::string& bank, const st
   return id;
 }
 
+Result<bool> TraceStore::DiscardEmptyEpisode(std::int64_t episode_id) {
+  std::lock_guard lock(impl_->mu);
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(episode_id));
+  if (e.state != EpisodeState::kRecording || e.length != 0) return false;
+  TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlDeleteEmptyEpisode));
+  q->Bind(1, episode_id);
+  TF_RETURN_IF_ERROR(q->Run());
+  const bool deleted = sqlite3_changes(impl_->db.get()) > 0;
+  TF_RETURN_IF_ERROR(txn.Commit());
+  return deleted;
+}
+
 Result<std::int64_t> TraceStore::AppendEpisodeSteps(std::int64_t episode_id, const EpisodeSteps& steps) {
   std::lock_guard lock(impl_->mu);
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));

@@ -101,6 +101,10 @@ inline constexpr char kSqlInsertEpisode[] =
 inline constexpr char kSqlGetEpisode[] = TRACEFLOW_EPISODE_COLUMNS "WHERE e.episode_id = ?1";
 inline constexpr char kSqlListEpisodes[] = TRACEFLOW_EPISODE_COLUMNS "WHERE e.bank_id = ?1 ORDER BY e.episode_id";
 #undef TRACEFLOW_EPISODE_COLUMNS
+// Only a pending episode without a step (state 0 = recording).
+inline constexpr char kSqlDeleteEmptyEpisode[] =
+    "DELETE FROM episodes WHERE episode_id = ?1 AND state = 0 AND length = 0 "
+    "AND NOT EXISTS (SELECT 1 FROM episode_steps WHERE episode_id = ?1)";
 inline constexpr char kSqlInsertEpisodeStep[] =
     "INSERT INTO episode_steps (episode_id, step, gripper, key, action, head_input) VALUES (?1, ?2, ?3, ?4, ?5, ?6)";
 inline constexpr char kSqlEpisodeFirstStep[] =

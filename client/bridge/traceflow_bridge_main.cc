@@ -400,6 +400,9 @@ int main(int argc, char** argv) {
         if (finished.ok()) {
           ++ok;
           truncated += finished->episode().truncated() ? 1 : 0;
+        } else if (finished.status().code() == StatusCode::kNotFound && l.executed_steps == 0) {
+          // A server episode under which the arm executed nothing: the bank discards such an
+          // episode when its session closes (docs/stacking.md, "Truncated episodes").
         } else {
           failure = finished.status().ToString();
           ++failed_labels;

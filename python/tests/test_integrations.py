@@ -299,6 +299,40 @@ def test_a_query_that_begins_an_episode_ends_the_last_one_within_the_query_deadl
         server.resume()
 
 
+def test_a_first_request_whose_inference_fails_after_retrieval_leaves_no_episode(server, client):
+    """Issue 25: the first request's retrieve opened the session (a pending episode on the
+    bank), the policy's inference then failed, the connection ended with 0 steps recorded,
+    and the 0-step episode stayed on the bank. The bank now discards a recording session's
+    episode that has no step when the session closes."""
+    import traceflow
+    from conftest import make_bank, unit_keys
+    from traceflow.integrations import TraceFlowPolicy
+    from traceflow.mock import MockPolicy
+
+    rng = np.random.default_rng(8)
+    keys = unit_keys(rng, 20, 4)
+    make_bank(client, "b", key_dim=4, action_dim=DR, stride=2, traces=[
+        {"success": True, "keys": keys, "actions": rng.standard_normal((20, DR)).astype(np.float32)}], task="t")
+    inner = MockPolicy.demo(horizon=H, dim=D, robot_dim=DR)
+
+    class Failing:
+        metadata = inner.metadata
+
+        def infer(self, obs):
+            raise RuntimeError("the model failed")
+
+    sidecar = traceflow.Sidecar.from_json({
+        "endpoint": server.endpoint, "bank": "b", "task": "t", "deadline_ms": 500, "session_deadline_ms": 2000,
+        "chunk": {"horizon": H, "dim": D, "robot_dim": DR}})
+    policy = TraceFlowPolicy(Failing(), sidecar, model=inner._model, token_fn=lambda obs: obs["key"])
+    with pytest.raises(RuntimeError):
+        policy.infer(_obs(keys[0], "a", 0))
+    assert sidecar.session_id != 0 and sidecar.episode_id != 0  # the retrieve opened it
+    assert len(client.list_episodes(bank="b").episodes) == 1
+    policy.close()  # the connection ends (traceflow.serve closes its policy)
+    assert len(client.list_episodes(bank="b").episodes) == 0
+
+
 def test_a_request_is_checked_before_it_changes_the_episode(server, client):
     """Issue 25: TraceFlowPolicy closed the open episode or opened a new one before it found
     that the same request was invalid, and a connection whose first request failed left a

@@ -448,6 +448,56 @@ TEST_F(TraceBankTest, IdleSessionsExpireAndClosedOnesAreGone) {
   EXPECT_EQ(bank->OpenSession("b", "").status().code(), StatusCode::kInvalidArgument);
 }
 
+// Issue 25: a recording session closed before any step leaves no 0-step pending episode
+// (a connection whose first request failed after its session opened); one with steps, or
+// whose episode another session still records into (a resume), keeps it.
+TEST_F(TraceBankTest, ClosingARecordingSessionWithoutStepsLeavesNoEpisode) {
+  auto bank = OpenBank();
+  ASSERT_TRUE(bank->CreateBank(Info()).ok());
+  SessionOptions record;
+  record.record = true;
+  const auto episodes = [&] {
+    auto listed = bank->ListEpisodes("b");
+    EXPECT_TRUE(listed.ok()) << listed.status().ToString();
+    std::vector<std::int64_t> ids;
+    if (listed.ok()) {
+      for (const EpisodeInfo& e : *listed) ids.push_back(e.episode_id);
+    }
+    return ids;
+  };
+  auto empty = bank->OpenSession("b", "pick", record);
+  ASSERT_TRUE(empty.ok()) << empty.status().ToString();
+  EXPECT_EQ(episodes(), std::vector<std::int64_t>{empty->episode_id});
+  ASSERT_TRUE(bank->CloseSession(empty->session_id).ok());
+  EXPECT_TRUE(episodes().empty());
+
+  // With one step recorded the episode stays (pending, awaiting its label).
+  auto stepped = bank->OpenSession("b", "pick", record);
+  ASSERT_TRUE(stepped.ok());
+  RecordRequest r;
+  r.episode_id = stepped->episode_id;
+  r.actions.assign(static_cast<std::size_t>(Info().action_dim), 0.1f);
+  std::mt19937 rng(3);
+  r.keys = UnitVector(rng, kKeyDim);
+  auto n = bank->RecordSteps(r);
+  ASSERT_TRUE(n.ok()) << n.status().ToString();
+  ASSERT_TRUE(bank->CloseSession(stepped->session_id).ok());
+  EXPECT_EQ(episodes(), std::vector<std::int64_t>{stepped->episode_id});
+
+  // An empty episode resumed by a second session survives the first one's close, and goes
+  // with the last session that records into it.
+  auto first = bank->OpenSession("b", "pick", record);
+  ASSERT_TRUE(first.ok());
+  SessionOptions resume;
+  resume.resume_episode_id = first->episode_id;
+  auto second = bank->OpenSession("b", "pick", resume);
+  ASSERT_TRUE(second.ok()) << second.status().ToString();
+  ASSERT_TRUE(bank->CloseSession(first->session_id).ok());
+  EXPECT_EQ(episodes().size(), 2u);
+  ASSERT_TRUE(bank->CloseSession(second->session_id).ok());
+  EXPECT_EQ(episodes(), std::vector<std::int64_t>{stepped->episode_id});
+}
+
 using testing_support::WriteHead;
 
 TEST_F(TraceBankTest, RawHeadInputsAreKeyedByTheBanksHeadAndAChangedHeadFileIsRefused) {
