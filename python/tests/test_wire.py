@@ -283,3 +283,17 @@ def test_fuzz_live_then_the_next_client_is_served(serve):
     assert serve.proc.poll() is None, serve.output()[-4000:]
     assert kinds.get("text", 0) > 0, kinds
     assert asyncio.run(_one(serve.port, _valid_frame()))[0] == "reply"
+
+
+def test_refused_requests_log_one_line_and_failures_their_traceback():
+    """A request the checks refuse (ValueError, INVALID_ARGUMENT, FAILED_PRECONDITION) is one
+    line in the server's log; any other exception keeps its traceback there (the client
+    gets the traceback either way, as from openpi's server)."""
+    from traceflow.errors import TraceFlowError
+    from traceflow.serve import _is_refusal
+
+    assert _is_refusal(ValueError("observation key 'x' is missing"))
+    assert _is_refusal(TraceFlowError("INVALID_ARGUMENT", "query token is not a unit vector"))
+    assert _is_refusal(TraceFlowError("FAILED_PRECONDITION", "end_episode names another episode"))
+    assert not _is_refusal(TraceFlowError("INTERNAL", "bug"))
+    assert not _is_refusal(RuntimeError("the model never called its wrapped denoise_step"))

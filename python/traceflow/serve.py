@@ -222,7 +222,13 @@ class PolicyServer:
         import websockets
 
         text = traceback.format_exc()
-        print(f"traceflow.serve: request failed:\n{text}", file=sys.stderr, flush=True)
+        error = sys.exc_info()[1]
+        if _is_refusal(error):
+            # A request the checks refused (bad input): one line in the server's log; the
+            # client still gets the whole traceback, as openpi's server sends it.
+            print(f"traceflow.serve: request refused: {type(error).__name__}: {error}", file=sys.stderr, flush=True)
+        else:
+            print(f"traceflow.serve: request failed:\n{text}", file=sys.stderr, flush=True)
         try:
             await websocket.send(text)
             await websocket.close(code=1011, reason="Internal server error. Traceback included in previous frame.")
@@ -251,6 +257,16 @@ class PolicyServer:
 
 
 # --- the command line --------------------------------------------------------------------
+
+def _is_refusal(error) -> bool:
+    """A request refused by the checks (ValueError, or TraceFlowError INVALID_ARGUMENT /
+    FAILED_PRECONDITION), as opposed to a failure of the server or the policy."""
+    from traceflow.errors import TraceFlowError
+
+    if isinstance(error, ValueError):
+        return True
+    return isinstance(error, TraceFlowError) and error.code() in ("INVALID_ARGUMENT", "FAILED_PRECONDITION")
+
 
 def _load_policy(spec: Optional[str], chunk: dict, seed: int, device: str):
     """(policy, model): the mock by default, else module:function's result."""
