@@ -333,6 +333,29 @@ def test_a_first_request_whose_inference_fails_after_retrieval_leaves_no_episode
     assert len(client.list_episodes(bank="b").episodes) == 0
 
 
+def test_a_wrong_size_key_before_any_session_is_refused_and_leaves_no_episode(server, client):
+    """Issue 25: before any session has told the bank's sizes, check_input cannot judge a
+    key's size; the first request's own session does, and that request used to run unguided
+    (invalid_input) on an episode that could never be recorded. Now it is refused as any bad
+    key is, and the episode its session opened (no step) is gone when the session closes."""
+    import traceflow
+    from conftest import make_bank, unit_keys
+
+    rng = np.random.default_rng(9)
+    keys = unit_keys(rng, 20, 4)
+    make_bank(client, "b", key_dim=4, action_dim=DR, stride=2, traces=[
+        {"success": True, "keys": keys, "actions": rng.standard_normal((20, DR)).astype(np.float32)}], task="t")
+    sidecar, policy = _policy_on(server.endpoint, deadline_ms=500)
+    wrong = np.array([0.6, 0.8, 0.0], np.float32)  # a unit token of 3 floats; the bank's are 4
+    with pytest.raises(traceflow.TraceFlowError) as refused:
+        policy.infer(_obs(wrong, "a", 0))
+    assert refused.value.code() == "INVALID_ARGUMENT" and "key_dim 4" in refused.value.details()
+    policy.close()
+    assert len(client.list_episodes(bank="b").episodes) == 0
+    # The next request with a good key is served, guided, on a new episode.
+    assert policy.infer(_obs(keys[0], "b", 0))["traceflow"]["guided"]
+
+
 def test_a_request_is_checked_before_it_changes_the_episode(server, client):
     """Issue 25: TraceFlowPolicy closed the open episode or opened a new one before it found
     that the same request was invalid, and a connection whose first request failed left a

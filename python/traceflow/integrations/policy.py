@@ -131,6 +131,14 @@ class TraceFlowPolicy:
         if self._sidecar is not None:
             retrieval = self._sidecar.retrieve(token=token, head_input=head_input, n_exec=n_exec,
                                                executed_actions=executed)
+            if retrieval.reason == "invalid_input":
+                # Only the very first session can say this (it told the bank's sizes, which
+                # check_input could not know before): the key does not fit the bank. The
+                # request is refused like any other bad key; its session's episode has no
+                # step, and the bank discards it when the session closes.
+                self._sidecar.check_input(token=token, head_input=head_input, n_exec=n_exec,
+                                          executed_actions=executed)
+                raise ValueError("the query key does not fit the bank (the sidecar's key check)")
             if retrieval.guided and self._guidance_on:
                 guidance = self._guidance_from(retrieval)
         retrieval_ms = (time.monotonic() - start) * 1000.0
