@@ -47,7 +47,10 @@ def main(argv=None):
     pairs = {}   # rule -> metric -> [b, c] (last round vs Base, summed over the histories)
     rows = []
     for d in a.dirs:
-        with open(os.path.join(d, "results.json")) as f:
+        path = os.path.join(d, "results.json")
+        if not os.path.isfile(path):
+            raise SystemExit(f"summarize_stacking: {path}: not found (pass the histories' --out-dir folders)")
+        with open(path) as f:
             res = json.load(f)
         arms = {x["kind"]: x for x in res["arms"]}
         if "stacking" not in arms:
