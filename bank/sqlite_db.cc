@@ -1,8 +1,22 @@
 #include "bank/sqlite_db.h"
 
-namespace traceflow::bank::sqlite {
+#include <atomic>
+
+#include "bank/trace_store.h"
+
+namespace traceflow::bank {
+namespace {
+
+std::atomic<std::uint64_t> g_store_failures{0};
+
+}  // namespace
+
+std::uint64_t StoreFailures() { return g_store_failures.load(std::memory_order_relaxed); }
+
+namespace sqlite {
 
 Status SqlError(sqlite3* db, int rc, std::string_view what) {
+  g_store_failures.fetch_add(1, std::memory_order_relaxed);
   std::string msg(what);
   msg += ": ";
   msg += db != nullptr ? sqlite3_errmsg(db) : sqlite3_errstr(rc);
@@ -42,4 +56,5 @@ Result<std::string> PragmaText(sqlite3* db, const char* sql) {
   return QueryOne(db, sql, [](const Query& q) { return q.Text(0); });
 }
 
-}  // namespace traceflow::bank::sqlite
+}  // namespace sqlite
+}  // namespace traceflow::bank

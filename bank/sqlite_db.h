@@ -28,7 +28,8 @@ struct StmtFinalizer {
 };
 using StmtPtr = std::unique_ptr<sqlite3_stmt, StmtFinalizer>;
 
-// Maps a SQLite result code to a Status with the connection's message: BUSY/LOCKED →
+// Maps a SQLite result code to a Status with the connection's message (and counts it in
+// StoreFailures(), bank/trace_store.h): BUSY/LOCKED →
 // UNAVAILABLE, CORRUPT → DATA_LOSS, NOTADB/READONLY → FAILED_PRECONDITION, FULL/NOMEM →
 // RESOURCE_EXHAUSTED, CANTOPEN → NOT_FOUND, anything else INTERNAL.
 Status SqlError(sqlite3* db, int rc, std::string_view what);

@@ -171,6 +171,11 @@ struct HeadRecord {
   std::string path;                  // where the weights file lives; informational
 };
 
+// SQLite calls that failed in this process since it started, in every store (each one
+// became the error Status of a store call; the server exports it as
+// tracebank_store_errors_total). Thread-safe.
+std::uint64_t StoreFailures();
+
 class TraceStore {
  public:
   // Opens (or creates) the store at `path` and brings its schema up to date, one migration

@@ -48,14 +48,37 @@ ServerStats::Entry& ServerStats::Find(std::string_view method) {
   return *it->second;
 }
 
+std::size_t LatencyBucket(std::int64_t us) {
+  const auto* it = std::lower_bound(kLatencyBucketsUs.begin(), kLatencyBucketsUs.end(), us);
+  return static_cast<std::size_t>(it - kLatencyBucketsUs.begin());
+}
+
 void ServerStats::Record(std::string_view method, StatusCode code, std::int64_t latency_us) {
   Entry& e = Find(method);
   latency_us = std::max<std::int64_t>(latency_us, 0);
+  const auto raw = static_cast<std::size_t>(code);
+  const std::size_t c = raw < kStatusCodes ? raw : static_cast<std::size_t>(StatusCode::kUnknown);
+  e.by_code[c].fetch_add(1, std::memory_order_relaxed);
+  e.buckets[LatencyBucket(latency_us)].fetch_add(1, std::memory_order_relaxed);
+  e.total_us.fetch_add(static_cast<std::uint64_t>(latency_us), std::memory_order_relaxed);
   std::lock_guard<std::mutex> lock(e.mu);
   ++e.requests;
-  const auto c = static_cast<std::size_t>(code);
-  if (code != StatusCode::kOk) ++e.errors[c < e.errors.size() ? c : static_cast<std::size_t>(StatusCode::kUnknown)];
+  if (code != StatusCode::kOk) ++e.errors[c];
   e.AddLocked(latency_us, reservoir_);
+}
+
+std::vector<MethodCounters> ServerStats::Counters() const {
+  std::vector<MethodCounters> out;
+  out.reserve(entries_.size());
+  for (const auto& [name, entry] : entries_) {
+    MethodCounters m;
+    m.method = name;
+    for (std::size_t c = 0; c < kStatusCodes; ++c) m.by_code[c] = entry->by_code[c].load(std::memory_order_relaxed);
+    for (std::size_t b = 0; b < m.buckets.size(); ++b) m.buckets[b] = entry->buckets[b].load(std::memory_order_relaxed);
+    m.sum_us = entry->total_us.load(std::memory_order_relaxed);
+    out.push_back(std::move(m));
+  }
+  return out;
 }
 
 void ServerStats::Entry::AddLocked(std::int64_t us, std::size_t reservoir) {

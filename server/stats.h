@@ -4,6 +4,8 @@
 // Memory is bounded: the method set is fixed at construction (any other name is counted
 // under kUnknownMethod), and each method keeps the latencies of its most recent
 // `reservoir` requests in a ring buffer; percentiles are computed over that window.
+// Record also counts every reply by code and into a fixed latency histogram since start
+// (atomics, no lock, no allocation), which /metrics exports (server/metrics.h).
 // Thread safety: every method may be called from several threads at once.
 #pragma once
 
@@ -54,6 +56,27 @@ inline constexpr std::string_view kRetrieveEngineStages[] = {
     "engine.session_wait", "engine.advance", "engine.success_search", "engine.failure_search",
     "engine.windows",      "engine.total"};
 
+// The upper bounds (Prometheus `le`) of the request-latency histogram, in microseconds:
+// 100 µs to 10 s. One more bucket (+Inf) counts the slower replies.
+inline constexpr std::array<std::int64_t, 16> kLatencyBucketsUs = {
+    100, 250, 500, 1'000, 2'500, 5'000, 10'000, 25'000, 50'000, 100'000, 250'000, 500'000,
+    1'000'000, 2'500'000, 5'000'000, 10'000'000};
+inline constexpr std::size_t kStatusCodes = 17;  // gRPC codes 0 (OK) to 16
+
+// One method's counters since start, as /metrics exports them. Each value is read on its
+// own: while requests run, values read together may be a few requests apart.
+struct MethodCounters {
+  std::string method;                                  // full name, or kUnknownMethod
+  std::array<std::uint64_t, kStatusCodes> by_code{};   // replies by gRPC code number, OK included
+  // Replies per latency bucket, not cumulative: [i] has latency <= kLatencyBucketsUs[i]
+  // and above the bound before; the last one the rest (+Inf).
+  std::array<std::uint64_t, kLatencyBucketsUs.size() + 1> buckets{};
+  std::uint64_t sum_us = 0;  // the latencies' sum, microseconds
+};
+
+// The histogram bucket a latency of `us` falls in (index into MethodCounters::buckets).
+std::size_t LatencyBucket(std::int64_t us);
+
 class ServerStats {
  public:
   // Keeps counters for `methods` and for kUnknownMethod; `reservoir` latencies per method.
@@ -75,6 +98,8 @@ class ServerStats {
 
   // Every method that has seen at least one request, in name order.
   std::vector<MethodSnapshot> Snapshot() const;
+  // Every method's counters (kUnknownMethod's too), requests or not, in name order.
+  std::vector<MethodCounters> Counters() const;
   std::uint64_t malformed() const { return malformed_.load(std::memory_order_relaxed); }
   // Seconds since construction.
   std::uint64_t uptime_s() const;
@@ -88,6 +113,10 @@ class ServerStats {
     std::size_t next = 0;                     // ring slot written next
     std::int64_t max_us = 0;
     std::int64_t sum_us = 0;  // read for stages only
+    // Since start, written without mu (methods only, not stages).
+    std::array<std::atomic<std::uint64_t>, kStatusCodes> by_code{};
+    std::array<std::atomic<std::uint64_t>, kLatencyBucketsUs.size() + 1> buckets{};
+    std::atomic<std::uint64_t> total_us{0};
     // With mu held: one timing (>= 0) into the ring of `reservoir` slots, max and sum.
     void AddLocked(std::int64_t us, std::size_t reservoir);
   };
