@@ -48,6 +48,9 @@ find_package(OpenSSL REQUIRED)
 find_package(cppzmq REQUIRED)
 find_package(Protobuf REQUIRED)
 find_package(CLI11 REQUIRED)
+# cpp-httplib (Debian's libcpp-httplib-dev: a shared library and its header) serves /metrics.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(CPPHTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
 # HDF5 (C API) and libzip read and write trace files in the admin CLI (client/admin/); found
 # here (not in client/admin/) so that their imported targets are visible to the tests too.
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/client/admin/CMakeLists.txt)

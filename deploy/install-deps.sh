@@ -20,6 +20,8 @@ server=(
   libeigen3-dev libspdlog-dev libfmt-dev
   libsqlite3-dev
   nlohmann-json3-dev libcli11-dev libssl-dev
+  # The optional /metrics endpoint (--metrics-bind): HTTP from cpp-httplib.
+  libcpp-httplib-dev
 )
 # The rest of the project, its tests and benchmarks.
 rest=(
@@ -28,6 +30,8 @@ rest=(
   # The admin CLI's trace files (client/admin/); the evaluator's plots.
   libhdf5-dev libzip-dev gnuplot-nox
   python3 python3-zmq python3-protobuf python3-numpy python3-h5py
+  # The /metrics test parses the scrape with the reference text-format parser.
+  python3-prometheus-client
   # Policy serving and the robot bridge (SPEC section 11): WebSocket + msgpack in C++.
   libwebsocketpp-dev libasio-dev libmsgpack-cxx-dev
   # The Python package (python/): bindings, torch guidance, the openpi-compatible server.

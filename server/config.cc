@@ -97,6 +97,16 @@ bank::TraceBankOptions ServerConfig::bank_options() const {
   return o;
 }
 
+bool IsLoopbackHost(std::string_view host) {
+  std::string h(host);
+  if (h.size() > 2 && h.front() == '[' && h.back() == ']') h = h.substr(1, h.size() - 2);
+  in6_addr a6{};
+  if (inet_pton(AF_INET6, h.c_str(), &a6) == 1) return IN6_IS_ADDR_LOOPBACK(&a6);
+  in_addr a4{};
+  if (inet_pton(AF_INET, h.c_str(), &a4) != 1) return false;
+  return (ntohl(a4.s_addr) >> 24) == 127;
+}
+
 bool IsLoopbackEndpoint(std::string_view endpoint) {
   constexpr std::string_view kTcp = "tcp://";
   if (endpoint.substr(0, kTcp.size()) != kTcp) return false;
@@ -111,6 +121,30 @@ bool IsLoopbackEndpoint(std::string_view endpoint) {
   in_addr a4{};
   if (inet_pton(AF_INET, host.c_str(), &a4) != 1) return false;
   return (ntohl(a4.s_addr) >> 24) == 127;
+}
+
+Result<HostPort> ParseHostPort(std::string_view text) {
+  const auto colon = text.rfind(':');
+  if (colon == std::string_view::npos || colon == 0) {
+    return Status::InvalidArgument("'" + std::string(text) + "' is not HOST:PORT (e.g. 127.0.0.1:9464)");
+  }
+  HostPort out;
+  std::string_view host = text.substr(0, colon);
+  if (host.front() == '[') {
+    if (host.size() < 3 || host.back() != ']') {
+      return Status::InvalidArgument("'" + std::string(text) + "': an IPv6 host is written [addr]:PORT");
+    }
+    host = host.substr(1, host.size() - 2);
+  } else if (host.find(':') != std::string_view::npos) {
+    return Status::InvalidArgument("'" + std::string(text) + "': an IPv6 host is written [addr]:PORT");
+  }
+  const std::string_view port = text.substr(colon + 1);
+  const auto [end, ec] = std::from_chars(port.data(), port.data() + port.size(), out.port);
+  if (port.empty() || ec != std::errc() || end != port.data() + port.size() || out.port < 0 || out.port > 65535) {
+    return Status::InvalidArgument("'" + std::string(text) + "': the port must be a number in [0, 65535]");
+  }
+  out.host = std::string(host);
+  return out;
 }
 
 Status ValidateConfig(const ServerConfig& c) {
@@ -154,6 +188,16 @@ Status ValidateConfig(const ServerConfig& c) {
                                    "(127.0.0.0/8, [::1]) needs --curve-secret-key and --curve-authorized-keys, "
                                    "or --insecure to accept every client as admin");
   }
+  if (!c.metrics_bind.empty()) {
+    TF_ASSIGN_OR_RETURN(const HostPort metrics, ParseHostPort(c.metrics_bind));
+    if (!IsLoopbackHost(metrics.host) && !c.metrics_allow_remote) {
+      return Status::InvalidArgument("refusing --metrics-bind " + c.metrics_bind +
+                                     ": /metrics has no authentication; bind numeric loopback (127.0.0.0/8, "
+                                     "[::1]) or pass --metrics-allow-remote");
+    }
+  } else if (!c.metrics_port_file.empty()) {
+    return Status::InvalidArgument("--metrics-port-file needs --metrics-bind");
+  }
   return Status::Ok();
 }
 
@@ -190,6 +234,13 @@ Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, s
   app.add_option("--curve-secret-key", c.curve_secret_key_file, "File with the server's Curve secret key (Z85)");
   app.add_option("--curve-authorized-keys", c.curve_authorized_keys_file,
                  "File of authorized client keys: `<reader|admin> <z85-public-key> [name]` per line");
+  app.add_option("--metrics-bind", c.metrics_bind,
+                 "Serve GET /metrics (Prometheus text format, no authentication) over HTTP on HOST:PORT, e.g. "
+                 "127.0.0.1:9464 (port 0 = any free port; default: no endpoint)");
+  app.add_flag("--metrics-allow-remote", c.metrics_allow_remote,
+               "Allow a --metrics-bind host other than numeric loopback (anyone who reaches it reads the metrics)");
+  app.add_option("--metrics-port-file", c.metrics_port_file,
+                 "Write the bound metrics port to this file (needs --metrics-bind)");
   app.add_option("--session-ttl-s", c.session_ttl_s, "Idle sessions expire after this many seconds")
       ->capture_default_str();
   app.add_option("--max-sessions", c.max_sessions, "Open sessions at once")->capture_default_str();

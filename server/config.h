@@ -30,6 +30,10 @@ struct ServerConfig {
   bool insecure = false;                        // allow a non-loopback bind without Curve keys
   std::string curve_secret_key_file;            // the server's Curve secret key (Z85 or zcert)
   std::string curve_authorized_keys_file;       // `<role> <public-key> [name]` per line
+  // The /metrics endpoint (Prometheus text format over HTTP, server/metrics_http.h).
+  std::string metrics_bind;                     // HOST:PORT to serve it on; "" = none; port 0 = any free port
+  bool metrics_allow_remote = false;            // allow a metrics host other than numeric loopback (no auth)
+  std::string metrics_port_file;                // if set, the bound metrics port is written there
   // Engine options (bank::TraceBankOptions).
   std::int64_t session_ttl_s = 600;             // idle sessions expire
   std::size_t max_sessions = 10000;             // open sessions at once
@@ -83,10 +87,22 @@ Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, s
 
 // OK when the settings are usable: a db path, limits in range, a known log level, and the
 // security rule of SPEC §9: a bind that is not loopback needs Curve keys unless `insecure`;
-// Curve needs both the secret key and the authorized-keys file. INVALID_ARGUMENT otherwise.
+// Curve needs both the secret key and the authorized-keys file; a metrics bind is a valid
+// HOST:PORT on numeric loopback unless `metrics_allow_remote`. INVALID_ARGUMENT otherwise.
 Status ValidateConfig(const ServerConfig& config);
 
 // True for a tcp:// endpoint on a numeric loopback address (127.0.0.0/8 or [::1]).
 bool IsLoopbackEndpoint(std::string_view endpoint);
+
+// True for a numeric loopback host: 127.0.0.0/8, ::1 or [::1].
+bool IsLoopbackHost(std::string_view host);
+
+// HOST:PORT as --metrics-bind takes it ("127.0.0.1:9464", "[::1]:0", "0.0.0.0:9464").
+struct HostPort {
+  std::string host;  // an IPv6 address without its brackets
+  int port = 0;      // 0-65535; 0 = any free port
+};
+// INVALID_ARGUMENT when `text` has no host, no port, or a port that is not 0-65535.
+Result<HostPort> ParseHostPort(std::string_view text);
 
 }  // namespace traceflow::server

@@ -27,6 +27,8 @@
 #include "server/auth.h"
 #include "server/config.h"
 #include "server/health_probe.h"
+#include "server/metrics.h"
+#include "server/metrics_http.h"
 #include "server/server.h"
 #include "server/service.h"
 #include "server/version.h"
@@ -131,10 +133,32 @@ int Serve(const ServerConfig& config) {
     spdlog::warn("--insecure: {} accepts every client without authentication, as admin", (*server)->endpoint());
   }
 
+  std::unique_ptr<traceflow::server::MetricsHttpServer> metrics;
+  if (!config.metrics_bind.empty()) {
+    const auto where = traceflow::server::ParseHostPort(config.metrics_bind);  // validated: ok
+    traceflow::server::MetricsHttpOptions metrics_options;
+    metrics_options.host = where->host;
+    metrics_options.port = where->port;
+    metrics_options.port_file = config.metrics_port_file;
+    traceflow::bank::TraceBank* engine = bank->get();
+    auto started = traceflow::server::MetricsHttpServer::Start(
+        metrics_options, [&service, engine] { return traceflow::server::RenderServerMetrics(service.stats(), *engine); });
+    if (!started.ok()) {
+      spdlog::critical("cannot start the metrics endpoint: {}", started.status().ToString());
+      (*server)->Stop();
+      return 1;
+    }
+    metrics = std::move(*started);
+    const bool v6 = where->host.find(':') != std::string::npos;
+    spdlog::info("metrics on http://{}{}{}:{}/metrics{}", v6 ? "[" : "", where->host, v6 ? "]" : "", metrics->port(),
+                 traceflow::server::IsLoopbackHost(where->host) ? "" : " (INSECURE: reachable without authentication)");
+  }
+
   int sig = 0;
   while (sigwait(&signals, &sig) != 0) {
   }
   spdlog::info("signal {}: shutting down", sig);
+  if (metrics != nullptr) metrics->Stop();
   (*server)->Stop();
   const traceflow::Status checkpoint = (*bank)->Checkpoint();
   if (!checkpoint.ok()) {
