@@ -42,6 +42,11 @@ foreach(src IN LISTS TRACEFLOW_TEST_SOURCES)
     target_compile_definitions(${name} PRIVATE TRACEFLOW_SERVER_BINARY="$<TARGET_FILE:tracebank-server>")
     add_dependencies(${name} tracebank-server)
   endif()
+  # The server's tests fetch /metrics with cpp-httplib's client (the same library and
+  # compile definitions as the server's endpoint).
+  if(module STREQUAL "server")
+    target_link_libraries(${name} PRIVATE PkgConfig::CPPHTTPLIB)
+  endif()
   if(TARGET tracebank-admin AND module MATCHES "^(integration|admin)$")
     target_compile_definitions(${name} PRIVATE TRACEFLOW_ADMIN_BINARY="$<TARGET_FILE:tracebank-admin>")
     add_dependencies(${name} tracebank-admin)
@@ -109,6 +114,21 @@ if(NOT TRACEFLOW_SANITIZE)
     COMMAND ${TRACEFLOW_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/deploy/dockerfile_context_test.py
             --source-dir ${PROJECT_SOURCE_DIR} --cmake ${CMAKE_COMMAND})
   set_tests_properties(dockerfile_context PROPERTIES LABELS unit TIMEOUT 120
+    ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
+endif()
+
+# tracebank-server's /metrics read by the reference parser of the Prometheus text format
+# (tests/server/metrics_format_test.py, Debian's python3-prometheus-client): it runs the
+# end-to-end case of server_metrics_test (a real server on loopback, requests from the C++
+# client) and parses the two scrapes it leaves. A few seconds, so label "unit".
+if(TARGET server_metrics_test AND NOT TRACEFLOW_SANITIZE)
+  if(NOT TRACEFLOW_PYTHON3)
+    find_program(TRACEFLOW_PYTHON3 NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+  endif()
+  add_test(NAME metrics_text_format
+    COMMAND ${TRACEFLOW_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/server/metrics_format_test.py
+            --test-binary $<TARGET_FILE:server_metrics_test>)
+  set_tests_properties(metrics_text_format PROPERTIES LABELS "unit;python" TIMEOUT 120
     ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
 endif()
 
