@@ -19,6 +19,8 @@
 #include <gtest/gtest.h>
 
 #include "client/trace_bank_client.h"
+#include "bank/trace_bank.h"
+#include "bank/trace_store.h"
 #include "server/config.h"
 #include "server/metrics.h"
 #include "server/metrics_http.h"
@@ -289,6 +291,40 @@ TEST(MetricsStats, CountsEveryReplyByCodeAndLatencyBucket) {
       EXPECT_EQ(s.requests, 3u);
     }
   }
+}
+
+// ---- the rendering of the server's metrics, in-process -------------------------------
+
+TEST(MetricsRender, CountsStoreFailuresAndShowsEveryBank) {
+  TempDir dir;
+  auto engine = bank::TraceBank::Open(dir.File("render.db"));
+  ASSERT_TRUE(engine.ok()) << engine.status().ToString();
+  bank::BankInfo info;
+  info.name = "b.1";
+  info.key_dim = 4;
+  info.action_dim = 2;
+  info.anchor_stride = 5;
+  ASSERT_TRUE((*engine)->CreateBank(info, "").ok());
+  ServerStats stats({"traceflow.v1.TraceBank/Health"});
+  stats.Record("traceflow.v1.TraceBank/Health", StatusCode::kOk, 120);
+
+  Exposition first;
+  ASSERT_TRUE(ParseExposition(RenderServerMetrics(stats, **engine), &first));
+  EXPECT_EQ(Value(first, "tracebank_requests_total{method=\"Health\",code=\"OK\"}"), 1);
+  EXPECT_EQ(Value(first, "tracebank_request_duration_seconds_bucket{method=\"Health\",le=\"0.0001\"}"), 0);
+  EXPECT_EQ(Value(first, "tracebank_request_duration_seconds_bucket{method=\"Health\",le=\"0.00025\"}"), 1);
+  EXPECT_EQ(Value(first, "tracebank_request_duration_seconds_sum{method=\"Health\"}"), 0.00012);
+  EXPECT_EQ(Value(first, "tracebank_banks"), 1);
+  EXPECT_EQ(Value(first, "tracebank_traces{bank=\"b.1\",outcome=\"success\"}"), 0);
+  EXPECT_EQ(first.samples.count("tracebank_request_duration_seconds_count{method=\"<unknown>\"}"), 0u);
+
+  // A file that is no database: opening it fails in SQLite (SQLITE_NOTADB), counted once or more.
+  const std::string junk = dir.File("junk.db");
+  std::ofstream(junk) << std::string(4096, 'x');
+  EXPECT_FALSE(bank::TraceStore::Open(junk).ok());
+  Exposition second;
+  ASSERT_TRUE(ParseExposition(RenderServerMetrics(stats, **engine), &second));
+  EXPECT_GT(Value(second, "tracebank_store_errors_total"), Value(first, "tracebank_store_errors_total"));
 }
 
 // ---- the options -----------------------------------------------------------------------
