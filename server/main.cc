@@ -116,6 +116,28 @@ int Serve(const ServerConfig& config) {
   service_options.max_request_bytes = config.max_request_bytes;
   traceflow::server::Service service(bank->get(), service_options);
 
+  // Before the ROUTER: a metrics address that cannot be bound stops the start before the
+  // endpoint file is written.
+  std::unique_ptr<traceflow::server::MetricsHttpServer> metrics;
+  if (!config.metrics_bind.empty()) {
+    const auto where = traceflow::server::ParseHostPort(config.metrics_bind);  // validated: ok
+    traceflow::server::MetricsHttpOptions metrics_options;
+    metrics_options.host = where->host;
+    metrics_options.port = where->port;
+    metrics_options.port_file = config.metrics_port_file;
+    traceflow::bank::TraceBank* engine = bank->get();
+    auto started = traceflow::server::MetricsHttpServer::Start(
+        metrics_options, [&service, engine] { return traceflow::server::RenderServerMetrics(service.stats(), *engine); });
+    if (!started.ok()) {
+      spdlog::critical("cannot start the metrics endpoint: {}", started.status().ToString());
+      return 1;
+    }
+    metrics = std::move(*started);
+    const bool v6 = where->host.find(':') != std::string::npos;
+    spdlog::info("metrics on http://{}{}{}:{}/metrics{}", v6 ? "[" : "", where->host, v6 ? "]" : "", metrics->port(),
+                 traceflow::server::IsLoopbackHost(where->host) ? "" : " (INSECURE: reachable without authentication)");
+  }
+
   auto server = traceflow::server::Server::Start(&service, options);
   if (!server.ok()) {
     spdlog::critical("cannot start: {}", server.status().ToString());
@@ -131,27 +153,6 @@ int Serve(const ServerConfig& config) {
 
   if (config.insecure && !traceflow::server::IsLoopbackEndpoint(config.bind) && !config.curve_enabled()) {
     spdlog::warn("--insecure: {} accepts every client without authentication, as admin", (*server)->endpoint());
-  }
-
-  std::unique_ptr<traceflow::server::MetricsHttpServer> metrics;
-  if (!config.metrics_bind.empty()) {
-    const auto where = traceflow::server::ParseHostPort(config.metrics_bind);  // validated: ok
-    traceflow::server::MetricsHttpOptions metrics_options;
-    metrics_options.host = where->host;
-    metrics_options.port = where->port;
-    metrics_options.port_file = config.metrics_port_file;
-    traceflow::bank::TraceBank* engine = bank->get();
-    auto started = traceflow::server::MetricsHttpServer::Start(
-        metrics_options, [&service, engine] { return traceflow::server::RenderServerMetrics(service.stats(), *engine); });
-    if (!started.ok()) {
-      spdlog::critical("cannot start the metrics endpoint: {}", started.status().ToString());
-      (*server)->Stop();
-      return 1;
-    }
-    metrics = std::move(*started);
-    const bool v6 = where->host.find(':') != std::string::npos;
-    spdlog::info("metrics on http://{}{}{}:{}/metrics{}", v6 ? "[" : "", where->host, v6 ? "]" : "", metrics->port(),
-                 traceflow::server::IsLoopbackHost(where->host) ? "" : " (INSECURE: reachable without authentication)");
   }
 
   int sig = 0;

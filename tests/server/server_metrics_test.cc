@@ -573,5 +573,19 @@ TEST(MetricsEndpoint, CountersMoveWithTheRequestsSent) {
   EXPECT_EQ(server.Stop(), 0) << process::ReadFile(server.log());
 }
 
+TEST(MetricsEndpoint, ATakenPortStopsTheStart) {
+  TempDir dir;
+  auto taken = MetricsHttpServer::Start(MetricsHttpOptions{}, [] { return std::string(); });
+  ASSERT_TRUE(taken.ok()) << taken.status().ToString();
+  const std::string endpoint_file = dir.File("endpoint"), log = dir.File("server.log");
+  const int rc = testing::RunToExit({TRACEFLOW_SERVER_BINARY, "--db", dir.File("bank.db"), "--bind",
+                                     "tcp://127.0.0.1:*", "--endpoint-file", endpoint_file, "--metrics-bind",
+                                     "127.0.0.1:" + std::to_string((*taken)->port())},
+                                    log);
+  EXPECT_EQ(rc, 1) << process::ReadFile(log);
+  EXPECT_NE(process::ReadFile(log).find("cannot start the metrics endpoint"), std::string::npos);
+  EXPECT_EQ(process::ReadFile(endpoint_file), "");  // the ROUTER never started
+}
+
 }  // namespace
 }  // namespace traceflow::server
