@@ -4,3 +4,4 @@ target_include_directories(traceflow_common INTERFACE ${TRACEFLOW_INCLUDE_ROOT})
 target_compile_features(traceflow_common INTERFACE cxx_std_20)
 
 add_subdirectory(process)
+add_subdirectory(console)
