@@ -112,6 +112,22 @@ if(NOT TRACEFLOW_SANITIZE)
     ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
 endif()
 
+# The evaluator's --progress (tests/eval/progress_tty_test.py): the real traceflow-eval and
+# traceflow-demo on the mock, a few episodes of two arms, with stderr on a pseudo-terminal
+# (the updating line) and in a pipe (plain lines, no carriage return); stdout the same in
+# every mode. Python's os.openpty, no package; a few seconds per run.
+if(TARGET traceflow-eval AND TARGET traceflow-demo AND TARGET tracebank-server AND NOT TRACEFLOW_SANITIZE)
+  if(NOT TRACEFLOW_PYTHON3)
+    find_program(TRACEFLOW_PYTHON3 NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+  endif()
+  add_test(NAME eval_progress
+    COMMAND ${TRACEFLOW_PYTHON3} ${CMAKE_CURRENT_SOURCE_DIR}/eval/progress_tty_test.py
+            --eval $<TARGET_FILE:traceflow-eval> --demo $<TARGET_FILE:traceflow-demo>
+            --server $<TARGET_FILE:tracebank-server>)
+  set_tests_properties(eval_progress PROPERTIES LABELS "integration;python" TIMEOUT 180
+    ENVIRONMENT "PYTHONDONTWRITEBYTECODE=1")
+endif()
+
 # One traceflow-bridge episode against the Python traceflow.serve (tests/bridge/
 # bridge_python_serve_test.py): the packing policy of traceflow.packing, two cameras; then
 # the same episode guided against a real bank, its rows checked in the bank.

@@ -18,7 +18,7 @@ else()
   target_link_libraries(traceflow_admin PUBLIC ${HDF5_C_LIBRARIES})
 endif()
 target_link_libraries(traceflow_admin
-  PUBLIC traceflow_bank traceflow_common traceflow_client traceflow_server
+  PUBLIC traceflow_bank traceflow_common traceflow_console traceflow_client traceflow_server
   PRIVATE traceflow_warnings PkgConfig::LIBZIP nlohmann_json::nlohmann_json)
 
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/tracebank_admin_main.cc)

@@ -24,7 +24,7 @@
 
 namespace traceflow::admin {
 
-// Called after each trace is read: `done` of `total` traces.
+// Called after each trace is read (import) or written (export): `done` of `total` traces.
 using ImportProgressFn = std::function<void(std::size_t done, std::size_t total)>;
 
 // Where the datasets of one demo live in an HDF5 file (paths relative to the demo group;
@@ -69,6 +69,7 @@ inline constexpr const char* kHdf5ExportVersion = "traceflow-trace-files 1";
 struct Hdf5ExportOptions {
   std::string group = "data";  // top group; demos are written as <group>/demo_<i>
   bool overwrite = false;      // replace an existing file at `path`
+  ImportProgressFn progress;   // called after each trace is written; empty = not called
 };
 
 // Writes `traces` as <group>/demo_<i> (i = position in `traces`) holding float32 datasets

@@ -649,6 +649,7 @@ Status WriteHdf5File(const std::string& file_path, const std::string& label,
                                        t.source == bank::Source::kRollout ? "rollout" : "train", where));
     TF_RETURN_IF_ERROR(WriteIntAttr(demo.get(), "num_samples", t.length, where));
     total += t.length;
+    if (o.progress) o.progress(i + 1, traces.size());
   }
   TF_RETURN_IF_ERROR(WriteIntAttr(top.get(), "total", total, top_where));
   top.Reset();

@@ -9,8 +9,6 @@
 //   tracebank-admin stats / export / backup / verify
 //
 // Exit status: 0 on success, 1 when a call failed (the message says why), 2 on bad usage.
-#include <unistd.h>
-
 #include <algorithm>
 #include <chrono>
 #include <ctime>
@@ -30,6 +28,7 @@
 
 #include "client/admin/admin_backend.h"
 #include "client/admin/trace_files.h"
+#include "common/console/progress_line.h"
 #include "proto/tensor_codec.h"
 #include "traceflow/v1/tracebank.pb.h"
 
@@ -50,6 +49,8 @@ struct Globals {
   std::string curve_server_key;
   std::string curve_client_secret;
   bool json_output = false;
+  std::string progress = "auto";  // --progress-mode: auto, tty, plain or off
+  traceflow::console::ProgressMode progress_mode = traceflow::console::ProgressMode::kOff;  // parsed
 };
 
 Result<std::unique_ptr<admin::AdminBackend>> Connect(const Globals& g, bool create) {
@@ -71,29 +72,16 @@ int Fail(const Status& s) {
   return 1;
 }
 
-// A progress bar on a terminal, a line every 10% otherwise.
-class Progress {
- public:
-  explicit Progress(std::string what) : what_(std::move(what)), tty_(isatty(STDERR_FILENO) != 0) {}
-  void Update(std::size_t done, std::size_t total) {
-    if (total == 0) return;
-    const int pct = static_cast<int>(100 * done / total);
-    if (tty_) {
-      const int filled = pct * 30 / 100;
-      std::fprintf(stderr, "\r%s [%s%s] %zu/%zu", what_.c_str(), std::string(static_cast<std::size_t>(filled), '#').c_str(),
-                   std::string(static_cast<std::size_t>(30 - filled), ' ').c_str(), done, total);
-      if (done == total) std::fprintf(stderr, "\n");
-    } else if (pct / 10 != last_decile_ || done == total) {
-      last_decile_ = pct / 10;
-      std::fprintf(stderr, "%s: %zu/%zu (%d%%)\n", what_.c_str(), done, total, pct);
-    }
-  }
-
- private:
-  std::string what_;
-  bool tty_;
-  int last_decile_ = -1;
-};
+// Progress of import, export and verify on stderr (common/console/progress_line.h): silent
+// for work done within a second, so that small files and scripts see no extra lines.
+traceflow::console::ProgressOptions AdminProgress(const Globals& g, const char* unit = "traces") {
+  traceflow::console::ProgressOptions o;
+  o.mode = g.progress_mode;
+  o.delay = std::chrono::seconds(1);
+  o.unit = unit;
+  o.rate_unit = std::string(unit) + "/s";
+  return o;
+}
 
 void EncodeTrace(const bank::TraceData& t, int key_dim, int action_dim, int head_dim, v1::Trace* out) {
   out->set_task(t.task);
@@ -201,6 +189,13 @@ int main(int argc, char** argv) {
   app.add_option("--curve-server-key", g.curve_server_key, "File with the server's Curve public key");
   app.add_option("--curve-secret-key", g.curve_client_secret, "File with this client's Curve secret key (admin role)");
   app.add_flag("--json", g.json_output, "Print replies as JSON (for scripts)");
+  app.add_option("--progress-mode", g.progress,
+                 "Progress of import, export and verify on stderr once they take over a second: auto (tty when "
+                 "stderr is a terminal, else plain), tty (one line updated in place), plain (a line every 10 s and "
+                 "a final one) or off. (import's own --progress names a dataset.)")
+      ->check(CLI::IsMember({"auto", "tty", "plain", "off"}))
+      ->capture_default_str()
+      ->envname("TRACEFLOW_PROGRESS");
 
   // ---- create ----
   auto* create = app.add_subcommand("create", "Create a bank");
@@ -311,6 +306,11 @@ int main(int argc, char** argv) {
 
   CLI11_PARSE(app, argc, argv);
   spdlog::set_level(spdlog::level::warn);  // the engine's load lines are not the operator's output
+  {
+    auto mode = traceflow::console::ParseProgressMode(g.progress);
+    if (!mode.ok()) return Fail(mode.status().WithContext("--progress-mode"));
+    g.progress_mode = *mode;
+  }
 
   auto connected = Connect(g, create->parsed());
   if (!connected.ok()) return Fail(connected.status());
@@ -344,8 +344,12 @@ int main(int argc, char** argv) {
     const auto start = std::chrono::steady_clock::now();
     std::vector<bank::TraceData> traces;
     for (const std::string& file : i_files) {
-      Progress reading("reading " + file);
-      auto read = admin::ReadTraceFile(file, i_opts, [&](std::size_t d, std::size_t t) { reading.Update(d, t); });
+      traceflow::console::ProgressLine reading("reading " + file, 0, AdminProgress(g));
+      auto read = admin::ReadTraceFile(file, i_opts, [&](std::size_t d, std::size_t t) {
+        reading.SetTotal(t);
+        reading.Set(d);
+      });
+      reading.Finish();
       if (!read.ok()) return Fail(read.status());
       for (auto& t : *read) traces.push_back(std::move(t));
     }
@@ -357,7 +361,9 @@ int main(int argc, char** argv) {
     }
     std::vector<std::int64_t> ids;
     if (!i_dry) {
-      Progress sending("importing into " + i_bank);
+      traceflow::console::ProgressOptions shown = AdminProgress(g);
+      shown.second_unit = "steps";
+      traceflow::console::ProgressLine sending("importing into " + i_bank, traces.size(), shown);
       for (std::size_t at = 0; at < traces.size(); at += i_batch) {
         v1::ImportTracesRequest req;
         req.set_bank(i_bank);
@@ -368,13 +374,17 @@ int main(int argc, char** argv) {
         }
         auto rep = admin::Invoke<v1::ImportTracesReply>(b, "ImportTraces", req, false);
         if (!rep.ok()) {
+          sending.Finish();
           return Fail(rep.status().WithContext(std::to_string(ids.size()) + " of " + std::to_string(traces.size()) +
                                                " traces were imported before this batch (traces " + std::to_string(at) +
                                                ".." + std::to_string(end - 1) + ")"));
         }
         ids.insert(ids.end(), rep->trace_ids().begin(), rep->trace_ids().end());
-        sending.Update(end, traces.size());
+        std::size_t batch_steps = 0;
+        for (std::size_t i = at; i < end; ++i) batch_steps += static_cast<std::size_t>(traces[i].length);
+        sending.Add(end - at, batch_steps);
       }
+      sending.Finish();
     }
     const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
     std::printf("%s %zu traces (%lld steps) from %zu file(s) into '%s' in %.1f s\n", i_dry ? "checked" : "imported",
@@ -553,7 +563,12 @@ int main(int argc, char** argv) {
     req.set_bank(x_bank);
     for (long long id : x_traces) req.add_trace_ids(id);
     if (x_round) req.set_round(*x_round);
-    auto rep = admin::Invoke<v1::ExportTracesReply>(b, "ExportTraces", req, true);
+    Result<v1::ExportTracesReply> rep = Status::Internal("not called");
+    {
+      traceflow::console::ProgressLine fetching("export: reading traces from " + b.Describe(), 0, AdminProgress(g));
+      traceflow::console::ProgressTicker ticker(fetching);  // one call: only the elapsed time is known
+      rep = admin::Invoke<v1::ExportTracesReply>(b, "ExportTraces", req, true);
+    }
     if (!rep.ok()) return Fail(rep.status());
     std::vector<bank::StoredTrace> traces;
     for (const v1::StoredTrace& s : rep->traces()) {
@@ -563,7 +578,15 @@ int main(int argc, char** argv) {
     }
     admin::Hdf5ExportOptions o;
     o.overwrite = x_overwrite;
-    if (Status s = admin::WriteHdf5Traces(x_out, traces, o); !s.ok()) return Fail(s);
+    traceflow::console::ProgressOptions shown = AdminProgress(g);
+    shown.second_unit = "steps";
+    traceflow::console::ProgressLine writing("writing " + x_out, traces.size(), shown);
+    o.progress = [&](std::size_t done, std::size_t) {
+      writing.Add(1, static_cast<std::size_t>(traces[done - 1].data.length));
+    };
+    const Status written = admin::WriteHdf5Traces(x_out, traces, o);
+    writing.Finish();
+    if (!written.ok()) return Fail(written);
     std::printf("exported %zu traces to %s\n", traces.size(), x_out.c_str());
     return 0;
   }
@@ -579,7 +602,12 @@ int main(int argc, char** argv) {
   }
 
   if (verify->parsed()) {
-    auto rep = admin::Invoke<v1::VerifyReply>(b, "Verify", v1::VerifyRequest(), true);
+    Result<v1::VerifyReply> rep = Status::Internal("not called");
+    {
+      traceflow::console::ProgressLine checking("verify " + b.Describe(), 0, AdminProgress(g));
+      traceflow::console::ProgressTicker ticker(checking);  // one call: only the elapsed time is known
+      rep = admin::Invoke<v1::VerifyReply>(b, "Verify", v1::VerifyRequest(), true);
+    }
     if (!rep.ok()) return Fail(rep.status());
     if (g.json_output) {
       print_json(*rep);

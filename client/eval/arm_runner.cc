@@ -166,7 +166,17 @@ Result<TaskOutcome> RunEpisode(const EpisodeKey& key, Worker& w, bool label) {
 
 }  // namespace
 
-Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round) {
+console::ProgressOptions EvalProgress(const EvalOptions& options, const std::string& unit) {
+  console::ProgressOptions p;
+  p.mode = options.progress;
+  p.plain_interval = options.progress_interval;
+  p.unit = unit;
+  p.rate_unit = unit == "episodes" ? "ep/s" : unit + "/s";
+  return p;
+}
+
+Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round,
+                   const std::string& label) {
   const int count = static_cast<int>(ctx.episodes.size());
   const int threads = std::max(1, std::min(ctx.options.threads, count));
   const bool collect = collect_round > 0;
@@ -177,6 +187,8 @@ Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* resul
     workers.push_back(std::move(w));
   }
   std::vector<std::optional<TaskOutcome>> outcomes(static_cast<std::size_t>(count));
+  console::ProgressLine progress(label.empty() ? "arm " + spec.name : label, static_cast<std::size_t>(count),
+                                 EvalProgress(ctx.options));
   std::atomic<int> next{0};
   std::atomic<bool> failed{false};
   std::mutex mu;
@@ -198,12 +210,14 @@ Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* resul
         return;
       }
       outcomes[static_cast<std::size_t>(e)] = std::move(r).value();
+      progress.Add();
     }
   };
   std::vector<std::thread> pool;
   for (int i = 1; i < threads; ++i) pool.emplace_back(work, std::ref(workers[static_cast<std::size_t>(i)]));
   work(workers[0]);
   for (std::thread& t : pool) t.join();
+  progress.Finish();
   TF_RETURN_IF_ERROR(first_error);
   result->episodes.clear();
   for (auto& out : outcomes) result->episodes.push_back(std::move(*out));
@@ -284,11 +298,13 @@ Status RunStackingArm(const ArmSpec& spec, EvalContext& context, ArmResult* resu
   TF_RETURN_IF_ERROR(admin.ForkBank(fork).status().WithContext("forking the round-0 bank"));
   std::int64_t bank_round = 0;  // the branch's latest round
   for (int round = 1; round <= spec.rounds; ++round) {
+    const std::string at =
+        "arm " + spec.name + ", round " + std::to_string(round) + "/" + std::to_string(spec.rounds);
     // 1-2. One round of TraceFlow rollouts at the branch's latest round, recorded by the
     //      Sidecar and labeled by the task's success check.
     ArmResult collected;
-    TF_RETURN_IF_ERROR(
-        RunEpisodes(ctx, spec, &collected, round).WithContext("collecting round " + std::to_string(round)));
+    TF_RETURN_IF_ERROR(RunEpisodes(ctx, spec, &collected, round, at + ", collecting")
+                           .WithContext("collecting round " + std::to_string(round)));
     result->session_errors += collected.session_errors;
     // 3. Stack a new round under the arm's admission rule.
     v1::StackRoundRequest stack;
@@ -306,8 +322,8 @@ Status RunStackingArm(const ArmSpec& spec, EvalContext& context, ArmResult* resu
     // 4. The paired evaluation episodes at this round.
     ArmResult at_round;
     at_round.spec = spec;
-    TF_RETURN_IF_ERROR(
-        RunEpisodes(ctx, spec, &at_round).WithContext("evaluating round " + std::to_string(round)));
+    TF_RETURN_IF_ERROR(RunEpisodes(ctx, spec, &at_round, 0, at + ", evaluating")
+                           .WithContext("evaluating round " + std::to_string(round)));
     Summarize(ctx.task->stages(), &at_round);
     result->rounds.push_back({round, at_round.tsr, at_round.n});
     result->stacked.push_back({round, static_cast<int>(collected.episodes.size()), labeled, admitted});

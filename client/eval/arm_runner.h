@@ -35,8 +35,13 @@ inline constexpr std::uint64_t kCollectOffset = 10'000'000;
 
 // Runs the paired episodes of `spec` on options.threads workers; fills episodes, counters
 // and timing. `collect_round` > 0: instead, the collection rollouts of that stacking round,
-// recorded into the bank by the Sidecar and labeled by the task's success check.
-Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round = 0);
+// recorded into the bank by the Sidecar and labeled by the task's success check. Episodes
+// done are shown on stderr under options.progress, as `label` ("" = "arm <name>").
+Status RunEpisodes(const EvalContext& ctx, const ArmSpec& spec, ArmResult* result, int collect_round = 0,
+                   const std::string& label = "");
+
+// The ProgressOptions of options.progress for counting `unit` ("episodes", "demos").
+console::ProgressOptions EvalProgress(const EvalOptions& options, const std::string& unit = "episodes");
 
 // Imports `traces` of the task into `bank` with ImportTraces (rollout flags the robot's
 // own rollouts). INTERNAL if the server returns fewer ids than traces.

@@ -1,5 +1,6 @@
 #include "client/eval/cli.h"
 
+#include <cmath>
 #include <iostream>
 #include <sstream>
 
@@ -71,6 +72,20 @@ void AddEvalFlags(CLI::App& app, EvalOptions* o, CliExtras* x) {
          "the same noise per query; results do not depend on it)")
       ->check(CLI::IsMember({"on", "off"}))
       ->default_str("on");
+
+  app.add_option("--progress", x->progress,
+                 "Progress on stderr (each arm's episodes done, rate and ETA; the round-0 demos; stacking rounds): "
+                 "auto (tty when stderr is a terminal, else plain), tty (one line updated in place), plain (a line "
+                 "every --progress-interval seconds and a final one) or off. The table on stdout is the same in "
+                 "every mode")
+      ->check(CLI::IsMember({"auto", "tty", "plain", "off"}))
+      ->capture_default_str();
+  app.add_option_function<double>(
+         "--progress-interval",
+         [o](double s) { o->progress_interval = std::chrono::milliseconds(std::llround(s * 1000.0)); },
+         "Seconds between plain progress lines")
+      ->check(CLI::Range(0.1, 3600.0))
+      ->default_val(10);
 
   MujocoTaskOptions* m = &o->mujoco;
   app.add_option("--base", m->base,
@@ -145,6 +160,9 @@ Result<std::vector<std::uint64_t>> ParseSeedList(const std::string& text) {
 }
 
 Status ResolveCommandLine(const CliExtras& x, EvalOptions* o) {
+  const Result<console::ProgressMode> progress = console::ParseProgressMode(x.progress);
+  if (!progress.ok()) return progress.status().WithContext("--progress");
+  o->progress = *progress;
   if (o->split.empty() && o->task == "mujoco") o->split = "dev";
   if (!x.seeds.empty()) {
     TF_ASSIGN_OR_RETURN(o->run_seeds, ParseSeedList(x.seeds));

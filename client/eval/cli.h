@@ -32,6 +32,8 @@ struct CliExtras {
   // (guidance::ApplyGuidanceSetting), then k_pos / k_neg. "" / empty = the paper's defaults.
   std::string preset{};
   std::vector<std::string> guidance{};
+  // --progress: auto, tty, plain or off (console::ParseProgressMode; auto looks at stderr).
+  std::string progress = "auto";
 };
 
 // Adds the evaluator's flags bound to `options` and `extras`; the current values are the
@@ -43,7 +45,8 @@ Result<std::vector<std::uint64_t>> ParseSeedList(const std::string& text);
 
 // Fills options->run_seeds from `extras` and checks them against options->split ("dev" ->
 // 3001..3099, "test" -> 4001..4099; "" = any seeds, and for the MuJoCo task "dev"); selects
-// the arms. INVALID_ARGUMENT on a seed outside its split or an unknown arm name.
+// the arms; sets options->progress from extras.progress. INVALID_ARGUMENT on a seed outside
+// its split or an unknown arm name.
 Status ResolveCommandLine(const CliExtras& extras, EvalOptions* options);
 
 // Runs the evaluation, prints progress to stderr and the table to stdout, writes the files

@@ -54,6 +54,9 @@ Status ImportDemonstrations(const EvalContext& ctx, client::TraceBankClient& cli
                             std::ostream* log) {
   constexpr int kBatch = 25;
   std::vector<TaskDemo> batch;
+  console::ProgressOptions shown = EvalProgress(ctx.options, "demos");
+  if (ctx.options.demos == 0) shown.mode = console::ProgressMode::kOff;  // an empty bank: nothing to wait for
+  console::ProgressLine progress("round 0", static_cast<std::size_t>(ctx.options.demos), shown);
   for (int i = 0; i < ctx.options.demos; ++i) {
     TF_ASSIGN_OR_RETURN(TaskDemo demo, ctx.task->Demonstration(i));
     report->demo_successes += demo.success ? 1 : 0;
@@ -61,9 +64,11 @@ Status ImportDemonstrations(const EvalContext& ctx, client::TraceBankClient& cli
     batch.push_back(std::move(demo));
     if (static_cast<int>(batch.size()) == kBatch || i + 1 == ctx.options.demos) {
       TF_RETURN_IF_ERROR(ImportTaskTraces(client, ctx.bank, *ctx.task, batch, /*rollout=*/false));
+      progress.Add(batch.size());
       batch.clear();
     }
   }
+  progress.Finish();
   if (log != nullptr) {
     *log << "imported " << ctx.options.demos << " demonstrations (" << report->demo_successes
          << " successful, " << report->demo_steps << " steps) into bank " << ctx.bank << "\n";

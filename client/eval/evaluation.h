@@ -27,6 +27,7 @@
 #include "client/eval/eval_task.h"
 #include "client/eval/mock_task.h"
 #include "client/eval/mujoco_options.h"
+#include "common/console/progress_line.h"
 #include "common/status.h"
 #include "guidance/guidance_config.h"
 
@@ -89,6 +90,11 @@ struct EvalOptions {
   // chunk of the same noise sampled beside it. Results do not depend on it.
   bool diagnostics = true;
   int server_threads = 2;                            // --threads of a started server
+  // Progress of each arm (episodes done, rate, ETA) and of the round-0 demonstrations on
+  // stderr (common/console/progress_line.h); the table and `log` are not affected. Off in
+  // the library; the command line's --progress defaults to auto.
+  console::ProgressMode progress = console::ProgressMode::kOff;
+  std::chrono::milliseconds progress_interval{10000};  // kPlain: at most one line per interval
   MockTaskConfig mock;                               // task = "mock" (demo_seed is set from `seed`)
   MujocoTaskOptions mujoco;                          // task = "mujoco"
   std::vector<ArmSpec> arms;                         // empty = DefaultArms(rounds)

@@ -45,10 +45,10 @@ std::string FormatDuration(double seconds) {
 
 ProgressLine::ProgressLine(std::string label, std::size_t total, ProgressOptions options)
     : label_(std::move(label)),
-      total_(total),
       options_(std::move(options)),
       out_(options_.out != nullptr ? options_.out : &std::cerr),
-      start_(Now()) {
+      start_(Now()),
+      total_(total) {
   // A terminal shows what runs at once, before the first unit is done.
   if (options_.mode == ProgressMode::kTty && options_.delay.count() <= 0) {
     std::lock_guard<std::mutex> lock(mu_);
@@ -74,6 +74,12 @@ void ProgressLine::Set(std::size_t done, std::size_t second) {
   std::lock_guard<std::mutex> lock(mu_);
   done_ = done;
   second_ = second;
+  MaybeDrawLocked();
+}
+
+void ProgressLine::SetTotal(std::size_t total) {
+  std::lock_guard<std::mutex> lock(mu_);
+  total_ = total;
   MaybeDrawLocked();
 }
 
@@ -106,6 +112,7 @@ void ProgressLine::MaybeDrawLocked() {
   // A terminal draws at once, then at most once per interval; plain lines come one interval
   // after the start and after each other.
   if (drawn_ ? now - last_draw_ < interval : !tty && now - start_ < interval) return;
+  if (!tty && total_ > 0 && done_ >= total_) return;  // the final line follows: no line before it says the same
   last_draw_ = now;
   WriteLocked(TextLocked(now, false), false);
 }
@@ -152,6 +159,23 @@ void ProgressLine::WriteLocked(const std::string& text, bool final) {
   out_->write(line.data(), static_cast<std::streamsize>(line.size()));
   out_->flush();
   drawn_ = true;
+}
+
+ProgressTicker::ProgressTicker(ProgressLine& line, std::chrono::milliseconds period) : line_(line) {
+  thread_ = std::thread([this, period] {
+    std::unique_lock<std::mutex> lock(mu_);
+    while (!wake_.wait_for(lock, period, [this] { return stop_; })) line_.Tick();
+  });
+}
+
+ProgressTicker::~ProgressTicker() {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    stop_ = true;
+  }
+  wake_.notify_one();
+  thread_.join();
+  line_.Finish();
 }
 
 }  // namespace traceflow::console

@@ -18,9 +18,11 @@
 #include <cstddef>
 #include <functional>
 #include <iosfwd>
+#include <condition_variable>
 #include <mutex>
 #include <string>
 #include <string_view>
+#include <thread>
 
 #include "common/status.h"
 
@@ -69,6 +71,8 @@ class ProgressLine {
   void Add(std::size_t n = 1, std::size_t second = 0);
   // Sets the counts; redraws if due.
   void Set(std::size_t done, std::size_t second = 0);
+  // Sets the total once it is known (0 = unknown); redraws if due.
+  void SetTotal(std::size_t total);
   // Redraws if due without a change of count (keeps the elapsed time of unknown work fresh).
   void Tick();
   // Prints the final line ("done/total unit in 12.3 s, 4.1 ep/s") unless still within
@@ -85,16 +89,34 @@ class ProgressLine {
   void WriteLocked(const std::string& text, bool final);
 
   const std::string label_;
-  const std::size_t total_;
   const ProgressOptions options_;
   std::ostream* const out_;
   const ProgressClock::time_point start_;
   mutable std::mutex mu_;
+  std::size_t total_;
   std::size_t done_ = 0;
   std::size_t second_ = 0;
   bool drawn_ = false;     // something was printed
   bool finished_ = false;
   ProgressClock::time_point last_draw_;
+};
+
+// Keeps a line's elapsed time fresh while one long call runs whose progress nobody can
+// count (a single request to the server): a thread calls line.Tick() every `period` until
+// the ticker is destroyed, which also Finish()es the line. Not copyable; one owner.
+class ProgressTicker {
+ public:
+  ProgressTicker(ProgressLine& line, std::chrono::milliseconds period = std::chrono::milliseconds(250));
+  ~ProgressTicker();  // stops the thread (at once, not after a period), then line.Finish()
+  ProgressTicker(const ProgressTicker&) = delete;
+  ProgressTicker& operator=(const ProgressTicker&) = delete;
+
+ private:
+  ProgressLine& line_;
+  std::mutex mu_;
+  std::condition_variable wake_;
+  bool stop_ = false;
+  std::thread thread_;
 };
 
 }  // namespace traceflow::console

@@ -90,6 +90,23 @@ TEST_F(AdminCli, BadInputGivesAClearErrorAndNonZeroExit) {
   EXPECT_NE(out_.find("--success or --failure"), std::string::npos) << out_;
 }
 
+// --progress-mode (docs/trace-files.md, "Progress on large files"): plain progress never
+// writes a carriage return or an escape, the summary is unchanged, and an unknown mode is
+// refused. (The forms themselves are tested in tests/console/progress_line_test.cc.)
+TEST_F(AdminCli, ProgressModeOption) {
+  std::vector<bank::TraceData> demos;
+  const std::string h5 = WriteDemos(4, &demos);
+  ASSERT_EQ(AdminDb({"create", "--bank", "b", "--action-dim", "3", "--key-dim", "8"}), 0) << out_;
+  ASSERT_EQ(AdminDb({"--progress-mode", "plain", "import", "--bank", "b", h5, "--progress", "progress"}), 0) << out_;
+  EXPECT_NE(out_.find("imported 4 traces"), std::string::npos) << out_;
+  EXPECT_EQ(out_.find('\r'), std::string::npos) << out_;
+  EXPECT_EQ(out_.find('\x1b'), std::string::npos) << out_;
+  ASSERT_EQ(AdminDb({"--progress-mode", "off", "verify"}), 0) << out_;
+  EXPECT_NE(out_.find(": ok"), std::string::npos) << out_;
+  EXPECT_NE(AdminDb({"--progress-mode", "bar", "verify"}), 0);
+  EXPECT_NE(out_.find("--progress-mode"), std::string::npos) << out_;
+}
+
 // The round life cycle on a database file: import, recorded episodes, label, dry run,
 // stack, rounds, fork, pin, verify, export.
 TEST_F(AdminCli, RoundLifeCycleInDirectMode) {

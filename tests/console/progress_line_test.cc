@@ -114,7 +114,6 @@ TEST(ProgressLineTest, PlainLinesPeriodicThenFinal) {
   EXPECT_EQ(out.str(),
             "arm Base: 10/30 episodes, 1.0 ep/s, ETA 20 s\n"
             "arm Base: 20/30 episodes, 1.0 ep/s, ETA 10 s\n"
-            "arm Base: 30/30 episodes, 1.0 ep/s\n"
             "arm Base: 30/30 episodes in 30.0 s, 1.0 ep/s\n");
   EXPECT_EQ(out.str().find('\r'), std::string::npos);
   EXPECT_EQ(out.str().find('\x1b'), std::string::npos);
@@ -186,6 +185,39 @@ TEST(ProgressLineTest, SecondCountAndUnknownTotal) {
   unknown.Finish();
   EXPECT_NE(out.str().find("verify: running, 12 s elapsed\nverify: done in 12.0 s\n"), std::string::npos)
       << out.str();
+}
+
+TEST(ProgressLineTest, TotalKnownLater) {
+  FakeClock clock;
+  std::ostringstream out;
+  ProgressOptions o = Options(ProgressMode::kPlain, clock, out);
+  o.unit = "traces";
+  o.rate_unit = "traces/s";
+  ProgressLine line("reading a.h5", 0, o);
+  clock.Advance(1s);
+  line.SetTotal(8);
+  line.Set(2);
+  EXPECT_EQ(line.Text(), "reading a.h5: 2/8 traces, 2.0 traces/s, ETA 3 s");
+}
+
+TEST(ProgressTickerTest, KeepsTheElapsedTimeFreshAndFinishes) {
+  std::ostringstream out;
+  ProgressOptions o;
+  o.mode = ProgressMode::kTty;
+  o.out = &out;
+  o.tty_interval = 0ms;
+  ProgressLine line("verify", 0, o);
+  const auto start = std::chrono::steady_clock::now();
+  {
+    ProgressTicker ticker(line, 10ms);
+    std::this_thread::sleep_for(100ms);
+  }
+  // Destroying the ticker stops its thread at once, not after another period.
+  EXPECT_LT(std::chrono::steady_clock::now() - start, 1s);
+  const std::string s = out.str();
+  EXPECT_GE(Count(s, "\rverify: running, "), 3u) << s;  // the first draw and the ticks
+  EXPECT_NE(s.find("\rverify: done in "), std::string::npos) << s;
+  EXPECT_EQ(s.back(), '\n');
 }
 
 TEST(ProgressLineTest, SeveralThreadsCountEveryUnit) {
