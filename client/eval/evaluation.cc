@@ -62,9 +62,9 @@ Status ImportDemonstrations(const EvalContext& ctx, client::TraceBankClient& cli
     report->demo_successes += demo.success ? 1 : 0;
     report->demo_steps += demo.length;
     batch.push_back(std::move(demo));
+    progress.Add();  // building a demonstration (the expert's rollout) is the slow part
     if (static_cast<int>(batch.size()) == kBatch || i + 1 == ctx.options.demos) {
       TF_RETURN_IF_ERROR(ImportTaskTraces(client, ctx.bank, *ctx.task, batch, /*rollout=*/false));
-      progress.Add(batch.size());
       batch.clear();
     }
   }
