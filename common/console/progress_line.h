@@ -10,8 +10,10 @@
 // final line, never a carriage return. kOff prints nothing. Nothing is printed before
 // `delay` has passed, so short work stays silent when a caller asks for it.
 //
-// Thread safety: Add, Tick and Finish may be called from several threads at once (one
-// mutex guards the counts and the stream); the ProgressLine must outlive those calls.
+// Thread safety: every method may be called from several threads at once (one mutex
+// guards the counts and the writes, so each draw reaches the stream whole); the
+// ProgressLine must outlive those calls. Other writers to the same stream are not
+// coordinated: on a terminal their text lands after the current line's.
 #pragma once
 
 #include <chrono>
