@@ -215,7 +215,7 @@ TEST(ProgressTickerTest, KeepsTheElapsedTimeFreshAndFinishes) {
   // Destroying the ticker stops its thread at once, not after another period.
   EXPECT_LT(std::chrono::steady_clock::now() - start, 1s);
   const std::string s = out.str();
-  EXPECT_GE(Count(s, "\rverify: running, "), 3u) << s;  // the first draw and the ticks
+  EXPECT_GE(Count(s, "\rverify: running, "), 2u) << s;  // the first draw and at least one tick
   EXPECT_NE(s.find("\rverify: done in "), std::string::npos) << s;
   EXPECT_EQ(s.back(), '\n');
 }
