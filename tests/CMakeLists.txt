@@ -125,6 +125,23 @@ if(TARGET traceflow-bridge AND TARGET traceflow-sim-seed AND TARGET traceflow_py
     ENVIRONMENT "PYTHONPATH=${PROJECT_SOURCE_DIR}/python:${PROJECT_BINARY_DIR}/python;TRACEFLOW_BRIDGE=$<TARGET_FILE:traceflow-bridge>;TRACEFLOW_SERVER=$<TARGET_FILE:tracebank-server>;TRACEFLOW_ADMIN=$<TARGET_FILE:tracebank-admin>;TRACEFLOW_SIM_SEED=$<TARGET_FILE:traceflow-sim-seed>;PYTHONDONTWRITEBYTECODE=1")
 endif()
 
+# tracebank-inspect in headless Chromium (tests/inspect/inspector_browser_test.py): a real
+# server and bank built with the Python client, every page checked against GetInfo and
+# ListEpisodes, screenshots (into $TRACEFLOW_INSPECT_SCREENSHOTS when set), keyboard
+# navigation, status codes. Chromium and chromedriver come with cpp-httplib from
+# deploy/install-deps.sh, so they are required where the inspector is built.
+if(TARGET tracebank-inspect AND TARGET tracebank-server AND TARGET traceflow_python AND NOT TRACEFLOW_SANITIZE)
+  if(NOT TRACEFLOW_PYTHON3)
+    find_program(TRACEFLOW_PYTHON3 NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+  endif()
+  find_program(TRACEFLOW_CHROMIUM NAMES chromium PATHS /usr/bin NO_DEFAULT_PATH REQUIRED)
+  find_program(TRACEFLOW_CHROMEDRIVER NAMES chromedriver PATHS /usr/bin NO_DEFAULT_PATH REQUIRED)
+  add_test(NAME inspector_browser
+    COMMAND ${TRACEFLOW_PYTHON3} -m pytest -q -p no:cacheprovider ${CMAKE_CURRENT_SOURCE_DIR}/inspect/inspector_browser_test.py)
+  set_tests_properties(inspector_browser PROPERTIES LABELS "integration;python" TIMEOUT 180
+    ENVIRONMENT "PYTHONPATH=${PROJECT_SOURCE_DIR}/python:${PROJECT_BINARY_DIR}/python;TRACEFLOW_SERVER=$<TARGET_FILE:tracebank-server>;TRACEFLOW_INSPECT=$<TARGET_FILE:tracebank-inspect>;PYTHONDONTWRITEBYTECODE=1")
+endif()
+
 # The MuJoCo policy's training scripts (sim/training/): a few steps each on a tiny synthetic
 # demo file, outputs checked by the C++ loaders (tests/policy/training_test.py).
 if(TARGET flow-policy-tool AND NOT TRACEFLOW_SANITIZE)

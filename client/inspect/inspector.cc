@@ -49,6 +49,8 @@ std::string Inspector::Page(const std::string& title, const std::string& body, c
                             bool refresh) const {
   std::string s = "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">";
   if (refresh) s += "<meta http-equiv=\"refresh\" content=\"2\">";
+  // No favicon request (a 404 the browser would log as an error).
+  s += "<link rel=\"icon\" href=\"data:,\">";
   s += "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">";
   s += "<title>" + Escape(title) + " \u2014 tracebank-inspect</title><style>" + kStyle + "</style></head><body>";
   s += "<header><nav aria-label=\"Pages\"><a href=\"/\">Banks</a><a href=\"/live\">Live</a>";
