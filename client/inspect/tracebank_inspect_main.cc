@@ -106,11 +106,14 @@ int main(int argc, char** argv) {
     res.set_content(page.html, "text/html; charset=utf-8");
   };
   http.Get(".*", handle);  // GET and HEAD
-  http.Post(".*", handle);
-  http.Put(".*", handle);
-  http.Patch(".*", handle);
-  http.Delete(".*", handle);
-  http.Options(".*", handle);
+  // Every other method is answered (405) before routing, so before httplib reads or
+  // requires a body: a POST without Content-Length is a 405 too, not a 400. (Methods
+  // httplib does not parse at all, such as TRACE, get its own 400.)
+  http.set_pre_routing_handler([&handle](const httplib::Request& req, httplib::Response& res) {
+    if (req.method == "GET" || req.method == "HEAD") return httplib::Server::HandlerResponse::Unhandled;
+    handle(req, res);
+    return httplib::Server::HandlerResponse::Handled;
+  });
   http.set_exception_handler([](const httplib::Request&, httplib::Response& res, std::exception_ptr) {
     res.status = 500;
     res.set_content("<!DOCTYPE html><html lang=\"en\"><head><title>Internal error</title></head><body>"

@@ -407,8 +407,8 @@ def test_keyboard_reaches_every_header_link(world, driver):
     assert wanted <= reached, wanted - reached
 
 
-def status(world, path, method="GET"):
-    req = urllib.request.Request(world["base"] + path, method=method, data=b"x" if method == "POST" else None)
+def status(world, path, method="GET", data=None):
+    req = urllib.request.Request(world["base"] + path, method=method, data=data)
     try:
         with urllib.request.urlopen(req, timeout=10) as r:
             return r.status, r.read().decode()
@@ -425,8 +425,9 @@ def test_status_codes(world, driver, shots):
         got, body = status(world, path)
         assert got == code, (path, got)
         assert "<h1>" in body and "<html lang=\"en\">" in body
-    assert status(world, "/", "POST")[0] == 405
-    assert status(world, f"/banks/{BANK}", "DELETE")[0] == 405
+    assert status(world, "/", "POST", data=b"x")[0] == 405
+    for method in ("POST", "PUT", "PATCH", "DELETE", "OPTIONS", "TRACE"):  # also without a body
+        assert status(world, f"/banks/{BANK}", method)[0] == 405, method
     assert status(world, "/", "HEAD")[0] == 200
     # A bad id's page in the browser too.
     visit(driver, world, shots, f"/banks/{BANK}/episodes/999999", "not-found", status=404)
