@@ -7,6 +7,7 @@
 // socket), so the HTTP server's worker threads may share one instance.
 #pragma once
 
+#include <memory>
 #include <mutex>
 
 #include "client/trace_bank_client.h"
