@@ -48,7 +48,8 @@ find_package(OpenSSL REQUIRED)
 find_package(cppzmq REQUIRED)
 find_package(Protobuf REQUIRED)
 find_package(CLI11 REQUIRED)
-# cpp-httplib (Debian's libcpp-httplib-dev: a shared library and its header) serves /metrics.
+# cpp-httplib (Debian's libcpp-httplib-dev: a shared library and its header) serves the
+# server's /metrics and the web inspector (client/inspect/).
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(CPPHTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
 # HDF5 (C API) and libzip read and write trace files in the admin CLI (client/admin/); found
@@ -108,18 +109,8 @@ traceflow_add_part(sim/packing_mock NEEDS traceflow_guidance)
 # The policy server: openpi's serving protocol with the sidecar inside.
 traceflow_add_part(guidance/serving NEEDS traceflow_sidecar traceflow_openpi_wire traceflow_mock)
 traceflow_add_part(client/admin)
-# The read-only web inspector (docs/inspector.md), built when cpp-httplib is found.
-if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/client/inspect/CMakeLists.txt)
-  find_package(PkgConfig QUIET)
-  if(PkgConfig_FOUND)
-    pkg_check_modules(CPP_HTTPLIB QUIET IMPORTED_TARGET GLOBAL cpp-httplib)
-  endif()
-  if(CPP_HTTPLIB_FOUND)
-    traceflow_add_part(client/inspect NEEDS traceflow_client)
-  else()
-    message(STATUS "TraceFlow: client/inspect skipped (needs cpp-httplib: deploy/install-deps.sh)")
-  endif()
-endif()
+# The read-only web inspector (docs/inspector.md); cpp-httplib is found above (/metrics).
+traceflow_add_part(client/inspect NEEDS traceflow_client)
 traceflow_add_part(client/eval NEEDS traceflow_sidecar traceflow_mock)
 # The robot bridge (docs/bridge.md): RobotArm adapters, SafetyStage, control loop, traceflow-bridge.
 traceflow_add_part(client/bridge NEEDS traceflow_mock traceflow_openpi_wire)

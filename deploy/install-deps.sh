@@ -39,8 +39,8 @@ rest=(
   python3-websockets python3-msgpack python3-pip python3-setuptools python3-wheel
   # The MuJoCo benchmark (sim/).
   libmujoco-dev
-  # The web inspector (client/inspect/) and its browser test.
-  libcpp-httplib-dev chromium chromium-driver python3-selenium
+  # The web inspector's browser test (client/inspect/; cpp-httplib is in the server's list).
+  chromium chromium-driver python3-selenium
 )
 # deploy/container-check.sh, only where no Docker daemon runs (docker.io conflicts with
 # Docker's own docker-ce packages) and where no registry serves debian:bookworm-slim.

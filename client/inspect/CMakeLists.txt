@@ -7,4 +7,4 @@ target_link_libraries(traceflow_inspect
   PRIVATE traceflow_warnings)
 
 add_executable(tracebank-inspect tracebank_inspect_main.cc)
-target_link_libraries(tracebank-inspect PRIVATE traceflow_inspect PkgConfig::CPP_HTTPLIB CLI11::CLI11 traceflow_warnings)
+target_link_libraries(tracebank-inspect PRIVATE traceflow_inspect PkgConfig::CPPHTTPLIB CLI11::CLI11 traceflow_warnings)
