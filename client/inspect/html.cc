@@ -107,10 +107,22 @@ std::string Axes(const Frame& f, const ChartOptions& o, int x_digits, int y_digi
   s += "<line x1=\"" + Px(f.left) + "\" y1=\"" + Px(f.bottom) + "\" x2=\"" + Px(f.right) + "\" y2=\"" + Px(f.bottom) + "\"/>";
   s += "<line x1=\"" + Px(f.left) + "\" y1=\"" + Px(f.top) + "\" x2=\"" + Px(f.left) + "\" y2=\"" + Px(f.bottom) + "\"/>";
   s += "</g><g font-family=\"sans-serif\" font-size=\"11\" fill=\"#333\">";
-  for (int i = 0; i <= 4; ++i) {
-    const double xv = f.x0 + (f.x1 - f.x0) * i / 4.0, yv = f.y0 + (f.y1 - f.y0) * i / 4.0;
+  std::vector<double> xs;
+  if (o.integer_x) {
+    // Whole numbers only (at most about eight labels): rounds have no halves.
+    const double first = std::ceil(f.x0) + 0.0, last = std::floor(f.x1);  // + 0.0: no "-0"
+    const double step = std::max(1.0, std::ceil((last - first) / 8.0));
+    for (double v = first; v <= last; v += step) xs.push_back(v);
+    x_digits = 0;
+  } else {
+    for (int i = 0; i <= 4; ++i) xs.push_back(f.x0 + (f.x1 - f.x0) * i / 4.0);
+  }
+  for (double xv : xs) {
     s += "<text x=\"" + Px(f.X(xv)) + "\" y=\"" + Px(f.bottom + 14) + "\" text-anchor=\"middle\">" +
          Num(xv, x_digits) + "</text>";
+  }
+  for (int i = 0; i <= 4; ++i) {
+    const double yv = f.y0 + (f.y1 - f.y0) * i / 4.0;
     s += "<text x=\"" + Px(f.left - 6) + "\" y=\"" + Px(f.Y(yv) + 4) + "\" text-anchor=\"end\">" +
          Num(yv, y_digits) + "</text>";
     s += "<line x1=\"" + Px(f.left) + "\" y1=\"" + Px(f.Y(yv)) + "\" x2=\"" + Px(f.right) + "\" y2=\"" +

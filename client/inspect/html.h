@@ -59,6 +59,7 @@ struct ChartOptions {
   std::string title;              // the SVG's <title> (its accessible name)
   std::string x_label, y_label;
   std::optional<double> y_min, y_max;  // default: the data's range
+  bool integer_x = false;              // x ticks at whole numbers only (rounds)
 };
 // Polylines, one colour each, with a legend when there are several.
 std::string LineChart(const std::vector<Series>& series, const ChartOptions& options);

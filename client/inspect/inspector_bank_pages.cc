@@ -98,6 +98,7 @@ Response Inspector::Rounds(const std::string& bank) {
   chart.title = "Task success rate per collected round of bank " + bank + ", 95 % Wilson intervals";
   chart.x_label = "collected round";
   chart.y_label = "TSR";
+  chart.integer_x = true;
   s += "<figure>" + IntervalChart(points, chart) + "<figcaption>" + Escape(chart.title) + "</figcaption></figure>";
 
   s += "<h2>Episodes by state per collected round</h2><table id=\"states\"><thead><tr><th scope=\"col\">Collected round</th>"

@@ -121,6 +121,15 @@ TEST(InspectHtml, ChartsAreSelfContainedSvg) {
   std::size_t circles = 0;
   for (auto at = bars.find("<circle"); at != std::string::npos; at = bars.find("<circle", at + 1)) ++circles;
   EXPECT_EQ(circles, 2u);
+  // Rounds are whole numbers: with integer_x no x tick reads 0.5 (the span is -0.5 .. 1.5),
+  // and none reads "-0".
+  EXPECT_NE(bars.find("middle\">0.5<"), std::string::npos);
+  o.integer_x = true;
+  const std::string rounds = IntervalChart({{0, 0.5, 0.2, 0.8, "round 0"}, {1, 0.7, 0.4, 0.9, "round 1"}}, o);
+  EXPECT_EQ(rounds.find("middle\">0.5<"), std::string::npos);
+  EXPECT_EQ(rounds.find("middle\">-0<"), std::string::npos);
+  EXPECT_NE(rounds.find("middle\">0<"), std::string::npos);
+  EXPECT_NE(rounds.find("middle\">1<"), std::string::npos);
 }
 
 // A bank "b" with three episodes (two labeled in round 0, one admitted in round 1), or a
