@@ -18,16 +18,18 @@
 #   6. stacking five stacking rounds from an empty bank in the t2 row's regime: 3 admission
 #              rules x 6 independent histories (run seeds 4021..4050, 5 seeds x 6 episodes =
 #              30 paired evaluation episodes and 30 collection rollouts per round each);
-#              pool with deploy/study/summarize_stacking.py OUT/stack-*.
+#              pool with deploy/study/summarize_stacking.py OUT/stack-*/.
+#   7. joint   the map's "+1 joint round" arm (Base beside it for the pairing) in every map
+#              and realmap cell: joint-<base>-<regime> (reference), joint-real-ordered-<regime>.
 # Each cell writes CSV / JSON / PNG under OUT/<cell>/; summarize with
 #   /usr/bin/python3 deploy/study/summarize_regimes.py OUT
 # Usage: deploy/study/regime_map.sh [BUILD_DIR] [OUT] [STAGES]   (from the repository root;
-#   STAGES: a comma list of t2,harm,map,realmap,banksize,stacking; default all). Prints one
+#   STAGES: a comma list of t2,harm,map,realmap,banksize,stacking,joint; default all). Prints one
 #   line per cell.
 set -euo pipefail
 BUILD=${1:-build/ci}
 OUT=${2:-docs/results/regime-test}
-STAGES=${3:-t2,harm,map,realmap,banksize,stacking}
+STAGES=${3:-t2,harm,map,realmap,banksize,stacking,joint}
 EVAL=$BUILD/client/eval/traceflow-eval
 [ -x "$EVAL" ] || { echo "regime_map: $EVAL not found (build first, or pass BUILD_DIR)" >&2; exit 2; }
 mkdir -p "$OUT"
@@ -82,5 +84,22 @@ if has stacking; then
       run "stack-$rule-$h" --seeds $lo-$((lo + 4)) --episodes 6 --layout regions --jitter 0.03 "${REAL[@]}" \
         --demos 0 --rounds 5 --admission $rule --arms base,bounded,stacking
     done
+  done
+fi
+if has joint; then
+  for base in ordered indifferent; do
+    run "joint-$base-continuous" --seeds 4001-4020 --episodes 10 --base $base --layout continuous --arms base,stacking
+    for j in 0.01 0.03 0.06; do
+      run "joint-$base-J${j#0.0}" --seeds 4001-4020 --episodes 10 --base $base --layout regions --jitter $j \
+        --arms base,stacking
+    done
+    if [ $base = ordered ]; then
+      run "joint-real-ordered-continuous" --seeds 4001-4020 --episodes 10 --layout continuous "${REAL[@]}" \
+        --arms base,stacking
+      for j in 0.01 0.06; do
+        run "joint-real-ordered-J${j#0.0}" --seeds 4001-4020 --episodes 10 --layout regions --jitter $j "${REAL[@]}" \
+          --arms base,stacking
+      done
+    fi
   done
 fi

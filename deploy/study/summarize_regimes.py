@@ -39,14 +39,19 @@ def cell(k, n):
 # (map-<base>-<regime>, reference preset) and "realmap" stage (real-ordered-<regime>, with
 # the t2 cell as its J = 3 cm point; realworld preset, T-Dense5 head).
 REGIMES = {"continuous": (8.0, "continuous"), "J1": (1.0, "J = 1 cm"), "J3": (3.0, "J = 3 cm"), "J6": (6.0, "J = 6 cm")}
-MAP_ARMS = ("Base", "TraceFlow (bounded)", "TraceFlow (direct)", "TraceFlow (bounded, sim. caps)")
+MAP_ARMS = ("Base", "TraceFlow (bounded)", "TraceFlow (direct)", "TraceFlow (bounded, sim. caps)",
+            "TraceFlow + 1 joint round")
 # The bank-size curve: bank-<layout>-d<N> cells, with the 50-demo point from these cells.
 BANK_50 = {"regions": "t2", "continuous": "map-indifferent-continuous"}
 BANK_ARMS = ("Base", "TraceFlow (bounded)", "TraceFlow (direct)")
 
 
 def map_series(name):
-    """(base, preset, regime) of a regime-map cell, or None."""
+    """(base, preset, regime) of a regime-map cell, or None. The joint stage's cells
+    (joint-<base>-<regime>, joint-real-ordered-<regime>) add the map's "+1 joint round"."""
+    if name.startswith("joint-"):
+        name = name[len("joint-"):]
+        name = name if name.startswith("real-") else "map-" + name
     parts = name.split("-")
     if name == "t2":
         return ("ordered", "realworld", "J3")
@@ -121,7 +126,8 @@ def main(argv=None):
                   f"| {cell(arm['stages'], arm['stages_total'])} {p}{diag}")
             where = map_series(name)
             # (Base does not depend on the preset: its realworld series is the reference one.)
-            if where is not None and arm["name"] in MAP_ARMS and not (base and where[1] == "realworld"):
+            repeated_base = base and (where is not None and where[1] == "realworld" or name.startswith("joint-"))
+            if where is not None and arm["name"] in MAP_ARMS and not repeated_base:
                 base_name, preset, regime = where
                 series.setdefault((base_name, preset, arm["name"]), []).append((REGIMES[regime][0], arm["ws"], arm["n"]))
             point = bank_point(name)
