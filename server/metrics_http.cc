@@ -9,23 +9,9 @@
 
 #include <httplib.h>
 
+#include "common/atomic_file.h"
+
 namespace traceflow::server {
-namespace {
-
-Status WritePortFile(const std::string& path, int port) {
-  const std::string tmp = path + ".tmp";
-  {
-    std::ofstream out(tmp, std::ios::trunc);
-    out << port << "\n";
-    if (!out.good()) return Status::Unavailable("cannot write " + tmp);
-  }
-  std::error_code ec;
-  std::filesystem::rename(tmp, path, ec);  // atomic: a reader never sees half a port
-  if (ec) return Status::Unavailable("cannot rename " + tmp + " to " + path + ": " + ec.message());
-  return Status::Ok();
-}
-
-}  // namespace
 
 Result<std::unique_ptr<MetricsHttpServer>> MetricsHttpServer::Start(const MetricsHttpOptions& options,
                                                                     Render render) {
@@ -60,7 +46,7 @@ Result<std::unique_ptr<MetricsHttpServer>> MetricsHttpServer::Start(const Metric
     self->done_.store(true);
   });
   if (!options.port_file.empty()) {
-    const Status written = WritePortFile(options.port_file, port);
+    const Status written = WriteFileAtomically(options.port_file, std::to_string(port) + "\n");
     if (!written.ok()) {
       server->Stop();
       return written;

@@ -13,6 +13,8 @@
 
 #include <spdlog/spdlog.h>
 
+#include "common/atomic_file.h"
+
 namespace traceflow::server {
 namespace {
 
@@ -26,18 +28,6 @@ std::string MessageProperty(zmq::message_t& msg, const char* name) {
   return value != nullptr ? std::string(value) : std::string();
 }
 
-Status WriteEndpointFile(const std::string& path, const std::string& endpoint) {
-  const std::string tmp = path + ".tmp";
-  {
-    std::ofstream out(tmp, std::ios::trunc);
-    out << endpoint << "\n";
-    if (!out.good()) return Status::Unavailable("cannot write " + tmp);
-  }
-  std::error_code ec;
-  std::filesystem::rename(tmp, path, ec);  // atomic: a reader never sees half an endpoint
-  if (ec) return Status::Unavailable("cannot rename " + tmp + " to " + path + ": " + ec.message());
-  return Status::Ok();
-}
 
 zmq::message_t Serialize(const v1::ReplyEnvelope& reply) {
   zmq::message_t msg(reply.ByteSizeLong());
@@ -60,7 +50,9 @@ Result<std::unique_ptr<Server>> Server::Start(Service* service, const ServerOpti
   TF_RETURN_IF_ERROR(server->Bind());
   server->wake_fd_ = ::eventfd(0, EFD_CLOEXEC | EFD_NONBLOCK);  // Stop wakes the waiting thread
   if (server->wake_fd_ < 0) return Status::Unavailable(std::string("eventfd: ") + std::strerror(errno));
-  if (!options.endpoint_file.empty()) TF_RETURN_IF_ERROR(WriteEndpointFile(options.endpoint_file, server->endpoint_));
+  if (!options.endpoint_file.empty()) {
+    TF_RETURN_IF_ERROR(WriteFileAtomically(options.endpoint_file, server->endpoint_ + "\n"));
+  }
   // Thread creation is a full barrier: the socket made here is safe to use from the pool.
   const int threads = std::max(1, options.threads);
   for (int i = 0; i < threads; ++i) server->workers_.emplace_back([s = server.get()] { s->WorkerLoop(); });

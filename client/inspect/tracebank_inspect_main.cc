@@ -18,6 +18,7 @@
 #include "client/inspect/bank_reader.h"
 #include "client/inspect/bind_address.h"
 #include "client/inspect/inspector.h"
+#include "common/atomic_file.h"
 
 namespace inspect = traceflow::inspect;
 using traceflow::Status;
@@ -29,18 +30,6 @@ int Fail(const std::string& message) {
   return 1;
 }
 
-// Writes the port to `path` through a temporary file and a rename, so that a reader never
-// sees a partial number.
-Status WritePortFile(const std::string& path, int port) {
-  const std::string tmp = path + ".tmp";
-  {
-    std::ofstream out(tmp, std::ios::trunc);
-    out << port << "\n";
-    if (!out.flush()) return Status::Internal("cannot write " + tmp);
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) return Status::Internal("cannot rename " + tmp + " to " + path);
-  return Status::Ok();
-}
 
 }  // namespace
 
@@ -129,7 +118,7 @@ int main(int argc, char** argv) {
     return Fail("cannot bind " + bind);
   }
   if (!port_file.empty()) {
-    Status written = WritePortFile(port_file, port);
+    traceflow::Status written = traceflow::WriteFileAtomically(port_file, std::to_string(port) + "\n");
     if (!written.ok()) return Fail(written.ToString());
   }
   std::thread stopper([&http, stop_signals]() {
