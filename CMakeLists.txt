@@ -43,6 +43,8 @@ find_package(Threads REQUIRED)
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
 find_package(spdlog REQUIRED)
 find_package(SQLite3 REQUIRED)
+# libpq: the PostgreSQL store (bank/postgres_db.*); the client library only, no server.
+find_package(PostgreSQL REQUIRED)
 find_package(nlohmann_json 3 REQUIRED)
 find_package(OpenSSL REQUIRED)
 find_package(cppzmq REQUIRED)

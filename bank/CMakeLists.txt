@@ -1,10 +1,10 @@
-# The TraceBank engine: SQLite store, Similarity Gate, progress tracker, retrieval head.
+# The TraceBank engine: SQLite or PostgreSQL store, Similarity Gate, progress tracker, retrieval head.
 # No networking: the server, the CLI and the tests all use this same library.
 file(GLOB TRACEFLOW_BANK_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cc)
 add_library(traceflow_bank ${TRACEFLOW_BANK_SOURCES})
 target_link_libraries(traceflow_bank
   PUBLIC traceflow_common Eigen3::Eigen
-  PRIVATE traceflow_warnings SQLite::SQLite3 nlohmann_json::nlohmann_json OpenSSL::Crypto
+  PRIVATE traceflow_warnings SQLite::SQLite3 PostgreSQL::PostgreSQL nlohmann_json::nlohmann_json OpenSSL::Crypto
           spdlog::spdlog Threads::Threads)
 # The bf16 screen's kernel may fuse multiply-add (its error bound allows any rounding order);
 # the exact kernel in gate_exact.cc must not, so the flag is set on this file alone.

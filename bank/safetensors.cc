@@ -582,6 +582,29 @@ Result<std::string> Sha256Bytes(const void* data, std::size_t n) {
   return FinishSha256(ctx.get());
 }
 
+Result<Sha256Stream> Sha256Stream::Start() {
+  TF_ASSIGN_OR_RETURN(MdCtx ctx, NewSha256());
+  return Sha256Stream(ctx.release());
+}
+
+Sha256Stream::Sha256Stream(Sha256Stream&& other) noexcept : ctx_(std::exchange(other.ctx_, nullptr)) {}
+
+Sha256Stream::~Sha256Stream() { MdCtx(static_cast<EVP_MD_CTX*>(ctx_)); }
+
+Status Sha256Stream::Update(const void* data, std::size_t n) {
+  if (ctx_ == nullptr) return Status::FailedPrecondition("SHA-256 stream already finished");
+  if (n > 0 && EVP_DigestUpdate(static_cast<EVP_MD_CTX*>(ctx_), data, n) != 1) {
+    return Status::Internal("OpenSSL: SHA-256 update failed");
+  }
+  return Status::Ok();
+}
+
+Result<std::string> Sha256Stream::Finish() {
+  if (ctx_ == nullptr) return Status::FailedPrecondition("SHA-256 stream already finished");
+  MdCtx ctx(static_cast<EVP_MD_CTX*>(std::exchange(ctx_, nullptr)));
+  return FinishSha256(ctx.get());
+}
+
 Result<std::string> Sha256File(const std::string& path) {
   TF_ASSIGN_OR_RETURN(const int raw_fd, OpenRegularFile(path));
   Fd fd(raw_fd);

@@ -82,6 +82,21 @@ Status WriteSafetensors(const std::string& path,
 // OpenSSL itself fails.
 Result<std::string> Sha256Bytes(const void* data, std::size_t n);
 
+// SHA-256 over bytes given piece by piece (OpenSSL EVP). INTERNAL only if OpenSSL fails.
+class Sha256Stream {
+ public:
+  static Result<Sha256Stream> Start();
+  Sha256Stream(Sha256Stream&&) noexcept;
+  ~Sha256Stream();
+  Status Update(const void* data, std::size_t n);
+  // Lowercase hex digest; the stream is finished afterwards.
+  Result<std::string> Finish();
+
+ private:
+  explicit Sha256Stream(void* ctx) : ctx_(ctx) {}
+  void* ctx_;  // EVP_MD_CTX
+};
+
 // Lowercase hex SHA-256 of a file's bytes, streamed in 1 MiB chunks. NOT_FOUND,
 // INVALID_ARGUMENT (not a regular file) or UNAVAILABLE as ReadSafetensors.
 Result<std::string> Sha256File(const std::string& path);

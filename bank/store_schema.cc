@@ -2,14 +2,13 @@
 
 #include <iterator>
 
-#include "bank/sqlite_db.h"
+#include "bank/sql_db.h"
 
 namespace traceflow::bank::store_schema {
 namespace {
 
-using sqlite::Exec;
-using sqlite::PragmaInt;
-using sqlite::Txn;
+using sql::QueryInt;
+using sql::Txn;
 
 // Forward-only migrations: kMigrations[i] brings the file from version i to i + 1, in one
 // transaction that also sets PRAGMA user_version. Never edit a step that has shipped; add
@@ -124,20 +123,20 @@ constexpr std::int64_t kApplicationId = 0x54466C77;
 
 int LatestVersion() { return kLatestVersion; }
 
-Status CheckVersion(sqlite3* db, std::int64_t version, const std::string& path) {
+Status CheckVersion(sql::Connection& db, std::int64_t version, const std::string& path) {
   if (version > kLatestVersion) {
     return Status::FailedPrecondition("store '" + path + "' has schema version " + std::to_string(version) +
                                       ", newer than this build's " + std::to_string(kLatestVersion) +
                                       "; open it with a newer TraceFlow");
   }
   if (version > 0) {
-    TF_ASSIGN_OR_RETURN(std::int64_t app_id, PragmaInt(db, "PRAGMA application_id"));
+    TF_ASSIGN_OR_RETURN(std::int64_t app_id, QueryInt(db, "PRAGMA application_id"));
     if (app_id != kApplicationId) {
       return Status::FailedPrecondition("'" + path + "' is an SQLite file of another application (application_id " +
                                         std::to_string(app_id) + ")");
     }
   } else {
-    TF_ASSIGN_OR_RETURN(std::int64_t objects, PragmaInt(db, "SELECT COUNT(*) FROM sqlite_schema"));
+    TF_ASSIGN_OR_RETURN(std::int64_t objects, QueryInt(db, "SELECT COUNT(*) FROM sqlite_schema"));
     if (objects > 0) {
       return Status::FailedPrecondition("'" + path + "' holds tables but no TraceFlow schema version");
     }
@@ -145,17 +144,17 @@ Status CheckVersion(sqlite3* db, std::int64_t version, const std::string& path) 
   return Status::Ok();
 }
 
-Status Migrate(sqlite3* db, const std::string& path) {
+Status Migrate(sql::Connection& db, const std::string& path) {
   for (;;) {
     TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(db, Txn::Kind::kWrite));
-    TF_ASSIGN_OR_RETURN(std::int64_t version, PragmaInt(db, "PRAGMA user_version"));
+    TF_ASSIGN_OR_RETURN(std::int64_t version, QueryInt(db, "PRAGMA user_version"));
     TF_RETURN_IF_ERROR(CheckVersion(db, version, path));
     if (version == kLatestVersion) return txn.Commit();
-    TF_RETURN_IF_ERROR(Exec(db, kMigrations[version]).WithContext("migration to v" + std::to_string(version + 1)));
+    TF_RETURN_IF_ERROR(db.Exec(kMigrations[version]).WithContext("migration to v" + std::to_string(version + 1)));
     if (version == 0) {
-      TF_RETURN_IF_ERROR(Exec(db, ("PRAGMA application_id = " + std::to_string(kApplicationId)).c_str()));
+      TF_RETURN_IF_ERROR(db.Exec("PRAGMA application_id = " + std::to_string(kApplicationId)));
     }
-    TF_RETURN_IF_ERROR(Exec(db, ("PRAGMA user_version = " + std::to_string(version + 1)).c_str()));
+    TF_RETURN_IF_ERROR(db.Exec("PRAGMA user_version = " + std::to_string(version + 1)));
     TF_RETURN_IF_ERROR(txn.Commit());
   }
 }

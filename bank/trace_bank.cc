@@ -46,10 +46,15 @@ Result<std::unique_ptr<TraceBank>> TraceBank::Open(const std::string& path, cons
                  state->latest_round);
     impl->banks.emplace(info.name, std::move(state));
   }
+  if (options.store_sync_interval_ms < 0) return Status::InvalidArgument("store_sync_interval_ms must be >= 0");
   if (options.warm_trace_cache) {
     Impl* raw = impl.get();
     impl->warmer = std::thread([raw] { raw->WarmLoop(); });
     impl->RequestWarm();
+  }
+  if (options.store_sync_interval_ms > 0) {
+    Impl* raw = impl.get();
+    impl->watcher = std::thread([raw] { raw->WatchLoop(); });
   }
   return std::unique_ptr<TraceBank>(new TraceBank(std::move(impl)));
 }
@@ -146,6 +151,8 @@ Status TraceBank::ForkBank(const std::string& bank_name, std::int64_t round, con
 }
 
 Result<std::int64_t> TraceBank::Backup(const std::string& path) { return impl_->store->Backup(path); }
+
+Status TraceBank::SyncFromStore() { return impl_->SyncFromStore(); }
 
 std::shared_ptr<const RetrievalHead> TraceBank::Head(const std::string& bank) const {
   auto state = impl_->FindBank(bank);

@@ -47,6 +47,11 @@ struct TraceBankOptions {
   // A background thread (low priority) fills the trace cache while it has room, at open
   // and after every import or stacked round; it never evicts a trace in use.
   bool warm_trace_cache = true;
+  // Replicas (several servers on one PostgreSQL store, or on one SQLite file): every
+  // interval a thread re-reads the store's bank versions and loads banks, traces, rounds and
+  // pins another process committed (SyncFromStore); on PostgreSQL a NOTIFY from the writer
+  // wakes it at once. 0 = never (one server owns the store).
+  int store_sync_interval_ms = 0;
 };
 
 // Which anchors a query may retrieve (SPEC §4).
@@ -234,6 +239,11 @@ class TraceBank {
   // reason. One stack per bank at a time; retrievals continue meanwhile and see the new
   // round's traces only in sessions opened afterwards.
   Result<StackReport> StackRound(const std::string& bank, const StackOptions& options);
+
+  // Loads what other processes committed to the store since this engine last looked: new
+  // banks and forks, new traces and rounds, pins. Sessions opened afterwards see them (an
+  // open session keeps its round). A head changed in the store needs a restart (logged).
+  Status SyncFromStore();
 
   // Pins the bank to a committed round (nullopt: unpins). Sessions opened afterwards and
   // stateless retrievals without a round see the pinned round.

@@ -9,6 +9,7 @@
 
 #include <spdlog/spdlog.h>
 
+#include "bank/postgres_db.h"
 #include "common/finite.h"
 
 namespace traceflow::bank {
@@ -74,14 +75,17 @@ std::shared_ptr<const RetrievalHead> TraceBank::Impl::LoadHead(const BankInfo& i
 
 Result<std::shared_ptr<BankState>> TraceBank::Impl::LoadBank(const BankInfo& info) {
   auto state = std::make_shared<BankState>(info, options.gate_screening, options.gate_screen_format);
+  // The rounds first: a round another process commits meanwhile brings anchors the gate
+  // may already hold (searches filter by round), never a round without its anchors.
+  TF_ASSIGN_OR_RETURN(std::vector<RoundInfo> rounds, store->ListRounds(info.name));
   TF_ASSIGN_OR_RETURN(BankStats stats, store->Stats(info.name));
   state->gate.Reserve(Outcome::kSuccess, stats.anchors.success);
   state->gate.Reserve(Outcome::kFailure, stats.anchors.failure);
   TF_RETURN_IF_ERROR(store->ForEachAnchor(info.name, kLatestRound,
                                           [&](Outcome outcome, const float* key, const AnchorRef& ref) {
+                                            state->traces_in_gate.insert(ref.trace_id);
                                             return state->gate.Append(outcome, key, info.key_dim, ref);
                                           }));
-  TF_ASSIGN_OR_RETURN(std::vector<RoundInfo> rounds, store->ListRounds(info.name));
   state->latest_round = rounds.empty() ? 0 : rounds.back().round;
   state->pinned_round = info.pinned_round;
   state->head = LoadHead(info);
@@ -135,9 +139,65 @@ void TraceBank::Impl::WarmLoop() {
 
 Status TraceBank::Impl::AppendToGate(BankState& bank, const std::vector<std::int64_t>& trace_ids) {
   std::unique_lock lock(bank.mu);
-  return store->ForEachAnchorOfTraces(trace_ids, [&](Outcome outcome, const float* key, const AnchorRef& ref) {
-    return bank.gate.Append(outcome, key, bank.info.key_dim, ref);
-  });
+  std::vector<std::int64_t> fresh;
+  for (const std::int64_t id : trace_ids) {
+    if (bank.traces_in_gate.count(id) == 0) fresh.push_back(id);
+  }
+  if (fresh.empty()) return Status::Ok();
+  TF_RETURN_IF_ERROR(
+      store->ForEachAnchorOfTraces(fresh, [&](Outcome outcome, const float* key, const AnchorRef& ref) {
+        return bank.gate.Append(outcome, key, bank.info.key_dim, ref);
+      }));
+  bank.traces_in_gate.insert(fresh.begin(), fresh.end());
+  return Status::Ok();
+}
+
+Status TraceBank::Impl::SyncFromStore() {
+  std::lock_guard sync(sync_mu);
+  TF_ASSIGN_OR_RETURN(std::vector<TraceStore::BankVersion> versions, store->BankVersions());
+  for (const TraceStore::BankVersion& v : versions) {
+    std::shared_ptr<BankState> state = FindBank(v.name);
+    if (state == nullptr) {
+      // A bank another server created (or forked): load it whole.
+      TF_ASSIGN_OR_RETURN(BankInfo info, store->GetBank(v.name));
+      TF_ASSIGN_OR_RETURN(auto loaded, LoadBank(info));
+      if (const std::shared_ptr<BankState> parent = FindBank(info.parent); parent != nullptr && !loaded->head) {
+        loaded->head = parent->head;
+      }
+      loaded->synced_version = v;
+      std::unique_lock lock(banks_mu);
+      if (banks.emplace(v.name, loaded).second) {
+        spdlog::info("bank '{}' appeared in the store: {} anchors, round {}", v.name,
+                     loaded->gate.size(Outcome::kSuccess) + loaded->gate.size(Outcome::kFailure), loaded->latest_round);
+      }
+      continue;
+    }
+    const auto& seen = state->synced_version;
+    if (seen && seen->last_round == v.last_round && seen->pinned_round == v.pinned_round &&
+        seen->own_traces == v.own_traces && seen->max_trace_id == v.max_trace_id) {
+      continue;
+    }
+    if (v.head_fingerprint != state->info.head_fingerprint) {
+      spdlog::warn("bank '{}': its head changed in the store; restart this server to load it", v.name);
+    }
+    // New traces first, then the round that shows them: a session opened meanwhile never
+    // sees a round whose anchors are not in the gate yet.
+    TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> traces, store->ListTraces(v.name, v.last_round));
+    std::vector<std::int64_t> ids;
+    ids.reserve(traces.size());
+    for (const TraceSummary& t : traces) ids.push_back(t.trace_id);
+    TF_RETURN_IF_ERROR(AppendAnchors(*state, ids));
+    {
+      std::unique_lock lock(state->mu);
+      if (v.last_round > state->latest_round) {
+        spdlog::info("bank '{}': round {} committed by another server", v.name, v.last_round);
+      }
+      state->latest_round = std::max(state->latest_round, v.last_round);
+      state->pinned_round = v.pinned_round;
+    }
+    state->synced_version = v;
+  }
+  return Status::Ok();
 }
 
 Status TraceBank::Impl::KeyWithHead(const BankState& bank, std::vector<TraceData>& traces) {
@@ -225,6 +285,45 @@ Result<std::vector<float>> TraceBank::Impl::ResolveToken(const BankState& bank, 
   std::vector<float> token(static_cast<std::size_t>(head.output_dim()));
   TF_RETURN_IF_ERROR(head.Apply(input.data(), token.data()));
   return token;
+}
+
+void TraceBank::Impl::WatchLoop() {
+  const auto interval = std::chrono::milliseconds(options.store_sync_interval_ms);
+  const auto tick = std::min(interval, std::chrono::milliseconds(200));  // how soon a stop is seen
+  const bool postgres = !store->PostgresUrl().empty();
+  std::unique_ptr<postgres::ChangeListener> listener;
+  Clock::time_point last_sync = Clock::now(), last_error{};
+  for (;;) {
+    // PostgreSQL: wake on another server's NOTIFY, and poll at the interval regardless (a
+    // notification sent while the listener was reconnecting is late by one interval at most).
+    bool notified = false;
+    if (postgres && listener == nullptr) {
+      auto opened = postgres::ChangeListener::Open(store->PostgresUrl());
+      if (opened.ok()) listener = std::move(*opened);
+    }
+    if (listener != nullptr) {
+      auto woke = listener->Wait(tick);
+      if (woke.ok()) {
+        notified = *woke;
+      } else {
+        listener.reset();
+      }
+    } else {
+      std::unique_lock lock(watch_mu);
+      watch_cv.wait_for(lock, tick, [&] { return watch_stop; });
+    }
+    {
+      std::lock_guard lock(watch_mu);
+      if (watch_stop) return;
+    }
+    if (!notified && Clock::now() - last_sync < interval) continue;
+    last_sync = Clock::now();
+    const Status s = SyncFromStore();
+    if (!s.ok() && Clock::now() - last_error > std::chrono::seconds(10)) {
+      last_error = Clock::now();
+      spdlog::warn("syncing the banks from the store: {} (retrying every {} ms)", s.ToString(), interval.count());
+    }
+  }
 }
 
 }  // namespace traceflow::bank

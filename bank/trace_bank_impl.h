@@ -15,6 +15,7 @@
 #include <shared_mutex>
 #include <thread>
 #include <unordered_map>
+#include <unordered_set>
 #include <utility>
 #include <vector>
 
@@ -40,6 +41,11 @@ struct BankState {
   std::optional<std::int64_t> pinned_round;   // guarded by mu
   std::shared_ptr<const RetrievalHead> head;  // null: tokens only
   std::mutex stack_mu;                        // one StackRound of this bank at a time
+  // The traces whose anchors are in the gate (guarded by mu): appending is idempotent, so a
+  // replica's sync and this process's own writes may both append a new round.
+  std::unordered_set<std::int64_t> traces_in_gate;
+  // The store's version of this bank at the last sync (guarded by sync_mu of the engine).
+  std::optional<TraceStore::BankVersion> synced_version;
 
   // The round a new session or a stateless request without a round sees.
   std::int64_t ServingRound() const {
@@ -103,7 +109,26 @@ struct TraceBank::Impl {
   bool warm_stop = false;     // guarded by warm_mu
   std::thread warmer;         // joined in ~Impl, before the cache and store go
 
+  // ---- replicas (options.store_sync_interval_ms): a thread re-reads the store's bank
+  // versions and loads what another server committed (SyncFromStore).
+  std::mutex sync_mu;            // one sync at a time
+  std::mutex watch_mu;
+  std::condition_variable watch_cv;
+  bool watch_stop = false;       // guarded by watch_mu
+  std::thread watcher;           // joined in ~Impl
+
+  void WatchLoop();
+  Status SyncFromStore();
+
   ~Impl() {
+    if (watcher.joinable()) {
+      {
+        std::lock_guard lock(watch_mu);
+        watch_stop = true;
+      }
+      watch_cv.notify_one();
+      watcher.join();
+    }
     if (!warmer.joinable()) return;
     {
       std::lock_guard lock(warm_mu);

@@ -13,6 +13,8 @@
 #include <thread>
 #include <utility>
 
+#include "bank/postgres_db.h"
+#include "bank/sqlite_db.h"
 #include "bank/store_schema.h"
 #include "common/finite.h"
 
@@ -36,8 +38,12 @@ TraceStore::~TraceStore() = default;
 
 namespace {
 
+using sqlite::DbPtr;
+using sqlite::SqlError;
+using sqlite::SqliteConnection;
+
 // A connection of the store that only reads (TraceStoreOptions::read_connections).
-Result<DbPtr> OpenReadConnection(const std::string& path, const TraceStoreOptions& options) {
+Result<std::unique_ptr<sql::Connection>> OpenReadConnection(const std::string& path, const TraceStoreOptions& options) {
   const int flags = (options.read_only ? SQLITE_OPEN_READONLY : SQLITE_OPEN_READWRITE) | SQLITE_OPEN_NOMUTEX;
   sqlite3* raw = nullptr;
   const int rc = sqlite3_open_v2(path.c_str(), &raw, flags, nullptr);
@@ -45,8 +51,19 @@ Result<DbPtr> OpenReadConnection(const std::string& path, const TraceStoreOption
   if (rc != SQLITE_OK) return SqlError(db.get(), rc, "opening a read connection to '" + path + "'");
   sqlite3_extended_result_codes(db.get(), 1);
   sqlite3_busy_timeout(db.get(), options.busy_timeout_ms);
-  TF_RETURN_IF_ERROR(Exec(db.get(), "PRAGMA query_only = ON"));
-  return db;
+  auto conn = std::make_unique<SqliteConnection>(std::move(db));
+  TF_RETURN_IF_ERROR(conn->Exec("PRAGMA query_only = ON"));
+  return std::unique_ptr<sql::Connection>(std::move(conn));
+}
+
+postgres::ConnectOptions PostgresOptions(const TraceStoreOptions& options) {
+  postgres::ConnectOptions o;
+  o.lock_timeout_ms = options.busy_timeout_ms;
+  o.read_only = options.read_only;
+  // PostgreSQL's synchronous_commit = off may lose the last commits in a crash of the
+  // database and never corrupts it: SQLite's NORMAL (and OFF) promise, never less.
+  o.synchronous_commit = options.synchronous == Synchronous::kFull;
+  return o;
 }
 
 }  // namespace
@@ -59,6 +76,7 @@ Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, co
     return Status::InvalidArgument("read_connections " + std::to_string(options.read_connections) +
                                    " is outside [0, " + std::to_string(kMaxReadConnections) + "]");
   }
+  if (postgres::IsUrl(path)) return OpenPostgres(path, options);
   if (sqlite3_threadsafe() == 0) return Status::FailedPrecondition("SQLite was built without thread support");
   std::error_code ec;
   const bool exists = std::filesystem::exists(path, ec);
@@ -71,9 +89,10 @@ Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, co
   const int rc = sqlite3_open_v2(path.c_str(), &raw, flags, nullptr);
   DbPtr db(raw);  // sqlite3_open_v2 allocates a handle even on failure
   if (rc != SQLITE_OK) return SqlError(db.get(), rc, "opening '" + path + "'");
-  sqlite3* d = db.get();
-  sqlite3_extended_result_codes(d, 1);
-  sqlite3_busy_timeout(d, options.busy_timeout_ms);
+  sqlite3_extended_result_codes(db.get(), 1);
+  sqlite3_busy_timeout(db.get(), options.busy_timeout_ms);
+  auto conn = std::make_unique<SqliteConnection>(std::move(db));
+  SqliteConnection& d = *conn;
 
   // Refuse a newer or foreign file before changing anything in it (even its journal mode).
   // One read transaction, so that version and tables come from one snapshot even while
@@ -81,7 +100,7 @@ Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, co
   std::int64_t version = 0;
   {
     TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(d, Txn::Kind::kRead));
-    TF_ASSIGN_OR_RETURN(version, PragmaInt(d, "PRAGMA user_version"));
+    TF_ASSIGN_OR_RETURN(version, sql::QueryInt(d, "PRAGMA user_version"));
     TF_RETURN_IF_ERROR(store_schema::CheckVersion(d, version, path));
     TF_RETURN_IF_ERROR(txn.Commit());
   }
@@ -95,22 +114,23 @@ Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, co
     // SQLITE_BUSY at once (without its busy handler) while another connection is opening
     // the same file: retry until busy_timeout_ms has passed.
     const auto give_up = std::chrono::steady_clock::now() + std::chrono::milliseconds(options.busy_timeout_ms);
-    Result<std::string> switched = PragmaText(d, "PRAGMA journal_mode = WAL");
+    Result<std::string> switched = sql::QueryText(d, "PRAGMA journal_mode = WAL");
     while (!switched.ok() && switched.status().code() == StatusCode::kUnavailable &&
            std::chrono::steady_clock::now() < give_up) {
       std::this_thread::sleep_for(std::chrono::milliseconds(2));
-      switched = PragmaText(d, "PRAGMA journal_mode = WAL");
+      switched = sql::QueryText(d, "PRAGMA journal_mode = WAL");
     }
     TF_ASSIGN_OR_RETURN(std::string mode, std::move(switched));
     if (mode != "wal") return Status::Internal("'" + path + "' refused WAL mode (journal_mode=" + mode + ")");
   }
   const std::string sync = std::string("PRAGMA synchronous = ") + SynchronousName(options.synchronous);
-  TF_RETURN_IF_ERROR(Exec(d, sync.c_str()));
-  TF_RETURN_IF_ERROR(Exec(d, "PRAGMA foreign_keys = ON"));
+  TF_RETURN_IF_ERROR(d.Exec(sync));
+  TF_RETURN_IF_ERROR(d.Exec("PRAGMA foreign_keys = ON"));
   if (!options.read_only) TF_RETURN_IF_ERROR(store_schema::Migrate(d, path));
 
   auto impl = std::make_unique<Impl>();
-  impl->db = std::move(db);
+  impl->db = std::move(conn);
+  impl->location = path;
   impl->options = options;
   // Read connections see the file as committed (WAL: each read is one snapshot).
   for (int i = 0; i < options.read_connections; ++i) {
@@ -121,9 +141,45 @@ Result<std::unique_ptr<TraceStore>> TraceStore::Open(const std::string& path, co
   return std::unique_ptr<TraceStore>(new TraceStore(std::move(impl)));
 }
 
+Result<std::unique_ptr<TraceStore>> TraceStore::OpenPostgres(const std::string& url, const TraceStoreOptions& options) {
+  const std::string location = postgres::Redact(url);
+  TF_ASSIGN_OR_RETURN(std::unique_ptr<sql::Connection> conn, postgres::Connect(url, PostgresOptions(options)));
+  TF_ASSIGN_OR_RETURN(std::int64_t version, store_schema::PostgresVersion(*conn, location));
+  if (version == 0 && (options.read_only || !options.create_if_missing)) {
+    return Status::NotFound("no TraceFlow store in '" + location + "'");
+  }
+  if (options.read_only && version < store_schema::LatestVersion()) {
+    return Status::FailedPrecondition("store '" + location + "' has schema version " + std::to_string(version) +
+                                      " < " + std::to_string(store_schema::LatestVersion()) +
+                                      "; open it read-write once to migrate");
+  }
+  if (!options.read_only) TF_RETURN_IF_ERROR(store_schema::MigratePostgres(*conn, location));
+  auto impl = std::make_unique<Impl>();
+  impl->db = std::move(conn);
+  impl->location = location;
+  impl->url = url;
+  impl->options = options;
+  for (int i = 0; i < options.read_connections; ++i) {
+    auto reader = std::make_unique<ReadConnection>();
+    postgres::ConnectOptions ro = PostgresOptions(options);
+    ro.read_only = true;
+    TF_ASSIGN_OR_RETURN(reader->db, postgres::Connect(url, ro));
+    impl->idle_readers.push_back(std::move(reader));
+  }
+  return std::unique_ptr<TraceStore>(new TraceStore(std::move(impl)));
+}
+
+bool TraceStore::IsPostgres() const { return impl_->postgres(); }
+
+const std::string& TraceStore::Location() const { return impl_->location; }
+
 Result<int> TraceStore::SchemaVersion() const {
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(std::int64_t v, PragmaInt(impl_->db.get(), "PRAGMA user_version"));
+  if (impl_->postgres()) {
+    TF_ASSIGN_OR_RETURN(std::int64_t v, store_schema::PostgresVersion(*impl_->db, impl_->location));
+    return static_cast<int>(v);
+  }
+  TF_ASSIGN_OR_RETURN(std::int64_t v, sql::QueryInt(*impl_->db, "PRAGMA user_version"));
   return static_cast<int>(v);
 }
 
@@ -140,7 +196,7 @@ Status TraceStore::CreateBank(const BankInfo& info) {
   if (!info.head_fingerprint.empty()) TF_RETURN_IF_ERROR(ValidateFingerprint(info.head_fingerprint));
 
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
   {
     auto existing = impl_->LoadBank(info.name);
     if (existing.ok()) return Status::AlreadyExists("bank '" + info.name + "' exists");
@@ -166,13 +222,14 @@ Status TraceStore::CreateBank(const BankInfo& info) {
       q->Bind(6, info.head_fingerprint);
     }
     TF_RETURN_IF_ERROR(q->Run());
-    bank_id = sqlite3_last_insert_rowid(impl_->db.get());
+    TF_ASSIGN_OR_RETURN(bank_id, impl_->db->LastInsertId());
   }
   {
     TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlInsertRound));
     q->Bind(1, bank_id).Bind(2, std::int64_t{0});
     TF_RETURN_IF_ERROR(q->Run());
   }
+  TF_RETURN_IF_ERROR(impl_->db->AnnounceChange());
   return txn.Commit();
 }
 
@@ -196,7 +253,7 @@ Result<std::vector<BankInfo>> TraceStore::ListBanks() const {
 
 Result<std::vector<RoundInfo>> TraceStore::ListRounds(const std::string& bank) const {
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kRead));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   std::vector<RoundInfo> out;
   {
@@ -232,7 +289,7 @@ Result<std::vector<RoundInfo>> TraceStore::ListRounds(const std::string& bank) c
 
 Result<BankStats> TraceStore::Stats(const std::string& bank, std::int64_t as_of_round) const {
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kRead));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   TF_RETURN_IF_ERROR(impl_->CheckRound(b, as_of_round));
   TF_ASSIGN_OR_RETURN(std::vector<LineageLink> links, impl_->Lineage(b));
@@ -269,7 +326,7 @@ Status TraceStore::RegisterHead(const HeadRecord& head) {
     return Status::InvalidArgument("head " + head.fingerprint + ": metadata is not a JSON object");
   }
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
   {
     TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGetHead));
     q->Bind(1, head.fingerprint);
@@ -303,7 +360,7 @@ Result<HeadRecord> TraceStore::GetHead(const std::string& fingerprint) const {
 Status TraceStore::SetBankHead(const std::string& bank, const std::string& fingerprint) {
   TF_RETURN_IF_ERROR(ValidateFingerprint(fingerprint));
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   if (b.info.head_fingerprint == fingerprint) return Status::Ok();
   {
@@ -324,6 +381,7 @@ Status TraceStore::SetBankHead(const std::string& bank, const std::string& finge
     q->Bind(1, b.bank_id).Bind(2, fingerprint);
     TF_RETURN_IF_ERROR(q->Run());
   }
+  TF_RETURN_IF_ERROR(impl_->db->AnnounceChange());
   return txn.Commit();
 }
 
@@ -331,20 +389,16 @@ Status TraceStore::SetBankHead(const std::string& bank, const std::string& finge
 
 Status TraceStore::IntegrityCheck() const {
   std::lock_guard lock(impl_->mu);
-  sqlite3* db = impl_->db.get();
+  sql::Connection& db = *impl_->db;
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(db, Txn::Kind::kRead));
   auto collect = [&](const char* sql, int columns) -> Result<std::vector<std::string>> {
-    sqlite3_stmt* raw = nullptr;
-    const int rc = sqlite3_prepare_v2(db, sql, -1, &raw, nullptr);
-    if (rc != SQLITE_OK) return SqlError(db, rc, std::string("preparing '") + sql + "'");
-    StmtPtr stmt(raw);
-    Query q(db, stmt.get());
+    TF_ASSIGN_OR_RETURN(std::unique_ptr<Query> q, db.Prepare(sql));
     std::vector<std::string> rows;
     for (;;) {
-      TF_ASSIGN_OR_RETURN(bool row, q.Step());
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
       if (!row || rows.size() >= 5) break;
       std::string line;
-      for (int c = 0; c < columns; ++c) line += (c ? " " : "") + q.Text(c);
+      for (int c = 0; c < columns; ++c) line += (c ? " " : "") + q->Text(c);
       rows.push_back(std::move(line));
     }
     return rows;
@@ -354,12 +408,16 @@ Status TraceStore::IntegrityCheck() const {
     for (const auto& r : rows) s += (s.empty() ? "" : "; ") + r;
     return s;
   };
-  TF_ASSIGN_OR_RETURN(auto integrity, collect("PRAGMA integrity_check", 1));
-  if (integrity.size() != 1 || integrity[0] != "ok") {
-    return Status::DataLoss("integrity_check: " + join(integrity));
+  // PostgreSQL checks its own pages and enforces foreign keys on every write; SQLite is
+  // asked to check both.
+  if (!impl_->postgres()) {
+    TF_ASSIGN_OR_RETURN(auto integrity, collect("PRAGMA integrity_check", 1));
+    if (integrity.size() != 1 || integrity[0] != "ok") {
+      return Status::DataLoss("integrity_check: " + join(integrity));
+    }
+    TF_ASSIGN_OR_RETURN(auto fk, collect("PRAGMA foreign_key_check", 4));
+    if (!fk.empty()) return Status::DataLoss("foreign_key_check (table rowid parent fkid): " + join(fk));
   }
-  TF_ASSIGN_OR_RETURN(auto fk, collect("PRAGMA foreign_key_check", 4));
-  if (!fk.empty()) return Status::DataLoss("foreign_key_check (table rowid parent fkid): " + join(fk));
   TF_ASSIGN_OR_RETURN(auto broken, collect(kSqlBrokenTraces, 6));
   if (!broken.empty()) {
     return Status::DataLoss("traces not whole (trace_id length steps min max bad_blobs): " + join(broken));
@@ -370,10 +428,11 @@ Status TraceStore::IntegrityCheck() const {
 Status TraceStore::Checkpoint() {
   std::lock_guard lock(impl_->mu);
   if (impl_->options.read_only) return Status::FailedPrecondition("Checkpoint on a read-only store");
+  if (impl_->postgres()) return Status::Ok();  // no WAL file of ours: the database checkpoints itself
+  sqlite3* handle = static_cast<SqliteConnection&>(*impl_->db).handle();
   int log_frames = 0, done_frames = 0;
-  const int rc = sqlite3_wal_checkpoint_v2(impl_->db.get(), nullptr, SQLITE_CHECKPOINT_TRUNCATE, &log_frames,
-                                           &done_frames);
-  if (rc != SQLITE_OK) return SqlError(impl_->db.get(), rc, "WAL checkpoint (TRUNCATE)");
+  const int rc = sqlite3_wal_checkpoint_v2(handle, nullptr, SQLITE_CHECKPOINT_TRUNCATE, &log_frames, &done_frames);
+  if (rc != SQLITE_OK) return SqlError(handle, rc, "WAL checkpoint (TRUNCATE)");
   return Status::Ok();
 }
 

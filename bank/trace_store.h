@@ -1,5 +1,14 @@
-// TraceStore: the durable SQLite store of the TraceBank engine (SPEC §3): banks, tasks,
-// rounds, traces with their per-step keys/actions/progress, and retrieval-head records.
+// TraceStore: the durable store of the TraceBank engine (SPEC §3): banks, tasks, rounds,
+// traces with their per-step keys/actions/progress, and retrieval-head records. It lives in
+// an SQLite file (the embedded default) or in a PostgreSQL database (a fleet of server
+// replicas on one bank: docs/operations.md, "A fleet on PostgreSQL"); both hold the same
+// tables and give the same answers, and every method below means the same on both.
+//
+// PostgreSQL (Open with a postgresql:// URL): writers of every process take one advisory
+// lock, as SQLite's BEGIN IMMEDIATE, so the promises below hold across replicas; read
+// transactions are REPEATABLE READ snapshots; a connection that broke is re-established
+// at the next call (the call that found it broken is UNAVAILABLE, nothing is half-written);
+// Checkpoint does nothing; Backup writes an SQLite file of the whole database.
 //
 // Thread safety: every method may be called from several threads at once; one TraceStore
 // owns one SQLite connection and serializes calls on an internal mutex, except ReadTrace,
@@ -181,8 +190,17 @@ class TraceStore {
   // Opens (or creates) the store at `path` and brings its schema up to date, one migration
   // per transaction. FAILED_PRECONDITION if the file's schema is newer than this code's;
   // NOT_FOUND if the file is absent and create_if_missing is false or read_only is true.
+  // A `path` starting postgresql:// or postgres:// is a libpq URL: the database must exist
+  // (the schema is created in it); UNAVAILABLE if it cannot be reached. Options there:
+  // busy_timeout_ms is the wait for the write lock, synchronous kFull is
+  // synchronous_commit = on (NORMAL and OFF: off), read_connections extra connections.
   static Result<std::unique_ptr<TraceStore>> Open(const std::string& path,
                                                   const TraceStoreOptions& options = {});
+
+  // True for a store in PostgreSQL.
+  bool IsPostgres() const;
+  // The file path, or the URL without its password.
+  const std::string& Location() const;
 
   // The schema version this code writes (PRAGMA user_version after Open).
   static int LatestSchemaVersion();
@@ -358,12 +376,41 @@ class TraceStore {
   Result<std::int64_t> Backup(const std::string& path) const;
 
   // Copies the WAL into the database file and truncates the WAL to zero bytes.
-  // UNAVAILABLE if a reader kept the checkpoint from completing.
+  // UNAVAILABLE if a reader kept the checkpoint from completing. Nothing on PostgreSQL.
   Status Checkpoint();
+
+  // ---- Moving between stores and replicas ------------------------------------------------
+
+  // Copies every row of this store (heads, banks, rounds, tasks, traces and steps,
+  // episodes and their steps) into `dest`, ids and timestamps kept, from one snapshot of
+  // this store and in one transaction of dest (all or nothing). dest must be empty
+  // (FAILED_PRECONDITION otherwise). Works between any two engines. Returns rows copied.
+  Result<std::int64_t> CopyTo(TraceStore& dest) const;
+
+  // A digest of everything the store holds (SHA-256 over every row of every table in key
+  // order, values normalized across engines: integers, floats as stored, text, blob
+  // bytes). Two stores with equal digests hold the same banks, traces and episodes.
+  Result<std::string> ContentDigest() const;
+
+  // What a server replica checks to see that another one changed a bank.
+  struct BankVersion {
+    std::string name;
+    std::int64_t last_round = 0;
+    std::optional<std::int64_t> pinned_round;
+    std::int64_t own_traces = 0;     // traces stored in this bank itself (not its lineage)
+    std::int64_t max_trace_id = 0;   // 0 when none
+    std::string head_fingerprint;
+  };
+  // One row per bank, ordered by name, from one snapshot.
+  Result<std::vector<BankVersion>> BankVersions() const;
+
+  // PostgreSQL: the URL as given (for a replica's change listener); empty for SQLite.
+  const std::string& PostgresUrl() const;
 
  private:
   struct Impl;
   explicit TraceStore(std::unique_ptr<Impl> impl);
+  static Result<std::unique_ptr<TraceStore>> OpenPostgres(const std::string& url, const TraceStoreOptions& options);
   std::unique_ptr<Impl> impl_;
 };
 

@@ -1,4 +1,6 @@
-// TraceStore::Backup: an online copy of the database (SQLite's backup API).
+// TraceStore::Backup: an online copy of the database (SQLite's backup API; from PostgreSQL,
+// an SQLite file written by CopyTo).
+#include "bank/sqlite_db.h"
 #include "bank/trace_store_impl.h"
 
 #include <chrono>
@@ -13,6 +15,30 @@ Result<std::int64_t> TraceStore::Backup(const std::string& path) const {
   if (fs::exists(path, ec)) return Status::AlreadyExists("backup target '" + path + "' exists");
   const std::string tmp = path + ".partial";
   fs::remove(tmp, ec);
+  if (impl_->postgres()) {
+    Status status = [&]() -> Status {
+      TraceStoreOptions o;
+      o.synchronous = Synchronous::kNormal;  // the file is synced once, when it is closed below
+      TF_ASSIGN_OR_RETURN(std::unique_ptr<TraceStore> copy, TraceStore::Open(tmp, o));
+      TF_RETURN_IF_ERROR(CopyTo(*copy).status());
+      TF_RETURN_IF_ERROR(copy->Checkpoint());
+      return Status::Ok();
+    }();
+    for (const char* suffix : {"-wal", "-shm"}) fs::remove(tmp + suffix, ec);
+    if (status.ok()) {
+      fs::rename(tmp, path, ec);
+      if (ec) status = Status::Unavailable("renaming '" + tmp + "' to '" + path + "': " + ec.message());
+    }
+    if (!status.ok()) {
+      fs::remove(tmp, ec);
+      return status;
+    }
+    const auto bytes = fs::file_size(path, ec);
+    if (ec) return Status::Unavailable("backup '" + path + "': " + ec.message());
+    return static_cast<std::int64_t>(bytes);
+  }
+  using sqlite::DbPtr;
+  using sqlite::SqlError;
   sqlite3* raw = nullptr;
   const int rc = sqlite3_open_v2(tmp.c_str(), &raw, SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE, nullptr);
   DbPtr dest(raw);
@@ -20,7 +46,7 @@ Result<std::int64_t> TraceStore::Backup(const std::string& path) const {
   Status status = Status::Ok();
   {
     std::lock_guard lock(impl_->mu);
-    sqlite3_backup* backup = sqlite3_backup_init(dest.get(), "main", impl_->db.get(), "main");
+    sqlite3_backup* backup = sqlite3_backup_init(dest.get(), "main", static_cast<sqlite::SqliteConnection&>(*impl_->db).handle(), "main");
     if (backup == nullptr) {
       status = SqlError(dest.get(), sqlite3_errcode(dest.get()), "starting the backup");
     } else {
@@ -35,7 +61,7 @@ Result<std::int64_t> TraceStore::Backup(const std::string& path) const {
     }
   }
   // The copy keeps WAL mode; fold everything into the one file before it is handed out.
-  if (status.ok()) status = Exec(dest.get(), "PRAGMA journal_mode = DELETE");
+  if (status.ok()) status = sqlite::SqliteConnection::ExecOn(dest.get(), "PRAGMA journal_mode = DELETE");
   dest.reset();
   if (status.ok()) {
     fs::rename(tmp, path, ec);

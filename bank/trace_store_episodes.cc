@@ -22,7 +22,7 @@ Result<std::int64_t> TraceStore::CreateEpisode(const std::string& bank, const st
                                                std::int64_t collected_round, std::uint64_t session_id) {
   TF_RETURN_IF_ERROR(ValidateTaskName(task).WithContext("an episode"));
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   TF_RETURN_IF_ERROR(impl_->CheckRound(b, collected_round));
   if (collected_round == kLatestRound) {
@@ -33,27 +33,27 @@ Result<std::int64_t> TraceStore::CreateEpisode(const std::string& bank, const st
   // Session ids are random 64-bit values; SQLite stores their bits as a signed integer.
   q->Bind(1, b.bank_id).Bind(2, task_id).Bind(3, collected_round).Bind(4, std::bit_cast<std::int64_t>(session_id));
   TF_RETURN_IF_ERROR(q->Run());
-  const std::int64_t id = sqlite3_last_insert_rowid(impl_->db.get());
+  TF_ASSIGN_OR_RETURN(const std::int64_t id, impl_->db->LastInsertId());
   TF_RETURN_IF_ERROR(txn.Commit());
   return id;
 }
 
 Result<bool> TraceStore::DiscardEmptyEpisode(std::int64_t episode_id) {
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(episode_id));
   if (e.state != EpisodeState::kRecording || e.length != 0) return false;
   TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlDeleteEmptyEpisode));
   q->Bind(1, episode_id);
   TF_RETURN_IF_ERROR(q->Run());
-  const bool deleted = sqlite3_changes(impl_->db.get()) > 0;
+  const bool deleted = impl_->db->Changes() > 0;
   TF_RETURN_IF_ERROR(txn.Commit());
   return deleted;
 }
 
 Result<std::int64_t> TraceStore::AppendEpisodeSteps(std::int64_t episode_id, const EpisodeSteps& steps) {
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(episode_id));
   const std::string label = "episode " + std::to_string(episode_id);
   if (steps.count < 1) return Status::InvalidArgument(label + ": a RecordSteps call needs at least one step");
@@ -137,7 +137,7 @@ Result<EpisodeInfo> TraceStore::FinishEpisode(std::int64_t episode_id, Outcome o
   }
   TF_RETURN_IF_ERROR(ValidateMetadataSize(metadata_json).WithContext("episode " + std::to_string(episode_id)));
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(episode_id));
   const std::string label = "episode " + std::to_string(episode_id);
   if (e.state == EpisodeState::kAdmitted || e.state == EpisodeState::kRejected) {
@@ -190,7 +190,7 @@ Result<EpisodeInfo> TraceStore::GetEpisode(std::int64_t episode_id) const {
 
 Result<EpisodeData> TraceStore::ReadEpisode(std::int64_t episode_id) const {
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kRead));
   EpisodeData out;
   TF_ASSIGN_OR_RETURN(out.info, impl_->LoadEpisode(episode_id));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBankById(out.info.bank_row_id));
@@ -236,7 +236,7 @@ Result<EpisodeData> TraceStore::ReadEpisode(std::int64_t episode_id) const {
 
 Result<std::vector<EpisodeInfo>> TraceStore::ListEpisodes(const std::string& bank, const EpisodeFilter& filter) const {
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kRead));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   std::vector<EpisodeInfo> out;
   {

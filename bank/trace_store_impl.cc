@@ -103,17 +103,6 @@ std::string TraceLabel(std::size_t index, const std::string& task) {
   return "trace " + std::to_string(index) + " (task '" + task + "')";
 }
 
-Result<std::unique_ptr<Query>> UseOn(sqlite3* db, StmtCache& stmts, const char* sql) {
-  auto it = stmts.find(sql);
-  if (it == stmts.end()) {
-    sqlite3_stmt* raw = nullptr;
-    const int rc = sqlite3_prepare_v3(db, sql, -1, SQLITE_PREPARE_PERSISTENT, &raw, nullptr);
-    if (rc != SQLITE_OK) return SqlError(db, rc, std::string("preparing '") + sql + "'");
-    it = stmts.emplace(sql, StmtPtr(raw)).first;
-  }
-  return std::make_unique<Query>(db, it->second.get());
-}
-
 Result<BankRow> TraceStore::Impl::LoadBank(const std::string& name) const {
   TF_ASSIGN_OR_RETURN(auto q, Use(kSqlGetBank));
   q->Bind(1, name);
@@ -194,7 +183,7 @@ Result<std::int64_t> TraceStore::Impl::GetOrCreateTask(const std::string& name) 
   TF_ASSIGN_OR_RETURN(auto q, Use(kSqlInsertTask));
   q->Bind(1, name);
   TF_RETURN_IF_ERROR(q->Run());
-  return static_cast<std::int64_t>(sqlite3_last_insert_rowid(db.get()));
+  return db->LastInsertId();
 }
 
 Result<std::vector<TraceSummary>> TraceStore::Impl::ListVisibleTraces(const BankRow& bank, std::int64_t as_of_round) const {
@@ -271,7 +260,7 @@ Result<std::int64_t> TraceStore::Impl::InsertTrace(const BankRow& bank, std::int
         .Bind(6, t.length)
         .Bind(7, t.metadata_json);
     TF_RETURN_IF_ERROR(q->Run());
-    trace_id = sqlite3_last_insert_rowid(db.get());
+    TF_ASSIGN_OR_RETURN(trace_id, db->LastInsertId());
   }
   const auto kd = static_cast<std::size_t>(bank.info.key_dim);
   const auto ad = static_cast<std::size_t>(bank.info.action_dim);

@@ -2,11 +2,12 @@
 // heads, maintenance), trace_store_traces.cc (writing and reading traces),
 // trace_store_lineage.cc (pins and forks), trace_store_episodes.cc (recorded rollouts),
 // trace_store_backup.cc (online backup); the helpers' bodies are in trace_store_impl.cc.
-// The schema and its migrations are store_schema.*, the SQLite wrappers sqlite_db.*. Not a
-// public header: include it only from those files.
+// The schema and its migrations are store_schema.* (SQLite) and store_schema_pg.cc
+// (PostgreSQL); the connection interface is sql_db.h, its two engines sqlite_db.* and
+// postgres_db.*. Every SQL constant below runs on both engines (the PostgreSQL connection
+// rewrites ?N placeholders and the clock expression, postgres_db.cc). Not a public header:
+// include it only from those files.
 #pragma once
-
-#include <sqlite3.h>
 
 #include <condition_variable>
 #include <cstdint>
@@ -17,19 +18,13 @@
 #include <unordered_map>
 #include <vector>
 
-#include "bank/sqlite_db.h"
+#include "bank/sql_db.h"
 #include "bank/trace_store.h"
 
 namespace traceflow::bank {
 
-using sqlite::DbPtr;
-using sqlite::Exec;
-using sqlite::PragmaInt;
-using sqlite::PragmaText;
-using sqlite::Query;
-using sqlite::SqlError;
-using sqlite::StmtPtr;
-using sqlite::Txn;
+using sql::Query;
+using sql::Txn;
 
 // ---- Float blobs: little-endian float32 --------------------------------------------
 
@@ -73,7 +68,7 @@ inline constexpr char kSqlInsertRound[] = "INSERT INTO rounds (bank_id, round) V
 inline constexpr char kSqlLastRound[] = "SELECT MAX(round) FROM rounds WHERE bank_id = ?1";
 inline constexpr char kSqlRoundExists[] = "SELECT 1 FROM rounds WHERE bank_id = ?1 AND round = ?2";
 inline constexpr char kSqlListRounds[] =
-    "SELECT r.round, r.created_unix_s, COALESCE(SUM(t.outcome = 1), 0), COALESCE(SUM(t.outcome = 0), 0) "
+    "SELECT r.round, r.created_unix_s, COALESCE(SUM(CASE WHEN t.outcome = 1 THEN 1 ELSE 0 END), 0), COALESCE(SUM(CASE WHEN t.outcome = 0 THEN 1 ELSE 0 END), 0) "
     "FROM rounds r LEFT JOIN traces t ON t.bank_id = r.bank_id AND t.round = r.round "
     "WHERE r.bank_id = ?1 GROUP BY r.round ORDER BY r.round";
 inline constexpr char kSqlStats[] =
@@ -81,7 +76,7 @@ inline constexpr char kSqlStats[] =
     "WHERE bank_id = ?1 AND round <= ?3 GROUP BY outcome";
 inline constexpr char kSqlCountTraces[] = "SELECT COUNT(*) FROM traces WHERE bank_id = ?1 AND round <= ?2";
 inline constexpr char kSqlRoundCounts[] =
-    "SELECT round, COALESCE(SUM(outcome = 1), 0), COALESCE(SUM(outcome = 0), 0) FROM traces "
+    "SELECT round, COALESCE(SUM(CASE WHEN outcome = 1 THEN 1 ELSE 0 END), 0), COALESCE(SUM(CASE WHEN outcome = 0 THEN 1 ELSE 0 END), 0) FROM traces "
     "WHERE bank_id = ?1 AND round <= ?2 GROUP BY round";
 inline constexpr char kSqlRoundsOf[] = "SELECT round, created_unix_s FROM rounds WHERE bank_id = ?1 ORDER BY round";
 inline constexpr char kSqlInsertRoundAt[] = "INSERT INTO rounds (bank_id, round, created_unix_s) VALUES (?1, ?2, ?3)";
@@ -152,14 +147,24 @@ inline constexpr char kSqlGetTrace[] =
 inline constexpr char kSqlGetSteps[] =
     "SELECT step, progress, gripper, key, action, head_input FROM steps WHERE trace_id = ?1 "
     "ORDER BY step";
+#define TRACEFLOW_BAD_BLOBS                                                                       \
+  "COALESCE(SUM(CASE WHEN length(s.key) != 4 * b.key_dim OR length(s.action) != 4 * b.action_dim OR " \
+  "(s.head_input IS NOT NULL AND length(s.head_input) != 4 * b.head_input_dim) THEN 1 ELSE 0 END), 0)"
 inline constexpr char kSqlBrokenTraces[] =
     "SELECT t.trace_id, t.length, COUNT(s.step), COALESCE(MIN(s.step), -1), COALESCE(MAX(s.step), -1), "
-    "COALESCE(SUM(length(s.key) != 4 * b.key_dim OR length(s.action) != 4 * b.action_dim OR "
-    "(s.head_input IS NOT NULL AND length(s.head_input) != 4 * b.head_input_dim)), 0) AS bad "
+    TRACEFLOW_BAD_BLOBS " "
     "FROM traces t JOIN banks b ON b.bank_id = t.bank_id LEFT JOIN steps s ON s.trace_id = t.trace_id "
-    "GROUP BY t.trace_id "
-    "HAVING COUNT(s.step) != t.length OR MIN(s.step) != 0 OR MAX(s.step) != t.length - 1 OR bad > 0 "
-    "LIMIT 5";
+    "GROUP BY t.trace_id, t.length "
+    "HAVING COUNT(s.step) != t.length OR MIN(s.step) != 0 OR MAX(s.step) != t.length - 1 OR "
+    TRACEFLOW_BAD_BLOBS " > 0 "
+    "ORDER BY t.trace_id LIMIT 5";
+#undef TRACEFLOW_BAD_BLOBS
+
+inline constexpr char kSqlBankVersions[] =
+    "SELECT b.name, (SELECT MAX(r.round) FROM rounds r WHERE r.bank_id = b.bank_id), b.pinned_round, "
+    "(SELECT COUNT(*) FROM traces t WHERE t.bank_id = b.bank_id), "
+    "(SELECT COALESCE(MAX(t.trace_id), 0) FROM traces t WHERE t.bank_id = b.bank_id), "
+    "COALESCE(b.head_fingerprint, '') FROM banks b ORDER BY b.name";
 
 // A bank row as the writers and readers need it.
 struct BankRow {
@@ -185,23 +190,17 @@ std::string TraceLabel(std::size_t index, const std::string& task);
 
 // ---- Impl ---------------------------------------------------------------------------
 
-// Prepared statements of one connection, keyed by the kSql* constant.
-using StmtCache = std::unordered_map<const char*, StmtPtr>;
-
-// A Query over `db`'s cached statement for `sql` (one of the kSql* constants).
-Result<std::unique_ptr<Query>> UseOn(sqlite3* db, StmtCache& stmts, const char* sql);
-
 // One extra connection that only reads traces (TraceStoreOptions::read_connections).
 struct ReadConnection {
-  DbPtr db;
-  StmtCache stmts;  // declared after db: finalized before it closes
+  std::unique_ptr<sql::Connection> db;
 };
 
 struct TraceStore::Impl {
-  DbPtr db;
+  std::unique_ptr<sql::Connection> db;
+  std::string location;  // the file path, or the PostgreSQL URL without its password
+  std::string url;       // PostgreSQL: the URL as given (for the change listener)
   TraceStoreOptions options;
-  mutable std::mutex mu;  // serializes every use of db and stmts
-  mutable StmtCache stmts;
+  mutable std::mutex mu;  // serializes every use of db
   mutable std::vector<std::uint32_t> le_scratch;  // big-endian hosts only
   // The read connections not in use (all of them when idle); declared after db, so they
   // close before it and the last connection to close is the one that checkpoints.
@@ -209,7 +208,8 @@ struct TraceStore::Impl {
   mutable std::condition_variable readers_cv;
   mutable std::vector<std::unique_ptr<ReadConnection>> idle_readers;
 
-  Result<std::unique_ptr<Query>> Use(const char* sql) const { return UseOn(db.get(), stmts, sql); }
+  Result<std::unique_ptr<Query>> Use(const char* sql) const { return db->Use(sql); }
+  bool postgres() const { return db->dialect() == sql::Dialect::kPostgres; }
 
   // A read connection for the caller's exclusive use, returned to the pool on destruction.
   class ReaderLease {

@@ -8,7 +8,7 @@ namespace traceflow::bank {
 
 Status TraceStore::PinRound(const std::string& bank, std::optional<std::int64_t> round) {
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   if (round.has_value()) {
     if (*round == kLatestRound) return Status::InvalidArgument("pin a committed round, not 'latest'");
@@ -22,13 +22,14 @@ Status TraceStore::PinRound(const std::string& bank, std::optional<std::int64_t>
     q->BindNull(2);
   }
   TF_RETURN_IF_ERROR(q->Run());
+  TF_RETURN_IF_ERROR(impl_->db->AnnounceChange());
   return txn.Commit();
 }
 
 Status TraceStore::ForkBank(const std::string& bank, std::int64_t round, const std::string& new_name) {
   TF_RETURN_IF_ERROR(ValidateBankName(new_name));
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   if (round == kLatestRound) {
     TF_ASSIGN_OR_RETURN(round, impl_->LastRound(b.bank_id));
@@ -54,7 +55,7 @@ Status TraceStore::ForkBank(const std::string& bank, std::int64_t round, const s
     }
     q->Bind(7, b.bank_id).Bind(8, round);
     TF_RETURN_IF_ERROR(q->Run());
-    fork_id = sqlite3_last_insert_rowid(impl_->db.get());
+    TF_ASSIGN_OR_RETURN(fork_id, impl_->db->LastInsertId());
   }
   // The fork's rounds 0..round are the parent's: same numbers and commit times.
   std::vector<std::pair<std::int64_t, std::int64_t>> rounds;
@@ -72,6 +73,7 @@ Status TraceStore::ForkBank(const std::string& bank, std::int64_t round, const s
     q->Bind(1, fork_id).Bind(2, r).Bind(3, created);
     TF_RETURN_IF_ERROR(q->Run());
   }
+  TF_RETURN_IF_ERROR(impl_->db->AnnounceChange());
   return txn.Commit();
 }
 

@@ -90,7 +90,7 @@ Result<std::vector<std::int64_t>> TraceStore::ImportTraces(const std::string& ba
     // threads (and, through BEGIN IMMEDIATE, other processes) interleave.
     std::lock_guard lock(impl_->mu);
     auto one = [&]() -> Result<std::int64_t> {
-      TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+      TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
       TF_ASSIGN_OR_RETURN(std::int64_t last, impl_->LastRound(b.bank_id));
       if (last != 0) {
         return Status::FailedPrecondition("bank '" + bank + "' has committed round " + std::to_string(last) +
@@ -107,6 +107,7 @@ Result<std::vector<std::int64_t>> TraceStore::ImportTraces(const std::string& ba
         return Status::FailedPrecondition("bank '" + bank + "' has forks that share its round 0; import before forking");
       }
       TF_ASSIGN_OR_RETURN(std::int64_t id, impl_->InsertTrace(b, 0, traces[i]));
+      TF_RETURN_IF_ERROR(impl_->db->AnnounceChange());
       TF_RETURN_IF_ERROR(txn.Commit());
       return id;
     };
@@ -154,7 +155,7 @@ Result<CommittedRound> TraceStore::CommitStackedRound(const std::string& bank, s
     }
   }
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kWrite));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
   TF_ASSIGN_OR_RETURN(std::int64_t last, impl_->LastRound(b.bank_id));
   if (last != expected_last_round) {
     return Status::FailedPrecondition("bank '" + bank + "' is at round " + std::to_string(last) + ", not " +
@@ -193,6 +194,7 @@ Result<CommittedRound> TraceStore::CommitStackedRound(const std::string& bank, s
     q->Bind(5, d.reason);
     TF_RETURN_IF_ERROR(q->Run());
   }
+  TF_RETURN_IF_ERROR(impl_->db->AnnounceChange());
   TF_RETURN_IF_ERROR(txn.Commit());
   return out;
 }
@@ -203,7 +205,7 @@ Status TraceStore::ForEachAnchor(const std::string& bank, std::int64_t as_of_rou
                                  const std::function<Status(Outcome, const float*, const AnchorRef&)>& fn) const {
   std::lock_guard lock(impl_->mu);
   // One read transaction: every anchor comes from the same snapshot.
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kRead));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   TF_RETURN_IF_ERROR(impl_->CheckRound(b, as_of_round));
   TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> traces, impl_->ListVisibleTraces(b, as_of_round));
@@ -216,7 +218,7 @@ Status TraceStore::ForEachAnchorOfTraces(
     const std::vector<std::int64_t>& trace_ids,
     const std::function<Status(Outcome, const float*, const AnchorRef&)>& fn) const {
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kRead));
   struct Item {
     TraceSummary trace;
     std::int64_t stride = 1;
@@ -253,14 +255,14 @@ Status TraceStore::ForEachAnchorOfTraces(
 namespace {
 
 // ReadTrace on one connection; the caller has it to itself.
-Result<StoredTrace> ReadTraceOn(sqlite3* db, StmtCache& stmts, std::int64_t trace_id) {
+Result<StoredTrace> ReadTraceOn(sql::Connection& db, std::int64_t trace_id) {
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(db, Txn::Kind::kRead));
   StoredTrace out;
   out.trace_id = trace_id;
   TraceData& t = out.data;
   std::size_t kd = 0, ad = 0, hd = 0;
   {
-    TF_ASSIGN_OR_RETURN(auto q, UseOn(db, stmts, kSqlGetTrace));
+    TF_ASSIGN_OR_RETURN(auto q, db.Use(kSqlGetTrace));
     q->Bind(1, trace_id);
     TF_ASSIGN_OR_RETURN(bool row, q->Step());
     if (!row) return Status::NotFound("no trace " + std::to_string(trace_id));
@@ -281,7 +283,7 @@ Result<StoredTrace> ReadTraceOn(sqlite3* db, StmtCache& stmts, std::int64_t trac
   t.progress.resize(L);
   std::size_t n_gripper = 0, n_head = 0, n = 0;
   {
-    TF_ASSIGN_OR_RETURN(auto q, UseOn(db, stmts, kSqlGetSteps));
+    TF_ASSIGN_OR_RETURN(auto q, db.Use(kSqlGetSteps));
     q->Bind(1, trace_id);
     for (;; ++n) {
       TF_ASSIGN_OR_RETURN(bool row, q->Step());
@@ -323,15 +325,15 @@ Result<StoredTrace> ReadTraceOn(sqlite3* db, StmtCache& stmts, std::int64_t trac
 Result<StoredTrace> TraceStore::ReadTrace(std::int64_t trace_id) const {
   if (impl_->options.read_connections > 0) {
     const Impl::ReaderLease lease(*impl_);
-    return ReadTraceOn((*lease).db.get(), (*lease).stmts, trace_id);
+    return ReadTraceOn(*(*lease).db, trace_id);
   }
   std::lock_guard lock(impl_->mu);
-  return ReadTraceOn(impl_->db.get(), impl_->stmts, trace_id);
+  return ReadTraceOn(*impl_->db, trace_id);
 }
 
 Result<std::vector<TraceSummary>> TraceStore::ListTraces(const std::string& bank, std::int64_t as_of_round) const {
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(impl_->db.get(), Txn::Kind::kRead));
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kRead));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
   TF_RETURN_IF_ERROR(impl_->CheckRound(b, as_of_round));
   TF_ASSIGN_OR_RETURN(std::vector<TraceSummary> out, impl_->ListVisibleTraces(b, as_of_round));

@@ -19,6 +19,8 @@ server=(
   libprotobuf-dev protobuf-compiler
   libeigen3-dev libspdlog-dev libfmt-dev
   libsqlite3-dev
+  # The PostgreSQL store (--store postgresql://...): the client library only.
+  libpq-dev
   nlohmann-json3-dev libcli11-dev libssl-dev
   # The optional /metrics endpoint (--metrics-bind): HTTP from cpp-httplib.
   libcpp-httplib-dev
@@ -39,6 +41,8 @@ rest=(
   python3-websockets python3-msgpack python3-pip python3-setuptools python3-wheel
   # The MuJoCo benchmark (sim/).
   libmujoco-dev
+  # The PostgreSQL store's tests start their own server (initdb in a temporary folder).
+  postgresql-15
   # The web inspector's browser test (client/inspect/; cpp-httplib is in the server's list).
   chromium chromium-driver python3-selenium
 )
