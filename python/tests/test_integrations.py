@@ -179,9 +179,13 @@ def test_hook_final_chunk_with_batch_times():
         x = torch.ones(2, 3, 4)
         hook.apply(x, torch.tensor([0.1, 0.1]), torch.full((2, 3, 4), 2.0))
         assert torch.allclose(hook.final_chunk(), torch.full((2, 3, 4), 0.8))
-        # LeRobot's hard prefix: B × H times whose prefix rows are 0; the solver time is the row max.
+        # LeRobot's hard prefix: B × H times whose prefix rows are 0. Those rows hold the clamped
+        # prefix and the loop clamps them again after its step: x_0 = x_last there (issue 30:
+        # the solver time of the whole batch row gave them x_last − t·v).
         hook.apply(x, torch.tensor([[0.0, 0.1, 0.1], [0.0, 0.0, 0.1]]), torch.full((2, 3, 4), 2.0))
-        assert torch.allclose(hook.final_chunk(), torch.full((2, 3, 4), 0.8))
+        expected = torch.full((2, 3, 4), 0.8)
+        expected[0, 0] = expected[1, :2] = 1.0
+        assert torch.allclose(hook.final_chunk(), expected)
 
 
 def test_guidance_with_lerobot_prefix_times_uses_the_solver_time():
@@ -397,3 +401,4 @@ def test_a_request_is_checked_before_it_changes_the_episode(server, client):
     assert end["traceflow"]["episode_id"] == episode and "error" not in end["traceflow"]
     assert sidecar.recorded_steps == 5 and sidecar.counters()["episodes_abandoned"] == 0
     assert [e.length for e in client.list_episodes(bank="b").episodes] == [5]
+

@@ -4,7 +4,9 @@ A wrapped velocity function (openpi's denoise_step, LeRobot's denoise_fn) return
 v_t + g(x_t, t, v_t) while a hook holds a guidance, and v_t unchanged otherwise. The hook
 also keeps what the last guided loop needs afterwards: the final chunk of the Euler loop,
 reconstructed from its last step (x_0 = x_last − t_last (v + g)_last, exact for openpi's
-uniform loop), so that the sidecar can record it.
+uniform loop; with LeRobot's B × H times each chunk row uses its own time, so hard-prefix rows,
+whose time is 0, come back as the prefix itself), or the loop's own result where the
+integration handed it back (`guide_euler_integrate`), so that the sidecar can record it.
 
 Thread safety: `installed(...)` holds the hook's lock for the whole call, so concurrent
 callers of one model take turns (a policy model serves one inference at a time anyway).
@@ -31,6 +33,7 @@ class GuidanceHook:
         self.last_x: Optional[torch.Tensor] = None
         self.last_t: Optional[torch.Tensor] = None
         self.last_velocity: Optional[torch.Tensor] = None
+        self.last_result: Optional[torch.Tensor] = None  # the loop's own x_0, where the integration gives it
 
     @contextlib.contextmanager
     def installed(self, guidance: Optional[Callable]):
@@ -38,7 +41,7 @@ class GuidanceHook:
         with self.lock:
             self.guidance = guidance
             self.steps = 0
-            self.last_x = self.last_t = self.last_velocity = None
+            self.last_x = self.last_t = self.last_velocity = self.last_result = None
             try:
                 yield self
             finally:
@@ -56,21 +59,31 @@ class GuidanceHook:
         return out
 
     def final_chunk(self) -> Optional[torch.Tensor]:
-        """The loop's result x_0 = x_last − t_last · v_last (B × H × d), None before a step."""
+        """The loop's result x_0 (B × H × d), None before a step: the result the integration
+        handed back if it did (`last_result`), else x_last − t_last · v_last, with the time of
+        each chunk row where the loop gave B × H times (LeRobot's hard prefix: rows at time 0
+        are the clamped prefix, x_0 = x_last there)."""
+        if self.last_result is not None:
+            return self.last_result
         if self.last_x is None:
             return None
-        t = torch.as_tensor(self.last_t, dtype=self.last_x.dtype, device=self.last_x.device)
-        if t.dim() >= 2:  # LeRobot's B × H times (hard prefix rows 0): the solver time per row
-            t = t.reshape(t.shape[0], -1).amax(-1)
-        t = t.reshape(-1)
-        t = t.reshape((t.shape[0],) + (1,) * (self.last_x.dim() - 1)) if t.numel() > 1 else t.reshape(())
-        return self.last_x - t * self.last_velocity
+        x = self.last_x
+        t = torch.as_tensor(self.last_t, dtype=x.dtype, device=x.device)
+        if t.dim() >= 2:  # LeRobot's B × H times: each chunk row at its own time
+            t = t.reshape(t.shape + (1,) * (x.dim() - t.dim()))
+        elif t.numel() > 1:  # B times
+            t = t.reshape((t.shape[0],) + (1,) * (x.dim() - 1))
+        else:
+            t = t.reshape(())
+        return x - t * self.last_velocity
 
 
 def guided_velocity(velocity: Callable, guidance_or_hook) -> Callable:
     """velocity(x_t, t) -> v_t wrapped to return v_t + g(x_t, t, v_t): LeRobot's denoise_fn
     signature. `guidance_or_hook` is a TorchGuidance (fixed for the wrapper's life) or a
-    GuidanceHook (whatever it holds at each call)."""
+    GuidanceHook (whatever it holds at each call). For a loop without LeRobot's real-time
+    chunking: under RTC's guided mode (`rtc_enabled`) RTC's correction would rescale g by
+    1 − w·t·W per row (docs/python.md); `guide_euler_integrate` composes the two instead."""
     hook = guidance_or_hook
     if not isinstance(hook, GuidanceHook):
         hook = GuidanceHook()
