@@ -402,3 +402,127 @@ def test_a_request_is_checked_before_it_changes_the_episode(server, client):
     assert sidecar.recorded_steps == 5 and sidecar.counters()["episodes_abandoned"] == 0
     assert [e.length for e in client.list_episodes(bank="b").episodes] == [5]
 
+# --- issue 30, item 2: torch.compile as openpi ships it ----------------------------------------
+
+def dynamo_compiled(fn):
+    """Shaped as torch 2.x's torch.compile(fn) of a function or bound method
+    (torch/_dynamo/eval_frame.py, _TorchDynamoContext.__call__): a functools.wraps(fn)
+    function carrying `_torchdynamo_inline` and `_torchdynamo_orig_callable` (both fn) and
+    `get_compiler_config`. Calling it runs fn, which is what dynamo does with openpi's
+    sample_actions: its tensor while-condition is a graph break in a loop, on which dynamo
+    skips the frame and runs it eagerly (nested calls still compiled)."""
+    import functools
+
+    @functools.wraps(fn)
+    def _fn(*args, **kwargs):
+        return fn(*args, **kwargs)
+
+    _fn._torchdynamo_inline = fn
+    _fn._torchdynamo_orig_callable = fn
+    _fn.get_compiler_config = lambda: None
+    return _fn
+
+
+def dynamo_disabled(fn, calls=None):
+    """Shaped as torch.compiler.disable(fn) (DisableContext.__call__): functools.wraps(fn),
+    `_torchdynamo_disable` True, `_torchdynamo_orig_callable` fn; counts calls in `calls`."""
+    import functools
+
+    @functools.wraps(fn)
+    def _fn(*args, **kwargs):
+        if calls is not None:
+            calls.append(1)
+        return fn(*args, **kwargs)
+
+    _fn._torchdynamo_disable = True
+    _fn._torchdynamo_orig_callable = fn
+    return _fn
+
+
+class CompiledInInit(MixtureFlowModel):
+    """The tail of openpi's PI0Pytorch.__init__ (openpi 15a9616):
+    `if config.pytorch_compile_mode is not None: self.sample_actions = torch.compile(self.sample_actions, mode=...)`."""
+
+    def __init__(self, horizon, dim, mixture, mode="max-autotune"):
+        super().__init__(horizon, dim, mixture)
+        self.config = types.SimpleNamespace(action_horizon=horizon, action_dim=dim, pytorch_compile_mode=mode)
+        if mode is not None:
+            self.sample_actions = dynamo_compiled(self.sample_actions)
+
+
+def test_openpi_sample_actions_compiled_in_init_is_guided():
+    mixture, config, kw, noise = _setup(seed=11)
+    model = CompiledInInit(H, D, mixture)
+    compiled = model.sample_actions
+    base = model.sample_actions("cpu", {}, noise=noise.clone())
+    hook = guide_openpi_model(model)
+    assert hook.compiled_sample_actions is True and hook.compile_mode == "max-autotune"
+    assert model.sample_actions is compiled  # kept compiled: nothing recompiled or uncompiled
+    with hook.installed(None):
+        assert torch.equal(model.sample_actions("cpu", {}, noise=noise.clone()), base)
+    with hook.installed(TorchGuidance(config, **kw)):
+        guided = model.sample_actions("cpu", {}, noise=noise.clone())
+    assert hook.steps == 10
+    assert np.abs(guided[0].numpy() - _reference_loop(mixture, config, kw, noise)).max() < 1e-4
+    plain = guide_openpi_model(MixtureFlowModel(H, D, mixture))
+    assert plain.compiled_sample_actions is False and plain.compile_mode is None
+
+
+def test_openpi_compiled_forms_that_cannot_be_guided_are_refused():
+    from traceflow.integrations.openpi import compiled_original
+
+    mixture, config, kw, noise = _setup(seed=12)
+    model = MixtureFlowModel(H, D, mixture)
+
+    def traced(device, observation, noise=None, num_steps=10):  # a graph that inlined the class's denoise_step
+        x, prefix = noise, mixture.as_prefix(noise.shape[0], device)
+        for k in range(num_steps):
+            x = x - (1.0 / num_steps) * MixtureFlowModel.denoise_step(model, None, None, prefix, x,
+                                                                       torch.tensor([1.0 - k / num_steps]))
+        return x
+
+    model.sample_actions = dynamo_compiled(traced)
+    assert compiled_original(model.sample_actions) is traced
+    with pytest.raises(ValueError, match="pytorch_compile_mode=None"):
+        guide_openpi_model(model)
+    assert "denoise_step" not in model.__dict__  # nothing was wrapped
+
+    class OptimizedModule(torch.nn.Module):  # torch.compile(model): torch/_dynamo/eval_frame.py's class
+        def __init__(self, mod):
+            super().__init__()
+            self._orig_mod = mod
+
+    with pytest.raises(ValueError, match="OptimizedModule"):
+        guide_openpi_model(OptimizedModule(MixtureFlowModel(H, D, mixture)))
+    # A torch.compiler.disable'd sample_actions is not compiled: guided as usual.
+    eager = MixtureFlowModel(H, D, mixture)
+    eager.sample_actions = dynamo_disabled(eager.sample_actions)
+    hook = guide_openpi_model(eager)
+    assert hook.compiled_sample_actions is False
+    with hook.installed(TorchGuidance(config, **kw)):
+        eager.sample_actions("cpu", {}, noise=noise.clone())
+    assert hook.steps == 10
+
+
+def test_the_guidance_step_runs_outside_torch_compile(monkeypatch):
+    """With a torch that has torch.compiler (here a stand-in of its `disable`), every wrapper
+    calls the guidance through a disabled function: dynamo graph-breaks there and runs it
+    eagerly, so the query's guidance object is never part of a compiled graph's guards."""
+    from traceflow.integrations.openpi import compiled_original
+
+    calls = []
+    monkeypatch.setattr(torch, "compiler", types.SimpleNamespace(disable=lambda fn: dynamo_disabled(fn, calls)),
+                        raising=False)
+    mixture, config, kw, noise = _setup(seed=13)
+    model = CompiledInInit(H, D, mixture)
+    hook = guide_openpi_model(model)
+    assert hook.apply._torchdynamo_disable is True and compiled_original(hook.apply) is None
+    with hook.installed(TorchGuidance(config, **kw)):
+        guided = model.sample_actions("cpu", {}, noise=noise.clone())
+    assert len(calls) == hook.steps == 10
+    assert np.abs(guided[0].numpy() - _reference_loop(mixture, config, kw, noise)).max() < 1e-4
+    calls.clear()
+    velocity = guided_velocity(lambda x, t: mixture_velocity(x, t, mixture.as_prefix(1, "cpu")), TorchGuidance(config, **kw))
+    lerobot_euler_integrate(velocity, noise.clone(), 10)
+    assert len(calls) == 10
+

@@ -1,9 +1,11 @@
 """Drop-in TraceFlow guidance for Python policy runtimes (docs/python.md).
 
 - `guide_openpi_model(model)`: openpi PyTorch (PI0Pytorch / PI05): wraps the instance's
-  denoise_step so that it returns v_t + g. Apply before any torch.compile.
+  denoise_step so that it returns v_t + g; a sample_actions torch.compile'd in __init__
+  (openpi's default) stays compiled and is guided, the forms it cannot guide are refused.
 - `guide_euler_integrate(module)` / `guided_velocity(denoise_fn, guidance)`: LeRobot's
-  `euler_integrate(denoise_fn, noise, num_steps, ...)`.
+  `euler_integrate(denoise_fn, noise, num_steps, ...)`, called by `predict_action_chunk`
+  (with real-time chunking: g added to RTC's velocity).
 - `TraceFlowPolicy(policy, sidecar)`: any openpi-style policy (`infer(obs) -> dict`,
   `metadata`): one retrieval per infer, guidance installed for that call, executed steps
   recorded, SPEC §11's request keys and reply fields.

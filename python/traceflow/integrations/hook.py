@@ -8,6 +8,12 @@ uniform loop; with LeRobot's B × H times each chunk row uses its own time, so h
 whose time is 0, come back as the prefix itself), or the loop's own result where the
 integration handed it back (`guide_euler_integrate`), so that the sidecar can record it.
 
+Under torch.compile (torch >= 2.0) the guidance step runs outside the compiled graph
+(`torch.compiler.disable`): dynamo compiles the wrapped velocity function (openpi's
+denoise_step) up to the guidance call, then calls the step eagerly, so the guidance object
+of a query never becomes part of a graph's guards (no recompilation per query) and the
+hook's bookkeeping runs as plain Python. With torch 1.x (no torch.compile) it is a plain call.
+
 Thread safety: `installed(...)` holds the hook's lock for the whole call, so concurrent
 callers of one model take turns (a policy model serves one inference at a time anyway).
 """
@@ -20,7 +26,18 @@ from typing import Callable, Optional
 
 import torch
 
-__all__ = ["GuidanceHook", "guided_velocity"]
+__all__ = ["GuidanceHook", "guided_velocity", "outside_compile"]
+
+
+def outside_compile(fn: Callable) -> Callable:
+    """`fn` as a function torch.compile never traces (torch.compiler.disable, or
+    torch._dynamo.disable on torch 2.0); `fn` itself where torch has no compiler (1.x)."""
+    compiler = getattr(torch, "compiler", None)
+    disable = getattr(compiler, "disable", None)
+    if disable is None:
+        dynamo = getattr(torch, "_dynamo", None)
+        disable = getattr(dynamo, "disable", None)
+    return fn if disable is None else disable(fn)
 
 
 class GuidanceHook:
@@ -34,6 +51,10 @@ class GuidanceHook:
         self.last_t: Optional[torch.Tensor] = None
         self.last_velocity: Optional[torch.Tensor] = None
         self.last_result: Optional[torch.Tensor] = None  # the loop's own x_0, where the integration gives it
+        self.compiled_sample_actions = False  # guide_openpi_model: the model's sample_actions was torch.compile'd
+        self.compile_mode: Optional[str] = None
+        # The step every wrapper calls: outside any compiled graph (module docstring).
+        self.apply = outside_compile(self._apply)
 
     @contextlib.contextmanager
     def installed(self, guidance: Optional[Callable]):
@@ -47,8 +68,9 @@ class GuidanceHook:
             finally:
                 self.guidance = None
 
-    def apply(self, x_t: torch.Tensor, timestep, v_t: torch.Tensor) -> torch.Tensor:
-        """v_t + g(x_t, t, v_t) (v_t itself with no guidance), and notes the step."""
+    def _apply(self, x_t: torch.Tensor, timestep, v_t: torch.Tensor) -> torch.Tensor:
+        """v_t + g(x_t, t, v_t) (v_t itself with no guidance), and notes the step.
+        Called as `hook.apply(...)` (this step, kept out of torch.compile)."""
         guidance = self.guidance
         out = v_t if guidance is None else v_t + guidance(x_t, timestep, v_t)
         self.steps += 1
