@@ -526,3 +526,90 @@ def test_the_guidance_step_runs_outside_torch_compile(monkeypatch):
     lerobot_euler_integrate(velocity, noise.clone(), 10)
     assert len(calls) == 10
 
+# --- issue 30, item 4: TraceFlowPolicy's reset(), noise, openpi's device attribute -------------
+
+class OpenpiLikePolicy:
+    """openpi's Policy for a PyTorch model, as far as TraceFlow meets it: the model as
+    `_model`, `_pytorch_device`, `_sample_actions = model.sample_actions` taken at
+    construction, `infer(obs, *, noise=None)` (H × d noise gets a batch dimension)."""
+
+    metadata = {}
+
+    def __init__(self, model, device="cpu"):
+        self._model = model
+        self._pytorch_device = device
+        self._sample_actions = model.sample_actions
+        self.resets = 0
+
+    def infer(self, obs, *, noise=None):
+        kwargs = {}
+        if noise is not None:
+            noise = torch.from_numpy(noise).to(self._pytorch_device)
+            kwargs["noise"] = noise[None] if noise.ndim == 2 else noise
+        actions = self._sample_actions(self._pytorch_device, obs, **kwargs)
+        return {"actions": np.asarray(actions[0, :, :DR].detach().cpu())}
+
+    def reset(self):
+        self.resets += 1
+
+
+def test_traceflow_policy_passes_noise_and_finds_openpis_device():
+    from traceflow.integrations import TraceFlowPolicy
+    from traceflow.mock import MockPolicy
+
+    rng = np.random.default_rng(14)
+    n1, n2 = (rng.normal(size=(H, D)).astype(np.float32) for _ in range(2))
+    wrapped = TraceFlowPolicy(MockPolicy.demo(horizon=H, dim=D, robot_dim=DR), None)
+    a1 = wrapped.infer({"prompt": "p"}, noise=n1)["actions"]
+    assert np.array_equal(a1, wrapped.infer({"prompt": "p", "mock/noise": n1})["actions"])
+    assert np.abs(a1 - wrapped.infer({"prompt": "p"}, noise=n2)["actions"]).max() > 1e-3
+    # openpi's Policy (compiled in __init__, _sample_actions taken before the wrap): noise through
+    # infer(obs, noise=...) into sample_actions, guided steps counted.
+    mixture, config, kw, _ = _setup(seed=14)
+    model = CompiledInInit(H, D, mixture)
+    openpi_like = OpenpiLikePolicy(model)
+    guided = TraceFlowPolicy(openpi_like, None)
+    out = guided.infer({}, noise=n1)
+    expected = model.sample_actions("cpu", {}, noise=torch.from_numpy(n1)[None])[0, :, :DR].numpy()
+    assert np.array_equal(out["actions"], expected)
+    # The device: the model's parameters, else openpi's _pytorch_device, else _device.
+    assert TraceFlowPolicy(OpenpiLikePolicy(MixtureFlowModel(H, D, mixture), device="meta"), None).device == "meta"
+    assert str(TraceFlowPolicy(MockPolicy.demo(horizon=H, dim=D, robot_dim=DR), None).device) == "cpu"
+    with_params = MixtureFlowModel(H, D, mixture)
+    with_params.proj = torch.nn.Linear(2, 2).to("meta")
+    assert TraceFlowPolicy(OpenpiLikePolicy(with_params, device="cpu"), None).device == torch.device("meta")
+
+
+def test_reset_ends_the_episode_and_the_next_infer_begins_a_new_one(server, client):
+    """openpi's runtime calls policy.reset() before every episode. TraceFlowPolicy.reset ends
+    the open episode (recorded, within the session deadline), the next infer begins a new one
+    at n_exec 0, and the wrapped policy is reset too."""
+    import traceflow
+    from conftest import make_bank, unit_keys
+    from traceflow.integrations import TraceFlowPolicy
+    from traceflow.mock import MockPolicy
+
+    rng = np.random.default_rng(15)
+    keys = unit_keys(rng, 20, 4)
+    make_bank(client, "b", key_dim=4, action_dim=DR, stride=2, traces=[
+        {"success": True, "keys": keys, "actions": rng.standard_normal((20, DR)).astype(np.float32)}], task="t")
+    inner = MockPolicy.demo(horizon=H, dim=D, robot_dim=DR)
+    resets = []
+    inner.reset = lambda: resets.append(1)
+    sidecar = traceflow.Sidecar.from_json({
+        "endpoint": server.endpoint, "bank": "b", "task": "t", "deadline_ms": 500, "session_deadline_ms": 2000,
+        "chunk": {"horizon": H, "dim": D, "robot_dim": DR}})
+    policy = TraceFlowPolicy(inner, sidecar, token_fn=lambda obs: obs["key"], replan_interval=4)
+    obs = {"key": keys[0], "mock/noise": np.zeros((H, D), np.float32)}  # no traceflow/* key: one stream
+    for _ in range(3):
+        assert policy.infer(obs)["traceflow"]["guided"]  # n_exec 0, 4, 4
+    first = sidecar.episode_id
+    policy.reset()
+    assert resets == [1]
+    assert [e.length for e in client.list_episodes(bank="b").episodes] == [8]
+    assert policy.infer(obs)["traceflow"]["episode_id"] != first  # a new episode, n_exec 0
+    policy.infer(obs)                                            # n_exec 4
+    policy.reset()
+    policy.reset()  # nothing open: only the wrapped policy is reset
+    assert resets == [1, 1, 1]
+    assert sorted(e.length for e in client.list_episodes(bank="b").episodes) == [4, 8]

@@ -15,7 +15,7 @@ integrations in traceflow.integrations run on it unchanged:
   `while time >= -dt / 2: v_t = self.denoise_step(...); x_t = x_t + dt * v_t; time += dt`.
 - `MixtureFlowModel.denoise_step(state, prefix_pad_masks, past_key_values, x_t, timestep)`
   has openpi's signature; `past_key_values` carries the mixture (means, log-weights, stds).
-- `MockPolicy` plays openpi's `Policy`: `infer(obs) -> {"actions", "policy_timing"}` and
+- `MockPolicy` plays openpi's `Policy`: `infer(obs, *, noise=None) -> {"actions", "policy_timing"}` and
   `metadata`; it unnormalizes the model's chunk (z-score, openpi's convention) and keeps
   the model as `_model`, where openpi keeps it.
 
@@ -211,10 +211,16 @@ class MockPolicy:
         state = obs.get("observation/state") if isinstance(obs, Mapping) else None
         return None if state is None else np.asarray(state, np.float32).reshape(-1)
 
-    def infer(self, obs: Mapping) -> dict:
+    def infer(self, obs: Mapping, *, noise: Optional[np.ndarray] = None) -> dict:
+        """openpi's Policy.infer(obs, *, noise=None): `noise` (H × d or 1 × H × d) is the
+        flow's initial noise, as openpi hands it to sample_actions; else "mock/noise", else
+        the policy's stream."""
         start = _time.monotonic()
         h, d = self._model.config.action_horizon, self._model.config.action_dim
-        if isinstance(obs, Mapping) and "mock/noise" in obs:
+        if noise is not None:
+            noise = torch.as_tensor(np.asarray(noise, np.float32), device=self._device)
+            noise = noise[None] if noise.dim() == 2 else noise
+        elif isinstance(obs, Mapping) and "mock/noise" in obs:
             noise = torch.as_tensor(np.asarray(obs["mock/noise"], np.float32).reshape(1, h, d),
                                     device=self._device)
         else:

@@ -19,8 +19,14 @@ Per `infer` (SPEC §10, §11):
    "failure_windows", "progress"}`.
 
 Without any `traceflow/*` key the whole use of the object is one episode and `n_exec`
-defaults to `replan_interval` (0 at the first query). Labels never pass through here: the
-bridge sends FinishEpisode to the bank.
+defaults to `replan_interval` (0 at the first query), until `reset()` (openpi's
+BasePolicy.reset, which openpi's runtime calls before every episode) ends it: the next
+`infer` begins a new one. Labels never pass through here: the bridge sends FinishEpisode
+to the bank.
+
+`infer(obs, noise=...)` passes the flow's initial noise to the policy's own
+`infer(obs, noise=...)` (openpi's Policy: H × d or 1 × H × d, handed to
+`sample_actions(device, observation, noise=...)`).
 
 A non-finite chunk raises ValueError and is never returned. A policy whose model never
 called the wrapped denoise_step (e.g. compiled before wrapping) raises RuntimeError.
@@ -53,7 +59,8 @@ class TraceFlowPolicy:
     model: the module whose denoise_step openpi's loop calls (default: policy._model, where
     openpi's Policy keeps it). head_input_fn(obs) / token_fn(obs): the retrieval key of an
     observation (default: policy.head_input if the policy has one). device: where guidance
-    runs (default: the model's parameters' device, else the policy's `_device`, else CPU).
+    runs (default: the model's parameters' device, else the policy's `_pytorch_device`
+    (openpi's Policy), else its `_device`, else CPU).
     """
 
     def __init__(self, policy, sidecar, *, model=None, head_input_fn: Optional[Callable] = None,
@@ -99,7 +106,14 @@ class TraceFlowPolicy:
                              "action_dim": self._robot_dim, "guidance": config_dict(self._config)}
         return meta
 
-    def infer(self, obs: Mapping) -> dict:
+    @property
+    def device(self):
+        """Where the guidance runs (the `device` argument, or the one found at construction)."""
+        return self._device
+
+    def infer(self, obs: Mapping, *, noise=None) -> dict:
+        """One query (module docstring). `noise`: the flow's initial noise, passed on as
+        the policy's `infer(obs, noise=noise)` (openpi's signature); None: the policy draws it."""
         obs = dict(obs)
         tf = {k: obs.pop(k) for k in list(obs) if k.startswith("traceflow/")}
         unknown = sorted(set(tf) - set(TRACEFLOW_KEYS))
@@ -144,10 +158,11 @@ class TraceFlowPolicy:
         retrieval_ms = (time.monotonic() - start) * 1000.0
 
         with self._hook.installed(guidance) as hook:
-            out = dict(self._policy.infer(obs))
+            out = dict(self._policy.infer(obs) if noise is None else self._policy.infer(obs, noise=noise))
             if hook.steps == 0:
                 raise RuntimeError("the model never called its wrapped denoise_step: guidance was not applied "
-                                   "(was the model torch.compile'd before guide_openpi_model?)")
+                                   "(a compiled graph that runs the loop without calling model.denoise_step? "
+                                   "construct the model with pytorch_compile_mode=None)")
             chunk = hook.final_chunk()
         actions = np.asarray(out.get("actions"))
         if actions.dtype == object or not np.all(np.isfinite(actions)):
@@ -163,6 +178,22 @@ class TraceFlowPolicy:
         """Ends an open episode (flushes its recording); call when the stream ends."""
         if self._in_episode:
             self._end(0, None)
+
+    def reset(self) -> None:
+        """openpi's BasePolicy.reset (called before every episode): ends the open episode as
+        `close()` does (flushed within the session deadline, no further executed rows: send
+        `end_episode` with `traceflow/n_exec` first to record the last chunk's rows), clears
+        the per-episode state (so the next `infer` begins a new episode at n_exec 0, guidance
+        on), and resets the wrapped policy if it has `reset()`."""
+        if self._in_episode:
+            self._end(0, None)
+        self._in_episode, self._episode_key = False, None
+        self._guidance_on = True
+        self._queries_in_episode = 0
+        self._last_actions = None
+        inner = getattr(self._policy, "reset", None)
+        if callable(inner):
+            inner()
 
     # --- internals -------------------------------------------------------------------
 
@@ -290,7 +321,14 @@ class TraceFlowPolicy:
 
 
 def _device_of(model, policy) -> Any:
+    """The model's parameters' device; else openpi's `Policy._pytorch_device` (a string such
+    as "cuda:0"), else a `_device`, else CPU."""
     try:
         return next(model.parameters()).device
     except (AttributeError, StopIteration, TypeError):
-        return getattr(policy, "_device", "cpu")
+        pass
+    for name in ("_pytorch_device", "_device"):
+        device = getattr(policy, name, None)
+        if device is not None:
+            return device
+    return "cpu"
