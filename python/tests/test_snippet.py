@@ -1,7 +1,8 @@
-"""The TraceFlowPolicy snippet of docs/python.md is the code this test runs: it is read from
-the doc (between its snippet markers) and executed against a real bank, with a torch mock
-as the openpi policy. Checks: guided replies of H × d_robot actions, one episode recorded
-with every executed row (0 + 5 + 5 at the queries, 5 at end_episode).
+"""The TraceFlowPolicy and LeRobot snippets of docs/python.md are the code these tests run:
+read from the doc (between their snippet markers) and executed against a real bank, with a
+torch mock as the openpi policy and the LeRobot stand-in (lerobot_standin.py) as LeRobot's.
+Checks: guided replies of H × d_robot actions (LeRobot: chunks, RTC from the 2nd query), one
+episode recorded with every executed row (0 + 5 + 5 at the queries, 5 at end_episode).
 """
 
 import pathlib
@@ -46,3 +47,76 @@ def test_the_documented_snippet_runs_guided_and_records(server, client, tmp_path
     finally:
         conn.close()
     assert count == 15, (scope["guided"].last_episode_error, scope["sidecar"].counters())
+
+
+def lerobot_snippet():
+    text = DOC.read_text(encoding="utf-8")
+    m = re.search(r"<!-- snippet: lerobot[^\n]*-->\n```python\n(.*?)```\n<!-- snippet end -->", text, re.S)
+    assert m, f"no lerobot snippet in {DOC}"
+    return m.group(1)
+
+
+def test_the_documented_lerobot_snippet_runs_guided_with_rtc_and_records(server, client, tmp_path):
+    """The LeRobot snippet against a real bank, with the LeRobot stand-in (lerobot_standin.py)
+    as `modeling_pi0` and its PI0Policy: predict_action_chunk (never select_action), RTC
+    guided mode from the second query on (the previous chunk's leftover), every query
+    guided, the committed chunks recorded (0 + 5 + 5 rows at the queries, 5 at the end)."""
+    import importlib.util
+
+    import torch
+    import traceflow
+    from traceflow.mock import Mixture
+
+    code = lerobot_snippet()
+    assert "predict_action_chunk" in code and "select_action" not in code.replace("never select_action", "")
+    head = str(tmp_path / "head.safetensors")
+    write_head(head)
+    make_bank(client, "lerobot", head)
+    spec = importlib.util.spec_from_file_location("lerobot_standin_snippet",
+                                                  pathlib.Path(__file__).with_name("lerobot_standin.py"))
+    modeling = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(modeling)
+    rng = np.random.default_rng(3)
+    mixture = Mixture(0.5 * rng.normal(size=(3, HORIZON, ROBOT_DIM)), [1.0, 2.0, 3.0], 0.05)
+    policy = modeling.FlowPolicy(modeling.FlowModel(mixture, rtc_config=modeling.RTCConfig(execution_horizon=5)),
+                                 action_dim=ROBOT_DIM)
+    chunks, queries = [], iter(range(100))
+
+    def observe():
+        q = next(queries)
+        batch = {"observation.state": torch.from_numpy(trace_states(0, [5 * q]))}
+        if not chunks:
+            return batch, {}
+        return batch, {"inference_delay": 2, "prev_chunk_left_over": chunks[-1][:, 5:]}
+
+    original = policy.predict_action_chunk
+
+    def predict_action_chunk(batch, **kwargs):
+        chunk = original(batch, **kwargs)
+        chunks.append(chunk)
+        return chunk
+
+    policy.predict_action_chunk = predict_action_chunk
+    rtc_steps = []
+    rtc_denoise = policy.model.rtc_processor.denoise_step
+
+    def counted(**kwargs):
+        rtc_steps.append(kwargs["prev_chunk_left_over"] is not None)
+        return rtc_denoise(**kwargs)
+
+    policy.model.rtc_processor.denoise_step = counted
+    sidecar = traceflow.Sidecar.from_config(sidecar_config(str(tmp_path / "sidecar.json"), server.endpoint, "lerobot"))
+    scope = {"modeling_pi0": modeling, "policy": policy, "sidecar": sidecar, "observe": observe,
+             "vlm_state": lambda batch: batch["observation.state"].numpy()[0]}
+    exec(compile(code, str(DOC), "exec"), scope)
+    hook = modeling._traceflow_hook
+    assert hook is scope["hook"] and len(chunks) == 3 and scope["r"].guided
+    assert rtc_steps == [False] * 10 + [True] * 20  # RTC's correction on the 2nd and 3rd queries
+    assert scope["chunk"].shape == (1, HORIZON, ROBOT_DIM) and torch.all(torch.isfinite(scope["chunk"]))
+    episode_id = sidecar.episode_id
+    conn = sqlite3.connect(f"file:{server.db}?mode=ro", uri=True, timeout=10)
+    try:
+        (count,) = conn.execute("SELECT COUNT(*) FROM episode_steps WHERE episode_id = ?", (episode_id,)).fetchone()
+    finally:
+        conn.close()
+    assert count == 15, sidecar.counters()
