@@ -179,9 +179,13 @@ def test_hook_final_chunk_with_batch_times():
         x = torch.ones(2, 3, 4)
         hook.apply(x, torch.tensor([0.1, 0.1]), torch.full((2, 3, 4), 2.0))
         assert torch.allclose(hook.final_chunk(), torch.full((2, 3, 4), 0.8))
-        # LeRobot's hard prefix: B × H times whose prefix rows are 0; the solver time is the row max.
+        # LeRobot's hard prefix: B × H times whose prefix rows are 0. Those rows hold the clamped
+        # prefix and the loop clamps them again after its step: x_0 = x_last there (issue 30:
+        # the solver time of the whole batch row gave them x_last − t·v).
         hook.apply(x, torch.tensor([[0.0, 0.1, 0.1], [0.0, 0.0, 0.1]]), torch.full((2, 3, 4), 2.0))
-        assert torch.allclose(hook.final_chunk(), torch.full((2, 3, 4), 0.8))
+        expected = torch.full((2, 3, 4), 0.8)
+        expected[0, 0] = expected[1, :2] = 1.0
+        assert torch.allclose(hook.final_chunk(), expected)
 
 
 def test_guidance_with_lerobot_prefix_times_uses_the_solver_time():
@@ -397,3 +401,215 @@ def test_a_request_is_checked_before_it_changes_the_episode(server, client):
     assert end["traceflow"]["episode_id"] == episode and "error" not in end["traceflow"]
     assert sidecar.recorded_steps == 5 and sidecar.counters()["episodes_abandoned"] == 0
     assert [e.length for e in client.list_episodes(bank="b").episodes] == [5]
+
+# --- issue 30, item 2: torch.compile as openpi ships it ----------------------------------------
+
+def dynamo_compiled(fn):
+    """Shaped as torch 2.x's torch.compile(fn) of a function or bound method
+    (torch/_dynamo/eval_frame.py, _TorchDynamoContext.__call__): a functools.wraps(fn)
+    function carrying `_torchdynamo_inline` and `_torchdynamo_orig_callable` (both fn) and
+    `get_compiler_config`. Calling it runs fn, which is what dynamo does with openpi's
+    sample_actions: its tensor while-condition is a graph break in a loop, on which dynamo
+    skips the frame and runs it eagerly (nested calls still compiled)."""
+    import functools
+
+    @functools.wraps(fn)
+    def _fn(*args, **kwargs):
+        return fn(*args, **kwargs)
+
+    _fn._torchdynamo_inline = fn
+    _fn._torchdynamo_orig_callable = fn
+    _fn.get_compiler_config = lambda: None
+    return _fn
+
+
+def dynamo_disabled(fn, calls=None):
+    """Shaped as torch.compiler.disable(fn) (DisableContext.__call__): functools.wraps(fn),
+    `_torchdynamo_disable` True, `_torchdynamo_orig_callable` fn; counts calls in `calls`."""
+    import functools
+
+    @functools.wraps(fn)
+    def _fn(*args, **kwargs):
+        if calls is not None:
+            calls.append(1)
+        return fn(*args, **kwargs)
+
+    _fn._torchdynamo_disable = True
+    _fn._torchdynamo_orig_callable = fn
+    return _fn
+
+
+class CompiledInInit(MixtureFlowModel):
+    """The tail of openpi's PI0Pytorch.__init__ (openpi 15a9616):
+    `if config.pytorch_compile_mode is not None: self.sample_actions = torch.compile(self.sample_actions, mode=...)`."""
+
+    def __init__(self, horizon, dim, mixture, mode="max-autotune"):
+        super().__init__(horizon, dim, mixture)
+        self.config = types.SimpleNamespace(action_horizon=horizon, action_dim=dim, pytorch_compile_mode=mode)
+        if mode is not None:
+            self.sample_actions = dynamo_compiled(self.sample_actions)
+
+
+def test_openpi_sample_actions_compiled_in_init_is_guided():
+    mixture, config, kw, noise = _setup(seed=11)
+    model = CompiledInInit(H, D, mixture)
+    compiled = model.sample_actions
+    base = model.sample_actions("cpu", {}, noise=noise.clone())
+    hook = guide_openpi_model(model)
+    assert hook.compiled_sample_actions is True and hook.compile_mode == "max-autotune"
+    assert model.sample_actions is compiled  # kept compiled: nothing recompiled or uncompiled
+    with hook.installed(None):
+        assert torch.equal(model.sample_actions("cpu", {}, noise=noise.clone()), base)
+    with hook.installed(TorchGuidance(config, **kw)):
+        guided = model.sample_actions("cpu", {}, noise=noise.clone())
+    assert hook.steps == 10
+    assert np.abs(guided[0].numpy() - _reference_loop(mixture, config, kw, noise)).max() < 1e-4
+    plain = guide_openpi_model(MixtureFlowModel(H, D, mixture))
+    assert plain.compiled_sample_actions is False and plain.compile_mode is None
+
+
+def test_openpi_compiled_forms_that_cannot_be_guided_are_refused():
+    from traceflow.integrations.openpi import compiled_original
+
+    mixture, config, kw, noise = _setup(seed=12)
+    model = MixtureFlowModel(H, D, mixture)
+
+    def traced(device, observation, noise=None, num_steps=10):  # a graph that inlined the class's denoise_step
+        x, prefix = noise, mixture.as_prefix(noise.shape[0], device)
+        for k in range(num_steps):
+            x = x - (1.0 / num_steps) * MixtureFlowModel.denoise_step(model, None, None, prefix, x,
+                                                                       torch.tensor([1.0 - k / num_steps]))
+        return x
+
+    model.sample_actions = dynamo_compiled(traced)
+    assert compiled_original(model.sample_actions) is traced
+    with pytest.raises(ValueError, match="pytorch_compile_mode=None"):
+        guide_openpi_model(model)
+    assert "denoise_step" not in model.__dict__  # nothing was wrapped
+
+    class OptimizedModule(torch.nn.Module):  # torch.compile(model): torch/_dynamo/eval_frame.py's class
+        def __init__(self, mod):
+            super().__init__()
+            self._orig_mod = mod
+
+    with pytest.raises(ValueError, match="OptimizedModule"):
+        guide_openpi_model(OptimizedModule(MixtureFlowModel(H, D, mixture)))
+    # A torch.compiler.disable'd sample_actions is not compiled: guided as usual.
+    eager = MixtureFlowModel(H, D, mixture)
+    eager.sample_actions = dynamo_disabled(eager.sample_actions)
+    hook = guide_openpi_model(eager)
+    assert hook.compiled_sample_actions is False
+    with hook.installed(TorchGuidance(config, **kw)):
+        eager.sample_actions("cpu", {}, noise=noise.clone())
+    assert hook.steps == 10
+
+
+def test_the_guidance_step_runs_outside_torch_compile(monkeypatch):
+    """With a torch that has torch.compiler (here a stand-in of its `disable`), every wrapper
+    calls the guidance through a disabled function: dynamo graph-breaks there and runs it
+    eagerly, so the query's guidance object is never part of a compiled graph's guards."""
+    from traceflow.integrations.openpi import compiled_original
+
+    calls = []
+    monkeypatch.setattr(torch, "compiler", types.SimpleNamespace(disable=lambda fn: dynamo_disabled(fn, calls)),
+                        raising=False)
+    mixture, config, kw, noise = _setup(seed=13)
+    model = CompiledInInit(H, D, mixture)
+    hook = guide_openpi_model(model)
+    assert hook.apply._torchdynamo_disable is True and compiled_original(hook.apply) is None
+    with hook.installed(TorchGuidance(config, **kw)):
+        guided = model.sample_actions("cpu", {}, noise=noise.clone())
+    assert len(calls) == hook.steps == 10
+    assert np.abs(guided[0].numpy() - _reference_loop(mixture, config, kw, noise)).max() < 1e-4
+    calls.clear()
+    velocity = guided_velocity(lambda x, t: mixture_velocity(x, t, mixture.as_prefix(1, "cpu")), TorchGuidance(config, **kw))
+    lerobot_euler_integrate(velocity, noise.clone(), 10)
+    assert len(calls) == 10
+
+# --- issue 30, item 4: TraceFlowPolicy's reset(), noise, openpi's device attribute -------------
+
+class OpenpiLikePolicy:
+    """openpi's Policy for a PyTorch model, as far as TraceFlow meets it: the model as
+    `_model`, `_pytorch_device`, `_sample_actions = model.sample_actions` taken at
+    construction, `infer(obs, *, noise=None)` (H × d noise gets a batch dimension)."""
+
+    metadata = {}
+
+    def __init__(self, model, device="cpu"):
+        self._model = model
+        self._pytorch_device = device
+        self._sample_actions = model.sample_actions
+        self.resets = 0
+
+    def infer(self, obs, *, noise=None):
+        kwargs = {}
+        if noise is not None:
+            noise = torch.from_numpy(noise).to(self._pytorch_device)
+            kwargs["noise"] = noise[None] if noise.ndim == 2 else noise
+        actions = self._sample_actions(self._pytorch_device, obs, **kwargs)
+        return {"actions": np.asarray(actions[0, :, :DR].detach().cpu())}
+
+    def reset(self):
+        self.resets += 1
+
+
+def test_traceflow_policy_passes_noise_and_finds_openpis_device():
+    from traceflow.integrations import TraceFlowPolicy
+    from traceflow.mock import MockPolicy
+
+    rng = np.random.default_rng(14)
+    n1, n2 = (rng.normal(size=(H, D)).astype(np.float32) for _ in range(2))
+    wrapped = TraceFlowPolicy(MockPolicy.demo(horizon=H, dim=D, robot_dim=DR), None)
+    a1 = wrapped.infer({"prompt": "p"}, noise=n1)["actions"]
+    assert np.array_equal(a1, wrapped.infer({"prompt": "p", "mock/noise": n1})["actions"])
+    assert np.abs(a1 - wrapped.infer({"prompt": "p"}, noise=n2)["actions"]).max() > 1e-3
+    # openpi's Policy (compiled in __init__, _sample_actions taken before the wrap): noise through
+    # infer(obs, noise=...) into sample_actions, guided steps counted.
+    mixture, config, kw, _ = _setup(seed=14)
+    model = CompiledInInit(H, D, mixture)
+    openpi_like = OpenpiLikePolicy(model)
+    guided = TraceFlowPolicy(openpi_like, None)
+    out = guided.infer({}, noise=n1)
+    expected = model.sample_actions("cpu", {}, noise=torch.from_numpy(n1)[None])[0, :, :DR].numpy()
+    assert np.array_equal(out["actions"], expected)
+    # The device: the model's parameters, else openpi's _pytorch_device, else _device.
+    assert TraceFlowPolicy(OpenpiLikePolicy(MixtureFlowModel(H, D, mixture), device="meta"), None).device == "meta"
+    assert str(TraceFlowPolicy(MockPolicy.demo(horizon=H, dim=D, robot_dim=DR), None).device) == "cpu"
+    with_params = MixtureFlowModel(H, D, mixture)
+    with_params.proj = torch.nn.Linear(2, 2).to("meta")
+    assert TraceFlowPolicy(OpenpiLikePolicy(with_params, device="cpu"), None).device == torch.device("meta")
+
+
+def test_reset_ends_the_episode_and_the_next_infer_begins_a_new_one(server, client):
+    """openpi's runtime calls policy.reset() before every episode. TraceFlowPolicy.reset ends
+    the open episode (recorded, within the session deadline), the next infer begins a new one
+    at n_exec 0, and the wrapped policy is reset too."""
+    import traceflow
+    from conftest import make_bank, unit_keys
+    from traceflow.integrations import TraceFlowPolicy
+    from traceflow.mock import MockPolicy
+
+    rng = np.random.default_rng(15)
+    keys = unit_keys(rng, 20, 4)
+    make_bank(client, "b", key_dim=4, action_dim=DR, stride=2, traces=[
+        {"success": True, "keys": keys, "actions": rng.standard_normal((20, DR)).astype(np.float32)}], task="t")
+    inner = MockPolicy.demo(horizon=H, dim=D, robot_dim=DR)
+    resets = []
+    inner.reset = lambda: resets.append(1)
+    sidecar = traceflow.Sidecar.from_json({
+        "endpoint": server.endpoint, "bank": "b", "task": "t", "deadline_ms": 500, "session_deadline_ms": 2000,
+        "chunk": {"horizon": H, "dim": D, "robot_dim": DR}})
+    policy = TraceFlowPolicy(inner, sidecar, token_fn=lambda obs: obs["key"], replan_interval=4)
+    obs = {"key": keys[0], "mock/noise": np.zeros((H, D), np.float32)}  # no traceflow/* key: one stream
+    for _ in range(3):
+        assert policy.infer(obs)["traceflow"]["guided"]  # n_exec 0, 4, 4
+    first = sidecar.episode_id
+    policy.reset()
+    assert resets == [1]
+    assert [e.length for e in client.list_episodes(bank="b").episodes] == [8]
+    assert policy.infer(obs)["traceflow"]["episode_id"] != first  # a new episode, n_exec 0
+    policy.infer(obs)                                            # n_exec 4
+    policy.reset()
+    policy.reset()  # nothing open: only the wrapped policy is reset
+    assert resets == [1, 1, 1]
+    assert sorted(e.length for e in client.list_episodes(bank="b").episodes) == [4, 8]
