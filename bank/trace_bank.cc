@@ -133,6 +133,8 @@ Result<std::int64_t> TraceBank::CommitRound(const std::string& bank, const std::
 
 Status TraceBank::PinRound(const std::string& bank_name, std::optional<std::int64_t> round) {
   TF_ASSIGN_OR_RETURN(auto bank, impl_->RequireBank(bank_name));
+  // Not between a replica sync's read of the store and its update of the pin (stale).
+  std::lock_guard sync(impl_->sync_mu);
   TF_RETURN_IF_ERROR(impl_->store->PinRound(bank_name, round));
   std::unique_lock lock(bank->mu);
   bank->pinned_round = round;

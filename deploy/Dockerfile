@@ -66,7 +66,7 @@ FROM ${DEBIAN_IMAGE} AS runtime
 LABEL org.opencontainers.image.title="tracebank-server" \
       org.opencontainers.image.description="TraceFlow's TraceBank: success/failure trace memory over ZeroMQ"
 COPY --from=build /out/runtime-packages.txt /usr/local/share/tracebank/runtime-packages.txt
-# Expected on Debian 12: libzmq5, libprotobuf32, libsqlite3-0, libspdlog1.10, libfmt9,
+# Expected on Debian 12: libzmq5, libprotobuf32, libsqlite3-0, libpq5, libspdlog1.10, libfmt9,
 # libssl3 (+ libc6, libstdc++6, libgcc-s1, already in the base image). sqlite3 is for
 # online backups (docs/operations.md, "Backups"); tini reaps and forwards signals.
 RUN set -eu; apt-get update; \

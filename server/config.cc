@@ -80,6 +80,7 @@ std::size_t AutoTraceCacheBytes() {
 bank::TraceBankOptions ServerConfig::bank_options() const {
   bank::TraceBankOptions o;
   o.session_ttl_ms = session_ttl_s * 1000;
+  o.store_sync_interval_ms = store_sync_ms;
   o.max_sessions = max_sessions;
   o.trace_cache_bytes = trace_cache_mib > 0 ? trace_cache_mib << 20 : AutoTraceCacheBytes();
   o.gate_screening = gate_screening;
@@ -148,7 +149,12 @@ Result<HostPort> ParseHostPort(std::string_view text) {
 }
 
 Status ValidateConfig(const ServerConfig& c) {
-  if (c.db_path.empty()) return Status::InvalidArgument("--db is required (the TraceBank SQLite file)");
+  if (c.db_path.empty()) {
+    return Status::InvalidArgument("--db (or --store) is required: the TraceBank SQLite file or a postgresql:// URL");
+  }
+  if (c.store_sync_ms < 0 || c.store_sync_ms > 3600000) {
+    return Status::InvalidArgument("--store-sync-ms must be in [0, 3600000]");
+  }
   if (c.bind.empty()) return Status::InvalidArgument("--bind is empty");
   if (c.threads < 1 || c.threads > 256) return Status::InvalidArgument("--threads must be in [1, 256]");
   if (c.max_request_bytes < 1024 || c.max_request_bytes > (std::size_t{1} << 30)) {
@@ -208,7 +214,9 @@ Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, s
                "tracebank-server");
   app.set_config("--config", "", "Read options from a TOML or INI file (keys are the long option names)");
   app.set_version_flag("--version", kServerVersion);
-  app.add_option("--db", c.db_path, "TraceBank SQLite file (created if missing)");
+  app.add_option("--db,--store", c.db_path,
+                 "The store: a TraceBank SQLite file (created if missing) or a PostgreSQL URL postgresql://USER@HOST/DB "
+                 "(the schema is created in it; several servers may share one: docs/operations.md)");
   app.add_option("--bind", c.bind, "ZeroMQ endpoint to bind, e.g. tcp://127.0.0.1:5555 (port * = any free port)")
       ->capture_default_str();
   app.add_option("--threads", c.threads, "Worker threads")->capture_default_str();
@@ -273,6 +281,10 @@ Command ParseCommandLine(int argc, const char* const* argv, std::ostream& out, s
                  "needs --threads above --search-slots)")
       ->capture_default_str();
 
+  app.add_option("--store-sync-ms", c.store_sync_ms,
+                 "Every this many ms, load the banks, rounds and pins other servers or processes committed to the "
+                 "store (PostgreSQL also wakes on their NOTIFY at once); 0 = never")
+      ->capture_default_str();
   app.add_option("--store-readers", c.store_readers,
                  "SQLite connections that load traces into the trace cache in parallel with each other and with "
                  "writes (0 = the machine's cores)")

@@ -18,7 +18,7 @@
 namespace traceflow::server {
 
 struct ServerConfig {
-  std::string db_path;                          // the SQLite file of the TraceBank (required)
+  std::string db_path;                          // the store: an SQLite file or a postgresql:// URL (required)
   std::string bind = "tcp://127.0.0.1:5555";    // ZeroMQ endpoint of the ROUTER; port * = any free port
   int threads = 16;                             // worker threads calling the engine (idle ones cost nothing)
   std::size_t max_request_bytes = 64u << 20;    // larger requests get RESOURCE_EXHAUSTED
@@ -44,7 +44,8 @@ struct ServerConfig {
   int search_slots = 0;                         // batched search passes at once; 0 = the machine's cores
   int search_batch = 4;                         // searches per combined pass; 1 = never combine
   bool warm_trace_cache = true;                 // fill the trace cache in the background while it has room
-  int store_readers = 0;                        // SQLite read connections for trace loads; 0 = the machine's cores
+  int store_readers = 0;                        // read connections for trace loads; 0 = the machine's cores
+  int store_sync_ms = 1000;                     // re-read what other servers committed to the store; 0 = never
 
   // libzmq's ZMQ_MAXMSGSIZE on the ROUTER: twice the request limit, so that a request
   // between the two limits is still read and answered RESOURCE_EXHAUSTED (a larger one

@@ -23,6 +23,7 @@
 #include <spdlog/sinks/stdout_sinks.h>
 #include <spdlog/spdlog.h>
 
+#include "bank/postgres_db.h"
 #include "bank/trace_bank.h"
 #include "server/auth.h"
 #include "server/config.h"
@@ -105,7 +106,8 @@ int Serve(const ServerConfig& config) {
   const traceflow::bank::TraceBankOptions bank_options = config.bank_options();
   auto bank = traceflow::bank::TraceBank::Open(config.db_path, bank_options);
   if (!bank.ok()) {
-    spdlog::critical("cannot open the TraceBank {}: {}", config.db_path, bank.status().ToString());
+    spdlog::critical("cannot open the TraceBank {}: {}", traceflow::bank::postgres::Redact(config.db_path),
+                     bank.status().ToString());
     return 1;
   }
   spdlog::info("trace cache {} MiB{}, {} store readers, {} search slots", bank_options.trace_cache_bytes >> 20,
@@ -144,7 +146,7 @@ int Serve(const ServerConfig& config) {
     return 1;
   }
   spdlog::info("tracebank-server {} listening on {} (db {}, {} workers, {}, request limit {} bytes)",
-               traceflow::server::kServerVersion, (*server)->endpoint(), config.db_path, config.threads,
+               traceflow::server::kServerVersion, (*server)->endpoint(), (*bank)->store().Location(), config.threads,
                config.curve_enabled() ? "CurveZMQ with " + std::to_string(options.authorized_keys.size()) +
                                             " authorized keys"
                                       : std::string(config.insecure ? "INSECURE: no authentication"

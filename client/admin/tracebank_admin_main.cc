@@ -26,6 +26,7 @@
 #include <nlohmann/json.hpp>
 #include <spdlog/spdlog.h>
 
+#include "bank/trace_store.h"
 #include "client/admin/admin_backend.h"
 #include "client/admin/trace_files.h"
 #include "common/console/progress_line.h"
@@ -303,6 +304,17 @@ int main(int argc, char** argv) {
   std::string b_out;
   backup->add_option("--out", b_out, "Backup file (must not exist)")->required();
   auto* verify = app.add_subcommand("verify", "Integrity check and every invariant of every bank");
+  // Store to store, without a server: SQLite file ↔ PostgreSQL URL (docs/operations.md).
+  auto* copy = app.add_subcommand(
+      "copy", "Copy a whole store (file or postgresql:// URL) into an empty one, then check the two are equal");
+  std::string cp_from, cp_to;
+  copy->add_option("--from", cp_from, "Source store: an SQLite file or a postgresql:// URL")->required();
+  copy->add_option("--to", cp_to, "Target store (created if missing; must hold no bank, head, task or episode)")
+      ->required();
+  auto* compare = app.add_subcommand("compare", "Say whether two stores hold the same rows (content digests)");
+  std::string cmp_a, cmp_b;
+  compare->add_option("first", cmp_a, "A store: an SQLite file or a postgresql:// URL")->required();
+  compare->add_option("second", cmp_b, "Another store")->required();
 
   CLI11_PARSE(app, argc, argv);
   spdlog::set_level(spdlog::level::warn);  // the engine's load lines are not the operator's output
@@ -310,6 +322,53 @@ int main(int argc, char** argv) {
     auto mode = traceflow::console::ParseProgressMode(g.progress);
     if (!mode.ok()) return Fail(mode.status().WithContext("--progress-mode"));
     g.progress_mode = *mode;
+  }
+
+  if (copy->parsed() || compare->parsed()) {
+    // No server here: a store must not be copied while a server writes to it (its copy
+    // would be a consistent snapshot, but the later writes would be missed).
+    bank::TraceStoreOptions existing;
+    existing.create_if_missing = false;
+    auto open = [&](const std::string& where, const bank::TraceStoreOptions& o) {
+      auto s = bank::TraceStore::Open(where, o);
+      if (!s.ok()) return Result<std::unique_ptr<bank::TraceStore>>(s.status().WithContext("opening " + where));
+      return s;
+    };
+    if (copy->parsed()) {
+      auto from = open(cp_from, existing);
+      if (!from.ok()) return Fail(from.status());
+      auto to = open(cp_to, bank::TraceStoreOptions{});
+      if (!to.ok()) return Fail(to.status());
+      const auto start = std::chrono::steady_clock::now();
+      Result<std::int64_t> rows = Status::Internal("not called");
+      {
+        traceflow::console::ProgressLine copying("copy " + (*from)->Location() + " -> " + (*to)->Location(), 0,
+                                                 AdminProgress(g));
+        traceflow::console::ProgressTicker ticker(copying);  // one transaction: only the elapsed time is known
+        rows = (*from)->CopyTo(**to);
+      }
+      if (!rows.ok()) return Fail(rows.status());
+      auto d1 = (*from)->ContentDigest();
+      auto d2 = (*to)->ContentDigest();
+      if (!d1.ok()) return Fail(d1.status());
+      if (!d2.ok()) return Fail(d2.status());
+      const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+      std::printf("copied %lld rows from %s to %s in %.1f s; content digest %s: %s\n", static_cast<long long>(*rows),
+                  (*from)->Location().c_str(), (*to)->Location().c_str(), secs, d1->substr(0, 16).c_str(),
+                  *d1 == *d2 ? "equal" : "DIFFERENT");
+      return *d1 == *d2 ? 0 : 1;
+    }
+    auto a = open(cmp_a, existing);
+    if (!a.ok()) return Fail(a.status());
+    auto b2 = open(cmp_b, existing);
+    if (!b2.ok()) return Fail(b2.status());
+    auto d1 = (*a)->ContentDigest();
+    if (!d1.ok()) return Fail(d1.status());
+    auto d2 = (*b2)->ContentDigest();
+    if (!d2.ok()) return Fail(d2.status());
+    std::printf("%s %s\n%s %s\n%s\n", d1->c_str(), (*a)->Location().c_str(), d2->c_str(), (*b2)->Location().c_str(),
+                *d1 == *d2 ? "equal" : "DIFFERENT");
+    return *d1 == *d2 ? 0 : 1;
   }
 
   auto connected = Connect(g, create->parsed());

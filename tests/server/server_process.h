@@ -82,7 +82,7 @@ class ServerProcess {
                                    const std::string& bind = "tcp://127.0.0.1:*") {
     const std::string endpoint_file = dir_ + "/endpoint";
     unlink(endpoint_file.c_str());
-    std::vector<std::string> args = {TRACEFLOW_SERVER_BINARY, "--db", db(), "--bind", bind,
+    std::vector<std::string> args = {TRACEFLOW_SERVER_BINARY, "--db", store_.empty() ? db() : store_, "--bind", bind,
                                      "--endpoint-file", endpoint_file, "--log-level", "debug"};
     args.insert(args.end(), extra.begin(), extra.end());
     if (auto started = StartChild(child_, args, log()); !started) return started;
@@ -105,6 +105,8 @@ class ServerProcess {
   }
 
   void Kill() { child_.Kill(); }
+  // The store to serve instead of db(): a PostgreSQL URL (replica tests).
+  void set_store(const std::string& store) { store_ = store; }
 
   bool running() { return child_.running(); }
   pid_t pid() const { return child_.pid(); }
@@ -114,6 +116,7 @@ class ServerProcess {
 
  private:
   std::string dir_;
+  std::string store_;
   process::ChildProcess child_;  // its destructor kills a server still running
   std::string endpoint_;
 };
