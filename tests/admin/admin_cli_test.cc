@@ -13,6 +13,8 @@
 #include "bank/trace_bank.h"
 #include "client/admin/trace_files.h"
 #include "tests/server/server_process.h"
+#include "bank/trace_store.h"
+#include "tests/support/postgres_server.h"
 #include "tests/support/random_traces.h"
 #include "tests/support/temp_dir.h"
 
@@ -71,10 +73,56 @@ class AdminCli : public ::testing::Test {
 
 TEST_F(AdminCli, EverySubcommandHasHelp) {
   for (const char* sub : {"create", "import", "episodes", "label", "stack", "rounds", "pin", "unpin", "fork", "stats",
-                          "export", "backup", "verify"}) {
+                          "export", "backup", "verify", "copy", "compare"}) {
     EXPECT_EQ(Admin({sub, "--help"}), 0) << sub;
     EXPECT_NE(out_.find("Usage"), std::string::npos) << sub << ": " << out_;
   }
+}
+
+// copy and compare between an SQLite file and a PostgreSQL database this test starts.
+TEST_F(AdminCli, CopyAndCompareMoveAStoreBetweenSqliteAndPostgres) {
+  std::string error;
+  auto pg = testing_support::PostgresServer::Start(error);
+  ASSERT_NE(pg, nullptr) << error;
+  {
+    auto engine = bank::TraceBank::Open(db_);
+    ASSERT_TRUE(engine.ok()) << engine.status().ToString();
+    bank::BankInfo info;
+    info.name = "b";
+    info.key_dim = kKeyDim;
+    info.action_dim = kActionDim;
+    ASSERT_TRUE((*engine)->CreateBank(info).ok());
+    std::mt19937 rng(3);
+    std::vector<bank::TraceData> traces;
+    for (int i = 0; i < 6; ++i) {
+      traces.push_back(testing_support::RandomTrace(rng, "pack", bank::Outcome::kSuccess, 12, kKeyDim, kActionDim));
+    }
+    ASSERT_TRUE((*engine)->ImportTraces("b", traces).ok());
+  }
+  const std::string url = pg->FreshStoreUrl();
+  ASSERT_EQ(Admin({"copy", "--from", db_, "--to", url}), 0) << out_;
+  EXPECT_NE(out_.find("equal"), std::string::npos) << out_;
+  EXPECT_EQ(Admin({"compare", db_, url}), 0) << out_;
+  EXPECT_NE(out_.find("equal"), std::string::npos) << out_;
+  // Back to a new file: equal too, and the server-less commands read it like any bank.
+  const std::string back = (dir_ / "back.db").string();
+  ASSERT_EQ(Admin({"copy", "--from", url, "--to", back}), 0) << out_;
+  EXPECT_EQ(Admin({"rounds", "--bank", "b", "--db", back}), 0) << out_;
+  EXPECT_EQ(Admin({"verify", "--db", url}), 0) << out_;
+  // A change on one side: compare says so and exits 1.
+  {
+    auto store = bank::TraceStore::Open(url);
+    ASSERT_TRUE(store.ok());
+    ASSERT_TRUE((*store)->PinRound("b", 0).ok());
+  }
+  EXPECT_EQ(Admin({"compare", db_, url}), 1) << out_;
+  EXPECT_NE(out_.find("DIFFERENT"), std::string::npos) << out_;
+  // Into a store that is not empty, from one that does not exist: refused with one line.
+  EXPECT_NE(Admin({"copy", "--from", db_, "--to", url}), 0);
+  EXPECT_NE(out_.find("not empty"), std::string::npos) << out_;
+  EXPECT_NE(Admin({"copy", "--from", (dir_ / "missing.db").string(), "--to", (dir_ / "x.db").string()}), 0);
+  EXPECT_NE(out_.find("missing.db"), std::string::npos) << out_;
+  EXPECT_FALSE(fs::exists(dir_ / "x.db")) << "no target is created when the source is absent";
 }
 
 TEST_F(AdminCli, BadInputGivesAClearErrorAndNonZeroExit) {
