@@ -270,6 +270,13 @@ class PgConnection final : public sql::Connection {
     }
     return Status::Ok();
   }
+  Status BeginRowWrite() override {
+    if (options_.read_only) return Status::FailedPrecondition("the store is open read-only");
+    TF_RETURN_IF_ERROR(EnsureConnected());
+    TF_RETURN_IF_ERROR(ExecRaw("BEGIN ISOLATION LEVEL READ COMMITTED"));
+    in_txn_ = true;
+    return Status::Ok();
+  }
   Status Commit() override {
     ResultPtr res(PQexec(conn_, "COMMIT"));
     if (PQresultStatus(res.get()) != PGRES_COMMAND_OK) return PgError(conn_, res.get(), "COMMIT");

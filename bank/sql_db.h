@@ -83,6 +83,10 @@ class Connection {
   // transaction reads one snapshot.
   virtual Status BeginRead() = 0;
   virtual Status BeginWrite() = 0;
+  // A write transaction that touches rows of one episode only: it takes those rows' locks
+  // itself (SELECT ... FOR UPDATE on PostgreSQL) instead of the store's write lock, so that
+  // the steps of many robots land in parallel across replicas. SQLite: BeginWrite.
+  virtual Status BeginRowWrite() { return BeginWrite(); }
   virtual Status Commit() = 0;
   virtual void Rollback() = 0;  // best effort; never fails
 
@@ -103,9 +107,11 @@ class Connection {
 // A transaction that rolls back unless committed.
 class Txn {
  public:
-  enum class Kind { kRead, kWrite };
+  enum class Kind { kRead, kWrite, kRowWrite };
   static Result<Txn> Begin(Connection& db, Kind kind) {
-    TF_RETURN_IF_ERROR(kind == Kind::kWrite ? db.BeginWrite() : db.BeginRead());
+    TF_RETURN_IF_ERROR(kind == Kind::kWrite      ? db.BeginWrite()
+                       : kind == Kind::kRowWrite ? db.BeginRowWrite()
+                                                 : db.BeginRead());
     return Txn(&db);
   }
   Txn(Txn&& other) noexcept : db_(std::exchange(other.db_, nullptr)) {}

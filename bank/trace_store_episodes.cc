@@ -53,7 +53,14 @@ Result<bool> TraceStore::DiscardEmptyEpisode(std::int64_t episode_id) {
 
 Result<std::int64_t> TraceStore::AppendEpisodeSteps(std::int64_t episode_id, const EpisodeSteps& steps) {
   std::lock_guard lock(impl_->mu);
-  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kWrite));
+  // Only this episode's rows: on PostgreSQL its row lock (a label, a discard or another
+  // append of the same episode waits for it, or it for them), not the store's write lock.
+  TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kRowWrite));
+  if (impl_->postgres()) {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlLockEpisode));
+    q->Bind(1, episode_id);
+    TF_RETURN_IF_ERROR(q->Step().status());
+  }
   TF_ASSIGN_OR_RETURN(EpisodeInfo e, impl_->LoadEpisode(episode_id));
   const std::string label = "episode " + std::to_string(episode_id);
   if (steps.count < 1) return Status::InvalidArgument(label + ": a RecordSteps call needs at least one step");

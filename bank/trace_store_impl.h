@@ -100,6 +100,8 @@ inline constexpr char kSqlListEpisodes[] = TRACEFLOW_EPISODE_COLUMNS "WHERE e.ba
 inline constexpr char kSqlDeleteEmptyEpisode[] =
     "DELETE FROM episodes WHERE episode_id = ?1 AND state = 0 AND length = 0 "
     "AND NOT EXISTS (SELECT 1 FROM episode_steps WHERE episode_id = ?1)";
+// PostgreSQL only (SQLite has no FOR UPDATE; its writers are serialized anyway).
+inline constexpr char kSqlLockEpisode[] = "SELECT episode_id FROM episodes WHERE episode_id = ?1 FOR UPDATE";
 inline constexpr char kSqlInsertEpisodeStep[] =
     "INSERT INTO episode_steps (episode_id, step, gripper, key, action, head_input) VALUES (?1, ?2, ?3, ?4, ?5, ?6)";
 inline constexpr char kSqlEpisodeFirstStep[] =

@@ -22,3 +22,11 @@ if(TARGET bridge_loop_bench)
     target_link_libraries(bridge_loop_bench PRIVATE traceflow_bridge traceflow_process)
   endif()
 endif()
+
+# PostgreSQL beside SQLite and a fleet of replicas under failover: it starts the server.
+if(TARGET fleet_bench)
+  target_link_libraries(fleet_bench PRIVATE traceflow_client traceflow_proto traceflow_process spdlog::spdlog)
+  target_compile_definitions(fleet_bench PRIVATE TRACEFLOW_SERVER_BINARY="$<TARGET_FILE:tracebank-server>")
+  target_include_directories(fleet_bench PRIVATE ${PROJECT_SOURCE_DIR})
+  add_dependencies(fleet_bench tracebank-server)
+endif()

@@ -122,6 +122,16 @@ struct TraceBankClient::Impl {
   }
 
   ClientOptions options;
+  std::size_t current = 0;  // index into endpoint, endpoints...: where calls go
+  int failovers = 0;
+  const std::string& Endpoint() const { return current == 0 ? options.endpoint : options.endpoints[current - 1]; }
+  // Moves to the next endpoint, if there is another one.
+  void Failover() {
+    const std::size_t n = 1 + options.endpoints.size();
+    if (n == 1) return;
+    current = (current + 1) % n;
+    ++failovers;
+  }
   // A timerfd armed at the end of each attempt: zmq_poll waits in whole milliseconds, the
   // timer wakes it at the exact instant (-1: none could be made; the poll alone then waits,
   // rounded up to whole milliseconds).
@@ -181,10 +191,10 @@ Status TraceBankClient::Impl::BuildSocket() {
   m->set(zmq::sockopt::linger, 0);
   m->connect(addr);
   try {
-    s->connect(options.endpoint);
+    s->connect(Endpoint());
   } catch (const zmq::error_t& e) {
     zmq_socket_monitor(s->handle(), nullptr, 0);
-    return Status::InvalidArgument("cannot connect to endpoint '" + options.endpoint + "': " + e.what());
+    return Status::InvalidArgument("cannot connect to endpoint '" + Endpoint() + "': " + e.what());
   }
   socket = std::move(s);
   monitor = std::move(m);
@@ -281,7 +291,7 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
     close_pending = false;
   }
   bool had_connection = false;
-  Status miss = Status::DeadlineExceeded(method + " to " + options.endpoint + ": deadline of " +
+  Status miss = Status::DeadlineExceeded(method + " to " + Endpoint() + ": deadline of " +
                                          std::to_string(deadline.count()) + " ms spent");
 
   v1::RequestEnvelope request;
@@ -330,7 +340,7 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
         if (auth_rejected) {
           CloseSocket();
           ++last.sockets_rebuilt;
-          return finish(Status::Unauthenticated(method + " to " + options.endpoint +
+          return finish(Status::Unauthenticated(method + " to " + Endpoint() +
                                                 ": the server rejected this client's CurveZMQ credentials"));
         }
       }
@@ -351,7 +361,7 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
         if (!reply.ParseFromArray(body.data(), static_cast<int>(body.size()))) {
           CloseSocket();
           ++last.sockets_rebuilt;
-          return finish(Status::Internal(method + " to " + options.endpoint +
+          return finish(Status::Internal(method + " to " + Endpoint() +
                                          ": unparseable reply envelope (" + std::to_string(body.size()) +
                                          " bytes)"));
         }
@@ -375,7 +385,7 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
     const bool still_connected = connected;
     const bool keep = still_connected && disconnects == disconnects_at_send;
     if (!keep) ++last.sockets_rebuilt;
-    const std::string what = method + " to " + options.endpoint + ": no reply within " +
+    const std::string what = method + " to " + Endpoint() + ": no reply within " +
                              std::to_string(deadline.count()) + " ms (" + std::to_string(last.attempts) +
                              (last.attempts == 1 ? " attempt" : " attempts") + ")";
     if (!sent) {
@@ -393,11 +403,16 @@ Result<std::string> TraceBankClient::Impl::CallOnce(const std::string& method, c
     } else {
       miss = Status::Unavailable(what + "; no connection to the server");
     }
+    // Gone (not merely slow, not refusing our keys): the next attempt or call tries the
+    // next replica, if there is one.
+    const bool gone = !keep && sent && !still_connected && miss.code() == StatusCode::kUnavailable;
     if (attempt + 1 == attempts || Clock::now() >= end) {
       if (!keep) close_pending = true;  // closed before the next send, inside that call's deadline
+      if (gone) Failover();
       return finish(miss);
     }
     if (!keep) CloseSocket();  // a retry follows, with budget left for the rebuild
+    if (gone) Failover();
   }
   // The budget ran out between attempts: the last attempt's miss says why.
   return finish(miss);
@@ -411,7 +426,25 @@ TraceBankClient::~TraceBankClient() {
 }
 
 Result<TraceBankClient> TraceBankClient::Create(ClientOptions options) {
+  if (const std::size_t comma = options.endpoint.find(','); comma != std::string::npos) {
+    std::vector<std::string> listed;
+    std::size_t at = 0;
+    for (;;) {
+      const std::size_t next = options.endpoint.find(',', at);
+      listed.push_back(Trim(options.endpoint.substr(at, next == std::string::npos ? std::string::npos : next - at)));
+      if (next == std::string::npos) break;
+      at = next + 1;
+    }
+    for (const std::string& e : listed) {
+      if (e.empty()) return Status::InvalidArgument("client endpoint list '" + options.endpoint + "' has an empty entry");
+    }
+    options.endpoint = listed.front();
+    options.endpoints.insert(options.endpoints.begin(), listed.begin() + 1, listed.end());
+  }
   if (options.endpoint.empty()) return Status::InvalidArgument("client endpoint is empty");
+  for (const std::string& e : options.endpoints) {
+    if (e.empty()) return Status::InvalidArgument("a client fallback endpoint is empty");
+  }
   if (options.deadline.count() <= 0) {
     return Status::InvalidArgument("client deadline must be positive, got " +
                                    std::to_string(options.deadline.count()) + " ms");
@@ -444,7 +477,7 @@ Result<std::string> TraceBankClient::Call(std::string_view method, const std::st
     return impl_->CallOnce(std::string(method), payload, idempotent, call);
   } catch (const zmq::error_t& e) {
     impl_->CloseSocket();
-    return Status::Internal(std::string(method) + " to " + impl_->options.endpoint +
+    return Status::Internal(std::string(method) + " to " + impl_->Endpoint() +
                             ": ZeroMQ error: " + e.what());
   }
 }
@@ -469,6 +502,13 @@ const CallInfo& TraceBankClient::last_call() const {
   static const CallInfo kNone;
   return impl_ ? impl_->last : kNone;
 }
+
+const std::string& TraceBankClient::current_endpoint() const {
+  static const std::string kNone;
+  return impl_ ? impl_->Endpoint() : kNone;
+}
+
+int TraceBankClient::failovers() const { return impl_ ? impl_->failovers : 0; }
 
 const ClientOptions& TraceBankClient::options() const {
   static const ClientOptions kNone;
@@ -511,11 +551,11 @@ Result<Reply> TraceBankClient::TypedCall(std::string_view method, const Request&
   Reply reply;
   if (!reply.ParseFromString(bytes)) {
     return Status::Internal(full + ": unparseable " + Reply::descriptor()->full_name() + " from " +
-                            options().endpoint);
+                            current_endpoint());
   }
   if (Status fits = CheckReplyFits(request, reply); !fits.ok()) {
     impl_->last.reply_rejected = true;
-    return Status::Internal(full + " from " + options().endpoint +
+    return Status::Internal(full + " from " + current_endpoint() +
                             ": the reply does not fit the request: " + fits.message());
   }
   return reply;

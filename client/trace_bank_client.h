@@ -24,6 +24,7 @@
 #include <optional>
 #include <string>
 #include <string_view>
+#include <vector>
 
 #include "common/status.h"
 #include "traceflow/v1/envelope.pb.h"
@@ -53,7 +54,19 @@ Result<CurveClientKeys> LoadCurveClientKeys(const std::string& server_public_pat
                                             const std::string& client_public_path = "");
 
 struct ClientOptions {
-  std::string endpoint = "tcp://127.0.0.1:5555";     // the server's address (ZeroMQ syntax)
+  // The server's address (ZeroMQ syntax). It may list replicas, comma-separated
+  // ("tcp://a:5555,tcp://b:5555"): Create moves all but the first into `endpoints`, so every
+  // configuration that names one endpoint (sidecar, policy servers, bridge, Python) takes a
+  // list the same way.
+  std::string endpoint = "tcp://127.0.0.1:5555";
+  // Further replicas of the same store (servers on one PostgreSQL database, docs/operations.md
+  // "A fleet on PostgreSQL"). When the current server is judged gone (no connection, or the
+  // connection was lost, in an attempt that got no reply) the client moves to the next one,
+  // in the order endpoint, endpoints[0], endpoints[1], ... and round again: a retry of an
+  // idempotent call goes there at once, any other call fails UNAVAILABLE and the next call
+  // goes there. A session lives on one server: on another one it is NOT_FOUND and is
+  // reopened (the sidecar resumes its episode, OpenSessionRequest.resume_episode_id).
+  std::vector<std::string> endpoints;
   std::chrono::milliseconds deadline{1000};          // default budget of a call, all attempts included
   int retries = 2;                                   // extra attempts after a timeout (idempotent calls only)
   std::optional<CurveClientKeys> curve;              // none: no encryption (loopback default of the server)
@@ -84,6 +97,11 @@ struct CallInfo {
 
 class TraceBankClient {
  public:
+  // The endpoint calls go to now (endpoint, or one of endpoints after a failover).
+  const std::string& current_endpoint() const;
+  // How many times the client moved to another endpoint.
+  int failovers() const;
+
   // Validates the options (non-empty endpoint, deadline > 0, retries >= 0, Curve keys of
   // 40 Z85 characters) and connects (in the background: an absent server is not an error
   // here). INVALID_ARGUMENT for a malformed endpoint or option.

@@ -9,6 +9,7 @@
 #include <filesystem>
 #include <map>
 #include <memory>
+#include <mutex>
 #include <random>
 #include <string>
 #include <thread>
@@ -415,6 +416,46 @@ TEST(PostgresStoreTest, TwoStoresOnOneDatabaseAreTwoWritersOfOneBank) {
   EXPECT_FALSE(*(*listener)->Wait(std::chrono::milliseconds(300)));
   ASSERT_TRUE(b->PinRound("bank", 3).ok());
   EXPECT_TRUE(*(*listener)->Wait(std::chrono::milliseconds(2000)));
+
+  // Two writers appending the same steps to one episode at once (a robot's retry that
+  // reached two replicas): the episode's row lock orders them; each step is stored once.
+  auto episode = a->CreateEpisode("bank", "pack", 3, 9);
+  ASSERT_TRUE(episode.ok());
+  std::vector<EpisodeSteps> chunks;
+  for (int c = 0; c < 20; ++c) {
+    EpisodeSteps st;
+    st.first_step = 3 * c;
+    st.count = 3;
+    for (int i = 0; i < 3; ++i) {
+      const auto key = UnitVector(rng, kKeyDim);
+      st.keys.insert(st.keys.end(), key.begin(), key.end());
+      for (int d = 0; d < kActionDim; ++d) st.actions.push_back(static_cast<float>(3 * c + i));
+    }
+    chunks.push_back(std::move(st));
+  }
+  std::vector<Status> errors;
+  std::mutex errors_mu;
+  auto writer = [&](TraceStore* store) {
+    for (const EpisodeSteps& st : chunks) {
+      for (;;) {
+        auto n = store->AppendEpisodeSteps(*episode, st);
+        if (n.ok()) break;
+        // The other writer may be one chunk ahead or behind: a gap is retried, nothing else.
+        if (n.status().code() == StatusCode::kFailedPrecondition) continue;
+        std::lock_guard lock(errors_mu);
+        errors.push_back(n.status());
+        return;
+      }
+    }
+  };
+  std::thread w1(writer, a.get()), w2(writer, b.get());
+  w1.join();
+  w2.join();
+  for (const Status& e : errors) ADD_FAILURE() << e.ToString();
+  auto data = a->ReadEpisode(*episode);
+  ASSERT_TRUE(data.ok()) << data.status().ToString();
+  ASSERT_EQ(data->info.length, 60);
+  for (int s = 0; s < 60; ++s) EXPECT_EQ(data->actions[static_cast<std::size_t>(s * kActionDim)], static_cast<float>(s));
 }
 
 TEST(PostgresStoreTest, ARestartedDatabaseLosesAndDuplicatesNothing) {

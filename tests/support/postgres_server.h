@@ -24,9 +24,12 @@ namespace traceflow::testing_support {
 
 class PostgresServer {
  public:
-  // Starts a server; on failure returns null and says why in `error`.
-  static std::unique_ptr<PostgresServer> Start(std::string& error) {
+  // Starts a server; on failure returns null and says why in `error`. fsync off (tests):
+  // the tests crash postgres, never the machine, and a crash keeps what the kernel holds;
+  // benchmarks of write latency ask for fsync on.
+  static std::unique_ptr<PostgresServer> Start(std::string& error, bool fsync = false) {
     std::unique_ptr<PostgresServer> s(new PostgresServer());
+    s->fsync_ = fsync;
     if (!s->Init(error)) return nullptr;
     return s;
   }
@@ -128,11 +131,9 @@ class PostgresServer {
   }
 
   std::string StartCommand() const {
-    // fsync off: the tests crash postgres, never the machine, and a crash keeps what the
-    // kernel holds; the runs are faster on CI's disks.
     return Bin("pg_ctl") + " -D " + dir_ + "/data -l " + dir_ + "/server.log -w -t 30 -o " +
            Quote("-c listen_addresses=127.0.0.1 -p " + std::to_string(port_) + " -k " + dir_ +
-                 " -c fsync=off -c full_page_writes=off -c max_connections=200") +
+                 (fsync_ ? "" : " -c fsync=off -c full_page_writes=off") + " -c max_connections=200") +
            " start";
   }
 
@@ -200,6 +201,7 @@ class PostgresServer {
   std::string dir_;
   int port_ = 0;
   bool running_ = false;
+  bool fsync_ = false;
   int schemas_ = 0;
 };
 

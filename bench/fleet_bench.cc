@@ -1,0 +1,468 @@
+// fleet_bench: TraceFlow on PostgreSQL beside SQLite, and a fleet of server replicas under
+// load with one of them killed. It starts its own PostgreSQL (initdb in a temporary folder,
+// tests/support/postgres_server.h) and its own tracebank-server processes (loopback), and
+// prints, in one run:
+//   1. Retrieve on an engine over SQLite and over PostgreSQL (the same bank, copied), the
+//      queries interleaved so that both see the same machine: p50/p99 µs and the ratio;
+//   2. write latencies on both: RecordSteps-sized appends and one-trace round commits;
+//   3. failover: R replicas on one database, N robots at H Hz (Retrieve in a session,
+//      then RecordSteps of the actions it executed), each robot's client listing the
+//      replicas from its own one on; replica 0 SIGKILLed mid-run. Per robot: the gap
+//      (longest time between two answered queries), the misses and whether they all fell
+//      inside that gap, and afterwards every acknowledged step counted in PostgreSQL.
+// Exit 0 when nothing acknowledged was lost or duplicated and every miss fell in a gap.
+// Bounded: fixed durations, every call has a deadline, children die with this process.
+#include <signal.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <filesystem>
+#include <memory>
+#include <mutex>
+#include <random>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include <spdlog/spdlog.h>
+
+#include "bank/trace_bank.h"
+#include "bank/trace_store.h"
+#include "client/trace_bank_client.h"
+#include "common/process/child_process.h"
+#include "proto/tensor_codec.h"
+#include "tests/support/postgres_server.h"
+#include "traceflow/v1/tracebank.pb.h"
+
+namespace {
+
+using namespace traceflow;
+using Clock = std::chrono::steady_clock;
+using std::chrono::milliseconds;
+
+constexpr int kKeyDim = 64;
+constexpr int kActionDim = 7;
+
+struct Flags {
+  int replicas = 3;
+  int robots = 16;
+  double hz = 10.0;
+  double seconds = 12.0;
+  int queries = 4000;  // part 1: Retrieve calls per engine
+  bool quick = false;
+};
+
+double Percentile(std::vector<double> v, double p) {
+  if (v.empty()) return 0.0;
+  std::sort(v.begin(), v.end());
+  const std::size_t i = std::min(v.size() - 1, static_cast<std::size_t>(p * static_cast<double>(v.size() - 1) + 0.5));
+  return v[i];
+}
+
+std::vector<float> UnitVector(std::mt19937& rng, int dim) {
+  std::normal_distribution<float> n(0.0f, 1.0f);
+  std::vector<float> v(static_cast<std::size_t>(dim));
+  double sq = 0.0;
+  for (float& x : v) {
+    x = n(rng);
+    sq += static_cast<double>(x) * x;
+  }
+  for (float& x : v) x = static_cast<float>(x / std::sqrt(sq));
+  return v;
+}
+
+bank::TraceData Trace(std::mt19937& rng, int length) {
+  bank::TraceData t;
+  t.task = "pack";
+  t.outcome = rng() % 3 == 0 ? bank::Outcome::kFailure : bank::Outcome::kSuccess;
+  t.length = length;
+  std::uniform_real_distribution<float> u(-1.0f, 1.0f);
+  for (int s = 0; s < length; ++s) {
+    const auto k = UnitVector(rng, kKeyDim);
+    t.keys.insert(t.keys.end(), k.begin(), k.end());
+    for (int c = 0; c < kActionDim; ++c) t.actions.push_back(u(rng));
+  }
+  return t;
+}
+
+bank::BankInfo Info() {
+  bank::BankInfo b;
+  b.name = "fleet";
+  b.key_dim = kKeyDim;
+  b.action_dim = kActionDim;
+  b.anchor_stride = 5;
+  return b;
+}
+
+int Fail(const std::string& what) {
+  std::fprintf(stderr, "fleet_bench: %s\n", what.c_str());
+  return 1;
+}
+
+// ---- 1 and 2: the engines side by side --------------------------------------------------
+
+int EnginesSideBySide(testing_support::PostgresServer& pg, const std::string& dir, const Flags& f) {
+  const std::string file = dir + "/engine.db";
+  const std::string url = pg.FreshStoreUrl();
+  std::mt19937 rng(1);
+  {
+    auto sqlite = bank::TraceStore::Open(file);
+    if (!sqlite.ok()) return Fail(sqlite.status().ToString());
+    if (auto s = (*sqlite)->CreateBank(Info()); !s.ok()) return Fail(s.ToString());
+    std::vector<bank::TraceData> traces;
+    for (int i = 0; i < (f.quick ? 40 : 200); ++i) traces.push_back(Trace(rng, 100));
+    if (auto s = (*sqlite)->ImportTraces("fleet", traces); !s.ok()) return Fail(s.status().ToString());
+    auto store = bank::TraceStore::Open(url);
+    if (!store.ok()) return Fail(store.status().ToString());
+    if (auto s = (*sqlite)->CopyTo(**store); !s.ok()) return Fail(s.status().ToString());
+  }
+  bank::TraceBankOptions o;
+  o.warm_trace_cache = true;
+  auto a = bank::TraceBank::Open(file, o);
+  auto b = bank::TraceBank::Open(url, o);
+  if (!a.ok() || !b.ok()) return Fail("opening the engines");
+  std::this_thread::sleep_for(milliseconds(500));  // let both warm their trace caches
+  std::vector<double> lat[2];
+  constexpr int kSessions = 16;
+  std::vector<std::uint64_t> sessions[2];
+  bank::TraceBank* engines[2] = {a->get(), b->get()};
+  for (int e = 0; e < 2; ++e) {
+    for (int s = 0; s < kSessions; ++s) sessions[e].push_back(engines[e]->OpenSession("fleet", "pack")->session_id);
+  }
+  for (int q = 0; q < f.queries; ++q) {
+    bank::RetrieveRequest r;
+    r.bank = "fleet";
+    r.token = UnitVector(rng, kKeyDim);
+    r.n_exec = 5;
+    r.horizon = 10;
+    for (int k = 0; k < 2; ++k) {
+      const int e = (q + k) % 2;  // alternate which engine goes first
+      r.session_id = sessions[e][static_cast<std::size_t>(q % kSessions)];
+      const auto t0 = Clock::now();
+      auto res = engines[e]->Retrieve(r);
+      lat[e].push_back(std::chrono::duration<double, std::micro>(Clock::now() - t0).count());
+      if (!res.ok()) return Fail(res.status().ToString());
+    }
+  }
+  std::printf("1. Retrieve, %d queries each (16 sessions, K+16/K-8, H 10, %d-D keys), interleaved:\n", f.queries,
+              kKeyDim);
+  std::printf("   %-10s p50 %7.1f us  p99 %7.1f us\n", "SQLite", Percentile(lat[0], 0.5), Percentile(lat[0], 0.99));
+  std::printf("   %-10s p50 %7.1f us  p99 %7.1f us\n", "PostgreSQL", Percentile(lat[1], 0.5), Percentile(lat[1], 0.99));
+  std::printf("   ratio PostgreSQL / SQLite: p50 %.3f, p99 %.3f\n", Percentile(lat[1], 0.5) / Percentile(lat[0], 0.5),
+              Percentile(lat[1], 0.99) / Percentile(lat[0], 0.99));
+
+  // 2. Writes: appends of 5 steps (a RecordSteps) and one-trace round commits.
+  std::vector<double> append[2], commit[2];
+  std::int64_t episode[2];
+  for (int e = 0; e < 2; ++e) {
+    auto s = engines[e]->OpenSession("fleet", "pack", bank::SessionOptions{true, {}, 0});
+    if (!s.ok()) return Fail(s.status().ToString());
+    episode[e] = s->episode_id;
+  }
+  const int appends = f.quick ? 100 : 400;
+  for (int i = 0; i < appends; ++i) {
+    bank::RecordRequest rec;
+    rec.first_step = 5 * i;
+    rec.keys = UnitVector(rng, kKeyDim);
+    rec.actions.assign(5 * kActionDim, 0.5f);
+    for (int k = 0; k < 2; ++k) {
+      const int e = (i + k) % 2;
+      rec.episode_id = episode[e];
+      const auto t0 = Clock::now();
+      auto n = engines[e]->RecordSteps(rec);
+      append[e].push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
+      if (!n.ok()) return Fail(n.status().ToString());
+    }
+  }
+  for (int i = 0; i < (f.quick ? 10 : 30); ++i) {
+    bank::TraceData t = Trace(rng, 60);
+    t.progress.resize(60);
+    for (int s = 0; s < 60; ++s) t.progress[static_cast<std::size_t>(s)] = static_cast<float>(s) / 59.0f;
+    for (int k = 0; k < 2; ++k) {
+      const int e = (i + k) % 2;
+      const auto t0 = Clock::now();
+      auto r = engines[e]->CommitRound("fleet", {t});
+      commit[e].push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
+      if (!r.ok()) return Fail(r.status().ToString());
+    }
+  }
+  std::printf("2. Writes (durable when they return: SQLite synchronous=full, PostgreSQL synchronous_commit=on, "
+              "both fsync on the same disk):\n");
+  const char* names[2] = {"SQLite", "PostgreSQL"};
+  for (int e = 0; e < 2; ++e) {
+    std::printf("   %-10s RecordSteps (5 steps) p50 %6.2f ms p99 %6.2f ms; CommitRound (60 steps) p50 %6.2f ms p99 %6.2f ms\n",
+                names[e], Percentile(append[e], 0.5), Percentile(append[e], 0.99), Percentile(commit[e], 0.5),
+                Percentile(commit[e], 0.99));
+  }
+  return 0;
+}
+
+// ---- 3: failover under load ----------------------------------------------------------------
+
+struct Robot {
+  std::int64_t episode = 0;
+  std::int64_t acked = 0;          // steps the bank acknowledged
+  int queries = 0, answered = 0, misses = 0, resumes = 0;
+  double gap_ms = 0.0;             // longest time between two answered queries
+  Clock::time_point gap_from{}, gap_to{};
+  std::vector<Clock::time_point> miss_at;
+  std::string error;
+};
+
+int Failover(testing_support::PostgresServer& pg, const std::string& dir, const Flags& f) {
+  const std::string url = pg.FreshStoreUrl();
+  std::vector<std::unique_ptr<process::ChildProcess>> servers;
+  std::vector<std::string> endpoints;
+  for (int i = 0; i < f.replicas; ++i) {
+    const std::string sub = dir + "/replica" + std::to_string(i);
+    std::filesystem::create_directories(sub);
+    auto child = std::make_unique<process::ChildProcess>();
+    process::SpawnOptions so;
+    so.argv = {TRACEFLOW_SERVER_BINARY, "--store", url, "--bind", "tcp://127.0.0.1:*", "--endpoint-file",
+               sub + "/endpoint", "--threads", "4", "--store-sync-ms", "1000", "--log-level", "warn"};
+    so.log_path = sub + "/server.log";
+    if (auto s = child->Start(so); !s.ok()) return Fail(s.ToString());
+    auto ep = process::WaitForLine(*child, sub + "/endpoint", std::chrono::seconds(30));
+    if (!ep.ok()) return Fail("replica " + std::to_string(i) + ": " + ep.status().ToString());
+    endpoints.push_back(*ep);
+    servers.push_back(std::move(child));
+  }
+  auto admin_options = client::ClientOptions{};
+  admin_options.endpoint = endpoints[1 % endpoints.size()];
+  admin_options.deadline = milliseconds(30000);
+  auto admin = client::TraceBankClient::Create(admin_options);
+  if (!admin.ok()) return Fail(admin.status().ToString());
+  {
+    v1::CreateBankRequest c;
+    c.set_name("fleet");
+    c.set_key_dim(kKeyDim);
+    c.set_action_dim(kActionDim);
+    if (auto r = admin->CreateBank(c); !r.ok()) return Fail(r.status().ToString());
+    std::mt19937 rng(2);
+    v1::ImportTracesRequest imp;
+    imp.set_bank("fleet");
+    for (int i = 0; i < 60; ++i) {
+      const bank::TraceData t = Trace(rng, 80);
+      v1::Trace* p = imp.add_traces();
+      p->set_task(t.task);
+      p->set_success(t.outcome == bank::Outcome::kSuccess);
+      proto::EncodeTensor(t.keys, {t.length, kKeyDim}, p->mutable_keys());
+      proto::EncodeTensor(t.actions, {t.length, kActionDim}, p->mutable_actions());
+    }
+    if (auto r = admin->ImportTraces(imp); !r.ok()) return Fail(r.status().ToString());
+  }
+  std::this_thread::sleep_for(milliseconds(1500));  // every replica has synced the bank
+
+  std::vector<Robot> robots(static_cast<std::size_t>(f.robots));
+  const auto start = Clock::now();
+  const auto stop_at = start + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(f.seconds));
+  const auto kill_at = start + (stop_at - start) / 2;
+  const auto period = std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(1.0 / f.hz));
+  std::atomic<bool> go{true};
+  std::vector<std::thread> threads;
+  for (int i = 0; i < f.robots; ++i) {
+    threads.emplace_back([&, i] {
+      Robot& me = robots[static_cast<std::size_t>(i)];
+      client::ClientOptions o;
+      const std::size_t first = static_cast<std::size_t>(i) % endpoints.size();
+      o.endpoint = endpoints[first];
+      for (std::size_t k = 1; k < endpoints.size(); ++k) o.endpoints.push_back(endpoints[(first + k) % endpoints.size()]);
+      o.heartbeat_interval = milliseconds(100);
+      auto c = client::TraceBankClient::Create(o);
+      if (!c.ok()) {
+        me.error = c.status().ToString();
+        return;
+      }
+      std::mt19937 rng(100 + static_cast<unsigned>(i));
+      std::uint64_t session = 0;
+      auto open = [&]() {
+        v1::OpenSessionRequest req;
+        req.set_bank("fleet");
+        req.set_task("pack");
+        if (me.episode == 0) {
+          req.set_record(true);
+        } else {
+          req.set_resume_episode_id(me.episode);
+        }
+        auto r = c->OpenSession(req, client::CallOptions{milliseconds(200), 1});
+        if (!r.ok()) return false;
+        session = r->session_id();
+        if (me.episode == 0) {
+          me.episode = r->episode_id();
+        } else {
+          ++me.resumes;
+        }
+        return true;
+      };
+      Clock::time_point last_ok = Clock::now();
+      auto next = Clock::now();
+      while (go && Clock::now() < stop_at) {
+        std::this_thread::sleep_until(next);
+        next += period;
+        ++me.queries;
+        bool ok = session != 0 || open();
+        if (ok) {
+          v1::RetrieveRequest q;
+          q.set_bank("fleet");
+          q.set_session_id(session);
+          const auto token = UnitVector(rng, kKeyDim);
+          proto::EncodeTensor(token, {kKeyDim}, q.mutable_token());
+          q.set_n_exec(me.acked == 0 ? 0 : 5);
+          q.set_k_pos(16);
+          q.set_k_neg(8);
+          q.set_horizon(10);
+          q.set_scope(v1::SCOPE_SAME_TASK);
+          auto r = c->Retrieve(q, client::CallOptions{milliseconds(100), 0});
+          if (!r.ok() && r.status().code() == StatusCode::kNotFound) {
+            session = 0;  // another replica: reopen (resume) and ask again
+            ok = open();
+            if (ok) {
+              q.set_session_id(session);
+              r = c->Retrieve(q, client::CallOptions{milliseconds(100), 0});
+            }
+          }
+          ok = ok && r.ok();
+          if (ok) {
+            v1::RecordStepsRequest rec;
+            rec.set_episode_id(me.episode);
+            rec.set_first_step(me.acked);
+            std::vector<float> actions;
+            for (int s = 0; s < 5; ++s) {
+              for (int d = 0; d < kActionDim; ++d) actions.push_back(static_cast<float>(me.acked + s));
+            }
+            proto::EncodeTensor(actions, {5, kActionDim}, rec.mutable_actions());
+            proto::EncodeTensor(token, {1, kKeyDim}, rec.mutable_keys());
+            auto w = c->RecordSteps(rec, client::CallOptions{milliseconds(200), 1});
+            if (w.ok()) me.acked = w->length();
+          }
+        }
+        const auto now = Clock::now();
+        if (ok) {
+          ++me.answered;
+          const double gap = std::chrono::duration<double, std::milli>(now - last_ok).count();
+          if (gap > me.gap_ms) {
+            me.gap_ms = gap;
+            me.gap_from = last_ok;
+            me.gap_to = now;
+          }
+          last_ok = now;
+        } else {
+          ++me.misses;
+          me.miss_at.push_back(now);
+        }
+      }
+      // Label the episode with what the robot executed (every acknowledged step).
+      v1::FinishEpisodeRequest fin;
+      fin.set_episode_id(me.episode);
+      fin.set_success(true);
+      fin.set_executed_steps(me.acked);
+      for (int attempt = 0; attempt < 5; ++attempt) {
+        if (c->FinishEpisode(fin, client::CallOptions{milliseconds(1000), 0}).ok()) break;
+      }
+    });
+  }
+  std::this_thread::sleep_until(kill_at);
+  servers[0]->Kill();
+  const auto killed = Clock::now();
+  for (auto& t : threads) t.join();
+  for (const Robot& r : robots) {
+    if (!r.error.empty()) return Fail("robot: " + r.error);
+  }
+
+  // Against the database: every acknowledged step there, once, in order.
+  auto store = bank::TraceStore::Open(url);
+  if (!store.ok()) return Fail(store.status().ToString());
+  std::int64_t acked_total = 0, stored_total = 0, lost = 0, wrong = 0, outside = 0;
+  std::vector<double> gaps_moved, gaps_stayed;
+  for (std::size_t i = 0; i < robots.size(); ++i) {
+    const Robot& r = robots[i];
+    acked_total += r.acked;
+    auto data = (*store)->ReadEpisode(r.episode);
+    if (!data.ok()) return Fail(data.status().ToString());
+    const std::int64_t n = data->info.length;
+    stored_total += n;
+    if (n < r.acked) lost += r.acked - n;
+    for (std::int64_t s = 0; s < n; ++s) {
+      if (data->actions[static_cast<std::size_t>(s * kActionDim)] != static_cast<float>(s)) ++wrong;
+    }
+    for (const auto& m : r.miss_at) {
+      if (m < r.gap_from || m > r.gap_to) ++outside;
+    }
+    (i % endpoints.size() == 0 ? gaps_moved : gaps_stayed).push_back(r.gap_ms);
+  }
+  int resumed = 0, misses = 0, queries = 0;
+  for (const Robot& r : robots) {
+    resumed += r.resumes;
+    misses += r.misses;
+    queries += r.queries;
+  }
+  std::printf("3. Failover: %d replicas on one PostgreSQL, %d robots at %.0f Hz for %.0f s; replica 0 SIGKILLed at %.1f s\n",
+              f.replicas, f.robots, f.hz, f.seconds, std::chrono::duration<double>(killed - start).count());
+  std::printf("   robots on the killed replica (%zu): gap p50 %.0f ms, p99 %.0f ms, max %.0f ms; %d resumed their episode\n",
+              gaps_moved.size(), Percentile(gaps_moved, 0.5), Percentile(gaps_moved, 0.99),
+              gaps_moved.empty() ? 0.0 : *std::max_element(gaps_moved.begin(), gaps_moved.end()), resumed);
+  std::printf("   robots on the others (%zu): longest gap p50 %.0f ms, max %.0f ms\n", gaps_stayed.size(),
+              Percentile(gaps_stayed, 0.5),
+              gaps_stayed.empty() ? 0.0 : *std::max_element(gaps_stayed.begin(), gaps_stayed.end()));
+  std::printf("   queries %d, missed %d (outside each robot's gap: %lld)\n", queries, misses,
+              static_cast<long long>(outside));
+  std::printf("   steps acknowledged %lld, in PostgreSQL %lld: lost %lld, out of order or duplicated %lld\n",
+              static_cast<long long>(acked_total), static_cast<long long>(stored_total), static_cast<long long>(lost),
+              static_cast<long long>(wrong));
+  const bool pass = lost == 0 && wrong == 0 && outside == 0 && stored_total == acked_total;
+  std::printf("   %s\n", pass ? "PASS: nothing acknowledged lost or duplicated; every miss in the failover gap"
+                              : "FAIL");
+  for (auto& s : servers) s->Kill();
+  return pass ? 0 : 1;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  Flags f;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    auto value = [&]() -> std::string {
+      if (i + 1 >= argc) {
+        std::fprintf(stderr, "fleet_bench: %s needs a value\n", a.c_str());
+        std::exit(2);
+      }
+      return argv[++i];
+    };
+    if (a == "--replicas") f.replicas = std::stoi(value());
+    else if (a == "--robots") f.robots = std::stoi(value());
+    else if (a == "--hz") f.hz = std::stod(value());
+    else if (a == "--seconds") f.seconds = std::stod(value());
+    else if (a == "--queries") f.queries = std::stoi(value());
+    else if (a == "--quick") {
+      f.quick = true;
+      f.robots = 6;
+      f.seconds = 6;
+      f.queries = 600;
+    } else if (a == "-h" || a == "--help") {
+      std::printf("fleet_bench [--replicas 3] [--robots 16] [--hz 10] [--seconds 12] [--queries 4000] [--quick]\n"
+                  "PostgreSQL beside SQLite (Retrieve, writes) and failover of a fleet of replicas under load.\n"
+                  "Starts its own PostgreSQL (postgresql-15) and tracebank-server processes on loopback.\n");
+      return 0;
+    } else {
+      std::fprintf(stderr, "fleet_bench: unknown argument %s (see --help)\n", a.c_str());
+      return 2;
+    }
+  }
+  spdlog::set_level(spdlog::level::warn);  // the engines' load lines are not the bench's output
+  if (f.replicas < 2 || f.robots < 1 || f.hz <= 0 || f.seconds < 2) return Fail("need >= 2 replicas, >= 1 robot, Hz > 0, >= 2 s");
+  std::string error;
+  auto pg = testing_support::PostgresServer::Start(error, /*fsync=*/true);
+  if (pg == nullptr) return Fail(error);
+  std::string dir = (std::filesystem::temp_directory_path() / "traceflow-fleet-XXXXXX").string();
+  if (::mkdtemp(dir.data()) == nullptr) return Fail("cannot make a temp folder");
+  int rc = EnginesSideBySide(*pg, dir, f);
+  if (rc == 0) rc = Failover(*pg, dir, f);
+  std::error_code ec;
+  std::filesystem::remove_all(dir, ec);
+  return rc;
+}
