@@ -242,3 +242,182 @@ def test_float32_precision_is_within_the_documented_bound(L):
     g = TorchGuidance(config, **kw)(torch.from_numpy(a), 0.9, torch.from_numpy(v))
     assert g.dtype == torch.float32  # returned in A_t's dtype
     assert np.abs(g.numpy() - ref).max() / scale <= 1e-6
+
+
+# ---- The fused formulation (issue 28): cases the random set does not stress.
+
+def _field_pair(config, h, d, dr, success, sims, failure, **torch_kw):
+    cpp = traceflow.GuidanceField(config, traceflow.ChunkShape(h, d, dr), success_windows=success,
+                                  success_similarities=sims, failure_windows=failure)
+    fused = TorchGuidance(config, success_windows=success, success_similarities=sims, failure_windows=failure,
+                          robot_dim=dr, **torch_kw)
+    return cpp, fused
+
+
+@pytest.mark.parametrize("k_pos,k_neg", [(64, 1), (1, 40), (37, 23), (1, 0), (0, 1), (64, 32)])
+def test_fused_many_windows_and_unequal_sets_match_the_cpp_field(k_pos, k_neg):
+    """Success and failure stacks of very different sizes (the fused path stacks each outcome
+    separately; a mix-up of the two would show here), pi0's shape with padded columns."""
+    rng = np.random.default_rng(k_pos * 100 + k_neg)
+    h, d, dr = 50, 32, 14
+    base = rng.normal(size=(h, d)).astype(np.float32)
+    spread = 0.5 * 0.3 / np.sqrt(h * dr)
+    success = (base + spread * rng.normal(size=(k_pos, h, d))).astype(np.float32)
+    failure = (base + spread * rng.normal(size=(k_neg, h, d))).astype(np.float32)
+    sims = rng.uniform(0.2, 1.0, k_pos).astype(np.float32)
+    for mode in ("bounded", "direct"):
+        config = GuidanceConfig(mode=mode, lambda_max=0.8, beta_neg=0.4)
+        cpp, fused = _field_pair(config, h, d, dr, success, sims, failure)
+        for _ in range(3):
+            a = (base + spread * rng.normal(size=(h, d))).astype(np.float32)
+            v = (rng.uniform(0.01, 10.0) * rng.normal(size=(h, d))).astype(np.float32)
+            g_cpp, record = cpp.guidance_record(a, 0.8, v)
+            g = fused(torch.from_numpy(a), 0.8, torch.from_numpy(v)).numpy()
+            assert record["g_norm"] > 0
+            _assert_close(g, g_cpp, f"K+={k_pos} K-={k_neg} {mode}")
+            assert np.all(g[:, dr:] == 0.0)
+
+
+@pytest.mark.parametrize("which", ["cap_pos", "cap_neg", "cap_total", "none"])
+def test_fused_caps_bind_as_the_cpp_field_says(which):
+    """Each cap alone binding (checked on the C++ record), then the fused g equal to the field's."""
+    rng = np.random.default_rng(7)
+    h, d = 10, 8
+    base = rng.normal(size=(h, d)).astype(np.float32)
+    success = (base + 0.3 * rng.normal(size=(6, h, d))).astype(np.float32)
+    failure = (base + 0.3 * rng.normal(size=(5, h, d))).astype(np.float32)
+    sims = rng.uniform(0.2, 1.0, 6).astype(np.float32)
+    a = (base + 0.3 * rng.normal(size=(h, d))).astype(np.float32)
+    v = rng.normal(size=(h, d)).astype(np.float32)
+    caps = {"cap_pos": dict(c_pos=1e-3, c_neg=1e3, c_total=1e3), "cap_neg": dict(c_pos=1e3, c_neg=1e-3, c_total=1e3),
+            "cap_total": dict(c_pos=1e3, c_neg=1e3, c_total=1e-3), "none": dict(c_pos=1e3, c_neg=1e3, c_total=1e3)}
+    config = GuidanceConfig(lambda_max=1.0, beta_neg=0.5, **caps[which])
+    cpp, fused = _field_pair(config, h, d, d, success, sims, failure)
+    g_cpp, record = cpp.guidance_record(a, 0.9, v)
+    assert {k for k in ("cap_pos", "cap_neg", "cap_total") if record[k]} == ({which} - {"none"})
+    g = fused(torch.from_numpy(a), 0.9, torch.from_numpy(v)).numpy()
+    _assert_close(g, g_cpp, which)
+    if which == "cap_total":  # the capped norm is c_total·‖v‖ itself
+        assert np.linalg.norm(g) == pytest.approx(1e-3 * np.linalg.norm(v), rel=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["bounded", "direct"])
+def test_fused_batch_rows_with_their_own_times_match_one_row_at_a_time(mode):
+    """B = 5 rows, each with its own A_t, v and t (a B-vector: the tensor-λ path), two of them
+    at or below t_cut: each row equals the C++ field on that row, those two exactly zero."""
+    rng = np.random.default_rng(11)
+    h, d, dr = 50, 32, 14
+    base = rng.normal(size=(h, d)).astype(np.float32)
+    success = (base + 0.01 * rng.normal(size=(16, h, d))).astype(np.float32)
+    failure = (base + 0.01 * rng.normal(size=(8, h, d))).astype(np.float32)
+    sims = rng.uniform(0.2, 1.0, 16).astype(np.float32)
+    config = GuidanceConfig(mode=mode)
+    cpp, fused = _field_pair(config, h, d, dr, success, sims, failure)
+    times = np.array([1.0, 0.3, 0.75, 0.1, 0.5], np.float32)
+    a = (base + 0.01 * rng.normal(size=(5, h, d))).astype(np.float32)
+    v = (rng.uniform(0.01, 5.0, size=(5, 1, 1)) * rng.normal(size=(5, h, d))).astype(np.float32)
+    g = fused(torch.from_numpy(a), torch.from_numpy(times), torch.from_numpy(v)).numpy()
+    for i, t in enumerate(times):
+        g_cpp, _ = cpp.guidance_record(a[i], float(t), v[i])
+        _assert_close(g[i], g_cpp, f"row {i}, t={t}")
+        if config.lam(float(t)) == 0.0:  # the C++ Lambda: float32 0.3 is at t_cut
+            assert np.all(g[i] == 0.0)
+        else:
+            assert np.abs(g[i]).max() > 0
+    assert sum(config.lam(float(t)) == 0.0 for t in times) == 2
+
+
+@pytest.mark.parametrize("index", range(0, 400, 7))
+def test_fused_float64_inputs_and_float32_working_dtype(index):
+    """float64 A_t and v come back float64 and equal the field; dtype=torch.float32 (the
+    working dtype of devices without float64) agrees with it to float32's precision on the
+    comparison cases where the logits are small enough for float32 (L <= 1e3)."""
+    c = CASES[index]
+    g_cpp, _ = _cpp(c)
+    a64, v64 = torch.from_numpy(c["a_t"]).double(), torch.from_numpy(c["v"]).double()
+    g64 = TorchGuidance(c["config"], **_kwargs(c))(a64, c["t"], v64)
+    assert g64.dtype == torch.float64
+    _assert_close(g64.numpy(), g_cpp, "float64 in")
+    g32 = TorchGuidance(c["config"], dtype=torch.float32, **_kwargs(c))(torch.from_numpy(c["a_t"]), c["t"],
+                                                                         torch.from_numpy(c["v"]))
+    assert g32.dtype == torch.float32
+    scale = float(np.abs(g_cpp).max())
+    if scale == 0.0:
+        assert torch.all(g32 == 0.0)
+    else:
+        assert float(np.abs(g32.numpy() - g_cpp).max()) <= 1e-3 * scale
+
+
+def test_fused_drops_a_failure_set_with_zero_weight_and_still_checks_it():
+    """β− = 0: g− is exactly zero, so the fused path leaves the failure stack out; g equals
+    the field's, and a failure-only field with β− = 0 is exactly zero (A_t still checked)."""
+    rng = np.random.default_rng(5)
+    h, d = 4, 3
+    w = rng.normal(size=(3, h, d)).astype(np.float32)
+    a, v = rng.normal(size=(h, d)).astype(np.float32), rng.normal(size=(h, d)).astype(np.float32)
+    config = GuidanceConfig(beta_neg=0.0, lambda_max=1.0)
+    cpp, fused = _field_pair(config, h, d, d, w, [0.9, 0.5, 0.1], w[:2] + 0.1)
+    _assert_close(fused(torch.from_numpy(a), 0.9, torch.from_numpy(v)).numpy(), cpp.guidance_record(a, 0.9, v)[0],
+                  "beta 0")
+    only_failures = TorchGuidance(config, failure_windows=w)
+    assert torch.all(only_failures(torch.from_numpy(a), 0.9, torch.from_numpy(v)) == 0.0)
+    bad = a.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(traceflow.TraceFlowError):
+        only_failures(torch.from_numpy(bad), 0.9, torch.from_numpy(v))
+
+
+class _Dispatched(torch.utils._python_dispatch.TorchDispatchMode):
+    """The aten operations a call dispatches: kernels (views and host reads left out) and host reads."""
+
+    def __init__(self):
+        super().__init__()
+        self.kernels, self.host_reads = [], 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = func.overloadpacket.__name__
+        view = any(r.alias_info is not None and not r.alias_info.is_write for r in func._schema.returns)
+        if name == "_local_scalar_dense":
+            self.host_reads += 1
+        elif not view and not name.startswith("empty"):
+            self.kernels.append(name)
+        return func(*args, **(kwargs or {}))
+
+
+# The kernels per step docs/python.md and traceflow/torch.py state: two outcomes, CPU.
+KERNELS_PER_STEP = {("bounded", False): 32, ("bounded", True): 33, ("direct", False): 21, ("direct", True): 22}
+
+
+@pytest.mark.parametrize("mode,padded", sorted(KERNELS_PER_STEP))
+def test_fused_step_dispatches_the_documented_number_of_kernels(mode, padded):
+    """The count the docs state, per step at pi0's shape with both outcomes (a change to the
+    expression that adds or removes an operation must update the docs); no Python loop over
+    windows: the count does not grow with K."""
+    rng = np.random.default_rng(1)
+    h, d = 50, 32
+    dr = 14 if padded else d
+    counts = []
+    for k in (2, 16, 48):
+        w = rng.normal(size=(k, h, d)).astype(np.float32)
+        field = TorchGuidance(GuidanceConfig(mode=mode), success_windows=w, success_similarities=rng.uniform(size=k),
+                              failure_windows=w[: k // 2] + 0.1, robot_dim=dr)
+        x, v = torch.randn(1, h, d), torch.randn(1, h, d)
+        with _Dispatched() as seen:
+            field(x, 0.9, v)
+        counts.append(len(seen.kernels))
+        assert seen.host_reads == 4  # the CPU value checks: min and max of A_t and of v
+    assert counts == [KERNELS_PER_STEP[(mode, padded)]] * 3, seen.kernels
+
+
+def test_fused_device_step_reads_nothing_back():
+    """On a device (meta stands in) with a device tensor t the step dispatches no host read,
+    and the documented kernels (the value checks and λ on the device too)."""
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=(4, 10, 8)).astype(np.float32)
+    field = TorchGuidance(GuidanceConfig(), success_windows=w, success_similarities=rng.uniform(size=4),
+                          failure_windows=w[:2], device="meta")
+    for t, kernels in ((torch.full((2,), 0.9, device="meta"), 45), (0.9, 38)):
+        with _Dispatched() as seen:
+            g = field(torch.empty(2, 10, 8, device="meta"), t, torch.empty(2, 10, 8, device="meta"))
+        assert g.shape == (2, 10, 8) and seen.host_reads == 0
+        assert len(seen.kernels) == kernels, seen.kernels

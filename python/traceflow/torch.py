@@ -13,6 +13,34 @@ bounded mode, none in direct mode), written for a policy's own Euler loop:
   every term exactly zero (no host sync to decide);
 - only the first robot_dim columns are guided; padded columns are exactly zero.
 
+The fused formulation (issue 28; docs/python.md, "Guidance on the policy's tensors"). At
+construction each outcome's windows are stacked into one tensor of their active blocks,
+W+ (K+ × N) and W− (K− × N), N = H·d_robot, centred on the mean c of all windows, with
+everything that does not depend on A_t precomputed: the logit offsets
+b_i = log w_i − ‖W_i − c‖²/(2σ²) (log prior: log softmax(temperature·a) or log 1/K−) and the
+per-outcome coefficients (−1/σ+², β−/σ−²) and caps. A step is then one batched expression,
+the same on every device, with no Python loop over windows, steps or batch rows:
+
+    a  = A_t[..., :d_robot] − c                                   B × N
+    r  = softmax(b + (W·a)/σ², over the window axis)              B × K   (per outcome)
+    u  = r W − a                                                  B × N   (per outcome: Σ r_i A_i − A_t)
+    f  = coef · min(λ, cap'‖v‖/‖u‖)   (bounded; direct: coef · λ)   B × 2
+    g  = Σ f u,  then  g · min(1, c_total‖v‖/‖g‖)  (bounded)      B × N
+
+(the ‖a‖² of ‖W_i − a‖² is the same for every window and cancels in the softmax; the
+per-outcome cap min(1, c‖v‖/‖λ coef u‖) times λ is min(λ, c‖v‖/(|coef|‖u‖)); a zero norm
+never divides: norms are clamped at the dtype's smallest normal, which leaves a zero term
+zero). Kernels per step (torch operations that compute; views and host reads not counted),
+with both outcomes, counted with TorchDispatchMode (tests/test_guidance.py pins them; the
+count does not grow with K): on the CPU 32 in bounded mode (33 when d_robot < d: the zero
+padding), 21 in direct mode (22), of which 2 are the value checks (plus their 4 host reads);
+on an accelerator, where those checks run on the device instead, 38 (bounded, Python-number
+t) or 45 (bounded, device tensor t: λ and t's check on the device too), and no host read.
+On a CPU each is a few µs of dispatch, so that count, not arithmetic, is most of the cost
+(docs/python.md, "Benchmark"). `compile=True` wraps the expression in torch.compile where
+torch has it (torch >= 2.0; TORCH_COMPILE says whether it does): optional,
+never required (Debian's torch 1.13 has none, and then it runs eagerly).
+
 This module imports torch; the rest of the package (the bank client, numpy guidance) does
 not, so client-only users never need it.
 
@@ -43,9 +71,12 @@ from traceflow.errors import InvalidArgumentError
 from traceflow.guidance import MAX_MAGNITUDE, GuidanceConfig, _as_windows, _common_shape, _success_log_prior, \
     guidance_config_from
 
-__all__ = ["TorchGuidance"]
+__all__ = ["TorchGuidance", "TORCH_COMPILE"]
 
 TimeLike = Union[float, torch.Tensor]
+
+# Whether this torch has torch.compile (2.0 and later); TorchGuidance(compile=True) uses it then.
+TORCH_COMPILE = callable(getattr(torch, "compile", None))
 
 
 def _active(windows: np.ndarray, robot_dim: int) -> np.ndarray:
@@ -53,12 +84,26 @@ def _active(windows: np.ndarray, robot_dim: int) -> np.ndarray:
     return windows[:, :, :robot_dim].reshape(windows.shape[0], windows.shape[1] * robot_dim).astype(np.float64)
 
 
-def _cap(x: torch.Tensor, limit: torch.Tensor) -> torch.Tensor:
-    """x · min(1, limit/‖x‖) per batch row; a zero norm never divides."""
-    norm = torch.linalg.vector_norm(x, dim=-1, keepdim=True)
-    scale = torch.where((norm > limit) & (norm > 0), limit / norm.clamp_min(torch.finfo(x.dtype).tiny),
-                        torch.ones_like(norm))
-    return x * scale
+def _fused_step(a: torch.Tensor, v: Optional[torch.Tensor], lam: Union[float, torch.Tensor], sets: tuple,
+                coef: torch.Tensor, cap_scale: torch.Tensor, bounded: bool, tiny: float) -> torch.Tensor:
+    """The field's step on the centred active block a = A_t[..., :d_robot] − c (B × N, the
+    working dtype): v is B × H × d_robot (v's active block, any float dtype; unused in direct
+    mode), lam a number or a B × 1 tensor; sets: per outcome present (W: K × N centred
+    windows, b: K logit offsets, 1/σ²). Returns g, B × N in the working dtype."""
+    us = []
+    for w, b, inv_var in sets:  # the outcomes present (at most two), each one batched expression
+        r = torch.softmax(torch.add(b, (w * a[:, None, :]).sum(-1), alpha=inv_var), dim=-1)   # B × K
+        us.append((r[:, :, None] * w).sum(1))                                                   # B × N: Σ r_i (A_i − c)
+    u = torch.stack(us, 1) - a[:, None, :]                                                       # B × Y × N: Σ r_i A_i − A_t
+    if not bounded:
+        return ((coef * lam)[..., None] * u).sum(1)
+    v_norm = torch.linalg.vector_norm(v, dim=(-2, -1), dtype=a.dtype).unsqueeze(-1)             # B × 1
+    limits = v_norm * cap_scale                                                                  # B × (Y + 1)
+    ratio = limits[:, :-1] / torch.linalg.vector_norm(u, dim=-1).clamp_min(tiny)
+    f = (ratio.clamp_max(lam) if not isinstance(lam, torch.Tensor) else torch.minimum(ratio, lam)) * coef
+    g = (f[:, :, None] * u).sum(1)                                                               # B × N
+    total = (limits[:, -1:] / torch.linalg.vector_norm(g, dim=-1, keepdim=True).clamp_min(tiny)).clamp_max(1.0)
+    return g * total
 
 
 class TorchGuidance:
@@ -71,13 +116,15 @@ class TorchGuidance:
     (the default) is float64 where the device has it (CPU, CUDA): the logits, their
     log-sum-exp and the score then carry no float32 rounding, and g is returned in A_t's
     dtype (docs/guidance.md, "Precision"); float32 elsewhere (e.g. MPS), or when asked.
-    Call it as g = guidance(x_t, t, v).
+    compile: run the step through torch.compile where torch has it (TORCH_COMPILE; else
+    eagerly, `compiled` says which). Call it as g = guidance(x_t, t, v).
     """
 
     def __init__(self, config: Optional[GuidanceConfig] = None, *,
                  success_windows=None, success_similarities=None, success_log_prior=None,
                  failure_windows=None, horizon: Optional[int] = None, dim: Optional[int] = None,
-                 robot_dim: Optional[int] = None, device=None, dtype: Optional[torch.dtype] = None):
+                 robot_dim: Optional[int] = None, device=None, dtype: Optional[torch.dtype] = None,
+                 compile: bool = False):
         self.config = guidance_config_from(config if config is not None else GuidanceConfig())
         pos, neg = _as_windows(_to_numpy(success_windows)), _as_windows(_to_numpy(failure_windows))
         self.horizon, self.dim = _common_shape(pos, neg, horizon, dim)
@@ -100,20 +147,36 @@ class TorchGuidance:
         log_prior = _success_log_prior(pos.shape[0], _to_numpy(success_similarities),
                                        _to_numpy(success_log_prior), self.config.temperature)
         self.dtype = dtype
-        # Both outcomes' windows in one K × N block (K = K+ + K−), so that a step is a handful
-        # of batched operations (on an accelerator: a handful of kernel launches). Squared
-        # distances and scores come from the differences A_i − A_t themselves, which lose
-        # nothing to cancellation (the C++ density centres on the windows' mean instead).
         self.k_pos, self.k_neg = pos.shape[0], neg.shape[0]
-        inv_pos = 1.0 / float(np.float32(self.config.sigma_pos)) ** 2
-        inv_neg = 1.0 / float(np.float32(self.config.sigma_neg)) ** 2
-        self._inv_var = (inv_pos, inv_neg)
+        cfg = self.config
+        self._bounded = cfg.mode == "bounded"
+        self._tiny = torch.finfo(dtype).tiny
+        # Per outcome present: centred windows K × N, logit offsets b_i = log w_i − ‖W_i − c‖²/(2σ²),
+        # 1/σ² (the alpha of W·a); its score coefficient (−1/σ+², β−/σ−²) and cap c/|coef|.
+        # A failure set with β− = 0 contributes exactly zero and is left out.
+        active_pos, active_neg = _active(pos, self.robot_dim), _active(neg, self.robot_dim)
+        both = np.concatenate([active_pos, active_neg])
+        centre = both.mean(axis=0) if both.shape[0] else np.zeros(self.horizon * self.robot_dim)
         as_tensor = functools.partial(torch.as_tensor, dtype=dtype, device=self.device)
-        self._windows = as_tensor(np.concatenate([_active(pos, self.robot_dim), _active(neg, self.robot_dim)]))
-        self._log_prior = as_tensor(np.concatenate([log_prior, np.full(self.k_neg, -np.log(max(self.k_neg, 1)))]))
-        self._half_inv_var = as_tensor(np.concatenate([np.full(self.k_pos, 0.5 * inv_pos),
-                                                       np.full(self.k_neg, 0.5 * inv_neg)]))
-        self._caps = as_tensor([self.config.c_pos, self.config.c_neg])
+        sets, coef, caps = [], [], []
+        outcomes = ((active_pos, log_prior, cfg.sigma_pos, -1.0, cfg.c_pos),
+                    (active_neg, np.full(self.k_neg, -np.log(max(self.k_neg, 1))), cfg.sigma_neg, cfg.beta_neg,
+                     cfg.c_neg))
+        for windows, prior, sigma, weight, cap in outcomes:
+            if windows.shape[0] == 0 or weight == 0.0:
+                continue
+            inv_var = 1.0 / float(np.float32(sigma)) ** 2
+            centred = windows - centre
+            offsets = prior - 0.5 * inv_var * np.einsum("kn,kn->k", centred, centred)
+            sets.append((as_tensor(centred), as_tensor(offsets), inv_var))
+            coef.append(weight * inv_var)
+            caps.append(cap / abs(weight * inv_var))
+        self._sets = tuple(sets)
+        self._centre = as_tensor(centre.reshape(self.horizon, self.robot_dim))
+        self._coef = as_tensor(coef)
+        self._cap_scale = as_tensor(caps + [cfg.c_total])
+        self.compiled = bool(compile) and TORCH_COMPILE
+        self._step = torch.compile(_fused_step) if self.compiled else _fused_step
 
     @property
     def empty(self) -> bool:
@@ -122,15 +185,23 @@ class TorchGuidance:
 
     def lambda_of(self, t: TimeLike, batch: int) -> Union[float, torch.Tensor]:
         """λ(t): a float for a Python number, else a B-vector on the guidance's device."""
+        return self._lambda(t, batch)[0]
+
+    def _lambda(self, t: TimeLike, batch: int):
+        """(λ, ramp): λ(t) as lambda_of; for a tensor t also the unclamped ramp, which is
+        finite exactly where t is (the device path's check of t)."""
         cfg = self.config
         if not isinstance(t, torch.Tensor):
-            return cfg.lam(float(t))
-        t = t.to(device=self.device, dtype=self.dtype)
+            return cfg.lam(float(t)), None
+        t = t.to(device=self.device)
         if t.dim() >= 2:  # LeRobot's hard prefix: B × H times, prefix rows 0; the solver time is the largest
             t = t.reshape(t.shape[0], -1).amax(-1)
-        t = t.reshape(-1).expand(batch)
-        ramp = cfg.lambda_max * (t - cfg.t_cut) / (1.0 - cfg.t_cut)
-        return torch.where(t > cfg.t_cut, ramp, torch.zeros_like(ramp))
+        # In float32, as the C++ Lambda computes it (t and t_cut floats): a float32 time of 0.3
+        # is at t_cut = 0.3, not 1.2e-8 above it. The ramp is <= 0 exactly for t <= t_cut, so
+        # clamping it at 0 gives λ = 0 there (and g exactly zero).
+        cut = float(np.float32(cfg.t_cut))
+        ramp = (t.reshape(-1).expand(batch).to(torch.float32) - cut) * (float(np.float32(cfg.lambda_max)) / (1.0 - cut))
+        return ramp.clamp_min(0.0), ramp
 
     @torch.no_grad()
     def __call__(self, x_t: torch.Tensor, t: TimeLike, v: torch.Tensor) -> torch.Tensor:
@@ -146,7 +217,6 @@ class TorchGuidance:
             if tensor.dtype not in (torch.float32, torch.float64):
                 raise InvalidArgumentError(f"{name} must be float32 or float64, got {tensor.dtype}")
         batch = x.shape[0]
-        out = torch.zeros_like(x)
         on_cpu = x.device.type == "cpu" and vb.device.type == "cpu"
         if isinstance(t, torch.Tensor) and t.device.type == "cpu":
             if not torch.isfinite(t).all():
@@ -154,45 +224,40 @@ class TorchGuidance:
             t = float(t.reshape(-1)[0]) if t.numel() == 1 else t
         elif not isinstance(t, torch.Tensor) and not math.isfinite(float(t)):
             raise InvalidArgumentError("solver time t must be finite")
-        if on_cpu:  # checked at every step, λ = 0 or not, as the C++ field does
+        if on_cpu:  # checked at every step, λ = 0 or not, as the C++ field does: one min/max pass each
             for name, tensor in (("A_t", x), ("v", vb)):
-                if not torch.isfinite(tensor).all():
-                    raise InvalidArgumentError(f"{name} holds a non-finite value")
-                if tensor.abs().max() > MAX_MAGNITUDE:
+                low, high = (float(m) for m in torch.aminmax(tensor))
+                if not (-MAX_MAGNITUDE <= low and high <= MAX_MAGNITUDE):  # NaN fails both
+                    if not torch.isfinite(tensor).all():
+                        raise InvalidArgumentError(f"{name} holds a non-finite value")
                     raise InvalidArgumentError(f"{name} holds a value beyond the guidance range ±{MAX_MAGNITUDE:g}")
-        lam = self.lambda_of(t, batch)
-        if self.empty or (not isinstance(lam, torch.Tensor) and lam == 0.0):
+        lam, ramp = self._lambda(t, batch)
+        if not self._sets or (not isinstance(lam, torch.Tensor) and lam == 0.0):
+            out = torch.zeros_like(x)
             return out.squeeze(0) if unbatched else out
-        cfg = self.config
-        kp = self.k_pos
-        a = x[..., :dr].to(self.dtype).reshape(batch, h * dr)
-        va = vb[..., :dr].to(self.dtype).reshape(batch, h * dr)
-        lam_col = lam.reshape(batch, 1) if isinstance(lam, torch.Tensor) else lam
-        diff = self._windows - a[:, None, :]                                   # B × K × N: A_i − A_t
-        logits = self._log_prior - (diff * diff).sum(-1) * self._half_inv_var  # B × K
-        # Row 0: g+ = −λ s+ = −λ/σ+² Σ r_i (A_i − A_t); row 1: g− = λβ− s− (responsibilities
-        # by softmax = log-sum-exp, per outcome).
-        weights = torch.zeros((batch, 2, logits.shape[1]), dtype=self.dtype, device=self.device)
-        if kp:
-            weights[:, 0, :kp] = torch.softmax(logits[:, :kp], dim=-1) * (-lam_col * self._inv_var[0])
-        if self.k_neg:
-            weights[:, 1, kp:] = torch.softmax(logits[:, kp:], dim=-1) * (lam_col * cfg.beta_neg * self._inv_var[1])
-        terms = torch.bmm(weights, diff)                                       # B × 2 × N
-        if cfg.mode == "bounded":
-            v_norm = torch.linalg.vector_norm(va, dim=-1, keepdim=True)
-            terms = _cap(terms, (v_norm * self._caps)[..., None])
-            g = _cap(terms.sum(1), cfg.c_total * v_norm)
-        else:
-            g = terms.sum(1)
-        if not on_cpu or isinstance(t, torch.Tensor):
+        # Centring, the cut to the active columns and the cast to the working dtype in one op.
+        a = torch.sub(x[..., :dr], self._centre)
+        if a.dtype != self.dtype:
+            a = a.to(self.dtype)
+        a = a.reshape(batch, h * dr)
+        v_active = vb[..., :dr]
+        lam_arg = lam[:, None] if isinstance(lam, torch.Tensor) else lam
+        g = self._step(a, v_active, lam_arg, self._sets, self._coef, self._cap_scale, self._bounded, self._tiny)
+        if not on_cpu:
             # The value checks without a host sync: a bad step poisons its whole g (NaN), which
-            # the final chunk's finiteness check catches (TraceFlowPolicy).
-            ok = torch.isfinite(a).all(-1) & torch.isfinite(va).all(-1)
-            ok &= (a.abs().amax(-1) <= MAX_MAGNITUDE) & (va.abs().amax(-1) <= MAX_MAGNITUDE)
-            if isinstance(t, torch.Tensor):
-                ok &= torch.isfinite(t.to(device=self.device).reshape(-1)).all()
+            # the final chunk's finiteness check catches (TraceFlowPolicy). A non-finite value
+            # has a NaN or Inf max (NaN <= 1e9 is false).
+            top = torch.maximum(x[..., :dr].abs().amax((-2, -1)), v_active.abs().amax((-2, -1)))
+            ok = top <= MAX_MAGNITUDE
+            if ramp is not None:  # t finite: the ramp is (NaN and ±Inf are not < Inf)
+                ok &= (ramp.abs() < math.inf).all()
             g = torch.where(ok[:, None], g, torch.full_like(g, float("nan")))
-        out[..., :dr] = g.reshape(batch, h, dr).to(out.dtype)
+        g = g.reshape(batch, h, dr)
+        if dr == d:
+            out = g.to(x.dtype)
+        else:
+            out = torch.zeros_like(x)
+            out[..., :dr] = g
         return out.squeeze(0) if unbatched else out
 
 
