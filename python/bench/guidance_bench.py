@@ -13,7 +13,8 @@ workload). The paths are timed in interleaved blocks (each block runs every path
 change in the shared machine's load hits all of them alike); the table gives the median and
 the 10th/90th percentiles per call in microseconds over all blocks, the ratio of medians to
 the C++ field, and the kernels (torch operations that compute, views and host reads not
-counted) one step dispatches, counted with TorchDispatchMode. CUDA figures include a
+counted) one step dispatches, counted with TorchDispatchMode, and each path's g against the C++
+field's (max |g − g_C++| / max |g_C++|). CUDA figures include a
 synchronize per step (the latency a policy loop sees) and take t as a device tensor.
 """
 
@@ -303,14 +304,18 @@ def main():
                 kernels[name] = kernels_per_step(fn)
         results = _interleaved(paths, args.repeats, args.blocks)
         reference = results[cpp_name][0] if cpp_name in results else None
+        # Every path's g against the C++ field's (or numpy's): max |g − g_ref| / max |g_ref|.
+        outputs = {name: np.asarray(torch.as_tensor(fn()).cpu()).reshape(h, d) for name, fn, _ in paths}
+        g_ref = outputs.get(cpp_name, outputs["numpy NumpyGuidance (float64 inside)"])
         print(f"\nd_robot = {robot_dim}")
-        print(f"  {'path':42s} {'median':>9s}  {'[p10, p90]':18s} {'vs C++':>7s}  kernels (host reads)")
+        print(f"  {'path':42s} {'median':>9s}  {'[p10, p90]':18s} {'vs C++':>7s}  kernels (host reads)  rel. diff")
         for name, _, _ in paths:
             med, p10, p90 = results[name]
             ratio = f"{med / reference:6.1f}x" if reference else "     -"
             k = kernels.get(name)
+            diff = float(np.abs(outputs[name] - g_ref).max() / np.abs(g_ref).max())
             print(f"  {name:42s} {med:9.1f}  [{p10:.1f}, {p90:.1f}]".ljust(75) + f" {ratio}  " +
-                  (f"{k[0]} ({k[1]})" if k else "-"))
+                  (f"{k[0]} ({k[1]})" if k else "-").ljust(20) + f" {diff:.1e}")
         if not cpp_available:
             print("  C++ GuidanceField: unavailable (build the traceflow_python target)")
 
