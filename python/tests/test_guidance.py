@@ -330,8 +330,8 @@ def test_fused_batch_rows_with_their_own_times_match_one_row_at_a_time(mode):
 @pytest.mark.parametrize("index", range(0, 400, 7))
 def test_fused_float64_inputs_and_float32_working_dtype(index):
     """float64 A_t and v come back float64 and equal the field; dtype=torch.float32 (the
-    working dtype of devices without float64) agrees with it to float32's precision on the
-    comparison cases where the logits are small enough for float32 (L <= 1e3)."""
+    working dtype of devices without float64) agrees with it within 1e-3 (both are then
+    float32 computations, each within 5·u32·(1 + L) of the exact field)."""
     c = CASES[index]
     g_cpp, _ = _cpp(c)
     a64, v64 = torch.from_numpy(c["a_t"]).double(), torch.from_numpy(c["v"]).double()
@@ -421,3 +421,27 @@ def test_fused_device_step_reads_nothing_back():
             g = field(torch.empty(2, 10, 8, device="meta"), t, torch.empty(2, 10, 8, device="meta"))
         assert g.shape == (2, 10, 8) and seen.host_reads == 0
         assert len(seen.kernels) == kernels, seen.kernels
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fused_float32_working_dtype_is_within_the_documented_bound_far_from_the_origin(seed):
+    """docs/guidance.md, "Precision": TorchGuidance(dtype=torch.float32) within 5·u32·(1 + L)
+    of the float64 reference. Actions ~10 from the origin with windows close together (small
+    L) are where the centring must be exact: an unrounded float64 centre, cast to float32,
+    shifted A_t − c against W_i − c and gave ~90·u32·(1 + L) (guidance_precision.py)."""
+    rng = np.random.default_rng(100 + seed)
+    h, d, dr, sigma = 50, 32, 14, 0.3
+    base = 10.0 * rng.normal(size=(h, d))
+    spread = sigma / np.sqrt(h * dr)  # logits of order 1
+    success = (base + spread * rng.normal(size=(16, h, d))).astype(np.float32)
+    failure = (base + spread * rng.normal(size=(8, h, d))).astype(np.float32)
+    a = (base + spread * rng.normal(size=(h, d))).astype(np.float32)
+    v = rng.normal(size=(h, d)).astype(np.float32)
+    config = GuidanceConfig(sigma_pos=sigma, sigma_neg=sigma, mode="direct", lambda_max=1.0, beta_neg=0.3)
+    kw = dict(success_windows=success, success_similarities=rng.uniform(0.2, 1.0, 16), failure_windows=failure,
+              robot_dim=dr)
+    ref = NumpyGuidance(config, **kw).compute(a, 0.9, v).astype(np.float64)
+    active = lambda w: w[..., :dr].astype(np.float64).reshape(len(w), -1)  # noqa: E731
+    l_max = max(np.max(np.sum((active(w) - active(a[None])) ** 2, -1)) for w in (success, failure)) / (2 * sigma ** 2)
+    g = TorchGuidance(config, dtype=torch.float32, **kw)(torch.from_numpy(a), 0.9, torch.from_numpy(v)).numpy()
+    assert np.abs(g - ref).max() / np.abs(ref).max() <= 5 * 2.0 ** -24 * (1 + l_max)

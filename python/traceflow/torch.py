@@ -156,7 +156,10 @@ class TorchGuidance:
         # A failure set with β− = 0 contributes exactly zero and is left out.
         active_pos, active_neg = _active(pos, self.robot_dim), _active(neg, self.robot_dim)
         both = np.concatenate([active_pos, active_neg])
-        centre = both.mean(axis=0) if both.shape[0] else np.zeros(self.horizon * self.robot_dim)
+        # The centre is a float32 value (any centre is exact in the math): W_i − c is then exact
+        # in float64 before the cast, and A_t − c consistent with it in a float32 working dtype.
+        centre = (both.mean(axis=0) if both.shape[0] else np.zeros(self.horizon * self.robot_dim)).astype(
+            np.float32).astype(np.float64)
         as_tensor = functools.partial(torch.as_tensor, dtype=dtype, device=self.device)
         sets, coef, caps = [], [], []
         outcomes = ((active_pos, log_prior, cfg.sigma_pos, -1.0, cfg.c_pos),
