@@ -293,7 +293,8 @@ def main():
         for name, field in torch_paths:
             fn = functools.partial(field, ta, 0.9, tv)
             paths.append((name, fn, None))
-            kernels[name] = kernels_per_step(fn)
+            if not getattr(field, "compiled", False):  # a compiled graph is not counted op by op
+                kernels[name] = kernels_per_step(fn)
         if torch.cuda.is_available():
             ca, cv, ct = ta.cuda(), tv.cuda(), torch.tensor([0.9], device="cuda")
             for name, cls in (("torch baseline (before issue 28), cuda", BaselineTorchGuidance),

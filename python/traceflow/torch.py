@@ -39,7 +39,9 @@ t) or 45 (bounded, device tensor t: λ and t's check on the device too), and no 
 On a CPU each is a few µs of dispatch, so that count, not arithmetic, is most of the cost
 (docs/python.md, "Benchmark"). `compile=True` wraps the expression in torch.compile where
 torch has it (torch >= 2.0; TORCH_COMPILE says whether it does): optional,
-never required (Debian's torch 1.13 has none, and then it runs eagerly).
+never required (Debian's torch 1.13 has none, and then it runs eagerly; so that path is
+untested here). A Python-number t is a constant to the compiler (a graph per distinct λ, at
+most `steps`); a device tensor t compiles once.
 
 This module imports torch; the rest of the package (the bank client, numpy guidance) does
 not, so client-only users never need it.
