@@ -95,8 +95,8 @@ def _fused_step(a: torch.Tensor, v: Optional[torch.Tensor], lam: Union[float, to
     us = []
     for w, b, inv_var in sets:  # the outcomes present (at most two), each one batched expression
         r = torch.softmax(torch.add(b, (w * a[:, None, :]).sum(-1), alpha=inv_var), dim=-1)   # B × K
-        us.append((r[:, :, None] * w).sum(1))                                                   # B × N: Σ r_i (A_i − c)
-    u = torch.stack(us, 1) - a[:, None, :]                                                       # B × Y × N: Σ r_i A_i − A_t
+        us.append((r[:, :, None] * w).sum(1))                              # B × N: Σ r_i (A_i − c)
+    u = torch.stack(us, 1) - a[:, None, :]                                  # B × Y × N: Σ r_i A_i − A_t
     if not bounded:
         return ((coef * lam)[..., None] * u).sum(1)
     v_norm = torch.linalg.vector_norm(v, dim=(-2, -1), dtype=a.dtype).unsqueeze(-1)             # B × 1
