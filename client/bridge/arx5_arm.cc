@@ -1,27 +1,50 @@
 #include "client/bridge/arx5_arm.h"
 
 #include <algorithm>
+#include <array>
 #include <atomic>
 #include <cctype>
 #include <cmath>
+#include <cstring>
 #include <exception>
 #include <mutex>
+#include <string_view>
 
 #include "app/joint_controller.h"  // arx5-sdk (or the test double)
 
 namespace traceflow::bridge {
 
+namespace {
+// arx5-sdk's RobotConfigFactory names at 79240ef with 6 joints (X7_left / X7_right have 7).
+constexpr std::array<std::string_view, 6> kModels = {"X5", "L5", "X5_umi", "X5_iphumi", "L5_umi", "L5_iphumi"};
+
+bool StartsWith(const std::string& s, std::string_view prefix) { return s.rfind(prefix, 0) == 0; }
+}  // namespace
+
 Status Arx5ArmConfig::Validate() const {
-  if (model != "X5" && model != "L5") {
-    return Status::InvalidArgument("arx5: model must be \"X5\" or \"L5\" (no default: a wrong model is dangerous), got \"" +
-                                   model + "\"");
+  if (std::find(kModels.begin(), kModels.end(), model) == kModels.end()) {
+    std::string names;
+    for (std::string_view m : kModels) names += (names.empty() ? "" : ", ") + std::string(m);
+    std::string why = "arx5: model must be one of " + names + " (exact, no default: a wrong model is dangerous), got \"" +
+                      model + "\"";
+    if (StartsWith(model, "X7")) why += "; the 7-joint X7 arms are not supported by this adapter";
+    return Status::InvalidArgument(why);
   }
-  // Linux interface names: 1..15 characters, letters, digits, '-', '_', '.'.
+  // Linux interface names: 1..15 characters, letters, digits, '-', '_', '.'; the SDK opens
+  // can* through SocketCAN and en* / eth* through its EtherCAT-CAN adapter, nothing else.
   const bool name_ok = !interface.empty() && interface.size() <= 15 &&
                        std::all_of(interface.begin(), interface.end(), [](unsigned char c) {
                          return std::isalnum(c) || c == '-' || c == '_' || c == '.';
                        });
-  if (!name_ok) return Status::InvalidArgument("arx5: the CAN interface (e.g. can0) is required, got \"" + interface + "\"");
+  const bool kind_ok = StartsWith(interface, "can") || StartsWith(interface, "en") || StartsWith(interface, "eth");
+  if (!name_ok || !kind_ok) {
+    return Status::InvalidArgument("arx5: the interface is required: can* (USB-CAN) or en* / eth* (EtherCAT-CAN), got \"" +
+                                   interface + "\"");
+  }
+  if (!(rate_hz > 0.0 && rate_hz <= 250.0)) {
+    return Status::InvalidArgument("arx5: rate_hz must be in (0, 250] (a command is stamped one tick ahead)");
+  }
+  if (frozen_reads < 2) return Status::InvalidArgument("arx5: frozen_reads must be >= 2");
   return Status::Ok();
 }
 
@@ -36,14 +59,49 @@ double ToArx5Gripper(float openpi, double width_metres) {
 }
 
 struct Arx5Arm::Impl {
+  // kNotHomed until the first GoHome (the SDK's kp is 0), kDamping from Damp to GoHome.
+  enum Mode : int { kNotHomed, kActive, kDamping };
+
+  // The motors' readings as the SDK reports them, compared to the bit.
+  struct MotorReadings {
+    std::array<double, 3 * kMaxJoints + 3> values{};
+    void From(const arx::JointState& s, int dof) {
+      for (int j = 0; j < dof; ++j) {
+        values[3 * j] = s.pos[j];
+        values[3 * j + 1] = s.vel[j];
+        values[3 * j + 2] = s.torque[j];
+      }
+      values[3 * kMaxJoints] = s.gripper_pos;
+      values[3 * kMaxJoints + 1] = s.gripper_vel;
+      values[3 * kMaxJoints + 2] = s.gripper_torque;
+    }
+    bool SameBits(const MotorReadings& o) const { return std::memcmp(values.data(), o.values.data(), sizeof(values)) == 0; }
+  };
+
+  // FAILED_PRECONDITION unless the arm is active (homed and not damping).
+  static Status CheckActive(int mode) {
+    if (mode == kNotHomed) {
+      return Status::FailedPrecondition(
+          "arx5: GoHome (the SDK's reset_to_home) before the first command: until then the SDK's kp is 0 and a "
+          "command would not move the arm");
+    }
+    if (mode == kDamping) return Status::FailedPrecondition("arx5: damping; GoHome first");
+    return Status::Ok();
+  }
+
   std::unique_ptr<arx::Arx5JointController> controller;
   int dof = 0;
   double gripper_width = 0.0;
+  double period_s = 0.02;
+  int frozen_reads = 25;
   JointVector pos_min{}, pos_max{}, vel_max{};
   std::mutex mu;  // serializes our calls into the controller
   JointCommand last;
   bool have_last = false;
-  std::atomic<bool> damping{false};
+  std::atomic<int> mode{kNotHomed};
+  std::atomic<unsigned> damp_calls{0};  // a Damp during GoHome keeps the arm damping
+  MotorReadings previous;  // guarded by mu
+  int same_readings = 0;   // consecutive reads equal to `previous`
 };
 
 namespace {
@@ -55,6 +113,8 @@ Status FromException(const char* what, const std::exception& e) {
 Result<std::unique_ptr<Arx5Arm>> Arx5Arm::Create(const Arx5ArmConfig& config) {
   if (Status s = config.Validate(); !s.ok()) return s;
   auto impl = std::make_unique<Impl>();
+  impl->period_s = 1.0 / config.rate_hz;
+  impl->frozen_reads = config.frozen_reads;
   try {
     impl->controller = std::make_unique<arx::Arx5JointController>(config.model, config.interface);
     arx::RobotConfig robot = impl->controller->get_robot_config();
@@ -89,6 +149,18 @@ Status Arx5Arm::ReadState(ArmState* state) {
   try {
     const arx::JointState s = impl_->controller->get_joint_state();
     if (s.pos.size() != impl_->dof || s.vel.size() != impl_->dof) return Status::Internal("arx5: state has the wrong size");
+    if (s.torque.size() != impl_->dof) return Status::Internal("arx5: state has the wrong size");
+    Impl::MotorReadings now;
+    now.From(s, impl_->dof);
+    impl_->same_readings = now.SameBits(impl_->previous) ? impl_->same_readings + 1 : 0;
+    impl_->previous = now;
+    // `same_readings` equal pairs span same_readings + 1 identical reads.
+    if (impl_->same_readings + 1 >= impl_->frozen_reads) {
+      return Status::Unavailable("arx5: the motors' readings (positions, velocities, currents) have not changed for " +
+                                 std::to_string(impl_->same_readings + 1) +
+                                 " reads although the SDK's timestamp moves on: the CAN bus is dead or the motors "
+                                 "lost power");
+    }
     *state = ArmState{};
     state->timestamp_s = s.timestamp;
     for (int j = 0; j < impl_->dof; ++j) {
@@ -103,7 +175,7 @@ Status Arx5Arm::ReadState(ArmState* state) {
 }
 
 Status Arx5Arm::SendCommand(const JointCommand& command) {
-  if (impl_->damping.load()) return Status::FailedPrecondition("arx5: damping; GoHome first");
+  if (Status s = Impl::CheckActive(impl_->mode.load()); !s.ok()) return s;
   for (int j = 0; j < impl_->dof; ++j) {
     const float p = command.position[j];
     if (!std::isfinite(p)) return Status::InvalidArgument("arx5: joint " + std::to_string(j) + " is not finite");
@@ -113,12 +185,15 @@ Status Arx5Arm::SendCommand(const JointCommand& command) {
   }
   if (!std::isfinite(command.gripper)) return Status::InvalidArgument("arx5: the gripper is not finite");
   std::lock_guard<std::mutex> lock(impl_->mu);
-  if (impl_->damping.load()) return Status::FailedPrecondition("arx5: damping; GoHome first");
+  if (Status s = Impl::CheckActive(impl_->mode.load()); !s.ok()) return s;  // Damp may have come in between
   try {
     arx::JointState cmd(impl_->dof);
     for (int j = 0; j < impl_->dof; ++j) cmd.pos[j] = command.position[j];
     cmd.gripper_pos = ToArx5Gripper(command.gripper, impl_->gripper_width);
-    impl_->controller->set_joint_cmd(cmd);  // timestamp 0: the SDK's default preview time
+    // One tick ahead on the SDK's clock: interpolated to over the tick (a timestamp of 0
+    // would be now + a preview time of 0, a jump).
+    cmd.timestamp = impl_->controller->get_timestamp() + impl_->period_s;
+    impl_->controller->set_joint_cmd(cmd);
   } catch (const std::exception& e) {
     return FromException("sending a joint command", e);
   }
@@ -128,7 +203,7 @@ Status Arx5Arm::SendCommand(const JointCommand& command) {
 }
 
 Status Arx5Arm::Hold() {
-  if (impl_->damping.load()) return Status::FailedPrecondition("arx5: damping; GoHome first");
+  if (Status s = Impl::CheckActive(impl_->mode.load()); !s.ok()) return s;
   JointCommand hold;
   {
     std::lock_guard<std::mutex> lock(impl_->mu);
@@ -150,7 +225,8 @@ Status Arx5Arm::Hold() {
 }
 
 Status Arx5Arm::Damp() {
-  impl_->damping.store(true);  // first: no command passes from now on
+  impl_->damp_calls.fetch_add(1);   // before the mode: GoHome rechecks it after going active
+  impl_->mode.store(Impl::kDamping);  // first: no command passes from now on
   std::lock_guard<std::mutex> lock(impl_->mu);
   try {
     impl_->controller->set_to_damping();
@@ -161,14 +237,23 @@ Status Arx5Arm::Damp() {
 }
 
 Status Arx5Arm::GoHome() {
+  const unsigned damps = impl_->damp_calls.load();
   std::lock_guard<std::mutex> lock(impl_->mu);
   try {
-    impl_->controller->reset_to_home();  // blocks while the SDK interpolates home
+    impl_->controller->reset_to_home();  // blocks while the SDK ramps kp up and interpolates home
+    if (impl_->controller->get_gain().kp.isZero()) {
+      return Status::FailedPrecondition("arx5: reset_to_home left the SDK's kp at 0: commands would not move the arm");
+    }
   } catch (const std::exception& e) {
     return FromException("going home", e);
   }
   impl_->have_last = false;
-  impl_->damping.store(false);
+  impl_->same_readings = 0;
+  impl_->mode.store(Impl::kActive);
+  if (impl_->damp_calls.load() != damps) {  // a Damp came in while going home: it wins
+    impl_->mode.store(Impl::kDamping);
+    return Status::FailedPrecondition("arx5: Damp was called while going home; the arm stays damping");
+  }
   return Status::Ok();
 }
 
