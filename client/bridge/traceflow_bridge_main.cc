@@ -190,8 +190,8 @@ int main(int argc, char** argv) {
   app.add_option("--summary-json", summary_json, "write the run's per-episode results as JSON here");
   app.add_option("--episode-prefix", episode_prefix, "prefix of traceflow/episode keys (default: bridge-<pid>-<time>)");
   app.add_option("--connect-timeout", connect_timeout_s, "seconds to wait for the policy server at start")->capture_default_str();
-  app.add_option("--arx5-model", arx5_model, "ARX robot model, X5 or L5 (required with --arm arx5; no default)");
-  app.add_option("--arx5-interface", arx5_interface, "CAN interface, e.g. can0 (required with --arm arx5; no default)");
+  app.add_option("--arx5-model", arx5_model, "ARX robot model: X5, L5, X5_umi, X5_iphumi, L5_umi or L5_iphumi (required with --arm arx5; no default)");
+  app.add_option("--arx5-interface", arx5_interface, "arx5-sdk interface: can* (USB-CAN) or en*/eth* (EtherCAT-CAN), e.g. can0 (required with --arm arx5; no default)");
   app.add_option("--camera", camera_specs,
                  "KEY=SOURCE, repeatable: an image under observation key KEY (e.g. observation/image), SOURCE "
                  "scene (sim: the scene seen from above), synthetic (a moving gradient) or v4l2:/dev/videoN");
@@ -226,7 +226,11 @@ int main(int argc, char** argv) {
     if (max_ticks == 0) max_ticks = task_config.max_steps + 60;
   } else {
 #ifdef TRACEFLOW_HAVE_ARX5
-    Result<std::unique_ptr<Arx5Arm>> created = Arx5Arm::Create({arx5_model, arx5_interface});
+    Arx5ArmConfig arx5_config;
+    arx5_config.model = arx5_model;
+    arx5_config.interface = arx5_interface;
+    arx5_config.rate_hz = rate_hz;  // commands are stamped one tick ahead
+    Result<std::unique_ptr<Arx5Arm>> created = Arx5Arm::Create(arx5_config);
     if (!created.ok()) {
       std::cerr << "error: " << created.status().ToString() << "\n";
       return 1;

@@ -53,6 +53,10 @@ TEST_F(Arx5ArmTest, SdkFailuresBecomeStatusValues) {
   EXPECT_EQ(missing.status().code(), StatusCode::kUnavailable);
   EXPECT_NE(missing.status().message().find("Failed to open USB-CAN adapter with interface name can9"), std::string::npos)
       << missing.status().ToString();
+  auto no_ecat = Arx5Arm::Create({"L5", "enx000000000000"});  // as the real SDK said on this machine
+  EXPECT_EQ(no_ecat.status().code(), StatusCode::kUnavailable);
+  EXPECT_NE(no_ecat.status().message().find("EtherCAT config init failed on interface enx000000000000"), std::string::npos)
+      << no_ecat.status().ToString();
   auto unpowered = Arx5Arm::Create({"X5", "can7"});
   EXPECT_EQ(unpowered.status().code(), StatusCode::kUnavailable);
   EXPECT_NE(unpowered.status().message().find("None of the motors are initialized"), std::string::npos);

@@ -38,7 +38,8 @@ struct DoubleLog {
   std::string report_model;     // non-empty: get_robot_config names this model
   bool throw_on_state = false;  // get_joint_state throws
   bool motors_live = true;  // false: the motors' data freezes (a dead CAN bus), the timestamp still advances
-  std::vector<std::string> missing_interfaces{"can9"};    // constructing on these throws (no such adapter)
+  std::vector<std::string> missing_interfaces{
+      "can9", "enx000000000000"};                         // constructing on these throws (no such adapter)
   std::vector<std::string> unpowered_interfaces{"can7"};  // constructing throws: no motor answers
   JointState state{6};                                    // the motors' data get_joint_state returns
 
@@ -67,7 +68,8 @@ class Arx5ControllerBase {
  public:
   Arx5ControllerBase(RobotConfig robot_config, ControllerConfig controller_config, std::string interface_name)
       : robot_config_(robot_config), controller_config_(controller_config), gain_(robot_config.joint_dof) {
-    // The messages of the SDK's closed libhardware.so (its strings) and of init_robot_().
+    // The messages of the SDK's closed libhardware.so (its strings; the can* and en* ones seen
+    // for real, docs/bridge.md) and of init_robot_().
     if (interface_name.rfind("can", 0) != 0 && interface_name.rfind("en", 0) != 0 &&
         interface_name.rfind("eth", 0) != 0) {
       throw std::runtime_error(
@@ -78,8 +80,11 @@ class Arx5ControllerBase {
     DoubleLog& log = double_log();
     std::lock_guard<std::mutex> lock(log.mu);
     for (const std::string& missing : log.missing_interfaces) {
-      if (interface_name == missing)
-        throw std::runtime_error("Failed to open USB-CAN adapter with interface name " + interface_name);
+      if (interface_name == missing) {
+        throw std::runtime_error(interface_name.rfind("can", 0) == 0
+                                     ? "Failed to open USB-CAN adapter with interface name " + interface_name
+                                     : "EtherCAT config init failed on interface " + interface_name);
+      }
     }
     for (const std::string& dead : log.unpowered_interfaces) {
       if (interface_name == dead) {
