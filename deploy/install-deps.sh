@@ -7,6 +7,8 @@
 #   deploy/install-deps.sh --server     only what building tracebank-server needs (the container's build stage)
 #   deploy/install-deps.sh --docker     Debian's Docker engine (docker.io), for deploy/container-check.sh
 #   deploy/install-deps.sh --debootstrap  debootstrap, for container-check's offline base image
+#   deploy/install-deps.sh --arx5       optional: KDL, kdl_parser, urdfdom for building against the real
+#                                       arx5-sdk (docs/bridge.md; SOEM is not in Debian: built from source)
 #   deploy/install-deps.sh --list [--server|...]  print a selection's packages, install nothing
 #
 # Idempotent: packages already present are left as they are; apt runs only when needed.
@@ -46,13 +48,17 @@ rest=(
 # Docker's own docker-ce packages) and where no registry serves debian:bookworm-slim.
 docker=(docker.io)
 debootstrap=(debootstrap)
+# Optional: Arx5Arm against the real arx5-sdk (-DTRACEFLOW_WITH_ARX5=ON, docs/bridge.md).
+# The SDK's headers include KDL, kdl_parser and urdfdom's headers; libboost-container-dev
+# only for the SDK's own CMake. Not part of the default install.
+arx5=(liborocos-kdl-dev libkdl-parser-dev liburdfdom-headers-dev liburdfdom-dev libboost-container-dev)
 
 list=0
 selection=all
 for arg in "$@"; do
   case "$arg" in
     --list) list=1 ;;
-    --server|--docker|--debootstrap) selection=${arg#--} ;;
+    --server|--docker|--debootstrap|--arx5) selection=${arg#--} ;;
     -h|--help) sed -n '2,/^set -euo/p' "$0" | sed '$d; s/^# \{0,1\}//'; exit 0 ;;
     *) echo "install-deps: unknown argument $arg (see --help)" >&2; exit 2 ;;
   esac
@@ -62,6 +68,7 @@ case "$selection" in
   server) packages=("${server[@]}") ;;
   docker) packages=("${docker[@]}") ;;
   debootstrap) packages=("${debootstrap[@]}") ;;
+  arx5) packages=("${arx5[@]}") ;;
 esac
 if [ $list -eq 1 ]; then
   printf '%s\n' "${packages[@]}"
