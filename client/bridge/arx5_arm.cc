@@ -148,11 +148,16 @@ Status Arx5Arm::ReadState(ArmState* state) {
   std::lock_guard<std::mutex> lock(impl_->mu);
   try {
     const arx::JointState s = impl_->controller->get_joint_state();
-    if (s.pos.size() != impl_->dof || s.vel.size() != impl_->dof) return Status::Internal("arx5: state has the wrong size");
-    if (s.torque.size() != impl_->dof) return Status::Internal("arx5: state has the wrong size");
+    if (s.pos.size() != impl_->dof || s.vel.size() != impl_->dof || s.torque.size() != impl_->dof) {
+      return Status::Internal("arx5: state has the wrong size");
+    }
+    // Counted only while active (homed, not damping): an arm under position control with
+    // gravity compensation never reads the same to the bit for long; a damped arm at rest
+    // might.
     Impl::MotorReadings now;
     now.From(s, impl_->dof);
-    impl_->same_readings = now.SameBits(impl_->previous) ? impl_->same_readings + 1 : 0;
+    const bool active = impl_->mode.load() == Impl::kActive;
+    impl_->same_readings = active && now.SameBits(impl_->previous) ? impl_->same_readings + 1 : 0;
     impl_->previous = now;
     // `same_readings` equal pairs span same_readings + 1 identical reads.
     if (impl_->same_readings + 1 >= impl_->frozen_reads) {

@@ -22,8 +22,9 @@
 // A dead CAN bus: the SDK restamps its cached motor data every 2 ms whether or not a frame
 // arrived, so the state's timestamp never goes stale. ReadState instead watches the
 // motors' readings (joint positions, velocities and currents, the gripper's too): a live
-// motor's readout never repeats to the bit for long, so `frozen_reads` identical readings
-// in a row are reported as UNAVAILABLE (the loop then damps and stops the episode).
+// motor under position control never repeats its readout to the bit for long, so, while
+// active (after GoHome, not damping), `frozen_reads` identical readings in a row are
+// reported as UNAVAILABLE (the loop then damps and stops the episode).
 //
 // Thread safety: as RobotArm (Damp from any thread; the SDK guards its own state).
 // No exception crosses this interface: the SDK's exceptions become Status values.
@@ -71,9 +72,9 @@ class Arx5Arm : public RobotArm {
   Arx5Arm& operator=(const Arx5Arm&) = delete;
 
   int dof() const override;
-  // The SDK's state (timestamp: the SDK's clock, s). UNAVAILABLE when the SDK throws, or
-  // when the motors' readings have not changed to the bit for frozen_reads reads (a dead
-  // bus or unpowered motors), until they change again.
+  // The SDK's state (timestamp: the SDK's clock, s). UNAVAILABLE when the SDK throws, or,
+  // while active, when the motors' readings have not changed to the bit for frozen_reads
+  // reads (a dead bus or unpowered motors), until they change again.
   Status ReadState(ArmState* state) override;
   // Sends the target stamped one tick ahead. FAILED_PRECONDITION before the first GoHome
   // and while damping; INVALID_ARGUMENT for a non-finite value or a joint outside the SDK's

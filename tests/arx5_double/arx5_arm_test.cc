@@ -255,6 +255,10 @@ TEST_F(Arx5ArmTest, ADeadBusIsSeenInTheMotorsDataNotTheTimestamp) {
   EXPECT_EQ((*arm)->ReadState(&state).code(), StatusCode::kUnavailable);
   arx::double_log().motors_live = true;
   EXPECT_TRUE((*arm)->ReadState(&state).ok());
+  // Before GoHome and while damping (kp 0, an arm at rest may read the same) it is not counted.
+  ASSERT_TRUE((*arm)->Damp().ok());
+  arx::double_log().motors_live = false;
+  for (int i = 0; i < 100; ++i) ASSERT_TRUE((*arm)->ReadState(&state).ok()) << "damping, read " << i;
 }
 
 // The same through the control loop: on a dead bus the episode ends with an arm error and
