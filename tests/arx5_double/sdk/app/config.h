@@ -50,8 +50,8 @@ class RobotConfigFactory {
 
  private:
   RobotConfigFactory() {
-    // X5 and L5 (and their _umi / _iphumi gripper variants) share the joint limits since the
-    // SDK's late-2024 update: joint 1 up to 3.50 rad, joint 2 up to 3.20 rad.
+    // X5 and L5 (and their _umi / _iphumi gripper variants) share these joint limits, as in the
+    // SDK since its 21da61b (2024-11-06): joint 1 up to 3.50 rad, joint 2 up to 3.20 rad.
     auto six = [](const std::string& model, bool ec_motors, double width, double readout) {
       RobotConfig c;
       c.robot_model = model;
