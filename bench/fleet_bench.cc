@@ -1,6 +1,6 @@
 // fleet_bench: TraceFlow on PostgreSQL beside SQLite, and a fleet of server replicas under
 // load with one of them killed. It starts its own PostgreSQL (initdb in a temporary folder,
-// tests/support/postgres_server.h) and its own tracebank-server processes (loopback), and
+// common/process/temporary_postgres.h) and its own tracebank-server processes (loopback), and
 // prints, in one run:
 //   1. Retrieve on an engine over SQLite and over PostgreSQL (the same bank, copied), the
 //      queries interleaved so that both see the same machine: p50/p99 µs and the ratio;
@@ -9,7 +9,9 @@
 //      then RecordSteps of the actions it executed), each robot's client listing the
 //      replicas from its own one on; replica 0 SIGKILLed mid-run. Per robot: the gap
 //      (longest time between two answered queries), the misses and whether they all fell
-//      inside that gap, and afterwards every acknowledged step counted in PostgreSQL.
+//      inside that gap, and afterwards every acknowledged step counted in PostgreSQL;
+//   4. saturation with 1, 2 and 3 replicas: the highest total query rate 32 sessions
+//      spread over them sustain with at most 1 % of 20 ms deadlines missed.
 // Exit 0 when nothing acknowledged was lost or duplicated and every miss fell in a gap.
 // Bounded: fixed durations, every call has a deadline, children die with this process.
 #include <signal.h>
@@ -35,7 +37,7 @@
 #include "client/trace_bank_client.h"
 #include "common/process/child_process.h"
 #include "proto/tensor_codec.h"
-#include "tests/support/postgres_server.h"
+#include "common/process/temporary_postgres.h"
 #include "traceflow/v1/tracebank.pb.h"
 
 namespace {
@@ -54,6 +56,7 @@ struct Flags {
   double seconds = 12.0;
   int queries = 4000;  // part 1: Retrieve calls per engine
   bool quick = false;
+  bool no_saturation = false;
 };
 
 double Percentile(std::vector<double> v, double p) {
@@ -105,7 +108,7 @@ int Fail(const std::string& what) {
 
 // ---- 1 and 2: the engines side by side --------------------------------------------------
 
-int EnginesSideBySide(testing_support::PostgresServer& pg, const std::string& dir, const Flags& f) {
+int EnginesSideBySide(process::TemporaryPostgres& pg, const std::string& dir, const Flags& f) {
   const std::string file = dir + "/engine.db";
   const std::string url = pg.FreshStoreUrl();
   std::mt19937 rng(1);
@@ -213,48 +216,61 @@ struct Robot {
   std::string error;
 };
 
-int Failover(testing_support::PostgresServer& pg, const std::string& dir, const Flags& f) {
-  const std::string url = pg.FreshStoreUrl();
-  std::vector<std::unique_ptr<process::ChildProcess>> servers;
-  std::vector<std::string> endpoints;
-  for (int i = 0; i < f.replicas; ++i) {
-    const std::string sub = dir + "/replica" + std::to_string(i);
+// Starts `n` replicas on `url`; their endpoints in `endpoints`.
+Status StartReplicas(const std::string& url, const std::string& dir, int n,
+                     std::vector<std::unique_ptr<process::ChildProcess>>& servers, std::vector<std::string>& endpoints) {
+  static int serial = 0;
+  for (int i = 0; i < n; ++i) {
+    const std::string sub = dir + "/replica" + std::to_string(serial++);
     std::filesystem::create_directories(sub);
     auto child = std::make_unique<process::ChildProcess>();
     process::SpawnOptions so;
     so.argv = {TRACEFLOW_SERVER_BINARY, "--store", url, "--bind", "tcp://127.0.0.1:*", "--endpoint-file",
                sub + "/endpoint", "--threads", "4", "--store-sync-ms", "1000", "--log-level", "warn"};
     so.log_path = sub + "/server.log";
-    if (auto s = child->Start(so); !s.ok()) return Fail(s.ToString());
+    TF_RETURN_IF_ERROR(child->Start(so));
     auto ep = process::WaitForLine(*child, sub + "/endpoint", std::chrono::seconds(30));
-    if (!ep.ok()) return Fail("replica " + std::to_string(i) + ": " + ep.status().ToString());
+    if (!ep.ok()) return ep.status().WithContext("replica " + std::to_string(i));
     endpoints.push_back(*ep);
     servers.push_back(std::move(child));
   }
+  return Status::Ok();
+}
+
+// Creates the bank through `endpoint` and imports `traces` traces of `length` steps.
+Status CreateFleetBank(const std::string& endpoint, int traces, int length) {
   auto admin_options = client::ClientOptions{};
-  admin_options.endpoint = endpoints[1 % endpoints.size()];
-  admin_options.deadline = milliseconds(30000);
-  auto admin = client::TraceBankClient::Create(admin_options);
-  if (!admin.ok()) return Fail(admin.status().ToString());
-  {
-    v1::CreateBankRequest c;
-    c.set_name("fleet");
-    c.set_key_dim(kKeyDim);
-    c.set_action_dim(kActionDim);
-    if (auto r = admin->CreateBank(c); !r.ok()) return Fail(r.status().ToString());
-    std::mt19937 rng(2);
+  admin_options.endpoint = endpoint;
+  admin_options.deadline = milliseconds(60000);
+  TF_ASSIGN_OR_RETURN(client::TraceBankClient admin, client::TraceBankClient::Create(admin_options));
+  v1::CreateBankRequest c;
+  c.set_name("fleet");
+  c.set_key_dim(kKeyDim);
+  c.set_action_dim(kActionDim);
+  TF_RETURN_IF_ERROR(admin.CreateBank(c).status());
+  std::mt19937 rng(2);
+  for (int at = 0; at < traces; at += 50) {
     v1::ImportTracesRequest imp;
     imp.set_bank("fleet");
-    for (int i = 0; i < 60; ++i) {
-      const bank::TraceData t = Trace(rng, 80);
+    for (int i = at; i < std::min(traces, at + 50); ++i) {
+      const bank::TraceData t = Trace(rng, length);
       v1::Trace* p = imp.add_traces();
       p->set_task(t.task);
       p->set_success(t.outcome == bank::Outcome::kSuccess);
       proto::EncodeTensor(t.keys, {t.length, kKeyDim}, p->mutable_keys());
       proto::EncodeTensor(t.actions, {t.length, kActionDim}, p->mutable_actions());
     }
-    if (auto r = admin->ImportTraces(imp); !r.ok()) return Fail(r.status().ToString());
+    TF_RETURN_IF_ERROR(admin.ImportTraces(imp).status());
   }
+  return Status::Ok();
+}
+
+int Failover(process::TemporaryPostgres& pg, const std::string& dir, const Flags& f) {
+  const std::string url = pg.FreshStoreUrl();
+  std::vector<std::unique_ptr<process::ChildProcess>> servers;
+  std::vector<std::string> endpoints;
+  if (auto s = StartReplicas(url, dir, f.replicas, servers, endpoints); !s.ok()) return Fail(s.ToString());
+  if (auto s = CreateFleetBank(endpoints[1 % endpoints.size()], 60, 80); !s.ok()) return Fail(s.ToString());
   std::this_thread::sleep_for(milliseconds(1500));  // every replica has synced the bank
 
   std::vector<Robot> robots(static_cast<std::size_t>(f.robots));
@@ -420,6 +436,84 @@ int Failover(testing_support::PostgresServer& pg, const std::string& dir, const 
   return pass ? 0 : 1;
 }
 
+
+// ---- 4: saturation with 1, 2, 3 replicas -----------------------------------------------------
+
+// The highest total query rate that 32 sessions spread over the replicas sustain with at
+// most 1 % of 20 ms deadlines missed, stepping the rate up by 2× until 5 % miss.
+int Saturation(process::TemporaryPostgres& pg, const std::string& dir, const Flags& f) {
+  std::printf("4. Saturation: 32 sessions spread over the replicas, 20 ms deadline, %s per step; the bank: "
+              "%d traces x 100 steps (%d anchors at %d-D)\n",
+              f.quick ? "1 s" : "2 s", f.quick ? 100 : 400, (f.quick ? 100 : 400) * 20, kKeyDim);
+  for (int r = 1; r <= f.replicas; ++r) {
+    const std::string url = pg.FreshStoreUrl();
+    std::vector<std::unique_ptr<process::ChildProcess>> servers;
+    std::vector<std::string> endpoints;
+    if (auto s = StartReplicas(url, dir, r, servers, endpoints); !s.ok()) return Fail(s.ToString());
+    if (auto s = CreateFleetBank(endpoints[0], f.quick ? 100 : 400, 100); !s.ok()) return Fail(s.ToString());
+    std::this_thread::sleep_for(milliseconds(1500));
+    double best = 0.0;
+    std::string line;
+    for (double rate = 100.0; rate <= 12800.0; rate *= 2.0) {
+      constexpr int kSessions = 32;
+      std::atomic<int> sent{0}, missed{0};
+      const auto step = std::chrono::duration<double>(f.quick ? 1.0 : 2.0);
+      const auto period = std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(kSessions / rate));
+      std::vector<std::thread> threads;
+      const auto t0 = Clock::now() + milliseconds(100);
+      const auto t1 = t0 + std::chrono::duration_cast<Clock::duration>(step);
+      for (int i = 0; i < kSessions; ++i) {
+        threads.emplace_back([&, i] {
+          client::ClientOptions o;
+          o.endpoint = endpoints[static_cast<std::size_t>(i) % endpoints.size()];
+          auto c = client::TraceBankClient::Create(o);
+          if (!c.ok()) return;
+          v1::OpenSessionRequest open;
+          open.set_bank("fleet");
+          open.set_task("pack");
+          auto session = c->OpenSession(open, client::CallOptions{milliseconds(2000), 1});
+          if (!session.ok()) return;
+          std::mt19937 rng(static_cast<unsigned>(i));
+          auto next = t0 + period * i / kSessions;
+          while (next < t1) {
+            std::this_thread::sleep_until(next);
+            next += period;
+            v1::RetrieveRequest q;
+            q.set_bank("fleet");
+            q.set_session_id(session->session_id());
+            proto::EncodeTensor(UnitVector(rng, kKeyDim), {kKeyDim}, q.mutable_token());
+            q.set_n_exec(5);
+            q.set_k_pos(16);
+            q.set_k_neg(8);
+            q.set_horizon(10);
+            q.set_scope(v1::SCOPE_SAME_TASK);
+            ++sent;
+            if (!c->Retrieve(q, client::CallOptions{milliseconds(20), 0}).ok()) ++missed;
+          }
+        });
+      }
+      for (auto& t : threads) t.join();
+      // The clients fall behind their schedule once the machine is saturated: what counts
+      // is the rate they reached, not the one asked for.
+      const double elapsed = std::chrono::duration<double>(Clock::now() - t0).count();
+      const double achieved = sent / elapsed;
+      const double miss = sent > 0 ? static_cast<double>(missed) / sent : 1.0;
+      char buf[96];
+      std::snprintf(buf, sizeof buf, " %.0f->%.0f/s:%.1f%%", rate, achieved, 100.0 * miss);
+      line += buf;
+      const bool kept_up = achieved >= 0.95 * rate;
+      if (miss <= 0.01 && kept_up) best = std::max(best, achieved);
+      if (miss > 0.05 || !kept_up) break;
+    }
+    std::printf("   %d replica%s: sustained %.0f queries/s (asked->reached/s:missed, per step:%s)\n", r, r == 1 ? " " : "s", best,
+                line.c_str());
+    for (auto& s : servers) s->Kill();
+  }
+  std::printf("   (one 2-core machine runs the replicas, PostgreSQL and the 32 clients: the cores bound it, not "
+              "the replica count)\n");
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -438,13 +532,14 @@ int main(int argc, char** argv) {
     else if (a == "--hz") f.hz = std::stod(value());
     else if (a == "--seconds") f.seconds = std::stod(value());
     else if (a == "--queries") f.queries = std::stoi(value());
+    else if (a == "--no-saturation") f.no_saturation = true;
     else if (a == "--quick") {
       f.quick = true;
       f.robots = 6;
       f.seconds = 6;
       f.queries = 600;
     } else if (a == "-h" || a == "--help") {
-      std::printf("fleet_bench [--replicas 3] [--robots 16] [--hz 10] [--seconds 12] [--queries 4000] [--quick]\n"
+      std::printf("fleet_bench [--replicas 3] [--robots 16] [--hz 10] [--seconds 12] [--queries 4000] [--no-saturation] [--quick]\n"
                   "PostgreSQL beside SQLite (Retrieve, writes) and failover of a fleet of replicas under load.\n"
                   "Starts its own PostgreSQL (postgresql-15) and tracebank-server processes on loopback.\n");
       return 0;
@@ -456,12 +551,13 @@ int main(int argc, char** argv) {
   spdlog::set_level(spdlog::level::warn);  // the engines' load lines are not the bench's output
   if (f.replicas < 2 || f.robots < 1 || f.hz <= 0 || f.seconds < 2) return Fail("need >= 2 replicas, >= 1 robot, Hz > 0, >= 2 s");
   std::string error;
-  auto pg = testing_support::PostgresServer::Start(error, /*fsync=*/true);
+  auto pg = process::TemporaryPostgres::Start(error, /*fsync=*/true);
   if (pg == nullptr) return Fail(error);
   std::string dir = (std::filesystem::temp_directory_path() / "traceflow-fleet-XXXXXX").string();
   if (::mkdtemp(dir.data()) == nullptr) return Fail("cannot make a temp folder");
   int rc = EnginesSideBySide(*pg, dir, f);
   if (rc == 0) rc = Failover(*pg, dir, f);
+  if (rc == 0 && !f.no_saturation) rc = Saturation(*pg, dir, f);
   std::error_code ec;
   std::filesystem::remove_all(dir, ec);
   return rc;

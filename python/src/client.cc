@@ -152,6 +152,8 @@ void BindClient(py::module_& m) {
              return d;
            })
       .def_property_readonly("endpoint", [](PyClient& self) { return self.client->options().endpoint; })
+      .def_property_readonly("current_endpoint", [](PyClient& self) { return self.client->current_endpoint(); })
+      .def_property_readonly("failovers", [](PyClient& self) { return self.client->failovers(); })
       .def(
           "_cpp_retrieve_loop",
           [](PyClient& self, const py::bytes& payload_obj, int n, int deadline_ms) {

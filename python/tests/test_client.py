@@ -12,7 +12,7 @@ import pytest
 import traceflow
 from traceflow.v1 import tracebank_pb2 as pb
 
-from conftest import make_bank, rate_while_waiting, unit_keys
+from conftest import ServerProcess, make_bank, rate_while_waiting, server_binary, unit_keys
 
 KEY_DIM, ACTION_DIM, STRIDE, H = 4, 3, 2, 5
 
@@ -147,3 +147,24 @@ def test_a_call_waiting_on_a_stopped_server_releases_the_gil(server):
         assert rate > 0.5 * alone_rate, (rate, alone_rate)
     finally:
         server.resume()
+
+
+def test_a_list_of_replicas_moves_calls_to_the_next_when_one_is_gone(server, tmp_path):
+    (tmp_path / "other").mkdir()
+    other = ServerProcess(server_binary(), tmp_path / "other")
+    try:
+        c = traceflow.Client([server.endpoint, other.endpoint], deadline_ms=3000, retries=4)
+        c.health()
+        assert c.current_endpoint == server.endpoint
+        assert c.failovers == 0
+        server.stop()
+        c.health()  # retried: answered by the other replica within this call
+        assert c.current_endpoint == other.endpoint
+        assert c.failovers == 1
+        joined = traceflow.Client(f"{other.endpoint},{server.endpoint}")
+        assert joined.current_endpoint == other.endpoint
+        with pytest.raises(traceflow.TraceFlowError) as e:
+            traceflow.Client(f"{other.endpoint},,")
+        assert e.value.code() == "INVALID_ARGUMENT"
+    finally:
+        other.stop()

@@ -80,6 +80,9 @@ class Client:
 
     def __init__(self, endpoint="tcp://127.0.0.1:5555", deadline_ms=1000, retries=2, curve=None,
                  reconnect_interval_ms=10):
+        # Replicas of one store (docs/operations.md §8): a list, or one comma-separated string.
+        if not isinstance(endpoint, str):
+            endpoint = ",".join(endpoint)
         curve = dict(curve or {})
         unknown = set(curve) - {"server_public_key_file", "client_secret_key_file", "client_public_key_file"}
         if unknown:
@@ -92,6 +95,16 @@ class Client:
     @property
     def endpoint(self):
         return self._core.endpoint
+
+    @property
+    def current_endpoint(self):
+        """Where calls go now: the first endpoint, or another replica after a failover."""
+        return self._core.current_endpoint
+
+    @property
+    def failovers(self):
+        """How many times calls moved to another replica (the server was judged gone)."""
+        return self._core.failovers
 
     def last_call(self):
         """Diagnostics of the last call: method, attempts, stale_replies, elapsed_us, ..."""

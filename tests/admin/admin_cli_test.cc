@@ -14,7 +14,7 @@
 #include "client/admin/trace_files.h"
 #include "tests/server/server_process.h"
 #include "bank/trace_store.h"
-#include "tests/support/postgres_server.h"
+#include "common/process/temporary_postgres.h"
 #include "tests/support/random_traces.h"
 #include "tests/support/temp_dir.h"
 
@@ -82,7 +82,7 @@ TEST_F(AdminCli, EverySubcommandHasHelp) {
 // copy and compare between an SQLite file and a PostgreSQL database this test starts.
 TEST_F(AdminCli, CopyAndCompareMoveAStoreBetweenSqliteAndPostgres) {
   std::string error;
-  auto pg = testing_support::PostgresServer::Start(error);
+  auto pg = process::TemporaryPostgres::Start(error);
   ASSERT_NE(pg, nullptr) << error;
   {
     auto engine = bank::TraceBank::Open(db_);

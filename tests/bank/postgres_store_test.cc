@@ -1,5 +1,5 @@
 // Tests of the PostgreSQL store against a real server this binary starts (initdb in a
-// temporary folder, tests/support/postgres_server.h): the same operations on SQLite and on
+// temporary folder, common/process/temporary_postgres.h): the same operations on SQLite and on
 // PostgreSQL give the same answers (store reads, Retrieve windows bitwise, stacks), copies
 // between the two engines are exact both ways, two stores on one database behave as two
 // writers of one SQLite file, a restarted database loses and duplicates nothing, a
@@ -20,7 +20,7 @@
 #include "bank/postgres_db.h"
 #include "bank/trace_bank.h"
 #include "bank/trace_store.h"
-#include "tests/support/postgres_server.h"
+#include "common/process/temporary_postgres.h"
 #include "tests/support/random_traces.h"
 #include "tests/support/temp_dir.h"
 
@@ -28,19 +28,19 @@ namespace traceflow::bank {
 namespace {
 
 using testing::TempDir;
-using testing_support::PostgresServer;
+using process::TemporaryPostgres;
 using testing_support::UnitVector;
 
 constexpr int kKeyDim = 16;
 constexpr int kActionDim = 4;
 
-PostgresServer* g_server = nullptr;
+TemporaryPostgres* g_server = nullptr;
 
 class PostgresEnvironment : public ::testing::Environment {
  public:
   void SetUp() override {
     std::string error;
-    server_ = PostgresServer::Start(error);
+    server_ = TemporaryPostgres::Start(error);
     ASSERT_NE(server_, nullptr) << error;
     g_server = server_.get();
   }
@@ -50,7 +50,7 @@ class PostgresEnvironment : public ::testing::Environment {
   }
 
  private:
-  std::unique_ptr<PostgresServer> server_;
+  std::unique_ptr<TemporaryPostgres> server_;
 };
 
 const auto* const kEnvironment = ::testing::AddGlobalTestEnvironment(new PostgresEnvironment);

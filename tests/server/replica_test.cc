@@ -16,7 +16,7 @@
 #include "proto/tensor_codec.h"
 #include "tests/server/server_process.h"
 #include "tests/server/server_test_util.h"
-#include "tests/support/postgres_server.h"
+#include "common/process/temporary_postgres.h"
 #include "tests/support/temp_dir.h"
 
 namespace traceflow::server {
@@ -39,7 +39,7 @@ TraceBankClient Connect(const std::string& endpoint) {
 
 TEST(ReplicaTest, RoundsReachEveryReplicaAndAnEpisodeMovesWhenOneDies) {
   std::string error;
-  auto pg = testing_support::PostgresServer::Start(error);
+  auto pg = process::TemporaryPostgres::Start(error);
   ASSERT_NE(pg, nullptr) << error;
   const std::string url = pg->FreshStoreUrl();
   TempDir dir_a, dir_b;

@@ -30,6 +30,7 @@
 #include "tests/support/temp_dir.h"
 
 #ifdef TRACEFLOW_SERVER_BINARY
+#include "common/process/temporary_postgres.h"
 #include "tests/server/server_process.h"
 #endif
 
@@ -652,6 +653,70 @@ TEST_F(SidecarRecordingTest, AReopenedSessionKeepsItsEpisodeAndItsRound) {
   EXPECT_FALSE(e->unfinished()) << "the sidecar is still recording it through its reopened session";
   ASSERT_TRUE(sidecar.EndEpisode().ok());
   EXPECT_EQ(Episodes().size(), 2u) << "no second episode was started by the reopen";
+}
+
+// A fleet: two replicas on one PostgreSQL store, the sidecar configured with both
+// ("A,B"). Its replica is SIGKILLed mid-episode: the sidecar's next queries move to the
+// other one, reopen the session there with the episode (resume), and every executed step
+// is recorded once; the episode ends whole on the survivor.
+TEST_F(SidecarRecordingTest, ARobotWhoseReplicaDiesGoesOnWithItsEpisodeOnTheOther) {
+  server_->Kill();
+  std::string error;
+  auto pg = process::TemporaryPostgres::Start(error);
+  ASSERT_NE(pg, nullptr) << error;
+  const std::string url = pg->FreshStoreUrl();
+  fs::create_directories(dir_.path() / "a");
+  fs::create_directories(dir_.path() / "b");
+  server::testing::ServerProcess a((dir_.path() / "a").string()), b((dir_.path() / "b").string());
+  a.set_store(url);
+  b.set_store(url);
+  ASSERT_TRUE(a.Start({"--store-sync-ms", "500"}));
+  ASSERT_TRUE(b.Start({"--store-sync-ms", "500"}));
+  {
+    client::ClientOptions o;
+    o.endpoint = a.endpoint();
+    o.deadline = milliseconds(5000);
+    auto admin = client::TraceBankClient::Create(o);
+    ASSERT_TRUE(admin.ok());
+    ASSERT_TRUE(sidecar_test::CreateBankOfThreeTraces(*admin, "rec"));
+  }
+  SidecarConfig config = Config(a.endpoint() + "," + b.endpoint());
+  config.client.heartbeat_interval = milliseconds(50);
+  Sidecar sidecar = Make(config);
+  ASSERT_TRUE(sidecar.BeginEpisode().ok());
+  const std::int64_t episode = sidecar.episode_id();
+  ASSERT_GT(episode, 0);
+  QueryDiagnostics diag;
+  (void)QueryOnce(sidecar, 0, 0, nullptr, &diag);
+  for (int k = 1; k <= 3; ++k) (void)QueryOnce(sidecar, k, 5, nullptr, &diag);
+  EXPECT_EQ(sidecar.recorded_steps(), 15);
+  a.Kill();
+  int unguided = 0;
+  for (int k = 4; k <= 12; ++k) {
+    std::this_thread::sleep_for(milliseconds(100));  // a robot at 10 Hz (the breaker probes every 50 ms)
+    (void)QueryOnce(sidecar, k, 5, nullptr, &diag);
+    unguided += diag.reason != UnguidedReason::kNone;
+  }
+  std::printf("failover: %d of 9 queries unguided after the replica died\n", unguided);
+  EXPECT_LE(unguided, 5) << "the gap is a few queries (the miss, a breaker probe, the session reopened), not the rest of the episode";
+  EXPECT_EQ(diag.reason, UnguidedReason::kNone) << "guided again on the survivor";
+  EXPECT_EQ(sidecar.episode_id(), episode);
+  EXPECT_EQ(sidecar.recorded_steps(), 60) << "every executed step recorded once";
+  ASSERT_TRUE(sidecar.EndEpisode().ok());
+  // On the survivor (and so in the database): one episode, whole, not truncated.
+  client::ClientOptions o;
+  o.endpoint = b.endpoint();
+  o.deadline = milliseconds(5000);
+  auto survivor = client::TraceBankClient::Create(o);
+  ASSERT_TRUE(survivor.ok());
+  v1::ListEpisodesRequest list;
+  list.set_bank("rec");
+  auto listed = survivor->ListEpisodes(list);
+  ASSERT_TRUE(listed.ok()) << listed.status().ToString();
+  ASSERT_EQ(listed->episodes_size(), 1);
+  EXPECT_EQ(listed->episodes(0).episode_id(), episode);
+  EXPECT_EQ(listed->episodes(0).length(), 60);
+  EXPECT_FALSE(listed->episodes(0).truncated());
 }
 
 // A T-input head (SPEC §8: states at frame offsets [-20, -10, 0]) as a safetensors file

@@ -1,5 +1,6 @@
-// A PostgreSQL server for one test binary: initdb in a temporary folder, postgres on a
-// free loopback port and a Unix socket in that folder, stopped and removed afterwards.
+// A throwaway PostgreSQL server for tests and benchmarks (the store's tests, fleet_bench):
+// initdb in a temporary folder, postgres on a free loopback port and a Unix socket in that
+// folder, stopped and removed afterwards. Never a production database.
 // Run as root (CI), the server runs as the unprivileged user `nobody` (initdb refuses
 // root). The binaries come from Debian's postgresql-15 (deploy/install-deps.sh); without
 // them Start fails with a message naming the package, and the tests fail, never skip.
@@ -20,27 +21,27 @@
 #include <string>
 #include <vector>
 
-namespace traceflow::testing_support {
+namespace traceflow::process {
 
-class PostgresServer {
+class TemporaryPostgres {
  public:
   // Starts a server; on failure returns null and says why in `error`. fsync off (tests):
   // the tests crash postgres, never the machine, and a crash keeps what the kernel holds;
   // benchmarks of write latency ask for fsync on.
-  static std::unique_ptr<PostgresServer> Start(std::string& error, bool fsync = false) {
-    std::unique_ptr<PostgresServer> s(new PostgresServer());
+  static std::unique_ptr<TemporaryPostgres> Start(std::string& error, bool fsync = false) {
+    std::unique_ptr<TemporaryPostgres> s(new TemporaryPostgres());
     s->fsync_ = fsync;
     if (!s->Init(error)) return nullptr;
     return s;
   }
 
-  ~PostgresServer() {
+  ~TemporaryPostgres() {
     Stop();
     std::error_code ec;
     std::filesystem::remove_all(dir_, ec);
   }
-  PostgresServer(const PostgresServer&) = delete;
-  PostgresServer& operator=(const PostgresServer&) = delete;
+  TemporaryPostgres(const TemporaryPostgres&) = delete;
+  TemporaryPostgres& operator=(const TemporaryPostgres&) = delete;
 
   int port() const { return port_; }
   const std::string& dir() const { return dir_; }
@@ -100,7 +101,7 @@ class PostgresServer {
   }
 
  private:
-  PostgresServer() = default;
+  TemporaryPostgres() = default;
 
   static std::string Quote(const std::string& s) {
     std::string q = "'";
@@ -205,4 +206,4 @@ class PostgresServer {
   int schemas_ = 0;
 };
 
-}  // namespace traceflow::testing_support
+}  // namespace traceflow::process
