@@ -454,11 +454,15 @@ sql::ColumnType PgQuery::Type(int col) const {
   }
 }
 
-// Opens a libpq connection: defaults first, so that the URL's own parameters win.
+// Opens a libpq connection: defaults first, so that the URL's own parameters win. TCP
+// keepalives and a user timeout make a database host that vanished without a reset (power,
+// network) a broken connection within about 20 s instead of a call that hangs with the
+// store's lock held.
 Result<PGconn*> OpenRaw(const std::string& url, int connect_timeout_s, const char* application) {
   const std::string timeout = std::to_string(connect_timeout_s);
-  const char* keys[] = {"connect_timeout", "application_name", "dbname", nullptr};
-  const char* values[] = {timeout.c_str(), application, url.c_str(), nullptr};
+  const char* keys[] = {"connect_timeout", "application_name", "keepalives", "keepalives_idle", "keepalives_interval",
+                        "keepalives_count", "tcp_user_timeout", "dbname", nullptr};
+  const char* values[] = {timeout.c_str(), application, "1", "10", "3", "3", "20000", url.c_str(), nullptr};
   PGconn* conn = PQconnectdbParams(keys, values, 1);
   if (conn == nullptr) return Status::ResourceExhausted("libpq could not allocate a connection");
   if (PQstatus(conn) != CONNECTION_OK) {

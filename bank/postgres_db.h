@@ -1,7 +1,7 @@
 // The PostgreSQL implementation of the store's connection (sql_db.h), on libpq, and the
-// listener that tells a replica another one changed a bank (LISTEN/NOTIFY). Internal to
-// bank/: TraceStore::Open picks it for a postgresql:// location (docs/operations.md, "A
-// fleet on PostgreSQL").
+// listener that tells a replica another one changed a bank (LISTEN/NOTIFY). TraceStore::Open
+// picks it for a postgresql:// location (docs/operations.md, "A fleet on PostgreSQL"); other
+// modules use IsUrl and Redact only (the server logs its store without the password).
 //
 // What differs from SQLite, inside the connection:
 // - the SQL constants write parameters ?N and the clock as SQLite does; the connection
