@@ -8,6 +8,27 @@
 #include <thread>
 
 namespace traceflow::bank {
+namespace {
+
+// Hands the finished copy `tmp` out as `path` (renamed over it) and returns its size; on a
+// failed copy, or a failed rename, removes `tmp` and returns the error.
+Result<std::int64_t> FinishBackup(Status status, const std::string& tmp, const std::string& path) {
+  namespace fs = std::filesystem;
+  std::error_code ec;
+  if (status.ok()) {
+    fs::rename(tmp, path, ec);
+    if (ec) status = Status::Unavailable("renaming '" + tmp + "' to '" + path + "': " + ec.message());
+  }
+  if (!status.ok()) {
+    fs::remove(tmp, ec);
+    return status;
+  }
+  const auto bytes = fs::file_size(path, ec);
+  if (ec) return Status::Unavailable("backup '" + path + "': " + ec.message());
+  return static_cast<std::int64_t>(bytes);
+}
+
+}  // namespace
 
 Result<std::int64_t> TraceStore::Backup(const std::string& path) const {
   namespace fs = std::filesystem;
@@ -25,17 +46,7 @@ Result<std::int64_t> TraceStore::Backup(const std::string& path) const {
       return Status::Ok();
     }();
     for (const char* suffix : {"-wal", "-shm"}) fs::remove(tmp + suffix, ec);
-    if (status.ok()) {
-      fs::rename(tmp, path, ec);
-      if (ec) status = Status::Unavailable("renaming '" + tmp + "' to '" + path + "': " + ec.message());
-    }
-    if (!status.ok()) {
-      fs::remove(tmp, ec);
-      return status;
-    }
-    const auto bytes = fs::file_size(path, ec);
-    if (ec) return Status::Unavailable("backup '" + path + "': " + ec.message());
-    return static_cast<std::int64_t>(bytes);
+    return FinishBackup(status, tmp, path);
   }
   using sqlite::DbPtr;
   using sqlite::SqlError;
@@ -63,17 +74,7 @@ Result<std::int64_t> TraceStore::Backup(const std::string& path) const {
   // The copy keeps WAL mode; fold everything into the one file before it is handed out.
   if (status.ok()) status = sqlite::SqliteConnection::ExecOn(dest.get(), "PRAGMA journal_mode = DELETE");
   dest.reset();
-  if (status.ok()) {
-    fs::rename(tmp, path, ec);
-    if (ec) status = Status::Unavailable("renaming '" + tmp + "' to '" + path + "': " + ec.message());
-  }
-  if (!status.ok()) {
-    fs::remove(tmp, ec);
-    return status;
-  }
-  const auto bytes = fs::file_size(path, ec);
-  if (ec) return Status::Unavailable("backup '" + path + "': " + ec.message());
-  return static_cast<std::int64_t>(bytes);
+  return FinishBackup(status, tmp, path);
 }
 
 }  // namespace traceflow::bank

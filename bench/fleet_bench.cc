@@ -11,7 +11,11 @@
 //      (longest time between two answered queries), the misses and whether they all fell
 //      inside that gap, and afterwards every acknowledged step counted in PostgreSQL;
 //   4. saturation with 1, 2 and 3 replicas: the highest total query rate 32 sessions
-//      spread over them sustain with at most 1 % of 20 ms deadlines missed.
+//      spread over them sustain with at most 1 % of 20 ms deadlines missed;
+//   5. round propagation over 60 rounds stacked through one replica and seen by a session on
+//      the other (p50/p99), and Retrieve through a server on each engine, interleaved;
+//   6. the database stopped for 2 s and restarted under load: Retrieves answered from
+//      memory meanwhile, writes resent, every acknowledged step in PostgreSQL once.
 // Exit 0 when nothing acknowledged was lost or duplicated and every miss fell in a gap.
 // Bounded: fixed durations, every call has a deadline, children die with this process.
 #include <signal.h>
@@ -90,6 +94,20 @@ bank::TraceData Trace(std::mt19937& rng, int length) {
     for (int c = 0; c < kActionDim; ++c) t.actions.push_back(u(rng));
   }
   return t;
+}
+
+// A session's Retrieve as a robot's sidecar sends it (SPEC defaults: K+ 16, K- 8, H 10).
+v1::RetrieveRequest Query(std::uint64_t session, const std::vector<float>& token) {
+  v1::RetrieveRequest q;
+  q.set_bank("fleet");
+  q.set_session_id(session);
+  proto::EncodeTensor(token, {kKeyDim}, q.mutable_token());
+  q.set_n_exec(5);
+  q.set_k_pos(16);
+  q.set_k_neg(8);
+  q.set_horizon(10);
+  q.set_scope(v1::SCOPE_SAME_TASK);
+  return q;
 }
 
 bank::BankInfo Info() {
@@ -322,16 +340,9 @@ int Failover(process::TemporaryPostgres& pg, const std::string& dir, const Flags
         ++me.queries;
         bool ok = session != 0 || open();
         if (ok) {
-          v1::RetrieveRequest q;
-          q.set_bank("fleet");
-          q.set_session_id(session);
           const auto token = UnitVector(rng, kKeyDim);
-          proto::EncodeTensor(token, {kKeyDim}, q.mutable_token());
+          v1::RetrieveRequest q = Query(session, token);
           q.set_n_exec(me.acked == 0 ? 0 : 5);
-          q.set_k_pos(16);
-          q.set_k_neg(8);
-          q.set_horizon(10);
-          q.set_scope(v1::SCOPE_SAME_TASK);
           auto r = c->Retrieve(q, client::CallOptions{milliseconds(100), 0});
           if (!r.ok() && r.status().code() == StatusCode::kNotFound) {
             session = 0;  // another replica: reopen (resume) and ask again
@@ -426,16 +437,249 @@ int Failover(process::TemporaryPostgres& pg, const std::string& dir, const Flags
               gaps_stayed.empty() ? 0.0 : *std::max_element(gaps_stayed.begin(), gaps_stayed.end()));
   std::printf("   queries %d, missed %d (outside each robot's gap: %lld)\n", queries, misses,
               static_cast<long long>(outside));
-  std::printf("   steps acknowledged %lld, in PostgreSQL %lld: lost %lld, out of order or duplicated %lld\n",
-              static_cast<long long>(acked_total), static_cast<long long>(stored_total), static_cast<long long>(lost),
+  std::printf("   steps acknowledged %lld, in PostgreSQL %lld (stored but never acknowledged: %lld): acknowledged but "
+              "lost %lld, out of order or duplicated %lld\n",
+              static_cast<long long>(acked_total), static_cast<long long>(stored_total),
+              static_cast<long long>(stored_total - acked_total), static_cast<long long>(lost),
               static_cast<long long>(wrong));
-  const bool pass = lost == 0 && wrong == 0 && outside == 0 && stored_total == acked_total;
+  // A call whose reply was lost may have committed (stored, never acknowledged): allowed.
+  const bool pass = lost == 0 && wrong == 0 && outside == 0;
   std::printf("   %s\n", pass ? "PASS: nothing acknowledged lost or duplicated; every miss in the failover gap"
                               : "FAIL");
   for (auto& s : servers) s->Kill();
   return pass ? 0 : 1;
 }
 
+
+// ---- 5: round propagation, and Retrieve through a server on each engine ----------------------
+
+// One recorded, labeled episode stacked into a round through `c`. Returns the new round.
+Result<std::int64_t> StackOneRound(client::TraceBankClient& c, std::mt19937& rng) {
+  v1::OpenSessionRequest open;
+  open.set_bank("fleet");
+  open.set_task("pack");
+  open.set_record(true);
+  TF_ASSIGN_OR_RETURN(v1::OpenSessionReply s, c.OpenSession(open));
+  v1::RecordStepsRequest rec;
+  rec.set_episode_id(s.episode_id());
+  std::vector<float> actions(static_cast<std::size_t>(kActionDim) * 20, 0.25f);
+  proto::EncodeTensor(actions, {20, kActionDim}, rec.mutable_actions());
+  proto::EncodeTensor(UnitVector(rng, kKeyDim), {1, kKeyDim}, rec.mutable_keys());
+  TF_RETURN_IF_ERROR(c.RecordSteps(rec).status());
+  v1::FinishEpisodeRequest fin;
+  fin.set_episode_id(s.episode_id());
+  fin.set_success(true);
+  TF_RETURN_IF_ERROR(c.FinishEpisode(fin).status());
+  v1::StackRoundRequest stack;
+  stack.set_bank("fleet");
+  stack.set_rule(v1::ADMISSION_RULE_JOINT);
+  TF_ASSIGN_OR_RETURN(v1::StackRoundReply r, c.StackRound(stack));
+  return r.round();
+}
+
+int Propagation(process::TemporaryPostgres& pg, const std::string& dir, const Flags& f) {
+  const std::string url = pg.FreshStoreUrl();
+  std::vector<std::unique_ptr<process::ChildProcess>> servers;
+  std::vector<std::string> endpoints;
+  if (auto s = StartReplicas(url, dir, 2, servers, endpoints); !s.ok()) return Fail(s.ToString());
+  if (auto s = CreateFleetBank(endpoints[0], 40, 60); !s.ok()) return Fail(s.ToString());
+  client::ClientOptions oa, ob;
+  oa.endpoint = endpoints[0];
+  ob.endpoint = endpoints[1];
+  oa.deadline = ob.deadline = milliseconds(10000);
+  auto a = client::TraceBankClient::Create(oa);
+  auto b = client::TraceBankClient::Create(ob);
+  if (!a.ok() || !b.ok()) return Fail("clients");
+  std::mt19937 rng(5);
+  std::vector<double> ms;
+  const int commits = f.quick ? 20 : 60;
+  for (int k = 0; k < commits; ++k) {
+    auto round = StackOneRound(*a, rng);
+    if (!round.ok()) return Fail(round.status().ToString());
+    const auto t0 = Clock::now();
+    for (;;) {
+      v1::OpenSessionRequest peek;
+      peek.set_bank("fleet");
+      peek.set_task("pack");
+      auto p = b->OpenSession(peek);
+      if (!p.ok()) return Fail(p.status().ToString());
+      if (p->as_of_round() >= *round) break;
+      if (Clock::now() - t0 > std::chrono::seconds(5)) return Fail("round " + std::to_string(*round) + " never reached B");
+      std::this_thread::sleep_for(std::chrono::microseconds(200));
+    }
+    ms.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
+  }
+  std::printf("5. Round propagation: %d rounds stacked through replica A; a session opened on B sees each one "
+              "p50 %.2f ms, p99 %.2f ms, max %.2f ms after A's reply\n",
+              commits, Percentile(ms, 0.5), Percentile(ms, 0.99), *std::max_element(ms.begin(), ms.end()));
+  for (auto& s : servers) s->Kill();
+
+  // Retrieve through a server on each engine (the same bank: the SQLite file is a copy of
+  // the PostgreSQL store), interleaved.
+  const std::string file = dir + "/server-copy.db";
+  {
+    auto from = bank::TraceStore::Open(url);
+    auto to = bank::TraceStore::Open(file);
+    if (!from.ok() || !to.ok()) return Fail("opening the copy");
+    if (auto c = (*from)->CopyTo(**to); !c.ok()) return Fail(c.status().ToString());
+  }
+  servers.clear();
+  endpoints.clear();
+  for (const std::string& store : {file, url}) {
+    const std::string sub = dir + "/engine-server-" + std::to_string(endpoints.size());
+    std::filesystem::create_directories(sub);
+    auto child = std::make_unique<process::ChildProcess>();
+    process::SpawnOptions so;
+    so.argv = {TRACEFLOW_SERVER_BINARY, "--store", store, "--bind", "tcp://127.0.0.1:*", "--endpoint-file",
+               sub + "/endpoint", "--threads", "4", "--log-level", "warn"};
+    so.log_path = sub + "/server.log";
+    if (auto st = child->Start(so); !st.ok()) return Fail(st.ToString());
+    auto ep = process::WaitForLine(*child, sub + "/endpoint", std::chrono::seconds(30));
+    if (!ep.ok()) return Fail(ep.status().ToString());
+    endpoints.push_back(*ep);
+    servers.push_back(std::move(child));
+  }
+  std::this_thread::sleep_for(milliseconds(1000));  // trace caches warm
+  std::vector<client::TraceBankClient> clients;
+  std::vector<std::uint64_t> sessions;
+  for (const std::string& e : endpoints) {
+    client::ClientOptions o;
+    o.endpoint = e;
+    auto c = client::TraceBankClient::Create(o);
+    if (!c.ok()) return Fail(c.status().ToString());
+    v1::OpenSessionRequest open;
+    open.set_bank("fleet");
+    open.set_task("pack");
+    auto s = c->OpenSession(open);
+    if (!s.ok()) return Fail(s.status().ToString());
+    sessions.push_back(s->session_id());
+    clients.push_back(std::move(*c));
+  }
+  std::vector<double> rt[2];
+  const int queries = f.quick ? 300 : 2000;
+  for (int q = 0; q < queries; ++q) {
+    v1::RetrieveRequest r = Query(0, UnitVector(rng, kKeyDim));
+    for (int k = 0; k < 2; ++k) {
+      const int e = (q + k) % 2;
+      r.set_session_id(sessions[static_cast<std::size_t>(e)]);
+      const auto t0 = Clock::now();
+      auto reply = clients[static_cast<std::size_t>(e)].Retrieve(r);
+      rt[e].push_back(std::chrono::duration<double, std::micro>(Clock::now() - t0).count());
+      if (!reply.ok()) return Fail(reply.status().ToString());
+    }
+  }
+  std::printf("   Retrieve through a server, %d interleaved round trips each: SQLite p50 %.0f us p99 %.0f us; "
+              "PostgreSQL p50 %.0f us p99 %.0f us (ratio p50 %.3f, p99 %.3f)\n",
+              queries, Percentile(rt[0], 0.5), Percentile(rt[0], 0.99), Percentile(rt[1], 0.5), Percentile(rt[1], 0.99),
+              Percentile(rt[1], 0.5) / Percentile(rt[0], 0.5), Percentile(rt[1], 0.99) / Percentile(rt[0], 0.99));
+  for (auto& s : servers) s->Kill();
+  return 0;
+}
+
+// ---- 6: the database restarted under load ----------------------------------------------------
+
+int DatabaseRestart(process::TemporaryPostgres& pg, const std::string& dir, const Flags& f) {
+  const std::string url = pg.FreshStoreUrl();
+  std::vector<std::unique_ptr<process::ChildProcess>> servers;
+  std::vector<std::string> endpoints;
+  if (auto s = StartReplicas(url, dir, 2, servers, endpoints); !s.ok()) return Fail(s.ToString());
+  if (auto s = CreateFleetBank(endpoints[0], 40, 60); !s.ok()) return Fail(s.ToString());
+  std::this_thread::sleep_for(milliseconds(1500));
+  const int robots = f.quick ? 4 : 8;
+  const double seconds = f.quick ? 6.0 : 9.0;
+  struct Counts {
+    std::int64_t episode = 0, acked = 0;
+    int retrieved_down = 0, queries_down = 0, writes_failed = 0;
+  };
+  std::vector<Counts> counts(static_cast<std::size_t>(robots));
+  std::atomic<bool> down{false};
+  const auto start = Clock::now();
+  const auto stop_at = start + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(seconds));
+  std::vector<std::thread> threads;
+  for (int i = 0; i < robots; ++i) {
+    threads.emplace_back([&, i] {
+      Counts& me = counts[static_cast<std::size_t>(i)];
+      client::ClientOptions o;
+      o.endpoint = endpoints[static_cast<std::size_t>(i) % endpoints.size()];
+      auto c = client::TraceBankClient::Create(o);
+      if (!c.ok()) return;
+      v1::OpenSessionRequest open;
+      open.set_bank("fleet");
+      open.set_task("pack");
+      open.set_record(true);
+      auto s = c->OpenSession(open, client::CallOptions{milliseconds(2000), 1});
+      if (!s.ok()) return;
+      me.episode = s->episode_id();
+      std::mt19937 rng(300 + static_cast<unsigned>(i));
+      auto next = Clock::now();
+      while (Clock::now() < stop_at) {
+        std::this_thread::sleep_until(next);
+        next += milliseconds(100);
+        const bool outage = down.load();
+        const auto token = UnitVector(rng, kKeyDim);
+        const v1::RetrieveRequest q = Query(s->session_id(), token);
+        const bool answered = c->Retrieve(q, client::CallOptions{milliseconds(100), 0}).ok();
+        if (outage) {
+          ++me.queries_down;
+          me.retrieved_down += answered;
+        }
+        // The steps executed since the last acknowledged one: resent until acknowledged.
+        v1::RecordStepsRequest rec;
+        rec.set_episode_id(me.episode);
+        rec.set_first_step(me.acked);
+        std::vector<float> actions;
+        for (int k = 0; k < 5; ++k) {
+          for (int d = 0; d < kActionDim; ++d) actions.push_back(static_cast<float>(me.acked + k));
+        }
+        proto::EncodeTensor(actions, {5, kActionDim}, rec.mutable_actions());
+        proto::EncodeTensor(token, {1, kKeyDim}, rec.mutable_keys());
+        auto w = c->RecordSteps(rec, client::CallOptions{milliseconds(300), 0});
+        if (w.ok()) {
+          me.acked = w->length();
+        } else {
+          ++me.writes_failed;
+        }
+      }
+    });
+  }
+  std::this_thread::sleep_until(start + std::chrono::duration_cast<Clock::duration>(std::chrono::duration<double>(seconds / 3)));
+  down = true;
+  const bool stopped = pg.Stop();
+  std::this_thread::sleep_for(milliseconds(2000));
+  const bool restarted = pg.Restart();
+  down = false;
+  for (auto& t : threads) t.join();
+  if (!stopped || !restarted) return Fail("could not stop and restart PostgreSQL: " + pg.Log());
+  auto store = bank::TraceStore::Open(url);
+  if (!store.ok()) return Fail(store.status().ToString());
+  std::int64_t acked = 0, stored = 0, wrong = 0, lost = 0;
+  int q_down = 0, r_down = 0, failed = 0;
+  for (const Counts& c : counts) {
+    acked += c.acked;
+    if (auto d = (*store)->GetEpisode(c.episode); d.ok() && d->length < c.acked) lost += c.acked - d->length;
+    q_down += c.queries_down;
+    r_down += c.retrieved_down;
+    failed += c.writes_failed;
+    auto data = (*store)->ReadEpisode(c.episode);
+    if (!data.ok()) return Fail(data.status().ToString());
+    stored += data->info.length;
+    for (std::int64_t s = 0; s < data->info.length; ++s) {
+      if (data->actions[static_cast<std::size_t>(s * kActionDim)] != static_cast<float>(s)) ++wrong;
+    }
+  }
+  // A call whose reply was lost may have committed: those steps are stored, not acknowledged
+  // (the robot's next call would have found them there). None acknowledged may be missing.
+  const bool pass = lost == 0 && wrong == 0;
+  std::printf("6. The database stopped (immediate) for 2 s under %d robots on 2 replicas: %d of %d Retrieves during "
+              "the outage answered from memory; %d writes failed and were resent; steps acknowledged %lld, in "
+              "PostgreSQL %lld (stored but never acknowledged: %lld), acknowledged but missing %lld, out of order or "
+              "duplicated %lld: %s\n",
+              robots, r_down, q_down, failed, static_cast<long long>(acked), static_cast<long long>(stored),
+              static_cast<long long>(stored - acked), static_cast<long long>(lost), static_cast<long long>(wrong),
+              pass ? "PASS" : "FAIL");
+  for (auto& s : servers) s->Kill();
+  return pass ? 0 : 1;
+}
 
 // ---- 4: saturation with 1, 2, 3 replicas -----------------------------------------------------
 
@@ -478,15 +722,7 @@ int Saturation(process::TemporaryPostgres& pg, const std::string& dir, const Fla
           while (next < t1) {
             std::this_thread::sleep_until(next);
             next += period;
-            v1::RetrieveRequest q;
-            q.set_bank("fleet");
-            q.set_session_id(session->session_id());
-            proto::EncodeTensor(UnitVector(rng, kKeyDim), {kKeyDim}, q.mutable_token());
-            q.set_n_exec(5);
-            q.set_k_pos(16);
-            q.set_k_neg(8);
-            q.set_horizon(10);
-            q.set_scope(v1::SCOPE_SAME_TASK);
+            const v1::RetrieveRequest q = Query(session->session_id(), UnitVector(rng, kKeyDim));
             ++sent;
             if (!c->Retrieve(q, client::CallOptions{milliseconds(20), 0}).ok()) ++missed;
           }
@@ -558,6 +794,8 @@ int main(int argc, char** argv) {
   int rc = EnginesSideBySide(*pg, dir, f);
   if (rc == 0) rc = Failover(*pg, dir, f);
   if (rc == 0 && !f.no_saturation) rc = Saturation(*pg, dir, f);
+  if (rc == 0) rc = Propagation(*pg, dir, f);
+  if (rc == 0) rc = DatabaseRestart(*pg, dir, f);
   std::error_code ec;
   std::filesystem::remove_all(dir, ec);
   return rc;

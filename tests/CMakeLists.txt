@@ -77,10 +77,17 @@ foreach(src IN LISTS TRACEFLOW_TEST_SOURCES)
   else()
     set(serial FALSE)
   endif()
-  gtest_discover_tests(${name}
-    WORKING_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}
-    PROPERTIES LABELS ${kind} TIMEOUT 300 RUN_SERIAL ${serial}
-    DISCOVERY_TIMEOUT 60)
+  # A suite that starts one PostgreSQL for all its tests (a global test environment) runs as
+  # one ctest, so that the server starts once, not once per discovered test.
+  if(name STREQUAL "postgres_store_test")
+    add_test(NAME ${name} COMMAND ${name} WORKING_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR})
+    set_tests_properties(${name} PROPERTIES LABELS ${kind} TIMEOUT 300)
+  else()
+    gtest_discover_tests(${name}
+      WORKING_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}
+      PROPERTIES LABELS ${kind} TIMEOUT 300 RUN_SERIAL ${serial}
+      DISCOVERY_TIMEOUT 60)
+  endif()
 endforeach()
 
 # The Python interop test (tests/python/interop_test.py): a client written from the .proto
