@@ -139,6 +139,7 @@ class PgQuery final : public sql::Query {
   void Reset() override {
     result_.reset();
     row_ = -1;
+    blobs_row_ = -1;  // decoded blobs belong to the result just dropped
   }
 
   std::int64_t Int(int col) const override {
@@ -365,6 +366,7 @@ Result<bool> PgQuery::Step() {
     return false;
   }
   if (!conn_.in_txn()) TF_RETURN_IF_ERROR(conn_.EnsureConnected());
+  blobs_row_ = -1;
   const std::size_t n = params_.size();
   std::vector<const char*> values(n, nullptr);
   std::vector<int> lengths(n, 0), formats(n, 0);
