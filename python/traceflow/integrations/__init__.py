@@ -6,6 +6,9 @@
 - `guide_euler_integrate(module)` / `guided_velocity(denoise_fn, guidance)`: LeRobot's
   `euler_integrate(denoise_fn, noise, num_steps, ...)`, called by `predict_action_chunk`
   (with real-time chunking: g added to RTC's velocity).
+- `capture_vlm_state(model)`: the VLM state (SPEC §8's head input) from the prefix pass the
+  policy already runs (a forward hook on the prefix's final norm, masked mean over the valid
+  prefix tokens, float32), openpi PI0Pytorch and LeRobot pi0 / pi05 / SmolVLA.
 - `TraceFlowPolicy(policy, sidecar)`: any openpi-style policy (`infer(obs) -> dict`,
   `metadata`): one retrieval per infer, guidance installed for that call, executed steps
   recorded, SPEC §11's request keys and reply fields.
@@ -17,6 +20,7 @@ from traceflow.integrations.hook import GuidanceHook, guided_velocity
 from traceflow.integrations.lerobot import guide_euler_integrate
 from traceflow.integrations.openpi import guide_openpi_model
 from traceflow.integrations.policy import TRACEFLOW_KEYS, TraceFlowPolicy
+from traceflow.integrations.vlm_state import VlmStateCapture, capture_vlm_state
 
 __all__ = ["GuidanceHook", "guided_velocity", "guide_euler_integrate", "guide_openpi_model", "TraceFlowPolicy",
-           "TRACEFLOW_KEYS"]
+           "TRACEFLOW_KEYS", "VlmStateCapture", "capture_vlm_state"]

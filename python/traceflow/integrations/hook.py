@@ -45,6 +45,10 @@ class GuidanceHook:
 
     def __init__(self) -> None:
         self.guidance: Optional[Callable] = None
+        # Called once, at the first step, when set: returns the call's guidance (or None).
+        # TraceFlowPolicy retrieves there with the VLM state the policy's own prefix pass
+        # has just computed (traceflow.integrations.vlm_state).
+        self.pending: Optional[Callable[[], Optional[Callable]]] = None
         self.lock = threading.RLock()
         self.steps = 0                         # velocity calls since installed()
         self.last_x: Optional[torch.Tensor] = None
@@ -57,20 +61,30 @@ class GuidanceHook:
         self.apply = outside_compile(self._apply)
 
     @contextlib.contextmanager
-    def installed(self, guidance: Optional[Callable]):
-        """Holds `guidance` (a TorchGuidance, or None for an unguided call) for one call."""
+    def installed(self, guidance: Optional[Callable], pending: Optional[Callable[[], Optional[Callable]]] = None):
+        """Holds `guidance` (a TorchGuidance, or None for an unguided call) for one call.
+        `pending` instead: a function called once, at the loop's first step, before any
+        guidance is added, that returns the call's guidance (or None); an exception it
+        raises leaves the loop."""
+        if guidance is not None and pending is not None:
+            raise ValueError("GuidanceHook.installed: pass a guidance or a pending function, not both")
         with self.lock:
             self.guidance = guidance
+            self.pending = pending
             self.steps = 0
             self.last_x = self.last_t = self.last_velocity = self.last_result = None
             try:
                 yield self
             finally:
                 self.guidance = None
+                self.pending = None
 
     def _apply(self, x_t: torch.Tensor, timestep, v_t: torch.Tensor) -> torch.Tensor:
         """v_t + g(x_t, t, v_t) (v_t itself with no guidance), and notes the step.
         Called as `hook.apply(...)` (this step, kept out of torch.compile)."""
+        if self.pending is not None:
+            pending, self.pending = self.pending, None
+            self.guidance = pending()
         guidance = self.guidance
         out = v_t if guidance is None else v_t + guidance(x_t, timestep, v_t)
         self.steps += 1

@@ -65,8 +65,10 @@ class TraceFlowPolicy:
 
     def __init__(self, policy, sidecar, *, model=None, head_input_fn: Optional[Callable] = None,
                  token_fn: Optional[Callable] = None, device=None, replan_interval: int = 5,
-                 guidance_config: Optional[GuidanceConfig] = None, bank: Optional[str] = None):
+                 guidance_config: Optional[GuidanceConfig] = None, bank: Optional[str] = None,
+                 vlm_state="auto", vlm_timing: str = "first_step"):
         from traceflow.integrations.openpi import guide_openpi_model
+        from traceflow.integrations.vlm_state import VlmStateCapture, capture_vlm_state, find_prefix_norm
 
         self._policy = policy
         self._sidecar = sidecar
@@ -74,8 +76,33 @@ class TraceFlowPolicy:
         if self._model is None:
             raise ValueError("TraceFlowPolicy: pass model= (the module with denoise_step); the policy has no _model")
         self._hook = guide_openpi_model(self._model)
+        explicit_key = head_input_fn is not None or token_fn is not None
         if head_input_fn is None and token_fn is None:
             head_input_fn = getattr(policy, "head_input", None)
+        if vlm_timing not in ("first_step", "lag"):
+            raise ValueError(f"vlm_timing must be 'first_step' or 'lag', got {vlm_timing!r}")
+        self._capture: Optional[VlmStateCapture] = None
+        if explicit_key and (vlm_state is True or isinstance(vlm_state, VlmStateCapture)):
+            raise ValueError("TraceFlowPolicy: the VLM state capture is the query key; pass no head_input_fn/token_fn")
+        if isinstance(vlm_state, VlmStateCapture):
+            self._capture = vlm_state
+        elif vlm_state is True:
+            self._capture = capture_vlm_state(self._model)
+        elif isinstance(vlm_state, str) and vlm_state == "auto":
+            if head_input_fn is None and token_fn is None:
+                try:
+                    find_prefix_norm(self._model)
+                except ValueError:
+                    pass  # no known prefix pass: no key (every retrieve refuses, as before)
+                else:
+                    self._capture = capture_vlm_state(self._model)
+        elif vlm_state not in (False, None):
+            raise ValueError(f"vlm_state must be 'auto', True, False or a VlmStateCapture, got {vlm_state!r}")
+        if self._capture is not None:
+            head_input_fn = None
+        self._vlm_timing = vlm_timing
+        self._lag_state: Optional[np.ndarray] = None  # the previous query's VLM state (vlm_timing="lag")
+        self.last_vlm_state: Optional[np.ndarray] = None  # the state the last query was keyed with
         self._head_input_fn = head_input_fn
         self._token_fn = token_fn
         self._device = device if device is not None else _device_of(self._model, policy)
@@ -133,37 +160,52 @@ class TraceFlowPolicy:
         executed = self._executed_actions(tf, n_exec)
         token = self._key(self._token_fn, obs)
         head_input = self._key(self._head_input_fn, obs)
-        if self._sidecar is not None:
-            self._sidecar.check_input(token=token, head_input=head_input, n_exec=n_exec, executed_actions=executed)
+        capture = self._capture
+        if self._sidecar is not None and (capture is None or capture.state_dim):
+            # With the VLM capture the key exists only inside the policy's own pass; its size
+            # (the model's prefix width) is checked here, before anything is acted on.
+            checked = head_input if capture is None else np.ones(capture.state_dim, np.float32)
+            self._sidecar.check_input(token=token, head_input=checked, n_exec=n_exec, executed_actions=executed)
         if begins:
             self._begin(key, tf, obs, guidance_mode)
         if executed is None and not begins:
             executed = self._returned_rows(n_exec)
 
-        retrieval, guidance = None, None
-        start = time.monotonic()
-        if self._sidecar is not None:
-            retrieval = self._sidecar.retrieve(token=token, head_input=head_input, n_exec=n_exec,
-                                               executed_actions=executed)
-            if retrieval.reason == "invalid_input":
-                # Only the very first session can say this (it told the bank's sizes, which
-                # check_input could not know before): the key does not fit the bank. The
-                # request is refused like any other bad key; its session's episode has no
-                # step, and the bank discards it when the session closes.
-                self._sidecar.check_input(token=token, head_input=head_input, n_exec=n_exec,
-                                          executed_actions=executed)
-                raise ValueError("the query key does not fit the bank (the sidecar's key check)")
-            if retrieval.guided and self._guidance_on:
-                guidance = self._guidance_from(retrieval)
-        retrieval_ms = (time.monotonic() - start) * 1000.0
+        box = {"retrieval": None, "ms": 0.0}
+        pending, guidance = None, None
+        if capture is not None:
+            capture.reset()
+            lagged = self._vlm_timing == "lag" and self._lag_state is not None
+            if lagged:
+                head_input = self._lag_state  # the previous query's state (one-query lag)
+            elif self._sidecar is not None:
+                def pending():
+                    # The loop's first step: the prefix pass has run; one device-to-host copy.
+                    state = capture.state()
+                    if state.shape[0] != 1:
+                        raise ValueError(f"TraceFlowPolicy serves one observation per query; the VLM state is "
+                                         f"{tuple(state.shape)}")
+                    current = np.ascontiguousarray(state[0].detach().cpu().numpy(), dtype=np.float32)
+                    self.last_vlm_state = current
+                    retrieval, step_guidance, box["ms"] = self._retrieve(None, current, n_exec, executed)
+                    box["retrieval"] = retrieval
+                    return step_guidance
+        if pending is None and self._sidecar is not None:
+            box["retrieval"], guidance, box["ms"] = self._retrieve(token, head_input, n_exec, executed)
+            if capture is not None:
+                self.last_vlm_state = head_input
 
-        with self._hook.installed(guidance) as hook:
+        with self._hook.installed(guidance, pending=pending) as hook:
             out = dict(self._policy.infer(obs) if noise is None else self._policy.infer(obs, noise=noise))
             if hook.steps == 0:
                 raise RuntimeError("the model never called its wrapped denoise_step: guidance was not applied "
                                    "(a compiled graph that runs the loop without calling model.denoise_step? "
                                    "construct the model with pytorch_compile_mode=None)")
             chunk = hook.final_chunk()
+        retrieval, retrieval_ms = box["retrieval"], box["ms"]
+        if capture is not None and self._vlm_timing == "lag":
+            state = capture.state()  # this query's state keys the next query
+            self._lag_state = np.ascontiguousarray(state[0].detach().cpu().numpy(), dtype=np.float32)
         actions = np.asarray(out.get("actions"))
         if actions.dtype == object or not np.all(np.isfinite(actions)):
             raise ValueError("the policy produced a non-finite action chunk; it is not sent")
@@ -173,6 +215,21 @@ class TraceFlowPolicy:
         self._last_actions = np.array(actions, dtype=np.float32, copy=True)
         out["traceflow"] = self._reply(retrieval, retrieval_ms)
         return out
+
+    def _retrieve(self, token, head_input, n_exec: int, executed):
+        """One Sidecar.retrieve: (result, the TorchGuidance or None, milliseconds)."""
+        start = time.monotonic()
+        retrieval = self._sidecar.retrieve(token=token, head_input=head_input, n_exec=n_exec,
+                                           executed_actions=executed)
+        if retrieval.reason == "invalid_input":
+            # Only the very first session can say this (it told the bank's sizes, which
+            # check_input could not know before): the key does not fit the bank. The
+            # request is refused like any other bad key; its session's episode has no
+            # step, and the bank discards it when the session closes.
+            self._sidecar.check_input(token=token, head_input=head_input, n_exec=n_exec, executed_actions=executed)
+            raise ValueError("the query key does not fit the bank (the sidecar's key check)")
+        guidance = self._guidance_from(retrieval) if retrieval.guided and self._guidance_on else None
+        return retrieval, guidance, (time.monotonic() - start) * 1000.0
 
     def close(self) -> None:
         """Ends an open episode (flushes its recording); call when the stream ends."""
@@ -191,6 +248,7 @@ class TraceFlowPolicy:
         self._guidance_on = True
         self._queries_in_episode = 0
         self._last_actions = None
+        self._lag_state = None
         inner = getattr(self._policy, "reset", None)
         if callable(inner):
             inner()
@@ -232,6 +290,7 @@ class TraceFlowPolicy:
             except Exception as e:  # noqa: BLE001 - the bank being away never stops the policy
                 self.last_episode_error = f"begin_episode: {e}"
         self._in_episode, self._episode_key = True, key
+        self._lag_state = None  # another episode's state never keys this one
         self._guidance_on = guidance == "on"
         self._queries_in_episode = 0
 
