@@ -308,3 +308,71 @@ def test_a_t_input_head_is_fed_one_state_per_query(server, client, tmp_path):
         reply = guided.infer({**obs, "traceflow/episode": "e", "traceflow/n_exec": 0 if i == 0 else 5})
         assert reply["traceflow"]["guided"] and guided.last_vlm_state.shape == (KEY_DIM,)
     guided.close()
+
+
+# --- LeRobot (pi0 / pi05 share the tree; SmolVLA) ---------------------------------------
+
+
+def lerobot_guidance(config, seed=1):
+    from traceflow.torch import TorchGuidance
+
+    rng = np.random.default_rng(seed)
+    return TorchGuidance(success_windows=rng.normal(size=(4, config.action_horizon, config.action_dim)),
+                         success_log_prior=np.full(4, -np.log(4.0)),
+                         failure_windows=rng.normal(size=(2, config.action_horizon, config.action_dim)),
+                         robot_dim=config.action_dim)
+
+
+@pytest.mark.parametrize("family", ["pi0", "smolvla"])
+def test_lerobot_state_is_read_inside_the_loop_before_its_first_guided_step(family):
+    """LeRobot: capture_vlm_state(policy) finds policy.model's prefix norm; with
+    guide_euler_integrate's hook a pending retrieval runs once, at the loop's first step,
+    with this call's state, and the guided chunk is the one the same guidance installed up
+    front gives, bit for bit; unguided, the hooks change no bit."""
+    import importlib
+
+    standin = importlib.import_module("lerobot_vlm_standin")
+    from traceflow.integrations import guide_euler_integrate
+
+    config = Pi0Config()
+    make = standin.PI0Policy if family == "pi0" else standin.SmolVLAPolicy
+    obs = batch(config, seed=9)
+    noise = torch.randn(3, config.action_horizon, config.action_dim)
+    bare = make(config, seed=2).predict_action_chunk({"observation": obs, "noise": noise})
+    policy = make(config, seed=2)
+    hook = guide_euler_integrate(standin)
+    try:
+        capture = capture_vlm_state(policy)
+        assert capture.path == ("paligemma_with_expert.paligemma.language_model.norm" if family == "pi0"
+                                else "vlm_with_expert.vlm.model.text_model.norm")
+        with hook.installed(None):
+            unguided = policy.predict_action_chunk({"observation": obs, "noise": noise})
+        assert torch.equal(unguided, bare) and capture.captures == 1
+        if family == "pi0":
+            assert rel(capture.state(), explicit_state(policy.model, obs)[0]) <= 1e-6
+        else:  # SmolVLA's prefix: images, prompt and the state token, its final norm
+            m = policy.model
+            images, masks = list(obs.images.values()), list(obs.image_masks.values())
+            embs, pad, att = type(m).embed_prefix(m, images, masks, obs.tokenized_prompt, obs.tokenized_prompt_mask,
+                                                  state=obs.state)
+            with torch.no_grad():
+                (out, _), _ = m.vlm_with_expert.forward(attention_mask=standin.op.make_att_2d_masks(pad, att),
+                                                        inputs_embeds=[embs, None], use_cache=True)
+            ref = torch.stack([out[b][pad[b]].double().mean(0) for b in range(3)])
+            assert rel(capture.state(), ref) <= 1e-6
+        seen = []
+
+        def pending():
+            seen.append((hook.steps, capture.state().clone()))
+            return lerobot_guidance(config)
+
+        with hook.installed(None, pending=pending):
+            in_loop = policy.predict_action_chunk({"observation": obs, "noise": noise})
+        with hook.installed(lerobot_guidance(config)):
+            up_front = policy.predict_action_chunk({"observation": obs, "noise": noise})
+        assert len(seen) == 1 and seen[0][0] == 0 and rel(seen[0][1], capture.state()) == 0.0
+        assert torch.equal(in_loop, up_front) and not torch.equal(in_loop, bare)
+        capture.remove()
+    finally:
+        standin.euler_integrate = standin.euler_integrate.__wrapped__  # functools.wraps: the original
+        del standin._traceflow_hook
