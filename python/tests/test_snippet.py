@@ -1,6 +1,6 @@
 """The TraceFlowPolicy and LeRobot snippets of docs/python.md are the code these tests run:
-read from the doc (between their snippet markers) and executed against a real bank, with a
-torch mock as the openpi policy and the LeRobot stand-in (lerobot_standin.py) as LeRobot's.
+read from the doc (between their snippet markers) and executed against a real bank, with the
+PI0Pytorch stand-in (openpi_standin.py) in an openpi Policy, its VLM state captured, and the LeRobot stand-in (lerobot_standin.py) as LeRobot's.
 Checks: guided replies of H × d_robot actions (LeRobot: chunks, RTC from the 2nd query), one
 episode recorded with every executed row (0 + 5 + 5 at the queries, 5 at end_episode).
 """
@@ -11,7 +11,7 @@ import sqlite3
 
 import numpy as np
 
-from serving_support import HORIZON, ROBOT_DIM, make_bank, sidecar_config, trace_states, write_head
+from serving_support import HORIZON, KEY_DIM, ROBOT_DIM, make_bank, sidecar_config, trace_states, write_head
 
 DOC = pathlib.Path(__file__).resolve().parents[2] / "docs" / "python.md"
 
@@ -24,19 +24,24 @@ def snippet():
 
 
 def test_the_documented_snippet_runs_guided_and_records(server, client, tmp_path):
-    from traceflow.mock import MockPolicy
+    from openpi_standin import OpenpiPolicy, PI0Pytorch, Pi0Config
 
     code = snippet()
     assert len(code.strip().splitlines()) <= 10
+    assert "vlm_state" not in code and "head_input_fn" not in code  # the key is captured, not written
     head = str(tmp_path / "head.safetensors")
     write_head(head)
     make_bank(client, "snippet", head)
     queries = iter(range(100))
-    scope = {"policy": MockPolicy.demo(horizon=HORIZON, dim=ROBOT_DIM, robot_dim=ROBOT_DIM),
+    model = PI0Pytorch(Pi0Config(action_dim=ROBOT_DIM, action_horizon=HORIZON, width=KEY_DIM))
+    policy = OpenpiPolicy(model, robot_dim=ROBOT_DIM)
+    scope = {"policy": policy,
              "sidecar_json": sidecar_config(str(tmp_path / "sidecar.json"), server.endpoint, "snippet"),
-             "vlm_state": lambda obs: obs["observation/state"],
              "observe": lambda: {"observation/state": trace_states(0, [5 * next(queries)])[0], "prompt": "pack"}}
     exec(compile(code, str(DOC), "exec"), scope)
+    capture = model._traceflow_vlm_capture
+    assert capture.captures == 3 and scope["guided"].last_vlm_state.shape == (KEY_DIM,)
+    assert np.array_equal(scope["guided"].last_vlm_state, capture.state()[0].numpy())  # this query's state
     reply = scope["reply"]
     assert scope["actions"].shape == (HORIZON, ROBOT_DIM) and np.all(np.isfinite(scope["actions"]))
     assert reply["traceflow"]["guided"] is True and reply["traceflow"]["success_windows"] == 3

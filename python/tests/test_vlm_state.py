@@ -376,3 +376,19 @@ def test_lerobot_state_is_read_inside_the_loop_before_its_first_guided_step(fami
     finally:
         standin.euler_integrate = standin.euler_integrate.__wrapped__  # functools.wraps: the original
         del standin._traceflow_hook
+
+
+def test_the_bench_runs_and_prints_both_paths():
+    """python/bench/vlm_state_bench.py, briefly: every path printed for each size (its own
+    assertion checks the three paths' actions are bit-identical)."""
+    import pathlib
+    import subprocess
+    import sys
+
+    bench = pathlib.Path(__file__).resolve().parents[1] / "bench" / "vlm_state_bench.py"
+    out = subprocess.run([sys.executable, str(bench), "--calls", "4"], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    for label in ("sample_actions, bare", "+ denoise_step wrapper (guidance off)",
+                  "+ VLM-state capture and its host copy", "capture's extra time"):
+        assert out.stdout.count(label) == 2, out.stdout
