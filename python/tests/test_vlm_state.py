@@ -392,3 +392,53 @@ def test_the_bench_runs_and_prints_both_paths():
     for label in ("sample_actions, bare", "+ denoise_step wrapper (guidance off)",
                   "+ VLM-state capture and its host copy", "capture's extra time"):
         assert out.stdout.count(label) == 2, out.stdout
+
+
+def test_a_bank_that_does_not_answer_leaves_the_in_loop_query_unguided(server, client, tmp_path):
+    """The retrieval at the first step keeps the sidecar's deadline: a SIGSTOPped bank makes
+    the query unguided (reason deadline), its actions those of the bare policy, bit for bit."""
+    import traceflow
+
+    head = str(tmp_path / "head.safetensors")
+    write_head(head)
+    make_bank(client, "miss", head)
+    policy, _ = policy_pair(seed=8)
+    bare, _ = policy_pair(seed=8)
+    guided = TraceFlowPolicy(policy, traceflow.Sidecar.from_config(
+        sidecar_config(str(tmp_path / "s.json"), server.endpoint, "miss", deadline_ms=100)))
+    obs = observations(2)
+    noise = np.random.default_rng(1).normal(size=(HORIZON, ROBOT_DIM)).astype(np.float32)
+    first = guided.infer({**obs[0], "traceflow/episode": "e", "traceflow/n_exec": 0}, noise=noise)
+    assert first["traceflow"]["guided"]
+    bare.infer(obs[0], noise=noise)
+    server.pause()
+    try:
+        second = guided.infer({**obs[1], "traceflow/episode": "e", "traceflow/n_exec": 5}, noise=noise)
+    finally:
+        server.resume()
+    assert not second["traceflow"]["guided"] and second["traceflow"]["reason"] in ("deadline", "unavailable")
+    assert second["traceflow"]["retrieval_ms"] < 100 + 50
+    assert np.array_equal(second["actions"], bare.infer(obs[1], noise=noise)["actions"])
+    guided.close()
+
+
+def test_a_state_of_another_size_than_the_heads_is_refused_clearly(server, client, tmp_path):
+    """The model's width (16) against a head for 8-float states: the first query (the bank's
+    sizes not yet known) fails from inside the loop with the key check's message; later ones
+    are refused by Sidecar.check_input before the request acts."""
+    import traceflow
+
+    head = str(tmp_path / "head8.safetensors")
+    write_head(head, in_dim=8)
+    client.create_bank(name="w8", key_dim=0, action_dim=ROBOT_DIM, anchor_stride=2, head_path=head)
+    policy, _ = policy_pair()
+    guided = TraceFlowPolicy(policy, traceflow.Sidecar.from_config(
+        sidecar_config(str(tmp_path / "s.json"), server.endpoint, "w8")))
+    message = "head input has 16 floats; the head of bank 'w8' takes 8"
+    with pytest.raises(traceflow.TraceFlowError, match=message):
+        guided.infer({**observations(1)[0], "traceflow/episode": "e"})
+    calls = policy._calls
+    with pytest.raises(traceflow.TraceFlowError, match=message):
+        guided.infer({**observations(1)[0], "traceflow/episode": "e2"})
+    assert policy._calls == calls  # refused before the policy ran
+    guided.close()
