@@ -6,7 +6,11 @@ Per `infer` (SPEC §10, §11):
    `traceflow/n_exec`, `traceflow/executed_actions` (n_exec × d_robot, robot units),
    `traceflow/guidance` ("on"/"off", per episode), `traceflow/control` ("end_episode");
 2. ONE retrieval (Sidecar.retrieve, on the CPU, never past its deadline), which also
-   records the executed steps of the previous chunk into the episode;
+   records the executed steps of the previous chunk into the episode. With the VLM-state
+   capture (the default for models with a known prefix pass, traceflow.integrations.
+   vlm_state) it runs at the loop's first step, keyed with this query's state
+   (vlm_timing="first_step"), or before the call with the previous query's state
+   (vlm_timing="lag"; an episode's first query in the loop);
 3. the policy's own `infer`, with the guidance of that retrieval installed in the model's
    velocity (guide_openpi_model: denoise_step returns v_t + g) for this call only; the
    guidance runs on the model's device;
@@ -58,7 +62,12 @@ class TraceFlowPolicy:
     sidecar: a traceflow.Sidecar (or None: the policy runs unguided and nothing is recorded).
     model: the module whose denoise_step openpi's loop calls (default: policy._model, where
     openpi's Policy keeps it). head_input_fn(obs) / token_fn(obs): the retrieval key of an
-    observation (default: policy.head_input if the policy has one). device: where guidance
+    observation (default: policy.head_input if the policy has one). vlm_state: "auto" (the
+    VLM state captured from the model's prefix pass when no key function is given and the
+    model has a known prefix norm), True (required), False (never), or a VlmStateCapture.
+    vlm_timing: "first_step" (retrieve at the first Euler step with this query's state, one
+    device-to-host copy) or "lag" (retrieve before the call with the previous query's
+    state). device: where guidance
     runs (default: the model's parameters' device, else the policy's `_pytorch_device`
     (openpi's Policy), else its `_device`, else CPU).
     """
