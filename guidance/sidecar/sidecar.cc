@@ -255,6 +255,7 @@ Status Sidecar::OpenSession(milliseconds deadline) {
     return fits;
   }
   session_id_ = reply->session_id();
+  session_failovers_ = client_.failovers();
   session_round_ = reply->as_of_round();
   bank_fingerprint_ = reply->head_fingerprint();
   bank_head_input_dim_ = reply->head_input_dim();
@@ -490,6 +491,11 @@ Status Sidecar::EndEpisode(int final_n_exec, const float* executed_actions,
     first = Status::FailedPrecondition("the recording of episode " + std::to_string(episode_id_) +
                                        " was abandoned (see the sidecar's counters); it is incomplete");
   }
+  if (session_id_ != 0 && client_.failovers() != session_failovers_) {
+    // The session lives on a replica the client has left (gone): it expires there.
+    session_id_ = 0;
+    session_round_ = -1;
+  }
   if (session_id_ != 0) {
     const std::uint64_t id = session_id_;
     session_id_ = 0;
@@ -564,6 +570,14 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
     counters_.max_retrieval_latency = std::max(counters_.max_retrieval_latency, diag->retrieval_latency);
   };
 
+  if (config_.use_session && session_id_ != 0 && client_.failovers() != session_failovers_) {
+    // The client moved to another replica since the session opened there: the session is
+    // on the old one. Reopen it here (resuming the episode) rather than lose a query to
+    // NOT_FOUND.
+    session_id_ = 0;
+    session_round_ = -1;
+    ++counters_.sessions_moved;
+  }
   if (config_.use_session && session_id_ == 0) {
     const milliseconds left = Remaining(end);
     if (left.count() < 1) {

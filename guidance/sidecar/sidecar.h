@@ -110,6 +110,7 @@ struct SidecarCounters {
   std::uint64_t guided = 0;
   std::array<std::uint64_t, kUnguidedReasonCount> unguided{};  // by UnguidedReason (index 0 unused)
   std::uint64_t sessions_opened = 0;
+  std::uint64_t sessions_moved = 0;  // sessions reopened on another replica after the client's failover
   std::chrono::microseconds max_retrieval_latency{0};
   std::uint64_t steps_recorded = 0;        // steps the bank has confirmed
   std::uint64_t record_failures = 0;       // RecordSteps calls that failed (steps kept for the next),
@@ -241,6 +242,7 @@ class Sidecar {
   guidance::EulerSampler sampler_;
   std::string episode_task_;
   std::uint64_t session_id_ = 0;
+  int session_failovers_ = 0;  // the client's failovers() when the session was opened
   int pending_n_exec_ = 0;  // executed actions not yet reported to the bank (misses accumulate)
   bool breaker_open_ = false;
   bool breaker_half_open_ = false;  // the probe found the connection up; the next call decides

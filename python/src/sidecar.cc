@@ -132,6 +132,7 @@ py::dict Counters(const sidecar::SidecarCounters& c) {
   }
   d["unguided"] = by_reason;
   d["sessions_opened"] = c.sessions_opened;
+  d["sessions_moved"] = c.sessions_moved;
   d["max_retrieval_latency_us"] = c.max_retrieval_latency.count();
   d["steps_recorded"] = c.steps_recorded;
   d["record_failures"] = c.record_failures;

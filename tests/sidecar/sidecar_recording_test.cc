@@ -698,7 +698,10 @@ TEST_F(SidecarRecordingTest, ARobotWhoseReplicaDiesGoesOnWithItsEpisodeOnTheOthe
     unguided += diag.reason != UnguidedReason::kNone;
   }
   std::printf("failover: %d of 9 queries unguided after the replica died\n", unguided);
-  EXPECT_LE(unguided, 5) << "the gap is a few queries (the miss, a breaker probe, the session reopened), not the rest of the episode";
+  EXPECT_LE(unguided, 4) << "the gap is a few queries (the miss, a breaker probe), not the rest of the episode";
+  EXPECT_EQ(sidecar.counters().sessions_moved, 1u) << "reopened on the survivor as soon as the client moved";
+  EXPECT_EQ(sidecar.counters().unguided[static_cast<int>(UnguidedReason::kSessionLost)], 0u)
+      << "no query lost to NOT_FOUND on the new replica";
   EXPECT_EQ(diag.reason, UnguidedReason::kNone) << "guided again on the survivor";
   EXPECT_EQ(sidecar.episode_id(), episode);
   EXPECT_EQ(sidecar.recorded_steps(), 60) << "every executed step recorded once";
