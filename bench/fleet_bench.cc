@@ -110,6 +110,21 @@ v1::RetrieveRequest Query(std::uint64_t session, const std::vector<float>& token
   return q;
 }
 
+// The 5 actions a robot executed after its `acked` acknowledged steps (each row holds its
+// step index, so the database's copy can be checked for order), keyed by the query's token.
+v1::RecordStepsRequest NextSteps(std::int64_t episode, std::int64_t acked, const std::vector<float>& token) {
+  v1::RecordStepsRequest rec;
+  rec.set_episode_id(episode);
+  rec.set_first_step(acked);
+  std::vector<float> actions;
+  for (int s = 0; s < 5; ++s) {
+    for (int d = 0; d < kActionDim; ++d) actions.push_back(static_cast<float>(acked + s));
+  }
+  proto::EncodeTensor(actions, {5, kActionDim}, rec.mutable_actions());
+  proto::EncodeTensor(token, {1, kKeyDim}, rec.mutable_keys());
+  return rec;
+}
+
 bank::BankInfo Info() {
   bank::BankInfo b;
   b.name = "fleet";
@@ -354,16 +369,7 @@ int Failover(process::TemporaryPostgres& pg, const std::string& dir, const Flags
           }
           ok = ok && r.ok();
           if (ok) {
-            v1::RecordStepsRequest rec;
-            rec.set_episode_id(me.episode);
-            rec.set_first_step(me.acked);
-            std::vector<float> actions;
-            for (int s = 0; s < 5; ++s) {
-              for (int d = 0; d < kActionDim; ++d) actions.push_back(static_cast<float>(me.acked + s));
-            }
-            proto::EncodeTensor(actions, {5, kActionDim}, rec.mutable_actions());
-            proto::EncodeTensor(token, {1, kKeyDim}, rec.mutable_keys());
-            auto w = c->RecordSteps(rec, client::CallOptions{milliseconds(200), 1});
+            auto w = c->RecordSteps(NextSteps(me.episode, me.acked, token), client::CallOptions{milliseconds(200), 1});
             if (w.ok()) me.acked = w->length();
           }
         }
@@ -624,16 +630,7 @@ int DatabaseRestart(process::TemporaryPostgres& pg, const std::string& dir, cons
           me.retrieved_down += answered;
         }
         // The steps executed since the last acknowledged one: resent until acknowledged.
-        v1::RecordStepsRequest rec;
-        rec.set_episode_id(me.episode);
-        rec.set_first_step(me.acked);
-        std::vector<float> actions;
-        for (int k = 0; k < 5; ++k) {
-          for (int d = 0; d < kActionDim; ++d) actions.push_back(static_cast<float>(me.acked + k));
-        }
-        proto::EncodeTensor(actions, {5, kActionDim}, rec.mutable_actions());
-        proto::EncodeTensor(token, {1, kKeyDim}, rec.mutable_keys());
-        auto w = c->RecordSteps(rec, client::CallOptions{milliseconds(300), 0});
+        auto w = c->RecordSteps(NextSteps(me.episode, me.acked, token), client::CallOptions{milliseconds(300), 0});
         if (w.ok()) {
           me.acked = w->length();
         } else {
