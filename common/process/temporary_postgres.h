@@ -15,11 +15,11 @@
 
 #include <cstdio>
 #include <filesystem>
-#include <fstream>
 #include <memory>
-#include <sstream>
 #include <string>
 #include <vector>
+
+#include "common/process/child_process.h"  // ReadFile
 
 namespace traceflow::process {
 
@@ -69,11 +69,9 @@ class TemporaryPostgres {
     const std::string cmd = Bin("psql") + " -X -q -t -A -v ON_ERROR_STOP=1 -h 127.0.0.1 -p " + std::to_string(port_) +
                             " -U traceflow -d postgres -c " + Quote(sql) + " > " + out + " 2>&1";
     const bool ok = std::system(cmd.c_str()) == 0;
-    std::ifstream in(out);
-    std::stringstream text;
-    text << in.rdbuf();
-    if (output != nullptr) *output = text.str();
-    if (!ok) error = "psql failed: " + text.str();
+    const std::string text = ReadFile(out);
+    if (output != nullptr) *output = text;
+    if (!ok) error = "psql failed: " + text;
     return ok;
   }
 
@@ -93,12 +91,7 @@ class TemporaryPostgres {
   }
 
   // The server's log, for failure messages.
-  std::string Log() const {
-    std::ifstream in(dir_ + "/server.log");
-    std::stringstream text;
-    text << in.rdbuf();
-    return text.str();
-  }
+  std::string Log() const { return ReadFile(dir_ + "/server.log"); }
 
  private:
   TemporaryPostgres() = default;
@@ -191,12 +184,7 @@ class TemporaryPostgres {
     return true;
   }
 
-  std::string CommandsLog() const {
-    std::ifstream in(dir_ + "/commands.log");
-    std::stringstream text;
-    text << in.rdbuf();
-    return text.str();
-  }
+  std::string CommandsLog() const { return ReadFile(dir_ + "/commands.log"); }
 
   std::string bin_;
   std::string dir_;

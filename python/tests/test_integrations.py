@@ -44,7 +44,9 @@ def lerobot_euler_integrate(denoise_fn, noise, num_steps):
     return x_t
 
 
-def _setup(seed=0, mode="bounded"):
+def _setup_rng(seed=0, mode="bounded"):
+    """The mixture, windows and noise of _setup, with the generator and the mode means
+    (test_lerobot.py draws more from them)."""
     rng = np.random.default_rng(seed)
     means = np.zeros((3, H, D), np.float32)
     means[:, :, :DR] = rng.normal(size=(3, H, DR))
@@ -58,7 +60,11 @@ def _setup(seed=0, mode="bounded"):
     kw = dict(success_windows=success, success_similarities=rng.uniform(0.5, 1.0, 6), failure_windows=failure,
               robot_dim=DR)
     noise = torch.from_numpy(rng.normal(size=(1, H, D)).astype(np.float32))
-    return mixture, config, kw, noise
+    return rng, means, mixture, config, kw, noise
+
+
+def _setup(seed=0, mode="bounded"):
+    return _setup_rng(seed, mode)[2:]
 
 
 def _reference_loop(mixture, config, kw, noise, steps=10):

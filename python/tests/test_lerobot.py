@@ -19,11 +19,13 @@ import numpy as np
 import pytest
 import torch
 
-from traceflow.guidance import GuidanceConfig, NumpyGuidance
+from traceflow.guidance import NumpyGuidance
 from traceflow.integrations import guide_euler_integrate, guided_velocity
 from traceflow.integrations.hook import GuidanceHook
-from traceflow.mock import Mixture, mixture_velocity
+from traceflow.mock import mixture_velocity
 from traceflow.torch import TorchGuidance
+
+from test_integrations import _setup_rng
 
 H, D, DR = 10, 8, 3
 STEPS = 10
@@ -40,18 +42,8 @@ def load_modeling():
 
 
 def _setup(seed=0, mode="bounded"):
-    rng = np.random.default_rng(seed)
-    means = np.zeros((3, H, D), np.float32)
-    means[:, :, :DR] = rng.normal(size=(3, H, DR))
-    mixture = Mixture(means, [1.0, 1.0, 1.0], 0.05)
-    success = (means[2] + 0.05 * rng.normal(size=(6, H, D))).astype(np.float32)
-    success[:, :, DR:] = 0.0
-    failure = (means[0] + 0.05 * rng.normal(size=(4, H, D))).astype(np.float32)
-    failure[:, :, DR:] = 0.0
-    config = GuidanceConfig(mode=mode, lambda_max=1.0, sigma_pos=1.0, sigma_neg=1.0)
-    kw = dict(success_windows=success, success_similarities=rng.uniform(0.5, 1.0, 6), failure_windows=failure,
-              robot_dim=DR)
-    noise = torch.from_numpy(rng.normal(size=(1, H, D)).astype(np.float32))
+    # test_integrations.py's mixture and windows (the same H, D, DR), then the previous chunk.
+    rng, means, mixture, config, kw, noise = _setup_rng(seed, mode)
     # The previous chunk's leftover (7 unexecuted rows, the action dims): near mode 1.
     prev = torch.from_numpy((means[1, 3:, :DR] + 0.1 * rng.normal(size=(7, DR)))[None].astype(np.float32))
     return mixture, config, kw, noise, prev
