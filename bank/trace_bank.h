@@ -229,6 +229,13 @@ class TraceBank {
   // recording whose session is no longer open (expired, closed, client gone).
   Result<std::vector<EpisodeInfo>> ListEpisodes(const std::string& bank, const EpisodeFilter& filter = {},
                                                 std::vector<std::int64_t>* unfinished = nullptr);
+  // One page of them with the number of matches and their counts (TraceStore::
+  // ListEpisodesPage); `unfinished` as above, for the page's episodes.
+  Result<EpisodePage> ListEpisodesPage(const std::string& bank, const EpisodeFilter& filter, bool with_counts,
+                                       std::vector<std::int64_t>* unfinished = nullptr);
+  // One episode, with its steps when `steps` (TraceStore::ReadEpisode; otherwise only the
+  // record). `unfinished` is set as above. NOT_FOUND if absent.
+  Result<EpisodeData> GetEpisode(std::int64_t episode_id, bool steps, bool* unfinished = nullptr);
 
   // Stacks round r+1 from the labeled episodes collected under round r (the latest): the
   // rule admits, Align_[0,1] normalizes the admitted ones against the task's traces of the

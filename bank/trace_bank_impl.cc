@@ -222,6 +222,17 @@ Status TraceBank::Impl::KeyWithHead(const BankState& bank, std::vector<TraceData
   return Status::Ok();
 }
 
+std::unordered_set<std::int64_t> TraceBank::Impl::RecordingEpisodes() {
+  std::unordered_set<std::int64_t> open;
+  std::lock_guard lock(sessions_mu);
+  last_sweep = Clock::time_point{};
+  SweepLocked(Clock::now());
+  for (const auto& [id, session] : sessions) {
+    if (session->info.episode_id != 0) open.insert(session->info.episode_id);
+  }
+  return open;
+}
+
 void TraceBank::Impl::SweepLocked(Clock::time_point now) {
   if (now - last_sweep < std::chrono::seconds(1)) return;
   last_sweep = now;

@@ -166,6 +166,10 @@ struct TraceBank::Impl {
   // Drops sessions idle for longer than the TTL; call with sessions_mu held.
   void SweepLocked(Clock::time_point now);
 
+  // The episodes of the sessions open now (after a sweep): a recording episode outside it
+  // is unfinished.
+  std::unordered_set<std::int64_t> RecordingEpisodes();
+
   Result<std::shared_ptr<Session>> FindSession(std::uint64_t id);
 
   // Resolves the query token of a request (SPEC §8); may push one state into the

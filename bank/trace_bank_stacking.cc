@@ -77,23 +77,34 @@ Result<EpisodeInfo> TraceBank::FinishEpisode(std::int64_t episode_id, Outcome ou
 
 Result<std::vector<EpisodeInfo>> TraceBank::ListEpisodes(const std::string& bank, const EpisodeFilter& filter,
                                                          std::vector<std::int64_t>* unfinished) {
-  TF_ASSIGN_OR_RETURN(std::vector<EpisodeInfo> episodes, impl_->store->ListEpisodes(bank, filter));
+  TF_ASSIGN_OR_RETURN(EpisodePage page, ListEpisodesPage(bank, filter, false, unfinished));
+  return std::move(page.episodes);
+}
+
+Result<EpisodePage> TraceBank::ListEpisodesPage(const std::string& bank, const EpisodeFilter& filter,
+                                                bool with_counts, std::vector<std::int64_t>* unfinished) {
+  TF_ASSIGN_OR_RETURN(EpisodePage page, impl_->store->ListEpisodesPage(bank, filter, with_counts));
   if (unfinished != nullptr) {
     unfinished->clear();
-    std::unordered_map<std::int64_t, bool> open;  // episode ids of live sessions
-    {
-      std::lock_guard lock(impl_->sessions_mu);
-      impl_->last_sweep = Clock::time_point{};
-      impl_->SweepLocked(Clock::now());
-      for (const auto& [id, session] : impl_->sessions) {
-        if (session->info.episode_id != 0) open[session->info.episode_id] = true;
-      }
-    }
-    for (const EpisodeInfo& e : episodes) {
+    const std::unordered_set<std::int64_t> open = impl_->RecordingEpisodes();
+    for (const EpisodeInfo& e : page.episodes) {
       if (e.state == EpisodeState::kRecording && !open.count(e.episode_id)) unfinished->push_back(e.episode_id);
     }
   }
-  return episodes;
+  return page;
+}
+
+Result<EpisodeData> TraceBank::GetEpisode(std::int64_t episode_id, bool steps, bool* unfinished) {
+  EpisodeData data;
+  if (steps) {
+    TF_ASSIGN_OR_RETURN(data, impl_->store->ReadEpisode(episode_id));
+  } else {
+    TF_ASSIGN_OR_RETURN(data.info, impl_->store->GetEpisode(episode_id));
+  }
+  if (unfinished != nullptr) {
+    *unfinished = data.info.state == EpisodeState::kRecording && !impl_->RecordingEpisodes().count(episode_id);
+  }
+  return data;
 }
 
 namespace {

@@ -158,6 +158,26 @@ struct EpisodeSteps {
 struct EpisodeFilter {
   std::vector<EpisodeState> states;           // empty = every state
   std::optional<std::int64_t> collected_round;  // only those collected under this round
+  // Paging in episode id order: skip `offset` matches, return at most `limit` (none = all).
+  std::int64_t offset = 0;
+  std::optional<std::int64_t> limit = std::nullopt;
+};
+
+// How many matching episodes share one (collected round, state, label, truncated).
+struct EpisodeCount {
+  std::int64_t collected_round = 0;
+  EpisodeState state = EpisodeState::kRecording;
+  std::optional<Outcome> outcome;  // none: no terminal bit yet
+  bool truncated = false;
+  std::int64_t count = 0;
+};
+
+// One page of ListEpisodesPage: the page, how many match in all, and (when asked) the
+// matches grouped, ordered by (collected round, state, outcome with none first, truncated).
+struct EpisodePage {
+  std::vector<EpisodeInfo> episodes;
+  std::int64_t total = 0;
+  std::vector<EpisodeCount> counts;
 };
 
 // The decision of a stack about one episode.
@@ -327,6 +347,9 @@ class TraceStore {
   Result<EpisodeData> ReadEpisode(std::int64_t episode_id) const;
   // The bank's episodes matching `filter`, by id.
   Result<std::vector<EpisodeInfo>> ListEpisodes(const std::string& bank, const EpisodeFilter& filter = {}) const;
+  // The same page with the number of matches and, when `with_counts`, their counts, from one
+  // snapshot. INVALID_ARGUMENT for a negative offset or limit.
+  Result<EpisodePage> ListEpisodesPage(const std::string& bank, const EpisodeFilter& filter, bool with_counts) const;
 
   // ---- Reading -----------------------------------------------------------------------
 

@@ -1,8 +1,11 @@
 // TraceStore: recorded rollouts (episodes): create, append steps, label, read, list.
 #include "bank/trace_store_impl.h"
 
+#include <algorithm>
 #include <bit>
 #include <cstring>
+#include <limits>
+#include <tuple>
 
 namespace traceflow::bank {
 
@@ -241,24 +244,78 @@ Result<EpisodeData> TraceStore::ReadEpisode(std::int64_t episode_id) const {
   return out;
 }
 
+namespace {
+
+// Binds the filter of kSqlListEpisodes / kSqlCountEpisodes / kSqlGroupEpisodes (?1..?8).
+void BindEpisodeFilter(Query& q, std::int64_t bank_id, const EpisodeFilter& filter) {
+  q.Bind(1, bank_id);
+  q.Bind(2, std::int64_t{filter.states.empty() ? 0 : 1});
+  for (int k = 0; k < 4; ++k) {
+    const auto i = static_cast<std::size_t>(k);
+    q.Bind(3 + k, i < filter.states.size() ? static_cast<std::int64_t>(filter.states[i]) : std::int64_t{-1});
+  }
+  q.Bind(7, std::int64_t{filter.collected_round.has_value() ? 1 : 0});
+  q.Bind(8, filter.collected_round.value_or(0));
+}
+
+}  // namespace
+
 Result<std::vector<EpisodeInfo>> TraceStore::ListEpisodes(const std::string& bank, const EpisodeFilter& filter) const {
+  TF_ASSIGN_OR_RETURN(EpisodePage page, ListEpisodesPage(bank, filter, false));
+  return std::move(page.episodes);
+}
+
+Result<EpisodePage> TraceStore::ListEpisodesPage(const std::string& bank, const EpisodeFilter& filter,
+                                                 bool with_counts) const {
+  if (filter.offset < 0 || (filter.limit.has_value() && *filter.limit < 0)) {
+    return Status::InvalidArgument("episode offset and limit must be >= 0");
+  }
+  // Four states exist; a longer list repeats one (the filter is a set).
+  EpisodeFilter f = filter;
+  std::sort(f.states.begin(), f.states.end());
+  f.states.erase(std::unique(f.states.begin(), f.states.end()), f.states.end());
   std::lock_guard lock(impl_->mu);
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(*impl_->db, Txn::Kind::kRead));
   TF_ASSIGN_OR_RETURN(BankRow b, impl_->LoadBank(bank));
-  std::vector<EpisodeInfo> out;
-  {
+  EpisodePage out;
+  if (!f.limit.has_value() || *f.limit > 0) {
     TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlListEpisodes));
-    q->Bind(1, b.bank_id);
+    BindEpisodeFilter(*q, b.bank_id, f);
+    q->Bind(9, f.limit.value_or(std::numeric_limits<std::int64_t>::max()));
+    q->Bind(10, f.offset);
     for (;;) {
       TF_ASSIGN_OR_RETURN(bool row, q->Step());
       if (!row) break;
-      EpisodeInfo e = ReadEpisodeRow(*q);
-      if (!filter.states.empty() && std::find(filter.states.begin(), filter.states.end(), e.state) == filter.states.end()) {
-        continue;
-      }
-      if (filter.collected_round.has_value() && e.collected_round != *filter.collected_round) continue;
-      out.push_back(std::move(e));
+      out.episodes.push_back(ReadEpisodeRow(*q));
     }
+  }
+  {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlCountEpisodes));
+    BindEpisodeFilter(*q, b.bank_id, f);
+    TF_ASSIGN_OR_RETURN(bool row, q->Step());
+    out.total = row ? q->Int(0) : 0;
+  }
+  if (with_counts) {
+    TF_ASSIGN_OR_RETURN(auto q, impl_->Use(kSqlGroupEpisodes));
+    BindEpisodeFilter(*q, b.bank_id, f);
+    for (;;) {
+      TF_ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      EpisodeCount c;
+      c.collected_round = q->Int(0);
+      c.state = static_cast<EpisodeState>(q->Int(1));
+      if (!q->IsNull(2)) c.outcome = q->Int(2) != 0 ? Outcome::kSuccess : Outcome::kFailure;
+      c.truncated = q->Int(3) != 0;
+      c.count = q->Int(4);
+      out.counts.push_back(c);
+    }
+    // The engines order NULLs differently: one order for both.
+    auto rank = [](const EpisodeCount& c) {
+      return std::make_tuple(c.collected_round, static_cast<int>(c.state),
+                             c.outcome.has_value() ? 1 + static_cast<int>(*c.outcome) : 0, c.truncated);
+    };
+    std::sort(out.counts.begin(), out.counts.end(),
+              [&](const EpisodeCount& a, const EpisodeCount& c) { return rank(a) < rank(c); });
   }
   TF_RETURN_IF_ERROR(txn.Commit());
   return out;

@@ -94,8 +94,19 @@ inline constexpr char kSqlInsertEpisode[] =
   "e.truncated_reason "                                                                                    \
   "FROM episodes e JOIN banks b ON b.bank_id = e.bank_id JOIN tasks tk ON tk.task_id = e.task_id "
 inline constexpr char kSqlGetEpisode[] = TRACEFLOW_EPISODE_COLUMNS "WHERE e.episode_id = ?1";
-inline constexpr char kSqlListEpisodes[] = TRACEFLOW_EPISODE_COLUMNS "WHERE e.bank_id = ?1 ORDER BY e.episode_id";
+// ?2: 1 when filtering by state, the states in ?3..?6 (-1 = none); ?7: 1 when filtering by
+// collected round ?8; ?9 LIMIT, ?10 OFFSET. Every engine plans these with the index on
+// (bank_id, state, collected_round) or the primary key.
+#define TRACEFLOW_EPISODE_FILTER \
+  "WHERE e.bank_id = ?1 AND (?2 = 0 OR e.state IN (?3, ?4, ?5, ?6)) AND (?7 = 0 OR e.collected_round = ?8) "
+inline constexpr char kSqlListEpisodes[] =
+    TRACEFLOW_EPISODE_COLUMNS TRACEFLOW_EPISODE_FILTER "ORDER BY e.episode_id LIMIT ?9 OFFSET ?10";
 #undef TRACEFLOW_EPISODE_COLUMNS
+inline constexpr char kSqlCountEpisodes[] = "SELECT COUNT(*) FROM episodes e " TRACEFLOW_EPISODE_FILTER;
+inline constexpr char kSqlGroupEpisodes[] =
+    "SELECT e.collected_round, e.state, e.outcome, e.truncated, COUNT(*) FROM episodes e " TRACEFLOW_EPISODE_FILTER
+    "GROUP BY e.collected_round, e.state, e.outcome, e.truncated";
+#undef TRACEFLOW_EPISODE_FILTER
 // Only a pending episode without a step (state 0 = recording).
 inline constexpr char kSqlDeleteEmptyEpisode[] =
     "DELETE FROM episodes WHERE episode_id = ?1 AND state = 0 AND length = 0 "

@@ -618,6 +618,11 @@ Result<v1::ListEpisodesReply> TraceBankClient::ListEpisodes(const v1::ListEpisod
   return TypedCall<v1::ListEpisodesReply>("ListEpisodes", request, true, call);
 }
 
+Result<v1::GetEpisodeReply> TraceBankClient::GetEpisode(const v1::GetEpisodeRequest& request,
+                                                        const CallOptions& call) {
+  return TypedCall<v1::GetEpisodeReply>("GetEpisode", request, true, call);
+}
+
 Result<v1::StackRoundReply> TraceBankClient::StackRound(const v1::StackRoundRequest& request,
                                                         const CallOptions& call) {
   return TypedCall<v1::StackRoundReply>("StackRound", request, request.dry_run(), call);

@@ -139,6 +139,8 @@ class TraceBankClient {
                                                const CallOptions& call = {});
   // Lists episodes. Idempotent: retried.
   Result<v1::ListEpisodesReply> ListEpisodes(const v1::ListEpisodesRequest& request, const CallOptions& call = {});
+  // One episode, with its steps when asked. Idempotent: retried.
+  Result<v1::GetEpisodeReply> GetEpisode(const v1::GetEpisodeRequest& request, const CallOptions& call = {});
   // Stacks a round (admin). Retried only as a dry run; pass expected_round to make a real
   // stack safe to repeat by hand.
   Result<v1::StackRoundReply> StackRound(const v1::StackRoundRequest& request, const CallOptions& call = {});

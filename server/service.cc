@@ -311,13 +311,47 @@ Status DoListEpisodes(Env& env, const v1::ListEpisodesRequest& req, v1::ListEpis
   }
   if (every_state) filter.states.clear();
   if (req.has_collected_round()) filter.collected_round = req.collected_round();
+  constexpr std::uint64_t kMaxPaging = std::uint64_t{1} << 62;
+  if (req.offset() > kMaxPaging || (req.has_limit() && req.limit() > kMaxPaging)) {
+    return Status::InvalidArgument("offset and limit must be below 2^62");
+  }
+  filter.offset = static_cast<std::int64_t>(req.offset());
+  if (req.has_limit()) filter.limit = static_cast<std::int64_t>(req.limit());
   std::vector<std::int64_t> unfinished;
-  TF_ASSIGN_OR_RETURN(const std::vector<bank::EpisodeInfo> episodes,
-                      env.bank.ListEpisodes(req.bank(), filter, &unfinished));
-  for (const bank::EpisodeInfo& e : episodes) {
+  TF_ASSIGN_OR_RETURN(const bank::EpisodePage page,
+                      env.bank.ListEpisodesPage(req.bank(), filter, req.counts(), &unfinished));
+  for (const bank::EpisodeInfo& e : page.episodes) {
     const bool gone = std::find(unfinished.begin(), unfinished.end(), e.episode_id) != unfinished.end();
     FillEpisode(e, gone, reply->add_episodes());
   }
+  reply->set_total(page.total);
+  for (const bank::EpisodeCount& c : page.counts) {
+    v1::EpisodeCount* out = reply->add_counts();
+    out->set_collected_round(c.collected_round);
+    out->set_state(EpisodeStateToProto(c.state));
+    if (c.outcome.has_value()) out->set_success(*c.outcome == bank::Outcome::kSuccess);
+    out->set_truncated(c.truncated);
+    out->set_count(c.count);
+  }
+  return Status::Ok();
+}
+
+Status DoGetEpisode(Env& env, const v1::GetEpisodeRequest& req, v1::GetEpisodeReply* reply) {
+  if (req.episode_id() <= 0) return Status::InvalidArgument("episode_id must be a positive episode id");
+  bool unfinished = false;
+  TF_ASSIGN_OR_RETURN(const bank::EpisodeData d, env.bank.GetEpisode(req.episode_id(), req.steps(), &unfinished));
+  // Another bank's episode reads as absent, as ExportTraces treats another bank's trace.
+  if (!req.bank().empty() && d.info.bank != req.bank()) {
+    return Status::NotFound("bank '" + req.bank() + "' has no episode " + std::to_string(req.episode_id()));
+  }
+  FillEpisode(d.info, unfinished, reply->mutable_episode());
+  if (!req.steps()) return Status::Ok();
+  TF_ASSIGN_OR_RETURN(const bank::BankInfo info, env.bank.GetBank(d.info.bank));
+  const std::int64_t L = d.info.length;
+  proto::EncodeTensor(d.keys, {L, info.key_dim}, reply->mutable_keys());
+  proto::EncodeTensor(d.actions, {L, info.action_dim}, reply->mutable_actions());
+  if (!d.gripper.empty()) proto::EncodeTensor(d.gripper, {L}, reply->mutable_gripper());
+  if (!d.head_inputs.empty()) proto::EncodeTensor(d.head_inputs, {L, info.head_input_dim}, reply->mutable_head_inputs());
   return Status::Ok();
 }
 
@@ -550,6 +584,7 @@ const std::vector<Method>& Methods() {
         {p + "FinishEpisode", Role::kReader,
          &Call<v1::FinishEpisodeRequest, v1::FinishEpisodeReply, &DoFinishEpisode>},
         {p + "ListEpisodes", Role::kReader, &Call<v1::ListEpisodesRequest, v1::ListEpisodesReply, &DoListEpisodes>},
+        {p + "GetEpisode", Role::kReader, &Call<v1::GetEpisodeRequest, v1::GetEpisodeReply, &DoGetEpisode>},
         {p + "StackRound", Role::kAdmin, &Call<v1::StackRoundRequest, v1::StackRoundReply, &DoStackRound>},
         {p + "PinRound", Role::kAdmin, &Call<v1::PinRoundRequest, v1::PinRoundReply, &DoPinRound>},
         {p + "ForkBank", Role::kAdmin, &Call<v1::ForkBankRequest, v1::ForkBankReply, &DoForkBank>},

@@ -68,6 +68,7 @@ const std::map<std::string, Rpc>& Rpcs() {
       {"RecordSteps", Typed(&TraceBankClient::RecordSteps)},
       {"FinishEpisode", Typed(&TraceBankClient::FinishEpisode)},
       {"ListEpisodes", Typed(&TraceBankClient::ListEpisodes)},
+      {"GetEpisode", Typed(&TraceBankClient::GetEpisode)},
       {"StackRound", Typed(&TraceBankClient::StackRound)},
       {"PinRound", Typed(&TraceBankClient::PinRound)},
       {"ForkBank", Typed(&TraceBankClient::ForkBank)},

@@ -121,7 +121,10 @@ class Client:
     record_steps = _method("RecordSteps", pb.RecordStepsRequest, pb.RecordStepsReply,
                            "appends steps to a pending episode.")
     finish_episode = _method("FinishEpisode", pb.FinishEpisodeRequest, pb.FinishEpisodeReply, "labels an episode.")
-    list_episodes = _method("ListEpisodes", pb.ListEpisodesRequest, pb.ListEpisodesReply, "lists episodes.")
+    list_episodes = _method("ListEpisodes", pb.ListEpisodesRequest, pb.ListEpisodesReply,
+                            "lists episodes (a page with offset / limit, counts when asked).")
+    get_episode = _method("GetEpisode", pb.GetEpisodeRequest, pb.GetEpisodeReply,
+                          "one episode, with its recorded steps when steps=True.")
     stack_round = _method("StackRound", pb.StackRoundRequest, pb.StackRoundReply, "stacks a round (admin).")
     pin_round = _method("PinRound", pb.PinRoundRequest, pb.PinRoundReply, "pins or unpins a round (admin).")
     fork_bank = _method("ForkBank", pb.ForkBankRequest, pb.ForkBankReply, "forks a bank (admin).")

@@ -708,6 +708,75 @@ TEST_F(EpisodeStoreTest, ListEpisodesFiltersByStateAndCollectedRound) {
   EXPECT_EQ(listed->at(1).outcome, std::optional<Outcome>(Outcome::kSuccess));
 }
 
+TEST_F(EpisodeStoreTest, ListEpisodesPagesInIdOrderWithTotalsAndCounts) {
+  std::vector<std::int64_t> ids;
+  for (int i = 0; i < 7; ++i) ids.push_back(NewEpisode());
+  ASSERT_TRUE(store_->FinishEpisode(ids[1], Outcome::kSuccess, "", false).ok());
+  ASSERT_TRUE(store_->FinishEpisode(ids[2], Outcome::kFailure, "", false).ok());
+  ASSERT_TRUE(store_->FinishEpisode(ids[4], Outcome::kSuccess, "", false).ok());
+  ASSERT_TRUE(store_->CommitRound("bank", {Trace(4, 1)}).ok());
+  const std::int64_t later = NewEpisode("bank", 1);
+  ASSERT_TRUE(store_->FinishEpisode(later, Outcome::kSuccess, "", false, {std::nullopt, true, "cut"}).ok());
+
+  EpisodeFilter page;
+  page.offset = 2;
+  page.limit = 3;
+  auto p = store_->ListEpisodesPage("bank", page, false);
+  ASSERT_TRUE(p.ok()) << p.status().ToString();
+  std::vector<std::int64_t> got;
+  for (const EpisodeInfo& e : p->episodes) got.push_back(e.episode_id);
+  EXPECT_EQ(got, (std::vector<std::int64_t>{ids[2], ids[3], ids[4]}));
+  EXPECT_EQ(p->total, 8);
+  EXPECT_TRUE(p->counts.empty());  // not asked
+
+  // Past the end: no rows, the total still counts every match.
+  page.offset = 8;
+  p = store_->ListEpisodesPage("bank", page, false);
+  ASSERT_TRUE(p.ok());
+  EXPECT_TRUE(p->episodes.empty());
+  EXPECT_EQ(p->total, 8);
+
+  // Counts only (limit 0), with a filter; a state named twice is one state.
+  EpisodeFilter labeled;
+  labeled.states = {EpisodeState::kLabeled, EpisodeState::kLabeled};
+  labeled.limit = 0;
+  p = store_->ListEpisodesPage("bank", labeled, true);
+  ASSERT_TRUE(p.ok());
+  EXPECT_TRUE(p->episodes.empty());
+  EXPECT_EQ(p->total, 4);
+  ASSERT_EQ(p->counts.size(), 3u);
+  EXPECT_EQ(p->counts[0].collected_round, 0);
+  EXPECT_EQ(p->counts[0].outcome, std::optional<Outcome>(Outcome::kFailure));
+  EXPECT_EQ(p->counts[0].count, 1);
+  EXPECT_EQ(p->counts[1].outcome, std::optional<Outcome>(Outcome::kSuccess));
+  EXPECT_EQ(p->counts[1].count, 2);
+  EXPECT_FALSE(p->counts[1].truncated);
+  EXPECT_EQ(p->counts[2].collected_round, 1);
+  EXPECT_TRUE(p->counts[2].truncated);
+  EXPECT_EQ(p->counts[2].count, 1);
+
+  // Every state: the unlabeled ones group with no outcome, first in their round.
+  EpisodeFilter all;
+  all.limit = 0;
+  p = store_->ListEpisodesPage("bank", all, true);
+  ASSERT_TRUE(p.ok());
+  ASSERT_FALSE(p->counts.empty());
+  EXPECT_EQ(p->counts[0].state, EpisodeState::kRecording);
+  EXPECT_FALSE(p->counts[0].outcome.has_value());
+  EXPECT_EQ(p->counts[0].count, 4);
+  std::int64_t sum = 0;
+  for (const EpisodeCount& c : p->counts) sum += c.count;
+  EXPECT_EQ(sum, p->total);
+
+  EpisodeFilter bad;
+  bad.offset = -1;
+  EXPECT_EQ(store_->ListEpisodesPage("bank", bad, false).status().code(), StatusCode::kInvalidArgument);
+  bad.offset = 0;
+  bad.limit = -2;
+  EXPECT_EQ(store_->ListEpisodesPage("bank", bad, false).status().code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(store_->ListEpisodesPage("nope", all, true).status().code(), StatusCode::kNotFound);
+}
+
 TEST_F(EpisodeStoreTest, PendingEpisodesAreNeverRetrievable) {
   ASSERT_TRUE(store_
                   ->ImportTraces("bank", {Trace(12, 1, Outcome::kSuccess, "pick", false),

@@ -201,6 +201,23 @@ std::string Describe(const TraceStore& store, bool with_times) {
           std::to_string(e.truncated) + " " + e.truncated_reason + " session " + std::to_string(e.session_id) +
           (data.ok() ? " keys " + std::to_string(data->keys.size()) + " g" + std::to_string(data->gripper.size()) : ""));
     }
+    // Pages, totals and counts as the inspector asks for them (one SQL text, both engines).
+    for (std::int64_t offset : {0, 1, 3}) {
+      EpisodeFilter f;
+      f.offset = offset;
+      f.limit = 2;
+      if (offset == 3) f.states = {EpisodeState::kLabeled, EpisodeState::kRejected};
+      auto page = store.ListEpisodesPage(b.name, f, true);
+      EXPECT_TRUE(page.ok()) << page.status().ToString();
+      if (!page.ok()) continue;
+      add(" page@" + std::to_string(offset) + " total " + std::to_string(page->total));
+      for (const EpisodeInfo& e : page->episodes) add(" " + std::to_string(e.episode_id));
+      for (const EpisodeCount& c : page->counts) {
+        add(" c" + std::to_string(c.collected_round) + ":" + EpisodeStateName(c.state) + ":" +
+            (c.outcome ? std::to_string(static_cast<int>(*c.outcome)) : "-") + ":" + std::to_string(c.truncated) + "=" +
+            std::to_string(c.count));
+      }
+    }
   }
   auto head = store.GetHead(std::string(64, 'a'));
   if (head.ok()) add("head " + head->metadata_json + " " + head->path);
