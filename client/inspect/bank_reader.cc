@@ -35,4 +35,15 @@ Result<v1::ExportTracesReply> ReadOnlyBank::ExportTraces(const v1::ExportTracesR
   return client_.ExportTraces(request);
 }
 
+Result<v1::GetEpisodeReply> ReadOnlyBank::GetEpisode(const v1::GetEpisodeRequest& request) {
+  std::lock_guard<std::mutex> lock(mu_);
+  return client_.GetEpisode(request);
+}
+
+Result<v1::RetrieveReply> ReadOnlyBank::Retrieve(const v1::RetrieveRequest& request) {
+  if (request.session_id() != 0) return Status::InvalidArgument("the inspector retrieves without a session");
+  std::lock_guard<std::mutex> lock(mu_);
+  return client_.Retrieve(request);
+}
+
 }  // namespace traceflow::inspect

@@ -1,4 +1,6 @@
-// BankReader: the read-only half of the TraceBank contract, all the inspector may call.
+// BankReader: the read-only half of the TraceBank contract, all the inspector may call
+// (Health, GetInfo, GetStats, ListEpisodes, GetEpisode, ExportTraces, and Retrieve without a
+// session).
 // ReadOnlyBank implements it over a TraceBankClient it owns and never exposes, so no write
 // (CreateBank, ImportTraces, RecordSteps, FinishEpisode, StackRound, PinRound, ForkBank,
 // Backup) can be issued through it: the inspector is read-only by construction.
@@ -29,6 +31,11 @@ class BankReader {
   virtual Result<v1::ListEpisodesReply> ListEpisodes(const v1::ListEpisodesRequest& request) = 0;
   // Whole stored traces (keys, actions, progress).
   virtual Result<v1::ExportTracesReply> ExportTraces(const v1::ExportTracesRequest& request) = 0;
+  // One episode, with its recorded steps when asked.
+  virtual Result<v1::GetEpisodeReply> GetEpisode(const v1::GetEpisodeRequest& request) = 0;
+  // A stateless retrieval (session_id 0: no session is opened, advanced or recorded into);
+  // a request naming a session is INVALID_ARGUMENT before anything is sent.
+  virtual Result<v1::RetrieveReply> Retrieve(const v1::RetrieveRequest& request) = 0;
 };
 
 class ReadOnlyBank final : public BankReader {
@@ -42,6 +49,8 @@ class ReadOnlyBank final : public BankReader {
   Result<v1::GetStatsReply> GetStats() override;
   Result<v1::ListEpisodesReply> ListEpisodes(const v1::ListEpisodesRequest& request) override;
   Result<v1::ExportTracesReply> ExportTraces(const v1::ExportTracesRequest& request) override;
+  Result<v1::GetEpisodeReply> GetEpisode(const v1::GetEpisodeRequest& request) override;
+  Result<v1::RetrieveReply> Retrieve(const v1::RetrieveRequest& request) override;
 
  private:
   explicit ReadOnlyBank(client::TraceBankClient client) : client_(std::move(client)) {}

@@ -60,7 +60,7 @@ std::string Inspector::Page(const std::string& title, const std::string& body, c
   }
   s += "</nav></header><main><h1>" + Escape(title) + "</h1>" + body + "</main>";
   s += "<footer>tracebank-inspect: a read-only view of the bank server " + Escape(options_.server_label) +
-       " (GetInfo, GetStats, ListEpisodes, ExportTraces).</footer></body></html>\n";
+       " (GetInfo, GetStats, ListEpisodes, GetEpisode, ExportTraces, Retrieve without a session).</footer></body></html>\n";
   return s;
 }
 
@@ -97,7 +97,7 @@ Response Inspector::Handle(std::string_view method, std::string_view path, const
     if (!no_params()) return ErrorPage(400, "Bad request", "This page takes no query parameters.");
     return Live();
   }
-  if (seg.size() >= 2 && seg.size() <= 4 && seg[0] == "banks") {
+  if (seg.size() >= 2 && seg.size() <= 5 && seg[0] == "banks") {
     if (!ValidBankName(seg[1])) {
       return ErrorPage(400, "Bad request", "Not a bank name: 1-128 characters of [A-Za-z0-9_.-], "
                                            "starting with a letter or digit.");
@@ -109,6 +109,10 @@ Response Inspector::Handle(std::string_view method, std::string_view path, const
     }
     if (seg[2] == "episodes") {
       if (seg.size() == 3) return Episodes(bank, params);
+      if (seg.size() == 5) {
+        if (seg[4] != "explain") return ErrorPage(404, "Not found", "No page at this address.");
+        return Explain(bank, seg[3], params);
+      }
       if (!no_params()) return ErrorPage(400, "Bad request", "This page takes no query parameters.", bank);
       return Episode(bank, seg[3]);
     }

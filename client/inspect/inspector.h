@@ -46,6 +46,9 @@ class Inspector {
   Response Rounds(const std::string& bank);
   Response Episodes(const std::string& bank, const Params& params);
   Response Episode(const std::string& bank, std::string_view id);
+  // /banks/NAME/episodes/ID/explain?step=J[&k_pos=&k_neg=&horizon=]: a stateless
+  // retrieval with the step's recorded key, the windows beside the executed actions.
+  Response Explain(const std::string& bank, std::string_view id, const Params& params);
   Response Live();
   // The page of a failed call: 503 when the server is unreachable, 404 for NOT_FOUND.
   Response CallFailed(const Status& status, std::string_view what, const std::string& bank = "");

@@ -30,6 +30,50 @@ std::string EpisodesLink(const std::string& bank, const std::string& state, std:
   return "/banks/" + Escape(bank) + "/episodes" + (q.empty() ? "" : "?" + q);
 }
 
+// The recorded steps of an episode (GetEpisode): its executed actions per dimension over
+// the step index, and links that explain a step's retrieval.
+std::string RecordedSteps(const std::string& bank, const v1::Episode& e, const v1::GetEpisodeReply& got) {
+  const std::string base = "/banks/" + Escape(bank) + "/episodes/" + Num(e.episode_id());
+  std::string s = "<h2>Recorded steps</h2>";
+  if (e.length() == 0) return s + "<p class=\"note\" id=\"no-steps\">No step was recorded.</p>";
+  auto actions = proto::DecodeTensor(got.actions(), "actions");
+  if (!actions.ok() || actions->shape.size() != 2 || actions->shape[0] != e.length()) {
+    return s + "<p role=\"alert\">The recorded actions could not be read: " +
+           Escape(actions.ok() ? std::string("their shape is not [length, action_dim]") : actions.status().ToString()) +
+           "</p>";
+  }
+  const std::int64_t L = actions->shape[0], d = actions->shape[1];
+  std::vector<Series> dims;
+  for (std::int64_t k = 0; k < d; ++k) {
+    Series a{"dim " + std::to_string(k), {}, {}};
+    for (std::int64_t i = 0; i < L; ++i) {
+      a.x.push_back(static_cast<double>(i));
+      a.y.push_back(actions->values[static_cast<std::size_t>(i * d + k)]);
+    }
+    dims.push_back(std::move(a));
+  }
+  ChartOptions c;
+  c.title = "Executed actions of episode " + std::to_string(e.episode_id()) + " per dimension over its steps";
+  c.x_label = "step";
+  c.y_label = "action (robot units)";
+  s += "<p>" + Num(L) + " steps recorded, " + Num(d) + " action dimensions" +
+       (got.has_gripper() ? ", with gripper values" : "") + (got.has_head_inputs() ? ", with head inputs" : "") + ".</p>";
+  s += "<figure id=\"steps-chart\">" + LineChart(dims, c) + "<figcaption>" + Escape(c.title) + "</figcaption></figure>";
+  // Explain: a few evenly spaced steps, and any step through the form.
+  s += "<h3>Explain a step's retrieval</h3><nav aria-label=\"Explain a step\"><p id=\"explain-links\">";
+  const std::int64_t n = std::min<std::int64_t>(L, 8);
+  std::int64_t last = -1;
+  for (std::int64_t i = 0; i < n; ++i) {
+    const std::int64_t step = n == 1 ? 0 : i * (L - 1) / (n - 1);
+    if (step == last) continue;
+    last = step;
+    s += "<a href=\"" + base + "/explain?step=" + Num(step) + "\">step " + Num(step) + "</a> ";
+  }
+  s += "</p></nav><form method=\"get\" action=\"" + base + "/explain\"><label>Step <input name=\"step\" "
+       "inputmode=\"numeric\" size=\"6\" value=\"0\"></label><button type=\"submit\">Explain</button></form>";
+  return s;
+}
+
 std::string Outcome(const v1::Episode& e) {
   if (!e.has_success()) return "\u2014";
   return e.success() ? "success" : "failure";
@@ -44,21 +88,24 @@ Response Inspector::Rounds(const std::string& bank) {
   if (!info.ok()) return CallFailed(info.status(), "GetInfo", bank);
   if (info->banks_size() != 1) return ErrorPage(404, "Not found", "No bank named " + bank + ".");
   const v1::BankInfo& b = info->banks(0);
+  // Counts only: the server groups the episodes (no list crosses the wire).
   v1::ListEpisodesRequest list_request;
   list_request.set_bank(bank);
+  list_request.set_limit(0);
+  list_request.set_counts(true);
   auto episodes = reader_->ListEpisodes(list_request);
   if (!episodes.ok()) return CallFailed(episodes.status(), "ListEpisodes", bank);
 
   std::map<std::int64_t, RoundEpisodes> by_round;
   for (const v1::RoundInfo& r : b.rounds()) by_round[r.round()];
-  for (const v1::Episode& e : episodes->episodes()) {
-    RoundEpisodes& r = by_round[e.collected_round()];
-    const int state = std::clamp(static_cast<int>(e.state()), 0, 4);
-    ++r.by_state[state];
-    if (e.truncated()) ++r.truncated;
-    if (state != v1::EPISODE_STATE_RECORDING && state != v1::EPISODE_STATE_UNSPECIFIED && e.has_success()) {
-      ++r.labeled;
-      if (e.success()) ++r.successes;
+  for (const v1::EpisodeCount& c : episodes->counts()) {
+    RoundEpisodes& r = by_round[c.collected_round()];
+    const int state = std::clamp(static_cast<int>(c.state()), 0, 4);
+    r.by_state[state] += c.count();
+    if (c.truncated()) r.truncated += c.count();
+    if (state != v1::EPISODE_STATE_RECORDING && state != v1::EPISODE_STATE_UNSPECIFIED && c.has_success()) {
+      r.labeled += c.count();
+      if (c.success()) r.successes += c.count();
     }
   }
 
@@ -67,7 +114,7 @@ Response Inspector::Rounds(const std::string& bank) {
                   "; head " + ShortFingerprint(b.head_fingerprint()) + "; latest round " + Num(b.latest_round()) +
                   ", new sessions see " +
                   (b.has_pinned_round() ? "the pinned round " + Num(b.pinned_round()) : std::string("the latest round")) +
-                  "; " + Num(std::int64_t{episodes->episodes_size()}) + " episodes recorded.</p>";
+                  "; " + Num(episodes->total()) + " episodes recorded.</p>";
   s += "<h2>Traces per round</h2><table id=\"rounds\"><thead><tr><th scope=\"col\">Round</th>"
        "<th class=\"l\" scope=\"col\">Committed</th><th scope=\"col\">Success traces</th>"
        "<th scope=\"col\">Failure traces</th></tr></thead><tbody>";
@@ -147,9 +194,15 @@ Response Inspector::Episodes(const std::string& bank, const Params& params) {
     if (!p) return ErrorPage(400, "Bad request", "page must be an integer >= 1.", bank);
     page = *p;
   }
+  // One page from the server (offset and limit), with the number of matches.
+  if (page > (std::int64_t{1} << 62) / options_.page_size) {
+    return ErrorPage(404, "Not found", "No page " + std::to_string(page) + " of these episodes.", bank);
+  }
+  request.set_offset(static_cast<std::uint64_t>((page - 1) * options_.page_size));
+  request.set_limit(static_cast<std::uint64_t>(options_.page_size));
   auto episodes = reader_->ListEpisodes(request);
   if (!episodes.ok()) return CallFailed(episodes.status(), "ListEpisodes", bank);
-  const auto span = Paginate(episodes->episodes_size(), options_.page_size, page);
+  const auto span = Paginate(episodes->total(), options_.page_size, page);
   if (!span) return ErrorPage(404, "Not found", "No page " + std::to_string(page) + " of these episodes.", bank);
 
   std::string s = "<form method=\"get\" action=\"/banks/" + Escape(bank) + "/episodes\">"
@@ -160,7 +213,7 @@ Response Inspector::Episodes(const std::string& bank, const Params& params) {
   }
   s += "</select></label><label>Collected round <input name=\"round\" inputmode=\"numeric\" size=\"6\" value=\"" +
        (round >= 0 ? Num(round) : std::string()) + "\"></label><button type=\"submit\">Filter</button></form>";
-  s += "<p id=\"summary\"><span id=\"count\">" + Num(std::int64_t{episodes->episodes_size()}) + "</span> episodes" +
+  s += "<p id=\"summary\"><span id=\"count\">" + Num(episodes->total()) + "</span> episodes" +
        (state_text.empty() ? "" : ", state " + Escape(state_text)) +
        (round >= 0 ? ", collected under round " + Num(round) : std::string()) + "; page <span id=\"page\">" +
        Num(span->page) + "</span> of <span id=\"pages\">" + Num(span->pages) + "</span>.</p>";
@@ -168,8 +221,7 @@ Response Inspector::Episodes(const std::string& bank, const Params& params) {
        "<th class=\"l\" scope=\"col\">State</th><th class=\"l\" scope=\"col\">Label</th><th scope=\"col\">Length</th>"
        "<th scope=\"col\">Collected round</th><th scope=\"col\">Decided round</th><th scope=\"col\">Trace</th>"
        "<th class=\"l\" scope=\"col\">Truncated</th></tr></thead><tbody>";
-  for (std::int64_t i = span->begin; i < span->end; ++i) {
-    const v1::Episode& e = episodes->episodes(static_cast<int>(i));
+  for (const v1::Episode& e : episodes->episodes()) {
     s += "<tr data-episode=\"" + Num(e.episode_id()) + "\"><td><a href=\"/banks/" + Escape(bank) + "/episodes/" +
          Num(e.episode_id()) + "\">" + Num(e.episode_id()) + "</a></td><td class=\"l\">" + Escape(e.task()) +
          "</td><td class=\"l state\">" + std::string(StateName(e.state())) + "</td><td class=\"l\">" + Outcome(e) +
@@ -188,17 +240,16 @@ Response Inspector::Episodes(const std::string& bank, const Params& params) {
 Response Inspector::Episode(const std::string& bank, std::string_view id_text) {
   const auto id = ParseInt(id_text, 1, INT64_MAX);
   if (!id) return ErrorPage(400, "Bad request", "An episode id is a positive integer.", bank);
-  // The contract has no read-episode call: the episode is found in the bank's list.
-  v1::ListEpisodesRequest request;
+  v1::GetEpisodeRequest request;
+  request.set_episode_id(*id);
   request.set_bank(bank);
-  auto episodes = reader_->ListEpisodes(request);
-  if (!episodes.ok()) return CallFailed(episodes.status(), "ListEpisodes", bank);
-  const v1::Episode* found = nullptr;
-  for (const v1::Episode& e : episodes->episodes()) {
-    if (e.episode_id() == *id) found = &e;
+  request.set_steps(true);
+  auto got = reader_->GetEpisode(request);
+  if (!got.ok() && got.status().code() == StatusCode::kNotFound) {
+    return ErrorPage(404, "Not found", "Bank " + bank + " has no episode " + std::to_string(*id) + ".", bank);
   }
-  if (found == nullptr) return ErrorPage(404, "Not found", "Bank " + bank + " has no episode " + std::to_string(*id) + ".", bank);
-  const v1::Episode& e = *found;
+  if (!got.ok()) return CallFailed(got.status(), "GetEpisode", bank);
+  const v1::Episode& e = got->episode();
 
   auto row = [](const std::string& name, const std::string& value) {
     return "<tr><th class=\"l\" scope=\"row\">" + Escape(name) + "</th><td class=\"l\">" + value + "</td></tr>";
@@ -216,12 +267,8 @@ Response Inspector::Episode(const std::string& bank, std::string_view id_text) {
   s += "</tbody></table><h2>Metadata</h2><pre id=\"metadata\">" +
        Escape(e.metadata_json().empty() ? "{}" : e.metadata_json()) + "</pre>";
 
-  if (e.trace_id() == 0) {
-    s += "<h2>Steps</h2><p class=\"note\" id=\"no-steps\">This episode was not admitted as a trace. Its recorded steps "
-         "are not served by the contract (the server has no call that reads an episode's steps); an admitted "
-         "episode's trace is shown through ExportTraces.</p>";
-    return {200, Page("Episode " + std::to_string(*id) + " of bank " + bank, s, bank)};
-  }
+  s += RecordedSteps(bank, e, *got);
+  if (e.trace_id() == 0) return {200, Page("Episode " + std::to_string(*id) + " of bank " + bank, s, bank)};
   v1::ExportTracesRequest export_request;
   export_request.set_bank(bank);
   export_request.add_trace_ids(e.trace_id());

@@ -2,7 +2,9 @@
 // SVG charts) and its status codes for bad input, over a fake BankReader: no server.
 #include <gtest/gtest.h>
 
+#include <map>
 #include <string>
+#include <tuple>
 
 #include "client/inspect/bind_address.h"
 #include "client/inspect/html.h"
@@ -165,26 +167,97 @@ class FakeReader final : public BankReader {
     m->set_requests(3);
     return reply;
   }
-  Result<v1::ListEpisodesReply> ListEpisodes(const v1::ListEpisodesRequest& request) override {
-    if (down) return Status::Unavailable("no server");
-    if (request.bank() != "b") return Status::NotFound("no bank " + request.bank());
-    v1::ListEpisodesReply reply;
+  // The three episodes, each with 4 recorded steps of 2 action dimensions (keys of 3).
+  std::vector<v1::Episode> All() const {
+    std::vector<v1::Episode> all;
     auto add = [&](std::int64_t id, v1::EpisodeState state, bool success, std::int64_t round, std::int64_t trace) {
-      if (request.states_size() > 0 && request.states(0) != state) return;
-      if (request.has_collected_round() && request.collected_round() != round) return;
-      v1::Episode* e = reply.add_episodes();
-      e->set_episode_id(id);
-      e->set_state(state);
-      e->set_success(success);
-      e->set_collected_round(round);
-      e->set_trace_id(trace);
-      e->set_metadata_json("{\"note\": \"<script>\"}");
+      v1::Episode e;
+      e.set_episode_id(id);
+      e.set_bank("b");
+      e.set_task("pick");
+      e.set_state(state);
+      e.set_success(success);
+      e.set_collected_round(round);
+      e.set_trace_id(trace);
+      e.set_length(4);
+      e.set_metadata_json("{\"note\": \"<script>\"}");
+      all.push_back(e);
     };
     add(1, v1::EPISODE_STATE_LABELED, true, 0, 0);
     add(2, v1::EPISODE_STATE_REJECTED, false, 0, 0);
     add(3, v1::EPISODE_STATE_ADMITTED, true, 1, 7);
+    return all;
+  }
+  // As the server pages and counts (offset, limit, total, counts by round, state and label).
+  Result<v1::ListEpisodesReply> ListEpisodes(const v1::ListEpisodesRequest& request) override {
+    if (down) return Status::Unavailable("no server");
+    if (request.bank() != "b") return Status::NotFound("no bank " + request.bank());
+    last_list = request;
+    v1::ListEpisodesReply reply;
+    std::int64_t matched = 0;
+    std::map<std::tuple<std::int64_t, int, bool>, std::int64_t> counts;
+    for (const v1::Episode& e : All()) {
+      if (request.states_size() > 0 && request.states(0) != e.state()) continue;
+      if (request.has_collected_round() && request.collected_round() != e.collected_round()) continue;
+      ++counts[{e.collected_round(), static_cast<int>(e.state()), e.success()}];
+      const bool on_page = matched >= static_cast<std::int64_t>(request.offset()) &&
+                           (!request.has_limit() || reply.episodes_size() < static_cast<int>(request.limit()));
+      if (on_page) *reply.add_episodes() = e;
+      ++matched;
+    }
+    reply.set_total(matched);
+    if (request.counts()) {
+      for (const auto& [key, n] : counts) {
+        v1::EpisodeCount* c = reply.add_counts();
+        c->set_collected_round(std::get<0>(key));
+        c->set_state(static_cast<v1::EpisodeState>(std::get<1>(key)));
+        c->set_success(std::get<2>(key));
+        c->set_count(n);
+      }
+    }
     return reply;
   }
+  Result<v1::GetEpisodeReply> GetEpisode(const v1::GetEpisodeRequest& request) override {
+    if (down) return Status::Unavailable("no server");
+    for (const v1::Episode& e : All()) {
+      if (e.episode_id() != request.episode_id() || (!request.bank().empty() && request.bank() != e.bank())) continue;
+      v1::GetEpisodeReply reply;
+      *reply.mutable_episode() = e;
+      if (request.steps()) {
+        proto::EncodeTensor(std::vector<float>{1, 0, 0, 0, 1, 0, 0, 0, 1, 1, 0, 0}, {4, 3}, reply.mutable_keys());
+        proto::EncodeTensor(std::vector<float>{0, 1, 2, 3, 4, 5, 6, 7}, {4, 2}, reply.mutable_actions());
+      }
+      return reply;
+    }
+    return Status::NotFound("no episode " + std::to_string(request.episode_id()));
+  }
+  // Two success windows and one failure window of H = 2 rows.
+  Result<v1::RetrieveReply> Retrieve(const v1::RetrieveRequest& request) override {
+    if (down) return Status::Unavailable("no server");
+    last_retrieve = request;
+    v1::RetrieveReply reply;
+    reply.set_round(request.as_of_round());
+    proto::EncodeTensor(std::vector<float>{2, 3, 4, 5, 0, 0, 0, 0}, {2, 2, 2}, reply.mutable_success()->mutable_windows());
+    for (int i = 0; i < 2; ++i) {
+      v1::WindowSet* w = reply.mutable_success();
+      w->add_trace_id(7 + i);
+      w->add_anchor_step(0);
+      w->add_start_step(1);
+      w->add_similarity(i == 0 ? 0.9f : 0.8f);
+      w->add_progress(0.25f);
+    }
+    proto::EncodeTensor(std::vector<float>{9, 9, 9, 9}, {1, 2, 2}, reply.mutable_failure()->mutable_windows());
+    v1::WindowSet* f = reply.mutable_failure();
+    f->add_trace_id(11);
+    f->add_anchor_step(2);
+    f->add_start_step(2);
+    f->add_similarity(0.5f);
+    f->add_progress(0.5f);
+    reply.set_progress_estimate(0.25f);
+    return reply;
+  }
+  v1::ListEpisodesRequest last_list;
+  v1::RetrieveRequest last_retrieve;
   Result<v1::ExportTracesReply> ExportTraces(const v1::ExportTracesRequest&) override {
     ++export_calls;
     v1::ExportTracesReply reply;
@@ -215,7 +288,10 @@ TEST_F(InspectPages, ServesEveryPage) {
     EXPECT_EQ(r.html.find("http://"), std::string::npos) << path;
   }
   EXPECT_EQ(reader.export_calls, 1);  // only the admitted episode reads its trace
-  EXPECT_NE(Get("/banks/b/episodes/1").html.find("not served by the contract"), std::string::npos);
+  // A labeled episode shows its recorded steps and links that explain them.
+  const std::string labeled = Get("/banks/b/episodes/1").html;
+  EXPECT_NE(labeled.find("id=\"steps-chart\""), std::string::npos);
+  EXPECT_NE(labeled.find("href=\"/banks/b/episodes/1/explain?step=3\""), std::string::npos);
   EXPECT_NE(Get("/live").html.find("traceflow.v1.TraceBank/&lt;GetInfo&gt;"), std::string::npos);
   EXPECT_NE(Get("/live").html.find("http-equiv=\"refresh\""), std::string::npos);
 }
@@ -231,6 +307,47 @@ TEST_F(InspectPages, RoundsPageCountsTheLabeledEpisodesOfEachRound) {
             std::string::npos);
 }
 
+TEST_F(InspectPages, RoundsPageAsksForCountsOnly) {
+  ASSERT_EQ(Get("/banks/b").status, 200);
+  EXPECT_TRUE(reader.last_list.counts());
+  ASSERT_TRUE(reader.last_list.has_limit());
+  EXPECT_EQ(reader.last_list.limit(), 0u);
+}
+
+TEST_F(InspectPages, ExplainShowsTheWindowsOfAStatelessRetrieval) {
+  Response r = Get("/banks/b/episodes/2/explain", {{"step", "1"}, {"k_pos", "4"}});
+  ASSERT_EQ(r.status, 200) << r.html;
+  // The request: the step's recorded key, the episode's task and collected round, no session.
+  EXPECT_EQ(reader.last_retrieve.session_id(), 0u);
+  EXPECT_EQ(reader.last_retrieve.as_of_round(), 0);
+  EXPECT_EQ(reader.last_retrieve.k_pos(), 4u);
+  ASSERT_EQ(reader.last_retrieve.tasks_size(), 1);
+  EXPECT_EQ(reader.last_retrieve.tasks(0), "pick");
+  auto token = proto::DecodeTensor(reader.last_retrieve.token(), "token");
+  ASSERT_TRUE(token.ok());
+  EXPECT_EQ(token->values, (std::vector<float>{0, 1, 0}));
+  // Prior weights softmax(10 a): 0.9 and 0.8 -> 0.7311 and 0.2689.
+  EXPECT_NE(r.html.find("<td class=\"weight\">0.7311</td>"), std::string::npos) << r.html;
+  EXPECT_NE(r.html.find("<td class=\"weight\">0.2689</td>"), std::string::npos);
+  // Executed rows 1..2 are (2, 3), (4, 5): window 0 equals them, window 1 (zeros) is RMS sqrt(54/4).
+  EXPECT_NE(r.html.find("<td>0.0000</td></tr>"), std::string::npos);
+  EXPECT_NE(r.html.find("<td>3.6742</td></tr>"), std::string::npos);
+  EXPECT_NE(r.html.find("<td class=\"abar\">0.8731</td>"), std::string::npos);
+  EXPECT_EQ(r.html.find("<script"), std::string::npos);
+  EXPECT_NE(r.html.find("class=\"dim-chart\""), std::string::npos);
+  // Bad steps and parameters.
+  EXPECT_EQ(Get("/banks/b/episodes/2/explain").status, 400);
+  EXPECT_EQ(Get("/banks/b/episodes/2/explain", {{"step", "4"}}).status, 404);
+  EXPECT_EQ(Get("/banks/b/episodes/2/explain", {{"step", "-1"}}).status, 400);
+  EXPECT_EQ(Get("/banks/b/episodes/2/explain", {{"step", "0"}, {"k_pos", "0"}}).status, 400);
+  EXPECT_EQ(Get("/banks/b/episodes/2/explain", {{"step", "0"}, {"x", "1"}}).status, 400);
+  EXPECT_EQ(Get("/banks/b/episodes/2/explain", {{"step", "0"}, {"step", "1"}}).status, 400);
+  EXPECT_EQ(Get("/banks/b/episodes/9/explain", {{"step", "0"}}).status, 404);
+  EXPECT_EQ(Get("/banks/b/episodes/2/steps", {{"step", "0"}}).status, 404);
+  reader.down = true;
+  EXPECT_EQ(Get("/banks/b/episodes/2/explain", {{"step", "0"}}).status, 503);
+}
+
 TEST_F(InspectPages, EpisodesArePaginatedAndFiltered) {
   Response first = Get("/banks/b/episodes");
   EXPECT_NE(first.html.find("page <span id=\"page\">1</span> of <span id=\"pages\">2</span>"), std::string::npos);
@@ -243,6 +360,10 @@ TEST_F(InspectPages, EpisodesArePaginatedAndFiltered) {
   Response admitted = Get("/banks/b/episodes", {{"state", "admitted"}, {"round", "1"}});
   EXPECT_NE(admitted.html.find("<span id=\"count\">1</span>"), std::string::npos);
   EXPECT_EQ(Get("/banks/b/episodes", {{"page", "3"}}).status, 404);
+  // The page is asked of the server: offset and limit, not the whole list.
+  ASSERT_EQ(Get("/banks/b/episodes", {{"page", "2"}}).status, 200);
+  EXPECT_EQ(reader.last_list.offset(), 2u);
+  EXPECT_EQ(reader.last_list.limit(), 2u);
 }
 
 TEST_F(InspectPages, BadInputIs400UnknownIs404OtherMethodsAre405) {

@@ -37,6 +37,7 @@ from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.action_chains import ActionChains
 from selenium.webdriver.common.by import By
 from selenium.webdriver.common.keys import Keys
+from selenium.webdriver.support.ui import WebDriverWait
 
 STARTUP_TIMEOUT_S = 20.0
 PAGE_SIZE = 3
@@ -175,6 +176,9 @@ def world():
 
 WRITES = ("CreateBank", "ImportTraces", "OpenSession", "CloseSession", "RecordSteps", "FinishEpisode", "StackRound",
           "PinRound", "ForkBank", "Backup", "Retrieve", "Verify")
+# Retrieves the inspector's explain pages send (stateless) and the ones this test sends
+# itself to compare: test_the_inspector_issued_no_other_call accounts for both.
+RETRIEVES = {"inspector": 0, "test": 0}
 
 
 def write_counts(client):
@@ -364,12 +368,65 @@ def test_admitted_episode_shows_its_trace(world, driver, shots):
     assert f"{traceflow.from_tensor(trace.trace.actions).shape[0]} steps" in driver.page_source
 
 
-def test_other_episodes_say_their_steps_are_not_served(world, driver, shots):
+def test_other_episodes_show_their_recorded_steps(world, driver, shots):
     for name in ("rejected", "truncated", "recording"):
-        visit(driver, world, shots, f"/banks/{BANK}/episodes/{world['episodes'][name]}", "episode-" + name)
-        assert "not served by the contract" in cell(driver, "#no-steps")
+        eid = world["episodes"][name]
+        got = world["client"].get_episode(episode_id=eid, steps=True)
+        actions = traceflow.from_tensor(got.actions)
+        assert actions.shape == (got.episode.length, ACTION_DIM)
+        visit(driver, world, shots, f"/banks/{BANK}/episodes/{eid}", "episode-" + name)
+        assert f"{got.episode.length} steps recorded, {ACTION_DIM} action dimensions" in driver.page_source
+        assert len(driver.find_elements(By.CSS_SELECTOR, "#steps-chart polyline.series")) == ACTION_DIM
+        links = driver.find_elements(By.CSS_SELECTOR, "#explain-links a")
+        assert links and links[-1].get_attribute("href").endswith(f"/explain?step={got.episode.length - 1}")
     driver.get(world["base"] + f"/banks/{BANK}/episodes/{world['episodes']['truncated']}")
     assert "yes: operator stop" in driver.find_element(By.ID, "episode").text
+
+
+def test_explain_a_recorded_step(world, driver, shots):
+    """The explain page's windows are those of a stateless retrieval with the step's key."""
+    client = world["client"]
+    eid, step = world["episodes"]["rejected"], 3
+    got = client.get_episode(episode_id=eid, steps=True)
+    keys, actions = traceflow.from_tensor(got.keys), traceflow.from_tensor(got.actions)
+    info = client.get_info(bank=BANK).banks[0]
+    # Through the page's form, as a person would: the episode page's step field.
+    driver.get(world["base"] + f"/banks/{BANK}/episodes/{eid}")
+    field = driver.find_element(By.CSS_SELECTOR, "form input[name='step']")
+    field.clear()
+    field.send_keys(str(step) + Keys.ENTER)
+    RETRIEVES["inspector"] += 1
+    WebDriverWait(driver, 10).until(lambda d: d.find_elements(By.ID, "diagnostics"))
+    source = visit(driver, world, shots, f"/banks/{BANK}/episodes/{eid}/explain?step={step}", "explain")
+    RETRIEVES["inspector"] += 1
+    assert cell(driver, "#step") == str(step)
+    expected = client.retrieve(bank=BANK, token=traceflow.to_tensor(keys[step]),
+                               token_fingerprint=info.head_fingerprint, scope=pb.SCOPE_TASKS, tasks=["pick"],
+                               as_of_round=got.episode.collected_round)
+    RETRIEVES["test"] += 1
+    for table, ws in (("success", expected.success), ("failure", expected.failure)):
+        rows = driver.find_elements(By.CSS_SELECTOR, f"#{table} tbody tr")
+        assert [int(r.get_attribute("data-trace")) for r in rows] == list(ws.trace_id)
+        shown = [float(r.find_element(By.CSS_SELECTOR, "td.similarity").text) for r in rows]
+        assert shown == pytest.approx(list(ws.similarity), abs=1e-4)
+        # RMS of each window against the executed rows from the step on.
+        windows = traceflow.from_tensor(ws.windows)
+        n = min(windows.shape[1], actions.shape[0] - step)
+        for r, w in zip(rows, windows):
+            rms = float(np.sqrt(np.mean((w[:n] - actions[step:step + n]) ** 2)))
+            assert float(r.find_elements(By.TAG_NAME, "td")[-1].text) == pytest.approx(rms, abs=1e-4)
+    assert len(expected.success.trace_id) > 0
+    weights = [float(c.text) for c in driver.find_elements(By.CSS_SELECTOR, "#success td.weight")]
+    logits = 10.0 * np.asarray(expected.success.similarity, dtype=np.float64)
+    prior = np.exp(logits - logits.max())
+    assert weights == pytest.approx(list(prior / prior.sum()), abs=1e-4)
+    assert len(driver.find_elements(By.CSS_SELECTOR, "figure.dim-chart")) == ACTION_DIM
+    assert "<script" not in source
+    for path, code in ((f"/banks/{BANK}/episodes/{eid}/explain", 400),
+                       (f"/banks/{BANK}/episodes/{eid}/explain?step={got.episode.length}", 404),
+                       (f"/banks/{BANK}/episodes/{eid}/explain?step=1&k_pos=0", 400),
+                       (f"/banks/{BANK}/episodes/999999/explain?step=0", 404)):
+        assert status(world, path)[0] == code, path
 
 
 def test_live_page(world, driver, shots):
@@ -436,8 +493,12 @@ def test_status_codes(world, driver, shots):
 
 def test_the_inspector_issued_no_other_call(world):
     # Every page has been viewed (the tests run in file order): the server saw no call from
-    # the inspector but Health, GetInfo, GetStats, ListEpisodes and ExportTraces.
-    assert write_counts(world["client"]) == world["writes_before"]
+    # the inspector but Health, GetInfo, GetStats, ListEpisodes, GetEpisode, ExportTraces and
+    # the explain pages' stateless Retrieves (no session opened, nothing recorded).
+    expected = dict(world["writes_before"])
+    expected["Retrieve"] += RETRIEVES["inspector"] + RETRIEVES["test"]
+    assert write_counts(world["client"]) == expected
+    assert world["client"].get_stats().open_sessions == 1  # the recording episode's own
 
 
 def test_server_down_is_503(world):
