@@ -67,6 +67,17 @@ install(FILES ${TRACEFLOW_PB2} ${TRACEFLOW_PY_OUT}/v1/__init__.py DESTINATION tr
 if(TRACEFLOW_BUILD_TESTS AND TARGET tracebank-server)
   enable_testing()
   file(GLOB TRACEFLOW_PYTESTS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/tests/test_*.py)
+  # The tools some suites run beside the server (test_build_bank.py: the C++ importer and
+  # the MuJoCo demo writer); a suite skips what was not built.
+  set(TRACEFLOW_PYTEST_TOOLS)
+  if(TARGET tracebank-admin)
+    list(APPEND TRACEFLOW_PYTEST_TOOLS "TRACEFLOW_ADMIN=$<TARGET_FILE:tracebank-admin>")
+  endif()
+  if(TARGET traceflow-sim-demos)
+    list(APPEND TRACEFLOW_PYTEST_TOOLS "TRACEFLOW_SIM_DEMOS=$<TARGET_FILE:traceflow-sim-demos>")
+  endif()
+  set(TRACEFLOW_PYTEST_ENV "PYTHONPATH=${CMAKE_CURRENT_SOURCE_DIR}:${CMAKE_CURRENT_BINARY_DIR}"
+      "TRACEFLOW_SERVER=$<TARGET_FILE:tracebank-server>" "PYTHONDONTWRITEBYTECODE=1" ${TRACEFLOW_PYTEST_TOOLS})
   foreach(test IN LISTS TRACEFLOW_PYTESTS)
     get_filename_component(name ${test} NAME_WE)
     add_test(NAME python_${name}
@@ -74,6 +85,6 @@ if(TRACEFLOW_BUILD_TESTS AND TARGET tracebank-server)
       WORKING_DIRECTORY ${CMAKE_CURRENT_SOURCE_DIR}/tests)
     set_tests_properties(python_${name} PROPERTIES
       LABELS "python;integration" TIMEOUT 120
-      ENVIRONMENT "PYTHONPATH=${CMAKE_CURRENT_SOURCE_DIR}:${CMAKE_CURRENT_BINARY_DIR};TRACEFLOW_SERVER=$<TARGET_FILE:tracebank-server>;PYTHONDONTWRITEBYTECODE=1")
+      ENVIRONMENT "${TRACEFLOW_PYTEST_ENV}")
   endforeach()
 endif()
