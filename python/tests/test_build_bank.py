@@ -189,6 +189,57 @@ def test_aloha_episode_files(client, tmp_path):
         build_bank(client, "aloha", files, support.aloha_state)
 
 
+def test_openpi_vlm_state_is_the_models_own_prefix_state(client, tmp_path):
+    torch = pytest.importorskip("torch")
+    import h5py
+
+    import openpi_standin as op
+    from traceflow.build_bank import openpi_vlm_state
+    from traceflow.integrations import capture_vlm_state
+
+    config = op.Pi0Config()  # width 16 = support.STATE_DIM, action_dim 8
+    model = op.PI0Pytorch(config, seed=5).eval()
+    path = str(tmp_path / "pi0_demos.hdf5")
+    rng = np.random.default_rng(11)
+    with h5py.File(path, "w") as f:
+        for i, L in enumerate((7, 8)):
+            g = f.create_group(f"data/demo_{i}")
+            g.create_dataset("actions", data=rng.standard_normal((L, support.ACTION_DIM)))
+            g.create_dataset("obs/state", data=rng.standard_normal((L, config.action_dim)).astype(np.float32))
+            g.create_dataset("obs/image", data=rng.uniform(-1, 1, (L, 3, 8, 8)).astype(np.float32))
+            g.create_dataset("obs/ignored", data=np.zeros((L, 1)))
+            g.attrs["task"] = "stack the blocks"
+
+    def make_observation(frames, task):  # what openpi's input transforms would give, batched
+        state = torch.as_tensor(frames["obs/state"])
+        b = state.shape[0]
+        tokens = torch.tensor([[3, 1, 4, 1, 5, 9]] * b)
+        return op.Observation(images={"cam0": torch.as_tensor(frames["obs/image"])},
+                              image_masks={"cam0": torch.ones(b, dtype=torch.bool)}, state=state,
+                              tokenized_prompt=tokens, tokenized_prompt_mask=torch.arange(6)[None, :].expand(b, 6) < 4)
+
+    head = str(tmp_path / "head.safetensors")
+    write_head(head, in_dim=config.width)
+    client.create_bank(name="pi0", action_dim=support.ACTION_DIM, anchor_stride=2, head_path=head)
+    fn = openpi_vlm_state(model, make_observation, datasets=("obs/state", "obs/image"), state_dim=config.width)
+    summary = build_bank(client, "pi0", [path], fn, spec="openpi_vlm_state", options=BuildOptions(batch_size=3))
+    assert summary.imported == 2 and fn.capture.captures == 3 + 3  # ceil(7/3) + ceil(8/3) prefix passes
+    fn.capture.remove()
+    # A second, explicit forward: the whole demo in one batch, openpi's 10 Euler steps.
+    capture = capture_vlm_state(model)
+    with h5py.File(path, "r") as f:
+        for st in round0(client, "pi0"):
+            g = f["data/" + json.loads(st.trace.metadata_json)["demo"]]
+            with torch.no_grad():
+                model.sample_actions("cpu", make_observation({"obs/state": g["obs/state"][()],
+                                                              "obs/image": g["obs/image"][()]}, ""), num_steps=10)
+            expected = capture.state().numpy()
+            got = from_tensor(st.trace.head_inputs)
+            assert got.shape == expected.shape == (len(g["actions"]), config.width)
+            np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6 * np.abs(expected).max())
+    capture.remove()
+
+
 def write_head_file(tmp_path):
     path = tmp_path / "aloha_head.safetensors"
     write_head(str(path), in_dim=support.STATE_DIM)

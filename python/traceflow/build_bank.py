@@ -49,7 +49,8 @@ from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["BuildOptions", "BuildSummary", "BuildBankError", "dataset_state", "load_vlm_state", "file_sha256",
+__all__ = ["BuildOptions", "BuildSummary", "BuildBankError", "dataset_state", "load_vlm_state", "captured_vlm_state",
+           "openpi_vlm_state", "file_sha256",
            "read_demos", "bank_keys", "build_bank", "main"]
 
 METADATA_KEY = "build_bank"  # trace metadata entry naming where the trace was built from
@@ -122,6 +123,49 @@ def load_vlm_state(spec: str) -> Callable:
     if not callable(fn):
         raise BuildBankError(f"--vlm-state {spec}: {rest!r} is not callable")
     return fn
+
+
+def captured_vlm_state(model, forward: Callable, *, datasets: Optional[Sequence[str]] = None,
+                       state_dim: Optional[int] = None) -> Callable:
+    """A VLM-state function from the policy's own forward pass: `forward(frames, task)` runs
+    the model on the batch (building its batched observation from the frames) and the state
+    is what `capture_vlm_state(model)` saw in that pass's prefix (B x width float32, read to
+    the host by build_bank). `datasets`: the frames `forward` needs (None = every dataset of
+    the frames group). torch and traceflow.integrations are imported here, not before."""
+    import torch
+
+    from traceflow.integrations.vlm_state import capture_vlm_state
+
+    capture = capture_vlm_state(model, state_dim=state_dim)
+
+    def vlm_state(frames, task):
+        capture.reset()
+        with torch.no_grad():
+            forward(frames, task)
+        return capture.state()
+
+    if datasets is not None:
+        vlm_state.datasets = tuple(datasets)
+    vlm_state.capture = capture
+    return vlm_state
+
+
+def openpi_vlm_state(model, make_observation: Callable, *, device=None, datasets: Optional[Sequence[str]] = None,
+                     state_dim: Optional[int] = None) -> Callable:
+    """captured_vlm_state for openpi's PI0Pytorch (or a policy holding it as `_model`):
+    `make_observation(frames, task)` returns the model's batched Observation (openpi's input
+    transforms applied: resized images, tokenized prompt, normalized state) on its device,
+    and `model.sample_actions(device, observation, num_steps=1)` runs: the prefix pass, which
+    gives the state, and one Euler step (its actions are dropped; the prefix does not depend
+    on the steps)."""
+    flow = getattr(model, "_model", model)
+    if device is None:
+        device = next(flow.parameters()).device
+
+    def forward(frames, task):
+        flow.sample_actions(device, make_observation(frames, task), num_steps=1)
+
+    return captured_vlm_state(flow, forward, datasets=datasets, state_dim=state_dim)
 
 
 def _as_numpy(x) -> np.ndarray:
