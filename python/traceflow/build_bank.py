@@ -332,8 +332,10 @@ def _frame_datasets(demo: Demo, fn, frames_group: str) -> List[str]:
     return sorted(names)
 
 
-def vlm_states(demo: Demo, fn, spec: str, frame_names: Sequence[str], length: int, batch_size: int) -> np.ndarray:
-    """L x D float32: `fn` over the demo's frames, batch_size rows per call."""
+def vlm_states(demo: Demo, fn, spec: str, frame_names: Sequence[str], length: int, batch_size: int,
+               on_batch: Optional[Callable[[int], None]] = None) -> np.ndarray:
+    """L x D float32: `fn` over the demo's frames, batch_size rows per call; `on_batch(rows)`
+    after each call."""
     datasets = [(n, demo.group[n]) for n in frame_names]
     for n, ds in datasets:
         if ds.shape[:1] != (length,):
@@ -361,10 +363,13 @@ def vlm_states(demo: Demo, fn, spec: str, frame_names: Sequence[str], length: in
             raise BuildBankError(f"{demo.file}: demo {demo.name}: the VLM-state function {spec} returned "
                                  f"{states.shape[1]} columns at step {at}, {out.shape[1]} before")
         out[at:end] = states
+        if on_batch is not None:
+            on_batch(end - at)
     return out
 
 
-def demo_trace(demo: Demo, layout: str, fn, spec: str, digest: str, options: BuildOptions) -> dict:
+def demo_trace(demo: Demo, layout: str, fn, spec: str, digest: str, options: BuildOptions,
+               on_batch: Optional[Callable[[int], None]] = None) -> dict:
     """The ImportTraces Trace (as client keyword fields) of one demo."""
     actions_name = options.actions or ("action" if layout == "aloha" else "actions")
     actions = _float_rows(demo, _dataset(demo, actions_name, "the actions"), actions_name, None, True)
@@ -392,7 +397,7 @@ def demo_trace(demo: Demo, layout: str, fn, spec: str, digest: str, options: Bui
         trace["progress"] = p
     frames_group = options.frames or ("observations" if layout == "aloha" else "obs")
     names = _frame_datasets(demo, fn, frames_group)
-    trace["head_inputs"] = vlm_states(demo, fn, spec, names, L, options.batch_size)
+    trace["head_inputs"] = vlm_states(demo, fn, spec, names, L, options.batch_size, on_batch)
     meta = dict(demo.metadata)
     meta["source_file"] = os.path.basename(demo.file)
     meta["demo"] = demo.name
@@ -526,7 +531,8 @@ def build_bank(client, bank: str, files: Sequence[str], vlm_state: Callable, *, 
                         summary.skipped += 1
                         line.add(1)
                         continue
-                    trace = demo_trace(demo, layout, vlm_state, spec, digest, options)
+                    trace = demo_trace(demo, layout, vlm_state, spec, digest, options,
+                                       on_batch=lambda rows: line.add(0, rows))  # frames, batch by batch
                     if trace["actions"].shape[1] != info.action_dim:
                         raise BuildBankError(f"{path}: demo {demo.name}: actions have {trace['actions'].shape[1]} "
                                              f"columns, bank '{bank}' takes {info.action_dim}")
@@ -536,7 +542,7 @@ def build_bank(client, bank: str, files: Sequence[str], vlm_state: Callable, *, 
                                              f"{info.head_input_dim}")
                     existing[key] = -1  # the same file named twice: once
                     importer.add(trace, f"demo {demo.name} of {os.path.basename(path)}")
-                    line.add(1, int(trace["actions"].shape[0]))
+                    line.add(1)
                 importer.flush()
             finally:
                 line.finish()
