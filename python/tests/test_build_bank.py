@@ -128,6 +128,14 @@ def test_a_run_killed_mid_file_resumes_without_a_duplicate(server, client, small
     assert resumed.returncode == 0, resumed.stderr
     assert "imported 3 traces" in resumed.stdout and "2 demos already in the bank skipped" in resumed.stdout
     assert demo_names(client, bank) == [f"demo_{i}" for i in range(5)]
+    # The key is the file's content: a renamed copy, or the file named twice, adds nothing.
+    copy = str(tmp_path / "copy_of_demos.hdf5")
+    with open(path, "rb") as src, open(copy, "wb") as dst:
+        dst.write(src.read())
+    again = run_cli("--server", server.endpoint, "--bank", bank, "--vlm-state", "dataset:obs/head_inputs",
+                    path, copy)
+    assert again.returncode == 0, again.stderr
+    assert "imported 0 traces" in again.stdout and "10 demos already in the bank skipped" in again.stdout
     # Each demo's trace holds its own data, once.
     for st in round0(client, bank):
         i = int(json.loads(st.trace.metadata_json)["demo"].split("_")[1])
@@ -260,6 +268,9 @@ def test_bad_inputs_are_one_line_errors(server, client, small_bank, tmp_path):
         assert match in lines[0], lines[0]
 
     fails(*base, str(tmp_path / "missing.hdf5"), match="missing.hdf5: no such file")
+    fails(*base, str(tmp_path), match="not a file")
+    fails(*base, "--gripper", "obs/grip", good, match="good.hdf5: no demo has the gripper dataset 'obs/grip'")
+    fails(*base, "--demo", "demo_7", good, match="good.hdf5: no demo 'data/demo_7'")
     fails("--server", f"tcp://127.0.0.1:{free_port()}", "--connect-deadline-ms", "300", "--bank", bank,
           "--vlm-state", "dataset:obs/head_inputs", good, match="is tracebank-server running there?")
     fails("--server", server.endpoint, "--bank", "nope", "--vlm-state", "dataset:obs/head_inputs", good,
@@ -313,3 +324,42 @@ def test_help_and_progress_lines(server, client, small_bank, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "\r" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("build_bank demos.hdf5: 3/3 demos (39 frames) in ")
+
+
+def test_progress_line_text():
+    from traceflow.progress import ProgressLine, format_duration, parse_mode
+
+    assert [format_duration(x) for x in (0.4, 26, 250, 7500, -1, float("nan"))] == \
+        ["0 s", "26 s", "4 min 10 s", "2 h 05 min", "?", "?"]
+    assert parse_mode("plain") == "plain" and parse_mode("off") == "off"
+    with pytest.raises(ValueError):
+        parse_mode("loud")
+    now = [0.0]
+    out = []
+
+    class Out:
+        def write(self, text):
+            out.append(text)
+
+        def flush(self):
+            pass
+
+    line = ProgressLine("build_bank a.hdf5", 4, mode="tty", unit="demos", second_unit="frames", out=Out(),
+                        clock=lambda: now[0])
+    line.add(0, 10)  # within the 1 s delay: silent
+    assert out == []
+    now[0] = 2.0
+    line.add(1, 5)
+    assert out[-1] == "\rbuild_bank a.hdf5: 1/4 demos (15 frames), 0.5 demos/s, ETA 6 s\x1b[K"
+    now[0] = 4.0
+    line.add(3)
+    line.finish()
+    assert out[-1] == "\rbuild_bank a.hdf5: 4/4 demos (15 frames) in 4.0 s, 1.0 demos/s\x1b[K\n"
+    plain = []
+    line = ProgressLine("x", 0, mode="plain", out=type("O", (), {"write": lambda self, t: plain.append(t),
+                                                                 "flush": lambda self: None})(),
+                        clock=lambda: now[0])
+    now[0] = 15.0
+    line.tick()
+    line.finish()
+    assert plain == ["x: running, 11 s elapsed\n", "x: done in 11.0 s\n"]

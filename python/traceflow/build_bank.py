@@ -505,6 +505,8 @@ def build_bank(client, bank: str, files: Sequence[str], vlm_state: Callable, *, 
     for path in files:
         if not os.path.exists(path):
             raise BuildBankError(f"{path}: no such file")
+        if not os.path.isfile(path):
+            raise BuildBankError(f"{path}: not a file (build_bank reads HDF5 files)")
     info = bank_info(client, bank)
     if info.latest_round > 0:
         raise BuildBankError(f"bank '{bank}' is at round {info.latest_round}: round 0 is closed to imports")
@@ -514,13 +516,18 @@ def build_bank(client, bank: str, files: Sequence[str], vlm_state: Callable, *, 
     existing = bank_keys(client, bank, info, options.deadline_ms)
     summary = BuildSummary()
     for path in files:
-        digest = file_sha256(path)
+        try:
+            digest = file_sha256(path)
+        except OSError as e:
+            raise BuildBankError(f"{path}: cannot read: {e}") from e
         try:
             f = h5py.File(path, "r")
         except OSError as e:
             raise BuildBankError(f"{path}: not an HDF5 file ({e})") from e
         with f:
             layout, demos = read_demos(f, path, options)
+            if options.gripper and not any(options.gripper in d.group for d in demos):
+                raise BuildBankError(f"{path}: no demo has the gripper dataset '{options.gripper}'")
             line = ProgressLine("build_bank " + os.path.basename(path), len(demos), mode=progress_mode,
                                 unit="demos", second_unit="frames", out=out)
             importer = _Importer(client, bank, options, summary)
@@ -579,7 +586,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--task", default="", help="task name for demos whose file names none")
     p.add_argument("--outcome", default="success", choices=("success", "failure"),
                    help="terminal bit of demos without a 'success' attribute (default success)")
-    p.add_argument("--demos", nargs="*", default=(), help="robomimic: only these demos, in this order")
+    p.add_argument("--demo", action="append", default=[], dest="demos", metavar="NAME",
+                   help="robomimic: only this demo (repeatable; in the order given)")
     p.add_argument("--max-demos", type=int, default=0, help="at most this many demos per file (0 = all)")
     p.add_argument("--batch-size", type=int, default=32, help="frames per call of the VLM-state function (default 32)")
     p.add_argument("--import-batch", type=int, default=16, help="traces per ImportTraces call (default 16)")
