@@ -12,7 +12,6 @@ import time
 import numpy as np
 import pytest
 
-import traceflow
 from traceflow import from_tensor
 from traceflow.build_bank import BuildBankError, BuildOptions, build_bank, dataset_state, load_vlm_state
 
@@ -155,7 +154,8 @@ def test_a_run_killed_from_outside_at_any_point_resumes_without_a_duplicate(serv
     try:
         end = time.monotonic() + 30
         while time.monotonic() < end and proc.poll() is None:
-            if client.get_info(bank=bank).banks[0].traces.success + client.get_info(bank=bank).banks[0].traces.failure:
+            counts = client.get_info(bank=bank).banks[0].traces
+            if counts.success + counts.failure > 0:
                 break
             time.sleep(0.02)
         proc.send_signal(signal.SIGKILL)

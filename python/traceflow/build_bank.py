@@ -40,12 +40,11 @@ import dataclasses
 import hashlib
 import importlib
 import json
-import math
 import os
 import re
 import sys
 import time
-from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
