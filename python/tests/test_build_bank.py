@@ -117,6 +117,10 @@ def test_a_run_killed_mid_file_resumes_without_a_duplicate(server, client, small
     bank = small_bank()
     path = str(tmp_path / "demos.hdf5")
     support.write_demos(path, n_demos=5)
+    dry = run_cli("--server", server.endpoint, "--bank", bank, "--vlm-state", "dataset:obs/head_inputs", "--dry-run",
+                  path)
+    assert dry.returncode == 0, dry.stderr
+    assert "checked 5 traces (70 steps) from 1 file(s) for 'demos'" in dry.stdout and round0(client, bank) == []
     # SIGKILL while the third demo's states are computed: demo_0 and demo_1 are in the bank.
     killed = run_cli("--server", server.endpoint, "--bank", bank, "--vlm-state", "build_bank_support:die_at_call",
                      "--import-batch", "1", "--gripper", "gripper", path, env={"BB_KILL_AT_CALL": "3"})

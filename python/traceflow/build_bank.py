@@ -80,11 +80,12 @@ class BuildOptions:
     import_batch: int = 16       # traces per ImportTraces call (also cut at import_bytes)
     import_bytes: int = 16 << 20
     deadline_ms: int = 60000     # per ImportTraces / ExportTraces call
+    dry_run: bool = False        # read, compute and check everything, import nothing
 
 
 @dataclasses.dataclass
 class BuildSummary:
-    imported: int = 0
+    imported: int = 0                             # traces imported (dry run: that would be)
     steps: int = 0
     skipped: int = 0                              # demos already in the bank
     trace_ids: List[int] = dataclasses.field(default_factory=list)
@@ -473,6 +474,9 @@ class _Importer:
         if not self.pending:
             return
         batch, self.pending, self.bytes = self.pending, [], 0
+        if self.options.dry_run:
+            self._count(batch, [])
+            return
         try:
             # retries=0: ImportTraces is not idempotent; a rerun skips what landed.
             reply = self.client.import_traces(bank=self.bank, traces=[t for t, _ in batch],
@@ -481,12 +485,15 @@ class _Importer:
             names = ", ".join(w for _, w in batch)
             hint = " (the traces may have landed: rerun the same command, it skips them)" \
                 if e.code() in ("UNAVAILABLE", "DEADLINE_EXCEEDED") else ""
-            raise BuildBankError(f"ImportTraces into '{self.bank}' refused {names}: {_describe(e)}{hint}") from e
-        for (trace, _), tid in zip(batch, reply.trace_ids):
+            raise BuildBankError(f"ImportTraces into '{self.bank}' failed for {names}: {_describe(e)}{hint}") from e
+        self._count(batch, reply.trace_ids)
+
+    def _count(self, batch, trace_ids) -> None:
+        for trace, _ in batch:
             self.summary.imported += 1
             self.summary.steps += int(trace["actions"].shape[0])
-            self.summary.trace_ids.append(int(tid))
             self.summary.per_task[trace["task"]] = self.summary.per_task.get(trace["task"], 0) + 1
+        self.summary.trace_ids.extend(int(t) for t in trace_ids)
 
 
 def build_bank(client, bank: str, files: Sequence[str], vlm_state: Callable, *, spec: str = "",
@@ -593,6 +600,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--deadline-ms", type=int, default=60000, help="deadline of each ImportTraces / ExportTraces call")
     p.add_argument("--connect-deadline-ms", type=int, default=5000,
                    help="deadline of the first call (GetInfo): how long to wait for the server (default 5000)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="read the files, run the VLM-state function and check everything; import nothing")
     p.add_argument("--progress-mode", default=os.environ.get("TRACEFLOW_PROGRESS", "auto"),
                    help="auto (tty on a terminal, else plain), tty, plain or off (env TRACEFLOW_PROGRESS)")
     return p
@@ -611,7 +620,7 @@ def main(argv=None) -> int:
                            gripper=args.gripper, gripper_column=args.gripper_column, progress=args.progress,
                            task=args.task, success=args.outcome == "success", demos=tuple(args.demos),
                            max_demos=args.max_demos, batch_size=args.batch_size, import_batch=args.import_batch,
-                           deadline_ms=args.deadline_ms)
+                           deadline_ms=args.deadline_ms, dry_run=args.dry_run)
     start = time.monotonic()
     summary = None
     try:
@@ -629,8 +638,9 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 130
     secs = time.monotonic() - start
-    print(f"imported {summary.imported} traces ({summary.steps} steps) from {summary.files} file(s) into "
-          f"'{args.bank}' in {secs:.1f} s; {summary.skipped} demos already in the bank skipped")
+    print(f"{'checked' if args.dry_run else 'imported'} {summary.imported} traces ({summary.steps} steps) from "
+          f"{summary.files} file(s) {'for' if args.dry_run else 'into'} '{args.bank}' in {secs:.1f} s; "
+          f"{summary.skipped} demos already in the bank skipped")
     for task, n in sorted(summary.per_task.items()):
         print(f"  {task:<40} {n} traces")
     if summary.trace_ids:
