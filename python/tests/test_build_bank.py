@@ -22,6 +22,7 @@ from serving_support import write_head
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(os.path.dirname(HERE))
 MUJOCO_HEAD = os.path.join(REPO, "sim", "policy", "weights", "retrieval_head.safetensors")  # 128 -> 64
+MUJOCO_T5_HEAD = os.path.join(REPO, "sim", "policy", "weights", "retrieval_head_t5.safetensors")  # 3 x 128 -> 64
 
 
 def tool(name):
@@ -105,6 +106,20 @@ def test_mujoco_demos_give_the_cpp_importers_bank(server, client, mujoco_demos):
             entry = meta_b.pop("build_bank")
             assert meta_a == meta_b
             assert entry["demo"] == meta_a["demo"] and len(entry["file_sha256"]) == 64
+    # A T-input head (frame offsets -20, -10, 0): each step's head input is the three states,
+    # clipped to the demo's start, as the evaluator builds them (client/eval/mujoco).
+    client.create_bank(name="py_t5", action_dim=4, anchor_stride=5, head_path=MUJOCO_T5_HEAD)
+    with pytest.raises(BuildBankError, match=r"takes 384 \(if it is a T-input head of 3 states: name its 3 "):
+        build_bank(client, "py_t5", [mujoco_demos], dataset_state("obs/head_inputs"),
+                   options=BuildOptions(frame_offsets=(-10, 0)))
+    assert build_bank(client, "py_t5", [mujoco_demos], dataset_state("obs/head_inputs")).imported == 3
+    for a, t in zip(cxx, round0(client, "py_t5")):
+        s = from_tensor(a.trace.head_inputs)
+        L = len(s)
+        expected = np.concatenate([s[np.clip(np.arange(L) + o, 0, L - 1)] for o in (-20, -10, 0)], axis=1)
+        np.testing.assert_array_equal(from_tensor(t.trace.head_inputs), expected)
+        assert from_tensor(t.trace.keys).shape == (L, 64)
+        assert json.loads(t.trace.metadata_json)["build_bank"]["frame_offsets"] == [-20, -10, 0]
     # A rerun imports nothing.
     again = run_cli("--server", server.endpoint, "--bank", "py", "--vlm-state", "dataset:obs/head_inputs",
                     "--gripper", "gripper", "--progress", "progress", mujoco_demos)
@@ -299,7 +314,8 @@ def test_bad_inputs_are_one_line_errors(server, client, small_bank, tmp_path):
     fn = dataset_state("obs/head_inputs")
     with pytest.raises(BuildBankError, match=r"demo demo_0: the VLM-state function flat returned shape \(12,\)"):
         build_bank(client, bank, [good], lambda frames, task: np.zeros(len(frames["obs/head_inputs"])), spec="flat")
-    with pytest.raises(BuildBankError, match=r"the VLM state has 2 floats, bank 'demos''s head takes 16"):
+    with pytest.raises(BuildBankError, match=r"the VLM state has 2 floats, the bank's head takes 16 \(if it is a "
+                                             r"T-input head of 8 states: name its 8 --frame-offsets\)"):
         two = lambda frames, task: frames["obs/extra"]  # noqa: E731
         two.datasets = ("obs/extra",)
         build_bank(client, bank, [good], two)

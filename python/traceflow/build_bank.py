@@ -49,7 +49,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 __all__ = ["BuildOptions", "BuildSummary", "BuildBankError", "dataset_state", "load_vlm_state", "captured_vlm_state",
-           "openpi_vlm_state", "file_sha256",
+           "openpi_vlm_state", "head_inputs", "file_sha256",
            "read_demos", "bank_keys", "build_bank", "main"]
 
 METADATA_KEY = "build_bank"  # trace metadata entry naming where the trace was built from
@@ -81,6 +81,9 @@ class BuildOptions:
     import_bytes: int = 16 << 20
     deadline_ms: int = 60000     # per ImportTraces / ExportTraces call
     dry_run: bool = False        # read, compute and check everything, import nothing
+    # A T-input head (SPEC §8) reads the states at these frame offsets, concatenated; () = the
+    # head format's default (-20, -10, 0) when the bank's head_input_dim is 3 states.
+    frame_offsets: Tuple[int, ...] = ()
 
 
 @dataclasses.dataclass
@@ -368,9 +371,33 @@ def vlm_states(demo: Demo, fn, spec: str, frame_names: Sequence[str], length: in
     return out
 
 
+DEFAULT_FRAME_OFFSETS = (-20, -10, 0)  # docs/retrieval-head.md, "Input"
+
+
+def head_inputs(demo: Demo, states: np.ndarray, head_input_dim: int, frame_offsets: Sequence[int]):
+    """(L x head_input_dim head inputs, offsets or None) from the demo's L x D states: the
+    states themselves for an S-input head (D = head_input_dim); for a T-input head (head_input_dim
+    = k x D) the states at step j + offset for each offset, clipped to the demo's first step
+    (missing frames repeat the first, SPEC §8), concatenated oldest first."""
+    L, D = states.shape
+    if D == head_input_dim:
+        return states, None
+    k = head_input_dim // D if D and head_input_dim % D == 0 else 0
+    offsets = tuple(int(o) for o in frame_offsets) or (DEFAULT_FRAME_OFFSETS if k == len(DEFAULT_FRAME_OFFSETS) else ())
+    if k < 2 or len(offsets) != k:
+        raise BuildBankError(f"{demo.file}: demo {demo.name}: the VLM state has {D} floats, the bank's head takes "
+                             f"{head_input_dim}" + (f" (if it is a T-input head of {k} states: name its "
+                                                    f"{k} --frame-offsets)" if k >= 2 else ""))
+    if any(o > 0 for o in offsets) or list(offsets) != sorted(set(offsets)):
+        raise BuildBankError(f"--frame-offsets must be strictly increasing and <= 0, got {list(offsets)}")
+    rows = np.clip(np.arange(L)[:, None] + np.asarray(offsets)[None, :], 0, L - 1)  # L x k
+    return np.ascontiguousarray(states[rows].reshape(L, k * D)), offsets
+
+
 def demo_trace(demo: Demo, layout: str, fn, spec: str, digest: str, options: BuildOptions,
-               on_batch: Optional[Callable[[int], None]] = None) -> dict:
-    """The ImportTraces Trace (as client keyword fields) of one demo."""
+               on_batch: Optional[Callable[[int], None]] = None, head_input_dim: int = 0) -> dict:
+    """The ImportTraces Trace (as client keyword fields) of one demo; `head_input_dim`: the
+    bank's (0 = the states as they are)."""
     actions_name = options.actions or ("action" if layout == "aloha" else "actions")
     actions = _float_rows(demo, _dataset(demo, actions_name, "the actions"), actions_name, None, True)
     L = actions.shape[0]
@@ -397,11 +424,15 @@ def demo_trace(demo: Demo, layout: str, fn, spec: str, digest: str, options: Bui
         trace["progress"] = p
     frames_group = options.frames or ("observations" if layout == "aloha" else "obs")
     names = _frame_datasets(demo, fn, frames_group)
-    trace["head_inputs"] = vlm_states(demo, fn, spec, names, L, options.batch_size, on_batch)
+    states = vlm_states(demo, fn, spec, names, L, options.batch_size, on_batch)
+    trace["head_inputs"], offsets = head_inputs(demo, states, head_input_dim or states.shape[1],
+                                                options.frame_offsets)
     meta = dict(demo.metadata)
     meta["source_file"] = os.path.basename(demo.file)
     meta["demo"] = demo.name
     meta[METADATA_KEY] = {"format": FORMAT, "file_sha256": digest, "demo": demo.name, "vlm_state": spec}
+    if offsets is not None:
+        meta[METADATA_KEY]["frame_offsets"] = list(offsets)
     trace["metadata_json"] = json.dumps(meta)
     return trace
 
@@ -545,14 +576,11 @@ def build_bank(client, bank: str, files: Sequence[str], vlm_state: Callable, *, 
                         line.add(1)
                         continue
                     trace = demo_trace(demo, layout, vlm_state, spec, digest, options,
-                                       on_batch=lambda rows: line.add(0, rows))  # frames, batch by batch
+                                       on_batch=lambda rows: line.add(0, rows),  # frames, batch by batch
+                                       head_input_dim=info.head_input_dim)
                     if trace["actions"].shape[1] != info.action_dim:
                         raise BuildBankError(f"{path}: demo {demo.name}: actions have {trace['actions'].shape[1]} "
                                              f"columns, bank '{bank}' takes {info.action_dim}")
-                    if trace["head_inputs"].shape[1] != info.head_input_dim:
-                        raise BuildBankError(f"{path}: demo {demo.name}: the VLM state has "
-                                             f"{trace['head_inputs'].shape[1]} floats, bank '{bank}''s head takes "
-                                             f"{info.head_input_dim}")
                     existing[key] = -1  # the same file named twice: once
                     importer.add(trace, f"demo {demo.name} of {os.path.basename(path)}")
                     line.add(1)
@@ -600,6 +628,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--deadline-ms", type=int, default=60000, help="deadline of each ImportTraces / ExportTraces call")
     p.add_argument("--connect-deadline-ms", type=int, default=5000,
                    help="deadline of the first call (GetInfo): how long to wait for the server (default 5000)")
+    p.add_argument("--frame-offsets", default="",
+                   help="a T-input head's frame offsets, e.g. -20,-10,0 (default: that, when the bank's head takes "
+                        "3 states); the head input of step j is the states at j + offset, clipped to step 0")
     p.add_argument("--dry-run", action="store_true",
                    help="read the files, run the VLM-state function and check everything; import nothing")
     p.add_argument("--progress-mode", default=os.environ.get("TRACEFLOW_PROGRESS", "auto"),
@@ -616,11 +647,17 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"build_bank: --progress-mode: {e}", file=sys.stderr)
         return 2
+    try:
+        offsets = tuple(int(o) for o in args.frame_offsets.split(",")) if args.frame_offsets else ()
+    except ValueError:
+        print(f"build_bank: --frame-offsets must be integers separated by commas, got {args.frame_offsets!r}",
+              file=sys.stderr)
+        return 2
     options = BuildOptions(layout=args.layout, group=args.group, actions=args.actions, frames=args.frames,
                            gripper=args.gripper, gripper_column=args.gripper_column, progress=args.progress,
                            task=args.task, success=args.outcome == "success", demos=tuple(args.demos),
                            max_demos=args.max_demos, batch_size=args.batch_size, import_batch=args.import_batch,
-                           deadline_ms=args.deadline_ms, dry_run=args.dry_run)
+                           deadline_ms=args.deadline_ms, dry_run=args.dry_run, frame_offsets=offsets)
     start = time.monotonic()
     summary = None
     try:
