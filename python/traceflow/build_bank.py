@@ -6,7 +6,9 @@ own VLM state (docs/python.md "Round 0 from demonstration files").
 For every demo of every file: the VLM-state function runs over all its frames (in batches of
 --batch-size), and the demo becomes one trace of round 0 (actions, per-step head inputs =
 the VLM states, gripper and progress when named), imported with the bank's own ImportTraces;
-the bank's retrieval head turns the head inputs into keys (the bank must have a head).
+the bank's retrieval head turns the head inputs into keys (the bank must have a head). For a
+T-input head the head input of a step is the states at the head's frame offsets, clipped to
+the demo's first step, concatenated (head_inputs()).
 
 Layouts (docs/trace-files.md):
 - robomimic / LIBERO: `data/demo_N/{actions, obs/...}`, every subgroup of --group one demo,
@@ -30,7 +32,10 @@ the bank's round 0 is read back (one ExportTraces) and the demos whose (file SHA
 are already there are skipped, so a run killed at any point (even between an ImportTraces
 commit and its reply) is rerun with the same command and imports each demo exactly once.
 Nothing is kept outside the bank. Two runs into one bank at the same time are not
-coordinated: run one at a time.
+coordinated: run one at a time (and rerun a killed run after its --deadline-ms, by when the
+server has run or dropped the call it was in).
+
+One thread; torch is imported only by captured_vlm_state / openpi_vlm_state.
 """
 
 from __future__ import annotations
