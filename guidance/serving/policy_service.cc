@@ -98,6 +98,12 @@ Result<std::unique_ptr<PolicyService>> PolicyService::Create(PolicyServiceOption
         "the sidecar config names a normalizer; in the policy server the policy's own normalizer applies "
         "(leave the sidecar's normalizer out)");
   }
+  if (!sc.action_transforms.empty()) {
+    // The wire's requests carry no robot state for the sidecar (docs/sidecar.md, "Action transforms").
+    return Status::InvalidArgument(
+        "the sidecar config names action_transforms; the policy server does not support them (use the Python "
+        "integration, which passes the observation's state)");
+  }
   sc.shape = info.shape;
   sc.normalization = info.normalization;
   sc.norm_stats = info.norm_stats;

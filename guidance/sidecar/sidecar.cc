@@ -95,10 +95,11 @@ std::uint64_t SidecarCounters::misses() const {
 // ---- Sidecar ------------------------------------------------------------------------------
 
 Sidecar::Sidecar(SidecarConfig config, client::TraceBankClient client, guidance::Normalizer normalizer,
-                 guidance::EulerSampler sampler)
+                 guidance::ActionTransform transform, guidance::EulerSampler sampler)
     : config_(std::move(config)),
       client_(std::move(client)),
       normalizer_(std::move(normalizer)),
+      transform_(std::move(transform)),
       sampler_(std::move(sampler)),
       episode_task_(config_.task),
       breaker_interval_(config_.breaker_probe_interval) {}
@@ -154,10 +155,13 @@ Result<Sidecar> Sidecar::Create(SidecarConfig config) {
   TF_ASSIGN_OR_RETURN(
       guidance::Normalizer normalizer,
       guidance::Normalizer::FromStats(config.normalization, config.norm_stats, config.shape.robot_dim));
+  TF_ASSIGN_OR_RETURN(guidance::ActionTransform transform,
+                      guidance::ActionTransform::Create(config.action_transforms, config.shape.robot_dim));
   TF_ASSIGN_OR_RETURN(guidance::EulerSampler sampler,
                       guidance::EulerSampler::Create(config.guidance, config.shape));
   TF_ASSIGN_OR_RETURN(client::TraceBankClient client, client::TraceBankClient::Create(config.client));
-  return Sidecar(std::move(config), std::move(client), std::move(normalizer), std::move(sampler));
+  return Sidecar(std::move(config), std::move(client), std::move(normalizer), std::move(transform),
+                 std::move(sampler));
 }
 
 Status Sidecar::CheckKeySize(bool token, std::size_t size) const {
@@ -224,6 +228,9 @@ Status Sidecar::CheckInput(const QueryInput& input) const {
                                    static_cast<std::size_t>(input.n_exec) *
                                        static_cast<std::size_t>(config_.shape.robot_dim),
                                    "executed actions"));
+  }
+  if (!transform_.is_identity() || input.state_size > 0) {
+    TF_RETURN_IF_ERROR(transform_.CheckState(input.state, input.state_size));
   }
   return Status::Ok();
 }
@@ -325,7 +332,10 @@ void Sidecar::BufferExecuted(int n, const float* executed_actions) {
   seg.actions.resize(at + rows * dr);
   if (executed_actions != nullptr) {
     std::copy(executed_actions, executed_actions + rows * dr, seg.actions.begin() + static_cast<std::ptrdiff_t>(at));
-  } else if (!normalizer_.Unnormalize(last_chunk_.data(), rows, seg.actions.data() + at, d, dr).ok()) {
+  } else if (!guidance::MapToRobot(transform_, normalizer_, last_chunk_.data(), rows, seg.actions.data() + at,
+                                   last_state_.data(), last_state_.size(), d, dr)
+                  .ok()) {
+    // The chunk's own query state maps it back to absolute robot units (openpi's AbsoluteActions).
     AbandonRecording();
     return;
   }
@@ -548,9 +558,10 @@ Status Sidecar::DecodeWindows(const v1::WindowSet& set, bool success, std::vecto
   }
   const auto d = static_cast<std::size_t>(config_.shape.dim);
   out->assign(static_cast<std::size_t>(k) * config_.shape.size(), 0.0f);  // padded columns stay 0
-  TF_RETURN_IF_ERROR(normalizer_
-                         .Normalize(decoded.values.data(), static_cast<std::size_t>(k * h), out->data(),
-                                    static_cast<std::size_t>(dr), d)
+  // Absolute robot units → the policy's model space, relative to this query's state.
+  TF_RETURN_IF_ERROR(guidance::MapToModel(transform_, normalizer_, decoded.values.data(), static_cast<std::size_t>(k * h),
+                                          out->data(), query_state_.data(), query_state_.size(),
+                                          static_cast<std::size_t>(dr), d)
                          .WithContext(what));
   *count = static_cast<int>(k);
   return Status::Ok();
@@ -698,6 +709,11 @@ UnguidedReason Sidecar::RetrieveForQuery(const QueryInput& input, Clock::time_po
   diag.steps.clear();
   success_windows_.clear();
   failure_windows_.clear();
+  if (input.state != nullptr && input.state_size > 0) {
+    query_state_.assign(input.state, input.state + input.state_size);
+  } else {
+    query_state_.clear();
+  }
   ++counters_.queries;
 
   UnguidedReason reason;
@@ -828,6 +844,7 @@ Status Sidecar::CommitChunk(const float* chunk) {
   awaiting_chunk_ = false;
   if (Recording()) {
     last_chunk_.assign(chunk, chunk + config_.shape.size());
+    last_state_ = query_state_;  // its rows are recorded relative to the state they were sampled at
     last_query_unusable_ = false;
   }
   return Status::Ok();
@@ -835,6 +852,9 @@ Status Sidecar::CommitChunk(const float* chunk) {
 
 Status Sidecar::Query(const QueryInput& input, const guidance::VelocityFn& velocity, const float* noise,
                       float* chunk, QueryDiagnostics* diagnostics) {
+  if (!transform_.is_identity() || input.state_size > 0) {
+    TF_RETURN_IF_ERROR(transform_.CheckState(input.state, input.state_size));
+  }
   const auto t0 = Clock::now();
   QueryDiagnostics local;
   QueryDiagnostics& diag = diagnostics != nullptr ? *diagnostics : local;

@@ -65,6 +65,13 @@ struct QueryInput {
   // What the robot really executed of the previous chunk (n_exec × d_robot, robot units),
   // e.g. after safety clipping; nullptr = the previous chunk's first n_exec rows.
   const float* executed_actions = nullptr;
+  // The robot's current state, in its own convention as the policy's observation carries it
+  // (guidance/action_transform.h). Required when the config's action_transforms have a delta
+  // step: this query's windows are mapped with it, and its chunk's rows are recorded back to
+  // absolute robot units with it. Checked finite wherever given; unused by a chain without a
+  // delta step.
+  const float* state = nullptr;
+  std::size_t state_size = 0;
 };
 
 // Diagnostics of one query.
@@ -173,7 +180,9 @@ class Sidecar {
   // fail: the chunk is then the base policy's. A key that fails the key check (CheckInput)
   // is not sent either: the query runs unguided (invalid_input, not a miss) and its chunk's
   // rows are recorded under the episode's last good key (docs/sidecar.md, "Key checks").
-  // Errors: INVALID_ARGUMENT for NaN/Inf noise or velocity, or the velocity function's own error.
+  // Errors: INVALID_ARGUMENT for NaN/Inf noise or velocity, or the velocity function's own error;
+  // INVALID_ARGUMENT for a state the action map needs and did not get (missing, short, NaN/Inf),
+  // before anything is counted, sent or recorded (the policy's own chunk needs it as well).
   Status Query(const QueryInput& input, const guidance::VelocityFn& velocity, const float* noise,
                float* chunk, QueryDiagnostics* diagnostics = nullptr);
 
@@ -188,8 +197,9 @@ class Sidecar {
   // kMaxKeyFloats; once a session has told the bank's sizes, the bank's key_dim for a token,
   // its head's full input or, in a session, one state of a T-input head); finite; not all
   // zero; a token of unit norm (|‖z‖ − 1| <= kTokenNormTolerance) naming the bank's head
-  // fingerprint; a head input only to a bank whose head is loaded; executed_actions finite.
-  // INVALID_ARGUMENT naming the field. Reads no socket.
+  // fingerprint; a head input only to a bank whose head is loaded; executed_actions finite;
+  // the state (ActionTransform::CheckState): present when the action map has a delta step,
+  // finite. INVALID_ARGUMENT naming the field. Reads no socket.
   Status CheckInput(const QueryInput& input) const;
   // The size part of the key check alone, for a binding that refuses an oversized array
   // before it converts it.
@@ -211,10 +221,12 @@ class Sidecar {
   const std::vector<float>& last_failure_windows() const { return failure_windows_; }
   const SidecarConfig& config() const { return config_; }
   const guidance::Normalizer& normalizer() const { return normalizer_; }
+  // The action transforms before the normalizer (the identity without config.action_transforms).
+  const guidance::ActionTransform& action_transform() const { return transform_; }
 
  private:
   Sidecar(SidecarConfig config, client::TraceBankClient client, guidance::Normalizer normalizer,
-          guidance::EulerSampler sampler);
+          guidance::ActionTransform transform, guidance::EulerSampler sampler);
 
   // Opens a session within `deadline`.
   Status OpenSession(std::chrono::milliseconds deadline);
@@ -239,7 +251,9 @@ class Sidecar {
   SidecarConfig config_;
   client::TraceBankClient client_;
   guidance::Normalizer normalizer_;
+  guidance::ActionTransform transform_;
   guidance::EulerSampler sampler_;
+  std::vector<float> query_state_;  // this query's state (QueryInput::state), for its windows and chunk
   std::string episode_task_;
   std::uint64_t session_id_ = 0;
   int session_failovers_ = 0;  // the client's failovers() when the session was opened
@@ -299,6 +313,7 @@ class Sidecar {
   std::int64_t recorded_steps_ = 0;
   bool recording_abandoned_ = false;
   std::vector<float> last_chunk_;       // H × d, normalized; empty: the next steps cannot be keyed
+  std::vector<float> last_state_;       // the state of the query that produced last_chunk_
   std::vector<float> last_key_;         // the previous query's token or head input
   bool last_query_unusable_ = false;    // the previous query left no chunk to record from
   bool awaiting_chunk_ = false;         // a usable query's key is kept; CommitChunk takes its chunk

@@ -1,5 +1,6 @@
 #include "guidance/sidecar/sidecar_config.h"
 
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <set>
@@ -120,6 +121,72 @@ Status ParseGuidance(const json& g, guidance::GuidanceConfig* c) {
   return Status::Ok();
 }
 
+// "action_transforms": {"openpi_config_family": ..., "sign_flip": [...], "aloha_gripper": [...],
+// "delta_mask": [...] | "make_bool_mask": [...]} (docs/sidecar.md). The family's chain first;
+// the fields given beside it replace its fields.
+Status ParseActionTransforms(const json& a, guidance::ActionTransformConfig* c) {
+  const std::string w = "action_transforms.";
+  if (!a.is_object()) return Status::InvalidArgument("sidecar config: action_transforms must be an object");
+  TF_RETURN_IF_ERROR(
+      CheckKeys(a, w, {"openpi_config_family", "sign_flip", "aloha_gripper", "delta_mask", "make_bool_mask"}));
+  std::string family;
+  TF_RETURN_IF_ERROR(GetString(a, "openpi_config_family", w, &family));
+  if (!family.empty()) {
+    auto preset = guidance::OpenpiFamilyTransforms(family);
+    if (!preset.ok()) return preset.status().WithContext("sidecar config: " + w + "openpi_config_family");
+    *c = std::move(preset).value();
+  }
+  if (const auto it = a.find("sign_flip"); it != a.end()) {
+    if (!it->is_array()) return Status::InvalidArgument("sidecar config: " + w + "sign_flip must be an array of 1 / -1");
+    c->sign_flip.clear();
+    for (const auto& x : *it) {
+      if (!x.is_number() || (x.get<double>() != 1.0 && x.get<double>() != -1.0)) {
+        return Status::InvalidArgument("sidecar config: " + w + "sign_flip entries must be 1 or -1");
+      }
+      c->sign_flip.push_back(static_cast<float>(x.get<double>()));
+    }
+  }
+  if (const auto it = a.find("aloha_gripper"); it != a.end()) {
+    if (!it->is_array())
+      return Status::InvalidArgument("sidecar config: " + w + "aloha_gripper must be an array of robot columns");
+    c->aloha_gripper.clear();
+    for (const auto& x : *it) {
+      if (!x.is_number_integer() || x.get<std::int64_t>() < 0 || x.get<std::int64_t>() > (1 << 20)) {
+        return Status::InvalidArgument("sidecar config: " + w + "aloha_gripper entries must be column indices >= 0");
+      }
+      c->aloha_gripper.push_back(static_cast<int>(x.get<std::int64_t>()));
+    }
+  }
+  const bool has_mask = a.contains("delta_mask"), has_dims = a.contains("make_bool_mask");
+  if (has_mask && has_dims) {
+    return Status::InvalidArgument("sidecar config: give " + w + "delta_mask or " + w + "make_bool_mask, not both");
+  }
+  if (has_mask) {
+    const json& m = a["delta_mask"];
+    if (!m.is_array()) return Status::InvalidArgument("sidecar config: " + w + "delta_mask must be an array of booleans");
+    c->delta_mask.clear();
+    for (const auto& x : m) {
+      if (!x.is_boolean()) return Status::InvalidArgument("sidecar config: " + w + "delta_mask must be an array of booleans");
+      c->delta_mask.push_back(x.get<bool>());
+    }
+  }
+  if (has_dims) {
+    const json& m = a["make_bool_mask"];
+    if (!m.is_array())
+      return Status::InvalidArgument("sidecar config: " + w + "make_bool_mask must be an array of integers");
+    std::vector<int> dims;
+    for (const auto& x : m) {
+      if (!x.is_number_integer() || std::llabs(x.get<std::int64_t>()) > (1 << 20)) {
+        return Status::InvalidArgument("sidecar config: " + w +
+                                       "make_bool_mask must be an array of integers (openpi's make_bool_mask(*dims))");
+      }
+      dims.push_back(static_cast<int>(x.get<std::int64_t>()));
+    }
+    c->delta_mask = guidance::MakeBoolMask(dims);
+  }
+  return Status::Ok();
+}
+
 }  // namespace
 
 Status SidecarConfig::Validate() const {
@@ -150,6 +217,9 @@ Status SidecarConfig::Validate() const {
   TF_RETURN_IF_ERROR(guidance::Normalizer::FromStats(normalization, norm_stats, shape.robot_dim)
                          .status()
                          .WithContext("sidecar config: normalizer"));
+  TF_RETURN_IF_ERROR(guidance::ActionTransform::Create(action_transforms, shape.robot_dim)
+                         .status()
+                         .WithContext("sidecar config"));
   return Status::Ok();
 }
 
@@ -161,7 +231,7 @@ Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::
       doc, "",
       {"endpoint", "bank", "task", "deadline_ms", "session_deadline_ms", "use_session", "record",
        "gripper_column", "scope", "tasks", "token_fingerprint", "retries", "reconnect_interval_ms", "chunk", "guidance", "normalizer", "curve",
-       "breaker"}));
+       "breaker", "action_transforms"}));
   SidecarConfig c;
   TF_RETURN_IF_ERROR(GetString(doc, "endpoint", "", &c.client.endpoint));
   TF_RETURN_IF_ERROR(GetString(doc, "bank", "", &c.bank));
@@ -232,6 +302,8 @@ Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::
       c.norm_stats = std::move(stats).value();
     }
   }
+  if (const auto it = doc.find("action_transforms"); it != doc.end())
+    TF_RETURN_IF_ERROR(ParseActionTransforms(*it, &c.action_transforms));
   if (const auto it = doc.find("curve"); it != doc.end()) {
     if (!it->is_object()) return Status::InvalidArgument("sidecar config: curve must be an object");
     TF_RETURN_IF_ERROR(CheckKeys(

@@ -14,6 +14,7 @@
 
 #include "client/trace_bank_client.h"
 #include "common/status.h"
+#include "guidance/action_transform.h"
 #include "guidance/guidance_config.h"
 #include "guidance/normalizer.h"
 
@@ -62,13 +63,17 @@ struct SidecarConfig {
   guidance::GuidanceConfig guidance;  // paper defaults; k_pos = k_neg = 0 disables retrieval
   guidance::NormalizationKind normalization = guidance::NormalizationKind::kIdentity;
   guidance::NormStats norm_stats;  // for z-score / quantile (openpi's norm_stats.json entry)
+  // openpi's data transforms before the normalizer (guidance/action_transform.h): sign flips,
+  // ALOHA gripper maps, delta to the current state. Empty (default): the normalizer alone.
+  // With a delta step every query needs the robot's state (QueryInput::state).
+  guidance::ActionTransformConfig action_transforms;
   // Diagnostics: also record each active Euler step's effective number of windows
   // (guidance::StepRecord::eff_pos / eff_neg): one more pass over the windows per step.
   bool record_effective_windows = false;
 
   // OK when the fields are usable together (bank named, shape and guidance valid, deadlines
-  // > 0, scope same_task needs use_session, scope tasks needs tasks, the normalizer builds
-  // over d_robot columns). INVALID_ARGUMENT otherwise.
+  // > 0, scope same_task needs use_session, scope tasks needs tasks, the normalizer and the
+  // action transforms build over d_robot columns). INVALID_ARGUMENT otherwise.
   Status Validate() const;
 };
 
