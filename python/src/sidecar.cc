@@ -34,9 +34,20 @@ struct PySidecar {
 
 // The caller's query input, converted while the GIL is held (the arrays outlive the call).
 struct Input {
-  FloatArray token, head, executed;
+  FloatArray token, head, executed, state;
   QueryInput in;
 };
+
+// The robot state as a flat float32 array; an empty array when none is given.
+FloatArray StateArray(py::handle state) {
+  if (state.is_none()) return FloatArray();
+  FloatArray a = FloatArray::ensure(state);
+  if (!a) PyErr_Clear();
+  if (!a) ThrowInvalid("state: not convertible to a float32 array");
+  if (a.ndim() != 1) ThrowInvalid("state must be one-dimensional (the robot's state vector), got " +
+                                  std::to_string(a.ndim()) + " dimensions");
+  return a;
+}
 
 // Refuses a key of the wrong size before it is converted (an oversized array costs no copy):
 // the size of an array or a sequence is read without touching its elements.
@@ -62,7 +73,8 @@ void PreCheckKeySize(PySidecar& self, py::handle key, bool token) {
   ThrowIfError(s);
 }
 
-Input MakeInput(PySidecar& self, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions) {
+Input MakeInput(PySidecar& self, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions,
+                py::handle state) {
   const Sidecar& s = *self.sidecar;
   PreCheckKeySize(self, token, true);
   PreCheckKeySize(self, head_input, false);
@@ -84,6 +96,11 @@ Input MakeInput(PySidecar& self, py::handle token, py::handle head_input, int n_
   if (!executed_actions.is_none()) {
     x.executed = ShapedArray(executed_actions, {n_exec, s.config().shape.robot_dim}, "executed_actions");
     x.in.executed_actions = x.executed.data();
+  }
+  if (!state.is_none()) {
+    x.state = StateArray(state);
+    x.in.state = x.state.data();
+    x.in.state_size = static_cast<std::size_t>(x.state.size());
   }
   return x;
 }
@@ -271,8 +288,9 @@ void BindSidecar(py::module_& m) {
           py::arg("success"), py::arg("metadata_json") = "")
       .def(
           "retrieve",
-          [](PySidecar& self, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions) {
-            Input x = MakeInput(self, token, head_input, n_exec, executed_actions);
+          [](PySidecar& self, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions,
+             py::handle state) {
+            Input x = MakeInput(self, token, head_input, n_exec, executed_actions, state);
             auto out = std::make_unique<PyRetrieval>();
             out->shape = self.sidecar->config().shape;
             out->temperature = self.sidecar->config().guidance.temperature;
@@ -286,11 +304,12 @@ void BindSidecar(py::module_& m) {
             return out;
           },
           py::arg("token") = py::none(), py::arg("head_input") = py::none(), py::arg("n_exec") = 0,
-          py::arg("executed_actions") = py::none())
+          py::arg("executed_actions") = py::none(), py::arg("state") = py::none())
       .def(
           "check_input",
-          [](PySidecar& self, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions) {
-            Input x = MakeInput(self, token, head_input, n_exec, executed_actions);
+          [](PySidecar& self, py::handle token, py::handle head_input, int n_exec, py::handle executed_actions,
+             py::handle state) {
+            Input x = MakeInput(self, token, head_input, n_exec, executed_actions, state);
             Status s;
             {
               py::gil_scoped_release release;
@@ -300,13 +319,13 @@ void BindSidecar(py::module_& m) {
             ThrowIfError(s);
           },
           py::arg("token") = py::none(), py::arg("head_input") = py::none(), py::arg("n_exec") = 0,
-          py::arg("executed_actions") = py::none())
+          py::arg("executed_actions") = py::none(), py::arg("state") = py::none())
       .def(
           "_cpp_retrieve_loop",
           [](PySidecar& self, py::handle token, int n) {
             // Benchmark helper (python/bench/retrieve_bench.py): n Retrieve calls timed in C++,
             // to compare with the same calls made through retrieve() from Python.
-            Input x = MakeInput(self, token, py::none(), 0, py::none());
+            Input x = MakeInput(self, token, py::none(), 0, py::none(), py::none());
             std::vector<double> us;
             Status failed = Status::Ok();
             {
@@ -336,11 +355,11 @@ void BindSidecar(py::module_& m) {
       .def(
           "query",
           [](PySidecar& self, py::function velocity_fn, py::handle noise, py::handle token, py::handle head_input,
-             int n_exec, py::handle executed_actions) {
+             int n_exec, py::handle executed_actions, py::handle state) {
             const guidance::ChunkShape shape = self.sidecar->config().shape;
             const py::ssize_t h = shape.horizon, d = shape.dim;
             FloatArray n = ShapedArray(noise, {h, d}, "noise");
-            Input x = MakeInput(self, token, head_input, n_exec, executed_actions);
+            Input x = MakeInput(self, token, head_input, n_exec, executed_actions, state);
             py::array_t<float> chunk({h, d});
             float* chunk_data = chunk.mutable_data();
             bool python_raised = false;
@@ -398,32 +417,39 @@ void BindSidecar(py::module_& m) {
             return py::make_tuple(chunk, info);
           },
           py::arg("velocity_fn"), py::arg("noise"), py::arg("token") = py::none(), py::arg("head_input") = py::none(),
-          py::arg("n_exec") = 0, py::arg("executed_actions") = py::none())
+          py::arg("n_exec") = 0, py::arg("executed_actions") = py::none(), py::arg("state") = py::none())
       .def(
           "normalize",
-          [](PySidecar& self, py::handle actions) {
+          [](PySidecar& self, py::handle actions, py::handle state) {
             const auto& shape = self.sidecar->config().shape;
             FloatArray a = ShapedArray(actions, {-1, shape.robot_dim}, "actions");
+            const FloatArray st = StateArray(state);
             py::array_t<float> out({a.shape(0), static_cast<py::ssize_t>(shape.dim)});
             std::fill(out.mutable_data(), out.mutable_data() + out.size(), 0.0f);
-            ThrowIfError(self.sidecar->normalizer().Normalize(a.data(), static_cast<std::size_t>(a.shape(0)),
-                                                              out.mutable_data(), 0,
-                                                              static_cast<std::size_t>(shape.dim)));
+            ThrowIfError(guidance::MapToModel(self.sidecar->action_transform(), self.sidecar->normalizer(), a.data(),
+                                              static_cast<std::size_t>(a.shape(0)), out.mutable_data(),
+                                              state.is_none() ? nullptr : st.data(), state.is_none() ? 0 : static_cast<std::size_t>(st.size()),
+                                              0, static_cast<std::size_t>(shape.dim)));
             return out;
           },
-          py::arg("actions"), "Robot units (n, d_robot) -> normalized, padded (n, d).")
+          py::arg("actions"), py::arg("state") = py::none(),
+          "Robot units (n, d_robot) -> the action transforms (relative to `state`) -> normalized, padded (n, d).")
       .def(
           "unnormalize",
-          [](PySidecar& self, py::handle chunk) {
+          [](PySidecar& self, py::handle chunk, py::handle state) {
             const auto& shape = self.sidecar->config().shape;
             FloatArray a = ShapedArray(chunk, {-1, shape.dim}, "chunk");
+            const FloatArray st = StateArray(state);
             py::array_t<float> out({a.shape(0), static_cast<py::ssize_t>(shape.robot_dim)});
-            ThrowIfError(self.sidecar->normalizer().Unnormalize(a.data(), static_cast<std::size_t>(a.shape(0)),
-                                                                out.mutable_data(), static_cast<std::size_t>(shape.dim),
-                                                                0));
+            ThrowIfError(guidance::MapToRobot(self.sidecar->action_transform(), self.sidecar->normalizer(), a.data(),
+                                              static_cast<std::size_t>(a.shape(0)), out.mutable_data(),
+                                              state.is_none() ? nullptr : st.data(), state.is_none() ? 0 : static_cast<std::size_t>(st.size()),
+                                              static_cast<std::size_t>(shape.dim), 0));
             return out;
           },
-          py::arg("chunk"), "Normalized (n, d) -> robot units (n, d_robot), the first d_robot columns.")
+          py::arg("chunk"), py::arg("state") = py::none(),
+          "Normalized (n, d) -> unnormalized -> the inverse action transforms (with `state`) -> robot units "
+          "(n, d_robot).")
       .def("counters",
            [](PySidecar& self) {
              std::lock_guard<std::mutex> lock(self.mu);
@@ -444,6 +470,17 @@ void BindSidecar(py::module_& m) {
                              [](PySidecar& self) { return self.sidecar->config().deadline.count(); })
       .def_property_readonly("bank", [](PySidecar& self) { return self.sidecar->config().bank; })
       .def_property_readonly("task", [](PySidecar& self) { return self.sidecar->config().task; })
+      .def_property_readonly("action_transforms",
+                             [](PySidecar& self) {
+                               const auto& c = self.sidecar->config().action_transforms;
+                               py::dict d;
+                               d["sign_flip"] = c.sign_flip;
+                               d["aloha_gripper"] = c.aloha_gripper;
+                               d["delta_mask"] = c.delta_mask;
+                               d["needs_state"] = self.sidecar->action_transform().needs_state();
+                               d["state_size"] = self.sidecar->action_transform().state_size();
+                               return d;
+                             })
       .def_property_readonly("normalization", [](PySidecar& self) {
         return std::string(guidance::NormalizationKindName(self.sidecar->config().normalization));
       });

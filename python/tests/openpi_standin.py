@@ -378,11 +378,39 @@ def make_observation(config: Pi0Config, states, prompt_lengths, *, images=2, ima
                        tokenized_prompt_mask=mask.to(device))
 
 
+class CompositeTransform:
+    """openpi's transforms.CompositeTransform: `transforms`, applied in order."""
+
+    def __init__(self, transforms):
+        self.transforms = list(transforms)
+
+    def __call__(self, data):
+        for t in self.transforms:
+            data = t(data)
+        return data
+
+
 class OpenpiPolicy:
     """openpi's Policy around the stand-in: infer(obs, *, noise) -> {"actions": H × robot_dim}
-    (identity normalization: the model's normalized coordinates are robot units here)."""
+    (identity normalization: the model's normalized coordinates are robot units here).
 
-    def __init__(self, model: PI0Pytorch, robot_dim: int, device="cpu", num_steps: int = 10):
+    With `family` ("aloha", "droid_joint", "libero") and `norm_stats` ({"state", "actions"}
+    NormStats of openpi_transforms_reference), the policy keeps openpi's own transform chain
+    for that stock config (`_input_transform`, `_output_transform`, made of the transcribed
+    transforms, as create_trained_policy composes them): the model sees the normalized padded
+    state, and the sampled chunk goes out through Unnormalize, AbsoluteActions and the
+    family's Outputs, so `actions` are absolute robot units as openpi sends them."""
+
+    def __init__(self, model: PI0Pytorch, robot_dim: int, device="cpu", num_steps: int = 10, family=None,
+                 norm_stats=None, use_quantiles=False):
+        self._family, self._norm_stats, self._use_quantiles = family, norm_stats, use_quantiles
+        if family is not None:
+            import openpi_transforms_reference as ref
+
+            inputs, outputs = ref.data_transforms(family)
+            self._input_transform = CompositeTransform(
+                [*inputs, ref.Normalize(norm_stats, use_quantiles), ref.PadStatesAndActions(model.config.action_dim)])
+            self._output_transform = CompositeTransform([ref.Unnormalize(norm_stats, use_quantiles), *outputs])
         self._model = model
         self._sample_actions = model.sample_actions
         self._pytorch_device = str(device)
@@ -396,7 +424,14 @@ class OpenpiPolicy:
 
     def infer(self, obs, *, noise=None):
         state = np.zeros(self._model.config.action_dim, np.float32)
-        given = np.asarray(obs["observation/state"], np.float32).reshape(-1)
+        if self._family is not None:
+            import openpi_transforms_reference as ref
+
+            keys = {k: v for k, v in obs.items() if k.startswith("observation/") or k == "state"}
+            inputs = self._input_transform({k: np.array(v, np.float64) for k, v in keys.items()})
+            given = np.asarray(inputs["state"], np.float32)
+        else:
+            given = np.asarray(obs["observation/state"], np.float32).reshape(-1)
         state[: min(len(given), len(state))] = given[: len(state)]
         observation = make_observation(self._model.config, state[None], [4], seed=self._calls,
                                        device=self._pytorch_device)
@@ -408,4 +443,9 @@ class OpenpiPolicy:
         noise = torch.as_tensor(np.asarray(noise, np.float32)).reshape(1, self._model.config.action_horizon, -1)
         actions = self._sample_actions(torch.device(self._pytorch_device), observation, noise=noise,
                                        num_steps=self._num_steps)
+        if self._family is not None:
+            # Policy.infer: {"state": inputs["state"], "actions": ...} through the output transforms.
+            out = self._output_transform({"state": np.asarray(inputs["state"], np.float64),
+                                          "actions": actions[0].float().cpu().numpy().astype(np.float64)})
+            return {"actions": np.asarray(out["actions"], np.float32), "policy_timing": {}}
         return {"actions": actions[0, :, : self._robot_dim].float().cpu().numpy(), "policy_timing": {}}

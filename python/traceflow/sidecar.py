@@ -61,37 +61,48 @@ class Sidecar:
         self._core.label_episode(bool(success), metadata_json)
 
     # ---- queries -----------------------------------------------------------------------
-    def retrieve(self, token=None, head_input=None, n_exec=0, executed_actions=None):
+    def retrieve(self, token=None, head_input=None, n_exec=0, executed_actions=None, state=None):
         """The retrieval half of a query (never blocks past the config's deadline: the result is
         then unguided with reason "deadline"/"unavailable"/...). Returns a RetrievalResult with
         success_windows (K+, H, d), success_log_weights (K+,), failure_windows (K-, H, d),
-        failure_log_weights (K-,), float32, normalized and padded. Raises
-        TraceFlowError(INVALID_ARGUMENT) for unusable input, recording nothing."""
-        return self._core.retrieve(token, head_input, int(n_exec), executed_actions)
+        failure_log_weights (K-,), float32, normalized and padded. `state`: the robot's current
+        state (1-D, the robot's own convention), required when the config's action_transforms
+        have a delta step (openpi's DeltaActions): the windows are mapped relative to it, and the
+        chunk committed next is recorded back to absolute robot units with it. Raises
+        TraceFlowError(INVALID_ARGUMENT) for unusable input (a missing or NaN state included),
+        recording nothing."""
+        return self._core.retrieve(token, head_input, int(n_exec), executed_actions, state)
 
-    def check_input(self, token=None, head_input=None, n_exec=0, executed_actions=None):
+    def check_input(self, token=None, head_input=None, n_exec=0, executed_actions=None, state=None):
         """The check retrieve makes before anything is sent or recorded (docs/sidecar.md, "Key
         checks"), alone: raises TraceFlowError(INVALID_ARGUMENT) where retrieve would. Reads
         no socket."""
-        self._core.check_input(token, head_input, int(n_exec), executed_actions)
+        self._core.check_input(token, head_input, int(n_exec), executed_actions, state)
 
     def commit_chunk(self, chunk):
         """Hands back the normalized (H, d) chunk produced for the last retrieve; its first
         n_exec rows are recorded at the next query."""
         self._core.commit_chunk(chunk)
 
-    def query(self, velocity_fn, noise, token=None, head_input=None, n_exec=0, executed_actions=None):
+    def query(self, velocity_fn, noise, token=None, head_input=None, n_exec=0, executed_actions=None, state=None):
         """The whole C++ query around a Python velocity: returns (chunk (H, d) float32, info dict)."""
-        return self._core.query(velocity_fn, noise, token, head_input, int(n_exec), executed_actions)
+        return self._core.query(velocity_fn, noise, token, head_input, int(n_exec), executed_actions, state)
 
     # ---- coordinates -------------------------------------------------------------------
-    def normalize(self, actions):
-        """Robot units (n, d_robot) -> the policy's normalized coordinates, padded (n, d)."""
-        return self._core.normalize(actions)
+    def normalize(self, actions, state=None):
+        """Robot units (n, d_robot) -> the action transforms (relative to `state`, when they
+        have a delta step) -> the policy's normalized coordinates, padded (n, d)."""
+        return self._core.normalize(actions, state)
 
-    def unnormalize(self, chunk):
-        """Normalized (n, d) -> robot units (n, d_robot)."""
-        return self._core.unnormalize(chunk)
+    def unnormalize(self, chunk, state=None):
+        """Normalized (n, d) -> robot units (n, d_robot), absolute (the inverse transforms with `state`)."""
+        return self._core.unnormalize(chunk, state)
+
+    @property
+    def action_transforms(self):
+        """The config's action transforms: {"sign_flip", "aloha_gripper", "delta_mask",
+        "needs_state", "state_size"} (all empty / False / 0 without the section)."""
+        return self._core.action_transforms
 
     # ---- state -------------------------------------------------------------------------
     def counters(self):

@@ -67,7 +67,13 @@ class TraceFlowPolicy:
     model has a known prefix norm), True (required), False (never), or a VlmStateCapture.
     vlm_timing: "first_step" (retrieve at the first Euler step with this query's state, one
     device-to-host copy) or "lag" (retrieve before the call with the previous query's
-    state). device: where guidance
+    state). state_fn(obs): the robot's state for the sidecar's action transforms (a delta
+    config, docs/python.md "openpi configs in a delta action space"); default: read as the
+    policy's own Inputs transform reads it (openpi_state_fn), passed only when the sidecar's
+    action_transforms need it. When the policy keeps readable openpi transforms
+    (`_input_transform`), the sidecar's action_transforms must be the ones they imply
+    (openpi_action_transforms), else ValueError: a window in the wrong space is silent.
+    device: where guidance
     runs (default: the model's parameters' device, else the policy's `_pytorch_device`
     (openpi's Policy), else its `_device`, else CPU).
     """
@@ -75,8 +81,8 @@ class TraceFlowPolicy:
     def __init__(self, policy, sidecar, *, model=None, head_input_fn: Optional[Callable] = None,
                  token_fn: Optional[Callable] = None, device=None, replan_interval: int = 5,
                  guidance_config: Optional[GuidanceConfig] = None, bank: Optional[str] = None,
-                 vlm_state="auto", vlm_timing: str = "first_step"):
-        from traceflow.integrations.openpi import guide_openpi_model
+                 vlm_state="auto", vlm_timing: str = "first_step", state_fn: Optional[Callable] = None):
+        from traceflow.integrations.openpi import guide_openpi_model, openpi_action_transforms, openpi_state_fn
         from traceflow.integrations.vlm_state import VlmStateCapture, capture_vlm_state, find_prefix_norm
 
         self._policy = policy
@@ -125,6 +131,19 @@ class TraceFlowPolicy:
         self._dim = getattr(shape, "dim", getattr(model_config, "action_dim", None))
         self._robot_dim = getattr(shape, "robot_dim", getattr(policy, "robot_dim", self._dim))
         self._bank = bank if bank is not None else str(getattr(sidecar, "bank", "") or "")
+        # The action space (openpi's data transforms before Normalize, mirrored by the sidecar).
+        chain = getattr(sidecar, "action_transforms", None) if sidecar is not None else None
+        self._needs_state = bool(chain and chain.get("needs_state"))
+        own = openpi_action_transforms(policy)
+        if chain is not None and own is not None:
+            mine = _chain_of(chain)
+            theirs = _chain_of(own)
+            if mine != theirs:
+                raise ValueError(f"TraceFlowPolicy: the sidecar's action_transforms {mine} are not the policy's own "
+                                 f"{theirs} (read from its input transforms); put "
+                                 f"openpi_sidecar_sections(policy, ...) in the sidecar config")
+        self._explicit_state = state_fn is not None
+        self._state_fn = state_fn if state_fn is not None else openpi_state_fn(policy)
         self._in_episode = False
         self._episode_key: Optional[str] = None
         self._guidance_on = True
@@ -169,12 +188,19 @@ class TraceFlowPolicy:
         executed = self._executed_actions(tf, n_exec)
         token = self._key(self._token_fn, obs)
         head_input = self._key(self._head_input_fn, obs)
+        state = self._robot_state(obs)
+        if self._needs_state and (state is None or not np.all(np.isfinite(state))):
+            raise ValueError("the sidecar's action transforms have a delta step (openpi's DeltaActions) and need the "
+                             "robot's state: " + ("the observation has none the state_fn reads" if state is None
+                                                  else "it holds NaN/Inf"))
         capture = self._capture
         if self._sidecar is not None and (capture is None or capture.state_dim):
             # With the VLM capture the key exists only inside the policy's own pass; its size
             # (the model's prefix width) is checked here, before anything is acted on.
             checked = head_input if capture is None else np.ones(capture.state_dim, np.float32)
-            self._sidecar.check_input(token=token, head_input=checked, n_exec=n_exec, executed_actions=executed)
+            self._sidecar.check_input(token=token, head_input=checked, n_exec=n_exec, executed_actions=executed,
+                                      state=state)
+
         if begins:
             self._begin(key, tf, obs, guidance_mode)
         if executed is None and not begins:
@@ -196,11 +222,11 @@ class TraceFlowPolicy:
                                          f"{tuple(state.shape)}")
                     current = np.ascontiguousarray(state[0].detach().cpu().numpy(), dtype=np.float32)
                     self.last_vlm_state = current
-                    retrieval, step_guidance, box["ms"] = self._retrieve(None, current, n_exec, executed)
+                    retrieval, step_guidance, box["ms"] = self._retrieve(None, current, n_exec, executed, state)
                     box["retrieval"] = retrieval
                     return step_guidance
         if pending is None and self._sidecar is not None:
-            box["retrieval"], guidance, box["ms"] = self._retrieve(token, head_input, n_exec, executed)
+            box["retrieval"], guidance, box["ms"] = self._retrieve(token, head_input, n_exec, executed, state)
             if capture is not None:
                 self.last_vlm_state = head_input
 
@@ -225,17 +251,18 @@ class TraceFlowPolicy:
         out["traceflow"] = self._reply(retrieval, retrieval_ms)
         return out
 
-    def _retrieve(self, token, head_input, n_exec: int, executed):
+    def _retrieve(self, token, head_input, n_exec: int, executed, state=None):
         """One Sidecar.retrieve: (result, the TorchGuidance or None, milliseconds)."""
         start = time.monotonic()
         retrieval = self._sidecar.retrieve(token=token, head_input=head_input, n_exec=n_exec,
-                                           executed_actions=executed)
+                                           executed_actions=executed, state=state)
         if retrieval.reason == "invalid_input":
             # Only the very first session can say this (it told the bank's sizes, which
             # check_input could not know before): the key does not fit the bank. The
             # request is refused like any other bad key; its session's episode has no
             # step, and the bank discards it when the session closes.
-            self._sidecar.check_input(token=token, head_input=head_input, n_exec=n_exec, executed_actions=executed)
+            self._sidecar.check_input(token=token, head_input=head_input, n_exec=n_exec, executed_actions=executed,
+                                      state=state)
             raise ValueError("the query key does not fit the bank (the sidecar's key check)")
         guidance = self._guidance_from(retrieval) if retrieval.guided and self._guidance_on else None
         return retrieval, guidance, (time.monotonic() - start) * 1000.0
@@ -357,6 +384,13 @@ class TraceFlowPolicy:
             return None
         return np.ascontiguousarray(last[:n_exec, :cols], dtype=np.float32)
 
+    def _robot_state(self, obs: dict):
+        """The robot's state for the sidecar (state_fn), or None when the sidecar needs none."""
+        if self._sidecar is None or not (self._needs_state or self._explicit_state) or self._state_fn is None:
+            return None
+        state = self._state_fn(obs)
+        return None if state is None else np.ascontiguousarray(np.asarray(state, np.float32).reshape(-1))
+
     def _key(self, fn: Optional[Callable], obs: dict):
         if fn is None:
             return None
@@ -386,6 +420,14 @@ class TraceFlowPolicy:
                 "retrieval_ms": float(getattr(retrieval, "retrieval_latency_us", retrieval_ms * 1000.0)) / 1000.0,
                 "success_windows": int(retrieval.success_count), "failure_windows": int(retrieval.failure_count),
                 "progress": None if progress is None or not math.isfinite(progress) else float(progress)}
+
+
+def _chain_of(section: Mapping) -> dict:
+    """An action_transforms section in one comparable form (an all-false mask is no delta)."""
+    mask = [bool(m) for m in section.get("delta_mask", []) or []]
+    return {"sign_flip": [float(x) for x in section.get("sign_flip", []) or []],
+            "aloha_gripper": sorted(int(c) for c in section.get("aloha_gripper", []) or []),
+            "delta_mask": mask if any(mask) else []}
 
 
 def _device_of(model, policy) -> Any:
