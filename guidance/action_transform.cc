@@ -79,19 +79,26 @@ double AlohaGripperToAngular(double value) {
 
 ActionTransform::ActionTransform(ActionTransformConfig config, int dim, std::vector<double> flip,
                                  std::vector<bool> gripper, std::vector<bool> delta)
-    : config_(std::move(config)), dim_(dim), flip_(std::move(flip)), gripper_(std::move(gripper)),
+    : config_(std::move(config)),
+      dim_(dim),
+      flip_(std::move(flip)),
+      gripper_(std::move(gripper)),
       delta_(std::move(delta)) {}
 
-ActionTransform ActionTransform::Identity(int dim) { return ActionTransform({}, std::max(dim, 0), {}, {}, {}); }
+ActionTransform ActionTransform::Identity(int dim) {
+  return ActionTransform({}, std::max(dim, 0), {}, {}, {});
+}
 
 Result<ActionTransform> ActionTransform::Create(const ActionTransformConfig& config, int dim) {
-  if (dim < 1) return Status::InvalidArgument("action transform dimension must be >= 1, got " + std::to_string(dim));
+  if (dim < 1)
+    return Status::InvalidArgument("action transform dimension must be >= 1, got " + std::to_string(dim));
   const auto d = static_cast<std::size_t>(dim);
   std::vector<double> flip;
   if (!config.sign_flip.empty()) {
     if (config.sign_flip.size() != d) {
-      return Status::InvalidArgument("action_transforms.sign_flip has " + std::to_string(config.sign_flip.size()) +
-                                     " entries; it needs one per robot column (d_robot = " + std::to_string(dim) + ")");
+      return Status::InvalidArgument(
+          "action_transforms.sign_flip has " + std::to_string(config.sign_flip.size()) +
+          " entries; it needs one per robot column (d_robot = " + std::to_string(dim) + ")");
     }
     for (std::size_t j = 0; j < d; ++j) {
       const float s = config.sign_flip[j];
@@ -111,13 +118,15 @@ Result<ActionTransform> ActionTransform::Create(const ActionTransformConfig& con
                                        " is outside [0, d_robot = " + std::to_string(dim) + ")");
       }
       if (gripper[static_cast<std::size_t>(c)]) {
-        return Status::InvalidArgument("action_transforms.aloha_gripper names column " + std::to_string(c) + " twice");
+        return Status::InvalidArgument("action_transforms.aloha_gripper names column " + std::to_string(c) +
+                                       " twice");
       }
       gripper[static_cast<std::size_t>(c)] = true;
     }
   }
   if (config.delta_mask.size() > d) {
-    return Status::InvalidArgument("action_transforms delta mask has " + std::to_string(config.delta_mask.size()) +
+    return Status::InvalidArgument("action_transforms delta mask has " +
+                                   std::to_string(config.delta_mask.size()) +
                                    " entries, more than d_robot = " + std::to_string(dim));
   }
   std::vector<bool> delta;
@@ -132,33 +141,37 @@ Status ActionTransform::CheckState(const float* state, std::size_t n) const {
   if (needs_state() && n < delta_.size()) {
     if (n == 0) {
       return Status::InvalidArgument(
-          "the robot's current state is required: the action map has a delta step (action_transforms, openpi's "
+          "the robot's current state is required: the action map has a delta step (action_transforms, "
+          "openpi's "
           "DeltaActions) and needs the first " +
           std::to_string(delta_.size()) + " state entries; pass the observation's state with the query");
     }
-    return Status::InvalidArgument("state has " + std::to_string(n) + " entries; the action map's delta mask needs " +
+    return Status::InvalidArgument("state has " + std::to_string(n) +
+                                   " entries; the action map's delta mask needs " +
                                    std::to_string(delta_.size()));
   }
   if (n > 0) TF_RETURN_IF_ERROR(CheckFinite(state, n, "state"));
   return Status::Ok();
 }
 
-Status ActionTransform::Apply(bool to_model, const float* in, std::size_t rows, float* out, const float* state,
-                              std::size_t state_n, std::size_t in_stride, std::size_t out_stride) const {
+Status ActionTransform::Apply(bool to_model, const float* in, std::size_t rows, float* out,
+                              const float* state, std::size_t state_n, std::size_t in_stride,
+                              std::size_t out_stride) const {
   const auto d = static_cast<std::size_t>(dim_);
   if (in_stride == 0) in_stride = d;
   if (out_stride == 0) out_stride = d;
   if (in_stride < d || out_stride < d) {
     return Status::InvalidArgument("action transform strides (" + std::to_string(in_stride) + ", " +
-                                   std::to_string(out_stride) + ") are below its dimension " + std::to_string(d));
+                                   std::to_string(out_stride) + ") are below its dimension " +
+                                   std::to_string(d));
   }
   TF_RETURN_IF_ERROR(CheckState(state, state_n));
   for (std::size_t r = 0; r < rows; ++r) {
     const std::size_t bad = FirstNonFinite(in + r * in_stride, d);
     if (bad != d) {
       return Status::InvalidArgument(std::string(to_model ? "action transform" : "inverse action transform") +
-                                     " input holds a non-finite value at row " + std::to_string(r) + ", column " +
-                                     std::to_string(bad));
+                                     " input holds a non-finite value at row " + std::to_string(r) +
+                                     ", column " + std::to_string(bad));
     }
   }
   // The state as openpi's DeltaActions sees it: through the state side of the steps before it.
@@ -222,9 +235,9 @@ Status ActionTransform::ToRobot(const float* in, std::size_t rows, float* out, c
   return Apply(false, in, rows, out, state, state_n, in_stride, out_stride);
 }
 
-Status MapToModel(const ActionTransform& transform, const Normalizer& normalizer, const float* in, std::size_t rows,
-                  float* out, const float* state, std::size_t state_n, std::size_t in_stride,
-                  std::size_t out_stride) {
+Status MapToModel(const ActionTransform& transform, const Normalizer& normalizer, const float* in,
+                  std::size_t rows, float* out, const float* state, std::size_t state_n,
+                  std::size_t in_stride, std::size_t out_stride) {
   if (transform.dim() != normalizer.dim()) {
     return Status::InvalidArgument("action transform over " + std::to_string(transform.dim()) +
                                    " columns, normalizer over " + std::to_string(normalizer.dim()));
@@ -235,9 +248,9 @@ Status MapToModel(const ActionTransform& transform, const Normalizer& normalizer
   return normalizer.Normalize(out, rows, out, out_stride, out_stride);
 }
 
-Status MapToRobot(const ActionTransform& transform, const Normalizer& normalizer, const float* in, std::size_t rows,
-                  float* out, const float* state, std::size_t state_n, std::size_t in_stride,
-                  std::size_t out_stride) {
+Status MapToRobot(const ActionTransform& transform, const Normalizer& normalizer, const float* in,
+                  std::size_t rows, float* out, const float* state, std::size_t state_n,
+                  std::size_t in_stride, std::size_t out_stride) {
   if (transform.dim() != normalizer.dim()) {
     return Status::InvalidArgument("action transform over " + std::to_string(transform.dim()) +
                                    " columns, normalizer over " + std::to_string(normalizer.dim()));

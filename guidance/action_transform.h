@@ -2,8 +2,8 @@
 // policy normalizes (SPEC §1), so that bank windows (absolute robot units) and recorded rows
 // go through the same chain as the policy's own actions. Composed with the Normalizer:
 //
-//   robot units ──sign flip──▶ ──ALOHA gripper (inverse)──▶ ──delta to state──▶ Normalize ──▶ model
-//   model ──Unnormalize──▶ ──absolute (+ state)──▶ ──ALOHA gripper──▶ ──sign flip──▶ robot units
+//   robot → model: sign flip, ALOHA gripper (inverse map), delta (− state on the mask), Normalize
+//   model → robot: Unnormalize, absolute (+ state on the mask), ALOHA gripper, sign flip
 //
 // The steps and their order are openpi's (read at openpi 15a9616): the robot → model
 // direction is what its input pipeline does to a training chunk (AlohaInputs'
@@ -107,8 +107,8 @@ class ActionTransform {
  private:
   ActionTransform(ActionTransformConfig config, int dim, std::vector<double> flip, std::vector<bool> gripper,
                   std::vector<bool> delta);
-  Status Apply(bool to_model, const float* in, std::size_t rows, float* out, const float* state, std::size_t state_n,
-               std::size_t in_stride, std::size_t out_stride) const;
+  Status Apply(bool to_model, const float* in, std::size_t rows, float* out, const float* state,
+               std::size_t state_n, std::size_t in_stride, std::size_t out_stride) const;
 
   ActionTransformConfig config_;
   int dim_ = 0;
@@ -119,12 +119,12 @@ class ActionTransform {
 
 // The whole action map: robot rows (in_stride) → the chain → the normalizer → model rows
 // (out_stride). Columns of `out` beyond dim() are not written.
-Status MapToModel(const ActionTransform& transform, const Normalizer& normalizer, const float* in, std::size_t rows,
-                  float* out, const float* state, std::size_t state_n, std::size_t in_stride = 0,
-                  std::size_t out_stride = 0);
+Status MapToModel(const ActionTransform& transform, const Normalizer& normalizer, const float* in,
+                  std::size_t rows, float* out, const float* state, std::size_t state_n,
+                  std::size_t in_stride = 0, std::size_t out_stride = 0);
 // Its inverse: model rows → unnormalize → the chain's inverse → robot rows.
-Status MapToRobot(const ActionTransform& transform, const Normalizer& normalizer, const float* in, std::size_t rows,
-                  float* out, const float* state, std::size_t state_n, std::size_t in_stride = 0,
-                  std::size_t out_stride = 0);
+Status MapToRobot(const ActionTransform& transform, const Normalizer& normalizer, const float* in,
+                  std::size_t rows, float* out, const float* state, std::size_t state_n,
+                  std::size_t in_stride = 0, std::size_t out_stride = 0);
 
 }  // namespace traceflow::guidance

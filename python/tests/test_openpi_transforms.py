@@ -194,7 +194,8 @@ def test_the_integration_reads_the_chain_and_passes_the_state(server, client, tm
     np.testing.assert_allclose(kw["state"], state, rtol=1e-6)
     assert retrieval.guided, retrieval.status
     # The window the guidance used: openpi's input pipeline on the bank's absolute window.
-    raw = client.retrieve(bank="b", token=keys[3], k_pos=1, k_neg=0, horizon=10, scope=pb.SCOPE_WHOLE_BANK).success
+    raw = client.retrieve(bank="b", token=keys[3], k_pos=1, k_neg=0, horizon=10,
+                          scope=pb.SCOPE_WHOLE_BANK).success
     window = traceflow.from_tensor(raw.windows)[0].astype(np.float64)
     case = next(c for c in fixture()["cases"] if c["family"] == "droid_joint")
     want = ref.input_pipeline("droid_joint", {**ref.obs_of("droid_joint", state.astype(np.float64)),

@@ -21,15 +21,15 @@
 namespace traceflow::sidecar {
 namespace {
 
+using sidecar_test::kShape;
+using sidecar_test::MakeSidecar;
+using sidecar_test::RawWindow;
+using sidecar_test::WindowsReply;
 using std::chrono::milliseconds;
 using testing::Answer;
 using testing::ErrorReply;
 using testing::FakeAction;
 using testing::FakeServer;
-using sidecar_test::kShape;
-using sidecar_test::MakeSidecar;
-using sidecar_test::RawWindow;
-using sidecar_test::WindowsReply;
 
 const std::vector<float> kToken = {0.6f, 0.8f, 0.0f};
 
@@ -175,7 +175,8 @@ TEST(SidecarActionTransforms, AQueryWithoutTheStateTheChainNeedsIsRefused) {
     std::fill(v, v + kShape.size(), 0.0f);
     return Status::Ok();
   };
-  EXPECT_EQ(sidecar.Query(Token(0, nullptr), zero, noise.data(), chunk.data()).code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(sidecar.Query(Token(0, nullptr), zero, noise.data(), chunk.data()).code(),
+            StatusCode::kInvalidArgument);
   EXPECT_EQ(server.requests().size(), sent) << "nothing is sent without the state";
   EXPECT_EQ(sidecar.counters().queries, 0u);
 }
@@ -224,7 +225,8 @@ TEST(SidecarActionTransforms, RecordedRowsAreAbsoluteWithTheirChunksState) {
   ASSERT_TRUE(sidecar.Retrieve(reported, &r).ok());
   v1::RecordStepsRequest last;
   for (const auto& req : server.requests()) {
-    if (req.envelope.method() == "traceflow.v1.TraceBank/RecordSteps") last.ParseFromString(req.envelope.payload());
+    if (req.envelope.method() == "traceflow.v1.TraceBank/RecordSteps")
+      last.ParseFromString(req.envelope.payload());
   }
   auto t = proto::DecodeTensor(last.actions(), "recorded actions");
   ASSERT_TRUE(t.ok());

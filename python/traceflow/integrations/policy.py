@@ -188,10 +188,10 @@ class TraceFlowPolicy:
         executed = self._executed_actions(tf, n_exec)
         token = self._key(self._token_fn, obs)
         head_input = self._key(self._head_input_fn, obs)
-        state = self._robot_state(obs)
-        if self._needs_state and (state is None or not np.all(np.isfinite(state))):
+        robot_state = self._robot_state(obs)
+        if self._needs_state and (robot_state is None or not np.all(np.isfinite(robot_state))):
             raise ValueError("the sidecar's action transforms have a delta step (openpi's DeltaActions) and need the "
-                             "robot's state: " + ("the observation has none the state_fn reads" if state is None
+                             "robot's state: " + ("the observation has none the state_fn reads" if robot_state is None
                                                   else "it holds NaN/Inf"))
         capture = self._capture
         if self._sidecar is not None and (capture is None or capture.state_dim):
@@ -199,7 +199,7 @@ class TraceFlowPolicy:
             # (the model's prefix width) is checked here, before anything is acted on.
             checked = head_input if capture is None else np.ones(capture.state_dim, np.float32)
             self._sidecar.check_input(token=token, head_input=checked, n_exec=n_exec, executed_actions=executed,
-                                      state=state)
+                                      state=robot_state)
 
         if begins:
             self._begin(key, tf, obs, guidance_mode)
@@ -222,11 +222,11 @@ class TraceFlowPolicy:
                                          f"{tuple(state.shape)}")
                     current = np.ascontiguousarray(state[0].detach().cpu().numpy(), dtype=np.float32)
                     self.last_vlm_state = current
-                    retrieval, step_guidance, box["ms"] = self._retrieve(None, current, n_exec, executed, state)
+                    retrieval, step_guidance, box["ms"] = self._retrieve(None, current, n_exec, executed, robot_state)
                     box["retrieval"] = retrieval
                     return step_guidance
         if pending is None and self._sidecar is not None:
-            box["retrieval"], guidance, box["ms"] = self._retrieve(token, head_input, n_exec, executed, state)
+            box["retrieval"], guidance, box["ms"] = self._retrieve(token, head_input, n_exec, executed, robot_state)
             if capture is not None:
                 self.last_vlm_state = head_input
 
