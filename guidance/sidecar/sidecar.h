@@ -1,7 +1,8 @@
 // Sidecar: the experience path inside the policy process (SPEC §10, docs/sidecar.md). It
 // owns a TraceBank client and one retrieval session per episode. Once per policy query it
 // retrieves success and failure windows (one call, deadline 20 ms by default), maps them
-// into the policy's normalized action coordinates with the policy's own Normalizer, pads
+// into the policy's normalized action coordinates with the policy's own action map (the
+// config's action transforms, relative to the query's state, then its Normalizer), pads
 // them to the model's d, builds a GuidanceField and runs the EulerSampler around the
 // policy's velocity function.
 //

@@ -429,6 +429,12 @@ TEST(PolicyService, ValidatesOptionsAndLimitsConnections) {
   PolicyServiceOptions norm = Options();
   norm.sidecar.normalization = guidance::NormalizationKind::kQuantile;
   EXPECT_EQ(PolicyService::Create(norm, std::make_unique<PointPolicy>()).status().code(), StatusCode::kInvalidArgument);
+  // Its requests carry no robot state for a delta action map (docs/sidecar.md, "Action transforms").
+  PolicyServiceOptions delta = Options();
+  delta.sidecar.action_transforms.delta_mask = {true};
+  const Status refused = PolicyService::Create(delta, std::make_unique<PointPolicy>()).status();
+  EXPECT_EQ(refused.code(), StatusCode::kInvalidArgument);
+  EXPECT_NE(refused.message().find("action_transforms"), std::string::npos) << refused.message();
   PolicyServiceOptions replan = Options();
   replan.replan_interval = kH + 1;
   EXPECT_FALSE(PolicyService::Create(replan, std::make_unique<PointPolicy>()).ok());
