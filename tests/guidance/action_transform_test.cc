@@ -173,6 +173,37 @@ TEST(ActionTransform, RobotToModelToRobotIsTheIdentityToFloat32Tolerance) {
   }
 }
 
+TEST(ActionTransform, AlohaGripperMapsAreOpenpisFormulas) {
+  std::ifstream in(std::string(TRACEFLOW_SOURCE_DIR) + "/tests/guidance/data/openpi_action_transforms.json");
+  std::stringstream text;
+  text << in.rdbuf();
+  const json g = json::parse(text.str(), nullptr, false)["aloha_gripper"];
+  ASSERT_TRUE(g.is_object());
+  const std::vector<double> x = g["x"].get<std::vector<double>>();
+  const auto to = g["to_angular"].get<std::vector<double>>();
+  const auto from = g["from_angular"].get<std::vector<double>>();
+  const auto inv = g["from_angular_inv"].get<std::vector<double>>();
+  ASSERT_EQ(to.size(), x.size());
+  for (std::size_t i = 0; i < x.size(); ++i) {
+    EXPECT_NEAR(AlohaGripperToAngular(x[i]), to[i], 1e-12) << x[i];
+    EXPECT_NEAR(AlohaGripperFromAngular(x[i]), from[i], 1e-12) << x[i];
+    EXPECT_NEAR(AlohaGripperFromAngularInv(x[i]), inv[i], 1e-12) << x[i];
+  }
+  // A custom chain whose delta covers a gripper column: the state goes through
+  // _gripper_to_angular (AlohaInputs' _decode_state), the action through the inverse map.
+  ActionTransformConfig c;
+  c.aloha_gripper = {0};
+  c.delta_mask = {true};
+  auto t = ActionTransform::Create(c, 1);
+  ASSERT_TRUE(t.ok());
+  const float state = 0.5f, action = 0.75f;
+  float model = 0.0f, back = 0.0f;
+  ASSERT_TRUE(t->ToModel(&action, 1, &model, &state, 1).ok());
+  EXPECT_NEAR(model, AlohaGripperFromAngularInv(0.75) - AlohaGripperToAngular(0.5), 1e-6);
+  ASSERT_TRUE(t->ToRobot(&model, 1, &back, &state, 1).ok());
+  EXPECT_NEAR(back, action, 1e-6);
+}
+
 TEST(ActionTransform, ADeltaChainRefusesAMissingShortOrNonFiniteState) {
   auto t = ActionTransform::Create(OpenpiFamilyTransforms("droid_joint").value(), 8);
   ASSERT_TRUE(t.ok());
