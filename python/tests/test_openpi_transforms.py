@@ -54,8 +54,24 @@ def sidecar_for(case, tmp_path, endpoint="tcp://127.0.0.1:1", horizon=None, **ov
     return traceflow.Sidecar.from_json(cfg)
 
 
+def _close(a, b, where="fixture"):
+    """Equal structure, numbers within 1e-12 (libm may differ in the last bit across machines)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), where
+        for k in a:
+            _close(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{where}[{i}]")
+    elif isinstance(a, float):
+        assert abs(a - b) <= 1e-12 * max(1.0, abs(a)), where
+    else:
+        assert a == b, where
+
+
 def test_the_committed_fixture_is_what_openpis_definitions_give():
-    assert ref.generate() == fixture(), "rerun python/tests/openpi_transforms_reference.py"
+    _close(ref.generate(), fixture())  # else rerun python/tests/openpi_transforms_reference.py
 
 
 @pytest.mark.parametrize("family", FAMILIES)
