@@ -29,3 +29,10 @@ if(TARGET fleet_bench)
   target_compile_definitions(fleet_bench PRIVATE TRACEFLOW_SERVER_BINARY="$<TARGET_FILE:tracebank-server>")
   add_dependencies(fleet_bench tracebank-server)
 endif()
+
+# The inspector's pages against a real server with a bank of 10^5 episodes.
+if(TARGET inspect_bench)
+  target_link_libraries(inspect_bench PRIVATE traceflow_inspect traceflow_process)
+  target_compile_definitions(inspect_bench PRIVATE TRACEFLOW_SERVER_BINARY="$<TARGET_FILE:tracebank-server>")
+  add_dependencies(inspect_bench tracebank-server)
+endif()
