@@ -24,7 +24,7 @@ def snake(name):
 def test_one_method_per_rpc_of_the_service():
     service = pb.DESCRIPTOR.services_by_name["TraceBank"]
     names = [m.name for m in service.methods]
-    assert len(names) == 17
+    assert len(names) == 18
     assert sorted(names) == sorted(traceflow._core._rpc_names())
     for name in names:
         assert callable(getattr(traceflow.Client, snake(name))), name
@@ -71,6 +71,18 @@ def test_every_rpc_round_trips(server, client, tmp_path):
     assert finished.episode.state == pb.EPISODE_STATE_LABELED and finished.episode.success
     listed = client.list_episodes(bank="b")
     assert [(e.episode_id, e.length) for e in listed.episodes] == [(opened.episode_id, 12)]
+    assert listed.total == 1
+    page = client.list_episodes(bank="b", offset=1, limit=5, counts=True)
+    assert len(page.episodes) == 0 and page.total == 1
+    assert [(c.collected_round, c.state, c.success, c.count) for c in page.counts] == \
+        [(0, pb.EPISODE_STATE_LABELED, True, 1)]
+    got = client.get_episode(episode_id=opened.episode_id, bank="b", steps=True)
+    assert got.episode.length == 12 and got.episode.success
+    np.testing.assert_array_equal(traceflow.from_tensor(got.actions), steps)
+    np.testing.assert_allclose(traceflow.from_tensor(got.keys), keys[:12], rtol=0, atol=0)
+    assert not got.HasField("gripper")
+    with pytest.raises(traceflow.TraceFlowError):
+        client.get_episode(episode_id=opened.episode_id, bank="other")
 
     # Stacking admits the episode as a trace of round 1; pin, fork, export, backup, verify.
     dry = client.stack_round(bank="b", rule=pb.ADMISSION_RULE_SUCCESS, dry_run=True)
