@@ -1,6 +1,7 @@
 #include "server/metrics.h"
 
 #include <array>
+#include <utility>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -193,6 +194,40 @@ std::string RenderServerMetrics(const ServerStats& stats, bank::TraceBank& bank)
   } else {
     spdlog::warn("metrics: cannot list the banks: {}", banks.status().ToString());
   }
+  // The sidecars' own reports (ClientReport): their breakers as of their latest request.
+  const std::vector<ClientReports::Entry> clients = stats.client_reports().Snapshot();
+  w.Family("tracebank_sidecar_breaker_state", "gauge",
+           "1 for the circuit-breaker state a sidecar reported with its latest request, 0 for the others");
+  for (const ClientReports::Entry& c : clients) {
+    for (const auto& [state, name] : {std::pair{v1::ClientReport::BREAKER_STATE_CLOSED, "closed"},
+                                      std::pair{v1::ClientReport::BREAKER_STATE_OPEN, "open"},
+                                      std::pair{v1::ClientReport::BREAKER_STATE_HALF_OPEN, "half_open"}}) {
+      w.Sample("tracebank_sidecar_breaker_state", {{"client", c.client_id}, {"state", name}},
+               c.breaker == state ? 1.0 : 0.0);
+    }
+  }
+  auto per_client = [&](const char* name, const char* help, std::uint64_t ClientReports::Entry::*field) {
+    w.Family(name, "counter", help);
+    for (const ClientReports::Entry& c : clients) w.Sample(name, {{"client", c.client_id}}, static_cast<double>(c.*field));
+  };
+  per_client("tracebank_sidecar_breaker_trips_total", "Times a sidecar's circuit breaker opened (as it reported)",
+             &ClientReports::Entry::breaker_trips);
+  per_client("tracebank_sidecar_breaker_skips_total",
+             "Queries a sidecar ran unguided without calling the bank while its breaker was open (as it reported)",
+             &ClientReports::Entry::breaker_skips);
+  per_client("tracebank_sidecar_queries_total", "Queries a sidecar ran since it started (as it reported)",
+             &ClientReports::Entry::queries);
+  per_client("tracebank_sidecar_guided_queries_total", "Queries a sidecar ran guided (as it reported)",
+             &ClientReports::Entry::guided);
+  w.Family("tracebank_sidecar_report_age_seconds", "gauge",
+           "Seconds since a sidecar's latest report (it grows while the sidecar sends nothing, e.g. its breaker is open)");
+  for (const ClientReports::Entry& c : clients) {
+    w.Sample("tracebank_sidecar_report_age_seconds", {{"client", c.client_id}}, c.age_s);
+  }
+  w.Family("tracebank_sidecar_reports_ignored_total", "counter",
+           "ClientReports that were malformed (client id, breaker state) and not kept");
+  w.Sample("tracebank_sidecar_reports_ignored_total", {}, static_cast<double>(stats.client_reports().ignored()));
+
   w.Family("tracebank_store_errors_total", "counter",
            "SQLite calls that failed in this process (each became the error of a store call)");
   w.Sample("tracebank_store_errors_total", {}, static_cast<double>(bank::StoreFailures()));

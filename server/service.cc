@@ -235,6 +235,7 @@ Status DoImportTraces(Env& env, const v1::ImportTracesRequest& req, v1::ImportTr
 }
 
 Status DoOpenSession(Env& env, const v1::OpenSessionRequest& req, v1::OpenSessionReply* reply) {
+  if (req.has_report()) env.stats.client_reports().Update(req.report());
   bank::SessionOptions options;
   options.record = req.record();
   if (req.has_as_of_round()) options.as_of_round = req.as_of_round();
@@ -463,6 +464,7 @@ Status DoCloseSession(Env& env, const v1::CloseSessionRequest& req, v1::CloseSes
 }
 
 Status DoRetrieve(Env& env, const v1::RetrieveRequest& req, v1::RetrieveReply* reply) {
+  if (req.has_report()) env.stats.client_reports().Update(req.report());
   bank::RetrieveRequest r;
   r.bank = req.bank();
   r.session_id = req.session_id();

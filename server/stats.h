@@ -21,6 +21,7 @@
 #include <vector>
 
 #include "common/status.h"
+#include "server/client_reports.h"
 
 namespace traceflow::server {
 
@@ -101,6 +102,9 @@ class ServerStats {
   // Every method's counters (kUnknownMethod's too), requests or not, in name order.
   std::vector<MethodCounters> Counters() const;
   std::uint64_t malformed() const { return malformed_.load(std::memory_order_relaxed); }
+  // The sidecars' latest reports (OpenSession and Retrieve carry them), for /metrics.
+  ClientReports& client_reports() { return client_reports_; }
+  const ClientReports& client_reports() const { return client_reports_; }
   // Seconds since construction.
   std::uint64_t uptime_s() const;
 
@@ -129,6 +133,7 @@ class ServerStats {
   std::vector<std::string> stage_order_;
   std::atomic<std::uint64_t> malformed_{0};
   std::atomic<std::uint64_t> late_reads_{0};
+  ClientReports client_reports_;
   std::chrono::steady_clock::time_point start_;
 };
 

@@ -1,9 +1,13 @@
 #include "guidance/sidecar/sidecar.h"
 
 #include <algorithm>
+#include <cctype>
 #include <cmath>
+#include <cstdio>
 #include <limits>
 #include <utility>
+
+#include <unistd.h>
 
 #include "common/finite.h"
 #include "guidance/sidecar/sidecar_reply_checks.h"
@@ -11,6 +15,17 @@
 
 namespace traceflow::sidecar {
 namespace {
+
+// "<hostname>/<pid>", kept to the report's characters (anything else becomes '_').
+std::string DefaultClientId() {
+  char host[256] = {};
+  if (::gethostname(host, sizeof(host) - 1) != 0 || host[0] == '\0') std::snprintf(host, sizeof(host), "host");
+  std::string id = std::string(host).substr(0, 100) + "/" + std::to_string(::getpid());
+  for (char& ch : id) {
+    if (std::isalnum(static_cast<unsigned char>(ch)) == 0 && std::string_view("_.:@/-").find(ch) == std::string_view::npos) ch = '_';
+  }
+  return id;
+}
 
 using Clock = std::chrono::steady_clock;
 using std::chrono::milliseconds;
@@ -102,7 +117,23 @@ Sidecar::Sidecar(SidecarConfig config, client::TraceBankClient client, guidance:
       transform_(std::move(transform)),
       sampler_(std::move(sampler)),
       episode_task_(config_.task),
-      breaker_interval_(config_.breaker_probe_interval) {}
+      breaker_interval_(config_.breaker_probe_interval),
+      client_id_(config_.client_id.empty() ? DefaultClientId() : config_.client_id) {}
+
+void Sidecar::MaybeReport(v1::ClientReport* report) {
+  if (config_.report_interval.count() == 0) return;
+  const auto now = Clock::now();
+  if (now < next_report_) return;
+  next_report_ = now + config_.report_interval;
+  report->set_client_id(client_id_);
+  report->set_breaker(breaker_half_open_ ? v1::ClientReport::BREAKER_STATE_HALF_OPEN
+                      : breaker_open_    ? v1::ClientReport::BREAKER_STATE_OPEN
+                                         : v1::ClientReport::BREAKER_STATE_CLOSED);
+  report->set_breaker_trips(counters_.breaker_trips);
+  report->set_breaker_skips(counters_.breaker_skips);
+  report->set_queries(counters_.queries);
+  report->set_guided(counters_.guided);
+}
 
 bool Sidecar::BankSkipped(bool force) {
   if (!breaker_open_) return false;
@@ -238,6 +269,8 @@ Status Sidecar::CheckInput(const QueryInput& input) const {
 Status Sidecar::OpenSession(milliseconds deadline) {
   v1::OpenSessionRequest req;
   req.set_bank(config_.bank);
+  MaybeReport(req.mutable_report());
+  if (req.report().client_id().empty()) req.clear_report();
   req.set_task(episode_task_);
   if (Recording() && episode_id_ != 0 && !recording_abandoned_) {
     // A session reopened mid-episode (expired, server restarted) resumes the episode and
@@ -629,6 +662,8 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
   req.set_horizon(static_cast<std::uint32_t>(config_.shape.horizon));
   req.set_scope(ToWire(config_.scope));
   for (const auto& task : config_.tasks) req.add_tasks(task);
+  MaybeReport(req.mutable_report());
+  if (req.report().client_id().empty()) req.clear_report();
   diag->n_exec_sent = pending_n_exec_;
 
   const milliseconds left = Remaining(end);

@@ -245,6 +245,9 @@ class Sidecar {
   bool BankSkipped(bool force = false);
   void NoteBankCall(const Status& result, bool counts_deadline);
   Status SkippedStatus() const;
+  // Fills `report` with this sidecar's breaker state and counters when a report is due
+  // (SidecarConfig::report_interval), and then schedules the next.
+  void MaybeReport(traceflow::v1::ClientReport* report);
   // Decodes one outcome's windows into `out` (count × H × d, normalized, padded).
   Status DecodeWindows(const traceflow::v1::WindowSet& set, bool success, std::vector<float>* out,
                        std::vector<float>* similarities, int* count);
@@ -264,6 +267,8 @@ class Sidecar {
   int deadline_streak_ = 0;         // consecutive query deadline misses
   std::chrono::milliseconds breaker_interval_{0};
   std::chrono::steady_clock::time_point next_probe_{};
+  std::string client_id_;                              // the reports' client_id
+  std::chrono::steady_clock::time_point next_report_{};  // the first request reports
   SidecarCounters counters_;
   // Per-query buffers, reused.
   std::vector<float> success_windows_;

@@ -1,5 +1,7 @@
 #include "guidance/sidecar/sidecar_config.h"
 
+#include <algorithm>
+#include <cctype>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
@@ -189,6 +191,13 @@ Status ParseActionTransforms(const json& a, guidance::ActionTransformConfig* c) 
 
 }  // namespace
 
+bool ValidReportClientId(std::string_view id) {
+  if (id.empty() || id.size() > 128) return false;
+  return std::all_of(id.begin(), id.end(), [](char ch) {
+    return std::isalnum(static_cast<unsigned char>(ch)) != 0 || std::string_view("_.:@/-").find(ch) != std::string_view::npos;
+  });
+}
+
 Status SidecarConfig::Validate() const {
   if (bank.empty()) return Status::InvalidArgument("sidecar config: bank is empty");
   TF_RETURN_IF_ERROR(shape.Validate().WithContext("sidecar config"));
@@ -202,6 +211,11 @@ Status SidecarConfig::Validate() const {
   }
   if (breaker_deadline_misses < 0) {
     return Status::InvalidArgument("sidecar config: breaker.deadline_misses must be >= 0");
+  }
+  if (report_interval.count() < 0) return Status::InvalidArgument("sidecar config: report_interval_ms must be >= 0");
+  if (!client_id.empty() && !ValidReportClientId(client_id)) {
+    return Status::InvalidArgument("sidecar config: client_id '" + client_id +
+                                   "' must be 1-128 characters of [A-Za-z0-9_.:@/-]");
   }
   if (scope == RetrievalScope::kSameTask && !use_session) {
     return Status::InvalidArgument("sidecar config: scope same_task needs a session (use_session = true)");
@@ -231,7 +245,7 @@ Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::
       doc, "",
       {"endpoint", "bank", "task", "deadline_ms", "session_deadline_ms", "use_session", "record",
        "gripper_column", "scope", "tasks", "token_fingerprint", "retries", "reconnect_interval_ms", "chunk", "guidance", "normalizer", "curve",
-       "breaker", "action_transforms"}));
+       "breaker", "action_transforms", "client_id", "report_interval_ms"}));
   SidecarConfig c;
   TF_RETURN_IF_ERROR(GetString(doc, "endpoint", "", &c.client.endpoint));
   TF_RETURN_IF_ERROR(GetString(doc, "bank", "", &c.bank));
@@ -244,6 +258,8 @@ Result<SidecarConfig> ParseSidecarConfig(std::string_view json_text, const std::
   TF_RETURN_IF_ERROR(GetString(doc, "token_fingerprint", "", &c.token_fingerprint));
   TF_RETURN_IF_ERROR(GetInt(doc, "retries", "", &c.client.retries));
   TF_RETURN_IF_ERROR(GetMillis(doc, "reconnect_interval_ms", "", &c.client.reconnect_interval));
+  TF_RETURN_IF_ERROR(GetString(doc, "client_id", "", &c.client_id));
+  TF_RETURN_IF_ERROR(GetMillis(doc, "report_interval_ms", "", &c.report_interval));
   c.client.deadline = c.session_deadline;
   std::string scope = "same_task";
   TF_RETURN_IF_ERROR(GetString(doc, "scope", "", &scope));

@@ -49,6 +49,13 @@ struct SidecarConfig {
   std::chrono::milliseconds breaker_max_probe_interval{2000};
   int breaker_deadline_misses = 0;  // 0 (default): deadline misses never open it (a slow bank
                                     // still answers; each query waits its deadline)
+  // Reports to the server (docs/sidecar.md, "Reports on the server's /metrics"): at most
+  // every `report_interval` an OpenSession or Retrieve carries this sidecar's breaker state
+  // and counters (proto ClientReport), which the server shows per `client_id` on /metrics.
+  // client_id: 1-128 characters of [A-Za-z0-9_.:@/-]; empty (default) = "<hostname>/<pid>".
+  // report_interval 0 = never report.
+  std::string client_id;
+  std::chrono::milliseconds report_interval{1000};
   // The robot action column that holds the gripper command (e.g. 6 of a 7-dof arm), or -1.
   // When set, every recorded step carries that column as its gripper value, so that
   // stacking can use gripper landmarks (SPEC §7 step 5).
@@ -76,6 +83,10 @@ struct SidecarConfig {
   // action transforms build over d_robot columns). INVALID_ARGUMENT otherwise.
   Status Validate() const;
 };
+
+// Whether `id` may name this sidecar in its reports: 1-128 characters of [A-Za-z0-9_.:@/-]
+// (the server's rule, server/client_reports.h).
+bool ValidReportClientId(std::string_view id);
 
 // Parses a sidecar config file's JSON (format in docs/sidecar.md). Relative paths in it
 // (the norm stats and Curve key files) are resolved against `base_dir`. Unknown keys are

@@ -73,6 +73,13 @@ def main():
         "tracebank_late_reads": "counter",
         "tracebank_malformed_requests": "counter",
         "tracebank_store_errors": "counter",
+        "tracebank_sidecar_breaker_state": "gauge",
+        "tracebank_sidecar_breaker_trips": "counter",
+        "tracebank_sidecar_breaker_skips": "counter",
+        "tracebank_sidecar_queries": "counter",
+        "tracebank_sidecar_guided_queries": "counter",
+        "tracebank_sidecar_report_age_seconds": "gauge",
+        "tracebank_sidecar_reports_ignored": "counter",
     }
     for name, kind in expected_types.items():
         assert name in after, f"no family {name}; families: {sorted(after)}"
@@ -121,6 +128,18 @@ def main():
     assert banks == {frozenset(): 1.0}, banks
     anchors = samples(after, "tracebank_anchors", "tracebank_anchors")
     assert set(anchors) == {frozenset({"bank": "metrics-bank", "outcome": o}.items()) for o in ("success", "failure")}
+    # The sidecar's report, as the parser reads it (one client; the malformed one ignored).
+    client = {"client": "robot-7/1234"}
+    state = samples(after, "tracebank_sidecar_breaker_state", "tracebank_sidecar_breaker_state")
+    assert state == {frozenset(dict(client, state=s).items()): float(s == "half_open")
+                     for s in ("closed", "open", "half_open")}, state
+    for family, want in (("tracebank_sidecar_breaker_trips", 3), ("tracebank_sidecar_breaker_skips", 5),
+                         ("tracebank_sidecar_queries", 40), ("tracebank_sidecar_guided_queries", 30)):
+        got = samples(after, family, family + "_total")
+        assert got == {frozenset(client.items()): float(want)}, (family, got)
+    ignored = samples(after, "tracebank_sidecar_reports_ignored", "tracebank_sidecar_reports_ignored_total")
+    assert ignored == {frozenset(): 1.0}, ignored
+    assert samples(before, "tracebank_sidecar_queries", "tracebank_sidecar_queries_total") == {}
     print(f"ok: {len(after)} families, {sum(len(f.samples) for f in after.values())} samples, "
           f"{len(after_text)} bytes parsed by prometheus_client")
     return 0

@@ -5,6 +5,7 @@
 // With TRACEFLOW_METRICS_DUMP_DIR set, the end-to-end test also writes its two scrapes and
 // the requests it sent there, for tests/server/metrics_format_test.py (the reference
 // parser, prometheus_client).
+#include <algorithm>
 #include <chrono>
 #include <cstdlib>
 #include <fstream>
@@ -19,6 +20,7 @@
 #include <gtest/gtest.h>
 
 #include "client/trace_bank_client.h"
+#include "proto/tensor_codec.h"
 #include "bank/trace_bank.h"
 #include "bank/trace_store.h"
 #include "server/config.h"
@@ -329,6 +331,57 @@ TEST(MetricsRender, CountsStoreFailuresAndShowsEveryBank) {
 
 // ---- the options -----------------------------------------------------------------------
 
+TEST(ClientReports, KeepsTheLatestReportPerClientBoundedAndForgetsSilentOnes) {
+  using Clock = ClientReports::Clock;
+  ClientReports reports;
+  const Clock::time_point t0 = Clock::now();
+  v1::ClientReport r;
+  r.set_client_id("arm-1/77");
+  r.set_breaker(v1::ClientReport::BREAKER_STATE_OPEN);
+  r.set_queries(5);
+  EXPECT_TRUE(reports.Update(r, t0));
+  r.set_breaker(v1::ClientReport::BREAKER_STATE_CLOSED);
+  r.set_queries(9);
+  EXPECT_TRUE(reports.Update(r, t0 + std::chrono::seconds(2)));
+  auto snap = reports.Snapshot(t0 + std::chrono::seconds(5));
+  ASSERT_EQ(snap.size(), 1u);
+  EXPECT_EQ(snap[0].breaker, v1::ClientReport::BREAKER_STATE_CLOSED);
+  EXPECT_EQ(snap[0].queries, 9u);
+  EXPECT_DOUBLE_EQ(snap[0].age_s, 3.0);
+  // Malformed: ignored and counted, the kept report untouched.
+  for (const char* bad : {"", "has space", "quote\"", "tab\t"}) {
+    v1::ClientReport b = r;
+    b.set_client_id(bad);
+    EXPECT_FALSE(reports.Update(b, t0));
+  }
+  v1::ClientReport long_id = r;
+  long_id.set_client_id(std::string(129, 'a'));
+  EXPECT_FALSE(reports.Update(long_id, t0));
+  v1::ClientReport bad_state = r;
+  bad_state.set_breaker(static_cast<v1::ClientReport::BreakerState>(9));
+  EXPECT_FALSE(reports.Update(bad_state, t0));
+  EXPECT_EQ(reports.ignored(), 6u);
+  EXPECT_TRUE(ValidClientId(std::string(128, 'a')));
+  EXPECT_TRUE(ValidClientId("host.example-1:5/robot@2_x"));
+  // A client silent for longer than kForgetAfter is no longer shown.
+  EXPECT_TRUE(reports.Snapshot(t0 + ClientReports::kForgetAfter + std::chrono::seconds(3)).empty());
+  // Bounded: the client heard from longest ago makes room for a new one.
+  ClientReports full;
+  for (std::size_t i = 0; i < ClientReports::kMaxClients; ++i) {
+    v1::ClientReport c;
+    c.set_client_id("c" + std::to_string(i));
+    c.set_breaker(v1::ClientReport::BREAKER_STATE_CLOSED);
+    ASSERT_TRUE(full.Update(c, t0 + std::chrono::milliseconds(static_cast<int>(i))));
+  }
+  v1::ClientReport newcomer;
+  newcomer.set_client_id("new");
+  ASSERT_TRUE(full.Update(newcomer, t0 + std::chrono::seconds(10)));
+  const auto all = full.Snapshot(t0 + std::chrono::seconds(10));
+  EXPECT_EQ(all.size(), ClientReports::kMaxClients);
+  EXPECT_TRUE(std::none_of(all.begin(), all.end(), [](const auto& e) { return e.client_id == "c0"; }));
+  EXPECT_TRUE(std::any_of(all.begin(), all.end(), [](const auto& e) { return e.client_id == "new"; }));
+}
+
 TEST(MetricsConfig, ParsesHostAndPort) {
   auto v4 = ParseHostPort("127.0.0.1:9464");
   ASSERT_TRUE(v4.ok());
@@ -488,7 +541,8 @@ TEST(MetricsEndpoint, CountersMoveWithTheRequestsSent) {
   const std::vector<Sent> sent = {{"Health", "OK", 3},
                                   {"GetInfo", "OK", 1},
                                   {"CreateBank", "OK", 1},
-                                  {"CreateBank", "INVALID_ARGUMENT", 1}};
+                                  {"CreateBank", "INVALID_ARGUMENT", 1},
+                                  {"Retrieve", "OK", 2}};
   for (int i = 0; i < 3; ++i) ASSERT_TRUE(c.Health().ok());
   ASSERT_TRUE(c.GetInfo(v1::GetInfoRequest()).ok());
   v1::CreateBankRequest bank;
@@ -502,6 +556,22 @@ TEST(MetricsEndpoint, CountersMoveWithTheRequestsSent) {
   const auto refused = c.CreateBank(invalid);
   ASSERT_FALSE(refused.ok());
   EXPECT_EQ(refused.status().code(), StatusCode::kInvalidArgument);
+  // A sidecar's report rides on a Retrieve; a malformed one is ignored, its Retrieve answered.
+  v1::RetrieveRequest query;
+  query.set_bank("metrics-bank");
+  proto::EncodeTensor(std::vector<float>{1, 0, 0, 0}, {4}, query.mutable_token());
+  query.set_scope(v1::SCOPE_WHOLE_BANK);
+  v1::ClientReport* report = query.mutable_report();
+  report->set_client_id("robot-7/1234");
+  report->set_breaker(v1::ClientReport::BREAKER_STATE_HALF_OPEN);
+  report->set_breaker_trips(3);
+  report->set_breaker_skips(5);
+  report->set_queries(40);
+  report->set_guided(30);
+  auto answered = c.Retrieve(query);
+  ASSERT_TRUE(answered.ok()) << answered.status().ToString();
+  report->set_client_id("not a valid id");
+  ASSERT_TRUE(c.Retrieve(query).ok());
   ASSERT_TRUE(scrape(&after_text));
 
   Exposition before, after;
@@ -519,7 +589,20 @@ TEST(MetricsEndpoint, CountersMoveWithTheRequestsSent) {
   for (const auto& [key, v] : after.samples) {
     if (key.rfind("tracebank_requests_total{", 0) == 0) moved += v - ValueOr0(before, key);
   }
-  EXPECT_EQ(moved, 6);
+  EXPECT_EQ(moved, 8);
+  EXPECT_EQ(after.types["tracebank_sidecar_breaker_state"], "gauge");
+  EXPECT_EQ(after.types["tracebank_sidecar_breaker_trips_total"], "counter");
+  const std::string client = "client=\"robot-7/1234\"";
+  EXPECT_EQ(Value(after, "tracebank_sidecar_breaker_state{" + client + ",state=\"half_open\"}"), 1);
+  EXPECT_EQ(Value(after, "tracebank_sidecar_breaker_state{" + client + ",state=\"closed\"}"), 0);
+  EXPECT_EQ(Value(after, "tracebank_sidecar_breaker_state{" + client + ",state=\"open\"}"), 0);
+  EXPECT_EQ(Value(after, "tracebank_sidecar_breaker_trips_total{" + client + "}"), 3);
+  EXPECT_EQ(Value(after, "tracebank_sidecar_breaker_skips_total{" + client + "}"), 5);
+  EXPECT_EQ(Value(after, "tracebank_sidecar_queries_total{" + client + "}"), 40);
+  EXPECT_EQ(Value(after, "tracebank_sidecar_guided_queries_total{" + client + "}"), 30);
+  EXPECT_GE(Value(after, "tracebank_sidecar_report_age_seconds{" + client + "}"), 0);
+  EXPECT_EQ(Value(after, "tracebank_sidecar_reports_ignored_total"), 1);
+  EXPECT_EQ(before.samples.count("tracebank_sidecar_queries_total{" + client + "}"), 0u);
 
   // Each method's histogram: cumulative buckets in order, +Inf = _count = its request count.
   for (const std::string method : {"Health", "GetInfo", "CreateBank", "Retrieve"}) {

@@ -9,6 +9,7 @@
 #include <algorithm>
 #include <cstdio>
 #include <memory>
+#include <mutex>
 #include <thread>
 #include <vector>
 
@@ -213,6 +214,110 @@ TEST(SidecarBreaker, SlowBankOpensItAfterMissesInARowAndBacksOff) {
   EXPECT_LE(sent, 3);
   EXPECT_EQ(sidecar.counters().breaker_trips, 1u + static_cast<std::uint64_t>(sent));
   EXPECT_GT(sidecar.counters().breaker_skips, 10u);
+}
+
+// The reports a sidecar sends for the server's /metrics (SidecarConfig::report_interval):
+// the first request reports, then at most one per interval; after the bank was gone and is
+// back, the report that reaches it says half-open with the trip and the skips counted.
+TEST(SidecarBreaker, ReportsItsBreakerToTheBankAtMostOncePerInterval) {
+  struct Seen {
+    std::mutex mu;
+    std::vector<v1::ClientReport> reports;
+    int requests = 0;
+  };
+  auto seen = std::make_shared<Seen>();
+  auto handler = [seen](const v1::RequestEnvelope& r, int) {
+    v1::ClientReport report;
+    bool has = false;
+    if (r.method().ends_with("/Retrieve")) {
+      v1::RetrieveRequest q;
+      q.ParseFromString(r.payload());
+      has = q.has_report();
+      report = q.report();
+    } else if (r.method().ends_with("/OpenSession")) {
+      v1::OpenSessionRequest q;
+      q.ParseFromString(r.payload());
+      has = q.has_report();
+      report = q.report();
+    }
+    std::lock_guard lock(seen->mu);
+    ++seen->requests;
+    if (has) seen->reports.push_back(report);
+    return GoodBank(r);
+  };
+  auto server = std::make_unique<FakeServer>(handler);
+  const std::string endpoint = server->endpoint();
+  SidecarConfig c = Config(endpoint);
+  c.client_id = "arm-3/test";
+  c.report_interval = milliseconds(200);
+  Sidecar sidecar = MakeSidecar(c);
+  ASSERT_TRUE(sidecar.BeginEpisode().ok());
+  int step = 0;
+  for (int i = 0; i < 5; ++i) EXPECT_TRUE(QueryOnce(sidecar, step++).diag.guided);
+  {
+    std::lock_guard lock(seen->mu);
+    EXPECT_GE(seen->requests, 6);  // OpenSession and five Retrieves
+    ASSERT_EQ(seen->reports.size(), 1u) << "one report per interval, not one per request";
+    EXPECT_EQ(seen->reports[0].client_id(), "arm-3/test");
+    EXPECT_EQ(seen->reports[0].breaker(), v1::ClientReport::BREAKER_STATE_CLOSED);
+    EXPECT_EQ(seen->reports[0].breaker_trips(), 0u);
+  }
+  // The bank goes away: the breaker opens and queries skip it.
+  server.reset();
+  for (int i = 0; i < 10; ++i) {
+    EXPECT_FALSE(QueryOnce(sidecar, step++).diag.guided);
+    std::this_thread::sleep_for(milliseconds(2));
+  }
+  ASSERT_GE(sidecar.counters().breaker_trips, 1u);
+  std::this_thread::sleep_for(milliseconds(250));  // a report is due again
+  {
+    std::lock_guard lock(seen->mu);
+    seen->reports.clear();
+  }
+  server = std::make_unique<FakeServer>(handler, std::nullopt, endpoint);
+  const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(5);
+  bool reported = false;
+  while (!reported && std::chrono::steady_clock::now() < until) {
+    QueryOnce(sidecar, step++);
+    std::lock_guard lock(seen->mu);
+    reported = !seen->reports.empty();
+    if (!reported) std::this_thread::sleep_for(milliseconds(5));
+  }
+  ASSERT_TRUE(reported) << "no report reached the bank after it came back";
+  {
+    std::lock_guard lock(seen->mu);
+    const v1::ClientReport& back = seen->reports.front();
+    EXPECT_EQ(back.breaker(), v1::ClientReport::BREAKER_STATE_HALF_OPEN) << back.ShortDebugString();
+    EXPECT_EQ(back.breaker_trips(), sidecar.counters().breaker_trips);
+    EXPECT_GE(back.breaker_skips(), 9u);
+    EXPECT_GE(back.queries(), 15u);
+    EXPECT_EQ(back.guided(), 5u);
+    seen->reports.clear();
+  }
+
+  // report_interval 0: nothing is ever attached; a bad client_id is refused by the config.
+  SidecarConfig quiet = Config(endpoint);
+  quiet.report_interval = milliseconds(0);
+  Sidecar silent = MakeSidecar(quiet);
+  ASSERT_TRUE(silent.BeginEpisode().ok());
+  QueryOnce(silent, step++);
+  {
+    std::lock_guard lock(seen->mu);
+    EXPECT_TRUE(seen->reports.empty());
+  }
+  SidecarConfig bad = Config(endpoint);
+  bad.client_id = "has space";
+  EXPECT_EQ(bad.Validate().code(), StatusCode::kInvalidArgument);
+  EXPECT_EQ(ParseSidecarConfig(R"({"bank": "b", "chunk": {"horizon": 10, "dim": 8, "robot_dim": 4},
+    "client_id": "r/1", "report_interval_ms": -1})")
+                .status()
+                .code(),
+            StatusCode::kInvalidArgument);
+  auto parsed = ParseSidecarConfig(R"({"bank": "b", "chunk": {"horizon": 10, "dim": 8, "robot_dim": 4},
+    "client_id": "r/1", "report_interval_ms": 250})");
+  ASSERT_TRUE(parsed.ok()) << parsed.status().ToString();
+  EXPECT_EQ(parsed->client_id, "r/1");
+  EXPECT_EQ(parsed->report_interval, milliseconds(250));
 }
 
 TEST(SidecarBreaker, ConfigFileKeysAndValidation) {
