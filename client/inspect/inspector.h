@@ -12,6 +12,7 @@
 #include <chrono>
 #include <cstdint>
 #include <mutex>
+#include <optional>
 #include <string>
 #include <string_view>
 #include <utility>
@@ -50,6 +51,9 @@ class Inspector {
   // retrieval with the step's recorded key, the windows beside the executed actions.
   Response Explain(const std::string& bank, std::string_view id, const Params& params);
   Response Live();
+  // The episode `id` of `bank` with its recorded steps; on failure, empty with `*failed` set
+  // to its page (404 for an unknown episode or another bank's).
+  std::optional<v1::GetEpisodeReply> EpisodeWithSteps(const std::string& bank, std::int64_t id, Response* failed);
   // The page of a failed call: 503 when the server is unreachable, 404 for NOT_FOUND.
   Response CallFailed(const Status& status, std::string_view what, const std::string& bank = "");
   // A whole page: the shared header (links to every page, and the bank's pages when `bank`

@@ -237,18 +237,26 @@ Response Inspector::Episodes(const std::string& bank, const Params& params) {
   return {200, Page("Bank " + bank + ": episodes", s, bank)};
 }
 
-Response Inspector::Episode(const std::string& bank, std::string_view id_text) {
-  const auto id = ParseInt(id_text, 1, INT64_MAX);
-  if (!id) return ErrorPage(400, "Bad request", "An episode id is a positive integer.", bank);
+std::optional<v1::GetEpisodeReply> Inspector::EpisodeWithSteps(const std::string& bank, std::int64_t id,
+                                                               Response* failed) {
   v1::GetEpisodeRequest request;
-  request.set_episode_id(*id);
+  request.set_episode_id(id);
   request.set_bank(bank);
   request.set_steps(true);
   auto got = reader_->GetEpisode(request);
-  if (!got.ok() && got.status().code() == StatusCode::kNotFound) {
-    return ErrorPage(404, "Not found", "Bank " + bank + " has no episode " + std::to_string(*id) + ".", bank);
-  }
-  if (!got.ok()) return CallFailed(got.status(), "GetEpisode", bank);
+  if (got.ok()) return std::move(got).value();
+  *failed = got.status().code() == StatusCode::kNotFound
+                ? ErrorPage(404, "Not found", "Bank " + bank + " has no episode " + std::to_string(id) + ".", bank)
+                : CallFailed(got.status(), "GetEpisode", bank);
+  return std::nullopt;
+}
+
+Response Inspector::Episode(const std::string& bank, std::string_view id_text) {
+  const auto id = ParseInt(id_text, 1, INT64_MAX);
+  if (!id) return ErrorPage(400, "Bad request", "An episode id is a positive integer.", bank);
+  Response failed;
+  const std::optional<v1::GetEpisodeReply> got = EpisodeWithSteps(bank, *id, &failed);
+  if (!got) return failed;
   const v1::Episode& e = got->episode();
 
   auto row = [](const std::string& name, const std::string& value) {

@@ -107,15 +107,9 @@ Response Inspector::Explain(const std::string& bank, std::string_view id_text, c
   }
   if (!step) return ErrorPage(400, "Bad request", "Name the step to explain: ?step=J.", bank);
 
-  v1::GetEpisodeRequest episode_request;
-  episode_request.set_episode_id(*id);
-  episode_request.set_bank(bank);
-  episode_request.set_steps(true);
-  auto got = reader_->GetEpisode(episode_request);
-  if (!got.ok() && got.status().code() == StatusCode::kNotFound) {
-    return ErrorPage(404, "Not found", "Bank " + bank + " has no episode " + std::to_string(*id) + ".", bank);
-  }
-  if (!got.ok()) return CallFailed(got.status(), "GetEpisode", bank);
+  Response failed;
+  const std::optional<v1::GetEpisodeReply> got = EpisodeWithSteps(bank, *id, &failed);
+  if (!got) return failed;
   const v1::Episode& e = got->episode();
   if (*step >= e.length()) {
     return ErrorPage(404, "Not found", "Episode " + std::to_string(*id) + " has " + std::to_string(e.length()) +
