@@ -168,7 +168,7 @@ int Serve(const ServerConfig& config) {
     spdlog::error("WAL checkpoint failed: {}", checkpoint.ToString());
     return 1;
   }
-  spdlog::info("stopped; WAL checkpointed");
+  spdlog::info((*bank)->store().IsPostgres() ? "stopped" : "stopped; WAL checkpointed");
   return 0;
 }
 

@@ -12,6 +12,7 @@
 #include <algorithm>
 #include <chrono>
 #include <ctime>
+#include <filesystem>
 #include <cstdio>
 #include <cstdlib>
 #include <iostream>
@@ -26,6 +27,7 @@
 #include <nlohmann/json.hpp>
 #include <spdlog/spdlog.h>
 
+#include "bank/postgres_db.h"
 #include "bank/trace_store.h"
 #include "client/admin/admin_backend.h"
 #include "client/admin/trace_files.h"
@@ -337,8 +339,19 @@ int main(int argc, char** argv) {
     if (copy->parsed()) {
       auto from = open(cp_from, existing);
       if (!from.ok()) return Fail(from.status());
+      // A target file this command creates is removed again when the copy fails, so that a
+      // failed copy leaves nothing that reads as an (empty) store.
+      const bool new_file = !bank::postgres::IsUrl(cp_to) && !std::filesystem::exists(cp_to);
+      auto remove_new_file = [&] {
+        if (!new_file) return;
+        std::error_code ec;
+        for (const char* suffix : {"", "-wal", "-shm"}) std::filesystem::remove(cp_to + suffix, ec);
+      };
       auto to = open(cp_to, bank::TraceStoreOptions{});
-      if (!to.ok()) return Fail(to.status());
+      if (!to.ok()) {
+        remove_new_file();
+        return Fail(to.status());
+      }
       const auto start = std::chrono::steady_clock::now();
       Result<std::int64_t> rows = Status::Internal("not called");
       {
@@ -347,7 +360,11 @@ int main(int argc, char** argv) {
         traceflow::console::ProgressTicker ticker(copying);  // one transaction: only the elapsed time is known
         rows = (*from)->CopyTo(**to);
       }
-      if (!rows.ok()) return Fail(rows.status());
+      if (!rows.ok()) {
+        to->reset();  // closed before its file is removed
+        remove_new_file();
+        return Fail(rows.status());
+      }
       auto d1 = (*from)->ContentDigest();
       auto d2 = (*to)->ContentDigest();
       if (!d1.ok()) return Fail(d1.status());

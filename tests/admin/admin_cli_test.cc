@@ -9,6 +9,7 @@
 #include <vector>
 
 #include <gtest/gtest.h>
+#include <sqlite3.h>
 
 #include "bank/trace_bank.h"
 #include "client/admin/trace_files.h"
@@ -123,6 +124,28 @@ TEST_F(AdminCli, CopyAndCompareMoveAStoreBetweenSqliteAndPostgres) {
   EXPECT_NE(Admin({"copy", "--from", (dir_ / "missing.db").string(), "--to", (dir_ / "x.db").string()}), 0);
   EXPECT_NE(out_.find("missing.db"), std::string::npos) << out_;
   EXPECT_FALSE(fs::exists(dir_ / "x.db")) << "no target is created when the source is absent";
+  // A copy that fails half-way into a new file removes that file: a source row the target's
+  // schema refuses (written past SQLite's CHECK through the side door) fails the insert.
+  {
+    sqlite3* raw = nullptr;
+    ASSERT_EQ(sqlite3_open(db_.c_str(), &raw), SQLITE_OK);
+    char* err = nullptr;
+    EXPECT_EQ(sqlite3_exec(raw,
+                           "PRAGMA ignore_check_constraints = ON; "
+                           "INSERT INTO episodes (bank_id, task_id, collected_round, state) "
+                           "SELECT bank_id, (SELECT MIN(task_id) FROM tasks), 0, 7 FROM banks LIMIT 1;",
+                           nullptr, nullptr, &err),
+              SQLITE_OK)
+        << (err ? err : "");
+    sqlite3_free(err);
+    sqlite3_close(raw);
+  }
+  const fs::path broken = dir_ / "broken-copy.db";
+  EXPECT_NE(Admin({"copy", "--from", db_, "--to", broken.string()}), 0) << out_;
+  EXPECT_NE(out_.find("episodes"), std::string::npos) << out_;
+  for (const char* suffix : {"", "-wal", "-shm"}) {
+    EXPECT_FALSE(fs::exists(broken.string() + suffix)) << "a failed copy left " << broken.string() + suffix;
+  }
 }
 
 TEST_F(AdminCli, BadInputGivesAClearErrorAndNonZeroExit) {
