@@ -437,7 +437,18 @@ Status DoExportTraces(Env& env, const v1::ExportTracesRequest& req, v1::ExportTr
   }
   for (std::int64_t id : ids) {
     TF_ASSIGN_OR_RETURN(const bank::StoredTrace t, env.bank.store().ReadTrace(id));
-    EncodeStoredTrace(t, info, reply->add_traces());
+    v1::StoredTrace* out = reply->add_traces();
+    if (req.metadata_only()) {
+      out->set_trace_id(t.trace_id);
+      out->set_round(t.round);
+      v1::Trace* m = out->mutable_trace();
+      m->set_task(t.data.task);
+      m->set_success(t.data.outcome == bank::Outcome::kSuccess);
+      m->set_rollout(t.data.source == bank::Source::kRollout);
+      m->set_metadata_json(t.data.metadata_json);
+      continue;
+    }
+    EncodeStoredTrace(t, info, out);
   }
   return Status::Ok();
 }

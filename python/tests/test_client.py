@@ -99,6 +99,10 @@ def test_every_rpc_round_trips(server, client, tmp_path):
     assert len(exported.traces) == 1
     got = traceflow.from_tensor(exported.traces[0].trace.actions)
     assert got.shape[1] == ACTION_DIM and got.shape[0] >= 1
+    light = client.export_traces(bank="b", trace_ids=[trace_id], metadata_only=True).traces[0]
+    assert light.trace_id == trace_id and light.round == exported.traces[0].round
+    assert light.trace.metadata_json == exported.traces[0].trace.metadata_json and light.trace.success
+    assert not light.trace.HasField("actions") and not light.trace.HasField("keys")
     backup_path = os.path.join(str(tmp_path), "backup.db")
     assert client.backup(path=backup_path).bytes > 0 and os.path.getsize(backup_path) > 0
     verified = client.verify()

@@ -476,7 +476,8 @@ def bank_keys(client, bank: str, info, deadline_ms: int = 60000) -> Dict[Tuple[s
     if n == 0:
         return {}
     try:
-        reply = client.export_traces(bank=bank, round=0, max_traces=n + 1000, deadline_ms=deadline_ms)
+        reply = client.export_traces(bank=bank, round=0, max_traces=n + 1000, metadata_only=True,
+                                     deadline_ms=deadline_ms)
     except TraceFlowError as e:
         raise BuildBankError(f"reading back round 0 of '{bank}' (to skip what is there) failed: {_describe(e)}") from e
     keys = {}
