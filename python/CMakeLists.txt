@@ -33,6 +33,9 @@ file(GLOB TRACEFLOW_PY_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/src
 pybind11_add_module(traceflow_python MODULE ${TRACEFLOW_PY_SOURCES})
 target_link_libraries(traceflow_python PRIVATE traceflow_sidecar traceflow_client traceflow_guidance
                       traceflow_mock_vlm traceflow_warnings)
+# TorchGuidance's native step (src/fused_step.cc): its x86-64-v3 clones contract a·b + c
+# into FMA (ISO C++ modes leave that off).
+set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/src/fused_step.cc PROPERTIES COMPILE_OPTIONS -ffp-contract=fast)
 set_target_properties(traceflow_python PROPERTIES
   OUTPUT_NAME _core
   LIBRARY_OUTPUT_DIRECTORY ${TRACEFLOW_PY_OUT})

@@ -48,6 +48,7 @@ py::array_t<float> ViewArray(const std::vector<float>& data, const std::vector<p
                              py::handle base);
 
 void BindGuidance(py::module_& m);
+void BindFusedStep(py::module_& m);
 void BindClient(py::module_& m);
 void BindSidecar(py::module_& m);
 void BindPacking(py::module_& m);

@@ -223,6 +223,7 @@ PYBIND11_MODULE(_core, m) {
     }
   });
   traceflow::python::BindGuidance(m);
+  traceflow::python::BindFusedStep(m);
   traceflow::python::BindClient(m);
   traceflow::python::BindSidecar(m);
   traceflow::python::BindPacking(m);

@@ -73,7 +73,11 @@ from traceflow.errors import InvalidArgumentError
 from traceflow.guidance import MAX_MAGNITUDE, GuidanceConfig, _as_windows, _common_shape, _success_log_prior, \
     guidance_config_from
 
-__all__ = ["TorchGuidance", "TORCH_COMPILE"]
+__all__ = ["TorchGuidance", "TORCH_COMPILE", "BACKENDS"]
+
+# TorchGuidance(backend=...): "native" runs each step in C++ on the tensors' CPU memory,
+# "torch" the fused torch expression (any device), "auto" native on the CPU, torch elsewhere.
+BACKENDS = ("auto", "native", "torch")
 
 TimeLike = Union[float, torch.Tensor]
 
@@ -126,15 +130,23 @@ class TorchGuidance:
                  success_windows=None, success_similarities=None, success_log_prior=None,
                  failure_windows=None, horizon: Optional[int] = None, dim: Optional[int] = None,
                  robot_dim: Optional[int] = None, device=None, dtype: Optional[torch.dtype] = None,
-                 compile: bool = False):
+                 compile: bool = False, backend: str = "auto"):
         self.config = guidance_config_from(config if config is not None else GuidanceConfig())
         pos, neg = _as_windows(_to_numpy(success_windows)), _as_windows(_to_numpy(failure_windows))
         self.horizon, self.dim = _common_shape(pos, neg, horizon, dim)
-        shape = (self.horizon, self.dim)
+        shape = self._hd = (self.horizon, self.dim)
         self.robot_dim = self.dim if robot_dim is None else int(robot_dim)
         if not 1 <= self.robot_dim <= self.dim:
             raise InvalidArgumentError(f"robot_dim must be in [1, d={self.dim}], got {self.robot_dim}")
         self.device = torch.device(device) if device is not None else torch.device("cpu")
+        if backend not in BACKENDS:
+            raise InvalidArgumentError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "native" and self.device.type != "cpu":
+            raise InvalidArgumentError(f"backend 'native' runs on the CPU, not on device {self.device}")
+        # auto: the native step wherever the windows live on the CPU, the fused torch
+        # expression on any other device.
+        self.backend = "native" if backend == "native" or (backend == "auto" and self.device.type == "cpu") \
+            else "torch"
         if dtype is None:
             dtype = torch.float64 if self.device.type in ("cpu", "cuda", "meta") else torch.float32
         if dtype not in (torch.float32, torch.float64):
@@ -173,14 +185,22 @@ class TorchGuidance:
             inv_var = 1.0 / float(np.float32(sigma)) ** 2
             centred = windows - centre
             offsets = prior - 0.5 * inv_var * np.einsum("kn,kn->k", centred, centred)
-            sets.append((as_tensor(centred), as_tensor(offsets), inv_var))
+            sets.append((centred, offsets, inv_var))
             coef.append(weight * inv_var)
             caps.append(cap / abs(weight * inv_var))
-        self._sets = tuple(sets)
+        self._sets = tuple((as_tensor(w), as_tensor(b), inv_var) for w, b, inv_var in sets)
         self._centre = as_tensor(centre.reshape(self.horizon, self.robot_dim))
         self._coef = as_tensor(coef)
         self._cap_scale = as_tensor(caps + [cfg.c_total])
-        self.compiled = bool(compile) and TORCH_COMPILE
+        # The native step: the same constants, in the same working dtype, packed once into
+        # the C++ object (traceflow._core._FusedStep, python/src/fused_step.cc).
+        self._native = None
+        if self.backend == "native":
+            from traceflow import _core
+            self._native = _core._FusedStep(cfg, list(sets), np.asarray(coef, np.float64),
+                                            np.asarray(caps + [cfg.c_total], np.float64), centre, self.horizon,
+                                            self.dim, self.robot_dim, self._bounded, dtype == torch.float64)
+        self.compiled = bool(compile) and TORCH_COMPILE and self.backend == "torch"
         self._step = torch.compile(_fused_step) if self.compiled else _fused_step
 
     @property
@@ -208,10 +228,16 @@ class TorchGuidance:
         ramp = (t.reshape(-1).expand(batch).to(torch.float32) - cut) * (float(np.float32(cfg.lambda_max)) / (1.0 - cut))
         return ramp.clamp_min(0.0), ramp
 
-    @torch.no_grad()
     def __call__(self, x_t: torch.Tensor, t: TimeLike, v: torch.Tensor) -> torch.Tensor:
         """g(A_t, t, v) with A_t's shape (B × H × d or H × d), dtype and device. t: a number,
         a 0-d tensor or a B-vector (openpi passes the time expanded to the batch)."""
+        if self._native is not None:  # no autograd to switch off: torch computes nothing
+            return self._native_call(x_t, t, v)
+        return self._torch_call(x_t, t, v)
+
+    @torch.no_grad()
+    def _torch_call(self, x_t: torch.Tensor, t: TimeLike, v: torch.Tensor) -> torch.Tensor:
+        """__call__ on the torch backend: the fused expression."""
         h, d, dr = self.horizon, self.dim, self.robot_dim
         unbatched = x_t.dim() == 2
         x = x_t.unsqueeze(0) if unbatched else x_t
@@ -264,6 +290,56 @@ class TorchGuidance:
             out = torch.zeros_like(x)
             out[..., :dr] = g
         return out.squeeze(0) if unbatched else out
+
+    def _native_call(self, x_t: torch.Tensor, t: TimeLike, v: torch.Tensor) -> torch.Tensor:
+        """__call__ on the native backend: the same checks, in the same order and with the same
+        messages, reading no tensor through torch (no kernel, no host read), then one call of
+        the C++ step for the whole batch on A_t's and v's own memory (any strides)."""
+        x_shape, v_shape = x_t.shape, v.shape
+        xb = (1,) + x_shape if len(x_shape) == 2 else x_shape
+        vb = (1,) + v_shape if len(v_shape) == 2 else v_shape
+        if xb[1:] != self._hd or vb != xb:
+            raise InvalidArgumentError(f"A_t and v must be B × {self.horizon} × {self.dim}, got {tuple(x_shape)} "
+                                       f"and {tuple(v_shape)}")
+        x_f64, v_f64 = x_t.dtype == torch.float64, v.dtype == torch.float64
+        if not (x_f64 or x_t.dtype == torch.float32) or not (v_f64 or v.dtype == torch.float32):
+            name, tensor = ("A_t", x_t) if not (x_f64 or x_t.dtype == torch.float32) else ("v", v)
+            raise InvalidArgumentError(f"{name} must be float32 or float64, got {tensor.dtype}")
+        if not (x_t.is_cpu and v.is_cpu) or x_t.layout != torch.strided or v.layout != torch.strided:
+            raise InvalidArgumentError(f"the native backend takes dense CPU tensors, got A_t on {x_t.device} "
+                                       f"({x_t.layout}) and v on {v.device} ({v.layout}); build TorchGuidance with "
+                                       f"the policy's device")
+        batch = xb[0]
+        rows = None  # per-row float32 times, λ of each computed by the C++ Lambda
+        if isinstance(t, torch.Tensor):
+            times = t.detach().cpu().numpy()
+            if not np.isfinite(times).all():
+                raise InvalidArgumentError("solver time t must be finite")
+            if times.size == 1:
+                t = float(times.reshape(-1)[0])
+            else:
+                if times.ndim >= 2:  # LeRobot's hard prefix: each row's largest time (as _lambda)
+                    times = times.reshape(times.shape[0], -1).max(-1)
+                if times.size != batch:
+                    raise InvalidArgumentError(f"t must be a number or one time per batch row ({batch}), "
+                                               f"got {times.size}")
+                rows = np.ascontiguousarray(times.reshape(-1), dtype=np.float32)
+                t = 0.0
+        elif not math.isfinite(float(t)):
+            raise InvalidArgumentError("solver time t must be finite")
+        xs, vs = x_t.stride(), v.stride()
+        if len(xs) == 2:
+            xs = (0,) + xs
+        if len(vs) == 2:
+            vs = (0,) + vs
+        g = self._native.run(x_t.data_ptr(), x_f64, xs[0], xs[1], xs[2], v.data_ptr(), v_f64, vs[0], vs[1], vs[2],
+                             batch, float(t), 0 if rows is None else rows.ctypes.data, len(x_shape) == 2)
+        if type(g) is int:  # the step's value check failed: nothing was computed
+            name = "A_t" if g <= 2 else "v"
+            if g % 2:
+                raise InvalidArgumentError(f"{name} holds a non-finite value")
+            raise InvalidArgumentError(f"{name} holds a value beyond the guidance range ±{MAX_MAGNITUDE:g}")
+        return torch.from_numpy(g)
 
 
 def _to_numpy(x):
