@@ -95,16 +95,56 @@ template <typename T>
   return sum;
 }
 
-// u = Σ_i r_i · W_i − base over k rows of n (row-major W): each block of 4 vectors of u is
-// held in registers while the windows stream past, and written once.
+// The blocked layout of the windows (as guidance/score_kernel.h's, for the same reason: the
+// passes are bound by loads, and one stream in address order reads fastest): rows padded to
+// a multiple of kChunk<T> entries (four vectors), and chunk b of every row stored together,
+// so wb[(b·k + i)·chunk + j] is entry b·chunk + j of row i.
 template <typename T>
-[[gnu::always_inline]] inline void WeightedSumBody(const T* w, const T* r, std::size_t k, std::size_t n,
-                                                   const T* base, T* u) {
+inline constexpr std::size_t kChunk = 4 * Lanes<T>::kCount;
+
+// dots[i] = Σ_j W_ij a_j for the k rows of the blocked windows wb (nb chunks; a padded).
+template <typename T>
+[[gnu::always_inline]] inline void BlockedDotsBody(const T* wb, std::size_t k, std::size_t nb, const T* a, T* acc,
+                                                   T* dots) {
   using V = typename Lanes<T>::V;
   constexpr std::size_t kL = Lanes<T>::kCount;
-  std::size_t j = 0;
-  for (; j + 4 * kL <= n; j += 4 * kL) {
+  std::fill(acc, acc + k * kL, T(0));
+  for (std::size_t b = 0; b < nb; ++b) {
+    V a0, a1, a2, a3;
+    const T* ab = a + b * kChunk<T>;
+    std::memcpy(&a0, ab, sizeof a0);
+    std::memcpy(&a1, ab + kL, sizeof a1);
+    std::memcpy(&a2, ab + 2 * kL, sizeof a2);
+    std::memcpy(&a3, ab + 3 * kL, sizeof a3);
+    const T* row = wb + b * k * kChunk<T>;
+    for (std::size_t i = 0; i < k; ++i, row += kChunk<T>) {
+      V w0, w1, w2, w3;
+      std::memcpy(&w0, row, sizeof w0);
+      std::memcpy(&w1, row + kL, sizeof w1);
+      std::memcpy(&w2, row + 2 * kL, sizeof w2);
+      std::memcpy(&w3, row + 3 * kL, sizeof w3);
+      V s;
+      std::memcpy(&s, acc + i * kL, sizeof s);
+      s += (w0 * a0 + w1 * a1) + (w2 * a2 + w3 * a3);
+      std::memcpy(acc + i * kL, &s, sizeof s);
+    }
+  }
+  for (std::size_t i = 0; i < k; ++i) {
+    T sum = 0;
+    for (std::size_t j = 0; j < kL; ++j) sum += acc[i * kL + j];
+    dots[i] = sum;
+  }
+}
+
+// u = Σ_i r_i W_i − base over the blocked windows (u and base padded to nb chunks).
+template <typename T>
+[[gnu::always_inline]] inline void BlockedWeightedSumBody(const T* wb, const T* r, std::size_t k, std::size_t nb,
+                                                          const T* base, T* u) {
+  using V = typename Lanes<T>::V;
+  constexpr std::size_t kL = Lanes<T>::kCount;
+  for (std::size_t b = 0; b < nb; ++b) {
     V u0, u1, u2, u3;
+    const std::size_t j = b * kChunk<T>;
     std::memcpy(&u0, base + j, sizeof u0);
     std::memcpy(&u1, base + j + kL, sizeof u1);
     std::memcpy(&u2, base + j + 2 * kL, sizeof u2);
@@ -113,8 +153,8 @@ template <typename T>
     u1 = -u1;
     u2 = -u2;
     u3 = -u3;
-    for (std::size_t i = 0; i < k; ++i) {
-      const T* row = w + i * n + j;
+    const T* row = wb + b * k * kChunk<T>;
+    for (std::size_t i = 0; i < k; ++i, row += kChunk<T>) {
       const T ri = r[i];
       V w0, w1, w2, w3;
       std::memcpy(&w0, row, sizeof w0);
@@ -130,10 +170,6 @@ template <typename T>
     std::memcpy(u + j + kL, &u1, sizeof u1);
     std::memcpy(u + j + 2 * kL, &u2, sizeof u2);
     std::memcpy(u + j + 3 * kL, &u3, sizeof u3);
-  }
-  for (std::size_t jj = j; jj < n; ++jj) u[jj] = -base[jj];
-  for (std::size_t i = 0; i < k; ++i) {
-    for (std::size_t jj = j; jj < n; ++jj) u[jj] += r[i] * w[i * n + jj];
   }
 }
 
@@ -157,13 +193,22 @@ TF_FUSED_MULTIVERSION double Dot(const double* x, const double* y, std::size_t n
 TF_FUSED_MULTIVERSION float Dot(const float* x, const float* y, std::size_t n) { return DotBody(x, y, n); }
 TF_FUSED_MULTIVERSION void Axpy(double a, const double* x, double* y, std::size_t n) { AxpyBody(a, x, y, n); }
 TF_FUSED_MULTIVERSION void Axpy(float a, const float* x, float* y, std::size_t n) { AxpyBody(a, x, y, n); }
-TF_FUSED_MULTIVERSION void WeightedSum(const double* w, const double* r, std::size_t k, std::size_t n,
-                                       const double* base, double* u) {
-  WeightedSumBody(w, r, k, n, base, u);
+// (acc: scratch of k vectors' worth of entries.)
+TF_FUSED_MULTIVERSION void BlockedDots(const double* wb, std::size_t k, std::size_t nb, const double* a,
+                                       double* acc, double* dots) {
+  BlockedDotsBody(wb, k, nb, a, acc, dots);
 }
-TF_FUSED_MULTIVERSION void WeightedSum(const float* w, const float* r, std::size_t k, std::size_t n,
-                                       const float* base, float* u) {
-  WeightedSumBody(w, r, k, n, base, u);
+TF_FUSED_MULTIVERSION void BlockedDots(const float* wb, std::size_t k, std::size_t nb, const float* a, float* acc,
+                                       float* dots) {
+  BlockedDotsBody(wb, k, nb, a, acc, dots);
+}
+TF_FUSED_MULTIVERSION void BlockedWeightedSum(const double* wb, const double* r, std::size_t k, std::size_t nb,
+                                              const double* base, double* u) {
+  BlockedWeightedSumBody(wb, r, k, nb, base, u);
+}
+TF_FUSED_MULTIVERSION void BlockedWeightedSum(const float* wb, const float* r, std::size_t k, std::size_t nb,
+                                              const float* base, float* u) {
+  BlockedWeightedSumBody(wb, r, k, nb, base, u);
 }
 
 // A strided B × H × d view of a caller's float32 or float64 buffer (element strides).
@@ -234,7 +279,7 @@ template <typename T>
 class FusedStep {
  public:
   struct Outcome {
-    std::vector<T> windows;  // K × N, centred on c
+    std::vector<T> windows;  // K × N, centred on c, in the blocked layout (kChunk)
     std::vector<T> offsets;  // K logit offsets b_i
     T inv_var = 0;           // 1/σ²
     std::size_t count = 0;
@@ -293,12 +338,15 @@ class FusedStep {
            T lam, TX* out) const {
     const std::size_t n = static_cast<std::size_t>(h_) * static_cast<std::size_t>(dr_);
     const std::size_t ny = sets_.size();
+    const std::size_t nb = (n + kChunk<T> - 1) / kChunk<T>, np = nb * kChunk<T>;
     thread_local std::vector<T> scratch;
-    scratch.resize(n * (ny + 2) + max_count_);
-    T* a = scratch.data();  // A_t's active block − c
-    T* g = a + n;
-    T* u = g + n;           // ny × n
-    T* r = u + ny * n;      // responsibilities of one outcome
+    scratch.resize(np * (ny + 2) + max_count_ * (1 + Lanes<T>::kCount));
+    T* a = scratch.data();  // A_t's active block − c, zero-padded to np
+    T* g = a + np;
+    T* u = g + np;          // ny × np
+    T* r = u + ny * np;     // logits, then responsibilities, of one outcome
+    T* acc = r + max_count_;  // the dot products' partial sums
+    std::fill(a + n, a + np, T(0));
     // In the promoted dtype, then cast (torch: sub(x, c) then .to(T)).
     using P = decltype(TX{} + T{});
     for (int j = 0; j < h_; ++j) {
@@ -320,15 +368,16 @@ class FusedStep {
     for (std::size_t y = 0; y < ny; ++y) {
       const Outcome& o = sets_[y];
       T top = -std::numeric_limits<T>::infinity();
+      BlockedDots(o.windows.data(), o.count, nb, a, acc, r);
       for (std::size_t i = 0; i < o.count; ++i) {
-        r[i] = o.offsets[i] + o.inv_var * Dot(o.windows.data() + i * n, a, n);
+        r[i] = o.offsets[i] + o.inv_var * r[i];
         top = std::max(top, r[i]);
       }
       T sum = 0;
       for (std::size_t i = 0; i < o.count; ++i) sum += (r[i] = std::exp(r[i] - top));
       for (std::size_t i = 0; i < o.count; ++i) r[i] /= sum;
-      T* uy = u + y * n;
-      WeightedSum(o.windows.data(), r, o.count, n, a, uy);  // Σ r_i (A_i − c) − a
+      T* uy = u + y * np;
+      BlockedWeightedSum(o.windows.data(), r, o.count, nb, a, uy);  // Σ r_i (A_i − c) − a
       if (bounded_) {
         const T ratio = v_norm * cap_scale_[y] / std::max(std::sqrt(Dot(uy, uy, n)), tiny);
         f[y] = std::min(ratio, lam) * coef_[y];
@@ -362,6 +411,18 @@ using DoubleArray = py::array_t<double, py::array::c_style | py::array::forcecas
 template <typename T>
 std::vector<T> Copy(const DoubleArray& a) {
   return std::vector<T>(a.data(), a.data() + a.size());
+}
+
+// K × N windows in the blocked layout (kChunk<T>), zero-padded.
+template <typename T>
+std::vector<T> Blocked(const DoubleArray& w) {
+  const auto k = static_cast<std::size_t>(w.shape(0)), n = static_cast<std::size_t>(w.shape(1));
+  const std::size_t c = kChunk<T>, nb = (n + c - 1) / c;
+  std::vector<T> out(nb * k * c, T(0));
+  for (std::size_t i = 0; i < k; ++i) {
+    for (std::size_t j = 0; j < n; ++j) out[(j / c * k + i) * c + j % c] = static_cast<T>(w.data()[i * n + j]);
+  }
+  return out;
 }
 
 // The binding's object: the step in the working dtype TorchGuidance chose.
@@ -418,7 +479,7 @@ class PyFusedStep {
       if (w.ndim() != 2 || w.shape(1) != n || b.size() != w.shape(0) || w.shape(0) == 0) {
         ThrowInvalid("_FusedStep: windows must be K × H·d_robot (K >= 1) with K offsets");
       }
-      outcomes.push_back({Copy<T>(w), Copy<T>(b), static_cast<T>(t[2].cast<double>()),
+      outcomes.push_back({Blocked<T>(w), Copy<T>(b), static_cast<T>(t[2].cast<double>()),
                           static_cast<std::size_t>(w.shape(0))});
     }
     return std::make_unique<FusedStep<T>>(cfg, std::move(outcomes), Copy<T>(coef), Copy<T>(cap_scale),
