@@ -1,8 +1,10 @@
 #!/usr/bin/env python3
 """Per-step guidance cost, side by side in one run: the C++ field (the traceflow.GuidanceField
 binding of traceflow._core), traceflow.guidance (numpy), the torch guidance before issue 28
-(BaselineTorchGuidance, a verbatim copy kept in this file only) and the fused
-traceflow.torch.TorchGuidance, on the CPU; on CUDA too when torch has one (else a line says so).
+(BaselineTorchGuidance, a verbatim copy kept in this file only), traceflow.torch.TorchGuidance's
+fused torch expression (backend="torch", what an accelerator runs) and its native CPU step
+(backend="auto", the CPU default: the fused step in C++ on the tensors' memory), on the CPU;
+on CUDA too when torch has one (else a line says so).
 
     PYTHONPATH=python:build/python /usr/bin/python3 python/bench/guidance_bench.py [--repeats N]
 
@@ -286,10 +288,15 @@ def main():
         numpy_field = NumpyGuidance(config, **kw)
         paths.append(("numpy NumpyGuidance (float64 inside)", functools.partial(numpy_field.compute, a, 0.9, v), None))
         torch_paths = [("torch baseline (before issue 28), cpu", BaselineTorchGuidance(config, **kw)),
-                       ("torch fused TorchGuidance, cpu", TorchGuidance(config, **kw)),
-                       ("torch fused, dtype=float32, cpu", TorchGuidance(config, dtype=torch.float32, **kw))]
+                       ("torch fused TorchGuidance, cpu", TorchGuidance(config, backend="torch", **kw)),
+                       ("torch fused, dtype=float32, cpu", TorchGuidance(config, backend="torch", dtype=torch.float32,
+                                                                         **kw)),
+                       ("TorchGuidance native (auto), cpu", TorchGuidance(config, **kw)),
+                       ("native, dtype=float32, cpu", TorchGuidance(config, dtype=torch.float32, **kw))]
+        assert torch_paths[3][1].backend == "native"
         if TORCH_COMPILE:
-            torch_paths.append(("torch fused, torch.compile, cpu", TorchGuidance(config, compile=True, **kw)))
+            torch_paths.append(("torch fused, torch.compile, cpu", TorchGuidance(config, backend="torch",
+                                                                                 compile=True, **kw)))
         for name, field in torch_paths:
             fn = functools.partial(field, ta, 0.9, tv)
             paths.append((name, fn, None))
@@ -317,6 +324,11 @@ def main():
             diff = float(np.abs(outputs[name] - g_ref).max() / np.abs(g_ref).max())
             print(f"  {name:42s} {med:9.1f}  [{p10:.1f}, {p90:.1f}]".ljust(75) + f" {ratio}  " +
                   (f"{k[0]} ({k[1]})" if k else "-").ljust(20) + f" {diff:.1e}")
+        native_name, fused_name = "TorchGuidance native (auto), cpu", "torch fused TorchGuidance, cpu"
+        if reference:
+            print(f"  TorchGuidance on the CPU: native {results[native_name][0] / reference:.1f}x the C++ field "
+                  f"(issue 28: within 3x), the torch expression {results[fused_name][0] / reference:.1f}x; native "
+                  f"{results[fused_name][0] / results[native_name][0]:.1f}x faster than the torch expression")
         if not cpp_available:
             print("  C++ GuidanceField: unavailable (build the traceflow_python target)")
 

@@ -11,10 +11,15 @@
 //   direct:  g = Σ coef · λ · u
 //
 // A step is one call for the whole batch: A_t and v are read in place through their
-// strides (torch CPU tensors, float32 or float64, no copy), g is written straight into the
-// caller's contiguous B × H × d output (padded columns 0). The value checks (finite, within
-// ±1e9) run over all of A_t, then all of v, before anything is written. λ = 0 (t <= t_cut)
-// or no outcome gives exactly zero with no kernel math.
+// strides (torch CPU tensors, float32 or float64, no copy), g is written into a new
+// contiguous B × H × d array of A_t's dtype (padded columns 0). The value checks (finite,
+// within ±1e9) run over all of A_t, then all of v, before anything is computed. λ is the C++
+// Lambda; λ = 0 (t <= t_cut) or no outcome gives exactly zero with no kernel math.
+//
+// Written for the memory layout as guidance/score_kernel.h is (its passes are bound by
+// loads): the windows are stored blocked, chunk b of every window together, so the logits'
+// pass and the weighted sum each read them as one stream in address order; an x86-64-v3
+// (AVX2+FMA) clone of the passes is chosen at load time where the CPU has it.
 //
 // Thread safety: immutable after construction; the per-step scratch is thread-local, so
 // one object may serve several threads at once (Run releases the GIL).
@@ -32,7 +37,8 @@
 #include "python/src/bindings.h"
 
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__) && !defined(TRACEFLOW_NO_MULTIVERSION)
-// AVX2 clone chosen at load time on CPUs that have it (as guidance/kernel_density.cc).
+// x86-64-v3 (AVX2+FMA) clones chosen at load time on CPUs that have them (as
+// guidance/kernel_density.cc; FMA contraction needs -ffp-contract=fast, python/CMakeLists.txt).
 #define TF_FUSED_MULTIVERSION __attribute__((target_clones("arch=x86-64-v3", "default")))
 #else
 #define TF_FUSED_MULTIVERSION
@@ -104,8 +110,8 @@ inline constexpr std::size_t kChunk = 4 * Lanes<T>::kCount;
 
 // dots[i] = Σ_j W_ij a_j for the k rows of the blocked windows wb (nb chunks; a padded).
 template <typename T>
-[[gnu::always_inline]] inline void BlockedDotsBody(const T* wb, std::size_t k, std::size_t nb, const T* a, T* acc,
-                                                   T* dots) {
+[[gnu::always_inline]] inline void BlockedDotsBody(const T* wb, std::size_t k, std::size_t nb, const T* a,
+                                                   T* acc, T* dots) {
   using V = typename Lanes<T>::V;
   constexpr std::size_t kL = Lanes<T>::kCount;
   std::fill(acc, acc + k * kL, T(0));
@@ -138,8 +144,8 @@ template <typename T>
 
 // u = Σ_i r_i W_i − base over the blocked windows (u and base padded to nb chunks).
 template <typename T>
-[[gnu::always_inline]] inline void BlockedWeightedSumBody(const T* wb, const T* r, std::size_t k, std::size_t nb,
-                                                          const T* base, T* u) {
+[[gnu::always_inline]] inline void BlockedWeightedSumBody(const T* wb, const T* r, std::size_t k,
+                                                          std::size_t nb, const T* base, T* u) {
   using V = typename Lanes<T>::V;
   constexpr std::size_t kL = Lanes<T>::kCount;
   for (std::size_t b = 0; b < nb; ++b) {
@@ -198,12 +204,12 @@ TF_FUSED_MULTIVERSION void BlockedDots(const double* wb, std::size_t k, std::siz
                                        double* acc, double* dots) {
   BlockedDotsBody(wb, k, nb, a, acc, dots);
 }
-TF_FUSED_MULTIVERSION void BlockedDots(const float* wb, std::size_t k, std::size_t nb, const float* a, float* acc,
-                                       float* dots) {
+TF_FUSED_MULTIVERSION void BlockedDots(const float* wb, std::size_t k, std::size_t nb, const float* a,
+                                       float* acc, float* dots) {
   BlockedDotsBody(wb, k, nb, a, acc, dots);
 }
-TF_FUSED_MULTIVERSION void BlockedWeightedSum(const double* wb, const double* r, std::size_t k, std::size_t nb,
-                                              const double* base, double* u) {
+TF_FUSED_MULTIVERSION void BlockedWeightedSum(const double* wb, const double* r, std::size_t k,
+                                              std::size_t nb, const double* base, double* u) {
   BlockedWeightedSumBody(wb, r, k, nb, base, u);
 }
 TF_FUSED_MULTIVERSION void BlockedWeightedSum(const float* wb, const float* r, std::size_t k, std::size_t nb,
@@ -254,7 +260,8 @@ int CheckValues(const S* p, const std::array<py::ssize_t, 3>& st, py::ssize_t ba
       if (st[2] == 1) {
         all_in_range = InRange(row, static_cast<std::size_t>(d));
       } else {
-        for (int c = 0; c < d && all_in_range; ++c) all_in_range = std::abs(row[c * st[2]]) <= static_cast<S>(kMaxMagnitude);
+        for (int c = 0; c < d && all_in_range; ++c)
+          all_in_range = std::abs(row[c * st[2]]) <= static_cast<S>(kMaxMagnitude);
       }
     }
   }
@@ -322,11 +329,11 @@ class FusedStep {
         continue;
       }
       if (v.f64) {
-        Row(xp + b * x.strides[0], x.strides, reinterpret_cast<const double*>(v.data) + b * v.strides[0], v.strides,
-            row_lam, g_out);
+        Row(xp + b * x.strides[0], x.strides, reinterpret_cast<const double*>(v.data) + b * v.strides[0],
+            v.strides, row_lam, g_out);
       } else {
-        Row(xp + b * x.strides[0], x.strides, reinterpret_cast<const float*>(v.data) + b * v.strides[0], v.strides,
-            row_lam, g_out);
+        Row(xp + b * x.strides[0], x.strides, reinterpret_cast<const float*>(v.data) + b * v.strides[0],
+            v.strides, row_lam, g_out);
       }
     }
     return 0;
@@ -334,8 +341,8 @@ class FusedStep {
 
   // One row: x and v its H × d blocks (element strides st[1], st[2]), out its contiguous g.
   template <typename TX, typename TV>
-  void Row(const TX* x, const std::array<py::ssize_t, 3>& xst, const TV* v, const std::array<py::ssize_t, 3>& vst,
-           T lam, TX* out) const {
+  void Row(const TX* x, const std::array<py::ssize_t, 3>& xst, const TV* v,
+           const std::array<py::ssize_t, 3>& vst, T lam, TX* out) const {
     const std::size_t n = static_cast<std::size_t>(h_) * static_cast<std::size_t>(dr_);
     const std::size_t ny = sets_.size();
     const std::size_t nb = (n + kChunk<T> - 1) / kChunk<T>, np = nb * kChunk<T>;
@@ -343,8 +350,8 @@ class FusedStep {
     scratch.resize(np * (ny + 2) + max_count_ * (1 + Lanes<T>::kCount));
     T* a = scratch.data();  // A_t's active block − c, zero-padded to np
     T* g = a + np;
-    T* u = g + np;          // ny × np
-    T* r = u + ny * np;     // logits, then responsibilities, of one outcome
+    T* u = g + np;            // ny × np
+    T* r = u + ny * np;       // logits, then responsibilities, of one outcome
     T* acc = r + max_count_;  // the dot products' partial sums
     std::fill(a + n, a + np, T(0));
     // In the promoted dtype, then cast (torch: sub(x, c) then .to(T)).
@@ -420,7 +427,8 @@ std::vector<T> Blocked(const DoubleArray& w) {
   const std::size_t c = kChunk<T>, nb = (n + c - 1) / c;
   std::vector<T> out(nb * k * c, T(0));
   for (std::size_t i = 0; i < k; ++i) {
-    for (std::size_t j = 0; j < n; ++j) out[(j / c * k + i) * c + j % c] = static_cast<T>(w.data()[i * n + j]);
+    for (std::size_t j = 0; j < n; ++j)
+      out[(j / c * k + i) * c + j % c] = static_cast<T>(w.data()[i * n + j]);
   }
   return out;
 }
@@ -448,9 +456,9 @@ class PyFusedStep {
   }
 
   // A new (H, d) or (B, H, d) array of x's dtype holding g, or the check's code (int).
-  py::object Run(std::uintptr_t x, bool x_f64, py::ssize_t xs0, py::ssize_t xs1, py::ssize_t xs2, std::uintptr_t v,
-                 bool v_f64, py::ssize_t vs0, py::ssize_t vs1, py::ssize_t vs2, py::ssize_t batch, float t,
-                 std::uintptr_t t_rows, bool unbatched) const {
+  py::object Run(std::uintptr_t x, bool x_f64, py::ssize_t xs0, py::ssize_t xs1, py::ssize_t xs2,
+                 std::uintptr_t v, bool v_f64, py::ssize_t vs0, py::ssize_t vs1, py::ssize_t vs2,
+                 py::ssize_t batch, float t, std::uintptr_t t_rows, bool unbatched) const {
     const View xv{x, x_f64, {xs0, xs1, xs2}}, vv{v, v_f64, {vs0, vs1, vs2}};
     std::vector<py::ssize_t> shape{batch, h_, d_};
     if (unbatched) shape.erase(shape.begin());
@@ -469,8 +477,8 @@ class PyFusedStep {
  private:
   template <typename T>
   std::unique_ptr<FusedStep<T>> Make(const guidance::GuidanceConfig& cfg, const py::list& sets,
-                                     const DoubleArray& coef, const DoubleArray& cap_scale, const DoubleArray& centre,
-                                     py::ssize_t n, int dr, bool bounded) {
+                                     const DoubleArray& coef, const DoubleArray& cap_scale,
+                                     const DoubleArray& centre, py::ssize_t n, int dr, bool bounded) {
     std::vector<typename FusedStep<T>::Outcome> outcomes;
     for (py::handle s : sets) {
       auto t = s.cast<py::tuple>();
@@ -497,13 +505,14 @@ void BindFusedStep(py::module_& m) {
   py::class_<PyFusedStep>(m, "_FusedStep",
                           "traceflow.torch's fused guidance step on host memory (TorchGuidance's native "
                           "CPU backend); built by TorchGuidance, not meant to be called directly.")
-      .def(py::init<py::handle, const py::list&, const DoubleArray&, const DoubleArray&, const DoubleArray&, int, int,
-                    int, bool, bool>(),
+      .def(py::init<py::handle, const py::list&, const DoubleArray&, const DoubleArray&, const DoubleArray&,
+                    int, int, int, bool, bool>(),
            py::arg("config"), py::arg("sets"), py::arg("coef"), py::arg("cap_scale"), py::arg("centre"),
            py::arg("horizon"), py::arg("dim"), py::arg("robot_dim"), py::arg("bounded"), py::arg("float64"))
       .def("run", &PyFusedStep::Run,
            "run(x_ptr, x_f64, 3 x strides, v_ptr, v_f64, 3 v strides, batch, t, t_rows_ptr, unbatched) -> g, "
-           "a new array of x's dtype, or an int: 1/2 A_t non-finite / beyond ±1e9, 3/4 the same of v. Pointers are "
+           "a new array of x's dtype, or an int: 1/2 A_t non-finite / beyond ±1e9, 3/4 the same of v. "
+           "Pointers are "
            "raw addresses of live buffers of the stated dtypes and (element) strides; t_rows_ptr (0: none) B "
            "float32 times.");
 }

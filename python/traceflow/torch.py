@@ -43,6 +43,19 @@ never required (Debian's torch 1.13 has none, and then it runs eagerly; so that 
 untested here). A Python-number t is a constant to the compiler (a graph per distinct λ, at
 most `steps`); a device tensor t compiles once.
 
+Backends (issue 28, item 3): `backend="torch"` runs the expression above on any device;
+`backend="native"` runs the same formulation, from the same constants in the same working
+dtype, as one C++ call per step for the whole batch (traceflow._core._FusedStep,
+python/src/fused_step.cc) on the CPU tensors' own memory: float32 or float64 A_t and v, any
+strides (no copy), g returned as a new tensor of A_t's dtype; λ is the C++ Lambda; the same
+checks with the same messages; no torch kernel and no host read at all; the GIL released
+during the step. `backend="auto"` (the default) is native when the guidance lives on the CPU
+(device None or "cpu"), torch elsewhere; so every CPU policy gets the native step and every
+accelerator the torch expression, whose kernels stay on the device. A native TorchGuidance
+takes only dense CPU tensors (InvalidArgumentError otherwise: build it on the policy's
+device). Both give the same g within 1e-10 relative (the order of sums differs; tested on
+the 400 comparison cases), and both keep the float64 default's precision.
+
 This module imports torch; the rest of the package (the bank client, numpy guidance) does
 not, so client-only users never need it.
 
@@ -56,8 +69,8 @@ checks would cost a host sync per step, so there they run on the device instead:
 whose t, A_t or v is non-finite or out of range returns g = NaN everywhere (no sync), which
 TraceFlowPolicy (traceflow.integrations) rejects in the final chunk before any robot sees it.
 
-A TorchGuidance is immutable after construction and keeps no scratch: one instance may
-serve several threads.
+A TorchGuidance is immutable after construction: the torch backend keeps no scratch, the
+native step's scratch is thread-local; either way one instance may serve several threads.
 """
 
 from __future__ import annotations
@@ -122,8 +135,10 @@ class TorchGuidance:
     (the default) is float64 where the device has it (CPU, CUDA): the logits, their
     log-sum-exp and the score then carry no float32 rounding, and g is returned in A_t's
     dtype (docs/guidance.md, "Precision"); float32 elsewhere (e.g. MPS), or when asked.
-    compile: run the step through torch.compile where torch has it (TORCH_COMPILE; else
-    eagerly, `compiled` says which). Call it as g = guidance(x_t, t, v).
+    compile: run the torch backend's step through torch.compile where torch has it
+    (TORCH_COMPILE; else eagerly, `compiled` says which). backend: "auto" (native on the CPU,
+    torch elsewhere), "native" (CPU only) or "torch"; `backend` then says which runs.
+    Call it as g = guidance(x_t, t, v).
     """
 
     def __init__(self, config: Optional[GuidanceConfig] = None, *,
