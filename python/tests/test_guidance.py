@@ -152,7 +152,7 @@ def test_non_finite_input_is_rejected(backend):
         field.compute(a, 0.9, np.ones((4, 3), np.float32))
     with pytest.raises(ValueError, match="A_t"):
         _on(backend)(success_windows=w, success_similarities=[1.0, 1.0])(torch.from_numpy(a), 0.9,
-                                                                           torch.ones(4, 3))
+                                                                          torch.ones(4, 3))
 
 
 def test_config_defaults_and_validation():
@@ -373,7 +373,7 @@ def test_fused_float64_inputs_and_float32_working_dtype(index, backend):
     assert g64.dtype == torch.float64
     _assert_close(g64.numpy(), g_cpp, "float64 in")
     g32 = _on(backend)(c["config"], dtype=torch.float32, **_kwargs(c))(torch.from_numpy(c["a_t"]), c["t"],
-                                                                         torch.from_numpy(c["v"]))
+                                                                        torch.from_numpy(c["v"]))
     assert g32.dtype == torch.float32
     scale = float(np.abs(g_cpp).max())
     if scale == 0.0:
@@ -472,7 +472,7 @@ def test_fused_device_step_reads_nothing_back():
 @BACKEND
 @pytest.mark.parametrize("seed", range(6))
 def test_fused_float32_working_dtype_is_within_the_documented_bound_far_from_the_origin(seed, backend):
-    """docs/guidance.md, "Precision": _on(backend)(dtype=torch.float32) within 5·u32·(1 + L)
+    """docs/guidance.md, "Precision": TorchGuidance(dtype=torch.float32) within 5·u32·(1 + L)
     of the float64 reference. Actions ~10 from the origin with windows close together (small
     L) are where the centring must be exact: an unrounded float64 centre, cast to float32,
     shifted A_t − c against W_i − c and gave ~90·u32·(1 + L) (guidance_precision.py)."""
