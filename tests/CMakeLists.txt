@@ -38,7 +38,7 @@ foreach(src IN LISTS TRACEFLOW_TEST_SOURCES)
   target_link_libraries(${name} PRIVATE traceflow_test_main traceflow_warnings traceflow_process ${libs})
   target_compile_definitions(${name} PRIVATE TRACEFLOW_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
   # Tests that start the real server as a child process find it here.
-  if(TARGET tracebank-server AND module MATCHES "^(integration|server|client|sidecar|admin)$")
+  if(TARGET tracebank-server AND module MATCHES "^(integration|server|client|sidecar|admin|eval)$")
     target_compile_definitions(${name} PRIVATE TRACEFLOW_SERVER_BINARY="$<TARGET_FILE:tracebank-server>")
     add_dependencies(${name} tracebank-server)
   endif()

@@ -35,6 +35,11 @@ struct Worker {
   guidance::ChunkShape shape;
   sidecar::QueryDiagnostics query;
   ArmResult::Diagnostics diagnostics;
+  RetrievalLag lag{0};
+  // The previous guided query of this episode (the consecutive-query diagnostics).
+  bool previous_guided = false;
+  std::vector<float> previous_token;
+  std::vector<float> previous_progress;
 };
 
 // Adds one guided query's step records and progress to `d`.
@@ -55,7 +60,39 @@ void AddQueryDiagnostics(const sidecar::QueryDiagnostics& q, ArmResult::Diagnost
   }
 }
 
+// Adds the pair (previous guided query, this one) of one episode to `d`.
+void AddConsecutive(Worker& w, const sidecar::QueryDiagnostics& q, ArmResult::Diagnostics* d) {
+  if (w.previous_guided) {
+    ++d->consecutive;
+    if (q.success_progress != w.previous_progress) ++d->windows_changed;
+    if (q.token.size() == w.previous_token.size() && !q.token.empty()) {
+      double dot = 0.0, a = 0.0, b = 0.0;
+      for (std::size_t i = 0; i < q.token.size(); ++i) {
+        dot += static_cast<double>(q.token[i]) * w.previous_token[i];
+        a += static_cast<double>(q.token[i]) * q.token[i];
+        b += static_cast<double>(w.previous_token[i]) * w.previous_token[i];
+      }
+      if (a > 0.0 && b > 0.0) d->token_cosine += dot / std::sqrt(a * b);
+    }
+  }
+  w.previous_guided = true;
+  w.previous_token = q.token;
+  w.previous_progress = q.success_progress;
+}
+
 }  // namespace
+
+const float* RetrievalLag::Key(const float* current, std::size_t size) {
+  if (lag_ <= 0 || current == nullptr || size == 0) return current;
+  if (previous_.size() == size) {
+    sent_.swap(previous_);
+    ++lagged_;
+  } else {
+    sent_.assign(current, current + size);
+  }
+  previous_.assign(current, current + size);
+  return sent_.data();
+}
 
 void ArmResult::Diagnostics::Add(const Diagnostics& o) {
   active_steps += o.active_steps;
@@ -70,6 +107,9 @@ void ArmResult::Diagnostics::Add(const Diagnostics& o) {
   chunk_shift += o.chunk_shift;
   targets += o.targets;
   target_changed += o.target_changed;
+  consecutive += o.consecutive;
+  windows_changed += o.windows_changed;
+  token_cosine += o.token_cosine;
 }
 
 namespace {
@@ -113,6 +153,7 @@ Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool reco
   config.record_effective_windows = o.diagnostics;
   TF_ASSIGN_OR_RETURN(sidecar::Sidecar sc, sidecar::Sidecar::Create(std::move(config)));
   w.sidecar.emplace(std::move(sc));
+  w.lag = RetrievalLag(spec.retrieval_lag);
   if (o.diagnostics) {
     TF_ASSIGN_OR_RETURN(guidance::EulerSampler sampler,
                         guidance::EulerSampler::Create(spec.guidance, ctx.task->shape()));
@@ -127,12 +168,14 @@ Result<Worker> MakeWorker(const EvalContext& ctx, const ArmSpec& spec, bool reco
 // from the task's own success check (the evaluator's role in SPEC §6).
 Result<TaskOutcome> RunEpisode(const EpisodeKey& key, Worker& w, bool label) {
   if (w.sidecar && !w.sidecar->BeginEpisode().ok()) ++w.session_errors;  // the first query retries
+  w.lag.BeginEpisode();
+  w.previous_guided = false;
   const ChunkFn source = [&](const ChunkRequest& r, float* chunk) -> Status {
     const Clock::time_point start = Clock::now();
     Status s;
     if (w.sidecar) {
       sidecar::QueryInput in;
-      in.head_input = r.head_input;
+      in.head_input = w.lag.Key(r.head_input, r.head_input_size);
       in.head_input_size = r.head_input_size;
       in.n_exec = r.n_exec;
       s = w.sidecar->Query(in, *r.velocity, r.noise, chunk, w.reference ? &w.query : nullptr);
@@ -145,6 +188,7 @@ Result<TaskOutcome> RunEpisode(const EpisodeKey& key, Worker& w, bool label) {
       // Diagnostics, outside the timed query: what guidance changed against the unguided
       // chunk of the same noise.
       AddQueryDiagnostics(w.query, &w.diagnostics);
+      AddConsecutive(w, w.query, &w.diagnostics);
       TF_RETURN_IF_ERROR(w.reference->Sample(*r.velocity, r.noise, nullptr, w.reference_chunk.data(), nullptr));
       ++w.diagnostics.compared;
       w.diagnostics.chunk_shift += ChunkShift(w.shape, chunk, w.reference_chunk.data());
@@ -156,6 +200,7 @@ Result<TaskOutcome> RunEpisode(const EpisodeKey& key, Worker& w, bool label) {
         }
       }
     }
+    if (w.reference && !(s.ok() && w.query.guided)) w.previous_guided = false;
     return s;
   };
   TF_ASSIGN_OR_RETURN(TaskOutcome outcome, w.runner->Run(key.first, key.second, source));

@@ -5,6 +5,7 @@
 // Thread safety: RunEpisodes runs its own threads; the context is read-only meanwhile.
 #pragma once
 
+#include <cstddef>
 #include <cstdint>
 #include <string>
 #include <utility>
@@ -27,6 +28,29 @@ struct EvalContext {
   std::string endpoint;
   std::string bank;
   std::string head_fingerprint;
+};
+
+// The head input each query of one episode retrieves with, under ArmSpec::retrieval_lag.
+// Lag 0: the query's own. Lag 1: the previous query's of the same episode (a copy); the
+// first query after BeginEpisode has none and gets its own, as
+// TraceFlowPolicy(vlm_timing="lag") retrieves an episode's first query in the loop.
+// One per worker thread.
+class RetrievalLag {
+ public:
+  explicit RetrievalLag(int lag) : lag_(lag) {}
+  // Forgets the previous query: states never cross episodes.
+  void BeginEpisode() { previous_.clear(); }
+  // The `size` floats this query retrieves with, given its own `current`; valid until the
+  // next call. Remembers `current` for the next query.
+  const float* Key(const float* current, std::size_t size);
+  // Queries since construction that retrieved with an earlier query's head input.
+  std::uint64_t lagged() const { return lagged_; }
+
+ private:
+  int lag_ = 0;
+  std::vector<float> previous_;
+  std::vector<float> sent_;
+  std::uint64_t lagged_ = 0;
 };
 
 // Collection rollouts of stacking round r use episode indices from r * kCollectOffset on,

@@ -28,6 +28,12 @@ void AddEvalFlags(CLI::App& app, EvalOptions* o, CliExtras* x) {
   app.add_option("--arms", x->arms,
                  "Arms to run, a subset of base,bounded,direct,stacking,simcaps (default: the paper's four; simcaps: "
                  "bounded with the similarity-scaled caps, beyond the paper)");
+  app.add_option("--retrieval-lag", x->retrieval_lag,
+                 "Which query's head input every TraceFlow arm retrieves with: 0 = its own (the default), 1 = the "
+                 "previous query's of the same episode, as TraceFlowPolicy(vlm_timing=\"lag\") with a real VLA (an "
+                 "episode's first query uses its own). One arm alone: an --arms name with -lag0 or -lag1, e.g. "
+                 "--arms base,bounded,bounded-lag1 (docs/evaluation.md, \"Retrieval lag\")")
+      ->check(CLI::Range(0, 1));
   app.add_option("--rounds", o->rounds,
                  "Stacking rounds: 1 = one joint round; R > 1 = R rounds of each admission rule")
       ->capture_default_str();
@@ -187,8 +193,22 @@ Status ResolveCommandLine(const CliExtras& x, EvalOptions* o) {
     std::stringstream ss(x.arms);
     std::string name;
     while (std::getline(ss, name, ',')) {
+      // A -lag0 / -lag1 suffix: that arm's retrieval lag (over --retrieval-lag).
+      int lag = x.retrieval_lag < 0 ? 0 : x.retrieval_lag;
+      bool lag_given = false;
+      for (int l : {0, 1}) {
+        const std::string suffix = "-lag" + std::to_string(l);
+        if (name.size() > suffix.size() && name.compare(name.size() - suffix.size(), suffix.size(), suffix) == 0) {
+          name.resize(name.size() - suffix.size());
+          lag = l;
+          lag_given = true;
+        }
+      }
+      if (name == "base" && lag_given) {
+        return Status::InvalidArgument("--arms: base does not retrieve, so it takes no -lag suffix");
+      }
       if (name == "simcaps") {
-        chosen.push_back(SimilarityCapsArm());
+        chosen.push_back(WithRetrievalLag(SimilarityCapsArm(), lag));
         continue;
       }
       bool found = false;
@@ -200,15 +220,21 @@ Status ResolveCommandLine(const CliExtras& x, EvalOptions* o) {
                             a.guidance.mode == guidance::GuidanceMode::kDirect) ||
                            (name == "stacking" && a.kind == ArmKind::kStacking);
         if (match) {
-          chosen.push_back(a);
+          chosen.push_back(a.kind == ArmKind::kBase ? a : WithRetrievalLag(a, lag));
           found = true;
         }
       }
       if (!found)
         return Status::InvalidArgument("--arms: unknown arm '" + name +
-                                       "' (base, bounded, direct, stacking, simcaps)");
+                                       "' (base, bounded, direct, stacking, simcaps; the TraceFlow arms with an "
+                                       "optional -lag0 or -lag1)");
     }
     o->arms = std::move(chosen);
+  } else if (x.retrieval_lag > 0) {
+    if (o->arms.empty()) o->arms = DefaultArms(o->rounds, o->admission);
+    for (ArmSpec& a : o->arms) {
+      if (a.kind != ArmKind::kBase) a = WithRetrievalLag(a, x.retrieval_lag);
+    }
   }
   if (!x.preset.empty() || !x.guidance.empty() || x.k_pos >= 0 || x.k_neg >= 0) {
     if (o->arms.empty()) o->arms = DefaultArms(o->rounds, o->admission);

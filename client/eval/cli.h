@@ -32,6 +32,8 @@ struct CliExtras {
   // (guidance::ApplyGuidanceSetting), then k_pos / k_neg. "" / empty = the paper's defaults.
   std::string preset{};
   std::vector<std::string> guidance{};
+  // --retrieval-lag for every TraceFlow arm without a -lag0 / -lag1 suffix in --arms; -1 = 0.
+  int retrieval_lag = -1;
   // --progress: auto, tty, plain or off (console::ParseProgressMode; auto looks at stderr).
   std::string progress = "auto";
 };

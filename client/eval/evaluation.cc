@@ -194,6 +194,18 @@ Status Evaluate(EvalContext& ctx, const std::string& workdir, EvalReport* report
 
 }  // namespace
 
+ArmSpec WithRetrievalLag(ArmSpec arm, int lag) {
+  arm.retrieval_lag = lag;
+  if (lag == 0) return arm;
+  const std::string tag = "lag " + std::to_string(lag);
+  if (!arm.name.empty() && arm.name.back() == ')') {
+    arm.name.insert(arm.name.size() - 1, ", " + tag);
+  } else {
+    arm.name += " (" + tag + ")";
+  }
+  return arm;
+}
+
 ArmSpec SimilarityCapsArm() {
   ArmSpec arm;
   arm.name = "TraceFlow (bounded, sim. caps)";
@@ -257,6 +269,13 @@ Status EvalOptions::Validate() const {
   for (const ArmSpec& a : arms) {
     if (a.name.empty()) return Status::InvalidArgument("an arm needs a name");
     TF_RETURN_IF_ERROR(a.guidance.Validate().WithContext("arm " + a.name));
+    if (a.retrieval_lag < 0 || a.retrieval_lag > 1) {
+      return Status::InvalidArgument("arm " + a.name + ": retrieval lag must be 0 or 1, not " +
+                                     std::to_string(a.retrieval_lag));
+    }
+    if (a.kind == ArmKind::kBase && a.retrieval_lag != 0) {
+      return Status::InvalidArgument("arm " + a.name + ": Base does not retrieve, so it has no retrieval lag");
+    }
     if (a.kind == ArmKind::kStacking && a.rounds < 1) {
       return Status::InvalidArgument("arm " + a.name + ": rounds must be >= 1");
     }

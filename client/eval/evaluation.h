@@ -51,12 +51,23 @@ struct ArmSpec {
   // settings chosen on DEV (kSimilarityCapsGain / kSimilarityCapsThreshold), applied over
   // any preset (docs/evaluation.md, "Beyond the paper").
   bool similarity_caps = false;
+  // kTraceFlow / kStacking: which query's head input each query retrieves with
+  // (docs/evaluation.md, "Retrieval lag"). 0 = its own (today's evaluator, the in-loop
+  // retrieval of TraceFlowPolicy(vlm_timing="first_step")); 1 = the previous query's of the
+  // same episode, as TraceFlowPolicy(vlm_timing="lag") does with a real VLA's prefix pass:
+  // an episode's first query has no previous state and uses its own. The sidecar records
+  // what it retrieved with, as the Python runtime does.
+  int retrieval_lag = 0;
 };
 
 // The similarity-scaled caps' settings, chosen on the DEV split (docs/evaluation.md): the
 // caps may open up to 10x when the success windows' mean similarity approaches 1, from 0.9.
 inline constexpr float kSimilarityCapsGain = 9.0f;
 inline constexpr float kSimilarityCapsThreshold = 0.9f;
+
+// `arm` retrieving with the head input of `lag` queries earlier; a lag > 0 is named in the
+// arm's name ("TraceFlow (bounded, lag 1)") so that lagged arms sit beside their lag-0 twins.
+ArmSpec WithRetrievalLag(ArmSpec arm, int lag);
 
 // A bounded TraceFlow arm with the similarity-scaled caps ("TraceFlow (bounded, sim. caps)").
 ArmSpec SimilarityCapsArm();
@@ -164,6 +175,12 @@ struct ArmResult {
     double chunk_shift = 0.0;         // sum of |A_guided - A_unguided| / |A_unguided| (flow coordinates)
     std::uint64_t targets = 0;        // compared queries where the task names both chunks' targets
     std::uint64_t target_changed = 0; // of them: the guided chunk heads for another target
+    // Consecutive guided queries of one episode (the retrieval-lag diagnosis): pairs, pairs
+    // whose success windows differ (compared by their stored start progress, in order), and
+    // the sum of the two query tokens' cosine.
+    std::uint64_t consecutive = 0;
+    std::uint64_t windows_changed = 0;
+    double token_cosine = 0.0;
     // Adds another worker's sums.
     void Add(const Diagnostics& o);
   } diagnostics;

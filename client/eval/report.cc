@@ -95,6 +95,9 @@ nlohmann::json DiagnosticsJson(const ArmResult::Diagnostics& d) {
   j["chunk_shift_mean"] = mean(d.chunk_shift, d.compared);
   j["target_queries"] = d.targets;
   j["target_changed_share"] = mean(static_cast<double>(d.target_changed), d.targets);
+  j["consecutive_queries"] = d.consecutive;
+  j["windows_changed_share"] = mean(static_cast<double>(d.windows_changed), d.consecutive);
+  j["consecutive_token_cosine_mean"] = mean(d.token_cosine, d.consecutive);
   return j;
 }
 
@@ -156,6 +159,24 @@ std::string FormatTable(const EvalReport& report) {
     out << "Diagnostics (means over the guided queries' active Euler steps; chunk moved: |A - A_unguided| / "
            "|A_unguided| at the same noise; target: what the chunk heads for):\n"
         << diagnostics;
+  }
+  // With a lagged arm: how much consecutive queries' retrieval differs (docs/evaluation.md,
+  // "Retrieval lag"); absent otherwise, so that tables without a lag read as before.
+  bool lagged = false;
+  for (const ArmResult& r : report.arms) lagged = lagged || (r.ran && r.spec.retrieval_lag > 0);
+  if (lagged) {
+    out << "Consecutive guided queries of an episode (windows changed: the success windows differ; key cosine: "
+           "of the two query tokens):\n";
+    for (const ArmResult& r : report.arms) {
+      const ArmResult::Diagnostics& d = r.diagnostics;
+      if (!r.ran || r.spec.kind == ArmKind::kBase || d.consecutive == 0) continue;
+      std::snprintf(line, sizeof line, "  %-34s lag %d: windows changed %5.1f %% of %llu pairs, key cosine %.4f\n",
+                    r.spec.name.c_str(), r.spec.retrieval_lag,
+                    100.0 * static_cast<double>(d.windows_changed) / static_cast<double>(d.consecutive),
+                    static_cast<unsigned long long>(d.consecutive),
+                    d.token_cosine / static_cast<double>(d.consecutive));
+      out << line;
+    }
   }
   return out.str();
 }
@@ -237,6 +258,15 @@ Status WriteReportFiles(const EvalReport& report, const std::string& out_dir, st
     a["seconds"] = r.seconds;
     a["episodes_per_second"] = r.seconds > 0.0 ? r.n / r.seconds : 0.0;
     a["guidance_mode"] = std::string(guidance::GuidanceModeName(r.spec.guidance.mode));
+    a["retrieval_lag"] = r.spec.retrieval_lag;
+    // Per paired episode (table order), for paired tests between any two arms.
+    nlohmann::json success = nlohmann::json::array(), wrong = nlohmann::json::array();
+    for (const TaskOutcome& e : r.episodes) {
+      success.push_back(e.success ? 1 : 0);
+      wrong.push_back(e.wrong_order ? 1 : 0);
+    }
+    a["episode_success"] = success;
+    a["episode_wrong_order"] = wrong;
     a["guidance"] = {{"k_pos", r.spec.guidance.k_pos},     {"k_neg", r.spec.guidance.k_neg},
                      {"c_pos", r.spec.guidance.c_pos},     {"c_neg", r.spec.guidance.c_neg},
                      {"c_total", r.spec.guidance.c_total}, {"lambda_max", r.spec.guidance.lambda_max},
