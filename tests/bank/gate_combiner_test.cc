@@ -130,8 +130,9 @@ TEST(GateCombinerTest, ABadQueryFailsAloneInsideABatch) {
   std::vector<float> bad = UnitVector(rng, kDim);
   bad[3] = std::numeric_limits<float>::quiet_NaN();
   // Rounds of: one search holding the only slot, then several queued behind it that the
-  // next leader runs together (bad one included).
-  for (int round = 0; round < 5; ++round) {
+  // next leader runs together (bad one included). At least 5 rounds, and more (up to 40)
+  // until a batch has formed: on a loaded machine the threads may not have queued in time.
+  for (int round = 0; round < 40 && (round < 5 || combiner.stats().largest_batch < 2); ++round) {
     std::vector<Result<std::vector<GateHit>>> results(good.size(), Status::Internal("not run"));
     Result<std::vector<GateHit>> bad_result = Status::Internal("not run");
     std::vector<std::thread> threads;
