@@ -373,6 +373,9 @@ class TraceStore {
   // if absent; DATA_LOSS if its stored steps are not whole. With read_connections > 0 it
   // waits only for a free read connection, never for the store's mutex.
   Result<StoredTrace> ReadTrace(std::int64_t trace_id) const;
+  // The same trace without its steps: task, round, outcome, source, length and metadata,
+  // every array empty (ExportTraces' metadata_only). NOT_FOUND if absent.
+  Result<StoredTrace> ReadTraceHeader(std::int64_t trace_id) const;
 
   // Traces with round <= as_of_round, ordered by trace id; no per-step data is read.
   Result<std::vector<TraceSummary>> ListTraces(const std::string& bank,

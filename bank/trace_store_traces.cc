@@ -255,7 +255,7 @@ Status TraceStore::ForEachAnchorOfTraces(
 namespace {
 
 // ReadTrace on one connection; the caller has it to itself.
-Result<StoredTrace> ReadTraceOn(sql::Connection& db, std::int64_t trace_id) {
+Result<StoredTrace> ReadTraceOn(sql::Connection& db, std::int64_t trace_id, bool steps = true) {
   TF_ASSIGN_OR_RETURN(Txn txn, Txn::Begin(db, Txn::Kind::kRead));
   StoredTrace out;
   out.trace_id = trace_id;
@@ -276,6 +276,10 @@ Result<StoredTrace> ReadTraceOn(sql::Connection& db, std::int64_t trace_id) {
     kd = static_cast<std::size_t>(q->Int(7));
     ad = static_cast<std::size_t>(q->Int(8));
     hd = static_cast<std::size_t>(q->Int(9));
+  }
+  if (!steps) {
+    TF_RETURN_IF_ERROR(txn.Commit());
+    return out;
   }
   const auto L = static_cast<std::size_t>(t.length);
   t.keys.resize(L * kd);
@@ -329,6 +333,15 @@ Result<StoredTrace> TraceStore::ReadTrace(std::int64_t trace_id) const {
   }
   std::lock_guard lock(impl_->mu);
   return ReadTraceOn(*impl_->db, trace_id);
+}
+
+Result<StoredTrace> TraceStore::ReadTraceHeader(std::int64_t trace_id) const {
+  if (impl_->options.read_connections > 0) {
+    const Impl::ReaderLease lease(*impl_);
+    return ReadTraceOn(*(*lease).db, trace_id, /*steps=*/false);
+  }
+  std::lock_guard lock(impl_->mu);
+  return ReadTraceOn(*impl_->db, trace_id, /*steps=*/false);
 }
 
 Result<std::vector<TraceSummary>> TraceStore::ListTraces(const std::string& bank, std::int64_t as_of_round) const {

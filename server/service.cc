@@ -436,7 +436,8 @@ Status DoExportTraces(Env& env, const v1::ExportTracesRequest& req, v1::ExportTr
                                      "; export them in pages by trace id");
   }
   for (std::int64_t id : ids) {
-    TF_ASSIGN_OR_RETURN(const bank::StoredTrace t, env.bank.store().ReadTrace(id));
+    TF_ASSIGN_OR_RETURN(const bank::StoredTrace t, req.metadata_only() ? env.bank.store().ReadTraceHeader(id)
+                                                                      : env.bank.store().ReadTrace(id));
     v1::StoredTrace* out = reply->add_traces();
     if (req.metadata_only()) {
       out->set_trace_id(t.trace_id);

@@ -393,6 +393,20 @@ TEST_F(TraceStoreTest, RoundTripsEveryFieldBitExact) {
   EXPECT_TRUE(got_plain->data.gripper.empty());
   EXPECT_TRUE(got_plain->data.head_inputs.empty());
   EXPECT_EQ(store_->ReadTrace(ids->at(1) + 100).status().code(), StatusCode::kNotFound);
+  // The header alone: the same row, no arrays.
+  auto header = store_->ReadTraceHeader(ids->at(0));
+  ASSERT_TRUE(header.ok()) << header.status().ToString();
+  EXPECT_EQ(header->trace_id, got->trace_id);
+  EXPECT_EQ(header->round, got->round);
+  EXPECT_EQ(header->task_id, got->task_id);
+  EXPECT_EQ(header->data.task, "stack cups");
+  EXPECT_EQ(header->data.outcome, Outcome::kFailure);
+  EXPECT_EQ(header->data.source, Source::kRollout);
+  EXPECT_EQ(header->data.length, 13);
+  EXPECT_EQ(header->data.metadata_json, t.metadata_json);
+  EXPECT_TRUE(header->data.keys.empty() && header->data.actions.empty() && header->data.progress.empty() &&
+              header->data.gripper.empty() && header->data.head_inputs.empty());
+  EXPECT_EQ(store_->ReadTraceHeader(ids->at(1) + 100).status().code(), StatusCode::kNotFound);
 
   auto listed = store_->ListTraces("full", 0);
   ASSERT_TRUE(listed.ok());
