@@ -4,14 +4,6 @@
 
 namespace traceflow::server {
 
-bool ValidClientId(std::string_view id) {
-  if (id.empty() || id.size() > 128) return false;
-  return std::all_of(id.begin(), id.end(), [](char c) {
-    return (c >= 'a' && c <= 'z') || (c >= 'A' && c <= 'Z') || (c >= '0' && c <= '9') || c == '_' || c == '.' ||
-           c == ':' || c == '@' || c == '/' || c == '-';
-  });
-}
-
 bool ClientReports::Update(const v1::ClientReport& report, Clock::time_point now) {
   const bool ok = ValidClientId(report.client_id()) && v1::ClientReport::BreakerState_IsValid(report.breaker());
   std::lock_guard lock(mu_);

@@ -19,12 +19,13 @@
 #include <string_view>
 #include <vector>
 
+#include "common/client_id.h"
 #include "traceflow/v1/tracebank.pb.h"
 
 namespace traceflow::server {
 
-// Whether `id` is a client id a report may carry: 1-128 characters of [A-Za-z0-9_.:@/-].
-bool ValidClientId(std::string_view id);
+// Client ids: traceflow::ValidClientId (common/client_id.h), the sidecar's rule too.
+using traceflow::ValidClientId;
 
 class ClientReports {
  public:

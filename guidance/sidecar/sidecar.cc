@@ -1,7 +1,6 @@
 #include "guidance/sidecar/sidecar.h"
 
 #include <algorithm>
-#include <cctype>
 #include <cmath>
 #include <cstdio>
 #include <limits>
@@ -9,6 +8,7 @@
 
 #include <unistd.h>
 
+#include "common/client_id.h"
 #include "common/finite.h"
 #include "guidance/sidecar/sidecar_reply_checks.h"
 #include "proto/tensor_codec.h"
@@ -22,7 +22,7 @@ std::string DefaultClientId() {
   if (::gethostname(host, sizeof(host) - 1) != 0 || host[0] == '\0') std::snprintf(host, sizeof(host), "host");
   std::string id = std::string(host).substr(0, 100) + "/" + std::to_string(::getpid());
   for (char& ch : id) {
-    if (std::isalnum(static_cast<unsigned char>(ch)) == 0 && std::string_view("_.:@/-").find(ch) == std::string_view::npos) ch = '_';
+    if (!IsClientIdChar(ch)) ch = '_';
   }
   return id;
 }
@@ -120,11 +120,15 @@ Sidecar::Sidecar(SidecarConfig config, client::TraceBankClient client, guidance:
       breaker_interval_(config_.breaker_probe_interval),
       client_id_(config_.client_id.empty() ? DefaultClientId() : config_.client_id) {}
 
-void Sidecar::MaybeReport(v1::ClientReport* report) {
-  if (config_.report_interval.count() == 0) return;
+bool Sidecar::ReportDue() {
+  if (config_.report_interval.count() == 0) return false;
   const auto now = Clock::now();
-  if (now < next_report_) return;
+  if (now < next_report_) return false;
   next_report_ = now + config_.report_interval;
+  return true;
+}
+
+void Sidecar::FillReport(v1::ClientReport* report) const {
   report->set_client_id(client_id_);
   report->set_breaker(breaker_half_open_ ? v1::ClientReport::BREAKER_STATE_HALF_OPEN
                       : breaker_open_    ? v1::ClientReport::BREAKER_STATE_OPEN
@@ -269,8 +273,7 @@ Status Sidecar::CheckInput(const QueryInput& input) const {
 Status Sidecar::OpenSession(milliseconds deadline) {
   v1::OpenSessionRequest req;
   req.set_bank(config_.bank);
-  MaybeReport(req.mutable_report());
-  if (req.report().client_id().empty()) req.clear_report();
+  if (ReportDue()) FillReport(req.mutable_report());
   req.set_task(episode_task_);
   if (Recording() && episode_id_ != 0 && !recording_abandoned_) {
     // A session reopened mid-episode (expired, server restarted) resumes the episode and
@@ -662,8 +665,7 @@ UnguidedReason Sidecar::Retrieve(const QueryInput& input, Clock::time_point end,
   req.set_horizon(static_cast<std::uint32_t>(config_.shape.horizon));
   req.set_scope(ToWire(config_.scope));
   for (const auto& task : config_.tasks) req.add_tasks(task);
-  MaybeReport(req.mutable_report());
-  if (req.report().client_id().empty()) req.clear_report();
+  if (ReportDue()) FillReport(req.mutable_report());
   diag->n_exec_sent = pending_n_exec_;
 
   const milliseconds left = Remaining(end);

@@ -245,9 +245,10 @@ class Sidecar {
   bool BankSkipped(bool force = false);
   void NoteBankCall(const Status& result, bool counts_deadline);
   Status SkippedStatus() const;
-  // Fills `report` with this sidecar's breaker state and counters when a report is due
-  // (SidecarConfig::report_interval), and then schedules the next.
-  void MaybeReport(traceflow::v1::ClientReport* report);
+  // Whether this request carries a report (SidecarConfig::report_interval); when it does,
+  // the next is scheduled. FillReport writes the breaker's state and the counters.
+  bool ReportDue();
+  void FillReport(traceflow::v1::ClientReport* report) const;
   // Decodes one outcome's windows into `out` (count × H × d, normalized, padded).
   Status DecodeWindows(const traceflow::v1::WindowSet& set, bool success, std::vector<float>* out,
                        std::vector<float>* similarities, int* count);

@@ -1,7 +1,5 @@
 #include "guidance/sidecar/sidecar_config.h"
 
-#include <algorithm>
-#include <cctype>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
@@ -10,6 +8,8 @@
 #include <utility>
 
 #include <nlohmann/json.hpp>
+
+#include "common/client_id.h"
 
 namespace traceflow::sidecar {
 namespace {
@@ -191,13 +191,6 @@ Status ParseActionTransforms(const json& a, guidance::ActionTransformConfig* c) 
 
 }  // namespace
 
-bool ValidReportClientId(std::string_view id) {
-  if (id.empty() || id.size() > 128) return false;
-  return std::all_of(id.begin(), id.end(), [](char ch) {
-    return std::isalnum(static_cast<unsigned char>(ch)) != 0 || std::string_view("_.:@/-").find(ch) != std::string_view::npos;
-  });
-}
-
 Status SidecarConfig::Validate() const {
   if (bank.empty()) return Status::InvalidArgument("sidecar config: bank is empty");
   TF_RETURN_IF_ERROR(shape.Validate().WithContext("sidecar config"));
@@ -213,7 +206,7 @@ Status SidecarConfig::Validate() const {
     return Status::InvalidArgument("sidecar config: breaker.deadline_misses must be >= 0");
   }
   if (report_interval.count() < 0) return Status::InvalidArgument("sidecar config: report_interval_ms must be >= 0");
-  if (!client_id.empty() && !ValidReportClientId(client_id)) {
+  if (!client_id.empty() && !ValidClientId(client_id)) {
     return Status::InvalidArgument("sidecar config: client_id '" + client_id +
                                    "' must be 1-128 characters of [A-Za-z0-9_.:@/-]");
   }

@@ -84,10 +84,6 @@ struct SidecarConfig {
   Status Validate() const;
 };
 
-// Whether `id` may name this sidecar in its reports: 1-128 characters of [A-Za-z0-9_.:@/-]
-// (the server's rule, server/client_reports.h).
-bool ValidReportClientId(std::string_view id);
-
 // Parses a sidecar config file's JSON (format in docs/sidecar.md). Relative paths in it
 // (the norm stats and Curve key files) are resolved against `base_dir`. Unknown keys are
 // INVALID_ARGUMENT (a typo must not silently fall back to a default).
