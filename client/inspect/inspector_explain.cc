@@ -40,8 +40,10 @@ Result<DecodedWindows> Windows(const v1::WindowSet& set, std::int64_t action_dim
   return w;
 }
 
-// Root mean square difference between window i and the executed rows (the first `rows`).
+// Root mean square difference between window i and the executed rows (the first `rows`,
+// at most the window's own: a reply whose two sets had different horizons reads no further).
 double Rms(const DecodedWindows& w, std::int64_t i, const std::vector<float>& executed, std::int64_t rows) {
+  rows = std::min(rows, w.horizon);
   if (rows <= 0) return std::nan("");
   double sum = 0;
   for (std::int64_t h = 0; h < rows; ++h) {
